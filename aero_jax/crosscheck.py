@@ -1,6 +1,6 @@
 """Cross-check: Stable-Baselines3 PPO against aero_jax PPO on the same formulations.
 
-    python -m aero_jax.crosscheck [--steps 200000] [--seeds 5]
+    python -m aero_jax.crosscheck [--steps 200000] [--seeds 5] [--jobs 2]
         [--arms baseline,baseline+norm,new_setting+action_penalty] [--out results/crosscheck]
 
 Both trainers run SB3's defaults on the same plant and formulation and are scored by the same
@@ -16,6 +16,12 @@ evaluation, so any difference between them is a difference of PPO semantics (or 
   :func:`aero_jax.evaluation.metrics`, the definition the JAX side uses.
 * **aero_jax**: ``jax.jit(jax.vmap(ppo.train, (None, None, 0)))`` over the seeds; its
   in-graph evaluation is ``evaluation.evaluate`` at the same steps.
+
+Every finished run is stored at once in ``--out/runs/`` (one JSON file per SB3 seed, one per
+arm for the vmapped aero_jax seeds; atomic writes) and is not trained again by a later call with
+the same ``--steps`` and ``--eval-freq``: an interrupted cross-check resumes where it stopped.
+``--jobs N`` trains N SB3 runs at a time in separate processes (SB3 is one sequential Python
+loop per run, so this is how it uses more than one core).
 
 Outputs in ``--out``:
 
@@ -33,15 +39,17 @@ Outputs in ``--out``:
   ``z = (mu_SB3 - mu_aero_jax) / sqrt(s_SB3^2 + s_aero_jax^2)``; the issue's bar is |z| < 1;
 * ``manifest.json``: arguments, versions, PPO config, timings.
 
-Runtime: the SB3 side dominates (one process, one torch thread, a jitted JAX step per env
-step); see ``manifest.json`` of a run for the measured rates.
+Runtime: the SB3 side dominates (one torch thread and a jitted JAX step per env step in each
+process); see ``manifest.json`` of a run for the measured rates.
 """
 
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import csv
 import dataclasses
+import io
 import json
 import math
 import platform
@@ -55,6 +63,7 @@ import numpy as np
 
 from aero_jax import env as env_lib
 from aero_jax import evaluation, ppo
+from aero_jax.checkpoint import atomic_write_json, atomic_write_text
 from aero_jax.env import EnvParams
 
 ARMS: dict[str, tuple[str, dict]] = {
@@ -174,18 +183,73 @@ def run_sb3(params: EnvParams, steps: int, seed: int, eval_freq: int):
     return rows[:, 0].astype(np.int64), rows[:, 1], rows[:, 2], rows[:, 3].astype(bool), seconds
 
 
-def run_sb3_seeds(params: EnvParams, steps: int, seeds: int, eval_freq: int, log) -> Curves:
-    out = []
-    for s in range(seeds):
-        step, dev, volt, crashed, seconds = run_sb3(params, steps, s, eval_freq)
-        log(f"  sb3 seed {s}: {seconds:.0f} s ({steps / seconds:.0f} steps/s), final deviation "
-            f"{dev[-1] if len(dev) else float('nan'):.2f} deg")
-        out.append((step, dev, volt, crashed, seconds))
-    step = out[0][0]
-    for o in out:
-        assert np.array_equal(o[0], step), "SB3 runs evaluated at different steps"
-    return Curves(step=step, deviation=np.stack([o[1] for o in out]), voltage=np.stack([o[2] for o in out]),
-                  crashed=np.stack([o[3] for o in out]), seconds=sum(o[4] for o in out))
+def _run_sb3_job(params: EnvParams, steps: int, seed: int, eval_freq: int, torch_threads: int, path: str) -> dict:
+    """One SB3 run in a worker process; its record is written to ``path`` before returning."""
+    import torch
+
+    torch.set_num_threads(torch_threads)
+    step, dev, volt, crashed, seconds = run_sb3(params, steps, seed, eval_freq)
+    record = {"step": step.tolist(), "deviation": dev.tolist(), "voltage": volt.tolist(),
+              "crashed": crashed.tolist(), "seconds": seconds}
+    atomic_write_json(path, {"key": _run_key(steps, eval_freq), **record})
+    return record
+
+
+def _run_key(steps: int, eval_freq: int) -> dict:
+    """What a stored run must match to be reused (the arm and seed are in its file name)."""
+    return {"steps": steps, "eval_freq": eval_freq}
+
+
+def _load_run(path: Path, steps: int, eval_freq: int) -> dict | None:
+    if not path.exists():
+        return None
+    record = json.loads(path.read_text())
+    return record if record.get("key") == _run_key(steps, eval_freq) else None
+
+
+def _curves(records: list[dict]) -> Curves:
+    step = np.asarray(records[0]["step"], np.int64)
+    for r in records:
+        assert np.array_equal(r["step"], step), "runs evaluated at different steps"
+    return Curves(step=step, deviation=np.array([r["deviation"] for r in records], np.float64).reshape(len(records), -1),
+                  voltage=np.array([r["voltage"] for r in records], np.float64).reshape(len(records), -1),
+                  crashed=np.array([r["crashed"] for r in records], bool).reshape(len(records), -1),
+                  seconds=float(sum(r["seconds"] for r in records)))
+
+
+def run_sb3_all(params: dict[str, EnvParams], steps: int, seeds: int, eval_freq: int, runs_dir: Path,
+                jobs: int, torch_threads: int, log) -> dict[str, Curves]:
+    """Every (arm, seed) SB3 run not stored yet in ``runs_dir``, ``jobs`` at a time (spawned
+    processes: forking a process that has started JAX's threads is unsafe)."""
+    paths = {(a, s): runs_dir / f"{a}__sb3__seed{s}.json" for a in params for s in range(seeds)}
+    records = {k: r for k, p in paths.items() if (r := _load_run(p, steps, eval_freq)) is not None}
+    todo = [k for k in paths if k not in records]
+    if records:
+        log(f"  sb3: {len(records)} runs stored in {runs_dir}, {len(todo)} to train")
+    start, done = time.perf_counter(), 0
+
+    def finished(key, record):
+        nonlocal done
+        done += 1
+        records[key] = record
+        elapsed = time.perf_counter() - start
+        eta = elapsed / done * (len(todo) - done)
+        log(f"  sb3 {key[0]} seed {key[1]}: {record['seconds']:.0f} s ({steps / record['seconds']:.0f} steps/s), "
+            f"final deviation {record['deviation'][-1] if record['deviation'] else float('nan'):.2f} deg "
+            f"[{done}/{len(todo)}, ETA {eta / 60:.0f} min]")
+
+    if jobs <= 1:
+        for key in todo:
+            finished(key, _run_sb3_job(params[key[0]], steps, key[1], eval_freq, torch_threads, str(paths[key])))
+    elif todo:
+        import multiprocessing
+
+        with concurrent.futures.ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+            futures = {pool.submit(_run_sb3_job, params[k[0]], steps, k[1], eval_freq, torch_threads,
+                                   str(paths[k])): k for k in todo}
+            for fut in concurrent.futures.as_completed(futures):
+                finished(futures[fut], fut.result())
+    return {a: _curves([records[(a, s)] for s in range(seeds)]) for a in params}
 
 
 # --------------------------------------------------------------------------------------
@@ -229,11 +293,13 @@ Z_COLUMNS = ["arm", "z_steps", "z_deviation", "z_voltage"]
 
 
 def write_csv(path: Path, columns, rows) -> None:
-    with open(path, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=columns)
-        w.writeheader()
-        for row in rows:
-            w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
+    """``rows`` (dicts) as CSV, floats to 6 significant digits; written atomically."""
+    buf = io.StringIO(newline="")
+    w = csv.DictWriter(buf, fieldnames=columns)
+    w.writeheader()
+    for row in rows:
+        w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
+    atomic_write_text(path, buf.getvalue())
 
 
 def plot_curves(results: dict, path: Path, threshold: float = THRESHOLD_DEG) -> None:
@@ -286,8 +352,11 @@ def main(argv=None) -> dict:
                         help="evaluation period [env steps]; default configs/ppo.toml (10000)")
     parser.add_argument("--torch-threads", type=int, default=1,
                         help="torch intra-op threads for SB3 (1: SB3 on a 64-64 MLP gains nothing from more)")
+    parser.add_argument("--jobs", type=int, default=1, help="SB3 runs trained at a time, one process each")
     parser.add_argument("--out", default="results/crosscheck", help="output folder")
     args = parser.parse_args(argv)
+    if args.jobs < 1:
+        parser.error(f"--jobs must be >= 1, got {args.jobs}")
 
     arms = [a for a in args.arms.split(",") if a]
     trainers = [t for t in args.trainers.split(",") if t]
@@ -308,21 +377,33 @@ def main(argv=None) -> dict:
         torch.set_num_threads(args.torch_threads)
 
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    runs_dir = out / "runs"
+    runs_dir.mkdir(parents=True, exist_ok=True)
 
     def log(msg):
         print(msg, flush=True)
 
     results: dict[str, dict[str, Curves]] = {a: {} for a in arms}
-    for arm in arms:
-        log(f"arm {arm}")
-        if "aero_jax" in trainers:
-            c = run_aero_jax(config, params[arm], args.seeds)
-            results[arm]["aero_jax"] = c
-            log(f"  aero_jax {args.seeds} seeds: {c.seconds:.0f} s (compile included), final deviation "
-                f"{np.array2string(c.deviation[:, -1], precision=2) if c.deviation.shape[1] else 'n/a'} deg")
-        if "sb3" in trainers:
-            results[arm]["sb3"] = run_sb3_seeds(params[arm], args.steps, args.seeds, config.eval_freq, log)
+    if "aero_jax" in trainers:
+        for arm in arms:
+            path = runs_dir / f"{arm}__aero_jax.json"
+            record = _load_run(path, config.steps_per_run, config.eval_freq)
+            if record is None:
+                c = run_aero_jax(config, params[arm], args.seeds)
+                record = {"seeds": [{"step": c.step.tolist(), "deviation": d.tolist(), "voltage": v.tolist(),
+                                     "crashed": k.tolist(), "seconds": c.seconds / args.seeds}
+                                    for d, v, k in zip(c.deviation, c.voltage, c.crashed)]}
+                atomic_write_json(path, {"key": _run_key(config.steps_per_run, config.eval_freq), **record})
+                log(f"arm {arm}: aero_jax {args.seeds} seeds in {c.seconds:.0f} s (compile included)")
+            if len(record["seeds"]) < args.seeds:
+                raise SystemExit(f"crosscheck: {path} holds {len(record['seeds'])} seeds, fewer than --seeds "
+                                 f"{args.seeds}; delete it to train them")
+            results[arm]["aero_jax"] = _curves(record["seeds"][:args.seeds])
+    if "sb3" in trainers:
+        sb3 = run_sb3_all(params, config.steps_per_run, args.seeds, config.eval_freq, runs_dir, args.jobs,
+                          args.torch_threads, log)
+        for arm in arms:
+            results[arm]["sb3"] = sb3[arm]
 
     table, zrows, curve_rows = [], [], []
     for arm in arms:
@@ -346,7 +427,8 @@ def main(argv=None) -> dict:
     write_csv(out / "table.csv", TABLE_COLUMNS, table)
     write_csv(out / "z.csv", Z_COLUMNS, zrows)
     write_csv(out / "curves.csv", ["arm", "trainer", "seed", "step", "deviation", "voltage", "crashed"], curve_rows)
-    plot_curves(results, out / "curves.png")
+    plot_curves(results, out / ".curves.png")
+    (out / ".curves.png").replace(out / "curves.png")  # atomic: a reader never sees half a PNG
     manifest = {
         "command": "python -m aero_jax.crosscheck " + " ".join(sys.argv[1:] if argv is None else argv),
         "arms": {a: {"preset": ARMS[a][0], "overrides": ARMS[a][1]} for a in arms},
@@ -362,11 +444,12 @@ def main(argv=None) -> dict:
         "env_steps_per_second": {a: {t: args.seeds * config.steps_per_run / c.seconds for t, c in results[a].items()}
                                  for a in arms},
         "torch_threads": args.torch_threads,
+        "jobs": args.jobs,
         "versions": _versions(),
         "machine": {"platform": platform.platform(), "processor": platform.processor()},
         "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
     }
-    (out / "manifest.json").write_text(json.dumps(manifest, indent=2, default=float) + "\n")
+    atomic_write_text(out / "manifest.json", json.dumps(manifest, indent=2, default=float) + "\n")
     log(f"wrote {out}/table.csv, z.csv, curves.csv, curves.png, manifest.json")
     for row in table:
         log("  " + ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()))

@@ -72,13 +72,43 @@ def init_policy(key: jax.Array, hidden: Sequence[int], obs_dim: int = 3, act_dim
     return {"actor": actor, "critic": critic, "log_std": log_std}
 
 
+@jax.custom_vjp
+def dense(x, kernel, bias):
+    """``x @ kernel + bias`` for ``x [..., n_in]``, ``kernel [n_in, n_out]``, ``bias [n_out]``.
+
+    The same function and the same gradient as autodiff gives (a test checks both); only the
+    layout of the weight gradient's matmul differs. Autodiff computes ``dW = x^T g`` as a dot
+    that contracts the leading (sample) axis of both operands, which XLA CPU sends to Eigen
+    instead of its faster YNNPACK kernels; keeping ``x^T`` from the forward pass (behind an
+    optimization barrier, so that XLA does not fold the transpose back into the dot) makes it
+    a plain matmul. See README, "Performance".
+    """
+    return x @ kernel + bias
+
+
+def _dense_fwd(x, kernel, bias):
+    x2 = x.reshape(-1, x.shape[-1])  # [samples, n_in]; the leading axes are samples
+    xt = jax.lax.optimization_barrier(x2.T)
+    return x @ kernel + bias, (xt, kernel, x.shape)
+
+
+def _dense_bwd(res, g):
+    xt, kernel, x_shape = res
+    g2 = g.reshape(-1, g.shape[-1])  # [samples, n_out]
+    dx = (g2 @ kernel.T).reshape(x_shape)
+    return dx, xt @ g2, jnp.sum(g2, axis=0)
+
+
+dense.defvjp(_dense_fwd, _dense_bwd)
+
+
 def _dense_stack(layers: dict, x):
     """Same function as ``MLP.apply`` (a test checks it), written out so that the matmul
     layout stays in our hands for the batched-runs performance work. Apply the Dense_0..Dense_n of an :class:`MLP` params dict: tanh between, linear head."""
     n = len(layers)
     for i in range(n):
         layer = layers[f"Dense_{i}"]
-        x = x @ layer["kernel"] + layer["bias"]
+        x = dense(x, layer["kernel"], layer["bias"])
         if i < n - 1:
             x = jnp.tanh(x)
     return x

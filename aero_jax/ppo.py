@@ -22,7 +22,7 @@ import optax
 from flax import struct
 
 from aero_jax import env as env_lib
-from aero_jax import evaluation, networks
+from aero_jax import evaluation, networks, permutation
 from aero_jax.config import ConfigError, load_ppo_defaults
 from aero_jax.env import EnvParams, EnvState
 
@@ -297,7 +297,9 @@ def minibatch_update(config: PPOConfig, params, opt_state, batch: Batch):
 
 def update_epoch(config: PPOConfig, params, opt_state, data: Batch, key):
     """One pass over the rollout: a fresh permutation, consecutive minibatches of ``B``."""
-    perm = jax.random.permutation(key, config.n_steps).reshape(config.n_minibatches, config.batch_size)
+    # permutation.permutation: the same kind of uniform permutation as jax.random.permutation,
+    # with sorts that XLA CPU runs about 5x faster (see its module docstring).
+    perm = permutation.permutation(key, config.n_steps).reshape(config.n_minibatches, config.batch_size)
 
     def one_minibatch(carry, idx):
         params, opt_state = carry

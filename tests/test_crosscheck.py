@@ -109,3 +109,26 @@ def test_end_to_end_tiny(tmp_path):
     manifest = json.loads((tmp_path / "manifest.json").read_text())
     assert manifest["steps_per_run"] == 4096 and manifest["versions"]["jax"]
     assert (tmp_path / "curves.png").stat().st_size > 10_000
+
+
+def test_stored_runs_are_reused(tmp_path, monkeypatch):
+    """A second call with the same budget trains nothing: an interrupted cross-check resumes.
+    With another budget the stored runs do not match and are trained again."""
+    pytest.importorskip("stable_baselines3")
+    args = ["--steps", "2048", "--seeds", "2", "--arms", "baseline", "--trainers", "sb3",
+            "--eval-freq", "2048", "--jobs", "2", "--out", str(tmp_path)]
+    crosscheck.main(args)
+    first = _read(tmp_path / "curves.csv")
+    assert sorted(p.name for p in (tmp_path / "runs").iterdir()) == ["baseline__sb3__seed0.json",
+                                                                      "baseline__sb3__seed1.json"]
+
+    def no_training(*a, **k):
+        raise AssertionError("a stored run was trained again")
+
+    monkeypatch.setattr(crosscheck, "run_sb3", no_training)
+    crosscheck.main(args)
+    assert _read(tmp_path / "curves.csv") == first
+    other_budget = ["--steps", "4096", "--seeds", "1", "--arms", "baseline", "--trainers", "sb3",
+                    "--eval-freq", "2048", "--out", str(tmp_path)]  # in-process (--jobs 1): patched
+    with pytest.raises(AssertionError, match="trained again"):
+        crosscheck.main(other_budget)

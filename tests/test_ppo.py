@@ -273,6 +273,35 @@ def test_orthogonal_is_q_of_gaussian_qr(shape):
     np.testing.assert_allclose(got, 2.0 * q, atol=2e-5)
 
 
+@pytest.mark.parametrize("x_shape", [(5, 3), (2, 4, 3), (3,)])
+def test_dense_value_and_gradient_match_numpy(x_shape):
+    """networks.dense (custom VJP) against the hand-written gradient of x @ W + b in numpy,
+    also under vmap (the run axis) and for leading sample axes."""
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=x_shape).astype(np.float32)
+    w = rng.normal(size=(3, 4)).astype(np.float32)
+    b = rng.normal(size=(4,)).astype(np.float32)
+    c = rng.normal(size=x_shape[:-1] + (4,)).astype(np.float32)  # loss = sum(c * tanh(y))
+
+    def loss(x, w, b):
+        return jnp.sum(c * jnp.tanh(networks.dense(x, w, b)))
+
+    y = x @ w + b
+    g = c * (1.0 - np.tanh(y) ** 2)  # dloss/dy
+    g2, x2 = g.reshape(-1, 4), x.reshape(-1, 3)
+    want = (g @ w.T, x2.T @ g2, g2.sum(0))
+    np.testing.assert_allclose(np.asarray(networks.dense(x, w, b)), y, rtol=1e-5, atol=1e-5)
+    for got, ref in zip(jax.grad(loss, argnums=(0, 1, 2))(x, w, b), want):
+        np.testing.assert_allclose(np.asarray(got), ref, rtol=1e-5, atol=1e-5)
+    # vmapped over a run axis of two: each run's gradient is its own
+    xs, ws, bs = np.stack([x, 2 * x]), np.stack([w, -w]), np.stack([b, b])
+    gw = jax.vmap(jax.grad(loss, argnums=1))(xs, ws, bs)
+    for i in range(2):
+        yi = xs[i] @ ws[i] + bs[i]
+        gi = (c * (1.0 - np.tanh(yi) ** 2)).reshape(-1, 4)
+        np.testing.assert_allclose(np.asarray(gw[i]), xs[i].reshape(-1, 3).T @ gi, rtol=1e-5, atol=1e-5)
+
+
 def test_dense_stack_equals_mlp_apply(sb3_params):
     # nonzero biases so that their placement matters
     params = jax.tree.map(lambda x: x + 0.1 * jax.random.normal(jax.random.PRNGKey(3), x.shape), sb3_params)
