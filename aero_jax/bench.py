@@ -12,8 +12,10 @@ in-graph evaluations, exactly what ``python -m aero_jax.sweep`` runs), times it,
   figure: compile + 489 x the time per iteration.
 
 ``--levers`` also times the 150-run program under the XLA CPU settings this project chose
-between, side by side in the same invocation. ``--vs-sb3`` times SB3 PPO at its defaults on
-the same dynamics (through ``aero_jax.gym``) when stable-baselines3 is installed.
+between, side by side in the same invocation, splits an iteration into rollout, update and
+evaluation, and times the code-level levers and the update's dots on their own
+(:mod:`aero_jax.bench_parts`). ``--vs-sb3`` times SB3 PPO at its defaults on the same
+dynamics (through ``aero_jax.gym``) when stable-baselines3 is installed.
 Writes ``results/bench/bench.md``, ``bench.json`` and ``scaling.png``.
 """
 
@@ -32,13 +34,17 @@ CHUNK = 5
 STUDY_RUNS, STUDY_ITERATIONS = 150, 489
 OUT = Path(__file__).resolve().parent.parent / "results" / "bench"
 
+CORES = os.cpu_count() or 1
 LEVERS = {
     "1 device, multi-threaded Eigen (XLA's default)": {"devices": 1, "single_threaded_eigen": False},
     "1 device, single-threaded Eigen": {"devices": 1, "single_threaded_eigen": True},
-    "one host device per core, single-threaded Eigen (aero_jax's default)": {"devices": None,
+    "one host device per core, single-threaded Eigen (aero_jax's default)": {"devices": CORES,
                                                                           "single_threaded_eigen": True},
+    "two host devices per core, single-threaded Eigen": {"devices": 2 * CORES, "single_threaded_eigen": True},
+    "one host device per core, YNNPACK off (Eigen dots)": {
+        "devices": CORES, "single_threaded_eigen": True, "xla_flags": "--xla_cpu_experimental_ynn_fusion_type="},
 }
-"""XLA CPU settings compared at 150 runs; ``devices=None`` is one per core (the default)."""
+"""XLA CPU settings compared at 150 runs."""
 
 
 def worker(n_runs: int, devices: int, single_threaded_eigen: bool) -> dict:
@@ -87,9 +93,13 @@ def worker(n_runs: int, devices: int, single_threaded_eigen: bool) -> dict:
     }
 
 
-def run_worker(n_runs: int, devices: int, single_threaded_eigen: bool) -> dict:
+def run_worker(n_runs: int, devices: int, single_threaded_eigen: bool, xla_flags: str = "",
+               kind: str = "--worker") -> dict:
+    """One measurement in a fresh process (XLA reads its flags once per process)."""
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-    cmd = [sys.executable, "-m", "aero_jax.bench", "--worker", str(n_runs), "--devices", str(devices),
+    if xla_flags:
+        env["XLA_FLAGS"] = xla_flags
+    cmd = [sys.executable, "-m", "aero_jax.bench", kind, str(n_runs), "--devices", str(devices),
            "--eigen", "single" if single_threaded_eigen else "multi"]
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
     if out.returncode != 0:
@@ -125,7 +135,8 @@ def machine() -> str:
     return f"{cpu}, {os.cpu_count()} cores, {platform.system()} {platform.machine()}"
 
 
-def write_report(rows: list[dict], levers: dict, sb3: float | None, out: Path) -> str:
+def write_report(rows: list[dict], levers: dict, sb3: float | None, out: Path, parts: dict | None = None,
+                 kernels: dict | None = None) -> str:
     from aero_jax.checkpoint import atomic_write_json, atomic_write_text
 
     out.mkdir(parents=True, exist_ok=True)
@@ -157,11 +168,47 @@ def write_report(rows: list[dict], levers: dict, sb3: float | None, out: Path) -
                   "| setting | s per iteration | speed-up vs the first row |", "|---|---|---|"]
         for name, r in levers.items():
             lines.append(f"| {name} | {r['s_per_iteration']:.3f} | {base / r['s_per_iteration']:.2f}x |")
+    lines += _parts_lines(parts, kernels)
     text = "\n".join(lines) + "\n"
     atomic_write_text(out / "bench.md", text)
-    atomic_write_json(out / "bench.json", {"machine": machine(), "rows": rows, "levers": levers, "sb3_steps_per_s": sb3})
+    atomic_write_json(out / "bench.json", {"machine": machine(), "rows": rows, "levers": levers, "sb3_steps_per_s": sb3,
+                                           "components": parts, "kernels": kernels})
     _plot(rows, out / "scaling.png")
     return text
+
+
+def _parts_lines(parts: dict | None, kernels: dict | None) -> list[str]:
+    from aero_jax.bench_parts import dot_floor_minutes
+
+    lines = []
+    if parts:
+        total = parts["rollout_s"] + parts["update_s"] + parts["evaluation_s_per_iteration"]
+        lines += ["", f"## One iteration at {parts['runs']} runs, by part (each jitted alone)", "",
+                  "| part | s per iteration | share |", "|---|---|---|"]
+        for name, key in [("rollout (2,048 steps)", "rollout_s"), ("update (10 epochs x 32 minibatches)", "update_s"),
+                          ("evaluation (800 steps, every 4.9 iterations)", "evaluation_s_per_iteration")]:
+            lines.append(f"| {name} | {parts[key]:.3f} | {parts[key] / total:.0%} |")
+    if kernels:
+        r = kernels["runs"]
+        lines += ["", f"## Code-level levers and the update's dots ({r} runs on one single-threaded device, "
+                      "the per-device share of 150 runs on 2 cores)", "",
+                  "| kernel | before | after | speed-up |", "|---|---|---|---|",
+                  f"| epoch permutation of 2,048 (`jax.random.permutation` -> `permutation.permutation`) | "
+                  f"{kernels['permutation_jax_ms']:.1f} ms | {kernels['permutation_aero_jax_ms']:.1f} ms | "
+                  f"{kernels['permutation_jax_ms'] / kernels['permutation_aero_jax_ms']:.1f}x |",
+                  f"| 64 x 64 layer, forward + weight gradient (autodiff -> `networks.dense`) | "
+                  f"{kernels['hidden_layer_grad_autodiff_us']:.0f} us | {kernels['hidden_layer_grad_custom_vjp_us']:.0f} us | "
+                  f"{kernels['hidden_layer_grad_autodiff_us'] / kernels['hidden_layer_grad_custom_vjp_us']:.2f}x |",
+                  "", "| batched dot [runs, 64, 64] x [runs, 64, 64] | GFLOPS on one core |", "|---|---|"]
+        rates = {k.removeprefix("gflops "): v for k, v in kernels.items() if k.startswith("gflops ")}
+        for name, v in rates.items():
+            lines.append(f"| {name} | {v:.1f} |")
+        best = max(rates.values())
+        lines += ["", f"The update's 64 x 64 dots alone (6 per run and minibatch: forward, input and weight "
+                      f"gradient of the actor's and the critic's hidden layer) take "
+                      f"**{dot_floor_minutes(best, CORES):.1f} min** of the full study at the best rate above on "
+                      f"all {CORES} cores."]
+    return lines
 
 
 def _plot(rows, path: Path) -> None:
@@ -195,27 +242,41 @@ def main(argv=None) -> int:
     p.add_argument("--devices", type=int, default=os.cpu_count() or 1, help=argparse.SUPPRESS)
     p.add_argument("--eigen", choices=["single", "multi"], default="single", help=argparse.SUPPRESS)
     p.add_argument("--worker", type=int, help=argparse.SUPPRESS)
+    p.add_argument("--parts-worker", type=int, help=argparse.SUPPRESS)
+    p.add_argument("--kernels-worker", type=int, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
-    if args.worker:
-        print(json.dumps(worker(args.worker, args.devices, args.eigen == "single")))
+    if args.worker or args.parts_worker or args.kernels_worker:
+        from aero_jax import bench_parts, parallel
+
+        if args.worker:
+            print(json.dumps(worker(args.worker, args.devices, args.eigen == "single")))
+            return 0
+        parallel.configure_host_devices(args.devices, single_threaded_eigen=args.eigen == "single")
+        result = (bench_parts.component_times(args.parts_worker) if args.parts_worker
+                  else bench_parts.kernel_times(args.kernels_worker))
+        print(json.dumps(result))
         return 0
     rows = []
     for n in [int(x) for x in args.runs.split(",")]:
         rows.append(run_worker(n, args.devices, args.eigen == "single"))
         print(f"{n:4d} runs: {rows[-1]['steps_per_s']:10,.0f} env-steps/s, {rows[-1]['s_per_iteration']:.3f} s/iteration, "
               f"compile {rows[-1]['compile_s']:.1f} s, peak {rows[-1]['peak_rss_gib']:.2f} GiB", file=sys.stderr)
-    levers = {}
+    levers, parts, kernels = {}, None, None
     if args.levers:
         default = next((r for r in rows if r["runs"] == STUDY_RUNS), None)
         for name, kw in LEVERS.items():
-            devices = kw["devices"] or (os.cpu_count() or 1)
-            if default and devices == args.devices and kw["single_threaded_eigen"] == (args.eigen == "single"):
+            flags = kw.get("xla_flags", "")
+            if (default and not flags and kw["devices"] == args.devices
+                    and kw["single_threaded_eigen"] == (args.eigen == "single")):
                 levers[name] = default  # the scaling series already measured this setting
             else:
-                levers[name] = run_worker(STUDY_RUNS, devices, kw["single_threaded_eigen"])
+                levers[name] = run_worker(STUDY_RUNS, kw["devices"], kw["single_threaded_eigen"], flags)
             print(f"{name}: {levers[name]['s_per_iteration']:.3f} s/iteration", file=sys.stderr)
+        parts = run_worker(STUDY_RUNS, args.devices, args.eigen == "single", kind="--parts-worker")
+        kernels = run_worker(STUDY_RUNS // CORES, 1, True, kind="--kernels-worker")
+        print(f"components: {parts}\nkernels: {kernels}", file=sys.stderr)
     sb3 = sb3_steps_per_s() if args.vs_sb3 else None
-    print(write_report(rows, levers, sb3, args.out))
+    print(write_report(rows, levers, sb3, args.out, parts, kernels))
     return 0
 
 

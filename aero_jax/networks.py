@@ -108,7 +108,13 @@ def _dense_stack(layers: dict, x):
     n = len(layers)
     for i in range(n):
         layer = layers[f"Dense_{i}"]
-        x = dense(x, layer["kernel"], layer["bias"])
+        if 0 < i < n - 1:
+            # Hidden-to-hidden (64 x 64): the YNNPACK weight gradient saves more than the
+            # transpose of x costs. For the 3-input layer and the 1-output heads it does not
+            # (measured: 15 % faster update with this layer alone, slower with all layers).
+            x = dense(x, layer["kernel"], layer["bias"])
+        else:
+            x = x @ layer["kernel"] + layer["bias"]
         if i < n - 1:
             x = jnp.tanh(x)
     return x

@@ -1,0 +1,113 @@
+"""Where an iteration's time goes, and the code-level levers, measured side by side.
+
+Run by ``python -m aero_jax.bench --levers`` in fresh worker processes (so that XLA's device
+flags are the study's); each function returns plain floats for ``bench.json``.
+
+* :func:`component_times`: one PPO iteration split into the 2,048-step rollout, the update
+  (10 epochs x 32 minibatches) and the evaluation (800 steps, every 4.9 iterations), each
+  jitted on its own over the sharded runs.
+* :func:`kernel_times`: on one single-threaded device with the per-device share of the
+  study's runs (75 of 150 on 2 cores): the epoch permutation by ``jax.random.permutation``
+  against :func:`aero_jax.permutation.permutation`, the hidden layer's forward and weight
+  gradient by autodiff against :func:`aero_jax.networks.dense`, and the batched 64 x 64 x 64
+  dots of the update in their three layouts, from which :func:`dot_floor_minutes` gives the
+  study's wall time for those dots alone.
+"""
+
+from __future__ import annotations
+
+import time
+
+FLOP_64 = 2 * 64 ** 3
+"""Flops of one 64 x 64 x 64 matmul."""
+BIG_DOTS_PER_MINIBATCH = 6
+"""Per run and minibatch: forward, input gradient and weight gradient of the 64 x 64 layer of
+the actor and of the critic."""
+
+
+def _best(f, *args, reps: int = 5) -> float:
+    """Best wall time [s] of ``f(*args)`` over ``reps`` calls after one warm-up call."""
+    import jax
+
+    jax.block_until_ready(f(*args))
+    best = float("inf")
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(*args))
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def component_times(n_runs: int) -> dict:
+    """Seconds per iteration of rollout, update and evaluation for ``n_runs`` sharded runs
+    (call after :func:`aero_jax.parallel.configure_host_devices`)."""
+    import jax
+    import numpy as np
+
+    from aero_jax import env, parallel, ppo
+
+    config = ppo.PPOConfig.from_defaults()
+    mesh = parallel.run_mesh()
+    n = parallel.padded_size(n_runs, mesh)
+    rs = parallel.run_sharding(mesh)
+    params = parallel.shard_runs(env.stack([env.make_params(["baseline", "new_setting"][i % 2]) for i in range(n)]), mesh)
+    keys = parallel.shard_runs(np.stack([np.asarray(jax.random.PRNGKey(i)) for i in range(n)]), mesh)
+    st = jax.jit(jax.vmap(ppo.init_train_state, in_axes=(None, 0, 0)), out_shardings=rs)(config, params, keys)
+    roll = jax.jit(jax.vmap(lambda p, e, s, o, k: ppo.collect_rollout(config, p, e, s, o, k)), out_shardings=rs)
+    upd = jax.jit(jax.vmap(lambda p, o, r, lv, k: ppo.ppo_update(config, p, o, r, lv, k)), out_shardings=rs)
+    ev = jax.jit(jax.vmap(ppo.evaluate_policy), out_shardings=rs)
+    rollout, _, _, last_value = roll(st.params, params, st.env_state, st.obs, st.key)
+    iterations_per_eval = config.eval_freq / config.n_steps
+    return {
+        "runs": n_runs,
+        "rollout_s": _best(roll, st.params, params, st.env_state, st.obs, st.key, reps=3),
+        "update_s": _best(upd, st.params, st.opt_state, rollout, last_value, st.key, reps=3),
+        "evaluation_s_per_iteration": _best(ev, st.params, params, reps=3) / iterations_per_eval,
+    }
+
+
+def kernel_times(n_runs: int = 75) -> dict:
+    """Microbenchmarks of the update's kernels on one device (see the module docstring)."""
+    import jax
+    import jax.numpy as jnp
+
+    from aero_jax import networks, permutation
+
+    key = jax.random.PRNGKey(0)
+    keys = jax.random.split(key, n_runs)
+    out = {"runs": n_runs}
+    out["permutation_jax_ms"] = 1e3 * _best(jax.jit(jax.vmap(lambda k: jax.random.permutation(k, 2048))), keys)
+    out["permutation_aero_jax_ms"] = 1e3 * _best(jax.jit(jax.vmap(lambda k: permutation.permutation(k, 2048))), keys)
+
+    x = jax.random.normal(key, (n_runs, 64, 64))
+    w = jax.random.normal(jax.random.fold_in(key, 1), (n_runs, 64, 64))
+    b = jnp.zeros((n_runs, 64))
+    reps = 100  # in a scan, so that dispatch does not count
+
+    def scanned(step):
+        def run(x, w, b):
+            body = lambda c, _: (c + 1e-6 * step(x, w + c, b), None)  # noqa: E731
+            return jax.lax.scan(body, jnp.zeros_like(w), None, length=reps)[0]
+        return jax.jit(run)
+
+    def weight_grad(layer):
+        loss = lambda x, w, b: jnp.sum(jnp.tanh(layer(x, w, b)) ** 2)  # noqa: E731
+        return jax.vmap(jax.grad(loss, argnums=1))
+
+    plain = lambda x, w, b: x @ w + b  # noqa: E731
+    out["hidden_layer_grad_autodiff_us"] = 1e6 * _best(scanned(weight_grad(plain)), x, w, b) / reps
+    out["hidden_layer_grad_custom_vjp_us"] = 1e6 * _best(scanned(weight_grad(networks.dense)), x, w, b) / reps
+    layouts = {"forward x W": "rbi,rij->rbj", "input gradient g W^T": "rbj,rij->rbi",
+               "weight gradient x^T g": "rbi,rbj->rij"}
+    for name, spec in layouts.items():
+        f = scanned(lambda x, w, b, spec=spec: jnp.einsum(spec, x, w))
+        seconds = _best(f, x, w, b) / reps
+        out[f"gflops {name}"] = n_runs * FLOP_64 / seconds / 1e9
+    return out
+
+
+def dot_floor_minutes(gflops_per_core: float, cores: int, runs: int = 150, iterations: int = 489,
+                      minibatches: int = 320) -> float:
+    """Wall time [min] of the study's 64 x 64 dots alone at ``gflops_per_core`` on every core."""
+    flop = runs * iterations * minibatches * BIG_DOTS_PER_MINIBATCH * FLOP_64
+    return flop / (gflops_per_core * 1e9 * cores) / 60.0
