@@ -89,13 +89,13 @@ def dense(x, kernel, bias):
 def _dense_fwd(x, kernel, bias):
     x2 = x.reshape(-1, x.shape[-1])  # [samples, n_in]; the leading axes are samples
     xt = jax.lax.optimization_barrier(x2.T)
-    return x @ kernel + bias, (xt, kernel, x.shape)
+    return x @ kernel + bias, (xt, kernel)
 
 
 def _dense_bwd(res, g):
-    xt, kernel, x_shape = res
+    xt, kernel = res
     g2 = g.reshape(-1, g.shape[-1])  # [samples, n_out]
-    dx = (g2 @ kernel.T).reshape(x_shape)
+    dx = (g2 @ kernel.T).reshape(g.shape[:-1] + kernel.shape[:1])  # x's shape
     return dx, xt @ g2, jnp.sum(g2, axis=0)
 
 
