@@ -38,9 +38,9 @@ CORES = os.cpu_count() or 1
 LEVERS = {
     "1 device, multi-threaded Eigen (XLA's default)": {"devices": 1, "single_threaded_eigen": False},
     "1 device, single-threaded Eigen": {"devices": 1, "single_threaded_eigen": True},
-    "one host device per core, single-threaded Eigen (aero_jax's default)": {"devices": CORES,
-                                                                          "single_threaded_eigen": True},
-    "two host devices per core, single-threaded Eigen": {"devices": 2 * CORES, "single_threaded_eigen": True},
+    "one host device per core, single-threaded Eigen": {"devices": CORES, "single_threaded_eigen": True},
+    "two host devices per core, single-threaded Eigen (aero_jax's default)": {"devices": 2 * CORES,
+                                                                            "single_threaded_eigen": True},
     "one host device per core, YNNPACK off (Eigen dots)": {
         "devices": CORES, "single_threaded_eigen": True, "xla_flags": "--xla_cpu_experimental_ynn_fusion_type="},
 }
@@ -143,10 +143,10 @@ def write_report(rows: list[dict], levers: dict, sb3: float | None, out: Path, p
     study = next((r for r in rows if r["runs"] == STUDY_RUNS), None)
     lines = [f"# aero_jax benchmark", "", f"Machine: {machine()}.", f"Command: `python -m aero_jax.bench "
              f"{' '.join(sys.argv[1:])}`; every row is one fresh process, all measured in this one run.", "",
-             "| parallel runs | env-steps/s (aggregate, with updates and evaluations) | s per PPO iteration | compile [s] | peak RSS [GiB] |",
-             "|---|---|---|---|---|"]
+             "| parallel runs | XLA devices | env-steps/s (aggregate, with updates and evaluations) | s per PPO iteration | compile [s] | peak RSS [GiB] |",
+             "|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['runs']} | {r['steps_per_s']:,.0f} | {r['s_per_iteration']:.3f} | "
+        lines.append(f"| {r['runs']} | {r.get('devices', '?')} | {r['steps_per_s']:,.0f} | {r['s_per_iteration']:.3f} | "
                      f"{r['compile_s']:.1f} | {r['peak_rss_gib']:.2f} |")
     if study:
         proj = study["compile_s"] + STUDY_ITERATIONS * study["s_per_iteration"]
@@ -191,7 +191,7 @@ def _parts_lines(parts: dict | None, kernels: dict | None) -> list[str]:
     if kernels:
         r = kernels["runs"]
         lines += ["", f"## Code-level levers and the update's dots ({r} runs on one single-threaded device, "
-                      "the per-device share of 150 runs on 2 cores)", "",
+                      "the per-device share of 150 runs)", "",
                   "| kernel | before | after | speed-up |", "|---|---|---|---|",
                   f"| epoch permutation of 2,048 (`jax.random.permutation` -> `permutation.permutation`) | "
                   f"{kernels['permutation_jax_ms']:.1f} ms | {kernels['permutation_aero_jax_ms']:.1f} ms | "
@@ -239,7 +239,7 @@ def main(argv=None) -> int:
     p.add_argument("--levers", action="store_true", help="also time the XLA CPU settings side by side")
     p.add_argument("--vs-sb3", action="store_true", help="also time SB3 PPO (needs stable-baselines3)")
     p.add_argument("--out", type=Path, default=OUT)
-    p.add_argument("--devices", type=int, default=os.cpu_count() or 1, help=argparse.SUPPRESS)
+    p.add_argument("--devices", type=int, default=2 * CORES, help=argparse.SUPPRESS)  # parallel's default
     p.add_argument("--eigen", choices=["single", "multi"], default="single", help=argparse.SUPPRESS)
     p.add_argument("--worker", type=int, help=argparse.SUPPRESS)
     p.add_argument("--parts-worker", type=int, help=argparse.SUPPRESS)
@@ -273,7 +273,7 @@ def main(argv=None) -> int:
                 levers[name] = run_worker(STUDY_RUNS, kw["devices"], kw["single_threaded_eigen"], flags)
             print(f"{name}: {levers[name]['s_per_iteration']:.3f} s/iteration", file=sys.stderr)
         parts = run_worker(STUDY_RUNS, args.devices, args.eigen == "single", kind="--parts-worker")
-        kernels = run_worker(STUDY_RUNS // CORES, 1, True, kind="--kernels-worker")
+        kernels = run_worker(STUDY_RUNS // args.devices, 1, True, kind="--kernels-worker")
         print(f"components: {parts}\nkernels: {kernels}", file=sys.stderr)
     sb3 = sb3_steps_per_s() if args.vs_sb3 else None
     print(write_report(rows, levers, sb3, args.out, parts, kernels))

@@ -7,7 +7,7 @@ flags are the study's); each function returns plain floats for ``bench.json``.
   (10 epochs x 32 minibatches) and the evaluation (800 steps, every 4.9 iterations), each
   jitted on its own over the sharded runs.
 * :func:`kernel_times`: on one single-threaded device with the per-device share of the
-  study's runs (75 of 150 on 2 cores): the epoch permutation by ``jax.random.permutation``
+  study's runs (150 / devices): the epoch permutation by ``jax.random.permutation``
   against :func:`aero_jax.permutation.permutation`, the hidden layer's forward and weight
   gradient by autodiff against :func:`aero_jax.networks.dense`, and the batched 64 x 64 x 64
   dots of the update in their three layouts, from which :func:`dot_floor_minutes` gives the
@@ -66,7 +66,7 @@ def component_times(n_runs: int) -> dict:
     }
 
 
-def kernel_times(n_runs: int = 75) -> dict:
+def kernel_times(n_runs: int = 38) -> dict:
     """Microbenchmarks of the update's kernels on one device (see the module docstring)."""
     import jax
     import jax.numpy as jnp

@@ -25,8 +25,8 @@ loop per run, so this is how it uses more than one core).
 
 Outputs in ``--out``:
 
-* ``curves.png``: mean +- std over seeds of the evaluation deviation against env steps, both
-  trainers, one panel per arm;
+* ``curves.png``: mean +- std over seeds of the evaluation deviation and voltage against env
+  steps, both trainers, one column per arm;
 * ``curves.csv``: every evaluation of every run (``arm,trainer,seed,step,deviation,voltage,crashed``);
 * ``table.csv``: ``arm,trainer,seeds,steps_to_4_mean,steps_to_4_std,success_rate,
   deviation_mean,deviation_std,voltage_mean,voltage_std``. Steps to 4 degrees is the first
@@ -303,29 +303,37 @@ def write_csv(path: Path, columns, rows) -> None:
 
 
 def plot_curves(results: dict, path: Path, threshold: float = THRESHOLD_DEG) -> None:
-    """One panel per arm: mean +- std (over seeds) of the evaluation deviation vs steps."""
+    """One column per arm: mean +- std (over seeds) of the evaluation deviation (top) and of
+    the mean |voltage| (bottom) against env steps, both trainers."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import FuncFormatter
 
     arms = list(results)
-    fig, axes = plt.subplots(1, len(arms), figsize=(5.2 * len(arms), 4), squeeze=False, sharey=True)
+    fig, axes = plt.subplots(2, len(arms), figsize=(5.2 * len(arms), 7), squeeze=False, sharex=True)
     colors = {"sb3": "C0", "aero_jax": "C1"}
     labels = {"sb3": "SB3 PPO (torch, gym env)", "aero_jax": "aero_jax PPO (JAX)"}
-    for ax, arm in zip(axes[0], arms):
+    for j, arm in enumerate(arms):
         for trainer, c in results[arm].items():
             if c.deviation.shape[1] == 0:
                 continue
-            mean, std = c.deviation.mean(0), c.deviation.std(0)
-            ax.plot(c.step, mean, color=colors[trainer], label=f"{labels[trainer]}, {c.deviation.shape[0]} seeds")
-            ax.fill_between(c.step, np.maximum(mean - std, 1e-2), mean + std, color=colors[trainer], alpha=0.2)
-        ax.axhline(threshold, color="k", ls="--", lw=0.8)
-        ax.set_yscale("log")
-        ax.set_title(arm)
-        ax.set_xlabel("env steps")
-        ax.grid(alpha=0.3, which="both")
+            for row, (values, floor) in enumerate([(c.deviation, 1e-2), (c.voltage, 0.0)]):
+                mean, std = values.mean(0), values.std(0)
+                axes[row][j].plot(c.step, mean, color=colors[trainer],
+                                  label=f"{labels[trainer]}, {values.shape[0]} seeds")
+                axes[row][j].fill_between(c.step, np.maximum(mean - std, floor), mean + std,
+                                          color=colors[trainer], alpha=0.2)
+        axes[0][j].axhline(threshold, color="k", ls="--", lw=0.8)
+        axes[0][j].set_yscale("log")
+        axes[0][j].set_title(arm)
+        axes[1][j].set_xlabel("env steps")
+        axes[1][j].xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x / 1000:.0f}k"))
+        for row in range(2):
+            axes[row][j].grid(alpha=0.3, which="both")
     axes[0][0].set_ylabel("evaluation deviation [deg] (mean +- std)")
+    axes[1][0].set_ylabel("evaluation mean |voltage| [V] (mean +- std)")
     axes[0][0].legend(loc="upper right", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)

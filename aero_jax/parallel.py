@@ -6,9 +6,11 @@ devices -- local GPUs/TPUs, the CPU's forced host devices, or every process's de
 communicate, so XLA's SPMD partitioner splits the compiled program without collectives.
 
 On a CPU host, XLA's batched dots of the small per-run matrices (64 x 64) spend more on
-thread-pool hand-offs than on arithmetic; one single-threaded host device per core is faster
-(``bench.md`` has the measured ratio). :func:`configure_host_devices` sets that up and must run
-before JAX initialises its backends.
+thread-pool hand-offs than on arithmetic, so single-threaded host devices are faster, and two
+per core faster still: each device's share of the runs then keeps its working set (weights,
+Adam moments, minibatch activations) closer to the core's L2 cache (``bench.md`` has the
+measured ratios: 1.79x and 2.24x over XLA's default at 150 runs on 2 cores).
+:func:`configure_host_devices` sets that up and must run before JAX initialises its backends.
 """
 
 from __future__ import annotations
@@ -18,13 +20,21 @@ import os
 import numpy as np
 
 
+HOST_DEVICES_PER_CORE = 2
+"""The default number of XLA host devices per CPU core (measured, see the module docstring)."""
+
+
+def default_host_devices() -> int:
+    return HOST_DEVICES_PER_CORE * (os.cpu_count() or 1)
+
+
 def configure_host_devices(n: int | None = None, single_threaded_eigen: bool = True) -> None:
-    """Ask XLA for ``n`` CPU devices (default: the number of cores) unless the user set
+    """Ask XLA for ``n`` CPU devices (default: :func:`default_host_devices`) unless the user set
     ``XLA_FLAGS`` device counts already. Call before the first JAX computation."""
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_force_host_platform_device_count" in flags:
         return
-    n = n or os.cpu_count() or 1
+    n = n or default_host_devices()
     extra = [f"--xla_force_host_platform_device_count={n}"]
     if single_threaded_eigen and "xla_cpu_multi_thread_eigen" not in flags:
         extra.append("--xla_cpu_multi_thread_eigen=false")

@@ -15,8 +15,8 @@ def test_dot_floor_by_hand():
 
 
 def test_report_numbers(tmp_path):
-    rows = [{"runs": 1, "steps_per_s": 20_000.0, "s_per_iteration": 0.1, "compile_s": 9.0, "peak_rss_gib": 0.8},
-            {"runs": 150, "steps_per_s": 120_000.0, "s_per_iteration": 2.0, "compile_s": 12.0, "peak_rss_gib": 1.1}]
+    rows = [{"runs": 1, "devices": 4, "steps_per_s": 20_000.0, "s_per_iteration": 0.1, "compile_s": 9.0, "peak_rss_gib": 0.8},
+            {"runs": 150, "devices": 4, "steps_per_s": 120_000.0, "s_per_iteration": 2.0, "compile_s": 12.0, "peak_rss_gib": 1.1}]
     levers = {"a": {"s_per_iteration": 4.0}, "b": {"s_per_iteration": 2.0}}
     parts = {"runs": 150, "rollout_s": 0.25, "update_s": 1.70, "evaluation_s_per_iteration": 0.05}
     kernels = {"runs": 75, "permutation_jax_ms": 35.0, "permutation_aero_jax_ms": 7.0,
@@ -24,6 +24,7 @@ def test_report_numbers(tmp_path):
                "gflops forward x W": 50.0, "gflops weight gradient x^T g": 40.0}
     text = bench.write_report(rows, levers, 600.0, tmp_path, parts, kernels)
     assert "**16.5 min** (compile + 489 x 2.00 s)" in text  # (12 + 489 * 2) / 60
+    assert "| 150 | 4 | 120,000 | 2.000 | 12.0 | 1.10 |" in text
     assert "6.0x the aggregate throughput" in text  # 120k / 20k
     assert "Ratio, aero_jax at 150 runs (aggregate) to one SB3 process: 200x." in text
     assert "| b | 2.000 | 2.00x |" in text
