@@ -30,6 +30,8 @@ import sys
 import time
 from pathlib import Path
 
+from aero_jax import parallel  # no JAX import: the workers configure XLA's devices first
+
 CHUNK = 5
 STUDY_RUNS, STUDY_ITERATIONS = 150, 489
 OUT = Path(__file__).resolve().parent.parent / "results" / "bench"
@@ -49,8 +51,6 @@ LEVERS = {
 
 def worker(n_runs: int, devices: int, single_threaded_eigen: bool) -> dict:
     """Time the chunk program for ``n_runs`` runs in this (fresh) process."""
-    from aero_jax import parallel
-
     parallel.configure_host_devices(devices, single_threaded_eigen=single_threaded_eigen)
     import resource
 
@@ -239,14 +239,14 @@ def main(argv=None) -> int:
     p.add_argument("--levers", action="store_true", help="also time the XLA CPU settings side by side")
     p.add_argument("--vs-sb3", action="store_true", help="also time SB3 PPO (needs stable-baselines3)")
     p.add_argument("--out", type=Path, default=OUT)
-    p.add_argument("--devices", type=int, default=2 * CORES, help=argparse.SUPPRESS)  # parallel's default
+    p.add_argument("--devices", type=int, default=parallel.default_host_devices(), help=argparse.SUPPRESS)
     p.add_argument("--eigen", choices=["single", "multi"], default="single", help=argparse.SUPPRESS)
     p.add_argument("--worker", type=int, help=argparse.SUPPRESS)
     p.add_argument("--parts-worker", type=int, help=argparse.SUPPRESS)
     p.add_argument("--kernels-worker", type=int, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.worker or args.parts_worker or args.kernels_worker:
-        from aero_jax import bench_parts, parallel
+        from aero_jax import bench_parts
 
         if args.worker:
             print(json.dumps(worker(args.worker, args.devices, args.eigen == "single")))
