@@ -184,8 +184,10 @@ def prepare_out_dir(out: Path, resume: bool, force: bool) -> None:
         if resume:
             return
         if not force:
-            raise ConfigError(f"{out}: output directory exists; pass --resume to continue it or "
-                              f"--force to overwrite it")
+            finished = (out / "manifest.json").is_file() and not (out / CHECKPOINT_DIR).exists()
+            what = "holds a finished sweep (results/ ships with the committed study)" if finished else "exists"
+            raise ConfigError(f"{out}: output directory {what}; pass --force to overwrite it, --out DIR to "
+                              f"write elsewhere, or --resume to continue an interrupted run")
         shutil.rmtree(out)
     elif resume:
         raise ConfigError(f"{out}: nothing to resume (no output directory or it is empty)")

@@ -21,6 +21,9 @@ def test_readme_jax_example_runs():
 def test_first_screen_has_the_two_commands_and_ci_runs_the_test_one():
     first_screen = "\n".join(README.read_text().splitlines()[:15])
     assert "python -m aero_jax.sweep ablations" in first_screen
+    if (README.parent / "results" / "ablations" / "manifest.json").exists():
+        # The committed study is there: without --force the first command would be refused.
+        assert "python -m aero_jax.sweep ablations --force" in first_screen
     test_cmd = re.search(r'pip install -e "\.\[test,gym\]" && python -m pytest', first_screen)
     assert test_cmd
     ci = (README.parent / ".ci" / "run").read_text()

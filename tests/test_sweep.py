@@ -195,3 +195,17 @@ def test_resume_gives_the_same_numbers(smoke_run, tmp_path):
     a, b = np.load(full_out / "metrics.npz"), np.load(out / "metrics.npz")
     for key in ("deviation", "voltage", "train_policy_loss", "train_value_loss", "final_deviation"):
         np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+
+
+def test_a_finished_sweep_is_named_as_such(tmp_path):
+    """The committed results/ablations/ is a finished sweep: the refusal says so and how on."""
+    from aero_jax import runner
+    from aero_jax.config import ConfigError
+
+    out = tmp_path / "ablations"
+    out.mkdir()
+    (out / "manifest.json").write_text("{}")
+    with pytest.raises(ConfigError, match="finished sweep.*--force.*--out DIR"):
+        runner.prepare_out_dir(out, resume=False, force=False)
+    runner.prepare_out_dir(out, resume=False, force=True)
+    assert out.is_dir() and not any(out.iterdir())
