@@ -20,6 +20,8 @@ evaluation, so any difference between them is a difference of PPO semantics (or 
 Every finished run is stored at once in ``--out/runs/`` (one JSON file per SB3 seed, one per
 arm for the vmapped aero_jax seeds; atomic writes) and is not trained again by a later call with
 the same ``--steps`` and ``--eval-freq``: an interrupted cross-check resumes where it stopped.
+The records do not know the code that made them: after changing a trainer, delete its
+``runs/*__<trainer>*.json`` to train it again.
 ``--jobs N`` trains N SB3 runs at a time in separate processes (SB3 is one sequential Python
 loop per run, so this is how it uses more than one core).
 
