@@ -12,7 +12,8 @@ in-graph evaluations, exactly what ``python -m aero_jax.sweep`` runs), times it,
   figure: compile + 489 x the time per iteration.
 
 ``--levers`` also times the 150-run program under the XLA CPU settings this project chose
-between, side by side in the same invocation, splits an iteration into rollout, update and
+between, and split by XLA's SPMD partitioner instead of written per device, side by side in
+the same invocation, splits an iteration into rollout, update and
 evaluation, and times the code-level levers and the update's dots on their own
 (:mod:`aero_jax.bench_parts`). ``--vs-sb3`` times SB3 PPO at its defaults on the same
 dynamics (through ``aero_jax.gym``) when stable-baselines3 is installed.
@@ -41,15 +42,17 @@ LEVERS = {
     "1 device, multi-threaded Eigen (XLA's default)": {"devices": 1, "single_threaded_eigen": False},
     "1 device, single-threaded Eigen": {"devices": 1, "single_threaded_eigen": True},
     "one host device per core, single-threaded Eigen": {"devices": CORES, "single_threaded_eigen": True},
-    "two host devices per core, single-threaded Eigen (aero_jax's default)": {"devices": 2 * CORES,
-                                                                            "single_threaded_eigen": True},
+    "two host devices per core, single-threaded Eigen, XLA's partitioner splits the program": {
+        "devices": 2 * CORES, "single_threaded_eigen": True, "per_device": False},
+    "two host devices per core, single-threaded Eigen, per-device program (aero_jax's default)": {
+        "devices": 2 * CORES, "single_threaded_eigen": True},
     "one host device per core, YNNPACK off (Eigen dots)": {
         "devices": CORES, "single_threaded_eigen": True, "xla_flags": "--xla_cpu_experimental_ynn_fusion_type="},
 }
 """XLA CPU settings compared at 150 runs."""
 
 
-def worker(n_runs: int, devices: int, single_threaded_eigen: bool) -> dict:
+def worker(n_runs: int, devices: int, single_threaded_eigen: bool, per_device: bool = True) -> dict:
     """Time the chunk program for ``n_runs`` runs in this (fresh) process."""
     parallel.configure_host_devices(devices, single_threaded_eigen=single_threaded_eigen)
     import resource
@@ -70,7 +73,7 @@ def worker(n_runs: int, devices: int, single_threaded_eigen: bool) -> dict:
     init = jax.jit(jax.vmap(ppo.init_train_state, in_axes=(None, 0, 0)),
                    out_shardings=parallel.run_sharding(mesh))
     state = init(config, env_p, parallel.shard_runs(keys, mesh))
-    chunk = runner.make_chunk_fn(config, CHUNK, mesh)
+    chunk = runner.make_chunk_fn(config, CHUNK, mesh, per_device=per_device)
 
     t0 = time.perf_counter()
     state, m = chunk(env_p, state, jnp.int32(0))
@@ -94,13 +97,13 @@ def worker(n_runs: int, devices: int, single_threaded_eigen: bool) -> dict:
 
 
 def run_worker(n_runs: int, devices: int, single_threaded_eigen: bool, xla_flags: str = "",
-               kind: str = "--worker") -> dict:
+               kind: str = "--worker", per_device: bool = True) -> dict:
     """One measurement in a fresh process (XLA reads its flags once per process)."""
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     if xla_flags:
         env["XLA_FLAGS"] = xla_flags
     cmd = [sys.executable, "-m", "aero_jax.bench", kind, str(n_runs), "--devices", str(devices),
-           "--eigen", "single" if single_threaded_eigen else "multi"]
+           "--eigen", "single" if single_threaded_eigen else "multi"] + ([] if per_device else ["--partitioner"])
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
     if out.returncode != 0:
         raise RuntimeError(f"benchmark worker failed: {' '.join(cmd)}\n{out.stderr[-3000:]}")
@@ -242,6 +245,7 @@ def main(argv=None) -> int:
     p.add_argument("--devices", type=int, default=parallel.default_host_devices(), help=argparse.SUPPRESS)
     p.add_argument("--eigen", choices=["single", "multi"], default="single", help=argparse.SUPPRESS)
     p.add_argument("--worker", type=int, help=argparse.SUPPRESS)
+    p.add_argument("--partitioner", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--parts-worker", type=int, help=argparse.SUPPRESS)
     p.add_argument("--kernels-worker", type=int, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
@@ -249,7 +253,7 @@ def main(argv=None) -> int:
         from aero_jax import bench_parts
 
         if args.worker:
-            print(json.dumps(worker(args.worker, args.devices, args.eigen == "single")))
+            print(json.dumps(worker(args.worker, args.devices, args.eigen == "single", not args.partitioner)))
             return 0
         parallel.configure_host_devices(args.devices, single_threaded_eigen=args.eigen == "single")
         result = (bench_parts.component_times(args.parts_worker) if args.parts_worker
@@ -265,12 +269,13 @@ def main(argv=None) -> int:
     if args.levers:
         default = next((r for r in rows if r["runs"] == STUDY_RUNS), None)
         for name, kw in LEVERS.items():
-            flags = kw.get("xla_flags", "")
-            if (default and not flags and kw["devices"] == args.devices
+            flags, per_device = kw.get("xla_flags", ""), kw.get("per_device", True)
+            if (default and not flags and per_device and kw["devices"] == args.devices
                     and kw["single_threaded_eigen"] == (args.eigen == "single")):
                 levers[name] = default  # the scaling series already measured this setting
             else:
-                levers[name] = run_worker(STUDY_RUNS, kw["devices"], kw["single_threaded_eigen"], flags)
+                levers[name] = run_worker(STUDY_RUNS, kw["devices"], kw["single_threaded_eigen"], flags,
+                                          per_device=per_device)
             print(f"{name}: {levers[name]['s_per_iteration']:.3f} s/iteration", file=sys.stderr)
         parts = run_worker(STUDY_RUNS, args.devices, args.eigen == "single", kind="--parts-worker")
         kernels = run_worker(STUDY_RUNS // args.devices, 1, True, kind="--kernels-worker")

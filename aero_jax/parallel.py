@@ -74,6 +74,27 @@ def replicated_sharding(mesh):
     return NamedSharding(mesh, P())
 
 
+def per_device(fn, mesh, run_axis_args: tuple[bool, ...]):
+    """``fn`` (already vmapped over runs) run by each device on its own shard of the runs.
+
+    ``jax.shard_map`` over the ``runs`` axis: argument ``i`` is split along its leading axis
+    where ``run_axis_args[i]``, replicated otherwise; every output is split. Runs never
+    communicate, so this computes what XLA's SPMD partitioner makes of ``fn`` under plain
+    ``jit`` shardings, but the per-device program is explicit: nothing is left for the
+    partitioner to decide (measured: about 5 % faster at 150 runs on 4 host devices, see
+    ``bench.md``), and a custom call inside ``fn`` would stay per device instead of having its
+    operands gathered onto every device.
+    """
+    import jax
+    from jax.sharding import PartitionSpec as P
+
+    in_specs = tuple(P("runs") if split else P() for split in run_axis_args)
+    # check_vma=False: the replicated iteration index enters the scan carries of per-device
+    # state, which shard_map's varying-axis type check rejects; nothing is reduced over
+    # devices, so there is nothing for it to protect.
+    return jax.shard_map(fn, mesh=mesh, in_specs=in_specs, out_specs=P("runs"), check_vma=False)
+
+
 def padded_size(n_runs: int, mesh) -> int:
     """``n_runs`` rounded up to a multiple of the mesh size (padding runs are dropped later)."""
     d = mesh.devices.size

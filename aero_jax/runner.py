@@ -96,13 +96,15 @@ def generalization_profiles(n: int = N_GENERALIZATION_PROFILES, seed: int = GENE
 # --------------------------------------------------------------------------------------
 
 
-def make_chunk_fn(config: ppo.PPOConfig, n_chunk: int, mesh=None):
+def make_chunk_fn(config: ppo.PPOConfig, n_chunk: int, mesh=None, per_device: bool = True):
     """``jit`` of ``(env_params [R], state [R], first_iteration) -> (state, metrics [R, n_chunk])``.
 
     ``first_iteration`` is not batched, so both the evaluation ``cond`` inside an iteration and
     the skip ``cond`` past the last iteration stay real branches. With a ``mesh``, inputs and
     outputs are pinned to the run sharding, so the state a chunk returns is the state the next
     chunk was compiled for (otherwise the second chunk recompiles for the output's layout).
+    The program is written per device (:func:`aero_jax.parallel.per_device`); with
+    ``per_device=False`` XLA's SPMD partitioner splits it instead (the benchmark's lever).
     """
     n_total = config.n_iterations
 
@@ -124,6 +126,8 @@ def make_chunk_fn(config: ppo.PPOConfig, n_chunk: int, mesh=None):
     if mesh is None:
         return jax.jit(fn, donate_argnums=(1,))
     runs, scalar = parallel.run_sharding(mesh), parallel.replicated_sharding(mesh)
+    if per_device:
+        fn = parallel.per_device(fn, mesh, (True, True, False))
     return jax.jit(fn, donate_argnums=(1,), in_shardings=(runs, runs, scalar), out_shardings=(runs, runs))
 
 
