@@ -2,14 +2,15 @@
 
 The run axis (arms x seeds, flattened) is sharded over a 1-D ``jax.sharding.Mesh`` of all
 devices -- local GPUs/TPUs, the CPU's forced host devices, or every process's devices after
-``jax.distributed.initialize()`` -- with ``NamedSharding(mesh, P("runs"))``. Runs never
-communicate, so XLA's SPMD partitioner splits the compiled program without collectives.
+``jax.distributed.initialize()`` -- with ``NamedSharding(mesh, P("runs"))``, and each
+device runs the program for its own share with ``jax.shard_map`` (:func:`per_device`). Runs
+never communicate: there are no collectives.
 
 On a CPU host, XLA's batched dots of the small per-run matrices (64 x 64) spend more on
 thread-pool hand-offs than on arithmetic, so single-threaded host devices are faster, and two
 per core faster still: each device's share of the runs then keeps its working set (weights,
 Adam moments, minibatch activations) closer to the core's L2 cache (``bench.md`` has the
-measured ratios: 1.79x and 2.24x over XLA's default at 150 runs on 2 cores).
+measured ratios against XLA's default at 150 runs on 2 cores).
 :func:`configure_host_devices` sets that up and must run before JAX initialises its backends.
 """
 
