@@ -46,6 +46,8 @@ LEVERS = {
         "devices": 2 * CORES, "single_threaded_eigen": True, "per_device": False},
     "two host devices per core, single-threaded Eigen, per-device program (aero_jax's default)": {
         "devices": 2 * CORES, "single_threaded_eigen": True},
+    "three host devices per core, single-threaded Eigen, per-device program": {
+        "devices": 3 * CORES, "single_threaded_eigen": True},
     "one host device per core, YNNPACK off (Eigen dots)": {
         "devices": CORES, "single_threaded_eigen": True, "xla_flags": "--xla_cpu_experimental_ynn_fusion_type="},
 }
