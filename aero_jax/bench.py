@@ -12,9 +12,9 @@ in-graph evaluations, exactly what ``python -m aero_jax.sweep`` runs), times it,
   figure: compile + 489 x the time per iteration.
 
 ``--levers`` also times the 150-run program under the XLA CPU settings this project chose
-between, and split by XLA's SPMD partitioner instead of written per device, side by side in
-the same invocation, splits an iteration into rollout, update and
-evaluation, and times the code-level levers and the update's dots on their own
+between (and split by XLA's SPMD partitioner instead of written per device), side by side in
+the same invocation, splits an iteration into rollout, update and evaluation, and times the
+code-level levers and the update's dots on their own
 (:mod:`aero_jax.bench_parts`). ``--vs-sb3`` times SB3 PPO at its defaults on the same
 dynamics (through ``aero_jax.gym``) when stable-baselines3 is installed.
 Writes ``results/bench/bench.md``, ``bench.json`` and ``scaling.png``.

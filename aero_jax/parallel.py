@@ -82,9 +82,9 @@ def per_device(fn, mesh, run_axis_args: tuple[bool, ...]):
     where ``run_axis_args[i]``, replicated otherwise; every output is split. Runs never
     communicate, so this computes what XLA's SPMD partitioner makes of ``fn`` under plain
     ``jit`` shardings, but the per-device program is explicit: nothing is left for the
-    partitioner to decide (measured: about 5 % faster at 150 runs on 4 host devices, see
-    ``bench.md``), and a custom call inside ``fn`` would stay per device instead of having its
-    operands gathered onto every device.
+    partitioner to decide (as fast within noise, ``bench.md``'s lever table), and a custom
+    call inside ``fn`` stays per device instead of having its operands gathered onto every
+    device.
     """
     import jax
     from jax.sharding import PartitionSpec as P
