@@ -44,17 +44,22 @@ LEVERS = {
     "one host device per core, single-threaded Eigen": {"devices": CORES, "single_threaded_eigen": True},
     "two host devices per core, single-threaded Eigen, XLA's partitioner splits the program": {
         "devices": 2 * CORES, "single_threaded_eigen": True, "per_device": False},
-    "two host devices per core, single-threaded Eigen, per-device program (aero_jax's default)": {
+    "two host devices per core, single-threaded Eigen, per-device program": {
         "devices": 2 * CORES, "single_threaded_eigen": True},
-    "three host devices per core, single-threaded Eigen, per-device program": {
+    "three host devices per core, single-threaded Eigen, per-device program (aero_jax's default)": {
         "devices": 3 * CORES, "single_threaded_eigen": True},
+    "four host devices per core, single-threaded Eigen, per-device program": {
+        "devices": 4 * CORES, "single_threaded_eigen": True},
+    "three host devices per core, the minibatch loop unrolled x2 (`ppo.MINIBATCH_UNROLL`)": {
+        "devices": 3 * CORES, "single_threaded_eigen": True, "minibatch_unroll": 2},
     "one host device per core, YNNPACK off (Eigen dots)": {
         "devices": CORES, "single_threaded_eigen": True, "xla_flags": "--xla_cpu_experimental_ynn_fusion_type="},
 }
 """XLA CPU settings compared at 150 runs."""
 
 
-def worker(n_runs: int, devices: int, single_threaded_eigen: bool, per_device: bool = True) -> dict:
+def worker(n_runs: int, devices: int, single_threaded_eigen: bool, per_device: bool = True,
+           minibatch_unroll: int | None = None) -> dict:
     """Time the chunk program for ``n_runs`` runs in this (fresh) process."""
     parallel.configure_host_devices(devices, single_threaded_eigen=single_threaded_eigen)
     import resource
@@ -64,6 +69,9 @@ def worker(n_runs: int, devices: int, single_threaded_eigen: bool, per_device: b
     import numpy as np
 
     from aero_jax import env, ppo, runner
+
+    if minibatch_unroll is not None:
+        ppo.MINIBATCH_UNROLL = minibatch_unroll  # before tracing: the lever rows compare it
 
     config = ppo.PPOConfig.from_defaults()
     mesh = parallel.run_mesh()
@@ -90,7 +98,8 @@ def worker(n_runs: int, devices: int, single_threaded_eigen: bool, per_device: b
     assert int(np.asarray(m.eval_step)[0].max()) > 0, "the timed chunk must hold an evaluation"
     per_iteration = timed / CHUNK
     return {
-        "runs": n_runs, "devices": len(jax.devices()), "single_threaded_eigen": single_threaded_eigen,
+        "runs": n_runs, "devices": len(jax.devices()), "device_kind": jax.devices()[0].device_kind,
+        "single_threaded_eigen": single_threaded_eigen,
         "steps_per_s": n_runs * CHUNK * config.n_steps / timed,
         "s_per_iteration": per_iteration,
         "compile_s": max(first - timed, 0.0),
@@ -99,13 +108,15 @@ def worker(n_runs: int, devices: int, single_threaded_eigen: bool, per_device: b
 
 
 def run_worker(n_runs: int, devices: int, single_threaded_eigen: bool, xla_flags: str = "",
-               kind: str = "--worker", per_device: bool = True) -> dict:
+               kind: str = "--worker", per_device: bool = True, minibatch_unroll: int | None = None) -> dict:
     """One measurement in a fresh process (XLA reads its flags once per process)."""
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     if xla_flags:
         env["XLA_FLAGS"] = xla_flags
     cmd = [sys.executable, "-m", "aero_jax.bench", kind, str(n_runs), "--devices", str(devices),
            "--eigen", "single" if single_threaded_eigen else "multi"] + ([] if per_device else ["--partitioner"])
+    if minibatch_unroll is not None:
+        cmd += ["--minibatch-unroll", str(minibatch_unroll)]
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
     if out.returncode != 0:
         raise RuntimeError(f"benchmark worker failed: {' '.join(cmd)}\n{out.stderr[-3000:]}")
@@ -146,7 +157,8 @@ def write_report(rows: list[dict], levers: dict, sb3: float | None, out: Path, p
 
     out.mkdir(parents=True, exist_ok=True)
     study = next((r for r in rows if r["runs"] == STUDY_RUNS), None)
-    lines = [f"# aero_jax benchmark", "", f"Machine: {machine()}.", f"Command: `python -m aero_jax.bench "
+    kinds = sorted({r["device_kind"] for r in rows if "device_kind" in r}) or ["unknown"]
+    lines = [f"# aero_jax benchmark", "", f"Machine: {machine()}; XLA devices: {', '.join(kinds)}.", f"Command: `python -m aero_jax.bench "
              f"{' '.join(sys.argv[1:])}`; every row is one fresh process, all measured in this one run.", "",
              "| parallel runs | XLA devices | env-steps/s (aggregate, with updates and evaluations) | s per PPO iteration | compile [s] | peak RSS [GiB] |",
              "|---|---|---|---|---|---|"]
@@ -204,6 +216,10 @@ def _parts_lines(parts: dict | None, kernels: dict | None) -> list[str]:
                   f"| 64 x 64 layer, forward + weight gradient (autodiff -> `networks.dense`) | "
                   f"{kernels['hidden_layer_grad_autodiff_us']:.0f} us | {kernels['hidden_layer_grad_custom_vjp_us']:.0f} us | "
                   f"{kernels['hidden_layer_grad_autodiff_us'] / kernels['hidden_layer_grad_custom_vjp_us']:.2f}x |",
+                  f"| gradient through actor and critic, 64 samples (two MLPs -> one stacked MLP, "
+                  f"`bench_parts.stacked_actor_critic`, not taken) | "
+                  f"{kernels['actor_critic_grad_two_mlps_us']:.0f} us | {kernels['actor_critic_grad_stacked_us']:.0f} us | "
+                  f"{kernels['actor_critic_grad_two_mlps_us'] / kernels['actor_critic_grad_stacked_us']:.2f}x |",
                   "", "| batched dot [runs, 64, 64] x [runs, 64, 64] | GFLOPS on one core |", "|---|---|"]
         rates = {k.removeprefix("gflops "): v for k, v in kernels.items() if k.startswith("gflops ")}
         for name, v in rates.items():
@@ -248,6 +264,7 @@ def main(argv=None) -> int:
     p.add_argument("--eigen", choices=["single", "multi"], default="single", help=argparse.SUPPRESS)
     p.add_argument("--worker", type=int, help=argparse.SUPPRESS)
     p.add_argument("--partitioner", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--minibatch-unroll", type=int, help=argparse.SUPPRESS)
     p.add_argument("--parts-worker", type=int, help=argparse.SUPPRESS)
     p.add_argument("--kernels-worker", type=int, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
@@ -255,7 +272,8 @@ def main(argv=None) -> int:
         from aero_jax import bench_parts
 
         if args.worker:
-            print(json.dumps(worker(args.worker, args.devices, args.eigen == "single", not args.partitioner)))
+            print(json.dumps(worker(args.worker, args.devices, args.eigen == "single", not args.partitioner,
+                                    args.minibatch_unroll)))
             return 0
         parallel.configure_host_devices(args.devices, single_threaded_eigen=args.eigen == "single")
         result = (bench_parts.component_times(args.parts_worker) if args.parts_worker
@@ -271,13 +289,13 @@ def main(argv=None) -> int:
     if args.levers:
         default = next((r for r in rows if r["runs"] == STUDY_RUNS), None)
         for name, kw in LEVERS.items():
-            flags, per_device = kw.get("xla_flags", ""), kw.get("per_device", True)
-            if (default and not flags and per_device and kw["devices"] == args.devices
+            flags, per_device, unroll = kw.get("xla_flags", ""), kw.get("per_device", True), kw.get("minibatch_unroll")
+            if (default and not flags and per_device and unroll is None and kw["devices"] == args.devices
                     and kw["single_threaded_eigen"] == (args.eigen == "single")):
                 levers[name] = default  # the scaling series already measured this setting
             else:
                 levers[name] = run_worker(STUDY_RUNS, kw["devices"], kw["single_threaded_eigen"], flags,
-                                          per_device=per_device)
+                                          per_device=per_device, minibatch_unroll=unroll)
             print(f"{name}: {levers[name]['s_per_iteration']:.3f} s/iteration", file=sys.stderr)
         parts = run_worker(STUDY_RUNS, args.devices, args.eigen == "single", kind="--parts-worker")
         kernels = run_worker(STUDY_RUNS // args.devices, 1, True, kind="--kernels-worker")

@@ -26,6 +26,17 @@ from aero_jax import evaluation, networks, permutation
 from aero_jax.config import ConfigError, load_ppo_defaults
 from aero_jax.env import EnvParams, EnvState
 
+MINIBATCH_UNROLL = 1
+"""Minibatch steps per iteration of the compiled minibatch loop (``lax.scan(unroll=...)``).
+
+A performance knob, not part of SB3's semantics: the same steps in the same order, but XLA
+fuses across unrolled steps, so the numbers differ at float-reassociation level (1e-6 in the
+parameters after 3 iterations), which 1M RL steps amplify into other trajectories. Measured on
+XLA CPU (``bench.md``, lever table): two steps per loop iteration were 7-10 % faster for the
+update alone on one device, within noise for the whole study program; not worth changing the
+committed results for. The benchmark's workers set it to compare.
+"""
+
 
 @struct.dataclass
 class PPOConfig:
@@ -307,7 +318,8 @@ def update_epoch(config: PPOConfig, params, opt_state, data: Batch, key):
         params, opt_state, aux = minibatch_update(config, params, opt_state, batch)
         return (params, opt_state), aux
 
-    (params, opt_state), aux = jax.lax.scan(one_minibatch, (params, opt_state), perm)
+    (params, opt_state), aux = jax.lax.scan(one_minibatch, (params, opt_state), perm,
+                                            unroll=MINIBATCH_UNROLL)
     return params, opt_state, aux
 
 

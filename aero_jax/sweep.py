@@ -42,7 +42,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--force", action="store_true", help="overwrite an existing output directory")
     p.add_argument("--max-parallel", type=int, help="train at most this many runs at once")
     p.add_argument("--host-devices", type=int, default=None,
-                   help="CPU only: XLA host devices to split the runs over (default: two per core)")
+                   help="CPU only: XLA host devices to split the runs over (default: three per core)")
     return p.parse_args(argv)
 
 
