@@ -260,7 +260,7 @@ def main(argv=None) -> int:
     p.add_argument("--levers", action="store_true", help="also time the XLA CPU settings side by side")
     p.add_argument("--vs-sb3", action="store_true", help="also time SB3 PPO (needs stable-baselines3)")
     p.add_argument("--out", type=Path, default=OUT)
-    p.add_argument("--devices", type=int, default=parallel.default_host_devices(), help=argparse.SUPPRESS)
+    p.add_argument("--devices", type=int, help=argparse.SUPPRESS)  # default: what the sweep would use
     p.add_argument("--eigen", choices=["single", "multi"], default="single", help=argparse.SUPPRESS)
     p.add_argument("--worker", type=int, help=argparse.SUPPRESS)
     p.add_argument("--partitioner", action="store_true", help=argparse.SUPPRESS)
@@ -272,33 +272,36 @@ def main(argv=None) -> int:
         from aero_jax import bench_parts
 
         if args.worker:
-            print(json.dumps(worker(args.worker, args.devices, args.eigen == "single", not args.partitioner,
+            devices = args.devices or parallel.default_host_devices(args.worker)
+            print(json.dumps(worker(args.worker, devices, args.eigen == "single", not args.partitioner,
                                     args.minibatch_unroll)))
             return 0
-        parallel.configure_host_devices(args.devices, single_threaded_eigen=args.eigen == "single")
+        parallel.configure_host_devices(args.devices or parallel.default_host_devices(STUDY_RUNS),
+                                        single_threaded_eigen=args.eigen == "single")
         result = (bench_parts.component_times(args.parts_worker) if args.parts_worker
                   else bench_parts.kernel_times(args.kernels_worker))
         print(json.dumps(result))
         return 0
     rows = []
     for n in [int(x) for x in args.runs.split(",")]:
-        rows.append(run_worker(n, args.devices, args.eigen == "single"))
+        rows.append(run_worker(n, args.devices or parallel.default_host_devices(n), args.eigen == "single"))
         print(f"{n:4d} runs: {rows[-1]['steps_per_s']:10,.0f} env-steps/s, {rows[-1]['s_per_iteration']:.3f} s/iteration, "
               f"compile {rows[-1]['compile_s']:.1f} s, peak {rows[-1]['peak_rss_gib']:.2f} GiB", file=sys.stderr)
     levers, parts, kernels = {}, None, None
+    study_devices = args.devices or parallel.default_host_devices(STUDY_RUNS)
     if args.levers:
         default = next((r for r in rows if r["runs"] == STUDY_RUNS), None)
         for name, kw in LEVERS.items():
             flags, per_device, unroll = kw.get("xla_flags", ""), kw.get("per_device", True), kw.get("minibatch_unroll")
-            if (default and not flags and per_device and unroll is None and kw["devices"] == args.devices
+            if (default and not flags and per_device and unroll is None and kw["devices"] == study_devices
                     and kw["single_threaded_eigen"] == (args.eigen == "single")):
                 levers[name] = default  # the scaling series already measured this setting
             else:
                 levers[name] = run_worker(STUDY_RUNS, kw["devices"], kw["single_threaded_eigen"], flags,
                                           per_device=per_device, minibatch_unroll=unroll)
             print(f"{name}: {levers[name]['s_per_iteration']:.3f} s/iteration", file=sys.stderr)
-        parts = run_worker(STUDY_RUNS, args.devices, args.eigen == "single", kind="--parts-worker")
-        kernels = run_worker(STUDY_RUNS // args.devices, 1, True, kind="--kernels-worker")
+        parts = run_worker(STUDY_RUNS, study_devices, args.eigen == "single", kind="--parts-worker")
+        kernels = run_worker(STUDY_RUNS // study_devices, 1, True, kind="--kernels-worker")
         print(f"components: {parts}\nkernels: {kernels}", file=sys.stderr)
     sb3 = sb3_steps_per_s() if args.vs_sb3 else None
     print(write_report(rows, levers, sb3, args.out, parts, kernels))

@@ -26,8 +26,27 @@ HOST_DEVICES_PER_CORE = 3
 """The default number of XLA host devices per CPU core (measured, see the module docstring)."""
 
 
-def default_host_devices() -> int:
-    return HOST_DEVICES_PER_CORE * (os.cpu_count() or 1)
+def default_host_devices(n_runs: int | None = None, cores: int | None = None) -> int:
+    """:data:`HOST_DEVICES_PER_CORE` per core, or, for ``n_runs`` runs trained at once, the
+    count up to that which trains them soonest without padding runs that cost time.
+
+    Every device gets ``ceil(n_runs / d)`` runs (padding runs fill the rest), and ``d`` devices
+    share the cores, so the wall time goes as ``ceil(n_runs / d) * max(d, cores)``. Among the
+    counts with the least of that, the least padding, then the most devices (smaller shares
+    were faster, ``bench.md``). 150 runs on 2 cores: 6 (25 each); 10 runs: 5; 1 run: 1, not 6
+    devices of which 5 train copies. The per-device program gives the same numbers on any
+    count (``tests/test_parallel.py``), so the choice changes only the speed.
+    """
+    cores = cores or os.cpu_count() or 1
+    most = HOST_DEVICES_PER_CORE * cores
+    if n_runs is None:
+        return most
+
+    def rank(d):
+        per_device = -(-n_runs // d)
+        return per_device * max(d, cores), per_device * d - n_runs, -d
+
+    return min(range(1, most + 1), key=rank)
 
 
 def configure_host_devices(n: int | None = None, single_threaded_eigen: bool = True) -> None:
@@ -43,6 +62,11 @@ def configure_host_devices(n: int | None = None, single_threaded_eigen: bool = T
     os.environ["XLA_FLAGS"] = " ".join([flags, *extra]).strip()
 
 
+def distributed_requested() -> bool:
+    """Whether this process is one of several (``AERO_JAX_DISTRIBUTED=1``)."""
+    return os.environ.get("AERO_JAX_DISTRIBUTED") == "1"
+
+
 def maybe_initialize_distributed() -> None:
     """``jax.distributed.initialize()`` when launched as one of several processes.
 
@@ -51,7 +75,7 @@ def maybe_initialize_distributed() -> None:
     """
     import jax
 
-    if os.environ.get("AERO_JAX_DISTRIBUTED") == "1":
+    if distributed_requested():
         jax.distributed.initialize()
 
 

@@ -42,7 +42,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--force", action="store_true", help="overwrite an existing output directory")
     p.add_argument("--max-parallel", type=int, help="train at most this many runs at once")
     p.add_argument("--host-devices", type=int, default=None,
-                   help="CPU only: XLA host devices to split the runs over (default: three per core)")
+                   help="CPU only: XLA host devices to split the runs over (default: up to three per core, as many as the runs need)")
     return p.parse_args(argv)
 
 
@@ -165,10 +165,16 @@ def main(argv=None) -> int:
     if not args.sweep:
         print("error: give a sweep name or path (see --list)", file=sys.stderr)
         return 2
-    parallel.configure_host_devices(args.host_devices)
+    from aero_jax import sweep_config  # imports JAX; the backends start later, at the first array
+
+    devices = args.host_devices
+    runs = sweep_config.planned_runs(args.sweep, args.arms.split(",") if args.arms else None, args.seeds)
+    if devices is None and runs and not parallel.distributed_requested():
+        devices = parallel.default_host_devices(min(runs, args.max_parallel or runs))
+    parallel.configure_host_devices(devices)
     parallel.maybe_initialize_distributed()
 
-    from aero_jax import runner, sweep_config
+    from aero_jax import runner
     from aero_jax.config import ConfigError
 
     try:

@@ -149,6 +149,19 @@ def _check_keys(where: str, table: dict, schema: dict) -> None:
                               f"got {type(value).__name__} {value!r}")
 
 
+def planned_runs(name_or_path: str, arms: list[str] | None = None, seeds: int | None = None) -> int | None:
+    """The number of runs (arms x seeds) a sweep file plans, from the TOML alone, or None if
+    the file does not parse. Needs no JAX backend, so the caller can still choose the XLA
+    device count; :func:`load` reports any problem in the file in full."""
+    try:
+        raw = read_toml(resolve(name_or_path))
+        n_arms = len([a for a in raw["arms"] if not arms or a in arms])
+        n_seeds = seeds if seeds is not None else raw.get("sweep", {}).get("seeds", 10)
+        return n_arms * n_seeds if isinstance(n_seeds, int) and n_arms * n_seeds > 0 else None
+    except (ConfigError, KeyError, TypeError, AttributeError, OSError):
+        return None
+
+
 def load(name_or_path: str) -> SweepSpec:
     """Parse and validate a sweep file (every arm's params are built once to check them)."""
     path = resolve(name_or_path)

@@ -55,3 +55,29 @@ def test_same_results_on_one_and_on_four_devices(results, other):
     for key in ("deviation", "voltage", "train_policy_loss", "train_value_loss", "final_deviation",
                 "generalization"):
         np.testing.assert_allclose(a[key], b[key], rtol=1e-5, atol=1e-6, err_msg=key)
+
+
+@pytest.mark.parametrize("n_runs, cores, want", [
+    (None, 2, 6),   # three per core
+    (150, 2, 6),    # 25 runs each; 2, 3 and 5 devices also pad nothing, 6 has the smallest shares
+    (300, 2, 6),
+    (10, 2, 5),     # 2 each; 6 devices would pad to 12
+    (7, 2, 4),      # 2 each, 1 padding run; 6 devices: 2 each but 5 padding runs
+    (1, 2, 1),      # one device, not 6 devices of which 5 train copies
+    (3, 2, 3),
+    (150, 4, 10),   # 15 each: 150 run-slots, as 5 and 6 devices, but smaller shares
+])
+def test_default_host_devices_by_hand(n_runs, cores, want):
+    from aero_jax import parallel
+
+    assert parallel.default_host_devices(n_runs, cores=cores) == want
+
+
+def test_planned_runs_from_the_toml_alone(tmp_path):
+    from aero_jax import sweep_config
+
+    assert sweep_config.planned_runs("ablations") == 15 * 10
+    assert sweep_config.planned_runs("ablations", seeds=2) == 30
+    assert sweep_config.planned_runs("ablations", arms=["baseline", "new_setting"]) == 20
+    (tmp_path / "bad.toml").write_text("[sweep\n")
+    assert sweep_config.planned_runs(str(tmp_path / "bad.toml")) is None  # load() explains it
