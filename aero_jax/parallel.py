@@ -7,11 +7,12 @@ device runs the program for its own share with ``jax.shard_map`` (:func:`per_dev
 never communicate: there are no collectives.
 
 On a CPU host, XLA's batched dots of the small per-run matrices (64 x 64) spend more on
-thread-pool hand-offs than on arithmetic, so single-threaded host devices are faster, and three
-per core faster still: each device's share of the runs then keeps its working set (weights,
-Adam moments, minibatch activations) closer to the core's L2 cache, while more devices add
-per-op overhead (``bench.md`` has the measured ratios against XLA's default at 150 runs on
-2 cores: one, two, three and four devices per core).
+thread-pool hand-offs than on arithmetic, so single-threaded host devices are faster, and
+several per core faster still: each device's share of the runs then keeps its working set
+(weights, Adam moments, minibatch activations) closer to the core's L2 cache, while more
+devices add per-op overhead. ``bench.md`` has the measured ratios against XLA's default at
+150 runs on 2 cores: two, three and four per core are within noise of each other, three was
+the fastest in one of two benchmarks.
 :func:`configure_host_devices` sets that up and must run before JAX initialises its backends.
 """
 

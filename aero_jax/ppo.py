@@ -32,9 +32,9 @@ MINIBATCH_UNROLL = 1
 A performance knob, not part of SB3's semantics: the same steps in the same order, but XLA
 fuses across unrolled steps, so the numbers differ at float-reassociation level (1e-6 in the
 parameters after 3 iterations), which 1M RL steps amplify into other trajectories. Measured on
-XLA CPU (``bench.md``, lever table): two steps per loop iteration were 7-10 % faster for the
-update alone on one device, within noise for the whole study program; not worth changing the
-committed results for. The benchmark's workers set it to compare.
+XLA CPU: two steps per loop iteration were 7-10 % faster for the update jitted alone on one
+device, but slower for the whole study program (0.85x, ``bench.md`` lever table). The
+benchmark's workers set it to compare.
 """
 
 

@@ -42,7 +42,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--force", action="store_true", help="overwrite an existing output directory")
     p.add_argument("--max-parallel", type=int, help="train at most this many runs at once")
     p.add_argument("--host-devices", type=int, default=None,
-                   help="CPU only: XLA host devices to split the runs over (default: up to three per core, as many as the runs need)")
+                   help="CPU only: XLA host devices to split the runs over (default: up to three per "
+                        "core, as many as the runs need)")
     return p.parse_args(argv)
 
 
@@ -69,6 +70,13 @@ def package_versions() -> dict:
         except metadata.PackageNotFoundError:
             out[name] = None
     return out
+
+
+def peak_rss_gib() -> float:
+    """This process's peak resident memory [GiB] so far (Linux reports ``ru_maxrss`` in KiB)."""
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
 
 
 def extra_reference_rows() -> list[dict]:
@@ -152,7 +160,8 @@ def write_outputs(result, out: Path, extra_rows: list[dict] | None = None) -> No
         "steps_per_run": result.config.steps_per_run, "iterations": result.config.n_iterations,
         "eval_freq": result.config.eval_freq, "ppo": dataclasses.asdict(result.config),
         "device": result.device, "compile_and_first_chunk_s": round(result.compile_s, 2),
-        "wall_s": round(result.wall_s, 2), "packages": package_versions(),
+        "wall_s": round(result.wall_s, 2), "peak_rss_gib": round(peak_rss_gib(), 2),
+        "packages": package_versions(),
         "platform": platform.platform(), "diverged_runs": diverged,
     })
 
@@ -200,7 +209,8 @@ def main(argv=None) -> int:
     # The outputs are complete and atomic; the resumable state is no longer needed.
     shutil.rmtree(out / runner.CHECKPOINT_DIR, ignore_errors=True)
     print((out / "table.md").read_text())
-    print(f"[{spec.name}] done in {result.wall_s:.0f} s; results in {out}", file=sys.stderr)
+    print(f"[{spec.name}] done in {result.wall_s:.0f} s, peak memory {peak_rss_gib():.2f} GiB; results in {out}",
+          file=sys.stderr)
     return 0
 
 

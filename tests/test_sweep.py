@@ -174,6 +174,7 @@ def test_smoke_sweep_outputs(smoke_run):
     assert list(m["eval_steps"]) == [2048, 4096, 6144]
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["seeds"] == 2 and manifest["steps_per_run"] == 6144
+    assert 0.1 < manifest["peak_rss_gib"] < 24  # a real measurement: at least the JAX runtime, at most this machine
     assert set(manifest["arms"]) == {"baseline", "baseline+norm"}
     pol = load_policy(out, "baseline+norm", 1)
     assert bool(pol.env_params.formulation.normalize_action)
