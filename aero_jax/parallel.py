@@ -36,7 +36,8 @@ def default_host_devices(n_runs: int | None = None, cores: int | None = None) ->
     counts with the least of that, the least padding, then the most devices (smaller shares
     were faster, ``bench.md``). 150 runs on 2 cores: 6 (25 each); 10 runs: 5; 1 run: 1, not 6
     devices of which 5 train copies. The count changes the numbers at most at float level
-    (``tests/test_parallel.py``; bit for bit the same for the study on 4 and 6 devices).
+    (``tests/test_parallel.py``; bit for bit the same for the study on 4 and 6 devices and
+    for the sensitivity sweep on 4 and 5).
     """
     cores = cores or os.cpu_count() or 1
     most = HOST_DEVICES_PER_CORE * cores
