@@ -46,15 +46,24 @@ def results(tmp_path_factory):
         "1 device": run(tmp, "one", 1),
         "4 devices": run(tmp, "four", 4),  # 6 runs padded to 8 over 4 devices
         "4 devices, 2 at a time": run(tmp, "groups", 4, "--max-parallel", "2"),  # groups of 4
+        "3 devices": run(tmp, "three", 3),  # 2 runs each, as on 4 devices, but no padding runs
     }
 
 
-@pytest.mark.parametrize("other", ["4 devices", "4 devices, 2 at a time"])
+@pytest.mark.parametrize("other", ["4 devices", "4 devices, 2 at a time", "3 devices"])
 def test_same_results_on_one_and_on_four_devices(results, other):
     a, b = results["1 device"], results[other]
     for key in ("deviation", "voltage", "train_policy_loss", "train_value_loss", "final_deviation",
                 "generalization"):
         np.testing.assert_allclose(a[key], b[key], rtol=1e-5, atol=1e-6, err_msg=key)
+
+
+def test_the_same_share_per_device_gives_the_same_bits(results):
+    # Each device runs the per-run program on its own share (parallel.per_device): neither the
+    # device count nor the padding runs on the fourth device may change a single bit.
+    a, b = results["3 devices"], results["4 devices"]
+    for key in a:
+        np.testing.assert_array_equal(a[key], b[key], err_msg=key)
 
 
 @pytest.mark.parametrize("n_runs, cores, want", [
