@@ -31,6 +31,9 @@ from aero_jax import env as env_lib
 from aero_jax.config import SWEEP_DIR, ConfigError, read_toml
 from aero_jax.ppo import PPOConfig
 
+DEFAULT_SEEDS = 10
+"""Seeds per arm when ``[sweep] seeds`` is not given (the paper's 10)."""
+
 _SWEEP_KEYS = {
     "seeds": int, "total_timesteps": int, "eval_freq": int, "chunk_iterations": int,
     "seed_offset": int, "description": str,
@@ -156,7 +159,7 @@ def planned_runs(name_or_path: str, arms: list[str] | None = None, seeds: int | 
     try:
         raw = read_toml(resolve(name_or_path))
         n_arms = len([a for a in raw["arms"] if not arms or a in arms])
-        n_seeds = seeds if seeds is not None else raw.get("sweep", {}).get("seeds", 10)
+        n_seeds = seeds if seeds is not None else raw.get("sweep", {}).get("seeds", DEFAULT_SEEDS)
         return n_arms * n_seeds if isinstance(n_seeds, int) and n_arms * n_seeds > 0 else None
     except (ConfigError, KeyError, TypeError, AttributeError, OSError):
         return None
@@ -203,7 +206,7 @@ def load(name_or_path: str) -> SweepSpec:
         raise ConfigError(f"{where}: [ppo] must be a table")
     spec = SweepSpec(
         name=path.stem, path=where, arms=tuple(arms),
-        seeds=sweep.get("seeds", 10), total_timesteps=sweep.get("total_timesteps", 1_000_000),
+        seeds=sweep.get("seeds", DEFAULT_SEEDS), total_timesteps=sweep.get("total_timesteps", 1_000_000),
         eval_freq=sweep.get("eval_freq", 10_000), chunk_iterations=sweep.get("chunk_iterations", 10),
         seed_offset=sweep.get("seed_offset", 0), ppo_overrides=ppo_overrides,
         description=sweep.get("description", ""),

@@ -51,7 +51,7 @@ def results(tmp_path_factory):
 
 
 @pytest.mark.parametrize("other", ["4 devices", "4 devices, 2 at a time", "3 devices"])
-def test_same_results_on_one_and_on_four_devices(results, other):
+def test_same_results_on_one_device_and_on_several(results, other):
     a, b = results["1 device"], results[other]
     for key in ("deviation", "voltage", "train_policy_loss", "train_value_loss", "final_deviation",
                 "generalization"):
