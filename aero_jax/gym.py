@@ -43,9 +43,9 @@ import jax.numpy as jnp
 import numpy as np
 from gymnasium import spaces
 
-from aero_jax import env as env_lib
-from aero_jax import formulation as fm
-from aero_jax.env import EnvParams, EnvState
+from aero_jax.task import env as env_lib
+from aero_jax.task import formulation as fm
+from aero_jax.task.env import EnvParams, EnvState
 
 ENV_ID = "aero_jax/Aero2Pitch-v0"
 

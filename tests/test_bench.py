@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from aero_jax import bench, bench_parts
+from aero_jax.tools import bench, bench_parts
 
 
 def test_dot_floor_by_hand():
@@ -42,7 +42,7 @@ def test_stacked_actor_critic_is_the_same_function():
     import jax
     import numpy as np
 
-    from aero_jax import networks
+    from aero_jax.learner import networks
 
     params = networks.init_policy(jax.random.PRNGKey(3), (64, 64))
     # non-zero biases and a head that is not ~0, so that a mixed-up layer would show

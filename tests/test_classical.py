@@ -9,7 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from aero_jax import classical, env as env_lib, evaluation, plant
+from aero_jax.tools import classical
+from aero_jax.task import env as env_lib, evaluation, plant
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,8 @@ import pytest
 
 pytest.importorskip("gymnasium")
 
-from aero_jax import crosscheck, env as env_lib, evaluation, formulation  # noqa: E402
+from aero_jax.tools import crosscheck
+from aero_jax.task import env as env_lib, evaluation, formulation  # noqa: E402
 from aero_jax.gym import Aero2PitchEnv  # noqa: E402
 
 

@@ -1,4 +1,4 @@
-"""Tests of aero_jax.evaluation: the 80 s profile run, its metrics and the per-segment metrics."""
+"""Tests of aero_jax.task.evaluation: the 80 s profile run, its metrics and the per-segment metrics."""
 
 import math
 
@@ -7,8 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from aero_jax import env, evaluation
-from aero_jax.evaluation import EvalTrace
+from aero_jax.task import env, evaluation
+from aero_jax.task.evaluation import EvalTrace
 
 PROFILE_DEG = np.array([0.0, 5.0, -5.0, 20.0, -20.0, 40.0, -40.0, 0.0])
 

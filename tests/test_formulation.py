@@ -1,4 +1,4 @@
-"""Tests of aero_jax.formulation: scaling, targets, action penalty and reward, by hand and numpy."""
+"""Tests of aero_jax.task.formulation: scaling, targets, action penalty and reward, by hand and numpy."""
 
 import math
 
@@ -6,8 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from aero_jax import formulation as fm
-from aero_jax.formulation import Formulation
+from aero_jax.task import formulation as fm
+from aero_jax.task.formulation import Formulation
 
 PROFILE_DEG = [0.0, 5.0, -5.0, 20.0, -20.0, 40.0, -40.0, 0.0]  # paper, Section III-C
 

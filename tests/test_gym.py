@@ -15,7 +15,7 @@ from gymnasium.utils.env_checker import check_env  # noqa: E402
 from gymnasium.utils.seeding import np_random  # noqa: E402
 
 import aero_jax.gym as aero_gym  # noqa: E402
-from aero_jax import env as env_lib  # noqa: E402
+from aero_jax.task import env as env_lib  # noqa: E402
 
 
 @pytest.mark.parametrize("preset, overrides, bound", [

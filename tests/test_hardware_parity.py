@@ -17,8 +17,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from aero_jax import env as env_lib
-from aero_jax import networks, plant
+from aero_jax.task import env as env_lib
+from aero_jax.learner import networks
+from aero_jax.task import plant
 from aero_jax.hardware.backend import Reading
 from aero_jax.hardware.host_env import Device, HostEnv
 from aero_jax.hardware.policy_np import NumpyPolicy, to_numpy

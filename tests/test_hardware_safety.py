@@ -15,8 +15,8 @@ import math
 import numpy as np
 import pytest
 
-from aero_jax import env as env_lib
-from aero_jax import ppo
+from aero_jax.task import env as env_lib
+from aero_jax.learner import ppo
 from aero_jax.hardware import backend as bk
 from aero_jax.hardware.host_env import Device, HostEnv
 from aero_jax.hardware.logs import TRANSITION_COLUMNS, read_events

@@ -9,8 +9,9 @@ import jax
 import numpy as np
 import pytest
 
-from aero_jax import checkpoint, ppo
-from aero_jax import env as env_lib
+from aero_jax.sweep import checkpoint
+from aero_jax.learner import networks, ppo
+from aero_jax.task import env as env_lib
 from aero_jax.hardware import train as train_mod
 from aero_jax.hardware.cli import main
 from aero_jax.hardware.logs import read_events
@@ -80,7 +81,7 @@ def test_eval_command_on_a_hardware_run(trained_run, tmp_path):
 
 def test_eval_command_on_a_sweep_output(tmp_path):
     """``--policy`` on a sweep directory (``checkpoint.save_policies``) with ``--arm/--seed``."""
-    shapes = jax.eval_shape(lambda k: __import__("aero_jax").networks.init_policy(k, (64, 64)),
+    shapes = jax.eval_shape(lambda k: networks.init_policy(k, (64, 64)),
                             jax.random.PRNGKey(0))
     rng = np.random.default_rng(0)
     stacked = jax.tree.map(lambda s: rng.normal(0, 0.1, (1, 2, *s.shape)).astype(np.float32), shapes)

@@ -8,7 +8,8 @@ Baseline, no run reaches 4 deg in 1M steps. Here: 2 seeds x 100,352 steps each.
 import jax
 import numpy as np
 
-from aero_jax import env, ppo
+from aero_jax.task import env
+from aero_jax.learner import ppo
 
 
 def test_new_setting_with_penalty_reaches_4_degrees_and_baseline_does_not():

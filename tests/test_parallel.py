@@ -77,13 +77,13 @@ def test_the_same_share_per_device_gives_the_same_bits(results):
     (150, 4, 10),   # 15 each: 150 run-slots, as 5 and 6 devices, but smaller shares
 ])
 def test_default_host_devices_by_hand(n_runs, cores, want):
-    from aero_jax import parallel
+    from aero_jax.sweep import parallel
 
     assert parallel.default_host_devices(n_runs, cores=cores) == want
 
 
 def test_planned_runs_from_the_toml_alone(tmp_path):
-    from aero_jax import sweep_config
+    from aero_jax.sweep import spec as sweep_config
 
     assert sweep_config.planned_runs("ablations") == 15 * 10
     assert sweep_config.planned_runs("ablations", seeds=2) == 30

@@ -1,4 +1,4 @@
-"""aero_jax.permutation against a numpy reference of the same algorithm and against uniformity."""
+"""aero_jax.learner.permutation against a numpy reference of the same algorithm and against uniformity."""
 
 import itertools
 
@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from aero_jax import permutation as pm
+from aero_jax.learner import permutation as pm
 
 
 def _round_bits(key, n):

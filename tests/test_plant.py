@@ -1,4 +1,4 @@
-"""Tests of aero_jax.plant against independent float64 numpy references.
+"""Tests of aero_jax.task.plant against independent float64 numpy references.
 
 The reference constants below are typed in from ../shared/reference/aero2-plant.md (Quanser's
 aero2_parameters.m table), not read from the package, and the reference right-hand side is
@@ -15,8 +15,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from aero_jax import plant
-from aero_jax.plant import Aero2Params, PlantState
+from aero_jax.task import plant
+from aero_jax.task.plant import Aero2Params, PlantState
 
 # --- reference constants (aero2-plant.md) ----------------------------------------------
 REF = dict(

@@ -1,4 +1,4 @@
-"""Tests of aero_jax.ppo and aero_jax.networks against SB3's semantics
+"""Tests of aero_jax.learner.ppo and aero_jax.learner.networks against SB3's semantics
 (../shared/reference/sb3-ppo-semantics.md), with numpy references written here.
 
 The training tests use tiny shapes (64-step rollouts, 8-unit layers, one RK4 sub-step in the
@@ -14,9 +14,10 @@ import numpy as np
 import optax
 import pytest
 
-from aero_jax import env, networks, ppo
-from aero_jax.networks import MLP
-from aero_jax.ppo import Batch, PPOConfig
+from aero_jax.task import env
+from aero_jax.learner import networks, ppo
+from aero_jax.learner.networks import MLP
+from aero_jax.learner.ppo import Batch, PPOConfig
 
 GAMMA, LAM = 0.99, 0.95
 LOG_2PI = math.log(2 * math.pi)

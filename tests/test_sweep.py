@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from aero_jax import report, sweep, sweep_config
-from aero_jax.checkpoint import load_policy
+from aero_jax.sweep import report, cli as sweep, spec as sweep_config
+from aero_jax.sweep.checkpoint import load_policy
 from aero_jax.config import ConfigError
 
 SMOKE = """
@@ -184,7 +184,7 @@ def test_smoke_sweep_outputs(smoke_run):
 
 
 def test_resume_gives_the_same_numbers(smoke_run, tmp_path):
-    from aero_jax import runner
+    from aero_jax.sweep import runner
 
     path, full_out = smoke_run
     spec = sweep_config.load(str(path))
@@ -200,7 +200,7 @@ def test_resume_gives_the_same_numbers(smoke_run, tmp_path):
 
 def test_a_finished_sweep_is_named_as_such(tmp_path):
     """The committed results/ablations/ is a finished sweep: the refusal says so and how on."""
-    from aero_jax import runner
+    from aero_jax.sweep import runner
     from aero_jax.config import ConfigError
 
     out = tmp_path / "ablations"

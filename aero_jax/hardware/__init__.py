@@ -11,7 +11,7 @@ Modules, bottom up:
 * :mod:`~aero_jax.hardware.logs`: the crash-proof transition and event logs;
 * :mod:`~aero_jax.hardware.policy_np`: the policy's forward pass in numpy;
 * :mod:`~aero_jax.hardware.host_env`: the device in its real-time loop, and the problem
-  formulation on the host (the ``aero_jax.formulation`` functions with ``xp=numpy``);
+  formulation on the host (the ``aero_jax.task.formulation`` functions with ``xp=numpy``);
 * :mod:`~aero_jax.hardware.device_eval`: the 80 s profile on the device;
 * :mod:`~aero_jax.hardware.train`: PPO with host rollouts and the jitted SB3 update;
 * :mod:`~aero_jax.hardware.plots`, :mod:`~aero_jax.hardware.cli`.

@@ -144,7 +144,7 @@ def build_device(args, plant_params):
 
 def resolve_policy(path, arm, seed):
     """``(params numpy dict, spec, hidden, description)`` of a sweep run or a hardware run."""
-    from aero_jax import checkpoint
+    from aero_jax.sweep import checkpoint
 
     path = Path(path)
     if (path / checkpoint.POLICIES_INDEX).is_file():
@@ -168,9 +168,9 @@ def resolve_policy(path, arm, seed):
 def cmd_eval(args) -> int:
     import jax
 
-    from aero_jax import env as env_lib
-    from aero_jax import ppo
-    from aero_jax.checkpoint import atomic_write_json
+    from aero_jax.task import env as env_lib
+    from aero_jax.learner import ppo
+    from aero_jax.sweep.checkpoint import atomic_write_json
     from aero_jax.hardware.device_eval import run_device_eval
     from aero_jax.hardware.host_env import Device
     from aero_jax.hardware.logs import EventLog, TransitionLog
@@ -204,7 +204,7 @@ def cmd_eval(args) -> int:
 
 
 def cmd_train(args) -> int:
-    from aero_jax import ppo
+    from aero_jax.learner import ppo
     from aero_jax.hardware.train import TrainSetup, train
 
     init_params, init_from = None, None
@@ -236,7 +236,7 @@ def cmd_train(args) -> int:
 def cmd_check(args) -> int:
     """Hold 0 V for 1 s, apply ``+volts`` to motor 0 (``-volts`` to motor 1), report the pitch
     change and its sign, 0 V, settle, stop."""
-    from aero_jax import env as env_lib
+    from aero_jax.task import env as env_lib
     from aero_jax.hardware.host_env import Device
 
     class _Events:

@@ -1,10 +1,10 @@
-"""The paper's 80 s evaluation profile run on the device, scored by ``aero_jax.evaluation``.
+"""The paper's 80 s evaluation profile run on the device, scored by ``aero_jax.task.evaluation``.
 
-The run is the one of :func:`aero_jax.evaluation.rollout` (the Baseline's fixed profile from
+The run is the one of :func:`aero_jax.task.evaluation.rollout` (the Baseline's fixed profile from
 0 deg, 800 steps, the arm's own scaling, the policy's mean as the action, no penalty) with the
 device as the plant: the beam first settles at 0 V to rest near 0 deg (the JAX run starts at
 rest at exactly 0), then 800 real-time periods follow. The metrics are computed by
-:func:`aero_jax.evaluation.metrics` and :func:`aero_jax.evaluation.segment_metrics` on the
+:func:`aero_jax.task.evaluation.metrics` and :func:`aero_jax.task.evaluation.segment_metrics` on the
 recorded trace, so the device's numbers and the simulation's are the same definitions. A
 safety stop (or the formulation's pitch limit) counts as the simulation's crash: from that
 step on every step is scored with the worst deviation and the full voltage.
@@ -18,8 +18,8 @@ import math
 import jax
 import numpy as np
 
-from aero_jax import evaluation
-from aero_jax import formulation as fm
+from aero_jax.task import evaluation
+from aero_jax.task import formulation as fm
 from aero_jax.hardware.host_env import Device, HostEnv
 from aero_jax.hardware.policy_np import NumpyPolicy
 
@@ -47,7 +47,7 @@ class DeviceEval:
                 "crashed": self.crashed_any, "settled": self.settled, "segments": self.segments}
 
     def save(self, path) -> None:
-        from aero_jax.checkpoint import atomic_savez
+        from aero_jax.sweep.checkpoint import atomic_savez
 
         atomic_savez(path, theta=self.theta, target=self.target, voltage=self.voltage,
                      crashed=self.crashed)

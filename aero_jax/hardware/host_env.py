@@ -9,7 +9,7 @@ Two layers:
   the voltage, wait for the deadline, read.
 * :class:`HostEnv` is the problem formulation on top: observation scaling, targets, reward,
   action penalty and termination, every one of them a call of the functions in
-  :mod:`aero_jax.formulation` with ``xp=numpy`` on the same :class:`Formulation` data the JAX
+  :mod:`aero_jax.task.formulation` with ``xp=numpy`` on the same :class:`Formulation` data the JAX
   environment uses, in the same order as :func:`aero_jax.env.step_with_noise`. There is no
   second copy of any formula here; ``tests/test_hardware_parity.py`` checks the observations
   and rewards against the JAX environment on the same trajectory.
@@ -41,8 +41,8 @@ import math
 import jax
 import numpy as np
 
-from aero_jax import formulation as fm
-from aero_jax.env import NOISE_DIM, EnvParams
+from aero_jax.task import formulation as fm
+from aero_jax.task.env import NOISE_DIM, EnvParams
 from aero_jax.hardware.backend import SensorReadError, StaleReadError
 from aero_jax.hardware.realtime import Ticker
 from aero_jax.hardware.safety import SafetyConfig, StuckDetector, describe_exit, safe_stop

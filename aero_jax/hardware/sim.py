@@ -1,7 +1,7 @@
 """The hardware twin: a numpy Aero 2 behind the backend protocol, for tests and rehearsal.
 
-The physics is a line-for-line numpy port of :func:`aero_jax.plant.step` (same
-:class:`~aero_jax.plant.Aero2Params`, same RK4 with the input held, same end-stop projection
+The physics is a line-for-line numpy port of :func:`aero_jax.task.plant.step` (same
+:class:`~aero_jax.task.plant.Aero2Params`, same RK4 with the input held, same end-stop projection
 after every sub-step); ``tests/test_hardware_parity.py`` checks it against the JAX plant to
 float32 tolerance. It runs in Python floats (float64) because one scalar step in plain Python
 is several times cheaper than a ``jit`` dispatch, and the host loop calls it every 0.1 s of
@@ -32,7 +32,7 @@ import math
 import numpy as np
 
 from aero_jax.hardware.backend import Reading, SensorReadError, WatchdogExpired
-from aero_jax.plant import Aero2Params
+from aero_jax.task.plant import Aero2Params
 
 COUNTS_PER_REV = 2880
 """Pitch encoder counts per revolution (aero2-plant.md: 2 pi counts / 2880, 0.125 deg)."""

@@ -1,7 +1,7 @@
 """PPO on the device: host-side rollouts in real time, the jitted SB3 update in between.
 
 One iteration, as SB3's ``learn`` loop does it with one environment, and as
-:func:`aero_jax.ppo.ppo_iteration` does it in simulation:
+:func:`aero_jax.learner.ppo.ppo_iteration` does it in simulation:
 
 1. if an EvalCallback step (every ``eval_freq`` = 10,000 steps) falls in this rollout, the
    policy that will collect it runs the 80 s profile on the device first
@@ -12,12 +12,12 @@ One iteration, as SB3's ``learn`` loop does it with one environment, and as
    with the formulation's termination reward, scaled by at most 1/(1 - gamma) = 100 steps:
    ``SafetyConfig.stop_mode``);
 3. the motors go to 0 V and the amplifier is disabled while the same
-   :func:`aero_jax.ppo.ppo_update` the simulation sweep uses runs under ``jit`` on a
-   :class:`aero_jax.ppo.Rollout` built from the host arrays (values and log-probs from
-   ``aero_jax.networks`` with the collecting parameters, ``reward += gamma V(final obs)`` on
+   :func:`aero_jax.learner.ppo.ppo_update` the simulation sweep uses runs under ``jit`` on a
+   :class:`aero_jax.learner.ppo.Rollout` built from the host arrays (values and log-probs from
+   ``aero_jax.learner.networks`` with the collecting parameters, ``reward += gamma V(final obs)`` on
    truncation: SB3's timeout bootstrap, issue #633);
 4. the train state (params, Adam state, keys, host RNG, history) is checkpointed atomically
-   (:class:`aero_jax.checkpoint.Checkpointer`), so a crash loses at most the current rollout
+   (:class:`aero_jax.sweep.checkpoint.Checkpointer`), so a crash loses at most the current rollout
    and ``--resume`` continues from the last completed update.
 
 Output directory: ``run.json`` (what was run), ``checkpoints/``, ``transitions.csv`` (every
@@ -41,9 +41,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from aero_jax import env as env_lib
-from aero_jax import networks, ppo
-from aero_jax.checkpoint import Checkpointer, atomic_write_json, atomic_write_text
+from aero_jax.task import env as env_lib
+from aero_jax.learner import networks, ppo
+from aero_jax.sweep.checkpoint import Checkpointer, atomic_write_json, atomic_write_text
 from aero_jax.hardware.device_eval import run_device_eval
 from aero_jax.hardware.host_env import Device, HostEnv
 from aero_jax.hardware.logs import EventLog, TransitionLog

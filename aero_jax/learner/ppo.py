@@ -21,10 +21,11 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from aero_jax import env as env_lib
-from aero_jax import evaluation, networks, permutation
+from aero_jax.task import env as env_lib
+from aero_jax.task import evaluation
+from aero_jax.learner import networks, permutation
 from aero_jax.config import ConfigError, load_ppo_defaults
-from aero_jax.env import EnvParams, EnvState
+from aero_jax.task.env import EnvParams, EnvState
 
 MINIBATCH_UNROLL = 1
 """Minibatch steps per iteration of the compiled minibatch loop (``lax.scan(unroll=...)``).

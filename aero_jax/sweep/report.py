@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from aero_jax import ppo
+from aero_jax.learner import ppo
 
 THRESHOLD_DEG = 4.0
 TABLE_COLUMNS = [
@@ -80,7 +80,7 @@ class ArmStats:
 
 
 def arm_stats(result) -> list[ArmStats]:
-    """Per-arm statistics of a :class:`aero_jax.runner.SweepResult`."""
+    """Per-arm statistics of a :class:`aero_jax.sweep.runner.SweepResult`."""
     m = result.metrics
     steps = ppo.steps_to_threshold(np.asarray(m.eval_step), np.asarray(m.eval_deviation), THRESHOLD_DEG)
     eval_step = np.asarray(m.eval_step)

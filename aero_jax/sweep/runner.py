@@ -23,12 +23,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from aero_jax import env as env_lib
-from aero_jax import evaluation, parallel, ppo
-from aero_jax.checkpoint import Checkpointer
+from aero_jax.task import env as env_lib
+from aero_jax.task import evaluation
+from aero_jax.sweep import parallel
+from aero_jax.learner import ppo
+from aero_jax.sweep.checkpoint import Checkpointer
 from aero_jax.config import ConfigError
-from aero_jax.formulation import EVAL_PROFILE_DEG
-from aero_jax.sweep_config import SweepSpec
+from aero_jax.task.formulation import EVAL_PROFILE_DEG
+from aero_jax.sweep.spec import SweepSpec
 
 CHECKPOINT_DIR = "checkpoint"
 N_GENERALIZATION_PROFILES = 20
@@ -103,7 +105,7 @@ def make_chunk_fn(config: ppo.PPOConfig, n_chunk: int, mesh=None, per_device: bo
     the skip ``cond`` past the last iteration stay real branches. With a ``mesh``, inputs and
     outputs are pinned to the run sharding, so the state a chunk returns is the state the next
     chunk was compiled for (otherwise the second chunk recompiles for the output's layout).
-    The program is written per device (:func:`aero_jax.parallel.per_device`); with
+    The program is written per device (:func:`aero_jax.sweep.parallel.per_device`); with
     ``per_device=False`` XLA's SPMD partitioner splits it instead (the benchmark's lever).
     """
     n_total = config.n_iterations

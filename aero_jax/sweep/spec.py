@@ -27,9 +27,9 @@ import hashlib
 import json
 from pathlib import Path
 
-from aero_jax import env as env_lib
+from aero_jax.task import env as env_lib
 from aero_jax.config import SWEEP_DIR, ConfigError, read_toml
-from aero_jax.ppo import PPOConfig
+from aero_jax.learner.ppo import PPOConfig
 
 DEFAULT_SEEDS = 10
 """Seeds per arm when ``[sweep] seeds`` is not given (the paper's 10)."""

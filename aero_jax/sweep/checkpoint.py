@@ -140,7 +140,7 @@ class LoadedPolicy:
     """One run's trained policy: numpy params and the environment it was trained on."""
 
     params: dict
-    """``{"actor", "critic", "log_std"}`` as numpy arrays (see ``aero_jax.networks``)."""
+    """``{"actor", "critic", "log_std"}`` as numpy arrays (see ``aero_jax.learner.networks``)."""
     env_params: Any
     """The arm's :class:`aero_jax.env.EnvParams` (observation and action scaling)."""
     arm: str
@@ -154,7 +154,7 @@ def load_policy(path, arm: str, seed: int) -> LoadedPolicy:
     ``path`` is a sweep's output directory (holding ``policies.json``). Raises ``ValueError``
     naming the valid arms or seeds.
     """
-    from aero_jax import env as env_lib  # local: env imports this package's config
+    from aero_jax.task import env as env_lib  # local: env imports this package's config
 
     path = Path(path)
     index_file = path / POLICIES_INDEX

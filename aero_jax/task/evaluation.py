@@ -22,8 +22,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from aero_jax import env as env_lib
-from aero_jax.env import EnvParams
+from aero_jax.task import env as env_lib
+from aero_jax.task.env import EnvParams
 
 EVAL_STEPS = 800
 """80 s at 0.1 s."""

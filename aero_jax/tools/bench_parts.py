@@ -8,8 +8,8 @@ flags are the study's); each function returns plain floats for ``bench.json``.
   jitted on its own over the sharded runs.
 * :func:`kernel_times`: on one single-threaded device with the per-device share of the
   study's runs (150 / devices): the epoch permutation by ``jax.random.permutation``
-  against :func:`aero_jax.permutation.permutation`, the hidden layer's forward and weight
-  gradient by autodiff against :func:`aero_jax.networks.dense`, the gradient of both networks
+  against :func:`aero_jax.learner.permutation.permutation`, the hidden layer's forward and weight
+  gradient by autodiff against :func:`aero_jax.learner.networks.dense`, the gradient of both networks
   as two MLPs against one MLP of stacked actor and critic weights (:func:`stacked_actor_critic`,
   a lever measured and not taken), and the batched 64 x 64 x 64
   dots of the update in their three layouts, from which :func:`dot_floor_minutes` gives the
@@ -42,11 +42,13 @@ def _best(f, *args, reps: int = 5) -> float:
 
 def component_times(n_runs: int) -> dict:
     """Seconds per iteration of rollout, update and evaluation for ``n_runs`` sharded runs
-    (call after :func:`aero_jax.parallel.configure_host_devices`)."""
+    (call after :func:`aero_jax.sweep.parallel.configure_host_devices`)."""
     import jax
     import numpy as np
 
-    from aero_jax import env, parallel, ppo
+    from aero_jax.task import env
+    from aero_jax.sweep import parallel
+    from aero_jax.learner import ppo
 
     config = ppo.PPOConfig.from_defaults()
     mesh = parallel.run_mesh()
@@ -76,7 +78,7 @@ def stacked_actor_critic(params: dict, obs):
     import jax
     import jax.numpy as jnp
 
-    from aero_jax import networks
+    from aero_jax.learner import networks
 
     stacked = jax.tree.map(lambda a, c: jnp.stack([a, c]), params["actor"], params["critic"])
     out = jax.vmap(networks._dense_stack, in_axes=(0, None))(stacked, obs)
@@ -88,7 +90,7 @@ def kernel_times(n_runs: int = 38) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from aero_jax import networks, permutation
+    from aero_jax.learner import networks, permutation
 
     key = jax.random.PRNGKey(0)
     keys = jax.random.split(key, n_runs)
@@ -130,7 +132,7 @@ def _actor_critic_grad_us(n_runs: int, reps: int) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from aero_jax import networks
+    from aero_jax.learner import networks
 
     keys = jax.random.split(jax.random.PRNGKey(1), n_runs)
     params = jax.vmap(lambda k: networks.init_policy(k, (64, 64)))(keys)

@@ -8,7 +8,7 @@
 
 Outputs (in ``--out``, default ``results/NAME/``): ``metrics.npz``, ``table.csv``, ``table.md``,
 ``table.tex``, ``curves.png``, ``eval_trace.png``, ``manifest.json``, ``policies/`` with
-``policies.json`` (``aero_jax.checkpoint.load_policy``). Every file is written atomically, and
+``policies.json`` (``aero_jax.sweep.checkpoint.load_policy``). Every file is written atomically, and
 only after training finished; until then ``checkpoint/`` holds the resumable state.
 """
 
@@ -23,7 +23,7 @@ import sys
 from importlib import metadata
 from pathlib import Path
 
-from aero_jax import parallel
+from aero_jax.sweep import parallel
 
 REPO_RESULTS = Path(__file__).resolve().parent.parent / "results"
 PACKAGES = ["jax", "jaxlib", "flax", "optax", "chex", "distrax", "numpy", "orbax-checkpoint", "matplotlib"]
@@ -48,7 +48,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def list_sweeps() -> str:
-    from aero_jax import sweep_config
+    from aero_jax.sweep import spec as sweep_config
 
     lines = []
     for name in sweep_config.available_sweeps():
@@ -83,7 +83,7 @@ def extra_reference_rows() -> list[dict]:
     """Rows that are not arms of the sweep: classical controllers and the hardware-twin run."""
     rows = []
     try:
-        from aero_jax import classical
+        from aero_jax.tools import classical
 
         for r in classical.reference_rows():
             rows.append({"arm": r["arm"], "deviation_mean": r.get("deviation"),
@@ -103,7 +103,7 @@ def write_outputs(result, out: Path, extra_rows: list[dict] | None = None) -> No
     """All of a finished sweep's files, each written atomically."""
     import numpy as np
 
-    from aero_jax import checkpoint, report
+    from aero_jax.sweep import checkpoint, report
 
     out = Path(out)
     m = result.metrics
@@ -174,7 +174,7 @@ def main(argv=None) -> int:
     if not args.sweep:
         print("error: give a sweep name or path (see --list)", file=sys.stderr)
         return 2
-    from aero_jax import sweep_config  # imports JAX; the backends start later, at the first array
+    from aero_jax.sweep import spec as sweep_config  # imports JAX; the backends start later, at the first array
 
     devices = args.host_devices
     runs = sweep_config.planned_runs(args.sweep, args.arms.split(",") if args.arms else None, args.seeds)
@@ -183,7 +183,7 @@ def main(argv=None) -> int:
     parallel.configure_host_devices(devices)
     parallel.maybe_initialize_distributed()
 
-    from aero_jax import runner
+    from aero_jax.sweep import runner
     from aero_jax.config import ConfigError
 
     try:
