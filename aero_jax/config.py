@@ -1,40 +1,152 @@
-"""Reading the TOML files under ``configs/`` and ``sweeps/`` (stdlib ``tomllib``)."""
+"""The configuration layer: the packaged TOML data, the one error type, declared value ranges.
+
+* The presets (``configs/presets.toml``) and the sweeps (``sweeps/*.toml``) live at the top of
+  the repository and ship inside the package (``aero_jax/_data/``, symlinks in the checkout,
+  copies in a wheel); they are read with :mod:`importlib.resources`, so an installed wheel
+  works from any directory. ``AERO_JAX_CONFIGS`` / ``AERO_JAX_SWEEPS`` point elsewhere.
+* :class:`ConfigError`: every bad input is reported with one message format: where (file or
+  argument), key, value, and the valid range or choices.
+* :func:`knob`: a dataclass field with its valid :class:`Range` declared beside it; the
+  validation of every plant, formulation and PPO field reads it from there.
+"""
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+import math
+import numbers
 import os
 import tomllib
+from importlib import resources
 from pathlib import Path
-
-REPO_ROOT = Path(__file__).resolve().parent.parent
-CONFIG_DIR = Path(os.environ.get("AERO_JAX_CONFIGS", REPO_ROOT / "configs"))
-SWEEP_DIR = Path(os.environ.get("AERO_JAX_SWEEPS", REPO_ROOT / "sweeps"))
+from typing import Any
 
 
 class ConfigError(ValueError):
-    """A configuration file is wrong: the message names the file, the key and the choices."""
+    """A configuration value is wrong: the message names where, the key and the valid choices."""
 
 
-def read_toml(path: Path) -> dict:
-    """Parse a TOML file; a syntax error becomes a ``ConfigError`` naming the file."""
-    path = Path(path)
+# --------------------------------------------------------------------------------------
+# Packaged data
+# --------------------------------------------------------------------------------------
+
+
+def _data_dir(kind: str, env_var: str):
+    override = os.environ.get(env_var)
+    if override:
+        return Path(override)
+    return resources.files("aero_jax") / "_data" / kind
+
+
+def config_dir():
+    """The presets' directory (a :class:`~importlib.resources.abc.Traversable`)."""
+    return _data_dir("configs", "AERO_JAX_CONFIGS")
+
+
+def sweep_dir():
+    """The sweeps' directory (a :class:`~importlib.resources.abc.Traversable`)."""
+    return _data_dir("sweeps", "AERO_JAX_SWEEPS")
+
+
+def read_toml(path) -> dict:
+    """Parse a TOML file (a path or a packaged resource); errors become a ``ConfigError``
+    naming the file."""
     if not path.is_file():
         raise ConfigError(f"{path}: no such file")
     try:
-        with open(path, "rb") as fh:
-            return tomllib.load(fh)
+        return tomllib.loads(path.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError as err:
+        raise ConfigError(f"{path}: not UTF-8 text ({err.reason} at byte {err.start})") from None
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"{path}: invalid TOML: {err}") from None
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot read: {err.strerror or err}") from None
 
 
 @functools.cache
 def load_presets() -> dict[str, dict]:
     """``{preset name: {field: value}}`` from ``configs/presets.toml``."""
-    return read_toml(CONFIG_DIR / "presets.toml")
+    return read_toml(config_dir() / "presets.toml")
 
 
-@functools.cache
-def load_ppo_defaults() -> dict[str, dict]:
-    """``{"static": {...}, "traced": {...}}`` from ``configs/ppo.toml``."""
-    return read_toml(CONFIG_DIR / "ppo.toml")
+def read_plant_file(path) -> dict:
+    """The ``[plant]`` table of a plant-override file (``--plant FILE.toml``; what
+    ``python -m aero_jax.identify`` writes): ``{Aero2Params field: value}``. Other tables
+    (``[identification]``, notes) are metadata and ignored here; the fields are validated
+    where they are applied."""
+    path = Path(path)
+    raw = read_toml(path)
+    table = raw.get("plant")
+    if not isinstance(table, dict) or not table:
+        raise ConfigError(f"{path}: a plant file needs a non-empty [plant] table of Aero2Params fields")
+    return dict(table)
+
+
+# --------------------------------------------------------------------------------------
+# Declared ranges
+# --------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Range:
+    """The valid values of a numeric field: ``lo``/``hi`` with open or closed ends."""
+
+    lo: float = -math.inf
+    hi: float = math.inf
+    lo_closed: bool = True
+    hi_closed: bool = True
+    integer: bool = False
+
+    def __str__(self) -> str:
+        fmt = (lambda v: f"{v:d}" if math.isfinite(v) else f"{v:g}") if self.integer else (lambda v: f"{v:g}")
+        lo, hi = (int(v) if self.integer and math.isfinite(v) else v for v in (self.lo, self.hi))
+        return f"{'[' if self.lo_closed else '('}{fmt(lo)}, {fmt(hi)}{']' if self.hi_closed else ')'}"
+
+    def contains(self, v: float) -> bool:
+        above = v >= self.lo if self.lo_closed else v > self.lo
+        below = v <= self.hi if self.hi_closed else v < self.hi
+        return above and below
+
+
+def knob(default, lo=-math.inf, hi=math.inf, *, lo_closed=True, hi_closed=True, integer=False,
+         static=False, **kwargs):
+    """A dataclass field (flax ``struct`` compatible) whose valid range is declared with it.
+
+    ``static=True`` makes it a pytree aux field (a shape or loop length: changing it recompiles).
+    """
+    metadata = {"range": Range(lo, hi, lo_closed, hi_closed, integer), "pytree_node": not static}
+    return dataclasses.field(default=default, metadata=metadata, **kwargs)
+
+
+def is_number(value: Any) -> bool:
+    """A real number (Python or numpy scalar), not a bool."""
+    return isinstance(value, numbers.Real) and not isinstance(value, (bool, __import__("numpy").bool_))
+
+
+def check_value(cls, name: str, value: Any, where: str) -> Any:
+    """Validate ``value`` for field ``name`` of the dataclass ``cls`` against its declared
+    :class:`Range` (and type); return it as a Python ``int``/``float``/``bool``."""
+    field = {f.name: f for f in dataclasses.fields(cls)}[name]
+    rng = field.metadata.get("range")
+    default = field.default
+    if isinstance(default, bool):
+        if not isinstance(value, (bool, __import__("numpy").bool_)):
+            raise ConfigError(f"{where}: {name} = {value!r} must be true or false")
+        return bool(value)
+    if rng is None:
+        return value
+    if not is_number(value):
+        kind = "an integer" if rng.integer else "a number"
+        raise ConfigError(f"{where}: {name} = {value!r} must be {kind} in {rng}")
+    if rng.integer:
+        if not math.isfinite(float(value)) or float(value) != int(value):
+            raise ConfigError(f"{where}: {name} = {value!r} must be an integer in {rng}")
+        value = int(value)
+    else:
+        value = float(value)
+        if math.isnan(value):
+            raise ConfigError(f"{where}: {name} = nan is not a number; valid range {rng}")
+    if not rng.contains(value):
+        raise ConfigError(f"{where}: {name} = {value!r} is outside its valid range {rng}")
+    return value

@@ -471,6 +471,40 @@ def test_eval_schedule(alone, train_env):
         assert float(m.eval_voltage[i]) == pytest.approx(float(ev.voltage), rel=1e-5)
 
 
+def test_eval_callback_step_on_host_ints_is_the_compiled_schedule(alone):
+    """The hardware loop calls ppo.eval_callback_step with Python ints: the same schedule."""
+    _, m = alone
+    host = []
+    for i in range(N_IT):
+        steps_after, eval_step, has_eval = ppo.eval_callback_step(TRAIN_CFG, i)
+        assert steps_after == (i + 1) * 64 and isinstance(has_eval, bool)
+        host.append(eval_step if has_eval else -1)
+    np.testing.assert_array_equal(np.asarray(m.eval_step), host)
+
+
+def test_finish_rollout_is_collect_rollouts_post_processing():
+    """What the hardware update builds from host arrays (finish_rollout with the means
+    recomputed) is collect_rollout's Rollout and last value."""
+    p = env.make_params("baseline", episode_steps=10)
+    params = with_biases(networks.init_policy(jax.random.PRNGKey(1), ROLL_CFG.hidden), 3.0, 50.0, -1.0)
+    obs0, s0, ro, last_obs, last_value = rollout_from(p, params)
+    _, r, te, tr, final_obs = replay(p, s0, ro.actions[:, 0])
+    voltage = ro.voltage
+    got, got_last = ppo.finish_rollout(ROLL_CFG, params, ro.obs, ro.actions, networks.action_mean(params, ro.obs),
+                                       r, te, tr, final_obs, voltage, last_obs)
+    for name in ("obs", "actions", "log_probs", "values", "rewards", "dones", "voltage"):
+        np.testing.assert_allclose(np.asarray(getattr(got, name)), np.asarray(getattr(ro, name)),
+                                   rtol=1e-5, atol=1e-5, err_msg=name)
+    np.testing.assert_allclose(float(got_last), float(last_value), rtol=1e-6)
+
+
+def test_all_finite():
+    params = {"w": jnp.ones(3)}
+    assert bool(ppo.all_finite(params, {"loss": jnp.float32(1.0)}))
+    assert not bool(ppo.all_finite(params, {"loss": jnp.float32(jnp.nan)}))
+    assert not bool(ppo.all_finite({"w": jnp.array([1.0, jnp.inf])}, {"loss": jnp.float32(1.0)}))
+
+
 def test_runs_are_independent(alone, batched):
     states, m_alone = alone
     final, m_b = batched

@@ -102,7 +102,45 @@ def _dense_bwd(res, g):
 dense.defvjp(_dense_fwd, _dense_bwd)
 
 
-def _dense_stack(layers: dict, x):
+@jax.custom_vjp
+def dense_bf16(x, kernel, bias):
+    """:func:`dense` with bfloat16 operands and float32 accumulation (``precision = "bf16"``).
+
+    The parameters, their gradients and Adam's state stay float32; only the three matmuls of
+    the layer (forward, dx, dW) read bf16 copies: the kernel cast once per call (once per
+    minibatch step), the activations once in the forward pass and kept for the backward dots.
+    On CPUs with AMX (and GPUs' tensor cores) bf16 dots with f32 accumulation are several
+    times faster than f32 ones; where the cast happens matters (``bench.md``).
+    """
+    return _bf16_dot(x, kernel) + bias
+
+
+def _bf16_dot(a, b):
+    return jnp.matmul(a.astype(jnp.bfloat16), b.astype(jnp.bfloat16), preferred_element_type=jnp.float32)
+
+
+def _dense_bf16_fwd(x, kernel, bias):
+    xb, kb = x.astype(jnp.bfloat16), kernel.astype(jnp.bfloat16)
+    xt = jax.lax.optimization_barrier(xb.reshape(-1, x.shape[-1]).T)
+    return jnp.matmul(xb, kb, preferred_element_type=jnp.float32) + bias, (xt, kb)
+
+
+def _dense_bf16_bwd(res, g):
+    xt, kb = res
+    g2 = g.reshape(-1, g.shape[-1]).astype(jnp.bfloat16)
+    dx = jnp.matmul(g2, kb.T, preferred_element_type=jnp.float32).reshape(g.shape[:-1] + kb.shape[:1])
+    dw = jnp.matmul(xt, g2, preferred_element_type=jnp.float32)
+    return dx, dw, jnp.sum(g, axis=tuple(range(g.ndim - 1)))
+
+
+dense_bf16.defvjp(_dense_bf16_fwd, _dense_bf16_bwd)
+
+PRECISIONS = ("f32", "bf16")
+"""Matmul precisions of the hidden layers: float32 (SB3's numbers), or bf16 operands with f32
+accumulation."""
+
+
+def _dense_stack(layers: dict, x, precision: str = "f32"):
     """Same function as ``MLP.apply`` (a test checks it), written out so that the matmul
     layout stays in our hands for the batched-runs performance work. Apply the Dense_0..Dense_n of an :class:`MLP` params dict: tanh between, linear head."""
     n = len(layers)
@@ -112,7 +150,7 @@ def _dense_stack(layers: dict, x):
             # Hidden-to-hidden (64 x 64): the YNNPACK weight gradient saves more than the
             # transpose of x costs. For the 3-input layer and the 1-output heads it does not
             # (measured: 15 % faster update with this layer alone, slower with all layers).
-            x = dense(x, layer["kernel"], layer["bias"])
+            x = (dense_bf16 if precision == "bf16" else dense)(x, layer["kernel"], layer["bias"])
         else:
             x = x @ layer["kernel"] + layer["bias"]
         if i < n - 1:
@@ -120,14 +158,14 @@ def _dense_stack(layers: dict, x):
     return x
 
 
-def action_mean(params: dict, obs):
+def action_mean(params: dict, obs, precision: str = "f32"):
     """Gaussian mean ``[..., act_dim]`` for observations ``[..., obs_dim]``."""
-    return _dense_stack(params["actor"], obs)
+    return _dense_stack(params["actor"], obs, precision)
 
 
-def value(params: dict, obs):
+def value(params: dict, obs, precision: str = "f32"):
     """State value ``[...]`` for observations ``[..., obs_dim]``."""
-    return _dense_stack(params["critic"], obs)[..., 0]
+    return _dense_stack(params["critic"], obs, precision)[..., 0]
 
 
 def gaussian(params: dict, mean) -> distrax.Normal:

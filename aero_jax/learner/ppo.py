@@ -12,6 +12,7 @@ Shapes below are per run; ``T = n_steps`` (2048), ``B = batch_size`` (64).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any
 
@@ -24,42 +25,54 @@ from flax import struct
 from aero_jax.task import env as env_lib
 from aero_jax.task import evaluation
 from aero_jax.learner import networks, permutation
-from aero_jax.config import ConfigError, load_ppo_defaults
+from aero_jax.config import ConfigError, check_value, is_number, knob
 from aero_jax.task.env import EnvParams, EnvState
 
-MINIBATCH_UNROLL = 1
-"""Minibatch steps per iteration of the compiled minibatch loop (``lax.scan(unroll=...)``).
-
-A performance knob, not part of SB3's semantics: the same steps in the same order, but XLA
-fuses across unrolled steps, so the numbers differ at float-reassociation level (1e-6 in the
-parameters after 3 iterations), which 1M RL steps amplify into other trajectories. Measured on
-XLA CPU: two steps per loop iteration were 7-10 % faster for the update jitted alone on one
-device, but slower for the whole study program (0.85x, ``bench.md`` lever table). The
-benchmark's workers set it to compare.
-"""
+_POS = dict(lo=0.0, lo_closed=False, hi_closed=False)  # (0, inf)
+_COUNT = dict(lo=1, integer=True)  # a positive integer
 
 
 @struct.dataclass
 class PPOConfig:
-    """SB3 PPO hyperparameters. Static fields set shapes (a change recompiles); traced ones are
-    data (a sweep may stack and vmap them)."""
+    """SB3 PPO hyperparameters (``stable_baselines3/ppo/ppo.py`` defaults, version 2.x), each
+    with its valid range. Static fields set shapes and loop lengths (a change recompiles);
+    the others are traced data, so a sweep may give each arm its own (``TRACED_FIELDS``)."""
 
-    n_steps: int = struct.field(pytree_node=False, default=2048)
-    batch_size: int = struct.field(pytree_node=False, default=64)
-    n_epochs: int = struct.field(pytree_node=False, default=10)
-    hidden: tuple = struct.field(pytree_node=False, default=(64, 64))
-    total_timesteps: int = struct.field(pytree_node=False, default=1_000_000)
-    eval_freq: int = struct.field(pytree_node=False, default=10_000)
+    n_steps: int = knob(2048, **_COUNT, static=True)
+    """Rollout length per update [steps]."""
+    batch_size: int = knob(64, 2, integer=True, static=True)
+    """Minibatch size (>= 2: advantages are normalised with ddof=1)."""
+    n_epochs: int = knob(10, **_COUNT, static=True)
+    """Passes over the rollout per update."""
+    hidden: tuple = dataclasses.field(default=(64, 64), metadata={"pytree_node": False})
+    """Widths of the actor's and the critic's tanh hidden layers (separate networks)."""
+    total_timesteps: int = knob(1_000_000, **_COUNT, static=True)
+    """Steps per run, rounded up to whole rollouts as SB3 does."""
+    eval_freq: int = knob(10_000, **_COUNT, static=True)
+    """EvalCallback: evaluate every this many env steps."""
+    minibatch_unroll: int = knob(1, 1, 64, integer=True, static=True)
+    """Minibatch steps per iteration of the compiled minibatch loop (``lax.scan(unroll=)``). A
+    performance knob, not SB3 semantics: the same steps in the same order, but XLA fuses
+    across unrolled steps, so numbers differ at float-reassociation level (1e-6 in the
+    parameters after 3 iterations). On XLA CPU two were 7-10 % faster for the update alone
+    but slower for the whole study program (0.85x, the benchmark's lever table)."""
 
-    learning_rate: float = 3e-4
-    gamma: float = 0.99
-    gae_lambda: float = 0.95
-    clip_range: float = 0.2
-    ent_coef: float = 0.0
-    vf_coef: float = 0.5
-    max_grad_norm: float = 0.5
-    adam_eps: float = 1e-5
-    log_std_init: float = 0.0
+    precision: str = dataclasses.field(default="f32", metadata={"pytree_node": False})
+    """Matmul precision of the hidden-to-hidden layers (``networks.PRECISIONS``): ``"f32"``
+    (default, SB3's numbers) or ``"bf16"`` (bf16 operands, f32 accumulation; parameters,
+    gradients and Adam state stay f32; the evaluations run in f32)."""
+
+    learning_rate: float = knob(3e-4, **_POS)
+    gamma: float = knob(0.99, 0.0, 1.0)
+    gae_lambda: float = knob(0.95, 0.0, 1.0)
+    clip_range: float = knob(0.2, **_POS)
+    ent_coef: float = knob(0.0, 0.0, hi_closed=False)
+    vf_coef: float = knob(0.5, 0.0, hi_closed=False)
+    max_grad_norm: float = knob(0.5, **_POS)
+    adam_eps: float = knob(1e-5, **_POS)
+    log_std_init: float = knob(0.0, -20.0, 20.0)
+    """Initial log std of the Gaussian policy, in action units (0: std 1 V unnormalised, 1/24
+    of the range normalised; ln 24 makes the unnormalised Box explore as the normalised one)."""
 
     @property
     def n_iterations(self) -> int:
@@ -76,39 +89,52 @@ class PPOConfig:
         return self.n_steps // self.batch_size
 
     @classmethod
-    def from_defaults(cls, where: str = "configs/ppo.toml", **overrides) -> "PPOConfig":
-        """The TOML defaults with overrides; unknown names raise ``ConfigError``."""
-        toml = load_ppo_defaults()
-        values = {**toml.get("static", {}), **toml.get("traced", {}), **overrides}
-        valid = {f.name for f in cls.__dataclass_fields__.values()}
-        for name in values:
-            if name not in valid:
-                raise ConfigError(f"{where}: unknown PPO field {name!r}; valid fields: {', '.join(sorted(valid))}")
-        values["hidden"] = tuple(values.get("hidden", (64, 64)))
+    def from_defaults(cls, where: str = "PPOConfig", **overrides) -> "PPOConfig":
+        """SB3's defaults with overrides, each checked against its declared range; unknown
+        names and inconsistent combinations raise ``ConfigError``."""
+        values = {}
+        for name, value in overrides.items():
+            if name not in FIELDS:
+                raise ConfigError(f"{where}: unknown PPO field {name!r}; valid fields: {', '.join(sorted(FIELDS))}")
+            if name == "hidden":
+                values[name] = _check_hidden(value, where)
+            elif name == "precision":
+                if value not in networks.PRECISIONS:
+                    raise ConfigError(f"{where}: precision = {value!r}; valid choices: {', '.join(networks.PRECISIONS)}")
+                values[name] = value
+            else:
+                values[name] = check_value(cls, name, value, where)
         config = cls(**values)
         config.validate(where)
         return config
 
     def validate(self, where: str = "PPOConfig") -> None:
-        for name in ("n_steps", "batch_size", "n_epochs", "total_timesteps", "eval_freq"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ConfigError(f"{where}: field {name!r} must be a positive integer, got {v!r}")
-        for name in ("learning_rate", "gamma", "gae_lambda", "clip_range", "ent_coef", "vf_coef",
-                     "max_grad_norm", "adam_eps", "log_std_init"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise ConfigError(f"{where}: field {name!r} must be a finite number, got {v!r}")
-        if not (0.0 <= self.gamma <= 1.0 and 0.0 <= self.gae_lambda <= 1.0):
-            raise ConfigError(f"{where}: gamma and gae_lambda must lie in [0, 1]")
+        """The checks that involve several fields."""
         if self.n_steps % self.batch_size:
             raise ConfigError(f"{where}: n_steps ({self.n_steps}) must be a multiple of batch_size "
                               f"({self.batch_size}) (SB3 would use a short last minibatch)")
         if self.eval_freq < self.n_steps:
             raise ConfigError(f"{where}: eval_freq ({self.eval_freq}) must be >= n_steps ({self.n_steps}): "
                               f"the compiled loop records at most one evaluation per rollout")
-        if self.batch_size < 2:
-            raise ConfigError(f"{where}: batch_size must be >= 2 (advantages are normalised with ddof=1)")
+        if self.eval_freq > self.steps_per_run:
+            raise ConfigError(f"{where}: eval_freq ({self.eval_freq}) must be <= the steps per run "
+                              f"({self.steps_per_run:,}), or no evaluation would run")
+
+
+def _check_hidden(value, where: str) -> tuple:
+    ok = (isinstance(value, (list, tuple)) and len(value) > 0
+          and all(is_number(w) and float(w) == int(w) and w >= 1 for w in value))
+    if not ok:
+        raise ConfigError(f"{where}: hidden = {value!r} must be a non-empty list of positive integer widths, "
+                          f"e.g. [64, 64]")
+    return tuple(int(w) for w in value)
+
+
+FIELDS = {f.name for f in dataclasses.fields(PPOConfig)}
+TRACED_FIELDS = tuple(f.name for f in dataclasses.fields(PPOConfig) if f.metadata.get("pytree_node", True))
+"""Fields that are data in the compiled program: a sweep arm may set its own."""
+STATIC_FIELDS = tuple(sorted(FIELDS - set(TRACED_FIELDS)))
+"""Fields that set shapes or loop lengths: the same for every run of one program."""
 
 
 # --------------------------------------------------------------------------------------
@@ -217,7 +243,7 @@ def collect_rollout(config: PPOConfig, params, env_params: EnvParams, env_state:
     def one_step(carry, xs):
         env_state, obs = carry
         eps_t, noise_t = xs
-        mean = networks.action_mean(params, obs)
+        mean = networks.action_mean(params, obs, config.precision)
         action = mean + std * eps_t
         next_obs, env_state, reward, terminated, truncated, info = env_lib.step_with_noise(
             noise_t, env_state, action[0], env_params)
@@ -226,14 +252,27 @@ def collect_rollout(config: PPOConfig, params, env_params: EnvParams, env_state:
 
     (env_state, last_obs), (obs_buf, actions, means, rewards, terminated, truncated, final_obs, voltage) = (
         jax.lax.scan(one_step, (env_state, obs), (eps, env_noise)))
+    rollout, last_value = finish_rollout(config, params, obs_buf, actions, means, rewards, terminated,
+                                         truncated, final_obs, voltage, last_obs)
+    return rollout, env_state, last_obs, last_value
 
-    values = networks.value(params, obs_buf)
+
+def finish_rollout(config: PPOConfig, params, obs, actions, means, rewards, terminated, truncated,
+                   final_obs, voltage, last_obs):
+    """SB3's post-processing of collected transitions: ``(Rollout, last_value)``.
+
+    ``obs, final_obs: [T, 3]``, ``actions, means: [T, 1]`` (the unclipped sample and the
+    actor's mean it was drawn around), ``rewards, voltage: [T]``, ``terminated, truncated: [T]``
+    bool, ``last_obs: [3]``. Values and log-probs under the collecting ``params``, and the
+    timeout bootstrap. Used by :func:`collect_rollout` and by the hardware loop's host rollouts.
+    """
+    values = networks.value(params, obs, config.precision)
     # SB3 on_policy_algorithm.py: "Handle timeout by bootstrapping with value function"
     # (issue #633): only truncations, never terminations, get gamma * V(terminal_observation).
-    final_values = networks.value(params, final_obs)
+    final_values = networks.value(params, final_obs, config.precision)
     rewards = rewards + config.gamma * final_values * truncated
     rollout = Rollout(
-        obs=obs_buf,
+        obs=obs,
         actions=actions,
         log_probs=networks.log_prob(params, means, actions),
         values=values,
@@ -241,7 +280,7 @@ def collect_rollout(config: PPOConfig, params, env_params: EnvParams, env_state:
         dones=terminated | truncated,
         voltage=voltage,
     )
-    return rollout, env_state, last_obs, networks.value(params, last_obs)
+    return rollout, networks.value(params, last_obs, config.precision)
 
 
 def compute_gae(rewards, values, dones, last_value, gamma, gae_lambda):
@@ -277,10 +316,10 @@ def ppo_loss(params, batch: Batch, config: PPOConfig):
     policy = -mean(min(A r, A clip(r, 1-eps, 1+eps))), value = mean((R - V)^2) (no 1/2, no
     clipping), total = policy - ent_coef mean(H) + vf_coef value.
     """
-    mean = networks.action_mean(params, batch.obs)
+    mean = networks.action_mean(params, batch.obs, config.precision)
     log_prob = networks.log_prob(params, mean, batch.actions)
     entropy = networks.entropy(params, mean)
-    values = networks.value(params, batch.obs)
+    values = networks.value(params, batch.obs, config.precision)
     advantages = normalize_advantages(batch.advantages)
 
     log_ratio = log_prob - batch.old_log_probs
@@ -320,7 +359,7 @@ def update_epoch(config: PPOConfig, params, opt_state, data: Batch, key):
         return (params, opt_state), aux
 
     (params, opt_state), aux = jax.lax.scan(one_minibatch, (params, opt_state), perm,
-                                            unroll=MINIBATCH_UNROLL)
+                                            unroll=config.minibatch_unroll)
     return params, opt_state, aux
 
 
@@ -360,6 +399,33 @@ def _nan_eval():
     return evaluation.EvalMetrics(deviation_deg=nan, voltage=nan, crashed=jnp.array(False))
 
 
+def eval_callback_step(config: PPOConfig, iteration):
+    """EvalCallback's timing for rollout ``iteration`` (0-based): ``(steps_after, eval_step, has_eval)``.
+
+    EvalCallback fires when num_timesteps % eval_freq == 0, inside collect_rollouts: the policy
+    evaluated at step k is the one collecting the rollout that contains step k. ``eval_step``
+    is the evaluation's env step if ``has_eval``; ``steps_after`` the env steps after the
+    rollout. Works on Python ints (the hardware loop) and traced int32 (the compiled loop).
+    """
+    steps_before = iteration * config.n_steps
+    steps_after = steps_before + config.n_steps
+    eval_step = (steps_after // config.eval_freq) * config.eval_freq
+    return steps_after, eval_step, eval_step > steps_before
+
+
+def rollout_stats(rollout: Rollout) -> dict:
+    """The logged summary of a rollout: mean reward per step, mean |V| [V], episodes ended."""
+    return {"rollout_reward": jnp.mean(rollout.rewards),
+            "rollout_voltage": jnp.mean(jnp.abs(rollout.voltage)),
+            "episodes": jnp.sum(rollout.dones).astype(jnp.int32)}
+
+
+def all_finite(params, aux):
+    """Whether every parameter and every loss of an update is finite (a bool scalar)."""
+    leaves = jax.tree.leaves(params) + list(aux.values())
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+
+
 def ppo_iteration(config: PPOConfig, env_params: EnvParams, state: TrainState, iteration):
     """Collect one rollout, evaluate if an EvalCallback step falls in it, update.
 
@@ -367,20 +433,14 @@ def ppo_iteration(config: PPOConfig, env_params: EnvParams, state: TrainState, i
     a real ``lax.cond`` and costs nothing in the iterations without one.
     """
     key, k_rollout, k_epochs = jax.random.split(state.key, 3)
-    steps_before = iteration * config.n_steps
-    steps_after = steps_before + config.n_steps
-    # EvalCallback fires when num_timesteps % eval_freq == 0, inside collect_rollouts: the policy
-    # evaluated at step k is the one collecting the rollout that contains step k.
-    eval_step = (steps_after // config.eval_freq) * config.eval_freq
-    has_eval = eval_step > steps_before
+    steps_after, eval_step, has_eval = eval_callback_step(config, iteration)
     ev = jax.lax.cond(has_eval, lambda: evaluate_policy(state.params, env_params), _nan_eval)
 
     rollout, env_state, last_obs, last_value = collect_rollout(
         config, state.params, env_params, state.env_state, state.obs, k_rollout)
     params, opt_state, aux = ppo_update(config, state.params, state.opt_state, rollout, last_value, k_epochs)
 
-    leaves = jax.tree.leaves(params) + list(aux.values())
-    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+    finite = all_finite(params, aux)
     diverged_at = jnp.where((state.diverged_at < 0) & ~finite, steps_after, state.diverged_at)
 
     new_state = TrainState(params=params, opt_state=opt_state, env_state=env_state, obs=last_obs,
@@ -395,9 +455,7 @@ def ppo_iteration(config: PPOConfig, env_params: EnvParams, state: TrainState, i
         entropy=aux["entropy"],
         approx_kl=aux["approx_kl"],
         clip_fraction=aux["clip_fraction"],
-        rollout_reward=jnp.mean(rollout.rewards),
-        rollout_voltage=jnp.mean(jnp.abs(rollout.voltage)),
-        episodes=jnp.sum(rollout.dones).astype(jnp.int32),
+        **rollout_stats(rollout),
         finite=finite,
     )
     return new_state, metrics
@@ -419,7 +477,7 @@ def train(config: PPOConfig, env_params: EnvParams, key: jax.Array):
     return run_iterations(config, env_params, state, jnp.int32(0), config.n_iterations)
 
 
-def steps_to_threshold(eval_step, eval_deviation, threshold_deg=4.0):
+def steps_to_threshold(eval_step, eval_deviation, threshold_deg=evaluation.THRESHOLD_DEG):
     """First evaluation step at or under ``threshold_deg`` mean deviation, -1 if never.
 
     Works on host arrays ``[..., n_iterations]`` (numpy or jax)."""

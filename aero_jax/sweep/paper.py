@@ -19,31 +19,62 @@ TABLE2 = {
     "new_setting-random_initial_pitch": {"steps": (34000, 14967, 1.0), "deviation": (3.05, 0.16), "voltage": (21.30, 2.22)},
     "new_setting+action_penalty": {"steps": (26000, 9165, 1.0), "deviation": (3.08, 0.23), "voltage": (4.29, 0.19)},
 }
-REAL_SYSTEM = {"steps": 200000, "deviation": 3.58, "voltage": 3.85}
-"""The paper's last row: New setting with action penalty trained on the real Aero 2 (250k steps)."""
+REAL_SYSTEM = {"steps_to_4": 200_000, "deviation": 3.58, "voltage": 3.85}
+"""The paper's last row, "New setting with action penalty on real system" (trained on the real
+Aero 2 for 250k steps): steps to 4 deg, deviation [deg] and voltage [V] (the hardware run's
+``summary.json`` keys). The one home of these numbers: the hardware summary and plots read them here."""
 
 
-def comparison_markdown(table_csv) -> str:
-    """Ours next to the paper's, per arm: steps to 4 deg (success), deviation, voltage."""
+def comparison_markdown(tables) -> str:
+    """The paper's Table 2 beside one or more of our runs of it, per arm: steps to 4 deg (success
+    rate), deviation and voltage. ``tables`` is a ``table.csv`` path or ``{label: path}``
+    (e.g. the default plant and a plant variant); arms missing from the paper show ``-``."""
     import csv
 
-    with open(table_csv) as fh:
-        ours = {r["arm"]: r for r in csv.DictReader(fh)}
+    if not isinstance(tables, dict):
+        tables = {"ours": tables}
+    ours = {}
+    for label, path in tables.items():
+        with open(path) as fh:
+            ours[label] = {r["arm"]: r for r in csv.DictReader(fh)}
+    first = next(iter(ours.values()))
 
     def steps(mean, std, rate):
-        return f"n/a ({100 * float(rate):.0f}%)" if mean in (None, "") else f"{float(mean):,.0f} ± {float(std):,.0f} ({100 * float(rate):.0f}%)"
+        if rate in (None, ""):
+            return "-"
+        pct = f"({100 * float(rate):.0f}%)"
+        return f"n/a {pct}" if mean in (None, "") else f"{float(mean):,.0f} ± {float(std or 0):,.0f} {pct}"
 
     def ms(m, s):
-        return "" if m in (None, "") else f"{float(m):.2f} ± {float(s or 0):.2f}"
+        return "-" if m in (None, "") else f"{float(m):.2f} ± {float(s or 0):.2f}"
 
-    lines = ["| arm | steps to 4° (paper) | steps to 4° (ours) | deviation ° (paper) | deviation ° (ours) | voltage V (paper) | voltage V (ours) |",
-             "|---|---|---|---|---|---|---|"]
-    for arm, r in ours.items():
-        if not r.get("reference") and arm not in ("baseline", "new_setting"):
-            continue  # reference rows (LQI, twin) are listed separately
+    labels = ["paper", *ours]
+    head = ["arm"] + [f"{what} ({label})" for what in ("steps to 4°", "deviation °", "voltage V") for label in labels]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for arm, row in first.items():
+        if row.get("success_rate") in (None, ""):
+            continue  # reference rows (LQI, twin) are not Table 2's arms
         p = TABLE2.get(arm)
-        lines.append(
-            f"| {arm} | {steps(*p['steps']) if p else '-'} | {steps(r['steps_to_4_mean'], r['steps_to_4_std'], r['success_rate'])} | "
-            f"{ms(*p['deviation']) if p else '-'} | {ms(r['deviation_mean'], r['deviation_std'])} | "
-            f"{ms(*p['voltage']) if p else '-'} | {ms(r['voltage_mean'], r['voltage_std'])} |")
+        cells = [arm]
+        cells += [steps(*p["steps"]) if p else "-"] + [
+            steps(t.get(arm, {}).get("steps_to_4_mean"), t.get(arm, {}).get("steps_to_4_std"),
+                  t.get(arm, {}).get("success_rate")) for t in ours.values()]
+        for key in ("deviation", "voltage"):
+            cells += [ms(*p[key]) if p else "-"] + [
+                ms(t.get(arm, {}).get(f"{key}_mean"), t.get(arm, {}).get(f"{key}_std")) for t in ours.values()]
+        lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    """``python -m aero_jax.sweep.paper LABEL=TABLE.csv [...]``: the comparison in markdown."""
+    import sys
+
+    args = sys.argv[1:] if argv is None else argv
+    tables = dict(a.split("=", 1) for a in args)
+    print(comparison_markdown(tables), end="")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -17,9 +17,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from aero_jax.learner import ppo
+from pathlib import Path
 
-THRESHOLD_DEG = 4.0
+from aero_jax.learner import ppo
+from aero_jax.task.evaluation import THRESHOLD_DEG
 TABLE_COLUMNS = [
     "arm", "reference", "seeds", "steps_to_4_mean", "steps_to_4_std", "success_rate",
     "deviation_mean", "deviation_std", "voltage_mean", "voltage_std", "z_steps", "z_deviation",
@@ -30,7 +31,12 @@ EXTRA_COLUMNS = ["generalization_mean", "generalization_std"]
 
 
 def z_score(mu1, s1, mu2, s2) -> float:
-    """The paper's z(X1, X2); NaN where undefined (a missing mean, or both spreads zero)."""
+    """The paper's z(X1, X2) = (mu1 - mu2) / sqrt(s1^2 + s2^2).
+
+    NaN where it is undefined: a missing (None) or non-finite mean or spread, or both spreads
+    zero (two constants, equal or not: with no spread there is no significance to measure, and
+    the tables show "n/a"). The one definition of z (the sweep report and the SB3 cross-check).
+    """
     if any(v is None or not np.isfinite(v) for v in (mu1, s1, mu2, s2)):
         return math.nan
     denom = math.sqrt(s1 ** 2 + s2 ** 2)
@@ -162,7 +168,7 @@ def _z_text(r, key, arrows) -> str:
     if r.get("reference") in (None, r["arm"]):
         return ""
     z = r.get(key)
-    a = r["_steps_arrow"] if key == "z_steps" else arrow(z if z is not None else math.nan)
+    a = r.get("_steps_arrow", "neutral") if key == "z_steps" else arrow(z if z is not None else math.nan)
     return f"{'n/a' if z is None else f'{z:.2f}'} {arrows[a]}"
 
 
@@ -216,7 +222,9 @@ def to_latex(rows: list[dict], extra_rows: list[dict] = ()) -> str:
 # --------------------------------------------------------------------------------------
 
 
-def _plt():
+def pyplot():
+    """``matplotlib.pyplot`` on the Agg backend (no display on a device host or in CI), imported
+    here, when a figure is drawn: importing the package never loads matplotlib."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -227,7 +235,7 @@ def _plt():
 
 def plot_curves(result, path) -> None:
     """Fig. 2: mean +- std of the evaluation deviation against training steps, per arm."""
-    plt = _plt()
+    plt = pyplot()
     m = result.metrics
     steps = np.asarray(m.eval_step)[0]
     has = steps >= 0
@@ -257,21 +265,31 @@ def plot_curves(result, path) -> None:
     plt.close(fig)
 
 
-def plot_trace(trace, path, title: str, dt: float = 0.1) -> None:
-    """Fig. 3: target, pitch and voltage over the 80 s profile for one policy."""
-    plt = _plt()
-    t = (np.arange(np.asarray(trace.theta).shape[-1]) + 1) * dt
-    fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 5.5), sharex=True)
-    a1.plot(t, np.rad2deg(trace.target), "k--", lw=1.2, label="target")
-    a1.plot(t, np.rad2deg(trace.theta), "C0", lw=1.5, label="pitch")
+def plot_trace(trace, path, title: str = "", dt: float = 0.1) -> None:
+    """Fig. 3: target and pitch [deg] (top) and voltage [V] (bottom) over the 80 s profile.
+
+    ``trace``: anything with ``theta``, ``target`` and ``voltage`` ``[800]`` (an
+    :class:`aero_jax.task.evaluation.EvalTrace`, a device evaluation). ``theta[t]`` is the pitch
+    after step t, at (t + 1) dt; ``target[t]`` is held during step t. NaN (a device run's steps
+    after a crash) is left blank. The one trace figure of the sweep report, the LQI reference
+    and the hardware runs.
+    """
+    plt = pyplot()
+    theta = np.asarray(trace.theta)
+    t = (np.arange(theta.shape[-1]) + 1) * dt
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 5.5), sharex=True, gridspec_kw={"height_ratios": [3, 2]})
+    a1.step(t, np.rad2deg(np.asarray(trace.target)), "k--", where="pre", lw=1.2, label="target")
+    a1.plot(t, np.rad2deg(theta), "C0", lw=1.5, label="pitch")
     a1.set_ylabel("angle [°]")
     a1.legend(loc="upper right")
     a1.grid(alpha=0.3)
-    a1.set_title(title)
-    a2.plot(t, trace.voltage, "C3", lw=1)
+    if title:
+        a1.set_title(title, fontsize=10)
+    a2.plot(t, np.asarray(trace.voltage), "C3", lw=1)
     a2.set_ylabel("voltage [V]")
     a2.set_xlabel("time [s]")
     a2.grid(alpha=0.3)
     fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
     plt.close(fig)

@@ -10,7 +10,7 @@ the valid choices. Format (see ``sweeps/ablations.toml``)::
     eval_freq = 10000
     chunk_iterations = 10       # PPO iterations per compiled chunk (checkpoint granularity)
 
-    [ppo]                       # optional overrides of configs/ppo.toml
+    [ppo]                       # optional overrides of PPOConfig's SB3 defaults
     learning_rate = 3e-4
 
     [arms."baseline+norm"]
@@ -18,6 +18,19 @@ the valid choices. Format (see ``sweeps/ablations.toml``)::
     reference = "baseline"      # the arm it is compared against (omit for a root arm)
     label = "Baseline with normalization"
     overrides = { normalize_observation = true, normalize_action = true }
+    ppo = { learning_rate = 1e-4 }  # this arm's PPO settings (traced fields only)
+
+    [[reference_rows]]          # rows that are not arms (a classical controller, a device run)
+    arm = "LQI (model-based)"
+    deviation_mean = 2.42
+    voltage_mean = 4.15
+    source = "python -m aero_jax.classical"
+
+An arm's ``ppo`` may set any of ``PPOConfig``'s traced fields (``ppo.TRACED_FIELDS``): they
+are stacked along the run axis and train in the same compiled program. A static field
+(``ppo.STATIC_FIELDS``: shapes and loop lengths) in an arm is refused; put it in ``[ppo]``.
+The command line's ``--set FIELD=VALUE`` and ``--plant FILE.toml`` apply one override to
+every arm (:meth:`SweepSpec.with_overrides`).
 """
 
 from __future__ import annotations
@@ -25,11 +38,16 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import os
+import tomllib
 from pathlib import Path
 
-from aero_jax.task import env as env_lib
-from aero_jax.config import SWEEP_DIR, ConfigError, read_toml
+import numpy as np
+
+from aero_jax.config import ConfigError, check_value, read_plant_file, read_toml, sweep_dir
+from aero_jax.learner import ppo as ppo_lib
 from aero_jax.learner.ppo import PPOConfig
+from aero_jax.task import env as env_lib
 
 DEFAULT_SEEDS = 10
 """Seeds per arm when ``[sweep] seeds`` is not given (the paper's 10)."""
@@ -38,8 +56,12 @@ _SWEEP_KEYS = {
     "seeds": int, "total_timesteps": int, "eval_freq": int, "chunk_iterations": int,
     "seed_offset": int, "description": str,
 }
-_ARM_KEYS = {"preset": str, "reference": str, "label": str, "overrides": dict}
-_TOP_KEYS = {"sweep", "ppo", "arms"}
+_ARM_KEYS = {"preset": str, "reference": str, "label": str, "overrides": dict, "ppo": dict}
+_TOP_KEYS = {"sweep", "ppo", "arms", "reference_rows"}
+_REFERENCE_ROW_KEYS = {"arm": str, "seeds": int, "steps_to_4_mean": (int, float), "deviation_mean": (int, float),
+                       "voltage_mean": (int, float), "generalization_mean": (int, float), "source": str}
+SEED_OFFSET_MAX = 2**31 - 1 - 10_000
+"""``PRNGKey(seed)`` takes the seed modulo 2^32 (2^32 is the key of 0): offsets stay well inside."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,18 +71,16 @@ class ArmSpec:
     overrides: dict
     reference: str | None
     label: str
+    ppo: dict = dataclasses.field(default_factory=dict)
+    """This arm's values of traced PPO fields (``ppo.TRACED_FIELDS``)."""
 
     def env_params(self, where: str = "") -> env_lib.EnvParams:
-        try:
-            return env_lib.make_params(self.preset, where=where, **self.overrides)
-        except ConfigError:
-            raise
-        except ValueError as err:  # make_params' errors, already naming the field and range
-            raise ConfigError(str(err)) from None
+        return env_lib.make_params(self.preset, where=where, **self.overrides)
 
     def as_dict(self) -> dict:
-        return {"preset": self.preset, "overrides": self.overrides, "reference": self.reference,
-                "label": self.label}
+        d = {"preset": self.preset, "overrides": self.overrides, "reference": self.reference,
+             "label": self.label}
+        return {**d, "ppo": self.ppo} if self.ppo else d  # (absent when empty: old hashes hold)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,6 +95,22 @@ class SweepSpec:
     seed_offset: int
     ppo_overrides: dict
     description: str = ""
+    reference_rows: tuple = ()
+    """Rows that are not arms, given as data in the sweep file (``[[reference_rows]]``)."""
+    global_overrides: dict = dataclasses.field(default_factory=dict)
+    """``--set``/``--plant`` overrides applied to every arm (recorded in the manifest)."""
+    dropped_references: dict = dataclasses.field(default_factory=dict)
+    """``{arm: its reference}`` for arms whose reference ``--arms`` left out (no z for them)."""
+
+    @property
+    def packaged(self) -> bool:
+        """Whether the sweep file is one of those shipped with aero_jax (``sweeps/``)."""
+        return self.path.startswith("sweeps/")
+
+    def display_path(self, out) -> str:
+        """The sweep file as a manifest in ``out`` records it: ``sweeps/NAME.toml`` for a packaged
+        sweep, else relative to ``out`` (no machine's absolute paths)."""
+        return self.path if self.packaged else os.path.relpath(Path(self.path).resolve(), Path(out).resolve())
 
     @property
     def arm_names(self) -> list[str]:
@@ -84,22 +120,98 @@ class SweepSpec:
         return self.arms[self.arm_names.index(name)]
 
     def ppo_config(self) -> PPOConfig:
+        """The sweep's PPO configuration (every arm's static fields, and the traced fields of
+        arms that do not set their own)."""
         return PPOConfig.from_defaults(
             where=f"{self.path}: [ppo]", total_timesteps=self.total_timesteps,
             eval_freq=self.eval_freq, **self.ppo_overrides)
 
+    def arm_ppo_configs(self) -> list[PPOConfig]:
+        """Each arm's PPO configuration: the sweep's with the arm's own traced fields."""
+        base = self.ppo_config()
+        return [base.replace(**{k: check_value(PPOConfig, k, v, f"{self.path}: arms.{a.name}.ppo")
+                                for k, v in a.ppo.items()}) for a in self.arms]
+
+    def per_run_ppo(self) -> dict[str, np.ndarray]:
+        """``{traced PPO field: values [R] (arm-major)}`` for the fields some arm sets itself.
+
+        Only those become inputs of the compiled program; every other field stays a
+        compile-time constant, so a sweep without per-arm settings compiles the same program
+        (and gives the same bits) as before they existed."""
+        names = sorted({k for a in self.arms for k in a.ppo})
+        configs = self.arm_ppo_configs()
+        return {k: np.repeat(np.asarray([getattr(c, k) for c in configs], np.float32), self.seeds)
+                for k in names}
+
     def env_params(self) -> list[env_lib.EnvParams]:
         return [a.env_params(where=f"{self.path}: arms.{a.name}.overrides") for a in self.arms]
 
-    def config_hash(self) -> str:
-        """Hash of everything that determines the results (not the chunking)."""
+    def config_hash(self, run_layout: dict | None = None) -> str:
+        """Hash of everything that determines the results: the arms (with their PPO settings),
+        seeds, budget, PPO configuration, the chunking (it sets where the compiled loop splits)
+        and ``run_layout`` (devices and runs at once, which change float summation order)."""
         blob = json.dumps({
             "arms": {a.name: a.as_dict() for a in self.arms}, "seeds": self.seeds,
             "total_timesteps": self.total_timesteps, "eval_freq": self.eval_freq,
-            "seed_offset": self.seed_offset,
-            "ppo": dataclasses.asdict(self.ppo_config()),
+            "seed_offset": self.seed_offset, "chunk_iterations": self.chunk_iterations,
+            "ppo": dataclasses.asdict(self.ppo_config()), "layout": run_layout or {},
         }, sort_keys=True, default=str)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+    def hash_parts(self, run_layout: dict | None = None) -> dict:
+        """The hashed items one by one (to name what differs when a resume is refused)."""
+        return {"arms": {a.name: a.as_dict() for a in self.arms}, "seeds": self.seeds,
+                "total_timesteps": self.total_timesteps, "eval_freq": self.eval_freq,
+                "seed_offset": self.seed_offset, "chunk_iterations": self.chunk_iterations,
+                "ppo": {k: str(v) for k, v in dataclasses.asdict(self.ppo_config()).items()},
+                "layout": run_layout or {}}
+
+    def with_overrides(self, sets: list[str] | None = None, plant_file=None) -> "SweepSpec":
+        """``--set FIELD=VALUE`` (an environment field for every arm, or a PPO field for the
+        sweep) and ``--plant FILE.toml`` (plant fields for every arm) applied; each arm is
+        re-validated. The overrides win over the arms' own."""
+        env_over, ppo_over = {}, {}
+        if plant_file is not None:
+            table = read_plant_file(plant_file)
+            plant_fields = {f.name for f in dataclasses.fields(env_lib.Aero2Params)}
+            unknown = sorted(set(table) - plant_fields)
+            if unknown:
+                raise ConfigError(f"--plant {plant_file}: [plant] unknown field(s) {', '.join(unknown)}; valid "
+                                  f"fields: {', '.join(sorted(plant_fields))}")
+            env_over.update(table)
+        for item in sets or []:
+            name, sep, text = item.partition("=")
+            name = name.strip()
+            if not sep or not name:
+                raise ConfigError(f"--set {item!r}: expected FIELD=VALUE (a TOML value: 1.5, true, [0.0, 0.1])")
+            try:
+                value = tomllib.loads(f"v = {text.strip()}")["v"]
+            except tomllib.TOMLDecodeError:
+                raise ConfigError(f"--set {item!r}: {text!r} is not a TOML value (a number, true/false, a list)") from None
+            if name in ppo_lib.FIELDS:
+                ppo_over[name] = value
+            elif name in env_lib.field_names():
+                env_over[name] = value
+            else:
+                raise ConfigError(f"--set {name}: unknown field; valid fields: {', '.join(env_lib.field_names())}"
+                                  f"; PPO fields: {', '.join(sorted(ppo_lib.FIELDS))}")
+        if not env_over and not ppo_over:
+            return self
+        arms = []
+        for a in self.arms:
+            own = {k: v for k, v in a.overrides.items() if _field_of(k) not in {_field_of(n) for n in env_over}}
+            arm_ppo = {k: v for k, v in a.ppo.items() if k not in ppo_over}
+            arms.append(dataclasses.replace(a, overrides={**own, **env_over}, ppo=arm_ppo))
+        if "total_timesteps" in ppo_over or "eval_freq" in ppo_over:
+            raise ConfigError("--set: total_timesteps and eval_freq are [sweep] keys; use --steps or the sweep file")
+        spec = dataclasses.replace(self, arms=tuple(arms), ppo_overrides={**self.ppo_overrides, **ppo_over},
+                                   global_overrides={**self.global_overrides, **env_over, **ppo_over,
+                                                     **({"plant_file": Path(plant_file).name} if plant_file else {})})
+        spec.ppo_config()
+        spec.arm_ppo_configs()
+        for a in spec.arms:
+            a.env_params(where=f"--set/--plant on arm {a.name}")
+        return spec
 
     def select(self, arms: list[str] | None = None, seeds: int | None = None,
                steps: int | None = None) -> "SweepSpec":
@@ -110,7 +222,14 @@ class SweepSpec:
             if unknown:
                 raise ConfigError(f"--arms: unknown arm(s) {', '.join(unknown)}; valid arms in "
                                   f"{self.path}: {', '.join(self.arm_names)}")
-            spec = dataclasses.replace(spec, arms=tuple(a for a in self.arms if a.name in arms))
+            kept = tuple(a for a in self.arms if a.name in arms)
+            # A reference outside the subset: the row is reported without z (and says why).
+            spec = dataclasses.replace(spec, arms=tuple(
+                a if a.reference in arms or a.reference is None else dataclasses.replace(
+                    a, reference=None, label=f"{a.label} (no z: its reference {a.reference} is not in --arms)")
+                for a in kept))
+            spec = dataclasses.replace(spec, dropped_references={
+                a.name: a.reference for a in kept if a.reference is not None and a.reference not in arms})
         if seeds is not None:
             if seeds < 1:
                 raise ConfigError(f"--seeds must be >= 1, got {seeds}")
@@ -122,9 +241,14 @@ class SweepSpec:
         return spec
 
 
+def _field_of(key: str) -> str:
+    """The field an override key sets (``end_stop_deg`` sets ``end_stop``)."""
+    return key[:-4] if key.endswith("_deg") and key[:-4] in env_lib.ANGLE_FIELDS else key
+
+
 def available_sweeps() -> list[str]:
     """Names of the TOML files in ``sweeps/``."""
-    return sorted(p.stem for p in SWEEP_DIR.glob("*.toml"))
+    return sorted(p.name[:-5] for p in sweep_dir().iterdir() if p.name.endswith(".toml"))
 
 
 def resolve(name_or_path: str) -> Path:
@@ -134,7 +258,7 @@ def resolve(name_or_path: str) -> Path:
         if not p.is_file():
             raise ConfigError(f"{p}: no such sweep file")
         return p
-    candidate = SWEEP_DIR / f"{name_or_path}.toml"
+    candidate = sweep_dir() / f"{name_or_path}.toml"
     if not candidate.is_file():
         raise ConfigError(f"unknown sweep {name_or_path!r}; valid sweeps: {', '.join(available_sweeps())} "
                           f"(or a path to a .toml file)")
@@ -146,9 +270,10 @@ def _check_keys(where: str, table: dict, schema: dict) -> None:
         if key not in schema:
             raise ConfigError(f"{where}: unknown key {key!r}; valid keys: {', '.join(sorted(schema))}")
         want = schema[key]
-        ok = isinstance(value, want) and not (want is int and isinstance(value, bool))
+        ok = isinstance(value, want) and not isinstance(value, bool)
         if not ok:
-            raise ConfigError(f"{where}: key {key!r} must be of type {want.__name__}, "
+            kinds = " or ".join(t.__name__ for t in (want if isinstance(want, tuple) else (want,)))
+            raise ConfigError(f"{where}: key {key!r} must be of type {kinds}, "
                               f"got {type(value).__name__} {value!r}")
 
 
@@ -169,7 +294,8 @@ def load(name_or_path: str) -> SweepSpec:
     """Parse and validate a sweep file (every arm's params are built once to check them)."""
     path = resolve(name_or_path)
     raw = read_toml(path)
-    where = str(path)
+    packaged = Path(str(path)).resolve().parent == Path(str(sweep_dir())).resolve()
+    where = f"sweeps/{path.name}" if packaged else str(path)
     for key in raw:
         if key not in _TOP_KEYS:
             raise ConfigError(f"{where}: unknown table [{key}]; valid tables: {', '.join(sorted(_TOP_KEYS))}")
@@ -179,7 +305,10 @@ def load(name_or_path: str) -> SweepSpec:
     _check_keys(f"{where}: [sweep]", sweep, _SWEEP_KEYS)
     for key in ("seeds", "total_timesteps", "eval_freq", "chunk_iterations"):
         if key in sweep and sweep[key] < 1:
-            raise ConfigError(f"{where}: [sweep] {key} must be >= 1, got {sweep[key]}")
+            raise ConfigError(f"{where}: [sweep] {key} = {sweep[key]} must be >= 1")
+    if not 0 <= sweep.get("seed_offset", 0) <= SEED_OFFSET_MAX:
+        raise ConfigError(f"{where}: [sweep] seed_offset = {sweep['seed_offset']} is outside its valid range "
+                          f"[0, {SEED_OFFSET_MAX}] (PRNGKey takes seeds modulo 2^32)")
     arms_raw = raw.get("arms")
     if not isinstance(arms_raw, dict) or not arms_raw:
         raise ConfigError(f"{where}: needs at least one [arms.NAME] table")
@@ -194,8 +323,17 @@ def load(name_or_path: str) -> SweepSpec:
             raise ConfigError(f"{w}: missing key 'preset'; valid presets: {', '.join(presets)}")
         if table["preset"] not in presets:
             raise ConfigError(f"{w}: preset {table['preset']!r} unknown; valid presets: {', '.join(presets)}")
+        arm_ppo = dict(table.get("ppo", {}))
+        for key in arm_ppo:
+            if key in ppo_lib.STATIC_FIELDS:
+                raise ConfigError(f"{w}.ppo: {key} is a static PPO field (it sets shapes or loop lengths, the "
+                                  f"same for every run of one program); set it in [ppo] or run the arm as its "
+                                  f"own sweep; an arm may set: {', '.join(ppo_lib.TRACED_FIELDS)}")
+            if key not in ppo_lib.TRACED_FIELDS:
+                raise ConfigError(f"{w}.ppo: unknown PPO field {key!r}; an arm may set: "
+                                  f"{', '.join(ppo_lib.TRACED_FIELDS)}")
         arms.append(ArmSpec(name=name, preset=table["preset"], overrides=dict(table.get("overrides", {})),
-                            reference=table.get("reference"), label=table.get("label", name)))
+                            reference=table.get("reference"), label=table.get("label", name), ppo=arm_ppo))
     names = [a.name for a in arms]
     for a in arms:
         if a.reference is not None and a.reference not in names:
@@ -204,13 +342,24 @@ def load(name_or_path: str) -> SweepSpec:
     ppo_overrides = raw.get("ppo", {})
     if not isinstance(ppo_overrides, dict):
         raise ConfigError(f"{where}: [ppo] must be a table")
+    for key in ("total_timesteps", "eval_freq"):
+        if key in ppo_overrides:
+            raise ConfigError(f"{where}: [ppo] {key}: set it in [sweep] (it is the sweep's budget)")
+    rows = raw.get("reference_rows", [])
+    if not isinstance(rows, list) or not all(isinstance(r, dict) for r in rows):
+        raise ConfigError(f"{where}: reference_rows must be an array of tables ([[reference_rows]])")
+    for i, row in enumerate(rows):
+        _check_keys(f"{where}: reference_rows[{i}]", row, _REFERENCE_ROW_KEYS)
+        if "arm" not in row:
+            raise ConfigError(f"{where}: reference_rows[{i}]: missing key 'arm' (the row's name)")
     spec = SweepSpec(
-        name=path.stem, path=where, arms=tuple(arms),
+        name=path.name[:-5] if path.name.endswith(".toml") else path.name, path=where, arms=tuple(arms),
         seeds=sweep.get("seeds", DEFAULT_SEEDS), total_timesteps=sweep.get("total_timesteps", 1_000_000),
         eval_freq=sweep.get("eval_freq", 10_000), chunk_iterations=sweep.get("chunk_iterations", 10),
         seed_offset=sweep.get("seed_offset", 0), ppo_overrides=ppo_overrides,
-        description=sweep.get("description", ""),
+        description=sweep.get("description", ""), reference_rows=tuple(rows),
     )
     spec.ppo_config()  # validates [ppo]
+    spec.arm_ppo_configs()  # validates every arm's PPO values
     spec.env_params()  # validates every arm's overrides
     return spec

@@ -32,17 +32,18 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from aero_jax.task import formulation as fm
 from aero_jax.task import plant
-from aero_jax.config import load_presets
+from aero_jax.config import ConfigError, check_value, is_number, load_presets, read_plant_file
 from aero_jax.task.formulation import Formulation
 from aero_jax.task.plant import Aero2Params, PlantState
 
 __all__ = [
     "NOISE_DIM", "EnvParams", "EnvState", "Formulation", "Aero2Params", "PlantState", "ANGLE_FIELDS",
-    "preset_names", "validate_field", "make_params", "stack",
+    "preset_names", "field_names", "validate_field", "make_params", "stack",
     "reset", "reset_with_noise", "step", "step_with_noise", "step_no_reset",
 ]
 
@@ -82,35 +83,10 @@ _PLANT_FIELDS = {f.name for f in dataclasses.fields(Aero2Params)}
 ANGLE_FIELDS = ("target_range", "initial_pitch_range", "pitch_limit", "end_stop", "pitch_scale")
 """Angle fields [rad]; each may also be given in degrees as ``NAME_deg``."""
 
-# Valid ranges: (low, high, low_inclusive, high_inclusive).
-_RANGES: dict[str, tuple[float, float, bool, bool]] = {
-    "episode_steps": (1, 2**31 - 1, True, True),
-    "action_penalty": (0.0, math.inf, True, False),
-    "max_voltage": (0.0, 24.0, False, True),
-    "pitch_scale": (0.0, math.inf, False, False),
-    "velocity_scale": (0.0, math.inf, False, False),
-    "target_redraw_prob": (0.0, 1.0, True, True),
-    "target_range": (0.0, math.pi / 2, True, False),
-    "initial_pitch_range": (0.0, math.pi / 2, True, False),
-    "penalty_window": (1, fm.PENALTY_BUFFER, True, True),
-    "pitch_limit": (0.0, math.inf, False, True),
-    "profile_segment_steps": (1, 2**31 - 1, True, True),
-    "termination_remaining_cap": (1.0, math.inf, True, True),
-    "end_stop": (0.0, math.inf, False, True),
-    "restitution": (0.0, 1.0, True, True),
-    "reverse_thrust_ratio": (0.0, math.inf, True, False),
-    "dt": (0.0, math.inf, False, False),
-    "substeps": (1, 1000, True, True),
-    "Jp": (0.0, math.inf, False, False),
-    "Jr": (0.0, math.inf, False, False),
-    "Jprop": (0.0, math.inf, True, False),
-    "Jhub": (0.0, math.inf, True, False),
-    "Rm": (0.0, math.inf, False, False),
-}
-_INT_FIELDS = ("episode_steps", "penalty_window", "profile_segment_steps", "substeps")
-_BOOL_FIELDS = tuple(
-    f.name for f in dataclasses.fields(Formulation) if f.type in ("bool", bool)
-)
+
+def field_names() -> list[str]:
+    """Every name :func:`make_params` accepts: formulation and plant fields, ``NAME_deg``."""
+    return sorted(_FORMULATION_FIELDS | _PLANT_FIELDS) + [a + "_deg" for a in ANGLE_FIELDS]
 
 
 def preset_names() -> list[str]:
@@ -118,69 +94,61 @@ def preset_names() -> list[str]:
     return list(load_presets())
 
 
-def _describe_range(lo, hi, lo_inc, hi_inc) -> str:
-    return f"{'[' if lo_inc else '('}{lo:g}, {hi:g}{']' if hi_inc else ')'}"
-
-
 def validate_field(name: str, value: Any, where: str = "make_params") -> Any:
-    """Check one override; return it converted (``NAME_deg`` handled by the caller).
-
-    Raises ``ValueError`` naming the field and its valid range or type.
-    """
-    if name in _BOOL_FIELDS:
-        if not isinstance(value, bool):
-            raise ValueError(f"{where}: field '{name}' must be true or false, got {value!r}")
-        return value
+    """Check one override against the range declared beside its field (``config.knob``);
+    return it converted (``NAME_deg`` is handled by the caller). Raises ``ConfigError``."""
     if name == "profile":
-        arr = jnp.asarray(value, jnp.float32)
-        if arr.ndim != 1 or arr.shape[0] < 1 or not bool(jnp.all(jnp.isfinite(arr))):
-            raise ValueError(f"{where}: field 'profile' must be a non-empty 1-D list of finite angles [rad]")
-        return arr
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ValueError(f"{where}: field '{name}' must be a number, got {value!r}")
-    if name in _INT_FIELDS:
-        if float(value) != int(value):
-            raise ValueError(f"{where}: field '{name}' must be an integer, got {value!r}")
-        value = int(value)
-    elif not math.isfinite(value) and name not in ("termination_remaining_cap", "end_stop"):
-        raise ValueError(f"{where}: field '{name}' must be finite, got {value!r}")
-    if name in _RANGES:
-        lo, hi, lo_inc, hi_inc = _RANGES[name]
-        ok = (value >= lo if lo_inc else value > lo) and (value <= hi if hi_inc else value < hi)
-        if not ok:
-            raise ValueError(
-                f"{where}: field '{name}' = {value!r} is outside its valid range "
-                f"{_describe_range(lo, hi, lo_inc, hi_inc)}"
-            )
-    return value
+        try:
+            arr = np.asarray(value, np.float64)
+        except (TypeError, ValueError):
+            arr = None
+        if arr is None or arr.ndim != 1 or arr.shape[0] < 1 or not np.isfinite(arr).all():
+            raise ConfigError(f"{where}: profile = {value!r} must be a non-empty list of finite angles [rad]")
+        return jnp.asarray(arr, jnp.float32)
+    cls = Formulation if name in _FORMULATION_FIELDS else Aero2Params
+    return check_value(cls, name, value, where)
 
 
-def make_params(preset: str = "baseline", where: str = "make_params", **overrides) -> EnvParams:
+def make_params(preset: str = "baseline", where: str = "make_params", plant_file=None,
+                **overrides) -> EnvParams:
     """Parameters of a preset from ``configs/presets.toml`` with field overrides.
 
     Override names are :class:`Formulation` or :class:`Aero2Params` field names; an angle
-    field may be given in degrees as ``NAME_deg`` (``end_stop_deg=60``). Raises ``ValueError``
-    for an unknown preset or field (listing the valid ones) or an out-of-range value.
+    field may be given in degrees as ``NAME_deg`` (``end_stop_deg=60``). ``plant_file`` is a
+    plant-override TOML (its ``[plant]`` table, :func:`aero_jax.config.read_plant_file`),
+    applied before ``overrides``. Raises ``ConfigError`` (a ``ValueError``) for an unknown
+    preset or field (listing the valid ones), an out-of-range value or a field given twice.
     """
     presets = load_presets()
     if preset not in presets:
-        raise ValueError(f"{where}: unknown preset {preset!r}; valid presets: {', '.join(presets)}")
-    merged = {**presets[preset], **overrides}
+        raise ConfigError(f"{where}: unknown preset {preset!r}; valid presets: {', '.join(presets)}")
+    plant_over = {}
+    if plant_file is not None:
+        plant_over = read_plant_file(plant_file)
+        unknown = sorted(set(plant_over) - _PLANT_FIELDS)
+        if unknown:
+            raise ConfigError(f"{plant_file}: [plant] unknown field(s) {', '.join(unknown)}; valid fields: "
+                              f"{', '.join(sorted(_PLANT_FIELDS))}")
     f_kw, p_kw = {}, {}
-    for key, value in merged.items():
-        name = key
-        if key.endswith("_deg") and key[:-4] in ANGLE_FIELDS:
-            name = key[:-4]
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise ValueError(f"{where}: field '{key}' must be a number of degrees, got {value!r}")
-            value = math.radians(value)
-        if name in _FORMULATION_FIELDS:
-            f_kw[name] = validate_field(name, value, where)
-        elif name in _PLANT_FIELDS:
-            p_kw[name] = validate_field(name, value, where)
-        else:
-            valid = sorted(_FORMULATION_FIELDS | _PLANT_FIELDS) + [a + "_deg" for a in ANGLE_FIELDS]
-            raise ValueError(f"{where}: unknown field {key!r}; valid fields: {', '.join(valid)}")
+    for source, table in ((f"configs/presets.toml [{preset}]", presets[preset]),
+                          (str(plant_file), plant_over), (where, overrides)):
+        given = {}
+        for key, value in table.items():
+            name = key
+            if key.endswith("_deg") and key[:-4] in ANGLE_FIELDS:
+                name = key[:-4]
+                if not is_number(value):
+                    raise ConfigError(f"{where}: {key} = {value!r} must be a number of degrees")
+                value = math.radians(float(value))
+            if name in given:
+                raise ConfigError(f"{where}: {given[name]} and {key} set the same field; give one")
+            given[name] = key
+            if name in _FORMULATION_FIELDS:
+                f_kw[name] = validate_field(name, value, where if table is overrides else source)
+            elif name in _PLANT_FIELDS:
+                p_kw[name] = validate_field(name, value, where if table is overrides else source)
+            else:
+                raise ConfigError(f"{where}: unknown field {key!r}; valid fields: {', '.join(field_names())}")
     params = EnvParams(formulation=Formulation(**f_kw), plant=Aero2Params(**p_kw))
     _check_consistency(params, where)
     return params
@@ -189,9 +157,14 @@ def make_params(preset: str = "baseline", where: str = "make_params", **override
 def _check_consistency(params: EnvParams, where: str) -> None:
     f, p = params.formulation, params.plant
     travel = min(p.end_stop, f.pitch_limit)
+    worst = float(np.max(np.abs(np.asarray(f.profile))))
+    if worst > travel:
+        raise ConfigError(f"{where}: profile reaches {math.degrees(worst):.1f} deg, beyond the pitch travel "
+                          f"(end_stop {math.degrees(p.end_stop):.1f} deg, pitch_limit "
+                          f"{math.degrees(f.pitch_limit):.1f} deg); profile angles are in rad")
     for name in ("initial_pitch_range", "target_range"):
         if getattr(f, name) > travel:
-            raise ValueError(
+            raise ConfigError(
                 f"{where}: field '{name}' = {math.degrees(getattr(f, name)):.1f} deg lies beyond the "
                 f"pitch travel (end_stop {math.degrees(p.end_stop):.1f} deg, pitch_limit "
                 f"{math.degrees(f.pitch_limit):.1f} deg); valid range [0, {math.degrees(travel):.1f}] deg"

@@ -29,6 +29,10 @@ EVAL_STEPS = 800
 """80 s at 0.1 s."""
 SETTLE_STEPS = 20
 """Window at the end of each segment for the steady-state error [steps] (2 s)."""
+THRESHOLD_DEG = 4.0
+"""The paper's success threshold on the mean deviation [deg]: "steps to 4 degrees" is the first
+evaluation at or under it (the sweep report, the cross-check, the hardware summary, the LQI's
+Bryson weight)."""
 
 
 @struct.dataclass
@@ -70,19 +74,32 @@ def rollout(policy: Callable[[jax.Array], jax.Array], params: EnvParams) -> Eval
     ``policy`` is applied as is (pass the Gaussian mean for SB3's ``deterministic=True``); the
     environment clips it to the action Box. Pure: ``jit`` and ``vmap`` pass through.
     """
+    trace, _ = rollout_stateful(lambda obs, memory: (policy(obs), memory), (), params)
+    return trace
+
+
+def rollout_stateful(controller, init_state, params: EnvParams):
+    """:func:`rollout` for a policy with memory: ``controller(obs [3], state) -> (action [], state)``.
+
+    The evaluation environment, the step function and the crash bookkeeping of every
+    evaluation; returns ``(EvalTrace [800], controller states [800])`` (the state after each
+    step's decision). :func:`rollout` is this with an empty state (no leaves: the same program).
+    """
     ep = eval_params(params)
     noise = jnp.zeros((env_lib.NOISE_DIM,), jnp.float32)  # no randomness in this task
     obs, state = env_lib.reset_with_noise(noise, ep)
 
     def one_step(carry, _):
-        obs, state, crashed = carry
+        obs, state, crashed, memory = carry
         target = state.target
-        obs, state, _, terminated, _, info = env_lib.step_with_noise(noise, state, policy(obs), ep)
+        action, memory = controller(obs, memory)
+        obs, state, _, terminated, _, info = env_lib.step_with_noise(noise, state, action, ep)
         crashed = crashed | terminated
-        return (obs, state, crashed), EvalTrace(info["theta"], target, info["voltage"], crashed)
+        return (obs, state, crashed, memory), (EvalTrace(info["theta"], target, info["voltage"], crashed), memory)
 
-    _, trace = jax.lax.scan(one_step, (obs, state, jnp.array(False)), None, length=EVAL_STEPS)
-    return trace
+    _, (trace, states) = jax.lax.scan(one_step, (obs, state, jnp.array(False), init_state), None,
+                                      length=EVAL_STEPS)
+    return trace, states
 
 
 def metrics(trace: EvalTrace, params: EnvParams) -> EvalMetrics:

@@ -17,6 +17,10 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from aero_jax.config import knob
+
+_STEPS = dict(lo=1, hi=2**31 - 1, integer=True)  # a count of steps that fits int32
+
 PENALTY_BUFFER = 32
 """Length of the ring buffer of past normalised voltages; ``penalty_window`` may not exceed it."""
 
@@ -29,53 +33,53 @@ class Formulation:
     """One problem formulation. Angles in rad, durations in steps of the plant's sample time."""
 
     # --- the knobs of Table 1 -------------------------------------------------------------
-    normalize_observation: bool = False
+    normalize_observation: bool = knob(False)
     """Observation (theta, omega, r) divided by (pitch_scale, velocity_scale, pitch_scale)."""
-    normalize_action: bool = False
+    normalize_action: bool = knob(False)
     """Action Box [-1, 1] multiplied by ``max_voltage``; else a Box of +-``max_voltage`` volts."""
-    episode_steps: int = 800
+    episode_steps: int = knob(800, **_STEPS)
     """Truncation horizon [steps]: 800 = 80 s (Baseline) or 1,000,000 = 100,000 s (New)."""
-    random_targets: bool = False
+    random_targets: bool = knob(False)
     """Each step, with probability ``target_redraw_prob``, a new target uniform in
     +-``target_range``; else the fixed profile ``EVAL_PROFILE_DEG``."""
-    random_initial_pitch: bool = False
+    random_initial_pitch: bool = knob(False)
     """Initial pitch uniform in +-``initial_pitch_range`` at reset; else 0."""
-    action_penalty: float = 0.0
+    action_penalty: float = knob(0.0, 0.0, hi_closed=False)
     """Coefficient of the std of the normalised voltage over the last ``penalty_window`` steps,
     subtracted from the reward (Section IV-C, "Action Penalty")."""
 
     # --- constants the paper states -------------------------------------------------------
-    max_voltage: float = 24.0
+    max_voltage: float = knob(24.0, 0.0, 24.0, lo_closed=False)
     """Amplifier range [V]: actions are clipped to +-max_voltage (Section III)."""
-    pitch_scale: float = math.pi / 2
+    pitch_scale: float = knob(math.pi / 2, 0.0, lo_closed=False, hi_closed=False)
     """Divisor of pitch and target under observation normalisation [rad]."""
-    velocity_scale: float = 0.2441
+    velocity_scale: float = knob(0.2441, 0.0, lo_closed=False, hi_closed=False)
     """Divisor of the per-step velocity under observation normalisation [rad/step]. The paper
     gives 0.2441 without a unit; with omega = theta_t - theta_{t-1} it is read as rad per
     step (about 2.4 rad/s), which is what the plant reaches at full voltage."""
-    target_redraw_prob: float = 0.01
+    target_redraw_prob: float = knob(0.01, 0.0, 1.0)
     """Probability per step of a new random target [-]."""
-    target_range: float = math.radians(40.0)
+    target_range: float = knob(math.radians(40.0), 0.0, math.pi / 2, hi_closed=False)
     """Half-width of the random target distribution [rad]."""
-    initial_pitch_range: float = math.radians(40.0)
+    initial_pitch_range: float = knob(math.radians(40.0), 0.0, math.pi / 2, hi_closed=False)
     """Half-width of the random initial pitch distribution [rad]."""
-    penalty_window: int = 10
+    penalty_window: int = knob(10, 1, PENALTY_BUFFER, integer=True)
     """Window of the action penalty [steps]: 1 s = 10 steps."""
-    pitch_limit: float = math.pi / 2
+    pitch_limit: float = knob(math.pi / 2, 0.0, math.inf, lo_closed=False)
     """Termination angle [rad]: an episode ends when |theta| >= pitch_limit."""
-    profile_segment_steps: int = 100
+    profile_segment_steps: int = knob(100, **_STEPS)
     """Length of one segment of the fixed profile [steps] (10 s)."""
 
     # --- ambiguities resolved here, each a parameter (README, "Modelling choices") ---------
-    penalty_pad_zeros: bool = False
+    penalty_pad_zeros: bool = knob(False)
     """At the start of an episode fewer than ``penalty_window`` voltages exist. False (default):
     the std is taken over the steps so far (0 at the first step). True: the missing steps count
     as 0 V."""
-    termination_remaining_cap: float = math.inf
+    termination_remaining_cap: float = knob(math.inf, 1.0, math.inf)
     """The reward of the terminating step is multiplied by min(remaining steps, this cap).
     inf (default) is the paper read literally; 1 removes the scaling. With the default end stop
     (60 deg < pitch_limit) the termination never fires in simulation."""
-    profile_repeat: bool = True
+    profile_repeat: bool = knob(True)
     """What the fixed target does after the 80 s profile in a longer episode: True (default)
     repeats it; False holds its last value (0 deg)."""
     profile: jax.Array = struct.field(
