@@ -9,7 +9,7 @@ import types
 import numpy as np
 import pytest
 
-from aero_jax.hardware.backend import SensorReadError, WatchdogExpired
+from aero_jax.hardware.backend import AmplifierFault, HardwareFault, SensorReadError, WatchdogExpired
 from aero_jax.hardware.host_env import Device
 from aero_jax.hardware.quanser import INSTALL_HINT, QuanserBackend, import_hil
 from aero_jax.hardware.realtime import FakeClock
@@ -20,9 +20,15 @@ class HILError(Exception):
     pass
 
 
-def make_fake_hil(counts=(0,), reload_ok=True, fail_read_at=None):
-    """A stand-in for ``quanser.hardware``: ``module.log`` lists ``(name, args)`` of each call."""
+def make_fake_hil(counts=(0,), reload_ok=True, fail_read_at=None, amp_fault_at=None):
+    """A stand-in for ``quanser.hardware``: ``module.log`` lists ``(name, args)`` of each call.
+
+    ``module.unplug()`` makes every later analog write fail as a USB disconnect does
+    (``HILError(-1044)``); ``amp_fault_at``: from this encoder read on, the amplifier fault
+    inputs read 1.
+    """
     log = []
+    state = {"unplugged": False}
 
     class DigitalState:
         LOW = 0
@@ -42,7 +48,16 @@ def make_fake_hil(counts=(0,), reload_ok=True, fail_read_at=None):
 
         def write_analog(self, channels, n, buf):
             assert len(channels) == n == len(buf)
+            if state["unplugged"]:
+                self._rec("write_analog_failed", channels, buf)
+                raise HILError("-1044: the device was disconnected")
             self._rec("write_analog", channels, buf)
+
+        def read_digital(self, channels, n, buf):
+            assert len(channels) == n == len(buf)
+            self._rec("read_digital", channels)
+            fault = amp_fault_at is not None and self.reads > amp_fault_at
+            buf[:] = 1 if fault else 0
 
         def write_digital(self, channels, n, buf):
             assert len(channels) == n == len(buf)
@@ -91,6 +106,7 @@ def make_fake_hil(counts=(0,), reload_ok=True, fail_read_at=None):
 
     mod = types.ModuleType("quanser.hardware")
     mod.HIL, mod.HILError, mod.DigitalState, mod.log = HIL, HILError, DigitalState, log
+    mod.unplug = lambda: state.update(unplugged=True)
     return mod
 
 
@@ -122,6 +138,7 @@ def test_startup_channels_and_order():
     assert n.index("watchdog_start") < n.index("write_digital"), "never an amplifier without a watchdog"
     assert ("watchdog_start", (0.4,)) in hil.log
     assert ("write_digital", ([0, 1], [1, 1])) in hil.log
+    assert hil.log[-1] == ("read_digital", ([0, 1],)), "the amplifier's fault inputs read back after enabling"
     hil.log.clear()
     be.write_voltage(7.5)
     assert hil.log == [("write_analog", ([0, 1], [7.5, -7.5]))]  # motors in opposition, no 15 V clip
@@ -129,7 +146,8 @@ def test_startup_channels_and_order():
     assert hil.log[-1] == ("write_analog", ([0, 1], [-22.0, 22.0]))
     hil.log.clear()
     r = be.read()
-    assert hil.log == [("read_encoder", ([2],)), ("watchdog_reload", ())]  # reload after the read
+    # reload after the read, then the amplifier's fault inputs
+    assert hil.log == [("read_encoder", ([2],)), ("watchdog_reload", ()), ("read_digital", ([0, 1],))]
     assert r.counts == 720 and r.pitch == pytest.approx(2 * math.pi * 720 / 2880)  # 90 deg
 
 
@@ -162,12 +180,15 @@ class _nullcontext:
 
 
 def _check_shutdown(log):
+    """The safe stop's calls: 0 V, then disable (amplifier off, 0 V again, watchdog stop), then
+    tasks stopped and deleted and the card closed, nothing after."""
     n = names(log)
     last_analog = max(i for i, x in enumerate(n) if x == "write_analog")
     last_digital = max(i for i, x in enumerate(n) if x == "write_digital")
     assert log[last_analog] == ("write_analog", ([0, 1], [0.0, -0.0])), "0 V is the last voltage"
     assert log[last_digital] == ("write_digital", ([0, 1], [0, 0])), "amplifier disabled"
-    assert last_analog < last_digital < n.index("watchdog_stop") < n.index("task_stop_all") \
+    assert log[last_digital - 1] == ("write_analog", ([0, 1], [0.0, -0.0])), "0 V before disable too"
+    assert last_digital < last_analog < n.index("watchdog_stop") < n.index("task_stop_all") \
         < n.index("task_delete_all") < n.index("close") == len(n) - 1
 
 
@@ -220,11 +241,12 @@ def test_missing_sdk_says_how_to_install(monkeypatch):
         QuanserBackend().open()
 
 
-def test_cli_refuses_fake_clock_on_hardware():
+def test_cli_refuses_fake_clock_on_hardware(capsys):
     from aero_jax.hardware.cli import main
 
-    with pytest.raises(SystemExit, match="sim backend only"):
-        main(["eval", "--backend", "quanser", "--no-realtime", "--policy", "nowhere-that-exists"])
+    assert main(["eval", "--backend", "quanser", "--no-realtime", "--policy", "nowhere-that-exists"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "sim backend only" in err and len(err.splitlines()) == 1
 
 
 def test_check_command_through_the_cli_on_fake_hardware(monkeypatch, capsys):
@@ -241,3 +263,62 @@ def test_check_command_through_the_cli_on_fake_hardware(monkeypatch, capsys):
     volts = [args[1][0] for name, args in hil.log if name == "write_analog"]
     assert max(volts) == 3.0 and volts[-1] == 0.0
     _check_shutdown(hil.log)
+
+
+# --------------------------------------------------------------------------------------
+# Issue 16: a USB disconnect during the stop, and the amplifier's read-back
+# --------------------------------------------------------------------------------------
+
+
+def test_disable_turns_the_amplifier_off_even_when_the_analog_write_fails():
+    """A USB disconnect fails the 0 V write (HILError -1044): the amplifier still goes off and
+    the watchdog is still stopped, and the failure is reported."""
+    hil = make_fake_hil(counts=(0,))
+    be = QuanserBackend(hil_module=hil)
+    be.open()
+    be.enable()
+    be.write_voltage(24.0)
+    hil.unplug()
+    hil.log.clear()
+    with pytest.raises(HardwareFault, match="0 V"):
+        be.disable()
+    n = names(hil.log)
+    assert n[0] == "write_digital" and hil.log[0] == ("write_digital", ([0, 1], [0, 0])), \
+        "amplifier off before anything else"
+    assert "write_analog_failed" in n and "watchdog_stop" in n
+    assert n.index("write_digital") < n.index("write_analog_failed") < n.index("watchdog_stop")
+
+
+def test_unplugged_card_mid_run_still_disables_and_closes():
+    hil = make_fake_hil(counts=tuple(range(0, 60, 2)))
+    events = Events()
+    be = QuanserBackend(hil_module=hil)
+    device = Device(be, FakeClock(), SafetyConfig(stuck_steps=0), None, events)
+    with pytest.raises(KeyboardInterrupt):
+        with device:
+            device.period(24.0)
+            hil.unplug()
+            raise KeyboardInterrupt
+    n = names(hil.log)
+    after = n[n.index("write_analog_failed"):]
+    assert ("write_digital", ([0, 1], [0, 0])) in hil.log[len(n) - len(after):]
+    assert "watchdog_stop" in after and after[-1] == "close"
+    failed = [f["step"] for e, f in events.log if e == "shutdown_failed"]
+    ok = [f["step"] for e, f in events.log if e == "shutdown"]
+    assert failed == ["0 V written", "amplifier disabled"] and ok == ["device closed"]
+
+
+def test_amplifier_fault_is_read_back_and_stops_the_run():
+    hil = make_fake_hil(counts=tuple(range(50)), amp_fault_at=4)
+    events = _session(hil, 10, AmplifierFault)
+    _check_shutdown(hil.log)
+    assert any("AmplifierFault" in f.get("reason", "") for e, f in events.log if e == "safe_stop")
+
+
+def test_amplifier_read_back_can_be_turned_off():
+    hil = make_fake_hil(counts=(0,), amp_fault_at=0)
+    be = QuanserBackend(hil_module=hil, amp_fault_inputs=())
+    be.open()
+    be.enable()
+    be.read()
+    assert "read_digital" not in names(hil.log)

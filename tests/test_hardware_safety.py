@@ -78,6 +78,8 @@ def check_safe_stop(sim, out, reason_part):
     assert all(len(r) == len(TRANSITION_COLUMNS) for r in rows[1:])
     train_steps = [int(r[2]) for r in rows[1:] if r[0] == "train"]
     assert train_steps == list(range(1, len(train_steps) + 1))
+    # the final 0 V write is the log's last row
+    assert rows[-1][0] == "stop" and float(rows[-1][TRANSITION_COLUMNS.index("voltage_v")]) == 0.0
     return rows
 
 

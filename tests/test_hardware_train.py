@@ -149,9 +149,10 @@ def test_interrupt_mid_rollout_and_resume(tmp_path, monkeypatch):
     assert any(e["event"] == "safe_stop" and "Ctrl-C" in e["reason"] for e in events)
     rows = _rows(tmp_path / "transitions.csv")
     steps = [int(r["step"]) for r in rows if r["phase"] == "train"]
-    # the lost partial rollout (steps 129..) is in the log once, then the resumed one from 129
-    resumed = steps[n_train:]
-    assert resumed == list(range(129, 257))
+    # each step once in transitions.csv; the lost partial rollout (steps 129..) moved aside
+    assert steps == list(range(1, 257))
+    aside = [int(r["step"]) for r in _rows(tmp_path / "transitions.abandoned.csv") if r["phase"] == "train"]
+    assert aside == list(range(129, n_train + 1))
     # a finished run resumed again does nothing on the device
     summary2 = train_mod.train(_sim(FakeClock()), FakeClock(), _setup(tmp_path, 256, resume=True))
     assert summary2["steps"] == 256

@@ -2,12 +2,14 @@
 
 Modules, bottom up:
 
-* :mod:`~aero_jax.hardware.backend`: the six-call device protocol and the fault types;
+* :mod:`~aero_jax.hardware.backend`: the six-call device protocol, the fault types, and
+  :class:`~aero_jax.hardware.backend.TimedBackend` (every call under a deadline);
 * :mod:`~aero_jax.hardware.quanser`: the real Aero 2 through Quanser's HIL API (lazy import);
 * :mod:`~aero_jax.hardware.sim`: the numpy hardware twin (noise, quantisation, latency,
-  mismatch, faults);
+  mismatch, faults; ``--fault NAME[@READ]`` on the command line);
 * :mod:`~aero_jax.hardware.realtime`: clocks and the 0.1 s deadline loop with overrun counting;
-* :mod:`~aero_jax.hardware.safety`: limits, stuck-sensor check, the safe-stop sequence;
+* :mod:`~aero_jax.hardware.safety`: limits, stuck-sensor and plausibility checks, the safe-stop
+  sequence that always completes, the deferred-interrupt section;
 * :mod:`~aero_jax.hardware.logs`: the crash-proof transition and event logs;
 * :mod:`~aero_jax.hardware.policy_np`: the policy's forward pass in numpy;
 * :mod:`~aero_jax.hardware.host_env`: the device in its real-time loop, and the problem

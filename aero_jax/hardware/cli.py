@@ -7,6 +7,12 @@
 
 ``--policy`` is a sweep's output directory (``policies.json``: pick the run with ``--arm`` and
 ``--seed``) or a hardware run's own directory (its latest checkpoint).
+
+On the twin, ``--fault NAME[@READ]`` (repeatable) rehearses a fault: drop, stale, stuck,
+overrun, watchdog, hang, slip, amp, logfail (``aero_jax.hardware.sim.FAULT_NAMES``).
+
+Exit codes: 0 done; 2 bad input (one line naming the argument or file, nothing written);
+1 the run was stopped safely by a fault (one line, details in events.jsonl); 130 Ctrl-C.
 """
 
 from __future__ import annotations
@@ -22,6 +28,15 @@ from pathlib import Path
 from aero_jax.hardware.safety import QUANSER_RECOMMENDED_VOLTAGE, ABSOLUTE_MAX_VOLTAGE, SafetyConfig
 
 DEFAULT_PRESET = "new_setting+action_penalty"
+
+
+class UsageError(Exception):
+    """Bad input: ``main`` prints the one-line message and exits with 2."""
+
+
+def _one_line(err: BaseException) -> str:
+    text = str(err).strip() or type(err).__name__
+    return " ".join(text.split())
 
 
 def _kv(text: str):
@@ -58,6 +73,12 @@ def _common(p: argparse.ArgumentParser) -> None:
                                                   '"0@tcpip://localhost:18950")')
     g.add_argument("--pitch-sign", type=float, default=1.0, choices=(1.0, -1.0),
                    help="quanser: -1 if positive voltage lowers the encoder pitch (see `check`)")
+    g.add_argument("--amp-fault-inputs", default="0,1", metavar="CH,CH|none",
+                   help="quanser: digital inputs read back as the amplifier fault flags (1 = fault); "
+                        "'none' to skip the read-back")
+    g.add_argument("--call-timeout-s", type=float, default=None,
+                   help="deadline of one backend call [s] (default 1; 0: none): a device that stops "
+                        "answering becomes a fault")
     s = p.add_argument_group("sim backend (the hardware twin)")
     s.add_argument("--sensor-noise-deg", type=float, default=0.0625, help="encoder noise std [deg]")
     s.add_argument("--no-quantize", action="store_true", help="report the exact angle, not encoder counts")
@@ -65,6 +86,9 @@ def _common(p: argparse.ArgumentParser) -> None:
     s.add_argument("--mismatch", type=_kv, nargs="*", default=[], metavar="FIELD=FACTOR",
                    help="multiply Aero2Params fields of the twin, e.g. Jp=1.1 Dp=0.8")
     s.add_argument("--sim-seed", type=int, default=0)
+    s.add_argument("--fault", action="append", default=[], metavar="NAME[@READ]",
+                   help="inject a fault into the twin at read READ (default 20; one read per 0.1 s), "
+                        "repeatable; NAME: drop, stale, stuck, overrun, watchdog, hang, slip, amp, logfail")
     p.add_argument("--log-level", default="INFO")
 
 
@@ -76,15 +100,15 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("eval", help="the 80 s evaluation profile on the device")
     _common(e)
     e.add_argument("--policy", required=True, help="sweep output dir or hardware run dir")
-    e.add_argument("--arm", default=None)
-    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--arm", default=None, help="the arm of a sweep output")
+    e.add_argument("--seed", type=int, default=None, help="the seed index in a sweep output (default 0)")
     e.add_argument("--out", default="hardware_eval")
 
     t = sub.add_parser("train", help="PPO on the device")
     _common(t)
     t.add_argument("--policy", default=None, help="start from this policy (sweep dir or hardware run dir)")
-    t.add_argument("--arm", default=None)
-    t.add_argument("--seed", type=int, default=0, help="seed index of the policy in a sweep")
+    t.add_argument("--arm", default=None, help="the arm of a sweep output given as --policy")
+    t.add_argument("--seed", type=int, default=None, help="seed index of the policy in a sweep (default 0)")
     t.add_argument("--preset", default=None, help=f"formulation without --policy (default {DEFAULT_PRESET})")
     t.add_argument("--set", type=_kv, nargs="*", default=[], metavar="FIELD=VALUE",
                    help="formulation/plant overrides for env.make_params")
@@ -95,12 +119,18 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--label", default=None, help="the run's name in summary.json")
     for name in ("n_steps", "batch_size", "n_epochs", "eval_freq"):
         t.add_argument("--" + name.replace("_", "-"), type=int, default=None, dest=name,
-                       help=f"PPOConfig.{name} (default: configs/ppo.toml)")
+                       help=f"PPOConfig.{name} (default: SB3's, PPOConfig)")
 
     c = sub.add_parser("check", help="apply a small voltage and report the sign of the pitch response")
     _common(c)
     c.add_argument("--volts", type=float, default=3.0)
     c.add_argument("--seconds", type=float, default=1.0)
+
+    x = sub.add_parser("excite", help="the excitation experiment for `python -m aero_jax.identify`")
+    _common(x)
+    from aero_jax.hardware.excite import add_arguments as _excite_arguments
+
+    _excite_arguments(x)
     return parser
 
 
@@ -111,10 +141,69 @@ def safety_from_args(args) -> SafetyConfig:
     vmax = args.max_voltage
     if vmax is None:
         vmax = QUANSER_RECOMMENDED_VOLTAGE if args.backend == "quanser" else ABSOLUTE_MAX_VOLTAGE
-    return SafetyConfig(max_voltage=vmax, pitch_limit=math.radians(args.safety_pitch_deg),
-                        stop_mode=args.safety_stop, stop_cap=args.stop_cap,
-                        max_overruns=args.max_overruns, watchdog_timeout=args.watchdog_s,
-                        stuck_steps=args.stuck_steps)
+    extra = {} if args.call_timeout_s is None else {"call_timeout_s": args.call_timeout_s}
+    try:
+        return SafetyConfig(max_voltage=vmax, pitch_limit=math.radians(args.safety_pitch_deg),
+                            stop_mode=args.safety_stop, stop_cap=args.stop_cap,
+                            max_overruns=args.max_overruns, watchdog_timeout=args.watchdog_s,
+                            stuck_steps=args.stuck_steps, **extra)
+    except ValueError as err:
+        raise UsageError(_one_line(err)) from None
+
+
+def faults_from_args(args):
+    """The twin's :class:`~aero_jax.hardware.sim.Faults` from ``--fault`` (UsageError if bad)."""
+    from aero_jax.hardware.sim import Faults, parse_fault
+
+    faults = Faults()
+    for text in args.fault:
+        try:
+            faults = parse_fault(text, faults)
+        except ValueError as err:
+            raise UsageError(_one_line(err)) from None
+    return faults
+
+
+def _amp_inputs(text: str) -> tuple:
+    if str(text).strip().lower() in ("none", ""):
+        return ()
+    try:
+        chans = tuple(int(c) for c in str(text).split(","))
+    except ValueError:
+        chans = (-1,)
+    if any(c < 0 for c in chans):
+        raise UsageError(f"--amp-fault-inputs: expected comma-separated channel numbers >= 0 or 'none', "
+                         f"got {text!r}")
+    return chans
+
+
+def validate_args(args) -> None:
+    """Everything that can be checked before a file is written or JAX does any work: one
+    :class:`UsageError` per problem, naming the argument, the value and the valid choices."""
+    if args.no_realtime and args.backend != "sim":
+        raise UsageError("--no-realtime is for the sim backend only: the real Aero 2 runs in real time")
+    if args.fault and args.backend != "sim":
+        raise UsageError(f"--fault is for the sim backend only (got --backend {args.backend}): faults are "
+                         f"rehearsed on the twin")
+    faults_from_args(args)
+    _amp_inputs(args.amp_fault_inputs)
+    safety_from_args(args)
+    if getattr(args, "steps", 1) is not None and getattr(args, "steps", 1) <= 0:
+        raise UsageError(f"--steps must be a positive number of training steps, got {args.steps}")
+    out = getattr(args, "out", None)
+    if out is not None and Path(out).exists() and not Path(out).is_dir():
+        raise UsageError(f"--out {out}: exists and is not a directory; choose a directory path")
+    policy = getattr(args, "policy", None)
+    if policy is not None and not Path(policy).is_dir():
+        raise UsageError(f"--policy {policy}: no such directory (a sweep output with "
+                         f"policies.json, or a hardware run with run.json)")
+    if args.backend == "quanser":
+        from aero_jax.hardware.quanser import import_hil
+
+        try:
+            import_hil()
+        except ImportError as err:
+            raise UsageError(f"--backend quanser: {_one_line(err)}") from None
 
 
 def build_device(args, plant_params):
@@ -122,47 +211,92 @@ def build_device(args, plant_params):
     from aero_jax.hardware.realtime import FakeClock, RealClock
 
     if args.no_realtime and args.backend != "sim":
-        raise SystemExit("--no-realtime is for the sim backend only: the real Aero 2 runs in real time")
+        raise UsageError("--no-realtime is for the sim backend only: the real Aero 2 runs in real time")
     clock = FakeClock() if args.no_realtime else RealClock()
     if args.backend == "sim":
         from aero_jax.hardware.sim import SimBackend, SimConfig
 
-        cfg = SimConfig(sensor_noise_std=math.radians(args.sensor_noise_deg), quantize=not args.no_quantize,
-                        latency_s=args.latency_s, mismatch=dict(args.mismatch), seed=args.sim_seed,
-                        watchdog_timeout=args.watchdog_s)
+        faults = faults_from_args(args)
+        try:
+            cfg = SimConfig(sensor_noise_std=math.radians(args.sensor_noise_deg), quantize=not args.no_quantize,
+                            latency_s=args.latency_s, mismatch=dict(args.mismatch), seed=args.sim_seed,
+                            watchdog_timeout=args.watchdog_s, faults=faults)
+            backend = SimBackend(plant_params, clock, cfg)
+        except ValueError as err:
+            raise UsageError(_one_line(err)) from None
         info = {"name": "sim", "realtime": not args.no_realtime, "sensor_noise_deg": args.sensor_noise_deg,
                 "quantize": cfg.quantize, "latency_s": cfg.latency_s, "mismatch": cfg.mismatch,
-                "seed": cfg.seed}
-        return SimBackend(plant_params, clock, cfg), clock, info
+                "seed": cfg.seed, "faults": list(args.fault)}
+        return backend, clock, info
     from aero_jax.hardware.quanser import QuanserBackend
 
     info = {"name": "quanser", "board_id": args.board_id, "watchdog_s": args.watchdog_s,
-            "pitch_sign": args.pitch_sign}
+            "pitch_sign": args.pitch_sign, "amp_fault_inputs": list(_amp_inputs(args.amp_fault_inputs))}
     return (QuanserBackend(board_id=args.board_id, watchdog_timeout=args.watchdog_s,
-                           pitch_sign=args.pitch_sign), clock, info)
+                           pitch_sign=args.pitch_sign, amp_fault_inputs=_amp_inputs(args.amp_fault_inputs)),
+            clock, info)
+
+
+def log_fault_from_args(args):
+    """A :class:`~aero_jax.hardware.logs.DiskFull` for ``--fault logfail@N``, else None."""
+    at = faults_from_args(args).log_fail_at if args.backend == "sim" else None
+    if at is None:
+        return None
+    from aero_jax.hardware.logs import DiskFull
+
+    return DiskFull(at)
 
 
 def resolve_policy(path, arm, seed):
-    """``(params numpy dict, spec, hidden, description)`` of a sweep run or a hardware run."""
+    """``(params numpy dict, spec, hidden, description)`` of a sweep run or a hardware run.
+
+    Every problem with ``path`` (a damaged index, ``run.json`` or checkpoint, an unknown arm or
+    seed, ``--arm``/``--seed`` given for a hardware run) is a :class:`UsageError`."""
     from aero_jax.sweep import checkpoint
 
     path = Path(path)
     if (path / checkpoint.POLICIES_INDEX).is_file():
-        index = json.loads((path / checkpoint.POLICIES_INDEX).read_text())
+        index_file = path / checkpoint.POLICIES_INDEX
+        try:
+            index = json.loads(index_file.read_text())
+            arms, n_seeds = list(index["arms"]), int(index["seeds"])
+        except (OSError, ValueError, KeyError, TypeError) as err:
+            raise UsageError(f"{index_file}: not a readable policy index ({type(err).__name__}: "
+                             f"{_one_line(err)})") from None
         if arm is None:
-            if len(index["arms"]) != 1:
-                raise SystemExit(f"{path}: pick the run with --arm (one of: {', '.join(index['arms'])}) "
-                                 f"and --seed (0..{index['seeds'] - 1})")
-            arm = index["arms"][0]
-        lp = checkpoint.load_policy(path, arm, seed)
-        return lp.params, index["specs"][arm], tuple(lp.hidden), f"{path} arm={arm} seed={seed}"
+            if len(arms) != 1:
+                raise UsageError(f"{path}: pick the run with --arm (one of: {', '.join(arms)}) "
+                                 f"and --seed (0..{n_seeds - 1})")
+            arm = arms[0]
+        seed = 0 if seed is None else seed
+        try:
+            lp = checkpoint.load_policy(path, arm, seed)
+            spec = index["specs"][arm]
+        except (ValueError, KeyError, FileNotFoundError) as err:  # unknown arm/seed, damaged files
+            raise UsageError(f"--policy {path}: {_one_line(err)}") from None
+        return lp.params, spec, tuple(lp.hidden), f"{path} arm={arm} seed={seed}"
     if (path / "run.json").is_file():
         from aero_jax.hardware.train import load_run_policy
 
-        params, spec, config = load_run_policy(path)
+        if arm is not None or seed is not None:
+            raise UsageError(f"--policy {path} is a hardware run (one policy, its latest checkpoint): "
+                             f"--arm and --seed are for a sweep output; drop them")
+        try:
+            params, spec, config = load_run_policy(path)
+        except (ValueError, FileNotFoundError) as err:  # damaged run.json or checkpoint, none yet
+            raise UsageError(f"--policy {path}: {_one_line(err)}") from None
         return params, spec, tuple(config.hidden), f"{path} (hardware run)"
-    raise SystemExit(f"{path}: neither a sweep output (no {checkpoint.POLICIES_INDEX}) nor a hardware "
-                     f"run (no run.json)")
+    raise UsageError(f"--policy {path}: neither a sweep output (no {checkpoint.POLICIES_INDEX}) nor a "
+                     f"hardware run (no run.json)")
+
+
+def _env_params(spec, where):
+    from aero_jax.task import env as env_lib
+
+    try:
+        return env_lib.make_params(spec["preset"], where=where, **spec.get("overrides", {}))
+    except (ValueError, KeyError, TypeError) as err:
+        raise UsageError(_one_line(err)) from None
 
 
 def cmd_eval(args) -> int:
@@ -173,24 +307,26 @@ def cmd_eval(args) -> int:
     from aero_jax.sweep.checkpoint import atomic_write_json
     from aero_jax.hardware.device_eval import run_device_eval
     from aero_jax.hardware.host_env import Device
-    from aero_jax.hardware.logs import EventLog, TransitionLog
+    from aero_jax.hardware.logs import EventLog, TransitionLog, close_quietly
     from aero_jax.hardware.plots import plot_trace
     from aero_jax.hardware.policy_np import NumpyPolicy
 
+    validate_args(args)
     params, spec, _, source = resolve_policy(args.policy, args.arm, args.seed)
-    env_params = env_lib.make_params(spec["preset"], where=str(args.policy), **spec.get("overrides", {}))
+    env_params = _env_params(spec, str(args.policy))
     backend, clock, info = build_device(args, env_params.plant)
-    out = Path(args.out)
+    safety = safety_from_args(args)
+    log_fault = log_fault_from_args(args)
+    out = Path(args.out)  # validated: everything above wrote nothing
     out.mkdir(parents=True, exist_ok=True)
-    events = EventLog(out / "events.jsonl", clock)
-    transitions = TransitionLog(out / "transitions.csv")
+    events = EventLog(out / "events.jsonl", clock, fault=log_fault)
+    transitions = TransitionLog(out / "transitions.csv", fault=log_fault)
     try:
-        with Device(backend, clock, safety_from_args(args), transitions, events,
+        with Device(backend, clock, safety, transitions, events,
                     period=float(env_params.plant.dt)) as device:
             ev = run_device_eval(device, env_params, NumpyPolicy(params))
     finally:
-        transitions.close()
-        events.close()
+        close_quietly(transitions, events)
     model = jax.device_get(ppo.evaluate_policy(jax.tree.map(jax.numpy.asarray, params), env_params))
     ev.save(out / "eval_trace.npz")
     metrics = {"policy": source, "spec": spec, "backend": info, **ev.metrics(),
@@ -205,26 +341,39 @@ def cmd_eval(args) -> int:
 
 def cmd_train(args) -> int:
     from aero_jax.learner import ppo
-    from aero_jax.hardware.train import TrainSetup, train
+    from aero_jax.hardware.train import TrainSetup, train, validate_setup
 
+    validate_args(args)
     init_params, init_from = None, None
     overrides = dict(args.set)
     if args.policy is not None:
-        init_params, spec, hidden, init_from = resolve_policy(args.policy, args.arm, args.seed)
         if args.preset is not None or overrides:
-            raise SystemExit("--policy brings its own formulation; drop --preset/--set")
+            raise UsageError("--policy brings its own formulation; drop --preset/--set")
+        init_params, spec, hidden, init_from = resolve_policy(args.policy, args.arm, args.seed)
     else:
+        if args.arm is not None or args.seed is not None:
+            raise UsageError("--arm and --seed pick a policy from the sweep output given as --policy; "
+                             "there is no --policy")
         spec = {"preset": args.preset or DEFAULT_PRESET, "overrides": overrides}
         hidden = None
     ppo_over = {k: getattr(args, k) for k in ("n_steps", "batch_size", "n_epochs", "eval_freq")
                 if getattr(args, k) is not None}
     if hidden is not None:
         ppo_over["hidden"] = list(hidden)
-    config = ppo.PPOConfig.from_defaults(where="hardware train", **ppo_over)
+    try:
+        config = ppo.PPOConfig.from_defaults(where="hardware train", **ppo_over)
+    except ValueError as err:
+        raise UsageError(_one_line(err)) from None
     setup = TrainSetup(out=Path(args.out), steps=args.steps, spec=spec, config=config,
                        safety=safety_from_args(args), seed=args.train_seed, resume=args.resume,
-                       init_params=init_params, init_from=init_from, label="")
-    backend, clock, info = build_device(args, setup.env_params.plant)
+                       init_params=init_params, init_from=init_from, label="",
+                       log_fault=log_fault_from_args(args))
+    env_params = _env_params(spec, "hardware train")
+    try:
+        validate_setup(setup)  # an existing checkpoint, --resume with another formulation, ...
+    except (ValueError, FileExistsError) as err:
+        raise UsageError(_one_line(err)) from None
+    backend, clock, info = build_device(args, env_params.plant)
     kind = "hardware twin" if info["name"] == "sim" else "real Aero 2"
     setup.label = args.label or f"{spec['preset']} ({kind})" + (f", from {init_from}" if init_from else "")
     setup.backend_info = info
@@ -243,6 +392,7 @@ def cmd_check(args) -> int:
         def __call__(self, event, level=logging.INFO, **f):
             logging.getLogger("aero_jax.hardware").log(level, "%s %s", event, f)
 
+    validate_args(args)
     plant = env_lib.make_params("baseline").plant
     backend, clock, _ = build_device(args, plant)
     safety = safety_from_args(args)
@@ -264,8 +414,6 @@ def cmd_check(args) -> int:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    if args.no_realtime and args.backend != "sim":
-        raise SystemExit("--no-realtime is for the sim backend only: the real Aero 2 runs in real time")
     logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     logging.getLogger("absl").setLevel(logging.WARNING)  # orbax logs ~10 INFO lines per save
@@ -273,12 +421,27 @@ def main(argv=None) -> int:
     def _term(signum, frame):  # SIGTERM takes the same safe-stop path as Ctrl-C
         raise SystemExit(128 + signum)
 
+    from aero_jax.hardware.backend import HardwareFault
+
     old_term = signal.signal(signal.SIGTERM, _term)
     try:
-        return {"eval": cmd_eval, "train": cmd_train, "check": cmd_check}[args.command](args)
+        return COMMANDS[args.command](args)
+    except UsageError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
-        print("interrupted: motors at 0 V, amplifier disabled, device closed (see events.jsonl)",
-              file=sys.stderr)
+        print("interrupted: the stop sequence ran (0 V, amplifier disabled, device closed; each step "
+              "and any failure in events.jsonl)", file=sys.stderr)
         return 130
+    except (HardwareFault, OSError) as err:  # the device is stopped: Device's exit ran the sequence
+        print(f"stopped safely after a fault: {type(err).__name__}: {_one_line(err)} (see events.jsonl)",
+              file=sys.stderr)
+        return 1
     finally:
         signal.signal(signal.SIGTERM, old_term)
+
+
+COMMANDS = {"eval": cmd_eval, "train": cmd_train, "check": cmd_check,
+            "excite": lambda args: __import__("aero_jax.hardware.excite", fromlist=["cmd_excite"]).cmd_excite(args)}
+"""Subcommand name -> function(args) -> exit code (a new subcommand adds itself here and in
+:func:`build_parser`)."""

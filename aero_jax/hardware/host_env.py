@@ -5,7 +5,8 @@ Two layers:
 * :class:`Device` owns the backend for a run: start-up on ``__enter__``, the safe stop on
   ``__exit__`` (whatever the exit: the end, Ctrl-C, an exception, a fault), the real-time
   :class:`~aero_jax.hardware.realtime.Ticker`, the safety clamp, the sensor checks (failed,
-  stale, non-finite, stuck) and the logs. One control period is :meth:`Device.period`: write
+  stale, non-finite, stuck, implausible), every backend call under a deadline
+  (:class:`~aero_jax.hardware.backend.TimedBackend`) and the logs. One control period is :meth:`Device.period`: write
   the voltage, wait for the deadline, read.
 * :class:`HostEnv` is the problem formulation on top: observation scaling, targets, reward,
   action penalty and termination, every one of them a call of the functions in
@@ -43,9 +44,17 @@ import numpy as np
 
 from aero_jax.task import formulation as fm
 from aero_jax.task.env import NOISE_DIM, EnvParams
-from aero_jax.hardware.backend import SensorReadError, StaleReadError
+from aero_jax.hardware.backend import SensorReadError, StaleReadError, TimedBackend
 from aero_jax.hardware.realtime import Ticker
-from aero_jax.hardware.safety import SafetyConfig, StuckDetector, describe_exit, safe_stop
+from aero_jax.hardware.safety import (
+    PlausibilityCheck,
+    SafetyConfig,
+    StuckDetector,
+    _quiet,
+    describe_exit,
+    hold_signals,
+    safe_stop,
+)
 
 
 def host_formulation(f: fm.Formulation) -> fm.Formulation:
@@ -62,16 +71,20 @@ class Device:
 
     ``transitions``: a :class:`~aero_jax.hardware.logs.TransitionLog`; ``events``: an
     :class:`~aero_jax.hardware.logs.EventLog` (any callable ``events(name, level=, **fields)``).
+    ``backend`` is wrapped in a :class:`TimedBackend` with ``safety.call_timeout_s``;
+    ``raw_backend`` is the one passed in.
     """
 
     def __init__(self, backend, clock, safety: SafetyConfig, transitions, events, period: float = 0.1):
-        self.backend = backend
+        self.raw_backend = backend
+        self.backend = TimedBackend(backend, safety.call_timeout_s)
         self.clock = clock
         self.safety = safety
         self.transitions = transitions
         self.events = events
         self.ticker = Ticker(clock, period, safety.max_overruns, on_overrun=self._log_overrun)
         self.stuck = StuckDetector(safety.stuck_steps, safety.stuck_voltage_std)
+        self.plausible = PlausibilityCheck(safety.max_pitch_rate, safety.max_pitch_reading)
         self.theta = 0.0
         """Latest pitch reading [rad]."""
         self.prev_theta = 0.0
@@ -107,18 +120,24 @@ class Device:
         return False
 
     def shutdown(self, reason: str) -> None:
-        """The safe stop (idempotent)."""
+        """The safe stop (idempotent); then a last ``phase=stop`` row in the transition log: the
+        final 0 V write (``voltage_v`` 0, or blank if that write failed) and the last reading.
+        Nothing here can raise: the logging after the stop swallows its own failures, and
+        Ctrl-C / SIGTERM are held until it is done."""
         if self.closed:
             return
         self.closed = True
         self.exit_reason = reason
-        safe_stop(self.backend, self.events, reason)
-        self.voltage = 0.0
-        self.enabled = False
-        if self.transitions is not None:
-            self.transitions.sync()
-        self.events("stopped", overruns=self.ticker.overruns_total, safety_stops=self.safety_stops,
-                    reason=reason)
+        with hold_signals():
+            failed = safe_stop(self.backend, self.events, reason)
+            self.voltage = 0.0
+            self.enabled = False
+            if self.transitions is not None:
+                _quiet(self.log_row, phase="stop", step=0,
+                       voltage_v=None if "0 V written" in failed else 0.0)
+                _quiet(self.transitions.sync)
+            _quiet(self.events, "stopped", overruns=self.ticker.overruns_total,
+                   safety_stops=self.safety_stops, reason=reason, failed_steps=failed)
 
     def pause(self, why: str) -> None:
         """0 V and the amplifier disabled (the watchdog with it), e.g. while PPO updates."""
@@ -144,6 +163,8 @@ class Device:
         self.events("enabled")
         self.ticker.start()
         self.stuck.reset()
+        # No plausible.reset() here: the gap in the stamps over the pause widens the allowed
+        # jump by what the beam can move meanwhile, and a slip during the pause is still caught.
         self._stamp = None
         reading = self._read()
         self.theta = self.prev_theta = reading.pitch
@@ -223,6 +244,9 @@ class Device:
             raise StaleReadError(f"{self.backend.name}: read returned the previous sample again "
                                  f"(stamp {reading.stamp})")
         self._stamp = reading.stamp
+        # The host's clock, not the backend's stamp: the period arithmetic runs on it (and a
+        # real card's stamps are wall time even under a test's fake clock).
+        self.plausible.update(float(reading.pitch), self._t_read)
         self.stuck.update(reading.counts if reading.counts is not None else reading.pitch, self.voltage)
         return reading
 

@@ -7,11 +7,17 @@
   each evaluation and at close, not every step: on a laptop disk it costs milliseconds.
 * :class:`EventLog`: one JSON object per line (start-up, overruns, safety stops, each step of
   the shutdown sequence with its reason), mirrored to the ``logging`` module.
+* :class:`DiskFull`: fault injection, both logs failing with ENOSPC from a given row on.
+* :func:`set_aside_after`: on a resume, the rows written after the last checkpoint (the
+  abandoned rollout, its evaluation and its safe stop) move from ``transitions.csv`` to
+  ``transitions.abandoned.csv``, so that ``transitions.csv`` holds exactly the run the
+  checkpoint continues, each training step once.
 """
 
 from __future__ import annotations
 
 import datetime
+import errno
 import json
 import logging
 import math
@@ -24,7 +30,9 @@ TRANSITION_COLUMNS = (
     "phase", "iteration", "step", "ep_step", "clock_s", "pitch_rad", "target_rad", "action",
     "voltage_v", "reward", "terminated", "truncated", "safety_stop", "late_ms", "compute_ms",
 )
-"""Columns of the transition log. ``phase``: train, eval, settle or hold. ``step``: the global
+"""Columns of the transition log. ``phase``: train, eval, settle, hold, or stop (one row after
+each safe stop: the final 0 V write, ``voltage_v`` 0, blank if that write failed, with the last
+reading). ``step``: the global
 training step for train rows (the step the transition counts as), else the phase's own index.
 ``action``: the policy's unclipped action (action units); ``voltage_v``: what was written to the
 motors after the Box clip and the safety clamp [V]. ``late_ms`` < 0: the period's work ended
@@ -44,10 +52,28 @@ def _fmt(v) -> str:
     return "nan" if math.isnan(v) else f"{v:.7g}"
 
 
-class TransitionLog:
-    """Append-only CSV of transitions (see ``TRANSITION_COLUMNS``)."""
+ABANDONED_SUFFIX = ".abandoned.csv"
 
-    def __init__(self, path):
+
+class DiskFull:
+    """Fault injection: once the transition log has written ``after_rows`` rows (this
+    session), every write to a log sharing this object raises ``OSError(ENOSPC)``."""
+
+    def __init__(self, after_rows: int):
+        self.after_rows = int(after_rows)
+        self.active = False
+
+    def check(self, path) -> None:
+        if self.active:
+            raise OSError(errno.ENOSPC, "No space left on device (injected)", str(path))
+
+
+class TransitionLog:
+    """Append-only CSV of transitions (see ``TRANSITION_COLUMNS``); ``fault``: a
+    :class:`DiskFull` to inject a full disk."""
+
+    def __init__(self, path, fault: DiskFull | None = None):
+        self.fault = fault
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         new = not self.path.exists() or self.path.stat().st_size == 0
@@ -57,25 +83,38 @@ class TransitionLog:
         self.rows = 0
 
     def write(self, **row) -> None:
+        if self.fault is not None:
+            self.fault.active = self.fault.active or self.rows >= self.fault.after_rows
+            self.fault.check(self.path)
         self._fh.write(",".join(_fmt(row.get(c)) for c in TRANSITION_COLUMNS) + "\n")
         self.rows += 1
 
+    def tell(self) -> int:
+        """Bytes in the file after the rows written so far (a checkpoint records it)."""
+        self._fh.flush()
+        return self._fh.tell()
+
     def sync(self) -> None:
         """Flush and fsync (end of a rollout or an evaluation)."""
+        if self.fault is not None:
+            self.fault.check(self.path)
         if not self._fh.closed:
             self._fh.flush()
             os.fsync(self._fh.fileno())
 
     def close(self) -> None:
         if not self._fh.closed:
-            self.sync()
-            self._fh.close()
+            try:
+                self.sync()
+            finally:
+                self._fh.close()
 
 
 class EventLog:
     """Append-only JSON lines of events, each flushed as written; ``clock`` gives sim time."""
 
-    def __init__(self, path, clock=None):
+    def __init__(self, path, clock=None, fault: DiskFull | None = None):
+        self.fault = fault
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._fh = open(self.path, "a", buffering=1)
@@ -88,15 +127,63 @@ class EventLog:
         if self.clock is not None:
             rec["clock_s"] = round(self.clock.now(), 6)
         rec.update(fields)
+        if self.fault is not None:
+            self.fault.check(self.path)
         if not self._fh.closed:
             self._fh.write(json.dumps(rec, default=str) + "\n")
         log.log(level, "%s %s", event, " ".join(f"{k}={v}" for k, v in fields.items()))
 
     def close(self) -> None:
         if not self._fh.closed:
-            self._fh.flush()
-            os.fsync(self._fh.fileno())
-            self._fh.close()
+            try:
+                self._fh.flush()
+                os.fsync(self._fh.fileno())
+            finally:
+                self._fh.close()
+
+
+def close_quietly(*logs) -> None:
+    """Close each log, each attempted; a failure (a full disk) goes to ``logging``, not up: at
+    the end of a run it would hide the error that ended it."""
+    for lg in logs:
+        if lg is None:
+            continue
+        try:
+            lg.close()
+        except BaseException as err:  # noqa: BLE001
+            log.error("closing %s failed: %r", getattr(lg, "path", lg), err)
+
+
+def set_aside_after(path, keep_bytes: int) -> int:
+    """Move everything after the first ``keep_bytes`` bytes of the transition log at ``path``
+    to ``<stem>.abandoned.csv`` (appended, under its own header); returns the rows moved.
+
+    ``keep_bytes``: the size the checkpoint recorded (0: no checkpoint, everything goes). The
+    rows of an abandoned attempt are those written after the checkpoint a resume continues."""
+    path = Path(path)
+    if not path.is_file() or path.stat().st_size <= keep_bytes:
+        return 0
+    data = path.read_bytes()
+    header = (",".join(TRANSITION_COLUMNS) + "\n").encode()
+    keep = int(keep_bytes) if int(keep_bytes) >= len(header) else 0  # 0: nothing kept
+    tail = data[keep:]
+    if keep == 0 and tail.startswith(header):
+        tail = tail[len(header):]
+    if not tail.strip():
+        return 0
+    if not tail.endswith(b"\n"):
+        tail += b"\n"  # a row cut by a crash: keep it, complete the line
+    aside = path.with_name(path.stem + ABANDONED_SUFFIX)
+    new = not aside.is_file() or aside.stat().st_size == 0
+    with open(aside, "ab") as fh:
+        fh.write((header if new else b"") + tail)
+        fh.flush()
+        os.fsync(fh.fileno())
+    with open(path, "r+b") as fh:
+        fh.truncate(keep)
+        fh.flush()
+        os.fsync(fh.fileno())
+    return tail.count(b"\n")
 
 
 def read_transitions(path) -> dict[str, list[str]]:

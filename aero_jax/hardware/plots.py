@@ -1,51 +1,30 @@
 """Figures of a hardware run: the evaluation trace (the paper's Fig. 3) and the learning curve
-(the paper's Fig. 2 for one run)."""
+(the paper's Fig. 2 for one run).
+
+The trace figure is the sweep report's (:func:`aero_jax.sweep.report.plot_trace`), the paper's
+real-system row is :data:`aero_jax.sweep.paper.REAL_SYSTEM`; matplotlib is imported when a
+figure is drawn (:func:`aero_jax.sweep.report.pyplot`), never at import.
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
-PAPER_REAL_SYSTEM = {"steps_to_4": 200_000, "deviation": 3.58, "voltage": 3.85}
-"""The paper's Table 2 row "New setting with action penalty on real system"."""
-
-
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")  # no display on the device host or in CI
-    import matplotlib.pyplot as plt
-
-    return plt
+from aero_jax.sweep import paper, report
+from aero_jax.task.evaluation import THRESHOLD_DEG
 
 
 def plot_trace(path, theta, target, voltage, dt: float = 0.1, title: str = "") -> None:
-    """Target and pitch [deg] (top) and voltage [V] (bottom) against time [s]."""
-    plt = _plt()
-    t = np.arange(len(theta)) * dt
-    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 5), sharex=True,
-                                   gridspec_kw={"height_ratios": [3, 2]})
-    ax1.step(t, np.degrees(target), where="post", color="k", lw=1.2, label="target")
-    ax1.plot(t, np.degrees(theta), color="tab:blue", lw=1.2, label="pitch")
-    ax1.set_ylabel("angle [deg]")
-    ax1.legend(loc="upper right", fontsize=8)
-    ax1.grid(alpha=0.3)
-    ax2.plot(t, voltage, color="tab:red", lw=0.9)
-    ax2.set_ylabel("voltage [V]")
-    ax2.set_xlabel("time [s]")
-    ax2.grid(alpha=0.3)
-    if title:
-        ax1.set_title(title, fontsize=10)
-    fig.tight_layout()
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    """:func:`aero_jax.sweep.report.plot_trace` of the arrays ``[800]`` of a device evaluation."""
+    report.plot_trace(SimpleNamespace(theta=theta, target=target, voltage=voltage), path, title, dt=dt)
 
 
 def plot_learning_curve(path, history: list[dict], label: str, show_paper: bool = True) -> None:
     """Mean deviation on the profile [deg] against training steps, device and model."""
-    plt = _plt()
+    plt = report.pyplot()
     evals = [h for h in history if h.get("eval_step", -1) >= 0]
     fig, ax = plt.subplots(figsize=(7, 4))
     if evals:
@@ -54,10 +33,11 @@ def plot_learning_curve(path, history: list[dict], label: str, show_paper: bool 
         if all("model_deviation" in h for h in evals):
             ax.plot(steps, [h["model_deviation"] for h in evals], "--", color="gray", lw=1,
                     label="same policy on the JAX model")
-    ax.axhline(4.0, color="k", lw=0.8, ls=":", label="4 deg")
+    ax.axhline(THRESHOLD_DEG, color="k", lw=0.8, ls=":", label=f"{THRESHOLD_DEG:g} deg")
     if show_paper:
-        ax.plot([PAPER_REAL_SYSTEM["steps_to_4"]], [PAPER_REAL_SYSTEM["deviation"]], "r*", ms=10,
-                label="paper, real system (200k steps, 3.58 deg)")
+        real = paper.REAL_SYSTEM
+        ax.plot([real["steps_to_4"]], [real["deviation"]], "r*", ms=10,
+                label=f"paper, real system ({real['steps_to_4'] / 1000:.0f}k steps, {real['deviation']:.2f} deg)")
     ax.set_xlabel("training steps")
     ax.set_ylabel("mean deviation on the profile [deg]")
     ax.set_yscale("log")

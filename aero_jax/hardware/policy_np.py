@@ -27,6 +27,9 @@ def _layers(mlp: dict) -> list[tuple[np.ndarray, np.ndarray]]:
             for k in names]
 
 
+# The one numpy port of ``networks._dense_stack`` (the package's only forward pass outside JAX):
+# a port and not a call, because the hardware loop stays numpy-only at run time (see the module
+# docstring); tests/test_hardware_parity.py::test_numpy_policy_equals_jax holds it to networks.
 def _forward(layers, x):
     for i, (kernel, bias) in enumerate(layers):
         x = x @ kernel + bias

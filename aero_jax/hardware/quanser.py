@@ -9,7 +9,16 @@ Channel map and sequences from ``../shared/reference/aero2-plant.md`` (Quanser's
 * digital outputs 0, 1: the amplifier enables;
 * encoder 2: the pitch, ``2 pi counts / 2880`` rad;
 * start-up: 0 V, pitch encoder counts to 0 (the rest pose becomes 0 rad), watchdog, amplifier;
-* shutdown: 0 V, amplifier disabled, watchdog stopped, tasks stopped and deleted, card closed.
+* shutdown: 0 V, amplifier disabled, watchdog stopped, tasks stopped and deleted, card closed;
+  :meth:`QuanserBackend.disable` turns the amplifier off *before* it writes 0 V, each step in
+  its own ``try`` (a USB disconnect that fails the analog write must not keep the amplifier on);
+* read-back: the amplifier's fault inputs (digital inputs ``AMP_FAULT_INPUTS``, 1 = fault) are
+  read after enabling and at every read; a fault, or an input that cannot be read, is an
+  :class:`~aero_jax.hardware.backend.AmplifierFault`. The channel numbers are an assumption:
+  they are those of Quanser's Qube-Servo 3 (digital input 0 "amplifier fault", documented),
+  the Aero 2's own table was not found; pass ``amp_fault_inputs=()`` (CLI
+  ``--amp-fault-inputs none``) if your card rejects them (the run then stops at start-up,
+  before any drive, with a message saying so).
 
 Pitfalls handled here:
 
@@ -31,7 +40,8 @@ HIL calls assumed (names and signatures from Quanser's Python HIL documentation,
 voltages)``, ``watchdog_set_digital_expiration_state(channels, n, states)`` with
 ``DigitalState.LOW``, ``watchdog_start(timeout_s)``, ``watchdog_reload() -> bool`` (False:
 it had expired), ``watchdog_is_expired()``, ``watchdog_clear()``, ``watchdog_stop()``,
-``task_stop_all()``, ``task_delete_all()``, ``close()``, and the exception ``HILError``.
+``task_stop_all()``, ``task_delete_all()``, ``read_digital(channels, n, buffer)``, ``close()``,
+and the exception ``HILError``.
 """
 
 from __future__ import annotations
@@ -44,6 +54,7 @@ import time
 import numpy as np
 
 from aero_jax.hardware.backend import (
+    AmplifierFault,
     HardwareFault,
     Reading,
     SensorReadError,
@@ -59,6 +70,8 @@ MOTOR_CHANNELS = (0, 1)
 AMPLIFIER_CHANNELS = (0, 1)
 """Digital outputs that enable the two amplifiers."""
 PITCH_ENCODER = 2
+AMP_FAULT_INPUTS = (0, 1)
+"""Digital inputs read back as the amplifiers' fault flags (1 = fault); see the module docstring."""
 PITCH_COUNTS_PER_REV = 2880
 
 INSTALL_HINT = (
@@ -95,7 +108,8 @@ class QuanserBackend:
     name = "quanser"
 
     def __init__(self, board_id: str = "0", board_type: str = BOARD_TYPE,
-                 watchdog_timeout: float = 0.5, pitch_sign: float = 1.0, hil_module=None):
+                 watchdog_timeout: float = 0.5, pitch_sign: float = 1.0, hil_module=None,
+                 amp_fault_inputs=AMP_FAULT_INPUTS):
         if watchdog_timeout <= 0:
             raise ValueError("quanser: watchdog_timeout must be > 0 s (the watchdog is what keeps "
                              "a dead host from leaving a motor driven)")
@@ -110,6 +124,10 @@ class QuanserBackend:
         self._motors = _u32(MOTOR_CHANNELS)
         self._amps = _u32(AMPLIFIER_CHANNELS)
         self._pitch = _u32([PITCH_ENCODER])
+        self.amp_fault_inputs = tuple(int(c) for c in amp_fault_inputs)
+        self._faults = _u32(self.amp_fault_inputs)
+        self._fault_buf = np.zeros(len(self.amp_fault_inputs), dtype=np.int8)
+        self.amp_enabled = False
 
     # --- protocol -----------------------------------------------------------------------
 
@@ -137,6 +155,8 @@ class QuanserBackend:
         card.watchdog_start(self.watchdog_timeout)
         self.watchdog_running = True
         card.write_digital(self._amps, 2, np.array([1, 1], dtype=np.int8))
+        self.amp_enabled = True
+        self._check_amplifier()
 
     def read(self) -> Reading:
         card = self._require_card()
@@ -147,6 +167,8 @@ class QuanserBackend:
         stamp = time.perf_counter()
         if self.watchdog_running and not card.watchdog_reload():
             raise WatchdogExpired("quanser: the HIL watchdog expired before it was reloaded")
+        if self.amp_enabled:
+            self._check_amplifier()
         counts = int(self._enc_buf[0])
         return Reading(pitch=self.pitch_sign * 2.0 * math.pi * counts / PITCH_COUNTS_PER_REV,
                        stamp=stamp, counts=counts)
@@ -156,12 +178,24 @@ class QuanserBackend:
         self._write(float(voltage))
 
     def disable(self) -> None:
+        """Amplifier off, then 0 V, then the watchdog stopped, each attempted whatever the one
+        before did (off first: if the card stops answering after it, nothing drives the
+        motors). Raises :class:`HardwareFault` naming the steps that failed."""
         card = self._require_card()
-        self._write(0.0)
-        card.write_digital(self._amps, 2, np.array([0, 0], dtype=np.int8))
+        failed = []
+        self.amp_enabled = False
+        steps = [("amplifier off", lambda: card.write_digital(self._amps, 2, np.array([0, 0], dtype=np.int8))),
+                 ("0 V", lambda: self._write(0.0))]
         if self.watchdog_running:
-            card.watchdog_stop()
-            self.watchdog_running = False
+            steps.append(("watchdog stop", card.watchdog_stop))
+        for name, fn in steps:
+            try:
+                fn()
+            except Exception as err:  # keep going: every step may still help
+                failed.append(f"{name}: {err!r}")
+        self.watchdog_running = False  # a stop that failed leaves it to expire: it guards 0 V
+        if failed:
+            raise HardwareFault(f"quanser: disable failed in part ({'; '.join(failed)})")
 
     def close(self) -> None:
         card, self.card = self.card, None
@@ -179,6 +213,20 @@ class QuanserBackend:
         card.close()
 
     # --- internals ----------------------------------------------------------------------
+
+    def _check_amplifier(self):
+        """Read back the amplifier fault inputs; raise :class:`AmplifierFault` on a fault."""
+        if not self.amp_fault_inputs:
+            return
+        try:
+            self.card.read_digital(self._faults, len(self.amp_fault_inputs), self._fault_buf)
+        except Exception as err:
+            raise AmplifierFault(f"quanser: reading the amplifier fault inputs {list(self.amp_fault_inputs)} "
+                                 f"failed ({err}); if this card has no such inputs, pass "
+                                 f"--amp-fault-inputs none") from err
+        bad = [c for c, v in zip(self.amp_fault_inputs, self._fault_buf.tolist()) if v]
+        if bad:
+            raise AmplifierFault(f"quanser: the amplifier reports a fault (digital inputs {bad} high)")
 
     def _require_card(self):
         if self.card is None:

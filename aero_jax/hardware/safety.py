@@ -1,14 +1,17 @@
 """Safety on the host: limits, the stuck-sensor check, and the one safe-stop sequence.
 
-Everything that can end a run ends it through :func:`safe_stop`: 0 V, amplifier disabled,
-device closed, in that order, each step logged with the reason, each step attempted even if an
-earlier one failed (a failed 0 V write must not keep the amplifier enabled). The HIL watchdog
+Everything that can end a run ends it through :func:`safe_stop`: 0 V, amplifier disabled
+(the backend's ``disable``: amplifier off, 0 V again, watchdog stopped), device closed, in that
+order. Every step is attempted whatever the one before did (raised, hung, was interrupted); a
+second Ctrl-C or a SIGTERM during the sequence is held and ignored; the log is written after
+the actions, and a log write that fails (a full disk) cannot stop them. The HIL watchdog
 (:mod:`aero_jax.hardware.quanser`) covers what the host cannot: a process that dies or hangs.
 """
 
 from __future__ import annotations
 
 import collections
+import contextlib
 import dataclasses
 import logging
 import math
@@ -17,7 +20,14 @@ import threading
 
 import numpy as np
 
-from aero_jax.hardware.backend import HardwareFault, StuckSensorError
+from aero_jax.hardware.backend import (
+    DEFAULT_CALL_TIMEOUT_S,
+    HardwareFault,
+    ImplausibleReading,
+    StuckSensorError,
+)
+
+log = logging.getLogger("aero_jax.hardware")
 
 ABSOLUTE_MAX_VOLTAGE = 24.0
 """The Aero 2 amplifier's maximum output [V] (User Manual: +-24 V maximum, +-18 V recommended)."""
@@ -54,6 +64,17 @@ class SafetyConfig:
     0 disables the check."""
     stuck_voltage_std: float = 3.0
     """... where "varied" means the std of the applied voltage over those periods >= this [V]."""
+    max_pitch_rate: float = 6.0
+    """Fastest plausible pitch rate [rad/s]: a reading that moved faster than this since the
+    previous one is an :class:`ImplausibleReading` (an encoder slip). The twin's plant reaches
+    1.7 rad/s under 24 V bang-bang at its resonance; 6 rad/s leaves a factor 3.5 for mismatch,
+    and a 60 deg slip within one 0.1 s period (10.5 rad/s) is caught. 0 disables the check."""
+    max_pitch_reading: float = math.radians(125.0)
+    """Largest plausible |pitch| reading [rad]: the beam's whole travel (2 x 60 deg) plus a
+    margin, wherever the encoder was zeroed. 0 disables the check."""
+    call_timeout_s: float = DEFAULT_CALL_TIMEOUT_S
+    """Deadline of one backend call [s] (:class:`~aero_jax.hardware.backend.TimedBackend`); a
+    missed one is a fault. 0 disables the deadlines."""
     settle_tol: float = math.radians(1.0)
     """Settled: |pitch| <= this [rad] ..."""
     settle_rate: float = math.radians(0.25)
@@ -79,6 +100,10 @@ class SafetyConfig:
             raise ValueError(f"safety: stop_cap must be >= 1 step, got {self.stop_cap}")
         if self.max_overruns < 0:
             raise ValueError(f"safety: max_overruns must be >= 0, got {self.max_overruns}")
+        for name in ("max_pitch_rate", "max_pitch_reading", "call_timeout_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"safety: {name} must be a finite number >= 0 (0: off), got {v}")
 
     @property
     def voltage_limit(self) -> float:
@@ -125,6 +150,43 @@ class StuckDetector:
                 f"varied (std {np.std(self._run):.1f} V >= {self.voltage_std} V)")
 
 
+class PlausibilityCheck:
+    """Raises :class:`ImplausibleReading` for a pitch no plant can produce.
+
+    Two tests per reading: ``|pitch| <= max_reading`` [rad] (the beam's travel), and, against
+    the previous reading, ``|pitch - prev| <= max_rate * (stamp - prev_stamp) + slack`` with
+    ``slack`` four encoder counts, 0.5 deg (quantisation and sensor noise: two readings of a
+    beam at rest can differ by two counts, and a fake clock puts them 0 s apart). :meth:`reset` forgets the previous
+    reading (after a pause the beam moved unobserved; the gap in the stamps covers it anyway).
+    """
+
+    SLACK = 4 * 2.0 * math.pi / 2880  # four counts of the pitch encoder [rad]
+
+    def __init__(self, max_rate: float, max_reading: float):
+        self.max_rate = float(max_rate)
+        self.max_reading = float(max_reading)
+        self.reset()
+
+    def reset(self) -> None:
+        self._prev = None
+
+    def update(self, pitch: float, stamp: float) -> None:
+        if self.max_reading > 0 and abs(pitch) > self.max_reading:
+            raise ImplausibleReading(
+                f"pitch reading {math.degrees(pitch):.2f} deg is outside the beam's travel "
+                f"(|pitch| <= {math.degrees(self.max_reading):.0f} deg): encoder fault or slip")
+        if self.max_rate > 0 and self._prev is not None:
+            prev_pitch, prev_stamp = self._prev
+            dt = max(float(stamp) - float(prev_stamp), 0.0)
+            jump = abs(pitch - prev_pitch)
+            if jump > self.max_rate * dt + self.SLACK:
+                raise ImplausibleReading(
+                    f"pitch jumped {math.degrees(jump):.2f} deg in {dt * 1e3:.0f} ms "
+                    f"({math.degrees(prev_pitch):.2f} -> {math.degrees(pitch):.2f} deg; the beam moves "
+                    f"at most {self.max_rate:g} rad/s): encoder slip or glitch")
+        self._prev = (float(pitch), float(stamp))
+
+
 def describe_exit(exc: BaseException | None) -> str:
     """The reason a run ended, for the event log."""
     if exc is None:
@@ -138,44 +200,109 @@ def describe_exit(exc: BaseException | None) -> str:
     return f"exception {type(exc).__name__}: {exc}"
 
 
-def safe_stop(backend, events, reason: str) -> list[str]:
-    """0 V, amplifier disabled, device closed, in that order; each logged. Returns the steps
-    that failed (each still attempted)."""
-    failed = []
-    steps = (("0 V written", lambda: backend.write_voltage(0.0)),
-             ("amplifier disabled", backend.disable),
-             ("device closed", backend.close))
-    events("safe_stop", level=logging.WARNING if reason != "normal end" else logging.INFO, reason=reason)
-    for name, fn in steps:
+SHUTDOWN_STEPS = ("0 V written", "amplifier disabled", "device closed")
+"""The safe stop's steps, in order (``amplifier disabled`` is the backend's ``disable``:
+amplifier off, 0 V, watchdog stopped)."""
+_HELD_SIGNALS = tuple(s for s in (getattr(signal, "SIGINT", None), getattr(signal, "SIGTERM", None))
+                      if s is not None)
+
+
+@contextlib.contextmanager
+def hold_signals():
+    """Ctrl-C (SIGINT) and SIGTERM are recorded and dropped while inside; the previous handlers
+    come back on exit. Yields the list of the signal numbers that arrived. Outside the main
+    thread (where Python cannot set handlers) it holds nothing."""
+    arrived: list[int] = []
+    old = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in _HELD_SIGNALS:
+            try:
+                old[sig] = signal.signal(sig, lambda signum, frame: arrived.append(signum))
+            except (ValueError, OSError):  # pragma: no cover - a platform without it
+                pass
+    try:
+        yield arrived
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+
+
+def _quiet(events, *args, **fields) -> None:
+    """``events(*args, **fields)``, swallowing any failure (a full disk must not stop the
+    shutdown; the ``logging`` mirror gets a line if it can)."""
+    try:
+        events(*args, **fields)
+    except BaseException as err:  # noqa: BLE001 - nothing may escape the stop sequence
         try:
-            fn()
-            events("shutdown", step=name)
-        except Exception as err:  # keep going: the next step may still make the device safe
-            failed.append(name)
-            events("shutdown_failed", level=logging.ERROR, step=name, error=repr(err))
-    return failed
+            log.error("event log write failed during shutdown: %r (event %s)", err, args[:1])
+        except BaseException:  # noqa: BLE001
+            pass
+
+
+def safe_stop(backend, events, reason: str) -> list[str]:
+    """0 V, amplifier disabled, device closed, in that order; returns the steps that failed.
+
+    Every step is attempted whatever the previous one did: any exception is caught
+    (``KeyboardInterrupt`` and ``SystemExit`` included), and a second Ctrl-C or a SIGTERM
+    during the sequence is held and ignored (:func:`hold_signals`). A hung call is bounded by
+    the backend's deadline (:class:`~aero_jax.hardware.backend.TimedBackend`). The log is
+    written after all the actions, and a failing log write is swallowed.
+    """
+    actions = (lambda: backend.write_voltage(0.0), backend.disable, backend.close)
+    outcome = []
+    with hold_signals() as arrived:
+        for name, fn in zip(SHUTDOWN_STEPS, actions):
+            try:
+                fn()
+                outcome.append((name, None))
+            except BaseException as err:  # noqa: BLE001 - keep going: the next step may still make it safe
+                outcome.append((name, err))
+        _quiet(events, "safe_stop", level=logging.WARNING if reason != "normal end" else logging.INFO,
+               reason=reason)
+        for name, err in outcome:
+            if err is None:
+                _quiet(events, "shutdown", step=name)
+            else:
+                _quiet(events, "shutdown_failed", level=logging.ERROR, step=name, error=repr(err))
+        if arrived:
+            _quiet(events, "signal_ignored", level=logging.WARNING,
+                   signals=[signal.Signals(s).name for s in arrived], note="during the safe stop")
+    return [name for name, err in outcome if err is not None]
 
 
 class DeferInterrupt:
-    """Hold Ctrl-C (SIGINT) during a critical section (the checkpoint write), then raise it.
+    """Hold Ctrl-C (SIGINT) and SIGTERM over a critical section, then deliver the first one.
 
-    The checkpoint is atomic either way; this only avoids throwing away an update that is a
-    few milliseconds from being saved. Outside the main thread it does nothing.
+    Used over the PPO update, the checkpoint and the metrics line together: the jitted update
+    is never torn down mid-call (an interrupt inside XLA's compile ended in a segfault), and
+    the checkpoint and ``metrics.jsonl`` always agree. On exit the first held signal goes to
+    the handler that was there before (SIGINT's default raises ``KeyboardInterrupt``; SIGTERM
+    without a Python handler becomes ``SystemExit(143)``). Outside the main thread it does
+    nothing.
     """
 
     def __enter__(self):
-        self._pending = False
-        self._old = None
+        self.pending: int | None = None
+        self._old = {}
         if threading.current_thread() is threading.main_thread():
-            self._old = signal.signal(signal.SIGINT, self._handler)
+            for sig in _HELD_SIGNALS:
+                self._old[sig] = signal.signal(sig, self._handler)
         return self
 
     def _handler(self, signum, frame):
-        self._pending = True
+        if self.pending is None:
+            self.pending = signum
 
     def __exit__(self, exc_type, exc, tb):
-        if self._old is not None:
-            signal.signal(signal.SIGINT, self._old)
-        if self._pending and exc_type is None:
+        for sig, handler in self._old.items():
+            signal.signal(sig, handler)
+        if self.pending is None or exc_type is not None:
+            return False
+        handler = self._old.get(self.pending)
+        if callable(handler):
+            handler(self.pending, None)  # raises (KeyboardInterrupt, the CLI's SystemExit)
+        if self.pending == getattr(signal, "SIGINT", None):
             raise KeyboardInterrupt
-        return False
+        if handler == signal.SIG_IGN:
+            return False
+        raise SystemExit(128 + self.pending)

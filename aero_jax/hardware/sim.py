@@ -20,7 +20,10 @@ What makes it a *hardware* twin rather than the training model:
   read within ``watchdog_timeout`` s while the amplifier is enabled, the drive drops to 0 V,
   the amplifier is disabled and the next read raises ``WatchdogExpired``;
 * fault injection (:class:`Faults`): a dropped read, stale reads, a stuck encoder, stalls that
-  overrun the period.
+  overrun the period, a device that stops answering (every call hangs), a permanent encoder
+  slip, an amplifier that trips (read back as on the HIL card's fault input), and a full disk
+  under the logs (``Faults.log_fail_at``, applied by :class:`~aero_jax.hardware.logs.DiskFull`).
+  :func:`parse_fault` maps the command line's ``--fault NAME[@READ]`` onto them.
 """
 
 from __future__ import annotations
@@ -28,10 +31,11 @@ from __future__ import annotations
 import collections
 import dataclasses
 import math
+import threading
 
 import numpy as np
 
-from aero_jax.hardware.backend import Reading, SensorReadError, WatchdogExpired
+from aero_jax.hardware.backend import AmplifierFault, Reading, SensorReadError, WatchdogExpired
 from aero_jax.task.plant import Aero2Params
 
 COUNTS_PER_REV = 2880
@@ -59,7 +63,10 @@ class NumpyPlant:
         self._rotor_in = float(p.kt) / float(p.Rm) / jeq  # (kt/Rm) / Jeq
         self._km = float(p.km)
         self._kd = float(p.kd) / jeq
-        self._thrust = float(p.Dt) * float(p.kt_p) * (1.0 + float(p.reverse_thrust_ratio)) / float(p.Jp)
+        self._thrust = (float(p.Dt) * float(p.thrust_scale) * float(p.kt_p)
+                        * (1.0 + float(p.reverse_thrust_ratio)) / float(p.Jp))
+        self.dead_zone = float(p.dead_zone)
+        self._friction = float(p.pitch_friction) / float(p.Jp)  # speed lost per second [rad/s^2]
         self._damp = float(p.Dp) / float(p.Jp)
         self._grav = float(p.Mb) * float(p.g) * float(p.Dm) / float(p.Jp)
         self.end_stop = float(p.end_stop)
@@ -98,21 +105,41 @@ class NumpyPlant:
                 theta_dot = -self.restitution * theta_dot
         return theta, theta_dot, rotor
 
+    def effective_voltage(self, voltage):
+        """``plant.effective_voltage``: the motor dead band."""
+        return math.copysign(max(abs(voltage) - self.dead_zone, 0.0), voltage) if voltage else 0.0
+
+    def friction_projection(self, before, x, h):
+        """``plant.apply_pitch_friction``: Coulomb friction after a frictionless sub-step."""
+        if self._friction <= 0.0:
+            return x
+        theta, theta_dot, rotor = x
+        speed = max(abs(theta_dot) - self._friction * h, 0.0)
+        if speed == 0.0 and before[1] == 0.0:
+            theta = before[0]  # stuck: the beam did not break away
+        return theta, math.copysign(speed, theta_dot), rotor
+
+    def substep(self, x, voltage, h):
+        """One sub-step: RK4, pitch friction, end stop (``plant.step``'s order)."""
+        return self.end_stop_projection(self.friction_projection(x, self.rk4(x, voltage, h), h))
+
     def integrate(self, x, voltage, duration):
         """Advance ``x`` by ``duration`` [s] at constant ``voltage`` [V], sub-steps of about
         ``dt / substeps`` (exactly ``plant.step`` when ``duration == dt``)."""
         h_nominal = self.dt / self.substeps
         n = max(1, int(round(duration / h_nominal)))
         h = duration / n
+        voltage = self.effective_voltage(voltage)
         for _ in range(n):
-            x = self.end_stop_projection(self.rk4(x, voltage, h))
+            x = self.substep(x, voltage, h)
         return x
 
     def step(self, x, voltage):
         """``plant.step``: one sample time ``dt`` under a zero-order-held ``voltage`` [V]."""
         h = self.dt / self.substeps
+        voltage = self.effective_voltage(voltage)
         for _ in range(self.substeps):
-            x = self.end_stop_projection(self.rk4(x, voltage, h))
+            x = self.substep(x, voltage, h)
         return x
 
 
@@ -148,9 +175,66 @@ class Faults:
     """From this read, ``overrun_count`` reads stall the clock by ``overrun_s`` [s]."""
     overrun_count: int = 1
     overrun_s: float = 0.25
+    hang_from: int | None = None
+    """From this read on, every call (this read included, and the shutdown's) blocks for
+    ``hang_s`` [s] of wall time or until :meth:`SimBackend.release`: a device that stopped
+    answering."""
+    hang_s: float = 3600.0
+    slip_at: int | None = None
+    """From this read on, the encoder reads ``slip_rad`` more than the beam's angle (a
+    permanent slip of the encoder disc or a miscount burst)."""
+    slip_rad: float = math.radians(60.0)
+    amp_fault_at: int | None = None
+    """At this read the amplifier trips (drive to 0 V, amplifier off) and reports its fault."""
+    log_fail_at: int | None = None
+    """After this many transition rows every write to both logs fails with ENOSPC (a full
+    disk); not a backend fault: :class:`~aero_jax.hardware.logs.DiskFull` applies it."""
 
     def active(self, start, count, k) -> bool:
         return start is not None and start <= k < start + count
+
+
+FAULT_NAMES = {
+    "drop": "a failed read (SensorReadError)",
+    "stale": "3 reads return the previous sample (StaleReadError)",
+    "stuck": "the encoder freezes (StuckSensorError once the drive varies)",
+    "overrun": "10 reads stall 0.25 s each (OverrunLimitExceeded)",
+    "watchdog": "one 0.8 s stall with the amplifier on (WatchdogExpired)",
+    "hang": "every call from then on blocks (BackendTimeout; the shutdown's calls time out too)",
+    "slip": "the encoder slips +60 deg for good (ImplausibleReading)",
+    "amp": "the amplifier trips and reports a fault (AmplifierFault)",
+    "logfail": "both logs fail with ENOSPC after READ transition rows (the run stops safely)",
+}
+"""The faults ``--fault NAME[@READ]`` can inject into the twin, and what each does."""
+DEFAULT_FAULT_READ = 20
+"""The read number of ``--fault NAME`` without ``@READ`` (2 s into the run)."""
+
+
+def parse_fault(text: str, faults: Faults | None = None) -> Faults:
+    """``faults`` (default: none) with ``NAME[@READ]`` added; ``READ``: the read number (one
+    per 0.1 s period, 0 = the first read after open). Raises ``ValueError`` naming the valid
+    names."""
+    faults = faults or Faults()
+    name, _, at = str(text).partition("@")
+    name = name.strip().lower()
+    if name not in FAULT_NAMES:
+        raise ValueError(f"--fault: unknown fault {name!r} in {text!r}; valid: {', '.join(FAULT_NAMES)} "
+                         f"(as NAME or NAME@READ)")
+    if at:
+        try:
+            k = int(at)
+        except ValueError:
+            k = -1
+        if k < 0:
+            raise ValueError(f"--fault: READ in {text!r} must be an integer >= 0 (the read number)")
+    else:
+        k = DEFAULT_FAULT_READ
+    fields = {"drop": dict(drop_read_at=k), "stale": dict(stale_from=k, stale_count=3),
+              "stuck": dict(stuck_from=k), "overrun": dict(overrun_from=k, overrun_count=10, overrun_s=0.25),
+              "watchdog": dict(overrun_from=k, overrun_count=1, overrun_s=0.8),
+              "hang": dict(hang_from=k), "slip": dict(slip_at=k), "amp": dict(amp_fault_at=k),
+              "logfail": dict(log_fail_at=k)}[name]
+    return dataclasses.replace(faults, **fields)
 
 
 @dataclasses.dataclass
@@ -211,10 +295,15 @@ class SimBackend:
         self._last_reading = None
         self._stuck_counts = None
         self._zero = 0.0
+        self._hanging = False
+        self._release = threading.Event()
+        self.amp_fault = False
+        """The amplifier tripped (``Faults.amp_fault_at``); cleared by ``enable``."""
 
     # --- protocol -----------------------------------------------------------------------
 
     def open(self) -> None:
+        self._hang("open")
         self._record("open", None)
         self._t = self.clock.now()
         self.is_open = True
@@ -223,6 +312,7 @@ class SimBackend:
         self._record("zero_encoder", None)
 
     def enable(self) -> None:
+        self._hang("enable")
         self._require_open()
         self._advance_to(self.clock.now())
         if self.config.watchdog_timeout > 0:
@@ -230,6 +320,7 @@ class SimBackend:
             self.watchdog_running = True
             self._last_reload = self.clock.now()
         self.amp_enabled = True
+        self.amp_fault = False
         self._record("enable", None)
 
     def read(self) -> Reading:
@@ -237,6 +328,9 @@ class SimBackend:
         k = self.n_reads
         self.n_reads += 1
         f = self.config.faults
+        if f.hang_from is not None and k >= f.hang_from:
+            self._hanging = True
+        self._hang("read")
         if f.active(f.overrun_from, f.overrun_count, k):
             self.clock.stall(f.overrun_s)
         now = self.clock.now()
@@ -244,6 +338,15 @@ class SimBackend:
         if self.watchdog_expired:
             self._record("read", "watchdog expired")
             raise WatchdogExpired(f"sim: watchdog expired ({self.config.watchdog_timeout} s without a read)")
+        if f.amp_fault_at is not None and k == f.amp_fault_at and self.amp_enabled:
+            self._applied = 0.0  # what a tripped amplifier does: its output stage turns off
+            self._pending.clear()
+            self.amp_enabled = False
+            self.amp_fault = True
+            self._record("amp_fault", None)
+        if self.amp_fault:  # the read-back of the amplifier's fault input, as QuanserBackend's
+            self._record("read", "amplifier fault")
+            raise AmplifierFault("sim: the amplifier reports a fault (it turned itself off)")
         if f.drop_read_at is not None and k == f.drop_read_at:
             self._record("read", "dropped")
             raise SensorReadError(f"sim: injected failed read at read {k}")
@@ -252,7 +355,7 @@ class SimBackend:
             return self._last_reading
         if self.watchdog_running:
             self._last_reload = now
-        counts, pitch = self._measure()
+        counts, pitch = self._measure(f.slip_rad if f.slip_at is not None and k >= f.slip_at else 0.0)
         if f.stuck_from is not None and k >= f.stuck_from:
             if self._stuck_counts is None:
                 self._stuck_counts = (counts, pitch)
@@ -262,18 +365,24 @@ class SimBackend:
         return reading
 
     def write_voltage(self, voltage: float) -> None:
+        self._hang("write_voltage")
         self._require_open()
         self._set_voltage(float(voltage))
 
     def disable(self) -> None:
+        """Amplifier off first (then nothing can drive the motors whatever follows), then 0 V,
+        then the watchdog stopped: Quanser's order in :class:`QuanserBackend`."""
+        self._hang("disable")
         if not self.is_open:
             return
-        self._set_voltage(0.0)
+        self._advance_to(self.clock.now())
         self.amp_enabled = False
+        self._set_voltage(0.0)
         self.watchdog_running = False
         self._record("disable", None)
 
     def close(self) -> None:
+        self._hang("close")
         if self.is_open:
             self._advance_to(self.clock.now())
         self.is_open = False
@@ -282,6 +391,15 @@ class SimBackend:
         self._record("close", None)
 
     # --- internals ----------------------------------------------------------------------
+
+    def release(self) -> None:
+        """End an injected hang (tests: let the abandoned calls return)."""
+        self._release.set()
+
+    def _hang(self, what):
+        if self._hanging and not self._release.is_set():
+            self._record(what, "hanging")
+            self._release.wait(self.config.faults.hang_s)
 
     @property
     def drive(self) -> float:
@@ -342,8 +460,8 @@ class SimBackend:
             break
         self._integrate(t_end)
 
-    def _measure(self):
-        theta = self.state[0] - self._zero
+    def _measure(self, slip: float = 0.0):
+        theta = self.state[0] - self._zero + slip
         if self.config.sensor_noise_std > 0.0:
             theta += float(self._rng.normal(0.0, self.config.sensor_noise_std))
         if not self.config.quantize:

@@ -18,7 +18,17 @@ One iteration, as SB3's ``learn`` loop does it with one environment, and as
    truncation: SB3's timeout bootstrap, issue #633);
 4. the train state (params, Adam state, keys, host RNG, history) is checkpointed atomically
    (:class:`aero_jax.sweep.checkpoint.Checkpointer`), so a crash loses at most the current rollout
-   and ``--resume`` continues from the last completed update.
+   and ``--resume`` continues from the last completed update. The update, the checkpoint and
+   the metrics line form one section over which Ctrl-C and SIGTERM are held
+   (:class:`~aero_jax.hardware.safety.DeferInterrupt`): an interrupt never tears down the jitted
+   call (inside XLA's compile that was a segfault) and never separates the checkpoint from its
+   ``metrics.jsonl`` line.
+
+What was logged is what happened: each checkpoint records how far ``transitions.csv`` had got;
+a resume (or a fresh start over a run that never reached its first checkpoint) moves the rows
+after that point, those of the abandoned attempt, to ``transitions.abandoned.csv``
+(:func:`~aero_jax.hardware.logs.set_aside_after`, logged as ``transitions_set_aside``), and
+rewrites ``metrics.jsonl`` from the checkpoint's history.
 
 Output directory: ``run.json`` (what was run), ``checkpoints/``, ``transitions.csv`` (every
 period), ``events.jsonl``, ``metrics.jsonl`` (one line per update), ``evals/eval_NNNNNN.npz``
@@ -42,18 +52,18 @@ import jax.numpy as jnp
 import numpy as np
 
 from aero_jax.task import env as env_lib
+from aero_jax.task import evaluation
 from aero_jax.learner import networks, ppo
+from aero_jax.sweep import paper, report
 from aero_jax.sweep.checkpoint import Checkpointer, atomic_write_json, atomic_write_text
 from aero_jax.hardware.device_eval import run_device_eval
 from aero_jax.hardware.host_env import Device, HostEnv
-from aero_jax.hardware.logs import EventLog, TransitionLog
-from aero_jax.hardware.plots import PAPER_REAL_SYSTEM, plot_learning_curve, plot_trace
+from aero_jax.hardware.logs import DiskFull, EventLog, TransitionLog, close_quietly, set_aside_after
+from aero_jax.hardware.plots import plot_learning_curve
 from aero_jax.hardware.policy_np import NumpyPolicy, to_numpy
 from aero_jax.hardware.safety import DeferInterrupt, SafetyConfig
 
 log = logging.getLogger("aero_jax.hardware")
-
-THRESHOLD_DEG = 4.0
 
 
 # --------------------------------------------------------------------------------------
@@ -68,22 +78,14 @@ def host_update(config: ppo.PPOConfig, params, opt_state, obs, actions, rewards,
 
     ``obs, final_obs: [T, 3]``, ``actions: [T, 1]`` (unclipped), ``rewards, voltage: [T]``,
     ``terminated, truncated: [T]`` bool, ``last_obs: [3]``. The post-processing is
-    ``ppo.collect_rollout``'s: values and log-probs under the collecting ``params`` and the
-    timeout bootstrap. Returns ``(params, opt_state, aux, stats)``.
+    ``ppo.collect_rollout``'s (:func:`aero_jax.learner.ppo.finish_rollout`: values and log-probs
+    under the collecting ``params``, the timeout bootstrap; the host does not keep the means, so
+    they are recomputed here with the same params). Returns ``(params, opt_state, aux, stats)``.
     """
-    means = networks.action_mean(params, obs)
-    final_values = networks.value(params, final_obs)
-    rewards = rewards + config.gamma * final_values * truncated
-    rollout = ppo.Rollout(
-        obs=obs, actions=actions, log_probs=networks.log_prob(params, means, actions),
-        values=networks.value(params, obs), rewards=rewards, dones=terminated | truncated,
-        voltage=voltage)
-    last_value = networks.value(params, last_obs)
+    rollout, last_value = ppo.finish_rollout(config, params, obs, actions, networks.action_mean(params, obs),
+                                             rewards, terminated, truncated, final_obs, voltage, last_obs)
     new_params, new_opt, aux = ppo.ppo_update(config, params, opt_state, rollout, last_value, key)
-    leaves = jax.tree.leaves(new_params) + list(aux.values())
-    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
-    stats = {"rollout_reward": jnp.mean(rollout.rewards), "rollout_voltage": jnp.mean(jnp.abs(voltage)),
-             "episodes": jnp.sum(rollout.dones), "finite": finite}
+    stats = {**ppo.rollout_stats(rollout), "finite": ppo.all_finite(new_params, aux)}
     return new_params, new_opt, aux, stats
 
 
@@ -115,6 +117,8 @@ class TrainSetup:
     """The run's name in summary.json (``arm``)."""
     backend_info: dict = dataclasses.field(default_factory=dict)
     """Recorded in run.json (backend name, sim config, ...)."""
+    log_fault: DiskFull | None = None
+    """Fault injection: both logs fail with ENOSPC (``--fault logfail@N``)."""
 
     @property
     def env_params(self):
@@ -142,13 +146,73 @@ def _template(config: ppo.PPOConfig):
             "key": np.zeros(2, np.uint32)}
 
 
+def read_run_file(run_file) -> dict:
+    """``run.json`` of a hardware run, checked: ``ValueError`` naming the file if it is not
+    JSON or lacks ``spec`` / ``config``."""
+    run_file = Path(run_file)
+    try:
+        run = json.loads(run_file.read_text())
+        config = config_from_json(run["config"])
+        spec = run["spec"]
+        if not isinstance(spec, dict) or "preset" not in spec:
+            raise KeyError("spec.preset")
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise ValueError(f"{run_file}: not a readable hardware run record ({type(err).__name__}: "
+                         f"{str(err).splitlines()[0] if str(err) else err!r})") from err
+    return {**run, "config_obj": config}
+
+
 def load_run_policy(run_dir) -> tuple[dict, dict, ppo.PPOConfig]:
-    """The policy params of a hardware run's latest checkpoint, its ``spec`` and config."""
+    """The policy params of a hardware run's latest checkpoint, its ``spec`` and config.
+    Raises ``ValueError`` for a damaged ``run.json`` (and, from the checkpointer, for a damaged
+    checkpoint), ``FileNotFoundError`` if the run has no checkpoint yet."""
     run_dir = Path(run_dir)
-    run = json.loads((run_dir / "run.json").read_text())
-    config = config_from_json(run["config"])
+    run = read_run_file(run_dir / "run.json")
+    config = run["config_obj"]
     tree, _ = Checkpointer(run_dir / "checkpoints").restore(_template(config))
     return to_numpy(tree["params"]), run["spec"], config
+
+
+CLEAN_END_FILE = "transitions.clean_end.json"
+"""Written when a session ends normally: ``{"step", "bytes"}`` of ``transitions.csv`` then."""
+
+
+def _kept_bytes(out: Path, meta: dict | None) -> int:
+    """How much of ``transitions.csv`` the run continues from: what the latest checkpoint
+    recorded, or more if the session after it ended cleanly (0: no checkpoint)."""
+    if meta is None:
+        return 0
+    keep = int(meta.get("transitions_bytes", 0) or 0)
+    if "transitions_bytes" not in meta:  # a checkpoint from before this was recorded
+        return (out / "transitions.csv").stat().st_size if (out / "transitions.csv").is_file() else 0
+    try:
+        clean = json.loads((out / CLEAN_END_FILE).read_text())
+        if int(clean["step"]) == int(meta["step"]):
+            keep = max(keep, int(clean["bytes"]))
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    return keep
+
+
+def validate_setup(setup: TrainSetup) -> dict | None:
+    """Check ``setup`` against what is already in ``setup.out`` before anything is written;
+    returns the latest checkpoint's metadata (None: a fresh start). Raises ``ValueError``
+    (``FileExistsError`` for a checkpoint without ``resume``), one line naming the path."""
+    out = Path(setup.out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out}: exists and is not a directory; choose a directory")
+    if setup.steps <= 0:
+        raise ValueError(f"--steps must be a positive number of training steps, got {setup.steps}")
+    meta = Checkpointer(out / "checkpoints").latest() if out.is_dir() else None
+    if meta is not None and not setup.resume:
+        raise FileExistsError(f"{out}: holds a checkpoint at step {meta['step']}; pass --resume to "
+                              f"continue it or choose another --out")
+    if setup.resume and meta is not None:
+        run = read_run_file(out / "run.json")
+        if run["spec"] != setup.spec:
+            raise ValueError(f"{out / 'run.json'}: --resume with another formulation ({setup.spec}) "
+                             f"than the run's ({run['spec']})")
+    return meta
 
 
 def _f(x):
@@ -156,7 +220,7 @@ def _f(x):
     return x if math.isfinite(x) else None
 
 
-def steps_to_threshold(history: list[dict], threshold: float = THRESHOLD_DEG):
+def steps_to_threshold(history: list[dict], threshold: float = evaluation.THRESHOLD_DEG):
     evals = [h for h in history if h.get("eval_step", -1) >= 0 and h.get("eval_deviation") is not None]
     if not evals:
         return None
@@ -180,7 +244,7 @@ def write_outputs(out: Path, history: list[dict], setup_label: str, steps: int, 
         "model_voltage": last.get("model_voltage"),
         "safety_stops": int(sum(h.get("safety_stops", 0) for h in history)),
         "overruns": history[-1].get("overruns_total", 0) if history else 0,
-        "paper_real_system": PAPER_REAL_SYSTEM,
+        "paper_real_system": paper.REAL_SYSTEM,
         **extra,
     }
     atomic_write_json(out / "summary.json", summary)
@@ -190,9 +254,11 @@ def write_outputs(out: Path, history: list[dict], setup_label: str, steps: int, 
         npz = out / "evals" / f"eval_{last['eval_step']:07d}.npz"
         if npz.is_file():
             tr = np.load(npz)
-            plot_trace(out / "trace.png", tr["theta"], tr["target"], tr["voltage"],
-                       title=f"{setup_label}, evaluation at {last['eval_step']:,} steps: "
-                             f"{last['eval_deviation']:.2f} deg, {last['eval_voltage']:.2f} V")
+            trace = evaluation.EvalTrace(theta=tr["theta"], target=tr["target"], voltage=tr["voltage"],
+                                         crashed=tr.get("crashed"))
+            report.plot_trace(trace, out / "trace.png",
+                              f"{setup_label}, evaluation at {last['eval_step']:,} steps: "
+                              f"{last['eval_deviation']:.2f} deg, {last['eval_voltage']:.2f} V")
     return summary
 
 
@@ -204,11 +270,11 @@ def write_outputs(out: Path, history: list[dict], setup_label: str, steps: int, 
 def train(backend, clock, setup: TrainSetup) -> dict:
     """Train on ``backend`` (opened here) with ``clock``; returns the summary dict."""
     out = Path(setup.out)
+    meta = validate_setup(setup)  # before anything is written
     out.mkdir(parents=True, exist_ok=True)
     config = setup.config
     T = config.n_steps
     ck = Checkpointer(out / "checkpoints")
-    events = EventLog(out / "events.jsonl", clock)
     run_file = out / "run.json"
     wall0 = time.perf_counter()
 
@@ -218,22 +284,24 @@ def train(backend, clock, setup: TrainSetup) -> dict:
     wall_before = 0.0
     device_before = 0.0  # device time of earlier sessions of this run [s]
     clock0 = clock.now()
-    meta = ck.latest()
-    if meta is not None and not setup.resume:
-        raise FileExistsError(f"{out}: holds a checkpoint at step {meta['step']}; pass --resume to "
-                              f"continue it or choose another --out")
+    # The rows after the last checkpoint belong to an attempt that is abandoned now, unless
+    # that attempt ended cleanly after it (its closing rows are then part of the record).
+    moved = set_aside_after(out / "transitions.csv", _kept_bytes(out, meta))
+    events = EventLog(out / "events.jsonl", clock, fault=setup.log_fault)
+    if moved:
+        events("transitions_set_aside", rows=moved, to="transitions.abandoned.csv",
+               after_step=(meta or {}).get("step", 0))
     if setup.resume and meta is not None:
-        run = json.loads(run_file.read_text())
-        if run["spec"] != setup.spec:
-            raise ValueError(f"{run_file}: --resume with another formulation ({setup.spec}) than the "
-                             f"run's ({run['spec']})")
-        config = config_from_json(run["config"])
+        config = read_run_file(run_file)["config_obj"]
         T = config.n_steps
         tree, meta = ck.restore(_template(config))
         params, opt_state, key = tree["params"], tree["opt_state"], jnp.asarray(tree["key"])
         iteration, history, wall_before = meta["iteration"], meta["history"], meta.get("wall_s", 0.0)
         device_before = meta.get("device_time_s", 0.0)
         rng.bit_generator.state = meta["rng"]
+        # The checkpoint's history is the record: a line appended after it (none should be,
+        # the two are written in one deferred section) or one missing goes now.
+        atomic_write_text(out / "metrics.jsonl", "".join(json.dumps(h) + "\n" for h in history))
         events("resume", iteration=iteration, steps=meta["step"])
     else:
         key = jax.random.PRNGKey(setup.seed)
@@ -248,7 +316,7 @@ def train(backend, clock, setup: TrainSetup) -> dict:
             "safety": dataclasses.asdict(setup.safety), "label": setup.label,
             "init_from": setup.init_from, "backend": setup.backend_info,
         })
-    label = setup.label or json.loads(run_file.read_text()).get("label", "")
+    label = setup.label or read_run_file(run_file).get("label", "")
     n_iter = math.ceil(setup.steps / T)
     env_params = setup.env_params
     dt = float(env_params.plant.dt)
@@ -264,7 +332,7 @@ def train(backend, clock, setup: TrainSetup) -> dict:
         events.close()
         return finish()
 
-    transitions = TransitionLog(out / "transitions.csv")
+    transitions = TransitionLog(out / "transitions.csv", fault=setup.log_fault)
     device = Device(backend, clock, setup.safety, transitions, events, period=dt)
     policy = NumpyPolicy(to_numpy(params))
     obs_buf = np.zeros((T, 3), np.float32)
@@ -280,12 +348,11 @@ def train(backend, clock, setup: TrainSetup) -> dict:
             obs = train_env.start_episode(settle=None)  # the beam rests where it was zeroed
             for it in range(iteration, n_iter):
                 t_iter = time.perf_counter()
-                steps_before, steps_after = it * T, (it + 1) * T
-                # EvalCallback fires inside collect_rollouts: the policy evaluated at step k is
-                # the one collecting the rollout that contains step k (as ppo.ppo_iteration).
-                eval_step = (steps_after // config.eval_freq) * config.eval_freq
+                steps_before = it * T
+                # EvalCallback's timing, as ppo.ppo_iteration has it.
+                steps_after, eval_step, has_eval = ppo.eval_callback_step(config, it)
                 entry = {"iteration": it, "steps": steps_after, "eval_step": -1}
-                if eval_step > steps_before:
+                if has_eval:
                     ev = run_device_eval(device, env_params, policy, iteration=it)
                     ev.save(out / "evals" / f"eval_{eval_step:07d}.npz")
                     model = jax.device_get(_model_eval(params, env_params))
@@ -313,36 +380,44 @@ def train(backend, clock, setup: TrainSetup) -> dict:
                     else:
                         obs = res.obs
                 device.pause("ppo update")
-                t_update = time.perf_counter()
-                key, k_update = jax.random.split(key)
-                params, opt_state, aux, stats = host_update(
-                    config, params, opt_state, obs_buf, act_buf, rew_buf, term_buf, trunc_buf,
-                    final_buf, volt_buf, obs, k_update)
-                aux, stats = jax.device_get((aux, stats))
-                if not bool(stats["finite"]):
-                    raise FloatingPointError(f"PPO update {it} produced non-finite parameters or "
-                                             f"losses; the last finite state is checkpointed")
-                policy = NumpyPolicy(to_numpy(params))
-                entry.update({k: float(v) for k, v in aux.items()})
-                entry.update(rollout_reward=float(stats["rollout_reward"]),
-                             rollout_voltage=float(stats["rollout_voltage"]),
-                             episodes=int(stats["episodes"]), safety_stops=device.safety_stops - stops_before,
-                             overruns_total=device.ticker.overruns_total,
-                             update_s=round(time.perf_counter() - t_update, 3),
-                             iteration_s=round(time.perf_counter() - t_iter, 3))
-                history.append({k: (_f(v) if isinstance(v, float) else v) for k, v in entry.items()})
+                transitions.sync()
+                rows_bytes = transitions.tell()  # the rows this checkpoint continues from
+                # One section with Ctrl-C and SIGTERM held: the jitted update (never torn down
+                # mid-compile), the checkpoint, the metrics line. A signal is delivered after.
                 with DeferInterrupt():
+                    t_update = time.perf_counter()
+                    key, k_update = jax.random.split(key)
+                    params, opt_state, aux, stats = host_update(
+                        config, params, opt_state, obs_buf, act_buf, rew_buf, term_buf, trunc_buf,
+                        final_buf, volt_buf, obs, k_update)
+                    aux, stats = jax.device_get((aux, stats))
+                    if not bool(stats["finite"]):
+                        raise FloatingPointError(f"PPO update {it} produced non-finite parameters or "
+                                                 f"losses; the last finite state is checkpointed")
+                    policy = NumpyPolicy(to_numpy(params))
+                    entry.update({k: float(v) for k, v in aux.items()})
+                    entry.update(rollout_reward=float(stats["rollout_reward"]),
+                                 rollout_voltage=float(stats["rollout_voltage"]),
+                                 episodes=int(stats["episodes"]),
+                                 safety_stops=device.safety_stops - stops_before,
+                                 overruns_total=device.ticker.overruns_total,
+                                 update_s=round(time.perf_counter() - t_update, 3),
+                                 iteration_s=round(time.perf_counter() - t_iter, 3))
+                    history.append({k: (_f(v) if isinstance(v, float) else v) for k, v in entry.items()})
                     ck.save(steps_after, {"params": params, "opt_state": opt_state, "key": key}, {
                         "iteration": it + 1, "history": history, "rng": rng.bit_generator.state,
                         "wall_s": wall_before + time.perf_counter() - wall0,
-                        "device_time_s": device_before + clock.now() - clock0})
-                with open(out / "metrics.jsonl", "a") as fh:
-                    fh.write(json.dumps(history[-1]) + "\n")
+                        "device_time_s": device_before + clock.now() - clock0,
+                        "transitions_bytes": rows_bytes})
+                    with open(out / "metrics.jsonl", "a") as fh:
+                        fh.write(json.dumps(history[-1]) + "\n")
                 if (it + 1) % 10 == 0 or it + 1 == n_iter:
                     last_eval = next((h for h in reversed(history) if h["eval_step"] >= 0), {})
                     log.info("iteration %d/%d, %d steps, last eval %s deg", it + 1, n_iter, steps_after,
                              last_eval.get("eval_deviation"))
+        # A clean end: the rows after the last checkpoint (the safe stop's) are not abandoned.
+        transitions.sync()
+        atomic_write_json(out / CLEAN_END_FILE, {"step": len(history) * T, "bytes": transitions.tell()})
     finally:
-        transitions.close()
-        events.close()
+        close_quietly(transitions, events)
     return finish()

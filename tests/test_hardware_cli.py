@@ -1,0 +1,175 @@
+"""Issue 16 part 3: the command line's bad inputs and its fault rehearsal on the twin.
+
+Every bad input is one line on stderr naming the argument (or file), exit code 2, and
+nothing written: the output directory is not created. ``--fault NAME[@READ]`` injects each
+fault into the twin; the run then stops safely with exit code 1.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from aero_jax.learner import networks, ppo
+from aero_jax.hardware import train as train_mod
+from aero_jax.hardware.cli import main
+from aero_jax.hardware.logs import read_events
+from aero_jax.sweep import checkpoint
+
+SIM = ["--backend", "sim", "--no-realtime", "--log-level", "ERROR"]
+TINY = ["--n-steps", "64", "--batch-size", "16", "--n-epochs", "2"]
+
+
+def _usage_error(capsys, argv, *words):
+    """Run ``argv``; check rc 2 and one stderr line holding ``words``."""
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    for w in words:
+        assert w in err, (w, err)
+    return err
+
+
+@pytest.fixture(scope="module")
+def sweep_dir(tmp_path_factory):
+    """A sweep output with one arm and two seeds of random policies."""
+    shapes = jax.eval_shape(lambda k: networks.init_policy(k, (64, 64)), jax.random.PRNGKey(0))
+    rng = np.random.default_rng(0)
+    stacked = jax.tree.map(lambda s: rng.normal(0, 0.1, (1, 2, *s.shape)).astype(np.float32), shapes)
+    out = tmp_path_factory.mktemp("sweep") / "sweep"
+    checkpoint.save_policies(out, stacked, ["baseline"], {"baseline": {"preset": "baseline"}},
+                             n_seeds=2, hidden=(64, 64))
+    return out
+
+
+@pytest.fixture()
+def hardware_run(tmp_path):
+    """A hardware run's folder (run.json and one checkpoint), written without training."""
+    run = tmp_path / "hwrun"
+    config = ppo.PPOConfig.from_defaults(where="test", n_steps=64, batch_size=16, n_epochs=2)
+    checkpoint.atomic_write_json(run / "run.json", {
+        "spec": {"preset": "baseline", "overrides": {}}, "config": train_mod.config_to_json(config),
+        "seed": 0, "label": "test"})
+    tree = train_mod._template(config)
+    tree["params"]["log_std"] = np.full_like(tree["params"]["log_std"], -0.5)
+    checkpoint.Checkpointer(run / "checkpoints").save(64, tree, {"iteration": 1, "history": []})
+    return run
+
+
+@pytest.mark.parametrize("steps", ["0", "-1"])
+def test_nonpositive_steps(capsys, tmp_path, steps):
+    out = tmp_path / "out"
+    _usage_error(capsys, ["train", *SIM, "--steps", steps, "--out", str(out)], "--steps", steps)
+    assert not out.exists()
+
+
+def test_out_is_an_existing_file(capsys, tmp_path):
+    f = tmp_path / "file.txt"
+    f.write_text("x")
+    _usage_error(capsys, ["train", *SIM, "--steps", "64", "--out", str(f)], "--out", "not a directory")
+    assert f.read_text() == "x"
+
+
+def test_corrupt_run_json(capsys, tmp_path, hardware_run):
+    (hardware_run / "run.json").write_text("{not json")
+    out = tmp_path / "ev"
+    _usage_error(capsys, ["eval", *SIM, "--policy", str(hardware_run), "--out", str(out)], "run.json")
+    assert not out.exists()
+
+
+def test_corrupt_policies_json(capsys, tmp_path):
+    sweep = tmp_path / "sweep"
+    sweep.mkdir()
+    (sweep / checkpoint.POLICIES_INDEX).write_text('{"arms": ')
+    out = tmp_path / "ev"
+    _usage_error(capsys, ["eval", *SIM, "--policy", str(sweep), "--out", str(out)], "policies.json")
+    assert not out.exists()
+
+
+def test_unknown_arm_and_seed(capsys, tmp_path, sweep_dir):
+    out = tmp_path / "ev"
+    _usage_error(capsys, ["eval", *SIM, "--policy", str(sweep_dir), "--arm", "nope", "--out", str(out)],
+                 "'nope'", "baseline")
+    _usage_error(capsys, ["eval", *SIM, "--policy", str(sweep_dir), "--arm", "baseline", "--seed", "5",
+                          "--out", str(out)], "seed", "0..1")
+    assert not out.exists()
+
+
+def test_arm_with_a_hardware_run(capsys, tmp_path, hardware_run):
+    out = tmp_path / "ev"
+    _usage_error(capsys, ["eval", *SIM, "--policy", str(hardware_run), "--arm", "baseline", "--out", str(out)],
+                 "--arm", "hardware run")
+    assert not out.exists()
+
+
+def test_quanser_without_the_sdk(capsys, tmp_path, monkeypatch, hardware_run):
+    monkeypatch.setitem(sys.modules, "quanser", None)  # "import quanser" fails
+    monkeypatch.delitem(sys.modules, "quanser.hardware", raising=False)
+    out = tmp_path / "ev"
+    _usage_error(capsys, ["eval", "--backend", "quanser", "--policy", str(hardware_run), "--out", str(out)],
+                 "--backend quanser", "Quanser SDK")
+    assert not out.exists()
+    out = tmp_path / "tr"
+    _usage_error(capsys, ["train", "--backend", "quanser", "--steps", "64", "--out", str(out)], "Quanser SDK")
+    assert not out.exists()
+
+
+def test_bad_fault_names(capsys, tmp_path):
+    out = tmp_path / "out"
+    _usage_error(capsys, ["train", *SIM, "--steps", "64", "--out", str(out), "--fault", "melt"],
+                 "--fault", "'melt'", "slip", "hang", "logfail")
+    _usage_error(capsys, ["train", *SIM, "--steps", "64", "--out", str(out), "--fault", "slip@x"], "READ")
+    _usage_error(capsys, ["train", "--backend", "quanser", "--steps", "64", "--out", str(out),
+                          "--fault", "slip"], "sim backend only")
+    assert not out.exists()
+
+
+def test_existing_checkpoint_without_resume_writes_nothing(capsys, hardware_run):
+    before = sorted(p.name for p in hardware_run.iterdir())
+    _usage_error(capsys, ["train", *SIM, "--steps", "64", "--out", str(hardware_run)], "--resume")
+    assert sorted(p.name for p in hardware_run.iterdir()) == before
+
+
+@pytest.mark.parametrize("fault, error", [("slip@25", "ImplausibleReading"), ("amp@25", "AmplifierFault"),
+                                          ("drop@25", "SensorReadError"), ("logfail@25", "OSError")])
+def test_fault_rehearsal_on_the_twin(capsys, tmp_path, sweep_dir, fault, error):
+    """``eval --fault`` on the twin: the run stops safely in the settling phase (exit 1, one
+    line), and the event log (where it could be written) says why."""
+    out = tmp_path / "ev"
+    rc = main(["eval", *SIM, "--policy", str(sweep_dir), "--arm", "baseline", "--out", str(out),
+               "--fault", fault])
+    assert rc == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and error in err and "stopped safely" in err
+    events = read_events(out / "events.jsonl")
+    if fault.startswith("logfail"):
+        return  # the disk is "full": the stop ran, its log lines could not be written
+    stop = [e for e in events if e["event"] == "safe_stop"]
+    assert len(stop) == 1 and error in stop[0]["reason"]
+    assert [e["step"] for e in events if e["event"] == "shutdown"] == [
+        "0 V written", "amplifier disabled", "device closed"]
+
+
+def _flip_a_byte(step_dir: Path) -> Path:
+    files = [p for p in step_dir.rglob("*") if p.is_file() and p.name not in ("checksums.json",)
+             and "metadata" not in p.name]
+    target = max(files, key=lambda p: p.stat().st_size)
+    data = bytearray(target.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    target.write_bytes(bytes(data))
+    return target
+
+
+def test_damaged_checkpoint_is_refused(capsys, tmp_path, hardware_run):
+    """A flipped byte in a data file: the checkpointer's checksums refuse it (a ValueError
+    subclass), the CLI says so in one line with exit 2."""
+    latest = checkpoint.Checkpointer(hardware_run / "checkpoints").latest()
+    _flip_a_byte(hardware_run / "checkpoints" / latest["path"])
+    out = tmp_path / "ev"
+    _usage_error(capsys, ["eval", *SIM, "--policy", str(hardware_run), "--out", str(out)], "--policy")
+    assert not out.exists()
