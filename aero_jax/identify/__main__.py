@@ -1,0 +1,3 @@
+from aero_jax.identify.cli import main
+
+raise SystemExit(main())
