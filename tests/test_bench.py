@@ -21,7 +21,6 @@ def test_report_numbers(tmp_path):
     parts = {"runs": 150, "rollout_s": 0.25, "update_s": 1.70, "evaluation_s_per_iteration": 0.05}
     kernels = {"runs": 75, "permutation_jax_ms": 35.0, "permutation_aero_jax_ms": 7.0,
                "hidden_layer_grad_autodiff_us": 1200.0, "hidden_layer_grad_custom_vjp_us": 1000.0,
-               "actor_critic_grad_two_mlps_us": 800.0, "actor_critic_grad_stacked_us": 1000.0,
                "gflops forward x W": 50.0, "gflops weight gradient x^T g": 40.0}
     text = bench.write_report(rows, levers, 600.0, tmp_path, parts, kernels)
     assert "XLA devices: cpu." in text
@@ -32,31 +31,15 @@ def test_report_numbers(tmp_path):
     assert "| b | 2.000 | 2.00x |" in text
     assert "| update (10 epochs x 32 minibatches) | 1.700 | 85% |" in text  # 1.7 / 2.0
     assert "| 35.0 ms | 7.0 ms | 5.0x |" in text and "| 1200 us | 1000 us | 1.20x |" in text
-    assert "| 800 us | 1000 us | 0.80x |" in text
+    assert "stacked" not in text  # the rejected lever is gone from the package and the report
     assert f"**{bench_parts.dot_floor_minutes(50.0, bench.CORES):.1f} min**" in text
     saved = json.loads((tmp_path / "bench.json").read_text())
     assert saved["kernels"] == kernels and (tmp_path / "scaling.png").stat().st_size > 0
-
-
-def test_stacked_actor_critic_is_the_same_function():
-    import jax
-    import numpy as np
-
-    from aero_jax.learner import networks
-
-    params = networks.init_policy(jax.random.PRNGKey(3), (64, 64))
-    # non-zero biases and a head that is not ~0, so that a mixed-up layer would show
-    params = jax.tree.map(lambda a: a + 0.1 * jax.random.normal(jax.random.PRNGKey(4), a.shape), params)
-    obs = jax.random.normal(jax.random.PRNGKey(5), (7, 3))
-    mean, value = bench_parts.stacked_actor_critic(params, obs)
-    np.testing.assert_allclose(mean, networks.action_mean(params, obs), rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(value, networks.value(params, obs), rtol=1e-5, atol=1e-6)
-    assert mean.shape == (7, 1) and value.shape == (7,)
 
 
 def test_kernel_times_tiny():
     k = bench_parts.kernel_times(n_runs=2)
     assert k["runs"] == 2
     assert all(v > 0 for v in k.values())
-    assert {"actor_critic_grad_two_mlps_us", "actor_critic_grad_stacked_us"} <= set(k)
+    assert not any("actor_critic" in name for name in k)
     assert {"gflops forward x W", "gflops input gradient g W^T", "gflops weight gradient x^T g"} <= set(k)

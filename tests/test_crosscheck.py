@@ -10,6 +10,7 @@ import pytest
 
 pytest.importorskip("gymnasium")
 
+from aero_jax.sweep import report  # noqa: E402
 from aero_jax.tools import crosscheck
 from aero_jax.task import env as env_lib, evaluation, formulation  # noqa: E402
 from aero_jax.gym import Aero2PitchEnv  # noqa: E402
@@ -29,10 +30,37 @@ def test_statistics_reproduce_the_papers_table_conventions():
     assert s["steps_to_4_std"] == pytest.approx(26_247, abs=1)
     assert s["success_rate"] == pytest.approx(0.3)
     assert s["deviation_mean"] == pytest.approx(0.3 * 3.0 + 0.7 * 5.0) and s["seeds"] == 10
-    # The paper's z: Baseline with normalisation against Baseline, deviation: -2.03.
-    assert crosscheck.z_score(2.91, 0.23, 6.88, 1.94) == pytest.approx(-2.03, abs=0.005)
-    assert np.isnan(crosscheck.z_score(float("nan"), 0.0, 1.0, 1.0))
-    assert crosscheck.z_score(1.0, 0.0, 1.0, 0.0) == 0.0
+    # The sweep report's z: the paper's Baseline with normalisation against Baseline, deviation: -2.03.
+    assert report.z_score(2.91, 0.23, 6.88, 1.94) == pytest.approx(-2.03, abs=0.005)
+    assert np.isnan(report.z_score(float("nan"), 0.0, 1.0, 1.0))
+    # One zero-spread behaviour: two constants have no z, equal or not.
+    assert np.isnan(report.z_score(1.0, 0.0, 1.0, 0.0)) and np.isnan(report.z_score(2.0, 0.0, 1.0, 0.0))
+
+
+def test_no_success_is_nan():
+    c = crosscheck.Curves(step=np.array([10, 20]), deviation=np.full((2, 2), 5.0), voltage=np.ones((2, 2)),
+                          crashed=np.zeros((2, 2), bool), seconds=1.0)
+    s = crosscheck.summarize(c)
+    assert np.isnan(s["steps_to_4_mean"]) and np.isnan(s["steps_to_4_std"]) and s["success_rate"] == 0.0
+
+
+def test_arms_are_those_of_the_ablations_sweep():
+    from aero_jax.sweep import spec
+
+    import jax
+
+    def same(a, b):
+        la, ta = jax.tree.flatten(a)
+        lb, tb = jax.tree.flatten(b)
+        return ta == tb and all(np.array_equal(x, y, equal_nan=True) for x, y in zip(la, lb))
+
+    sweep = spec.load("ablations")
+    for arm in crosscheck.ARMS:
+        assert same(crosscheck.arm_params(arm), sweep.arm(arm).env_params())
+    # the preset the cross-check named before gives the same parameters
+    assert same(crosscheck.arm_params("new_setting+action_penalty"), env_lib.make_params("new_setting+action_penalty"))
+    with pytest.raises(ValueError, match="valid arms"):
+        crosscheck.arm_params("no_such_arm")
 
 
 @pytest.mark.parametrize("arm", ["baseline", "baseline+norm"])

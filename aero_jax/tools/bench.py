@@ -35,7 +35,7 @@ from aero_jax.sweep import parallel  # no JAX import: the workers configure XLA'
 
 CHUNK = 5
 STUDY_RUNS, STUDY_ITERATIONS = 150, 489
-OUT = Path(__file__).resolve().parent.parent / "results" / "bench"
+OUT = Path("results") / "bench"  # under the current directory, like the sweep's outputs
 
 CORES = os.cpu_count() or 1
 LEVERS = {
@@ -50,8 +50,10 @@ LEVERS = {
         "devices": 3 * CORES, "single_threaded_eigen": True},
     "four host devices per core, single-threaded Eigen, per-device program": {
         "devices": 4 * CORES, "single_threaded_eigen": True},
-    "three host devices per core, the minibatch loop unrolled x2 (`ppo.MINIBATCH_UNROLL`)": {
+    "three host devices per core, the minibatch loop unrolled x2 (`PPOConfig.minibatch_unroll`)": {
         "devices": 3 * CORES, "single_threaded_eigen": True, "minibatch_unroll": 2},
+    "three host devices per core, bf16 hidden-layer matmuls (`PPOConfig.precision`)": {
+        "devices": 3 * CORES, "single_threaded_eigen": True, "precision": "bf16"},
     "one host device per core, YNNPACK off (Eigen dots)": {
         "devices": CORES, "single_threaded_eigen": True, "xla_flags": "--xla_cpu_experimental_ynn_fusion_type="},
 }
@@ -59,7 +61,7 @@ LEVERS = {
 
 
 def worker(n_runs: int, devices: int, single_threaded_eigen: bool, per_device: bool = True,
-           minibatch_unroll: int | None = None) -> dict:
+           minibatch_unroll: int | None = None, precision: str = "f32") -> dict:
     """Time the chunk program for ``n_runs`` runs in this (fresh) process."""
     parallel.configure_host_devices(devices, single_threaded_eigen=single_threaded_eigen)
     import resource
@@ -72,10 +74,8 @@ def worker(n_runs: int, devices: int, single_threaded_eigen: bool, per_device: b
     from aero_jax.learner import ppo
     from aero_jax.sweep import runner
 
-    if minibatch_unroll is not None:
-        ppo.MINIBATCH_UNROLL = minibatch_unroll  # before tracing: the lever rows compare it
-
-    config = ppo.PPOConfig.from_defaults()
+    config = ppo.PPOConfig.from_defaults(precision=precision, **({} if minibatch_unroll is None else
+                                                                 {"minibatch_unroll": minibatch_unroll}))
     mesh = parallel.run_mesh()
     n_padded = parallel.padded_size(n_runs, mesh)
     presets = ["baseline", "new_setting", "new_setting+action_penalty"]
@@ -110,7 +110,8 @@ def worker(n_runs: int, devices: int, single_threaded_eigen: bool, per_device: b
 
 
 def run_worker(n_runs: int, devices: int, single_threaded_eigen: bool, xla_flags: str = "",
-               kind: str = "--worker", per_device: bool = True, minibatch_unroll: int | None = None) -> dict:
+               kind: str = "--worker", per_device: bool = True, minibatch_unroll: int | None = None,
+               precision: str = "f32") -> dict:
     """One measurement in a fresh process (XLA reads its flags once per process)."""
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     if xla_flags:
@@ -119,6 +120,7 @@ def run_worker(n_runs: int, devices: int, single_threaded_eigen: bool, xla_flags
            "--eigen", "single" if single_threaded_eigen else "multi"] + ([] if per_device else ["--partitioner"])
     if minibatch_unroll is not None:
         cmd += ["--minibatch-unroll", str(minibatch_unroll)]
+    cmd += ["--precision", precision]
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
     if out.returncode != 0:
         raise RuntimeError(f"benchmark worker failed: {' '.join(cmd)}\n{out.stderr[-3000:]}")
@@ -218,10 +220,6 @@ def _parts_lines(parts: dict | None, kernels: dict | None) -> list[str]:
                   f"| 64 x 64 layer, forward + weight gradient (autodiff -> `networks.dense`) | "
                   f"{kernels['hidden_layer_grad_autodiff_us']:.0f} us | {kernels['hidden_layer_grad_custom_vjp_us']:.0f} us | "
                   f"{kernels['hidden_layer_grad_autodiff_us'] / kernels['hidden_layer_grad_custom_vjp_us']:.2f}x |",
-                  f"| gradient through actor and critic, 64 samples (two MLPs -> one stacked MLP, "
-                  f"`bench_parts.stacked_actor_critic`, not taken) | "
-                  f"{kernels['actor_critic_grad_two_mlps_us']:.0f} us | {kernels['actor_critic_grad_stacked_us']:.0f} us | "
-                  f"{kernels['actor_critic_grad_two_mlps_us'] / kernels['actor_critic_grad_stacked_us']:.2f}x |",
                   "", "| batched dot [runs, 64, 64] x [runs, 64, 64] | GFLOPS on one core |", "|---|---|"]
         rates = {k.removeprefix("gflops "): v for k, v in kernels.items() if k.startswith("gflops ")}
         for name, v in rates.items():
@@ -267,6 +265,8 @@ def main(argv=None) -> int:
     p.add_argument("--worker", type=int, help=argparse.SUPPRESS)
     p.add_argument("--partitioner", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--minibatch-unroll", type=int, help=argparse.SUPPRESS)
+    p.add_argument("--precision", choices=["f32", "bf16"], default="f32",
+                   help="matmul precision of the scaling series (PPOConfig.precision)")
     p.add_argument("--parts-worker", type=int, help=argparse.SUPPRESS)
     p.add_argument("--kernels-worker", type=int, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
@@ -276,7 +276,7 @@ def main(argv=None) -> int:
         if args.worker:
             devices = args.devices or parallel.default_host_devices(args.worker)
             print(json.dumps(worker(args.worker, devices, args.eigen == "single", not args.partitioner,
-                                    args.minibatch_unroll)))
+                                    args.minibatch_unroll, args.precision)))
             return 0
         parallel.configure_host_devices(args.devices or parallel.default_host_devices(STUDY_RUNS),
                                         single_threaded_eigen=args.eigen == "single")
@@ -286,7 +286,8 @@ def main(argv=None) -> int:
         return 0
     rows = []
     for n in [int(x) for x in args.runs.split(",")]:
-        rows.append(run_worker(n, args.devices or parallel.default_host_devices(n), args.eigen == "single"))
+        rows.append(run_worker(n, args.devices or parallel.default_host_devices(n), args.eigen == "single",
+                               precision=args.precision))
         print(f"{n:4d} runs: {rows[-1]['steps_per_s']:10,.0f} env-steps/s, {rows[-1]['s_per_iteration']:.3f} s/iteration, "
               f"compile {rows[-1]['compile_s']:.1f} s, peak {rows[-1]['peak_rss_gib']:.2f} GiB", file=sys.stderr)
     levers, parts, kernels = {}, None, None
@@ -295,12 +296,14 @@ def main(argv=None) -> int:
         default = next((r for r in rows if r["runs"] == STUDY_RUNS), None)
         for name, kw in LEVERS.items():
             flags, per_device, unroll = kw.get("xla_flags", ""), kw.get("per_device", True), kw.get("minibatch_unroll")
-            if (default and not flags and per_device and unroll is None and kw["devices"] == study_devices
+            if (default and not flags and per_device and unroll is None and "precision" not in kw
+                    and kw["devices"] == study_devices
                     and kw["single_threaded_eigen"] == (args.eigen == "single")):
                 levers[name] = default  # the scaling series already measured this setting
             else:
                 levers[name] = run_worker(STUDY_RUNS, kw["devices"], kw["single_threaded_eigen"], flags,
-                                          per_device=per_device, minibatch_unroll=unroll)
+                                          per_device=per_device, minibatch_unroll=unroll,
+                                          precision=kw.get("precision", "f32"))
             print(f"{name}: {levers[name]['s_per_iteration']:.3f} s/iteration", file=sys.stderr)
         parts = run_worker(STUDY_RUNS, study_devices, args.eigen == "single", kind="--parts-worker")
         kernels = run_worker(STUDY_RUNS // study_devices, 1, True, kind="--kernels-worker")

@@ -9,9 +9,7 @@ flags are the study's); each function returns plain floats for ``bench.json``.
 * :func:`kernel_times`: on one single-threaded device with the per-device share of the
   study's runs (150 / devices): the epoch permutation by ``jax.random.permutation``
   against :func:`aero_jax.learner.permutation.permutation`, the hidden layer's forward and weight
-  gradient by autodiff against :func:`aero_jax.learner.networks.dense`, the gradient of both networks
-  as two MLPs against one MLP of stacked actor and critic weights (:func:`stacked_actor_critic`,
-  a lever measured and not taken), and the batched 64 x 64 x 64
+  gradient by autodiff against :func:`aero_jax.learner.networks.dense`, and the batched 64 x 64 x 64
   dots of the update in their three layouts, from which :func:`dot_floor_minutes` gives the
   study's wall time for those dots alone.
 """
@@ -70,21 +68,6 @@ def component_times(n_runs: int) -> dict:
     }
 
 
-def stacked_actor_critic(params: dict, obs):
-    """The policy's ``(mean [..., 1], value [...])`` from ONE tanh MLP over the stacked actor and
-    critic weights (both are obs -> 64 -> 64 -> 1 for a 1-D action), so that each layer is one
-    op for both networks instead of two; the same function as :func:`networks.action_mean` and
-    :func:`networks.value`. Measured slower (``bench.md``), so the product keeps two MLPs."""
-    import jax
-    import jax.numpy as jnp
-
-    from aero_jax.learner import networks
-
-    stacked = jax.tree.map(lambda a, c: jnp.stack([a, c]), params["actor"], params["critic"])
-    out = jax.vmap(networks._dense_stack, in_axes=(0, None))(stacked, obs)
-    return out[0], out[1][..., 0]
-
-
 def kernel_times(n_runs: int = 38) -> dict:
     """Microbenchmarks of the update's kernels on one device (see the module docstring)."""
     import jax
@@ -116,7 +99,6 @@ def kernel_times(n_runs: int = 38) -> dict:
     plain = lambda x, w, b: x @ w + b  # noqa: E731
     out["hidden_layer_grad_autodiff_us"] = 1e6 * _best(scanned(weight_grad(plain)), x, w, b) / reps
     out["hidden_layer_grad_custom_vjp_us"] = 1e6 * _best(scanned(weight_grad(networks.dense)), x, w, b) / reps
-    out.update(_actor_critic_grad_us(n_runs, reps))
     layouts = {"forward x W": "rbi,rij->rbj", "input gradient g W^T": "rbj,rij->rbi",
                "weight gradient x^T g": "rbi,rbj->rij"}
     for name, spec in layouts.items():
@@ -124,37 +106,6 @@ def kernel_times(n_runs: int = 38) -> dict:
         seconds = _best(f, x, w, b) / reps
         out[f"gflops {name}"] = n_runs * FLOP_64 / seconds / 1e9
     return out
-
-
-def _actor_critic_grad_us(n_runs: int, reps: int) -> dict:
-    """us per gradient of a loss through both networks on a 64-sample minibatch (a scan of
-    ``reps``, each step's parameters depending on the last gradient), two MLPs vs stacked."""
-    import jax
-    import jax.numpy as jnp
-
-    from aero_jax.learner import networks
-
-    keys = jax.random.split(jax.random.PRNGKey(1), n_runs)
-    params = jax.vmap(lambda k: networks.init_policy(k, (64, 64)))(keys)
-    obs = jax.random.normal(jax.random.PRNGKey(2), (n_runs, 64, 3))
-
-    def separate(p, o):
-        return networks.action_mean(p, o), networks.value(p, o)
-
-    def timed(forward):
-        def loss(p, o):
-            mean, v = forward(p, o)
-            return jnp.sum(jnp.tanh(mean) ** 2) + jnp.sum(v ** 2)
-
-        grad = jax.vmap(jax.grad(loss))
-
-        def run(p, o):
-            body = lambda c, _: (jax.tree.map(lambda a, g: a - 1e-6 * g, c, grad(c, o)), None)  # noqa: E731
-            return jax.lax.scan(body, p, None, length=reps)[0]
-        return 1e6 * _best(jax.jit(run), params, obs) / reps
-
-    return {"actor_critic_grad_two_mlps_us": timed(separate),
-            "actor_critic_grad_stacked_us": timed(stacked_actor_critic)}
 
 
 def dot_floor_minutes(gflops_per_core: float, cores: int, runs: int = 150, iterations: int = 489,

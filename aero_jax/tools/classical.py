@@ -68,10 +68,9 @@ from aero_jax.task import evaluation
 from aero_jax.sweep import report
 from aero_jax.task import plant
 from aero_jax.task.env import EnvParams
-from aero_jax.task.evaluation import EvalTrace
 
 # Bryson's-rule numbers of step 4 (module docstring).
-E_MAX_DEG = 4.0
+E_MAX_DEG = evaluation.THRESHOLD_DEG
 """Largest acceptable pitch error [deg]: the paper's 4-degree success threshold."""
 INTEGRAL_WINDOW_S = evaluation.SETTLE_STEPS * 0.1
 """z_max = e_max * this [s]: the evaluation's steady-state window (2 s)."""
@@ -283,31 +282,6 @@ def lqi_step(design: LQIDesign, params: EnvParams, obs: jax.Array, cs: Controlle
     return action.astype(jnp.float32), new
 
 
-def rollout_stateful(controller, init_state, params: EnvParams):
-    """:func:`aero_jax.task.evaluation.rollout` for a policy with memory.
-
-    ``controller(obs [3], state) -> (action [], state)``. The same evaluation environment, the
-    same step function and the same crash bookkeeping as ``evaluation.rollout``, step for
-    step; returns ``(EvalTrace [800], controller states [800])`` (the state after each step's
-    decision).
-    """
-    ep = evaluation.eval_params(params)
-    noise = jnp.zeros((env_lib.NOISE_DIM,), jnp.float32)  # no randomness in this task
-    obs, state = env_lib.reset_with_noise(noise, ep)
-
-    def one_step(carry, _):
-        obs, state, crashed, cs = carry
-        target = state.target
-        action, cs = controller(obs, cs)
-        obs, state, _, terminated, _, info = env_lib.step_with_noise(noise, state, action, ep)
-        crashed = crashed | terminated
-        return (obs, state, crashed, cs), (EvalTrace(info["theta"], target, info["voltage"], crashed), cs)
-
-    _, (trace, states) = jax.lax.scan(one_step, (obs, state, jnp.array(False), init_state), None,
-                                      length=evaluation.EVAL_STEPS)
-    return trace, states
-
-
 def evaluate_lqi(params: EnvParams | None = None, design: LQIDesign | None = None):
     """``(EvalMetrics, SegmentMetrics, EvalTrace, ControllerState [800])`` of the LQI on the
     evaluation profile of ``params`` (default: the Baseline)."""
@@ -317,7 +291,7 @@ def evaluate_lqi(params: EnvParams | None = None, design: LQIDesign | None = Non
 
     @jax.jit
     def run():
-        trace, states = rollout_stateful(functools.partial(lqi_step, design, ep), ControllerState.initial(), ep)
+        trace, states = evaluation.rollout_stateful(functools.partial(lqi_step, design, ep), ControllerState.initial(), ep)
         return evaluation.metrics(trace, ep), evaluation.segment_metrics(trace, dt=design.dt), trace, states
 
     return run()
@@ -394,7 +368,7 @@ def main(argv=None) -> None:
     }
     (out / "rows.json").write_text(json.dumps(doc, indent=2) + "\n")
     report.plot_trace(trace, out / "trace.png",
-               f"LQI (model-based) on the 80 s profile: {row['deviation']:.2f} deg, {row['voltage']:.2f} V")
+                      f"LQI (model-based) on the 80 s profile: {row['deviation']:.2f} deg, {row['voltage']:.2f} V")
     print(f"wrote {out / 'rows.json'} and {out / 'trace.png'}")
 
 

@@ -3,6 +3,10 @@
     python -m aero_jax.crosscheck [--steps 200000] [--seeds 5] [--jobs 2]
         [--arms baseline,baseline+norm,new_setting+action_penalty] [--out results/crosscheck]
 
+The arms are those of ``sweeps/ablations.toml`` (preset and overrides, read with
+:func:`aero_jax.sweep.spec.load`); the statistics are the sweep report's
+(:class:`aero_jax.sweep.report.ArmStats`, :func:`aero_jax.sweep.report.z_score`).
+
 Both trainers run SB3's defaults on the same plant and formulation and are scored by the same
 evaluation, so any difference between them is a difference of PPO semantics (or chance):
 
@@ -39,6 +43,7 @@ Outputs in ``--out``:
   886667 +- 26247 from three runs);
 * ``z.csv``: ``arm,z_steps,z_deviation,z_voltage`` with the paper's
   ``z = (mu_SB3 - mu_aero_jax) / sqrt(s_SB3^2 + s_aero_jax^2)``; the issue's bar is |z| < 1;
+  ``nan`` where z is undefined (as in the sweep report: a missing mean, or both spreads zero);
 * ``manifest.json``: arguments, versions, PPO config, timings.
 
 Runtime: the SB3 side dominates (one torch thread and a jitted JAX step per env step in each
@@ -51,6 +56,7 @@ import argparse
 import concurrent.futures
 import csv
 import dataclasses
+import functools
 import io
 import json
 import math
@@ -66,26 +72,34 @@ import numpy as np
 from aero_jax.task import env as env_lib
 from aero_jax.task import evaluation
 from aero_jax.learner import ppo
+from aero_jax.sweep import report, spec
 from aero_jax.sweep.checkpoint import atomic_write_json, atomic_write_text
 from aero_jax.task.env import EnvParams
 
-ARMS: dict[str, tuple[str, dict]] = {
-    "baseline": ("baseline", {}),
-    "baseline+norm": ("baseline", {"normalize_observation": True, "normalize_action": True}),
-    "new_setting+action_penalty": ("new_setting+action_penalty", {}),
-}
-"""Arm name -> (preset, overrides) for :func:`aero_jax.env.make_params`."""
+SWEEP = "ablations"
+"""The sweep file the arms come from (``sweeps/ablations.toml``): its arms, presets and overrides."""
+ARMS = ("baseline", "baseline+norm", "new_setting+action_penalty")
+"""The arms cross-checked by default, by their names in :data:`SWEEP`; ``--arms`` takes any of its arms."""
 
 TRAINERS = ("sb3", "aero_jax")
-THRESHOLD_DEG = 4.0
-"""The paper's success threshold on the evaluation deviation [deg]."""
+THRESHOLD_DEG = evaluation.THRESHOLD_DEG
+
+
+@functools.cache
+def _sweep():
+    return spec.load(SWEEP)
+
+
+def arm_spec(arm: str) -> spec.ArmSpec:
+    """The arm ``arm`` of :data:`SWEEP`; ``ValueError`` naming the valid arms if it has none."""
+    sweep = _sweep()
+    if arm not in sweep.arm_names:
+        raise ValueError(f"unknown arm {arm!r}; valid arms (sweeps/{SWEEP}.toml): {', '.join(sweep.arm_names)}")
+    return sweep.arm(arm)
 
 
 def arm_params(arm: str) -> EnvParams:
-    if arm not in ARMS:
-        raise ValueError(f"unknown arm {arm!r}; valid arms: {', '.join(ARMS)}")
-    preset, overrides = ARMS[arm]
-    return env_lib.make_params(preset, where=f"crosscheck arm {arm!r}", **overrides)
+    return arm_spec(arm).env_params(where=f"crosscheck arm {arm!r}")
 
 
 @dataclasses.dataclass
@@ -260,34 +274,27 @@ def run_sb3_all(params: dict[str, EnvParams], steps: int, seeds: int, eval_freq:
 # --------------------------------------------------------------------------------------
 
 
+def arm_stats(arm: str, c: Curves) -> report.ArmStats:
+    """The sweep report's statistics of one trainer's runs on ``arm`` (the module docstring)."""
+    n = c.deviation.shape[0]
+    steps = ppo.steps_to_threshold(np.broadcast_to(c.step, c.deviation.shape), c.deviation, THRESHOLD_DEG)
+
+    def final(x):  # the last evaluation of each run
+        return x[:, -1] if x.shape[1] else np.full(n, np.nan)
+
+    return report.ArmStats(arm=arm, label=arm, reference=None, seeds=n, steps=steps,
+                           deviation=final(c.deviation), voltage=final(c.voltage))
+
+
 def summarize(c: Curves) -> dict:
-    """The table's statistics of one trainer on one arm (see the module docstring)."""
-    hit = ppo.steps_to_threshold(np.broadcast_to(c.step, c.deviation.shape), c.deviation, THRESHOLD_DEG)
-    ok = hit >= 0
-    nan = float("nan")
-    final_dev = c.deviation[:, -1] if c.deviation.shape[1] else np.full(c.deviation.shape[0], np.nan)
-    final_volt = c.voltage[:, -1] if c.voltage.shape[1] else np.full(c.voltage.shape[0], np.nan)
-    return {
-        "seeds": int(c.deviation.shape[0]),
-        "steps_to_4_mean": float(np.mean(hit[ok])) if ok.any() else nan,
-        "steps_to_4_std": float(np.std(hit[ok])) if ok.any() else nan,
-        "success_rate": float(np.mean(ok)),
-        "deviation_mean": float(np.mean(final_dev)),
-        "deviation_std": float(np.std(final_dev)),
-        "voltage_mean": float(np.mean(final_volt)),
-        "voltage_std": float(np.std(final_volt)),
-    }
-
-
-def z_score(mu1, s1, mu2, s2) -> float:
-    """The paper's ``(mu1 - mu2) / sqrt(s1^2 + s2^2)``; 0 for two equal constants, NaN if a
-    mean is undefined."""
-    if not (math.isfinite(mu1) and math.isfinite(mu2)):
-        return float("nan")
-    num, den = mu1 - mu2, math.sqrt(s1 * s1 + s2 * s2)
-    if den == 0.0:
-        return 0.0 if num == 0.0 else math.copysign(math.inf, num)
-    return num / den
+    """The table's statistics of one trainer on one arm, from :func:`arm_stats` (NaN where the
+    report has none: no run reached 4 degrees)."""
+    s = arm_stats("", c)
+    (sm, ss), (dm, ds), (vm, vs) = s.steps_stats(), s.stats(s.deviation), s.stats(s.voltage)
+    nan = lambda v: math.nan if v is None else v  # noqa: E731
+    return {"seeds": s.seeds, "steps_to_4_mean": nan(sm), "steps_to_4_std": nan(ss),
+            "success_rate": s.success_rate, "deviation_mean": dm, "deviation_std": ds,
+            "voltage_mean": vm, "voltage_std": vs}
 
 
 TABLE_COLUMNS = ["arm", "trainer", "seeds", "steps_to_4_mean", "steps_to_4_std", "success_rate",
@@ -308,10 +315,7 @@ def write_csv(path: Path, columns, rows) -> None:
 def plot_curves(results: dict, path: Path, threshold: float = THRESHOLD_DEG) -> None:
     """One column per arm: mean +- std (over seeds) of the evaluation deviation (top) and of
     the mean |voltage| (bottom) against env steps, both trainers."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = report.pyplot()
     from matplotlib.ticker import FuncFormatter
 
     arms = list(results)
@@ -357,10 +361,11 @@ def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description="SB3 PPO vs aero_jax PPO on the same formulations.")
     parser.add_argument("--steps", type=int, default=200_000, help="env steps per run (SB3 total_timesteps)")
     parser.add_argument("--seeds", type=int, default=5, help="seeds per arm and trainer (0..N-1)")
-    parser.add_argument("--arms", default=",".join(ARMS), help=f"comma-separated; from {', '.join(ARMS)}")
+    parser.add_argument("--arms", default=",".join(ARMS),
+                        help=f"comma-separated arms of sweeps/{SWEEP}.toml (default {','.join(ARMS)})")
     parser.add_argument("--trainers", default=",".join(TRAINERS), help="comma-separated; sb3, aero_jax")
     parser.add_argument("--eval-freq", type=int, default=None,
-                        help="evaluation period [env steps]; default configs/ppo.toml (10000)")
+                        help="evaluation period [env steps]; default PPOConfig.eval_freq (10000)")
     parser.add_argument("--torch-threads", type=int, default=1,
                         help="torch intra-op threads for SB3 (1: SB3 on a 64-64 MLP gains nothing from more)")
     parser.add_argument("--jobs", type=int, default=1, help="SB3 runs trained at a time, one process each")
@@ -431,9 +436,9 @@ def main(argv=None) -> dict:
             a, b = summary["sb3"], summary["aero_jax"]
             zrows.append({
                 "arm": arm,
-                "z_steps": z_score(a["steps_to_4_mean"], a["steps_to_4_std"], b["steps_to_4_mean"], b["steps_to_4_std"]),
-                "z_deviation": z_score(a["deviation_mean"], a["deviation_std"], b["deviation_mean"], b["deviation_std"]),
-                "z_voltage": z_score(a["voltage_mean"], a["voltage_std"], b["voltage_mean"], b["voltage_std"]),
+                "z_steps": report.z_score(a["steps_to_4_mean"], a["steps_to_4_std"], b["steps_to_4_mean"], b["steps_to_4_std"]),
+                "z_deviation": report.z_score(a["deviation_mean"], a["deviation_std"], b["deviation_mean"], b["deviation_std"]),
+                "z_voltage": report.z_score(a["voltage_mean"], a["voltage_std"], b["voltage_mean"], b["voltage_std"]),
             })
     write_csv(out / "table.csv", TABLE_COLUMNS, table)
     write_csv(out / "z.csv", Z_COLUMNS, zrows)
@@ -442,7 +447,7 @@ def main(argv=None) -> dict:
     (out / ".curves.png").replace(out / "curves.png")  # atomic: a reader never sees half a PNG
     manifest = {
         "command": "python -m aero_jax.crosscheck " + " ".join(sys.argv[1:] if argv is None else argv),
-        "arms": {a: {"preset": ARMS[a][0], "overrides": ARMS[a][1]} for a in arms},
+        "arms": {a: {"preset": arm_spec(a).preset, "overrides": arm_spec(a).overrides} for a in arms},
         "trainers": trainers,
         "steps_per_run": config.steps_per_run,
         "seeds": args.seeds,
