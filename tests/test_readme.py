@@ -19,12 +19,24 @@ def test_readme_jax_example_runs():
 
 
 def test_first_screen_has_the_two_commands_and_ci_runs_the_test_one():
+    from aero_jax.sweep import cli
+
     first_screen = "\n".join(README.read_text().splitlines()[:15])
-    assert "python -m aero_jax.sweep ablations" in first_screen
-    if (README.parent / "results" / "ablations" / "manifest.json").exists():
-        # The committed study is there: without --force the first command would be refused.
-        assert "python -m aero_jax.sweep ablations --force" in first_screen
-    test_cmd = re.search(r'pip install -e "\.\[test,gym\]" && python -m pytest', first_screen)
+    study = re.search(r"pip install -e \. && python -m aero_jax\.sweep ablations *$", first_screen, flags=re.M)
+    assert study, "the first command installs and runs the study, without --force"
+    # It needs no --force because its default output is never the committed run.
+    default_out = (README.parent / cli.DEFAULT_RESULTS / "ablations").resolve()
+    reference = (README.parent / "results" / "reference" / "ablations").resolve()
+    assert default_out != reference and (reference / "manifest.json").is_file()
+    test_cmd = re.search(r'pip install -e "\.\[test,gym,gymnax\]" && python -m pytest', first_screen)
     assert test_cmd
     ci = (README.parent / ".ci" / "run").read_text()
-    assert 'pip install -e ".[test,gym]"' in ci and "python -m pytest" in ci
+    assert 'pip install -e ".[test,gym,gymnax]"' in ci and "python -m pytest" in ci
+
+
+def test_readme_links_point_at_files_that_exist():
+    text = README.read_text()
+    targets = {t.split("#")[0] for t in re.findall(r"\]\(([^)\s]+)\)", text) if "://" not in t}
+    assert targets, "the README links to no files"
+    missing = sorted(t for t in targets if t and not (README.parent / t).exists())
+    assert not missing, f"README links to missing files: {missing}"

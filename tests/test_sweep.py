@@ -138,7 +138,7 @@ def test_shipped_sweeps_are_valid():
                                ("baseline" if a.name.startswith("baseline") else "new_setting"))
     assert sweep_config.load("smoke").seeds == 2
     # --steps rounds up to whole rollouts, as SB3 does.
-    assert spec.select(steps=5000).ppo_config().steps_per_run == 3 * 2048
+    assert spec.select(steps=20000).ppo_config().steps_per_run == 10 * 2048
 
 
 # --------------------------------------------------------------------------------------

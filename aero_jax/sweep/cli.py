@@ -6,6 +6,16 @@
     python -m aero_jax.sweep ablations --resume        # continue after Ctrl-C or a crash
     python -m aero_jax.sweep --list
 
+Several processes (hosts), each with its own devices, train one sweep over a global mesh:
+
+    python -m aero_jax.sweep ablations --coordinator 10.0.0.1:1234 --num-processes 2 --process-id 0
+    python -m aero_jax.sweep ablations --coordinator 10.0.0.1:1234 --num-processes 2 --process-id 1
+    srun python -m aero_jax.sweep ablations           # SLURM or Open MPI: detected, no flags needed
+
+Every process must see the same ``--out`` directory (a shared filesystem, as orbax assumes);
+process 0 holds its lock and writes every file, the others write nothing. ``AERO_JAX_DISTRIBUTED=1``
+asks JAX to detect the cluster, ``AERO_JAX_DISTRIBUTED=0`` runs one process whatever the environment.
+
 Outputs (in ``--out``, default ``results/NAME/``): ``metrics.npz``, ``table.csv``, ``table.md``,
 ``table.tex``, ``curves.png``, ``eval_trace.png``, ``manifest.json``, ``policies/`` with
 ``policies.json`` (``aero_jax.sweep.checkpoint.load_policy``). Every file is written atomically, and
@@ -15,8 +25,11 @@ only after training finished; until then ``checkpoint/`` holds the resumable sta
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import errno
 import json
+import os
 import platform
 import shutil
 import sys
@@ -25,7 +38,13 @@ from pathlib import Path
 
 from aero_jax.sweep import parallel
 
-REPO_RESULTS = Path(__file__).resolve().parent.parent / "results"
+DEFAULT_RESULTS = Path("results")
+"""Default parent of a sweep's output directory: ./results/NAME under the current directory."""
+STOP_ENV = "AERO_JAX_STOP_AFTER_CHUNKS"
+"""Testing hook: stop (as if interrupted, checkpoint committed) after this many chunks."""
+EXIT_STOPPED = 3
+"""Exit status after a stop by :data:`STOP_ENV`."""
+_FAILED = 9  # a process's code when it stopped before the processes agreed to run
 PACKAGES = ["jax", "jaxlib", "flax", "optax", "chex", "distrax", "numpy", "orbax-checkpoint", "matplotlib"]
 
 
@@ -40,10 +59,22 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--out", type=Path, help="output directory (default results/NAME/)")
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
     p.add_argument("--force", action="store_true", help="overwrite an existing output directory")
-    p.add_argument("--max-parallel", type=int, help="train at most this many runs at once")
-    p.add_argument("--host-devices", type=int, default=None,
+    p.add_argument("--set", action="append", metavar="FIELD=VALUE", default=[],
+                   help="override an environment field (formulation or plant) for every arm, or a PPO "
+                        "field for the sweep; repeatable (e.g. --set dead_zone=1.0 --set learning_rate=1e-4)")
+    p.add_argument("--plant", type=Path, metavar="FILE.toml",
+                   help="a plant-override file ([plant] table, e.g. from python -m aero_jax.identify) "
+                        "applied to every arm")
+    p.add_argument("--max-parallel", type=_positive, help="train at most this many runs at once")
+    p.add_argument("--debug", action="store_true", help="show tracebacks instead of one-line errors")
+    p.add_argument("--host-devices", type=_positive, default=None,
                    help="CPU only: XLA host devices to split the runs over (default: up to three per "
-                        "core, as many as the runs need)")
+                        "core, as many as the runs need); with several processes, per process")
+    dist = p.add_argument_group("several processes (hosts); SLURM and Open MPI launches are detected without these")
+    dist.add_argument("--coordinator", metavar="HOST:PORT",
+                      help="address of process 0 and a free port there, the same for every process")
+    dist.add_argument("--num-processes", type=_positive, metavar="N", help="how many processes take part")
+    dist.add_argument("--process-id", type=_natural, metavar="I", help="this process's id, 0 to N-1 (0 writes the outputs)")
     return p.parse_args(argv)
 
 
@@ -79,36 +110,29 @@ def peak_rss_gib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
 
 
-def extra_reference_rows() -> list[dict]:
-    """Rows that are not arms of the sweep: classical controllers and the hardware-twin run."""
-    rows = []
-    try:
-        from aero_jax.tools import classical
-
-        for r in classical.reference_rows():
-            rows.append({"arm": r["arm"], "deviation_mean": r.get("deviation"),
-                         "voltage_mean": r.get("voltage"), "generalization_mean": r.get("generalization")})
-    except ImportError:
-        pass
-    twin = REPO_RESULTS / "hardware_twin" / "summary.json"
-    if twin.is_file():
-        s = json.loads(twin.read_text())
-        rows.append({"arm": s.get("arm", "hardware twin"), "seeds": 1,
-                     "steps_to_4_mean": s.get("steps_to_4"), "deviation_mean": s.get("deviation"),
-                     "voltage_mean": s.get("voltage")})
-    return rows
-
-
 def write_outputs(result, out: Path, extra_rows: list[dict] | None = None) -> None:
-    """All of a finished sweep's files, each written atomically."""
+    """All of a finished sweep's files, each written atomically; ``manifest.json`` last.
+
+    With several processes every process calls this: the policies are saved first, by an orbax
+    save every process takes part in (:func:`aero_jax.sweep.parallel.follow_orbax_save`), then
+    process 0 alone writes the rest and the others return.
+    """
+    import jax
     import numpy as np
 
     from aero_jax.sweep import checkpoint, report
 
     out = Path(out)
+    arms = result.spec.arm_names
+    policies = jax.tree.map(result.per_arm, result.final_params)
+    if not parallel.is_main_process():
+        parallel.follow_orbax_save(out / (checkpoint.POLICIES_DIR + ".tmp"), policies)
+        return
+    checkpoint.save_policies(out, policies, arms,
+                             {a.name: {"preset": a.preset, "overrides": a.overrides} for a in result.spec.arms},
+                             result.spec.seeds, result.config.hidden)
     m = result.metrics
     eval_cols = np.asarray(m.eval_step)[0] >= 0
-    arms = result.spec.arm_names
     checkpoint.atomic_savez(
         out / "metrics.npz",
         arms=np.asarray(arms), seeds=np.arange(result.spec.seeds),
@@ -140,8 +164,6 @@ def write_outputs(result, out: Path, extra_rows: list[dict] | None = None) -> No
     trace_arm = "new_setting+action_penalty" if "new_setting+action_penalty" in arms else arms[-1]
     a = arms.index(trace_arm)
     r = a * result.spec.seeds  # seed 0 of that arm
-    import jax
-
     trace = jax.tree.map(lambda x: x[r], result.final_trace)
     dev = float(result.final_eval.deviation_deg[r])
     volt = float(result.final_eval.voltage[r])
@@ -149,14 +171,14 @@ def write_outputs(result, out: Path, extra_rows: list[dict] | None = None) -> No
     report.plot_trace(trace, tmp, f"{trace_arm}, seed 0, final policy: {dev:.2f}° mean deviation, {volt:.2f} V mean |V|")
     tmp.replace(out / "eval_trace.png")
 
-    checkpoint.save_policies(out, jax.tree.map(result.per_arm, result.final_params), arms,
-                             {a.name: {"preset": a.preset, "overrides": a.overrides} for a in result.spec.arms},
-                             result.spec.seeds, result.config.hidden)
     diverged = [{"arm": arms[i // result.spec.seeds], "seed": int(i % result.spec.seeds), "step": int(s)}
                 for i, s in enumerate(result.diverged_at) if s >= 0]
     checkpoint.atomic_write_json(out / "manifest.json", {
-        "sweep": result.spec.name, "sweep_file": result.spec.path, "config_hash": result.spec.config_hash(),
+        "sweep": result.spec.name, "sweep_file": result.spec.display_path(out),
+        "config_hash": result.spec.config_hash(result.layout), "layout": result.layout,
+        "chunk_wall_s": result.chunk_s,
         "arms": {a.name: a.as_dict() for a in result.spec.arms}, "seeds": result.spec.seeds,
+        "overrides_for_every_arm": result.spec.global_overrides,
         "steps_per_run": result.config.steps_per_run, "iterations": result.config.n_iterations,
         "eval_freq": result.config.eval_freq, "ppo": dataclasses.asdict(result.config),
         "device": result.device, "compile_and_first_chunk_s": round(result.compile_s, 2),
@@ -164,6 +186,37 @@ def write_outputs(result, out: Path, extra_rows: list[dict] | None = None) -> No
         "packages": package_versions(),
         "platform": platform.platform(), "diverged_runs": diverged,
     })
+
+
+def _at_least(low: int):
+    """argparse type: an integer >= ``low``."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"{value} must be >= {low}")
+        return value
+    return parse
+
+
+_positive, _natural = _at_least(1), _at_least(0)
+
+
+def _stop_after_chunks() -> int | None:
+    """:data:`STOP_ENV` as a count of chunks, None when unset; ValueError (one line) otherwise."""
+    text = os.environ.get(STOP_ENV, "").strip()
+    if not text:
+        return None
+    if not text.isdigit() or int(text) < 1:
+        raise ValueError(f"{STOP_ENV}={text!r}: give a number of chunks >= 1, or unset it")
+    return int(text)
+
+
+def _display_path(path: Path, out: Path) -> str:
+    """A path as the manifest stores it: relative to the output directory (portable)."""
+    return os.path.relpath(Path(path).resolve(), Path(out).resolve())
 
 
 def main(argv=None) -> int:
@@ -174,40 +227,113 @@ def main(argv=None) -> int:
     if not args.sweep:
         print("error: give a sweep name or path (see --list)", file=sys.stderr)
         return 2
+    if args.resume and args.force:
+        print("error: --resume continues a run and --force deletes it: give one", file=sys.stderr)
+        return 2
+    try:
+        setup = parallel.distributed_setup(args.coordinator, args.num_processes, args.process_id)
+        stop_after = _stop_after_chunks()
+    except ValueError as err:  # parallel.DistributedError is one
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     from aero_jax.sweep import spec as sweep_config  # imports JAX; the backends start later, at the first array
 
     devices = args.host_devices
     runs = sweep_config.planned_runs(args.sweep, args.arms.split(",") if args.arms else None, args.seeds)
-    if devices is None and runs and not parallel.distributed_requested():
-        devices = parallel.default_host_devices(min(runs, args.max_parallel or runs))
+    if devices is None and runs:
+        # Each process's share of the runs (all of them on one process).
+        share = -(-min(runs, args.max_parallel or runs) // parallel.expected_process_count(setup))
+        devices = parallel.default_host_devices(share)
     parallel.configure_host_devices(devices)
-    parallel.maybe_initialize_distributed()
-
-    from aero_jax.sweep import runner
-    from aero_jax.config import ConfigError
-
     try:
-        spec = sweep_config.load(args.sweep).select(
-            arms=args.arms.split(",") if args.arms else None, seeds=args.seeds, steps=args.steps)
-        out = args.out or REPO_RESULTS / spec.name
-        if args.resume and (out / "manifest.json").is_file() and not (out / runner.CHECKPOINT_DIR).exists():
-            print(f"[{spec.name}] {out} is complete already; nothing to resume", file=sys.stderr)
-            return 0
-        runner.prepare_out_dir(out, resume=args.resume, force=args.force)
-        print(f"[{spec.name}] {len(spec.arms)} arms x {spec.seeds} seeds x "
-              f"{spec.ppo_config().steps_per_run:,} steps on {runner.describe_devices()} -> {out}",
-              file=sys.stderr)
-        result = runner.run_sweep(spec, out, resume=args.resume, max_parallel=args.max_parallel)
-    except ConfigError as err:
+        parallel.maybe_initialize_distributed(setup)
+    except parallel.DistributedError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+
+    from aero_jax.config import ConfigError
+    from aero_jax.sweep import checkpoint, runner
+    from aero_jax.sweep.lock import LockedError, OutputLock, describe
+
+    main_process = parallel.is_main_process()
+    n_processes = parallel.process_count()
+    who = "" if n_processes == 1 else f"process {parallel.process_index()}/{n_processes}: "
+    # Several processes agree once, after process 0 prepared --out, that all go on (or all
+    # stop); a process that fails before that point still takes part in that agreement.
+    owes_agreement = n_processes > 1
+    out = None
+    created = False
+    try:
+        spec = sweep_config.load(args.sweep).select(
+            arms=args.arms.split(",") if args.arms else None, seeds=args.seeds, steps=args.steps,
+        ).with_overrides(args.set, args.plant)
+        out = args.out or DEFAULT_RESULTS / spec.name
+        if out.exists() and not out.is_dir():
+            raise ConfigError(f"--out {out}: exists and is not a directory")
+        if main_process:
+            created = not out.exists()
+            out.mkdir(parents=True, exist_ok=True)
+        # Only process 0 holds the lock and touches --out; the others only read checkpoints.
+        with (OutputLock(out) if main_process else contextlib.nullcontext()) as lock:
+            state = None
+            if main_process:
+                if lock.took_over_from:
+                    print(f"[{spec.name}] took over a stale lock of {describe(lock.took_over_from)}", file=sys.stderr)
+                for stale in checkpoint.remove_stale_temps(out):
+                    print(f"[{spec.name}] removed {stale}, left by a killed write", file=sys.stderr)
+                state = runner.prepare_out_dir(out, resume=args.resume, force=args.force)
+            if owes_agreement:
+                owes_agreement = False
+                states = ("fresh", "resume", "complete")
+                codes = parallel.gather_codes(states.index(state) if main_process else 0)
+                if any(c == _FAILED for c in codes):
+                    failed = ", ".join(str(i) for i, c in enumerate(codes) if c == _FAILED)
+                    raise ConfigError(f"process(es) {failed} of {n_processes} stopped before training "
+                                      f"(see their messages); nothing was trained")
+                state = states[codes[0]]
+            if state == "complete":
+                if main_process:
+                    print(f"[{spec.name}] {out} is complete already; nothing to resume", file=sys.stderr)
+                return 0
+            if main_process:
+                print(f"[{spec.name}] {len(spec.arms)} arms x {spec.seeds} seeds x "
+                      f"{spec.ppo_config().steps_per_run:,} steps on {runner.describe_devices()} -> {out}",
+                      file=sys.stderr)
+            result = runner.run_sweep(spec, out, resume=args.resume, max_parallel=args.max_parallel,
+                                      stop_after_chunks=stop_after)
+            if result is None:
+                if main_process:
+                    print(f"[{spec.name}] stopped after {stop_after} chunk(s) ({STOP_ENV}); the checkpoint in "
+                          f"{out}/{runner.CHECKPOINT_DIR} is intact: continue with --resume", file=sys.stderr)
+                return EXIT_STOPPED
+            write_outputs(result, out, [dict(r) for r in spec.reference_rows])
+            if not main_process:
+                return 0  # process 0 wrote the outputs
+            # manifest.json (written last) marks the outputs complete; the resumable state can go.
+            shutil.rmtree(out / runner.CHECKPOINT_DIR, ignore_errors=True)
+    except (ConfigError, checkpoint.CheckpointError, LockedError) as err:
+        if created and out is not None and out.is_dir() and not any(out.iterdir()):
+            out.rmdir()  # a refused run leaves nothing behind
+        print(f"error: {who}{err}", file=sys.stderr)
+        if owes_agreement:
+            parallel.gather_codes(_FAILED)
+        return 2
     except KeyboardInterrupt:
-        print(f"\ninterrupted: the last checkpoint in {out}/checkpoint is intact; continue with "
-              f"--resume", file=sys.stderr)
+        has_ckpt = out is not None and (out / runner.CHECKPOINT_DIR / "latest.json").is_file()
+        where = f"; the last checkpoint in {out}/{runner.CHECKPOINT_DIR} is intact: continue with --resume" \
+            if has_ckpt else ("; it stopped before the first checkpoint: rerun (--force to clear the directory)"
+                              if out is not None else "")
+        print(f"\n{who}interrupted{where}", file=sys.stderr)
         return 130
-    write_outputs(result, out, extra_reference_rows())
-    # The outputs are complete and atomic; the resumable state is no longer needed.
-    shutil.rmtree(out / runner.CHECKPOINT_DIR, ignore_errors=True)
+    except OSError as err:
+        if args.debug:
+            raise
+        hint = " (the disk is full)" if err.errno == errno.ENOSPC else ""
+        print(f"error: {who}{err.filename or out}: {err.strerror or err}{hint}; what was checkpointed is intact: "
+              f"fix the cause and rerun with --resume (--debug shows the traceback)", file=sys.stderr)
+        if owes_agreement:
+            parallel.gather_codes(_FAILED)
+        return 1
     print((out / "table.md").read_text())
     print(f"[{spec.name}] done in {result.wall_s:.0f} s, peak memory {peak_rss_gib():.2f} GiB; results in {out}",
           file=sys.stderr)

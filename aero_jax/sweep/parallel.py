@@ -4,7 +4,14 @@ The run axis (arms x seeds, flattened) is sharded over a 1-D ``jax.sharding.Mesh
 devices -- local GPUs/TPUs, the CPU's forced host devices, or every process's devices after
 ``jax.distributed.initialize()`` -- with ``NamedSharding(mesh, P("runs"))``, and each
 device runs the program for its own share with ``jax.shard_map`` (:func:`per_device`). Runs
-never communicate: there are no collectives.
+never communicate: there are no collectives in the training program.
+
+Several processes (hosts): :func:`distributed_setup` decides from the command line
+(``--coordinator``, ``--num-processes``, ``--process-id``), a detected SLURM ``srun`` or Open MPI
+``mpirun`` launch, or ``AERO_JAX_DISTRIBUTED``, and :func:`maybe_initialize_distributed` starts
+``jax.distributed`` (gloo between CPU processes). Between chunks :func:`to_host` all-gathers
+only what is spread over processes; :func:`barrier` and :func:`gather_codes` keep the
+processes' host code in step.
 
 On a CPU host, XLA's batched dots of the small per-run matrices (64 x 64) spend more on
 thread-pool hand-offs than on arithmetic, so single-threaded host devices are faster, and
@@ -19,6 +26,7 @@ the fastest in one of two benchmarks.
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -64,21 +72,161 @@ def configure_host_devices(n: int | None = None, single_threaded_eigen: bool = T
     os.environ["XLA_FLAGS"] = " ".join([flags, *extra]).strip()
 
 
+DISTRIBUTED_ENV = "AERO_JAX_DISTRIBUTED"
+"""``1``: ask ``jax.distributed`` to detect the cluster (or read ``JAX_COORDINATOR_ADDRESS``)
+even where :func:`detected_cluster` sees none; ``0``: never start several processes."""
+
+
+class DistributedError(ValueError):
+    """Bad or inconsistent multi-process settings, or ``jax.distributed`` failed to start; one line."""
+
+
+@dataclass(frozen=True)
+class DistributedSetup:
+    """How this process joins a run of several: the arguments of ``jax.distributed.initialize``.
+
+    ``None`` fields are left to JAX's own cluster detection (SLURM, Open MPI, ...). ``how``
+    says in words where the settings came from (for messages).
+    """
+
+    coordinator: str | None
+    num_processes: int | None
+    process_id: int | None
+    how: str
+
+    def initialize_kwargs(self) -> dict:
+        kwargs = {"coordinator_address": self.coordinator, "num_processes": self.num_processes,
+                  "process_id": self.process_id}
+        return {k: v for k, v in kwargs.items() if v is not None}
+
+
+def detected_cluster(env=None) -> tuple[str, int] | None:
+    """``(name, processes)`` of a multi-process launch JAX's cluster detection will recognise, or None.
+
+    The variables are the ones ``jax._src.clusters`` reads: SLURM's ``srun`` step (``SLURM_JOB_ID``,
+    ``SLURM_STEP_NODELIST``, ``SLURM_NTASKS``, ``SLURM_PROCID``, ``SLURM_LOCALID``; an ``sbatch``
+    script outside ``srun`` has no ``SLURM_STEP_NODELIST``) and Open MPI's ``mpirun``
+    (``OMPI_MCA_orte_hnp_uri``, ``OMPI_COMM_WORLD_SIZE``). A launch of one process is not
+    reported: a single process needs no coordinator.
+    """
+    env = os.environ if env is None else env
+    slurm = ("SLURM_JOB_ID", "SLURM_STEP_NODELIST", "SLURM_NTASKS", "SLURM_PROCID", "SLURM_LOCALID")
+    candidates = []
+    if all(k in env for k in slurm):
+        candidates.append(("SLURM", env["SLURM_NTASKS"]))
+    if "OMPI_MCA_orte_hnp_uri" in env and "OMPI_COMM_WORLD_SIZE" in env:
+        candidates.append(("Open MPI", env["OMPI_COMM_WORLD_SIZE"]))
+    for name, count in candidates:
+        try:
+            n = int(count)
+        except ValueError:
+            raise DistributedError(f"{name} launch: the process count {count!r} is not an integer") from None
+        if n > 1:
+            return name, n
+    return None
+
+
+def _check_coordinator(text: str) -> str:
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise DistributedError(f"--coordinator {text!r}: give HOST:PORT (e.g. 10.0.0.1:1234), the address "
+                               f"of process 0 and a free port from 1 to 65535")
+    return text
+
+
+def distributed_setup(coordinator: str | None = None, num_processes: int | None = None,
+                      process_id: int | None = None, env=None) -> DistributedSetup | None:
+    """How to start ``jax.distributed`` for this process, or None for a single process.
+
+    In order: the flags ``--coordinator HOST:PORT --num-processes N --process-id I`` (all three,
+    or, on a detected cluster, any of them to override what JAX detects);
+    ``AERO_JAX_DISTRIBUTED=0`` (a single process whatever the environment); a detected SLURM or
+    Open MPI launch of several processes; ``AERO_JAX_DISTRIBUTED=1`` (JAX's detection, or
+    ``JAX_COORDINATOR_ADDRESS`` with ``--num-processes``/``--process-id``). Raises
+    :class:`DistributedError` (one line) for settings that cannot work.
+    """
+    env = os.environ if env is None else env
+    flag = env.get(DISTRIBUTED_ENV, "")
+    if flag not in ("", "0", "1"):
+        raise DistributedError(f"{DISTRIBUTED_ENV}={flag!r}: use 1 to run as one of several processes, "
+                               f"0 to run alone, or leave it unset")
+    if coordinator is not None:
+        _check_coordinator(coordinator)
+    if num_processes is not None and num_processes < 1:
+        raise DistributedError(f"--num-processes {num_processes}: must be >= 1")
+    if process_id is not None and process_id < 0:
+        raise DistributedError(f"--process-id {process_id}: must be >= 0")
+    if num_processes is not None and process_id is not None and process_id >= num_processes:
+        raise DistributedError(f"--process-id {process_id}: out of range for --num-processes {num_processes} "
+                               f"(ids are 0 to {num_processes - 1})")
+    flags = {"--coordinator": coordinator, "--num-processes": num_processes, "--process-id": process_id}
+    given = [k for k, v in flags.items() if v is not None]
+    if flag == "0":
+        if given:
+            raise DistributedError(f"{DISTRIBUTED_ENV}=0 asks for a single process, but {', '.join(given)} "
+                                   f"asks for several: drop one or the other")
+        return None
+    if len(given) == 3:
+        if num_processes == 1:
+            return None  # one process of one: nothing to coordinate
+        return DistributedSetup(coordinator, num_processes, process_id, "the command line")
+    cluster = detected_cluster(env)
+    missing = [k for k, v in flags.items() if v is None]
+    if cluster is not None:
+        return DistributedSetup(coordinator, num_processes, process_id,
+                                f"a {cluster[0]} launch of {cluster[1]} processes")
+    if flag == "1":
+        if env.get("JAX_COORDINATOR_ADDRESS") and num_processes is not None and process_id is not None:
+            return DistributedSetup(None, num_processes, process_id, "JAX_COORDINATOR_ADDRESS")
+        return DistributedSetup(coordinator, num_processes, process_id,
+                                f"{DISTRIBUTED_ENV}=1 (JAX's cluster detection)")
+    if given:
+        raise DistributedError(f"{', '.join(given)} without {', '.join(missing)}: outside SLURM or Open MPI, "
+                               f"give all of --coordinator HOST:PORT --num-processes N --process-id I")
+    return None
+
+
+def expected_process_count(setup: DistributedSetup | None, env=None) -> int:
+    """The number of processes ``setup`` will start (1 without it), where known before JAX starts."""
+    if setup is None:
+        return 1
+    if setup.num_processes is not None:
+        return setup.num_processes
+    cluster = detected_cluster(env)
+    return cluster[1] if cluster else 1
+
+
 def distributed_requested() -> bool:
-    """Whether this process is one of several (``AERO_JAX_DISTRIBUTED=1``)."""
-    return os.environ.get("AERO_JAX_DISTRIBUTED") == "1"
+    """Whether this process is asked to be one of several (environment only, no flags)."""
+    try:
+        return distributed_setup() is not None
+    except DistributedError:
+        return True
 
 
-def maybe_initialize_distributed() -> None:
-    """``jax.distributed.initialize()`` when launched as one of several processes.
+def maybe_initialize_distributed(setup: DistributedSetup | None = None, timeout_s: int = 300) -> None:
+    """``jax.distributed.initialize`` as ``setup`` says (default: :func:`distributed_setup` of the
+    environment); nothing for a single process. Call before the first JAX computation.
 
-    Triggered by ``AERO_JAX_DISTRIBUTED=1`` (or the coordinator variables that
-    ``jax.distributed`` reads itself, e.g. on SLURM or Cloud TPU); a single process skips it.
+    Failures become one-line :class:`DistributedError` (no coordinator found, a process that
+    did not join within ``timeout_s`` seconds, ...). On the CPU the processes' devices talk over
+    gloo (``jax_cpu_collectives_implementation``, JAX's default).
     """
     import jax
 
-    if distributed_requested():
-        jax.distributed.initialize()
+    if setup is None:
+        setup = distributed_setup()
+    if setup is None:
+        return
+    try:
+        jax.distributed.initialize(**setup.initialize_kwargs(), initialization_timeout=timeout_s)
+    except (ValueError, TypeError, RuntimeError) as err:  # XlaRuntimeError is a RuntimeError
+        cause = (str(err).strip().splitlines() or [type(err).__name__])[0][:300].rstrip(".")
+        hint = ""
+        if "coordinator_address" in cause or "must be defined" in cause:
+            hint = ("; no SLURM or Open MPI launch was detected: give --coordinator HOST:PORT "
+                    "--num-processes N --process-id I (or JAX_COORDINATOR_ADDRESS)")
+        raise DistributedError(f"jax.distributed.initialize (settings from {setup.how}) failed: {cause}{hint}") from err
 
 
 def run_mesh():
@@ -156,17 +304,88 @@ def replicate(tree, mesh):
 
 
 def to_host(tree):
-    """Gather a (possibly multi-process) sharded pytree to numpy on every process."""
+    """A pytree of (possibly multi-process sharded) arrays as numpy, the same on every process.
+
+    Only leaves that span several processes (not fully addressable: the run-sharded state and
+    metrics) are all-gathered; arrays this process holds in full (numpy, or the output of a
+    ``jit`` of host inputs, which every process computes for itself) are converted as they
+    are. Gathering those too would stack every process's copy (4 runs would become 8 rows).
+    """
+    import jax
+
+    leaves, treedef = jax.tree.flatten(tree)
+    spread = [i for i, x in enumerate(leaves)
+              if isinstance(x, jax.Array) and not x.is_fully_addressable]
+    out = [np.asarray(x) if i not in spread else None for i, x in enumerate(leaves)]
+    if spread:
+        from jax.experimental import multihost_utils
+
+        gathered = multihost_utils.process_allgather([leaves[i] for i in spread], tiled=True)
+        for i, x in zip(spread, gathered):
+            out[i] = np.asarray(x)
+    return jax.tree.unflatten(treedef, out)
+
+
+def process_count() -> int:
+    import jax
+
+    return jax.process_count()
+
+
+def process_index() -> int:
+    import jax
+
+    return jax.process_index()
+
+
+def is_main_process() -> bool:
+    """Process 0: the one that holds the output lock, commits checkpoints and writes the outputs."""
+    import jax
+
+    return jax.process_index() == 0
+
+
+def barrier(name: str) -> None:
+    """Wait until every process reached the barrier ``name`` (a no-op for a single process).
+
+    Each name must be used once per run, by every process, in the same order.
+    """
     import jax
 
     if jax.process_count() > 1:
         from jax.experimental import multihost_utils
 
-        return jax.tree.map(np.asarray, multihost_utils.process_allgather(tree, tiled=True))
-    return jax.tree.map(np.asarray, tree)
+        multihost_utils.sync_global_devices(name)
 
 
-def is_main_process() -> bool:
+def gather_codes(code: int) -> list[int]:
+    """Every process's ``code`` (process 0 first): how processes agree to go on or stop together.
+
+    A single process gets ``[code]`` without any communication.
+    """
     import jax
 
-    return jax.process_index() == 0
+    if jax.process_count() == 1:
+        return [int(code)]
+    from jax.experimental import multihost_utils
+
+    return [int(c) for c in np.asarray(multihost_utils.process_allgather(np.int32(code))).reshape(-1)]
+
+
+def follow_orbax_save(path, tree) -> None:
+    """This process's part in an orbax save that process 0 makes to ``path`` (not process 0).
+
+    orbax's ``StandardCheckpointer`` is collective across processes: every process calls
+    ``save`` on the same path with the same tree; it synchronises them with barriers and, for
+    numpy leaves, only process 0 writes bytes. :mod:`aero_jax.sweep.checkpoint` saves with it
+    (``Checkpointer.save``, ``save_policies``) and does file work of its own around it (checksums,
+    renames) that must run once, on process 0; the other processes make just the same orbax call,
+    with the same checkpointer and host conversion (so their barrier sequence matches), here.
+    """
+    from pathlib import Path
+
+    from aero_jax.sweep import checkpoint
+
+    ck = checkpoint._checkpointer()
+    ck.save(Path(path).resolve(), checkpoint._to_host(tree))
+    ck.wait_until_finished()

@@ -8,11 +8,20 @@ uninterrupted run exactly (same keys, same compiled program).
 
 The last chunk has the same length as the others: iterations past the end are skipped by a
 ``lax.cond`` on the (unbatched) iteration index, so a sweep compiles once.
+
+Several processes (``jax.distributed``, :mod:`aero_jax.sweep.parallel`) run this same loop in
+lockstep over one global mesh: each trains its devices' share of the runs, the sharded state
+and metrics are all-gathered to every process after a chunk, and every process takes part in
+each orbax save of that (identical) host tree, as orbax's multi-process protocol requires
+(:func:`save_checkpoint`); process 0 alone writes files. The final evaluation runs in full on
+every process from host arrays, so nothing of it is gathered. The numbers are those of one
+process with the same total device count, bit for bit (``tests/test_distributed.py``).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import shutil
 import sys
@@ -33,6 +42,7 @@ from aero_jax.task.formulation import EVAL_PROFILE_DEG
 from aero_jax.sweep.spec import SweepSpec
 
 CHECKPOINT_DIR = "checkpoint"
+LOCK_FILE = ".lock"  # aero_jax.sweep.lock.OutputLock's file
 N_GENERALIZATION_PROFILES = 20
 GENERALIZATION_SEED = 2024
 """The fixed, seeded set of random 80 s profiles of the generalization test."""
@@ -54,6 +64,8 @@ class SweepResult:
     compile_s: float  # wall time of the first chunk (compilation + one chunk)
     wall_s: float  # wall time of the training loop, compilation included
     device: str
+    chunk_s: list = dataclasses.field(default_factory=list)  # wall time per chunk [s]
+    layout: dict = dataclasses.field(default_factory=dict)  # devices and runs at once
 
     def per_arm(self, x) -> np.ndarray:
         """Reshape a run-axis array ``[R, ...]`` to ``[n_arms, n_seeds, ...]``."""
@@ -99,7 +111,9 @@ def generalization_profiles(n: int = N_GENERALIZATION_PROFILES, seed: int = GENE
 
 
 def make_chunk_fn(config: ppo.PPOConfig, n_chunk: int, mesh=None, per_device: bool = True):
-    """``jit`` of ``(env_params [R], state [R], first_iteration) -> (state, metrics [R, n_chunk])``.
+    """``jit`` of ``(env_params [R], state [R], first_iteration, ppo_runs) -> (state, metrics
+    [R, n_chunk])``; ``ppo_runs`` is ``{traced PPO field: [R]}`` (:meth:`SweepSpec.per_run_ppo`,
+    often empty): each run trains with ``config`` and its own values of those fields.
 
     ``first_iteration`` is not batched, so both the evaluation ``cond`` inside an iteration and
     the skip ``cond`` past the last iteration stay real branches. With a ``mesh``, inputs and
@@ -110,9 +124,10 @@ def make_chunk_fn(config: ppo.PPOConfig, n_chunk: int, mesh=None, per_device: bo
     """
     n_total = config.n_iterations
 
-    def one_run(env_params, state, first_iteration):
+    def one_run(env_params, state, first_iteration, ppo_run):
+        config_run = config.replace(**ppo_run)
         metrics_shape = jax.eval_shape(
-            lambda s: ppo.ppo_iteration(config, env_params, s, first_iteration)[1], state)
+            lambda s: ppo.ppo_iteration(config_run, env_params, s, first_iteration)[1], state)
 
         def skip(state):
             return state, jax.tree.map(lambda s: jnp.full(s.shape, -1 if s.dtype == jnp.int32 else 0, s.dtype),
@@ -120,17 +135,27 @@ def make_chunk_fn(config: ppo.PPOConfig, n_chunk: int, mesh=None, per_device: bo
 
         def body(state, iteration):
             return jax.lax.cond(iteration < n_total,
-                                lambda s: ppo.ppo_iteration(config, env_params, s, iteration), skip, state)
+                                lambda s: ppo.ppo_iteration(config_run, env_params, s, iteration), skip, state)
 
         return jax.lax.scan(body, state, first_iteration + jnp.arange(n_chunk, dtype=jnp.int32))
 
-    fn = jax.vmap(one_run, in_axes=(0, 0, None))
+    fn = jax.vmap(one_run, in_axes=(0, 0, None, 0))
     if mesh is None:
         return jax.jit(fn, donate_argnums=(1,))
     runs, scalar = parallel.run_sharding(mesh), parallel.replicated_sharding(mesh)
     if per_device:
-        fn = parallel.per_device(fn, mesh, (True, True, False))
-    return jax.jit(fn, donate_argnums=(1,), in_shardings=(runs, runs, scalar), out_shardings=(runs, runs))
+        fn = parallel.per_device(fn, mesh, (True, True, False, True))
+    return jax.jit(fn, donate_argnums=(1,), in_shardings=(runs, runs, scalar, runs),
+                   out_shardings=(runs, runs))
+
+
+def make_init_fn(config: ppo.PPOConfig, mesh):
+    """``jit`` of ``(env_params [R], keys [R], ppo_runs) -> TrainState [R]`` (SB3's init, with
+    each run's own ``log_std_init`` where ``ppo_runs`` sets it)."""
+    def one_run(env_params, key, ppo_run):
+        return ppo.init_train_state(config.replace(**ppo_run), env_params, key)
+
+    return jax.jit(jax.vmap(one_run), out_shardings=parallel.run_sharding(mesh))
 
 
 def final_evaluation(env_params, params):
@@ -184,20 +209,31 @@ def _hms(seconds: float) -> str:
     return f"{seconds // 3600:d}:{seconds % 3600 // 60:02d}:{seconds % 60:02d}"
 
 
-def prepare_out_dir(out: Path, resume: bool, force: bool) -> None:
-    """Refuse an existing, non-empty output directory unless ``resume`` or ``force``."""
-    if out.exists() and any(out.iterdir()):
+def prepare_out_dir(out: Path, resume: bool, force: bool) -> str:
+    """Make ``out`` ready; returns ``"fresh"``, ``"resume"`` or ``"complete"``.
+
+    An existing, non-empty directory is refused unless ``resume`` (continue, or rewrite missing
+    outputs) or ``force`` (everything in it is deleted but the lock file of this run).
+    ``manifest.json`` is written last, so it marks a complete output set.
+    """
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out}: exists and is not a directory")
+    entries = [p for p in out.iterdir() if p.name != LOCK_FILE] if out.exists() else []
+    complete = (out / "manifest.json").is_file()
+    if entries and force:
+        for p in entries:
+            shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
+        entries = []
+    if entries:
         if resume:
-            return
-        if not force:
-            finished = (out / "manifest.json").is_file() and not (out / CHECKPOINT_DIR).exists()
-            what = "holds a finished sweep (results/ ships with the committed study)" if finished else "exists"
-            raise ConfigError(f"{out}: output directory {what}; pass --force to overwrite it, --out DIR to "
-                              f"write elsewhere, or --resume to continue an interrupted run")
-        shutil.rmtree(out)
-    elif resume:
-        raise ConfigError(f"{out}: nothing to resume (no output directory or it is empty)")
+            return "complete" if complete and not (out / CHECKPOINT_DIR).exists() else "resume"
+        what = "holds a finished sweep" if complete else "holds an interrupted sweep"
+        raise ConfigError(f"--out {out}: the directory {what}; pass --resume to continue it (or rewrite what is "
+                          f"missing), --force to delete it and start again, or --out DIR to write elsewhere")
+    if resume:
+        raise ConfigError(f"--out {out}: nothing to resume (no output directory or it is empty); drop --resume")
     out.mkdir(parents=True, exist_ok=True)
+    return "fresh"
 
 
 def _unset(x: np.ndarray) -> np.ndarray:
@@ -206,9 +242,9 @@ def _unset(x: np.ndarray) -> np.ndarray:
     return np.full(x.shape, value, x.dtype)
 
 
-def _checkpoint_like(config, env0, keys0, n_rows: int, init_fn):
+def _checkpoint_like(config, env0, keys0, ppo0, n_rows: int, init_fn):
     """Zeros with the structure and shapes of a checkpoint, to restore into."""
-    state = jax.eval_shape(init_fn, config, env0, keys0)
+    state = jax.eval_shape(init_fn, env0, keys0, ppo0)
     m = jax.eval_shape(lambda e, s: jax.vmap(
         lambda e1, s1: ppo.ppo_iteration(config, e1, s1, jnp.int32(0))[1])(e, s), env0, state)
     zeros = lambda s, lead: np.zeros(lead + tuple(s.shape[1:]), s.dtype)
@@ -237,10 +273,76 @@ def diverged_at(metrics: ppo.IterationMetrics, config: ppo.PPOConfig) -> np.ndar
     return np.where(first >= 0, (first + 1) * config.n_steps, -1)
 
 
+def _describe_difference(old: dict | None, new: dict) -> str:
+    """What differs between a checkpoint's hashed settings and this run's, in words."""
+    if not isinstance(old, dict):
+        return "the checkpoint does not record its settings"
+    diffs = []
+    for key in sorted(set(old) | set(new)):
+        a, b = old.get(key), json.loads(json.dumps(new.get(key), default=str))
+        if a == b:
+            continue
+        if isinstance(a, dict) and isinstance(b, dict):
+            sub = [f"{k}: {a.get(k)!r} -> {b.get(k)!r}" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+            diffs.append(f"{key} {'; '.join(sub)}")
+        else:
+            diffs.append(f"{key}: {a!r} -> {b!r}")
+    return "; ".join(diffs) or "the settings hash differs"
+
+
 def describe_devices() -> str:
     devs = jax.devices()
     kinds = "/".join(sorted({d.device_kind for d in devs}))
     return f"{len(devs)} x {kinds} ({jax.default_backend()}), {jax.process_count()} process(es)"
+
+
+def save_checkpoint(ckpt: Checkpointer, step: int, tree, meta: dict) -> None:
+    """``ckpt.save(step, tree, meta)``, on one process or on all of several.
+
+    With several processes, orbax's ``StandardCheckpointer`` is collective: every process must
+    call ``save`` on the same path with the same tree (it synchronises them with barriers, and
+    for numpy leaves only process 0 writes bytes; the others write nothing). A save by process
+    0 alone waits in orbax's first barrier until it times out, while the others wait in the
+    next chunk's gather. So process 0 runs :meth:`Checkpointer.save` (orbax, then the checksum
+    manifest, ``latest.json`` and pruning, all file work of process 0 only: two processes
+    hashing one step directory would read each other's temporary files), and every other
+    process makes the same orbax call on the same path (:func:`parallel.follow_orbax_save`;
+    a filesystem all processes share, as orbax assumes). A barrier then holds every process until process 0 has committed the step, so
+    a stop after this chunk (or a kill of all processes) leaves ``latest.json`` on this step.
+    """
+    if parallel.process_count() == 1:
+        ckpt.save(step, tree, meta)
+        return
+    if parallel.is_main_process():
+        ckpt.save(step, tree, meta)
+    else:
+        # The orbax half of Checkpointer.save; process 0 removed any leftover of this step
+        # before orbax's first barrier, which this process passes only after it.
+        parallel.follow_orbax_save(ckpt.directory / f"step_{step:06d}", tree)
+    parallel.barrier(f"aero_jax checkpoint {ckpt.directory.resolve()} step {step}")
+
+
+def _agree_on_resume(out: Path, ckpt: Checkpointer, resume: bool, config_hash: str):
+    """Whether to resume, decided by every process alike; the checkpoint's metadata or None.
+
+    Several processes must make the same choice (or their collectives diverge and they hang),
+    so each reports what it sees of ``out`` and all stop with the same error when any differs:
+    that happens when ``out`` is not on a filesystem every process shares.
+    """
+    meta = ckpt.latest() if resume else None
+    if parallel.process_count() == 1:
+        return meta
+    sees_out = parallel.is_main_process() or (out / LOCK_FILE).is_file()
+    code = 0 if not sees_out else (1 if meta is None else 2 + (meta.get("config_hash") == config_hash))
+    codes = parallel.gather_codes(code)
+    if len(set(codes)) > 1:
+        first = next(i for i, c in enumerate(codes) if c != codes[0])
+        what = {0: "does not see the output directory (no lock file of process 0 in it)",
+                1: "sees no checkpoint", 2: "sees a checkpoint of other settings", 3: "sees the checkpoint"}
+        raise ConfigError(f"{out}: process 0 {what[codes[0]]}, process {first} "
+                          f"{what[codes[first]]}; every process must see the same --out directory (a "
+                          f"filesystem shared by every host)")
+    return meta
 
 
 def run_sweep(spec: SweepSpec, out, resume: bool = False, max_parallel: int | None = None,
@@ -249,7 +351,8 @@ def run_sweep(spec: SweepSpec, out, resume: bool = False, max_parallel: int | No
 
     ``max_parallel`` bounds the runs trained at once; more runs go in successive groups.
     Returns a :class:`SweepResult`, or None when stopped by ``stop_after_chunks`` (this is
-    how the tests interrupt a sweep).
+    how the tests interrupt a sweep). With several processes every one calls this alike and
+    gets the same result; only process 0 prints progress and writes files.
     """
     out = Path(out)
     config = spec.ppo_config()
@@ -264,42 +367,58 @@ def run_sweep(spec: SweepSpec, out, resume: bool = False, max_parallel: int | No
 
     all_env = _pad_runs(run_env_params(spec), n_rows)
     all_keys = _pad_runs(run_keys(spec), n_rows)
-    init_fn = jax.jit(jax.vmap(ppo.init_train_state, in_axes=(None, 0, 0)),
-                      out_shardings=parallel.run_sharding(mesh))
+    all_ppo = _pad_runs(spec.per_run_ppo(), n_rows)
+    init_fn = make_init_fn(config, mesh)
     chunk_fn = make_chunk_fn(config, n_chunk, mesh)
     ckpt = Checkpointer(out / CHECKPOINT_DIR)
     progress = progress or Progress(spec, config, n_groups)
-    config_hash = spec.config_hash()
+    main = parallel.is_main_process()
+    # The device count and the runs trained at once change float summation order, so a resume
+    # must use the same (tests/test_parallel.py shows the differences are real).
+    layout = {"devices": int(mesh.devices.size), "runs_at_once": int(group)}
+    config_hash = spec.config_hash(layout)
 
-    env_of = lambda g: jax.tree.map(lambda x: x[g * group:(g + 1) * group], all_env)
+    rows_of = lambda g, tree: jax.tree.map(lambda x: x[g * group:(g + 1) * group], tree)
     start_group, start_chunk, state = 0, 0, None
-    like = _checkpoint_like(config, env_of(0), all_keys[:group], n_rows, init_fn)
+    like = _checkpoint_like(config, rows_of(0, all_env), all_keys[:group], rows_of(0, all_ppo), n_rows, init_fn)
     metrics = jax.tree.map(_unset, like["metrics"])
     final_params = like["final_params"]
-    if resume and ckpt.latest() is not None:
-        meta = ckpt.latest()
+    meta = _agree_on_resume(out, ckpt, resume, config_hash)
+    if meta is not None:
         if meta.get("config_hash") != config_hash:
-            raise ConfigError(f"{out}: the checkpoint belongs to another sweep configuration (hash "
-                              f"{meta.get('config_hash')}, this one {config_hash}); use --force to restart")
+            raise ConfigError(f"{out}: the checkpoint was made with another configuration "
+                              f"({_describe_difference(meta.get('hash_parts'), spec.hash_parts(layout))}); "
+                              f"rerun with the same settings, or pass --force to start again")
         tree, meta = ckpt.restore(like)
         start_group, start_chunk = meta["group"], meta["chunk"]
         metrics, final_params, state = tree["metrics"], tree["final_params"], tree["state"]
-        print(f"[{spec.name}] resuming at group {start_group + 1}/{n_groups}, iteration "
-              f"{start_chunk * n_chunk}/{n_total}", file=sys.stderr)
+        if not main:
+            pass
+        elif start_group >= n_groups:
+            print(f"[{spec.name}] the checkpoint holds the finished training; writing the outputs from it",
+                  file=sys.stderr)
+        else:
+            print(f"[{spec.name}] resuming at group {start_group + 1}/{n_groups}, iteration "
+                  f"{start_chunk * n_chunk}/{n_total}", file=sys.stderr)
+    elif resume and main:
+        print(f"[{spec.name}] {out / CHECKPOINT_DIR}: no checkpoint yet; training from the start", file=sys.stderr)
 
     t_start = time.time()
     compile_s = None
+    chunk_s = []  # wall time of every chunk this process trained [s] (the first one compiles)
     for g in range(start_group, n_groups):
         rows = slice(g * group, (g + 1) * group)
-        env_g = parallel.shard_runs(env_of(g), mesh)
+        env_g = parallel.shard_runs(rows_of(g, all_env), mesh)
+        ppo_g = parallel.shard_runs(rows_of(g, all_ppo), mesh)
         if g == start_group and state is not None:
             state, first_chunk = parallel.shard_runs(state, mesh), start_chunk
         else:
-            state, first_chunk = init_fn(config, env_g, parallel.shard_runs(all_keys[rows], mesh)), 0
+            state, first_chunk = init_fn(env_g, parallel.shard_runs(all_keys[rows], mesh), ppo_g), 0
         for c in range(first_chunk, n_chunks):
             t0 = time.time()
-            state, m = chunk_fn(env_g, state, jnp.int32(c * n_chunk))
+            state, m = chunk_fn(env_g, state, jnp.int32(c * n_chunk), ppo_g)
             m = parallel.to_host(m)
+            chunk_s.append(round(time.time() - t0, 3))
             compile_s = compile_s if compile_s is not None else time.time() - t0
             lo, hi = c * n_chunk, min((c + 1) * n_chunk, n_total)
             for dst, src in zip(jax.tree.leaves(metrics), jax.tree.leaves(m)):
@@ -309,12 +428,15 @@ def run_sweep(spec: SweepSpec, out, resume: bool = False, max_parallel: int | No
             if group_done:
                 for dst, src in zip(jax.tree.leaves(final_params), jax.tree.leaves(host_state.params)):
                     dst[rows] = src
-            if parallel.is_main_process() and not (group_done and g == n_groups - 1):
-                nxt = (g + 1, 0) if group_done else (g, c + 1)
-                ckpt.save(g * n_chunks + c + 1,
-                          {"state": host_state, "metrics": metrics, "final_params": final_params},
-                          {"group": nxt[0], "chunk": nxt[1], "config_hash": config_hash, "sweep": spec.name})
-            progress.update(g * n_total + hi, _latest_eval(metrics, n_runs, n_arms, hi))
+            # The last chunk is checkpointed too: if anything fails after training (a full disk,
+            # a plot), --resume rewrites every output from it without training again.
+            nxt = (g + 1, 0) if group_done else (g, c + 1)
+            save_checkpoint(ckpt, g * n_chunks + c + 1,
+                            {"state": host_state, "metrics": metrics, "final_params": final_params},
+                            {"group": nxt[0], "chunk": nxt[1], "config_hash": config_hash, "sweep": spec.name,
+                             "hash_parts": spec.hash_parts(layout)})
+            if main:
+                progress.update(g * n_total + hi, _latest_eval(metrics, n_runs, n_arms, hi))
             if stop_after_chunks is not None:
                 stop_after_chunks -= 1
                 if stop_after_chunks == 0:
@@ -324,9 +446,12 @@ def run_sweep(spec: SweepSpec, out, resume: bool = False, max_parallel: int | No
 
     take = lambda tree: jax.tree.map(lambda x: np.asarray(x)[:n_runs], tree)
     metrics, final_params = take(metrics), take(final_params)
+    # From host arrays: every process evaluates every run on its own device, so to_host has
+    # nothing to gather (these arrays are fully addressable).
     ev, trace, seg, gen = parallel.to_host(jax.jit(jax.vmap(final_evaluation))(take(all_env), final_params))
     return SweepResult(
         spec=spec, config=config, metrics=metrics, final_params=final_params,
         diverged_at=diverged_at(metrics, config), final_eval=ev, final_trace=trace, segments=seg,
         generalization=np.asarray(gen), compile_s=compile_s or 0.0, wall_s=wall, device=describe_devices(),
+        chunk_s=chunk_s, layout=layout,
     )

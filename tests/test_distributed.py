@@ -1,0 +1,160 @@
+"""Several processes: two ``jax.distributed`` processes on 127.0.0.1 (2 CPU devices each, gloo)
+train a tiny sweep, are stopped after the first checkpoint, resume, and write a metrics.npz
+equal bit for bit to that of one process with the same 4 devices. Also the one-line errors of
+the multi-process flags, which need no second process.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from aero_jax.sweep import cli, parallel
+
+TINY = """
+[sweep]
+seeds = 2
+total_timesteps = 4096
+eval_freq = 2048
+chunk_iterations = 1
+
+[arms.baseline]
+preset = "baseline"
+
+[arms."baseline+norm"]
+preset = "baseline"
+reference = "baseline"
+overrides = { normalize_observation = true, normalize_action = true }
+"""
+TIMEOUT_S = 240  # per launch; a hung collective fails the test instead of hanging it
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _env(devices: int) -> dict:
+    env = {k: v for k, v in os.environ.items()
+           if not k.startswith(("SLURM_", "OMPI_", "JAX_COORDINATOR", "AERO_JAX_"))}
+    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices} --xla_cpu_multi_thread_eigen=false"
+    env["JAX_PLATFORMS"] = "cpu"
+    return env
+
+
+def _launch(args: list[str], processes: int, tmp: Path, tag: str, extra_env: dict | None = None) -> list[int]:
+    """Run ``python -m aero_jax.sweep ARGS`` as ``processes`` processes; their exit codes."""
+    port = _free_port()
+    procs, logs = [], []
+    for i in range(processes):
+        env = {**_env(4 // processes), **(extra_env or {})}
+        flags = [] if processes == 1 else ["--coordinator", f"127.0.0.1:{port}",
+                                           "--num-processes", str(processes), "--process-id", str(i)]
+        log = open(tmp / f"{tag}.{i}.log", "w")
+        logs.append(log)
+        procs.append(subprocess.Popen([sys.executable, "-m", "aero_jax.sweep", *args, *flags],
+                                      env=env, stdout=log, stderr=subprocess.STDOUT))
+    codes = []
+    try:
+        for p in procs:
+            codes.append(p.wait(timeout=TIMEOUT_S))
+    except subprocess.TimeoutExpired:
+        for p in procs:
+            p.kill()
+        for p in procs:
+            p.wait()
+        pytest.fail(f"{tag}: timed out after {TIMEOUT_S} s; logs:\n" + _logs(tmp, tag, processes))
+    finally:
+        for log in logs:
+            log.close()
+    return codes
+
+
+def _logs(tmp: Path, tag: str, processes: int) -> str:
+    return "\n".join(f"--- process {i}\n" + (tmp / f"{tag}.{i}.log").read_text()[-3000:] for i in range(processes))
+
+
+@pytest.mark.slow
+def test_two_processes_stop_resume_and_match_one_process(tmp_path):
+    sweep = tmp_path / "tiny.toml"
+    sweep.write_text(TINY)
+    out = tmp_path / "two"
+
+    # Two processes, stopped after the first of two chunks: process 0 committed the checkpoint.
+    codes = _launch([str(sweep), "--out", str(out)], 2, tmp_path, "stop", {cli.STOP_ENV: "1"})
+    assert codes == [cli.EXIT_STOPPED] * 2, _logs(tmp_path, "stop", 2)
+    logs = _logs(tmp_path, "stop", 2)
+    assert (out / "checkpoint" / "latest.json").is_file(), logs
+    assert not (out / "metrics.npz").exists() and not (out / ".lock").exists(), logs
+    assert sorted(p.name for p in (out / "checkpoint").iterdir()) == ["latest.json", "step_000001"], logs
+
+    # Both resume from it and finish; only process 0 writes (and prints the table).
+    codes = _launch([str(sweep), "--out", str(out), "--resume"], 2, tmp_path, "resume")
+    assert codes == [0, 0], _logs(tmp_path, "resume", 2)
+    logs = _logs(tmp_path, "resume", 2)
+    resumed, other = (tmp_path / "resume.0.log").read_text(), (tmp_path / "resume.1.log").read_text()
+    assert "resuming at group 1/1, iteration 1/2" in resumed and "2 process(es)" in resumed, logs
+    assert "| Method |" in resumed and "| Method |" not in other, logs  # only process 0 prints the table
+    assert "[tiny]" not in other, logs  # nor progress lines
+    assert not (out / "checkpoint").exists() and (out / "manifest.json").is_file(), logs
+
+    # One process with the same 4 devices, uninterrupted.
+    one = tmp_path / "one"
+    assert _launch([str(sweep), "--out", str(one)], 1, tmp_path, "one") == [0], _logs(tmp_path, "one", 1)
+
+    a, b = np.load(one / "metrics.npz"), np.load(out / "metrics.npz")
+    assert sorted(a.files) == sorted(b.files)
+    assert b["final_deviation"].shape == (2, 2)  # not 8 rows: the final evaluation is not gathered again
+    for key in a.files:  # bytes: NaN (a rise time never reached) compares equal to itself
+        assert (a[key].dtype, a[key].shape) == (b[key].dtype, b[key].shape), key
+        assert a[key].tobytes() == b[key].tobytes(), key
+
+
+@pytest.mark.parametrize("argv, env, needle", [
+    (["--num-processes", "2"], {}, "without --coordinator, --process-id"),
+    (["--coordinator", "h:1", "--num-processes", "2", "--process-id", "2"], {}, "out of range"),
+    (["--coordinator", "nohost", "--num-processes", "2", "--process-id", "0"], {}, "HOST:PORT"),
+    (["--coordinator", "h:0", "--num-processes", "2", "--process-id", "0"], {}, "HOST:PORT"),
+    (["--num-processes", "2"], {"AERO_JAX_DISTRIBUTED": "0"}, "AERO_JAX_DISTRIBUTED=0"),
+    ([], {"AERO_JAX_DISTRIBUTED": "yes"}, "AERO_JAX_DISTRIBUTED='yes'"),
+    ([], {cli.STOP_ENV: "0"}, cli.STOP_ENV),
+])
+def test_bad_distributed_settings_are_one_line_errors(tmp_path, capsys, monkeypatch, argv, env, needle):
+    for k in ("AERO_JAX_DISTRIBUTED", cli.STOP_ENV, "SLURM_JOB_ID", "OMPI_MCA_orte_hnp_uri"):
+        monkeypatch.delenv(k, raising=False)
+    for k, v in env.items():
+        monkeypatch.setenv(k, v)
+    out = tmp_path / "out"
+    assert cli.main(["smoke", "--out", str(out), *argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and needle in err and len(err.splitlines()) == 1, err
+    assert not out.exists()
+
+
+def test_cluster_detection_and_precedence():
+    slurm = {"SLURM_JOB_ID": "7", "SLURM_STEP_NODELIST": "n[01-02]", "SLURM_NTASKS": "2",
+             "SLURM_PROCID": "1", "SLURM_LOCALID": "0"}
+    assert parallel.detected_cluster(slurm) == ("SLURM", 2)
+    assert parallel.detected_cluster({**slurm, "SLURM_NTASKS": "1"}) is None  # one task: no coordinator
+    assert parallel.detected_cluster({k: v for k, v in slurm.items() if k != "SLURM_STEP_NODELIST"}) is None  # sbatch, not srun
+    assert parallel.detected_cluster({"OMPI_MCA_orte_hnp_uri": "1.0;tcp://10.0.0.1:1", "OMPI_COMM_WORLD_SIZE": "4"}) \
+        == ("Open MPI", 4)
+    # SLURM: everything left to JAX's detection; a flag overrides what it would detect.
+    s = parallel.distributed_setup(env=slurm)
+    assert s.initialize_kwargs() == {} and "SLURM" in s.how and parallel.expected_process_count(s, slurm) == 2
+    assert parallel.distributed_setup("h:5", env=slurm).initialize_kwargs() == {"coordinator_address": "h:5"}
+    assert parallel.distributed_setup(env={**slurm, "AERO_JAX_DISTRIBUTED": "0"}) is None
+    flags = parallel.distributed_setup("10.0.0.1:1234", 3, 2, env={})
+    assert flags.initialize_kwargs() == {"coordinator_address": "10.0.0.1:1234", "num_processes": 3, "process_id": 2}
+    assert parallel.distributed_setup("h:1", 1, 0, env={}) is None  # one process of one
+    assert parallel.distributed_setup(env={}) is None
+    assert parallel.distributed_setup(env={"AERO_JAX_DISTRIBUTED": "1"}).initialize_kwargs() == {}
+    with pytest.raises(parallel.DistributedError, match="out of range"):
+        parallel.distributed_setup(num_processes=2, process_id=5, env=slurm)
