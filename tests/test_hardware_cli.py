@@ -173,3 +173,16 @@ def test_damaged_checkpoint_is_refused(capsys, tmp_path, hardware_run):
     out = tmp_path / "ev"
     _usage_error(capsys, ["eval", *SIM, "--policy", str(hardware_run), "--out", str(out)], "--policy")
     assert not out.exists()
+
+
+@pytest.mark.slow
+def test_train_with_a_plant_file_records_it_and_uses_it(tmp_path):
+    """``--plant`` (an identified unit) reaches run.json's formulation and the twin's plant."""
+    plant = tmp_path / "unit.toml"
+    plant.write_text("[plant]\nthrust_scale = 0.8\n\n[identification]\nfield = 'ignored'\n")
+    out = tmp_path / "run"
+    rc = main(["train", "--backend", "sim", "--no-realtime", "--steps", "1024", "--n-steps", "1024",
+               "--eval-freq", "1024", "--out", str(out), "--plant", str(plant)])
+    assert rc == 0
+    run = json.loads((out / "run.json").read_text())
+    assert run["spec"]["overrides"] == {"thrust_scale": 0.8}

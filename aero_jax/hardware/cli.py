@@ -53,6 +53,9 @@ def _kv(text: str):
 def _common(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("device")
     g.add_argument("--backend", choices=("sim", "quanser"), required=True)
+    g.add_argument("--plant", type=Path, default=None, metavar="FILE.toml",
+                   help="plant overrides ([plant] table, e.g. from python -m aero_jax.identify) for the "
+                        "model: the sim twin's plant and the in-simulation evaluations")
     g.add_argument("--no-realtime", action="store_true",
                    help="sim only: a fake clock, as fast as the CPU allows")
     g.add_argument("--max-voltage", type=float, default=None,
@@ -290,11 +293,11 @@ def resolve_policy(path, arm, seed):
                      f"hardware run (no run.json)")
 
 
-def _env_params(spec, where):
+def _env_params(spec, where, plant_file=None):
     from aero_jax.task import env as env_lib
 
     try:
-        return env_lib.make_params(spec["preset"], where=where, **spec.get("overrides", {}))
+        return env_lib.make_params(spec["preset"], where=where, plant_file=plant_file, **spec.get("overrides", {}))
     except (ValueError, KeyError, TypeError) as err:
         raise UsageError(_one_line(err)) from None
 
@@ -313,7 +316,7 @@ def cmd_eval(args) -> int:
 
     validate_args(args)
     params, spec, _, source = resolve_policy(args.policy, args.arm, args.seed)
-    env_params = _env_params(spec, str(args.policy))
+    env_params = _env_params(spec, str(args.policy), args.plant)
     backend, clock, info = build_device(args, env_params.plant)
     safety = safety_from_args(args)
     log_fault = log_fault_from_args(args)
@@ -356,6 +359,13 @@ def cmd_train(args) -> int:
                              "there is no --policy")
         spec = {"preset": args.preset or DEFAULT_PRESET, "overrides": overrides}
         hidden = None
+    if args.plant is not None:  # recorded in run.json with the run's formulation
+        from aero_jax.config import ConfigError, read_plant_file
+
+        try:
+            spec = {**spec, "overrides": {**read_plant_file(args.plant), **spec.get("overrides", {})}}
+        except ConfigError as err:
+            raise UsageError(_one_line(err)) from None
     ppo_over = {k: getattr(args, k) for k in ("n_steps", "batch_size", "n_epochs", "eval_freq")
                 if getattr(args, k) is not None}
     if hidden is not None:

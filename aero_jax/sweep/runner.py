@@ -273,6 +273,13 @@ def diverged_at(metrics: ppo.IterationMetrics, config: ppo.PPOConfig) -> np.ndar
     return np.where(first >= 0, (first + 1) * config.n_steps, -1)
 
 
+def _jaxlib_version() -> str:
+    """jaxlib's version: another XLA compiles another program (float-level differences)."""
+    import jaxlib
+
+    return getattr(jaxlib, "__version__", "?")
+
+
 def _describe_difference(old: dict | None, new: dict) -> str:
     """What differs between a checkpoint's hashed settings and this run's, in words."""
     if not isinstance(old, dict):
@@ -375,7 +382,8 @@ def run_sweep(spec: SweepSpec, out, resume: bool = False, max_parallel: int | No
     main = parallel.is_main_process()
     # The device count and the runs trained at once change float summation order, so a resume
     # must use the same (tests/test_parallel.py shows the differences are real).
-    layout = {"devices": int(mesh.devices.size), "runs_at_once": int(group)}
+    layout = {"devices": int(mesh.devices.size), "runs_at_once": int(group),
+              "jax": jax.__version__, "jaxlib": _jaxlib_version()}
     config_hash = spec.config_hash(layout)
 
     rows_of = lambda g, tree: jax.tree.map(lambda x: x[g * group:(g + 1) * group], tree)
