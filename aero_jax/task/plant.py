@@ -157,8 +157,15 @@ def gravity_torque(p: Aero2Params, theta):
 def effective_voltage(p: Aero2Params, voltage):
     """The motor dead band: ``sign(V) max(|V| - dead_zone, 0)`` [V]; ``V`` itself (value and
     gradient, also at V = 0) when ``dead_zone = 0``."""
+    if _is_zero(p.dead_zone):
+        return voltage  # a concrete 0: no ops at all (they slow XLA's compile of grad programs)
     band = jnp.sign(voltage) * jnp.maximum(jnp.abs(voltage) - p.dead_zone, 0.0)
     return jnp.where(p.dead_zone > 0.0, band, voltage)
+
+
+def _is_zero(value) -> bool:
+    """A concrete (Python or numpy) zero, known at trace time; False for traced values."""
+    return isinstance(value, (int, float)) and value == 0.0
 
 
 def _axpy(a, dx: PlantState, x: PlantState) -> PlantState:
@@ -189,6 +196,8 @@ def apply_pitch_friction(p: Aero2Params, before: PlantState, x: PlantState, h) -
     RK4 step from ``before`` to ``x``: the speed loses ``pitch_friction h / Jp`` but does not
     change sign; a beam that was at rest and is at rest again has stuck (its pitch stays).
     With ``pitch_friction = 0`` it returns ``x`` unchanged, bit for bit."""
+    if _is_zero(p.pitch_friction):
+        return x  # a concrete 0: no ops at all (see effective_voltage)
     loss = p.pitch_friction * h / p.Jp
     speed = jnp.maximum(jnp.abs(x.theta_dot) - loss, 0.0)
     stuck = (speed == 0.0) & (before.theta_dot == 0.0)
