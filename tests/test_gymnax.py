@@ -162,6 +162,7 @@ def test_vmap_over_stacked_formulations():
     assert out[0].shape == (2, 3) and out[2].shape == (2,)
 
 
+@pytest.mark.slow
 def test_rejax_ppo_trains_a_few_iterations():
     rejax = pytest.importorskip("rejax")
     if aero_gymnax.STEP_RETURNS_TRUNCATED:

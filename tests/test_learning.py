@@ -7,11 +7,13 @@ Baseline, no run reaches 4 deg in 1M steps. Here: 2 seeds x 100,352 steps each.
 
 import jax
 import numpy as np
+import pytest
 
 from aero_jax.task import env
 from aero_jax.learner import ppo
 
 
+@pytest.mark.slow
 def test_new_setting_with_penalty_reaches_4_degrees_and_baseline_does_not():
     config = ppo.PPOConfig.from_defaults(total_timesteps=100_000)
     arms = env.stack([env.make_params("baseline"), env.make_params("new_setting+action_penalty")])

@@ -51,6 +51,7 @@ def results(tmp_path_factory):
 
 
 @pytest.mark.parametrize("other", ["4 devices", "4 devices, 2 at a time", "3 devices"])
+@pytest.mark.slow
 def test_same_results_on_one_device_and_on_several(results, other):
     a, b = results["1 device"], results[other]
     for key in ("deviation", "voltage", "train_policy_loss", "train_value_loss", "final_deviation",
@@ -58,6 +59,7 @@ def test_same_results_on_one_device_and_on_several(results, other):
         np.testing.assert_allclose(a[key], b[key], rtol=1e-5, atol=1e-6, err_msg=key)
 
 
+@pytest.mark.slow
 def test_the_same_share_per_device_gives_the_same_bits(results):
     # Each device runs the per-run program on its own share (parallel.per_device): neither the
     # device count nor the padding runs on the fourth device may change a single bit.

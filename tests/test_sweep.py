@@ -183,6 +183,7 @@ def test_smoke_sweep_outputs(smoke_run):
         load_policy(out, "nope", 0)
 
 
+@pytest.mark.slow
 def test_resume_gives_the_same_numbers(smoke_run, tmp_path):
     from aero_jax.sweep import runner
 

@@ -28,6 +28,7 @@ def _train(config, ppo_runs, presets, seeds):
     return state.params, metrics
 
 
+@pytest.mark.slow
 def test_per_arm_settings_in_one_program_equal_separate_runs():
     config = ppo.PPOConfig.from_defaults(**TINY)
     per_run = {"learning_rate": jnp.asarray([3e-4, 1e-3], jnp.float32),

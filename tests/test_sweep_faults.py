@@ -152,6 +152,7 @@ def test_arms_subset_without_its_reference_reports_without_z(tmp_path):
     assert spec.dropped_references == {"new_setting+action_penalty": "new_setting"}
 
 
+@pytest.mark.slow
 def test_a_failure_after_training_is_rewritten_by_resume(tmp_path, monkeypatch, capsys):
     """A full disk while writing the figures: exit 1 with one line, no manifest; --resume rewrites
     every output from the final checkpoint, without training, with the numbers of a clean run."""
