@@ -98,10 +98,18 @@ def test_set_and_plant_apply_to_every_arm(tmp_path):
     assert spec.global_overrides["dead_zone"] == 0.5 and spec.global_overrides["plant_file"] == "unit.toml"
 
 
+def test_set_takes_a_bare_word_as_a_string():
+    spec = sweep_spec.load("smoke").with_overrides(["precision=bf16"])
+    assert spec.ppo_config().precision == "bf16"
+    assert sweep_spec.load("smoke").with_overrides(['precision="bf16"']).ppo_config().precision == "bf16"
+
+
 @pytest.mark.parametrize("item, needles", [
     ("dead_zon=1", ["dead_zon", "valid fields", "dead_zone"]),
     ("dead_zone", ["FIELD=VALUE"]),
-    ("dead_zone=abc", ["not a TOML value"]),
+    ("dead_zone=1 V", ["not a TOML value"]),
+    ("dead_zone=abc", ["dead_zone", "abc"]),
+    ("precision=fp8", ["precision", "f32", "bf16"]),
     ("dead_zone=-1", ["dead_zone", "[0, 24)"]),
     ("n_steps=100", ["multiple of batch_size"]),
 ])

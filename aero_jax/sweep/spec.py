@@ -39,6 +39,7 @@ import dataclasses
 import hashlib
 import json
 import os
+import re
 import tomllib
 from pathlib import Path
 
@@ -62,6 +63,10 @@ _REFERENCE_ROW_KEYS = {"arm": str, "seeds": int, "steps_to_4_mean": (int, float)
                        "voltage_mean": (int, float), "generalization_mean": (int, float), "source": str}
 SEED_OFFSET_MAX = 2**31 - 1 - 10_000
 """``PRNGKey(seed)`` takes the seed modulo 2^32 (2^32 is the key of 0): offsets stay well inside."""
+
+
+_BARE_WORD = re.compile(r"[A-Za-z_][A-Za-z0-9_.-]*")
+"""A ``--set`` value that is not TOML but a plain word: taken as a string."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -187,7 +192,10 @@ class SweepSpec:
             try:
                 value = tomllib.loads(f"v = {text.strip()}")["v"]
             except tomllib.TOMLDecodeError:
-                raise ConfigError(f"--set {item!r}: {text!r} is not a TOML value (a number, true/false, a list)") from None
+                if not _BARE_WORD.fullmatch(text.strip()):
+                    raise ConfigError(f"--set {item!r}: {text!r} is not a TOML value (a number, true/false, "
+                                      "a list, a string)") from None
+                value = text.strip()  # a bare word is a string (--set precision=bf16); its field checks it
             if name in ppo_lib.FIELDS:
                 ppo_over[name] = value
             elif name in env_lib.field_names():
