@@ -82,6 +82,22 @@ def test_table_rows_statistics_by_hand():
     assert "n/a ± n/a (0%)" in md and "40000 ± 0 (50%)" in md and "-4.00 ↑" in md
 
 
+def test_steps_z_needs_two_successes_each_side():
+    # The dead-band Baseline: one success (930k) has zero spread; z against it would be
+    # (23000 - 930000) / sqrt(4899^2 + 0) = -185, a number without meaning: n/a.
+    one = report.ArmStats("baseline", "Baseline", None, 3, steps=np.array([930000, -1, -1]),
+                          deviation=np.array([7.0, 8.0, 9.0]), voltage=np.array([2.5, 2.6, 2.7]))
+    arm = report.ArmStats("b+n", "B+N", "baseline", 3, steps=np.array([20000, 25000, 30000]),
+                          deviation=np.array([3.0, 3.5, 4.0]), voltage=np.array([10.0, 12.0, 14.0]))
+    assert math.isnan(report.steps_z(arm, one))
+    r = report.table_rows([one, arm])[1]
+    assert r["z_steps"] is None and r["_steps_arrow"] == "neutral"  # both reached 4 deg
+    two = report.ArmStats("baseline", "Baseline", None, 3, steps=np.array([900000, 960000, -1]),
+                          deviation=np.array([7.0, 8.0, 9.0]), voltage=np.array([2.5, 2.6, 2.7]))
+    # (25000 - 930000) / sqrt(4082.48^2 + 30000^2) = -29.9
+    assert report.steps_z(arm, two) == pytest.approx(-905000 / math.sqrt(np.std([20000, 25000, 30000]) ** 2 + 30000 ** 2))
+
+
 # --------------------------------------------------------------------------------------
 # Configuration errors: named file, key and choices; raised before anything compiles
 # --------------------------------------------------------------------------------------

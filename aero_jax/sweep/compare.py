@@ -26,13 +26,11 @@ import sys
 from pathlib import Path
 
 from aero_jax.config import ConfigError
-from aero_jax.sweep.report import z_score
+from aero_jax.sweep.report import MIN_SUCCESSES_FOR_Z, z_score
 
 METRICS = [("steps", "steps to 4°", "steps_to_4"), ("deviation", "deviation °", "deviation"),
            ("voltage", "voltage V", "voltage"), ("generalization", "random profiles °", "generalization")]
 """(key, column title, table.csv column prefix) of the compared metrics."""
-MIN_SUCCESSES = 2
-"""Successful runs each side needs for a z of the steps to 4 deg."""
 
 
 def read_table(path) -> dict[str, dict]:
@@ -71,7 +69,7 @@ def compare(reference: dict[str, dict], candidate: dict[str, dict]) -> list[dict
             z = z_score(cm, cs, rm, rs)
             if key == "steps":
                 successes = [s * n for s, n in zip(row["success"], row["seeds"])]
-                if min(successes) < MIN_SUCCESSES - 0.5:
+                if min(successes) < MIN_SUCCESSES_FOR_Z - 0.5:
                     z = math.nan
             row[key] = (rm, rs, cm, cs, z)
         out.append(row)

@@ -43,6 +43,19 @@ def z_score(mu1, s1, mu2, s2) -> float:
     return math.nan if denom == 0 else (mu1 - mu2) / denom
 
 
+MIN_SUCCESSES_FOR_Z = 2
+"""Successful runs each side needs for a z of the steps to 4 deg: the spread of one run's
+steps is zero by construction, not a measured spread (the paper prints n/a there)."""
+
+
+def steps_z(arm: "ArmStats", ref: "ArmStats") -> float:
+    """z of the steps to 4 deg of ``arm`` against ``ref`` over their successful runs; NaN
+    below :data:`MIN_SUCCESSES_FOR_Z` successes on either side."""
+    if min(np.sum(arm.steps >= 0), np.sum(ref.steps >= 0)) < MIN_SUCCESSES_FOR_Z:
+        return math.nan
+    return z_score(*arm.steps_stats(), *ref.steps_stats())
+
+
 def arrow(z: float) -> str:
     """``up`` for z < -1 (better), ``down`` for z > 1 (worse), ``neutral`` otherwise."""
     if not np.isfinite(z):
@@ -119,13 +132,11 @@ def table_rows(stats: list[ArmStats]) -> list[dict]:
             row["generalization_mean"], row["generalization_std"] = s.stats(s.generalization)
         ref = by_name.get(s.reference) if s.reference and s.reference != s.arm else None
         if ref is not None:
-            rsm, rss = ref.steps_stats()
-            for key, (mu1, s1), (mu2, s2) in (
-                ("z_steps", (sm, ss), (rsm, rss)),
-                ("z_deviation", (dm, ds), ref.stats(ref.deviation)),
-                ("z_voltage", (vm, vs), ref.stats(ref.voltage)),
+            for key, z in (
+                ("z_steps", steps_z(s, ref)),
+                ("z_deviation", z_score(dm, ds, *ref.stats(ref.deviation))),
+                ("z_voltage", z_score(vm, vs, *ref.stats(ref.voltage))),
             ):
-                z = z_score(mu1, s1, mu2, s2)
                 row[key] = None if not np.isfinite(z) else z
             row["_steps_arrow"] = steps_arrow(row["z_steps"] if row["z_steps"] is not None else math.nan,
                                               s.success_rate, ref.success_rate)
