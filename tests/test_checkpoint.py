@@ -229,6 +229,24 @@ def test_hash_keys_removed_from_latest_json_are_noticed(ck):
         ck.latest()
 
 
+def test_a_non_writer_makes_only_the_orbax_save(ck):
+    # Another process's part in a collective save: orbax's files, none of process 0's work.
+    before = (ck.directory / "latest.json").read_bytes()
+    ck.save(3, _tree(3), {"group": 0, "chunk": 3}, writer=False)
+    step = ck.directory / "step_000003"
+    assert step.is_dir() and any(step.iterdir())
+    assert not (step / checkpoint.CHECKSUMS).exists()  # no checksums,
+    assert (ck.directory / "latest.json").read_bytes() == before  # no pointer moved,
+    assert (ck.directory / "step_000001").is_dir()  # nothing pruned
+
+
+def test_a_non_writer_leaves_the_policies_to_process_0(tmp_path):
+    params = {"log_std": np.zeros((1, 2), np.float32)}
+    save_policies(tmp_path, params, ["a"], {"a": {"preset": "baseline", "overrides": {}}}, 2, (8,), writer=False)
+    assert (tmp_path / (checkpoint.POLICIES_DIR + ".tmp")).is_dir()  # orbax wrote (as process 0 would commit)
+    assert not (tmp_path / checkpoint.POLICIES_DIR).exists() and not (tmp_path / checkpoint.POLICIES_INDEX).exists()
+
+
 # --------------------------------------------------------------------------------------
 # Policies
 # --------------------------------------------------------------------------------------

@@ -84,6 +84,22 @@ def test_default_host_devices_by_hand(n_runs, cores, want):
     assert parallel.default_host_devices(n_runs, cores=cores) == want
 
 
+
+@pytest.mark.parametrize("n_runs, cores, processes, accelerator, want", [
+    (150, 2, 1, False, 150),  # cap 25 x 3 x 2 = 150: the study trains at once (6 devices of 25)
+    (300, 2, 1, False, 150),  # two groups
+    (151, 2, 1, False, 76),   # two groups, 76 and 75 (one padding run)
+    (10, 2, 1, False, 10),
+    (400, 4, 1, False, 200),  # cap 300: 2 groups
+    (400, 2, 2, False, 200),  # two processes double the devices
+    (1000, 2, 1, True, 1000),  # an accelerator takes them all
+    (1, 2, 1, False, 1),
+])
+def test_default_runs_at_once_by_hand(n_runs, cores, processes, accelerator, want):
+    from aero_jax.sweep import parallel
+
+    assert parallel.default_runs_at_once(n_runs, cores, processes, accelerator) == want
+
 def test_planned_runs_from_the_toml_alone(tmp_path):
     from aero_jax.sweep import spec as sweep_config
 

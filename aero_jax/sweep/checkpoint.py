@@ -410,14 +410,24 @@ class Checkpointer:
 
     # ---- save --------------------------------------------------------------------------
 
-    def save(self, step: int, tree, meta: dict | None = None) -> None:
-        """Save ``tree`` as checkpoint ``step`` and make it the latest, atomically."""
+    def save(self, step: int, tree, meta: dict | None = None, writer: bool = True) -> None:
+        """Save ``tree`` as checkpoint ``step`` and make it the latest, atomically.
+
+        With several processes every process calls this with the same ``step`` and tree:
+        orbax's save is collective (barriers; for numpy leaves only process 0 writes bytes).
+        The ``writer`` (process 0) also does this class's file work around it (removing a
+        leftover of the step before orbax's first barrier, checksums, ``latest.json``,
+        pruning), which must run once; the others make only the orbax call, with the same
+        checkpointer and host conversion so that their barrier sequence matches.
+        """
         target = self.directory / f"step_{step:06d}"
-        if target.exists():  # a leftover of an interrupted save of this same step
+        if writer and target.exists():  # a leftover of an interrupted save of this same step
             shutil.rmtree(target)
         ck = _checkpointer()
         ck.save(target.resolve(), _to_host(tree))
         ck.wait_until_finished()
+        if not writer:
+            return
         self._commit(target, {**(meta or {}), "step": step, "path": target.name})
         self._prune(step, target)
 
@@ -511,20 +521,25 @@ class Checkpointer:
 
 
 def save_policies(out_dir, params, arms: list[str], arm_specs: dict[str, dict], n_seeds: int,
-                  hidden) -> None:
+                  hidden, writer: bool = True) -> None:
     """Save stacked policy params ``[n_arms, n_seeds, ...]`` and an index under ``out_dir``.
 
     ``arm_specs[arm]`` is ``{"preset": str, "overrides": {...}}``: enough to rebuild the
     arm's :class:`aero_jax.env.EnvParams` with ``make_params``. ``policies/`` gets a checksum
-    manifest; ``policies.json`` records its sha256 and its own.
+    manifest; ``policies.json`` records its sha256 and its own. With several processes every
+    process calls this; only the ``writer`` does more than orbax's collective save
+    (as in :meth:`Checkpointer.save`).
     """
     out_dir = Path(out_dir)
     ck_dir = out_dir / POLICIES_DIR
     tmp_dir = out_dir / (POLICIES_DIR + ".tmp")
-    shutil.rmtree(tmp_dir, ignore_errors=True)
+    if writer:
+        shutil.rmtree(tmp_dir, ignore_errors=True)
     ck = _checkpointer()
     ck.save(tmp_dir.resolve(), _to_host(params))
     ck.wait_until_finished()
+    if not writer:
+        return
     manifest_sha = write_checksums(tmp_dir)
     shutil.rmtree(ck_dir, ignore_errors=True)
     os.replace(tmp_dir, ck_dir)

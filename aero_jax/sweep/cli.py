@@ -65,7 +65,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--plant", type=Path, metavar="FILE.toml",
                    help="a plant-override file ([plant] table, e.g. from python -m aero_jax.identify) "
                         "applied to every arm")
-    p.add_argument("--max-parallel", type=_positive, help="train at most this many runs at once")
+    p.add_argument("--max-parallel", type=_positive,
+                   help="train at most this many runs at once (default: all on an accelerator; on a CPU "
+                        "host up to 25 per host device, in equal groups: 150 runs on 2 cores at once, 300 as 2 x 150)")
     p.add_argument("--debug", action="store_true", help="show tracebacks instead of one-line errors")
     p.add_argument("--host-devices", type=_positive, default=None,
                    help="CPU only: XLA host devices to split the runs over (default: up to three per "
@@ -114,7 +116,7 @@ def write_outputs(result, out: Path, extra_rows: list[dict] | None = None) -> No
     """All of a finished sweep's files, each written atomically; ``manifest.json`` last.
 
     With several processes every process calls this: the policies are saved first, by an orbax
-    save every process takes part in (:func:`aero_jax.sweep.parallel.follow_orbax_save`), then
+    save every process takes part in (``checkpoint.save_policies(..., writer=)``), then
     process 0 alone writes the rest and the others return.
     """
     import jax
@@ -125,12 +127,12 @@ def write_outputs(result, out: Path, extra_rows: list[dict] | None = None) -> No
     out = Path(out)
     arms = result.spec.arm_names
     policies = jax.tree.map(result.per_arm, result.final_params)
-    if not parallel.is_main_process():
-        parallel.follow_orbax_save(out / (checkpoint.POLICIES_DIR + ".tmp"), policies)
-        return
+    writer = parallel.is_main_process()
     checkpoint.save_policies(out, policies, arms,
                              {a.name: {"preset": a.preset, "overrides": a.overrides} for a in result.spec.arms},
-                             result.spec.seeds, result.config.hidden)
+                             result.spec.seeds, result.config.hidden, writer=writer)
+    if not writer:
+        return
     m = result.metrics
     eval_cols = np.asarray(m.eval_step)[0] >= 0
     checkpoint.atomic_savez(
@@ -176,7 +178,7 @@ def write_outputs(result, out: Path, extra_rows: list[dict] | None = None) -> No
     checkpoint.atomic_write_json(out / "manifest.json", {
         "sweep": result.spec.name, "sweep_file": result.spec.display_path(out),
         "config_hash": result.spec.config_hash(result.layout), "layout": result.layout,
-        "chunk_wall_s": result.chunk_s,
+        "chunk_wall_s": result.chunk_s, "chunk_iterations": min(result.spec.chunk_iterations, result.config.n_iterations),
         "arms": {a.name: a.as_dict() for a in result.spec.arms}, "seeds": result.spec.seeds,
         "overrides_for_every_arm": result.spec.global_overrides,
         "steps_per_run": result.config.steps_per_run, "iterations": result.config.n_iterations,
@@ -242,7 +244,9 @@ def main(argv=None) -> int:
     runs = sweep_config.planned_runs(args.sweep, args.arms.split(",") if args.arms else None, args.seeds)
     if devices is None and runs:
         # Each process's share of the runs (all of them on one process).
-        share = -(-min(runs, args.max_parallel or runs) // parallel.expected_process_count(setup))
+        processes = parallel.expected_process_count(setup)
+        at_once = args.max_parallel or parallel.default_runs_at_once(runs, processes=processes)
+        share = -(-min(runs, at_once) // processes)
         devices = parallel.default_host_devices(share)
     parallel.configure_host_devices(devices)
     try:

@@ -59,6 +59,36 @@ def default_host_devices(n_runs: int | None = None, cores: int | None = None) ->
     return min(range(1, most + 1), key=rank)
 
 
+RUNS_PER_HOST_DEVICE = 25
+"""On a CPU host, the most runs one host device trains at once by default: the largest share
+measured to cost no more per run than smaller ones. ``python -m aero_jax.bench --grouping 2``
+on 2 cores (``results/reference/bench/bench.md``) trained the study's 150 runs in groups of
+150, 75, 50, 30 and 25 (6, 5, 5, 5 and 5 devices; shares of 25, 15, 10, 6 and 5 runs) in two
+interleaved rounds: 150 at once was the fastest or within 2 % of it in both (2.22 and 2.21 s
+per iteration of all 150 runs; 50 x 3: 2.35 and 2.59). Smaller shares keep each device's
+working set nearer the L2 cache (the batched dots alone run faster, ``bench.md``), but the
+program's per-op overhead grows with the number of groups and devices as fast."""
+
+
+def default_runs_at_once(n_runs: int, cores: int | None = None, processes: int = 1,
+                         accelerator: bool = False) -> int:
+    """How many of ``n_runs`` runs a sweep trains at once when ``--max-parallel`` is not given.
+
+    On accelerators, all of them (one program, the largest batch). On CPU hosts at most
+    :data:`RUNS_PER_HOST_DEVICE` per host device (:data:`HOST_DEVICES_PER_CORE` per core, on
+    every process), in as few equal groups as that allows: the study's 150 runs on 2 cores
+    train at once (6 devices of 25), 300 as 2 groups of 150. A rule of the machine's shape,
+    not a timing, so that a rerun groups (and sums) the same way: the grouping changes the
+    numbers at float level (``results/reference/ablations_bf16/f32_control``).
+    """
+    if accelerator:
+        return n_runs
+    cores = cores or os.cpu_count() or 1
+    cap = RUNS_PER_HOST_DEVICE * HOST_DEVICES_PER_CORE * cores * processes
+    groups = -(-n_runs // cap)
+    return -(-n_runs // groups)
+
+
 def configure_host_devices(n: int | None = None, single_threaded_eigen: bool = True) -> None:
     """Ask XLA for ``n`` CPU devices (default: :func:`default_host_devices`) unless the user set
     ``XLA_FLAGS`` device counts already. Call before the first JAX computation."""
@@ -370,22 +400,3 @@ def gather_codes(code: int) -> list[int]:
     from jax.experimental import multihost_utils
 
     return [int(c) for c in np.asarray(multihost_utils.process_allgather(np.int32(code))).reshape(-1)]
-
-
-def follow_orbax_save(path, tree) -> None:
-    """This process's part in an orbax save that process 0 makes to ``path`` (not process 0).
-
-    orbax's ``StandardCheckpointer`` is collective across processes: every process calls
-    ``save`` on the same path with the same tree; it synchronises them with barriers and, for
-    numpy leaves, only process 0 writes bytes. :mod:`aero_jax.sweep.checkpoint` saves with it
-    (``Checkpointer.save``, ``save_policies``) and does file work of its own around it (checksums,
-    renames) that must run once, on process 0; the other processes make just the same orbax call,
-    with the same checkpointer and host conversion (so their barrier sequence matches), here.
-    """
-    from pathlib import Path
-
-    from aero_jax.sweep import checkpoint
-
-    ck = checkpoint._checkpointer()
-    ck.save(Path(path).resolve(), checkpoint._to_host(tree))
-    ck.wait_until_finished()

@@ -313,19 +313,16 @@ def save_checkpoint(ckpt: Checkpointer, step: int, tree, meta: dict) -> None:
     next chunk's gather. So process 0 runs :meth:`Checkpointer.save` (orbax, then the checksum
     manifest, ``latest.json`` and pruning, all file work of process 0 only: two processes
     hashing one step directory would read each other's temporary files), and every other
-    process makes the same orbax call on the same path (:func:`parallel.follow_orbax_save`;
-    a filesystem all processes share, as orbax assumes). A barrier then holds every process until process 0 has committed the step, so
+    process makes the same orbax call on the same path (``writer=False``; a filesystem all
+    processes share, as orbax assumes). A barrier then holds every process until process 0 has committed the step, so
     a stop after this chunk (or a kill of all processes) leaves ``latest.json`` on this step.
     """
     if parallel.process_count() == 1:
         ckpt.save(step, tree, meta)
         return
-    if parallel.is_main_process():
-        ckpt.save(step, tree, meta)
-    else:
-        # The orbax half of Checkpointer.save; process 0 removed any leftover of this step
-        # before orbax's first barrier, which this process passes only after it.
-        parallel.follow_orbax_save(ckpt.directory / f"step_{step:06d}", tree)
+    # Process 0 removes any leftover of this step before orbax's first barrier, which the
+    # others pass only after it.
+    ckpt.save(step, tree, meta, writer=parallel.is_main_process())
     parallel.barrier(f"aero_jax checkpoint {ckpt.directory.resolve()} step {step}")
 
 
@@ -356,7 +353,9 @@ def run_sweep(spec: SweepSpec, out, resume: bool = False, max_parallel: int | No
               stop_after_chunks: int | None = None, progress: Progress | None = None):
     """Train every run of ``spec``, checkpointing into ``out/checkpoint`` after every chunk.
 
-    ``max_parallel`` bounds the runs trained at once; more runs go in successive groups.
+    ``max_parallel`` bounds the runs trained at once; more runs go in successive groups
+    (default :func:`aero_jax.sweep.parallel.default_runs_at_once`: all on an accelerator,
+    cache-sized groups on a CPU host).
     Returns a :class:`SweepResult`, or None when stopped by ``stop_after_chunks`` (this is
     how the tests interrupt a sweep). With several processes every one calls this alike and
     gets the same result; only process 0 prints progress and writes files.
@@ -365,7 +364,10 @@ def run_sweep(spec: SweepSpec, out, resume: bool = False, max_parallel: int | No
     config = spec.ppo_config()
     mesh = parallel.run_mesh()
     n_arms, n_runs = len(spec.arms), len(spec.arms) * spec.seeds
-    group = parallel.padded_size(min(max_parallel or n_runs, n_runs), mesh)
+    if max_parallel is None:
+        max_parallel = parallel.default_runs_at_once(n_runs, processes=jax.process_count(),
+                                                     accelerator=mesh.devices.flat[0].platform != "cpu")
+    group = parallel.padded_size(min(max_parallel, n_runs), mesh)
     n_groups = math.ceil(n_runs / group)
     n_rows = n_groups * group
     n_total = config.n_iterations
