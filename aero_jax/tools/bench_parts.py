@@ -9,8 +9,9 @@ flags are the study's); each function returns plain floats for ``bench.json``.
 * :func:`kernel_times`: on one single-threaded device with the per-device share of the
   study's runs (150 / devices): the epoch permutation by ``jax.random.permutation``
   against :func:`aero_jax.learner.permutation.permutation`, the hidden layer's forward and weight
-  gradient by autodiff against :func:`aero_jax.learner.networks.dense`, and the batched 64 x 64 x 64
-  dots of the update in their three layouts, from which :func:`dot_floor_minutes` gives the
+  gradient by autodiff against :func:`aero_jax.learner.networks.dense` (and its bf16 twin
+  :func:`~aero_jax.learner.networks.dense_bf16`), and the batched 64 x 64 x 64 dots of the
+  update in their three layouts, in f32 and with bf16 operands, from which :func:`dot_floor_minutes` gives the
   study's wall time for those dots alone.
 """
 
@@ -38,9 +39,10 @@ def _best(f, *args, reps: int = 5) -> float:
     return best
 
 
-def component_times(n_runs: int) -> dict:
-    """Seconds per iteration of rollout, update and evaluation for ``n_runs`` sharded runs
-    (call after :func:`aero_jax.sweep.parallel.configure_host_devices`)."""
+def component_times(n_runs: int, precision: str = "f32") -> dict:
+    """Seconds per iteration of rollout, update and evaluation for ``n_runs`` sharded runs at
+    the matmul ``precision`` (``PPOConfig.precision``; call after
+    :func:`aero_jax.sweep.parallel.configure_host_devices`)."""
     import jax
     import numpy as np
 
@@ -48,7 +50,7 @@ def component_times(n_runs: int) -> dict:
     from aero_jax.sweep import parallel
     from aero_jax.learner import ppo
 
-    config = ppo.PPOConfig.from_defaults()
+    config = ppo.PPOConfig.from_defaults(precision=precision)
     mesh = parallel.run_mesh()
     n = parallel.padded_size(n_runs, mesh)
     rs = parallel.run_sharding(mesh)
@@ -61,7 +63,7 @@ def component_times(n_runs: int) -> dict:
     rollout, _, _, last_value = roll(st.params, params, st.env_state, st.obs, st.key)
     iterations_per_eval = config.eval_freq / config.n_steps
     return {
-        "runs": n_runs,
+        "runs": n_runs, "precision": precision,
         "rollout_s": _best(roll, st.params, params, st.env_state, st.obs, st.key, reps=3),
         "update_s": _best(upd, st.params, st.opt_state, rollout, last_value, st.key, reps=3),
         "evaluation_s_per_iteration": _best(ev, st.params, params, reps=3) / iterations_per_eval,
@@ -99,12 +101,16 @@ def kernel_times(n_runs: int = 38) -> dict:
     plain = lambda x, w, b: x @ w + b  # noqa: E731
     out["hidden_layer_grad_autodiff_us"] = 1e6 * _best(scanned(weight_grad(plain)), x, w, b) / reps
     out["hidden_layer_grad_custom_vjp_us"] = 1e6 * _best(scanned(weight_grad(networks.dense)), x, w, b) / reps
+    out["hidden_layer_grad_bf16_us"] = 1e6 * _best(scanned(weight_grad(networks.dense_bf16)), x, w, b) / reps
     layouts = {"forward x W": "rbi,rij->rbj", "input gradient g W^T": "rbj,rij->rbi",
                "weight gradient x^T g": "rbi,rbj->rij"}
+    bf16 = lambda a: a.astype(jnp.bfloat16)  # noqa: E731  (cast inside the loop, as in the program)
     for name, spec in layouts.items():
         f = scanned(lambda x, w, b, spec=spec: jnp.einsum(spec, x, w))
-        seconds = _best(f, x, w, b) / reps
-        out[f"gflops {name}"] = n_runs * FLOP_64 / seconds / 1e9
+        out[f"gflops {name}"] = n_runs * FLOP_64 / (_best(f, x, w, b) / reps) / 1e9
+    for name, spec in layouts.items():
+        f = scanned(lambda x, w, b, spec=spec: jnp.einsum(spec, bf16(x), bf16(w), preferred_element_type=jnp.float32))
+        out[f"gflops {name}, bf16 operands"] = n_runs * FLOP_64 / (_best(f, x, w, b) / reps) / 1e9
     return out
 
 
