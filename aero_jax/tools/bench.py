@@ -10,9 +10,9 @@ evaluations, exactly what ``python -m aero_jax.sweep`` runs), times it, and repo
 * compile time (the first call minus one timed chunk);
 * peak resident memory of the worker;
 * the projected wall time of the full study (150 runs x 489 iterations) as the sweep trains
-  it by default (:func:`aero_jax.sweep.parallel.default_runs_at_once`: 3 groups of 50 on a
-  2-core host): compile + groups x 489 x the time per iteration of one group, beside the
-  projection for all 150 at once; with ``--study DIR`` also a finished sweep's measured time
+  it by default (:func:`aero_jax.sweep.parallel.default_runs_at_once`: all 150 at once on a
+  2-core host): compile + groups x 489 x the time per iteration of one group (and for all 150
+  at once where that is not the default); with ``--study DIR`` also a finished sweep's measured time
   (its ``manifest.json``: wall time and every chunk's) beside this benchmark's projection of it.
   ``--grouping ROUNDS`` times the 150 runs in groups of 150, 75, 50, 30 and 25, interleaved.
 
