@@ -17,7 +17,7 @@ ALLOWED = {
     "task": {"config"},
     "learner": {"config", "task"},
     "sweep": {"config", "task", "learner"},
-    "tools": {"config", "task", "learner", "sweep", "gym", "tools"},
+    "tools": {"config", "task", "learner", "sweep", "gym", "gymnax", "tools"},  # the adapters: SB3 and rejax runs
     "hardware": {"config", "task", "learner", "sweep"},
     "identify": {"config", "task", "learner", "sweep", "hardware"},
 }
