@@ -117,6 +117,53 @@ def test_two_processes_stop_resume_and_match_one_process(tmp_path):
         assert a[key].tobytes() == b[key].tobytes(), key
 
 
+@pytest.mark.slow
+def test_a_killed_process_stops_the_others_at_once_and_resume_finishes(tmp_path):
+    # Process 1 is killed (SIGKILL) while the group trains; process 0's next collective fails.
+    # It must say so in one line and exit 1 at once (not wait ~100 s in jax.distributed's
+    # shutdown barrier and abort), release the lock, and leave a checkpoint --resume finishes.
+    import signal
+    import time
+
+    sweep = tmp_path / "longer.toml"
+    sweep.write_text(TINY.replace("total_timesteps = 4096", "total_timesteps = 20480"))  # 10 chunks
+    out = tmp_path / "killed"
+    port = _free_port()
+    procs, logs = [], []
+    for i in range(2):
+        logs.append(open(tmp_path / f"kill.{i}.log", "w"))
+        procs.append(subprocess.Popen(
+            [sys.executable, "-m", "aero_jax.sweep", str(sweep), "--out", str(out), "--coordinator",
+             f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(i)],
+            env=_env(2), stdout=logs[i], stderr=subprocess.STDOUT))
+    try:
+        deadline = time.time() + TIMEOUT_S
+        while not (out / "checkpoint" / "latest.json").is_file():
+            assert time.time() < deadline and procs[0].poll() is None, _logs(tmp_path, "kill", 2)
+            time.sleep(0.05)
+        time.sleep(0.3)  # into the next chunk's training
+        procs[1].send_signal(signal.SIGKILL)
+        killed_at = time.time()
+        code = procs[0].wait(timeout=TIMEOUT_S)
+        waited = time.time() - killed_at
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+            p.wait()
+        for log in logs:
+            log.close()
+    text = (tmp_path / "kill.0.log").read_text()
+    errors = [line for line in text.splitlines() if line.startswith("error:")]
+    assert code == 1 and waited < 30, _logs(tmp_path, "kill", 2)
+    assert len(errors) == 1 and "lost each other" in errors[0] and "--resume" in errors[0], text[-3000:]
+    assert "Traceback" not in text and "Check failure" not in text, text[-3000:]
+    assert not (out / ".lock").exists()
+    codes = _launch([str(sweep), "--out", str(out), "--resume"], 2, tmp_path, "after")
+    assert codes == [0, 0], _logs(tmp_path, "after", 2)
+    assert (out / "manifest.json").is_file() and not (out / "checkpoint").exists()
+
+
 @pytest.mark.parametrize("argv, env, needle", [
     (["--num-processes", "2"], {}, "without --coordinator, --process-id"),
     (["--coordinator", "h:1", "--num-processes", "2", "--process-id", "2"], {}, "out of range"),

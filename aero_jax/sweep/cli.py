@@ -190,6 +190,15 @@ def write_outputs(result, out: Path, extra_rows: list[dict] | None = None) -> No
     })
 
 
+def _exit_now(code: int) -> None:
+    """Exit without Python's shutdown: with a process of the group gone, ``jax.distributed``'s
+    exit handler waits in a shutdown barrier for it until the heartbeat timeout (100 s) and then
+    aborts this process with a fatal log. The lock and every file are closed by now."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
 def _at_least(low: int):
     """argparse type: an integer >= ``low``."""
     def parse(text: str) -> int:
@@ -329,6 +338,18 @@ def main(argv=None) -> int:
                               if out is not None else "")
         print(f"\n{who}interrupted{where}", file=sys.stderr)
         return 130
+    except RuntimeError as err:
+        # A collective between processes failed (JAX raises JaxRuntimeError, a RuntimeError):
+        # another process died or its host went away. One process has no collectives.
+        if n_processes == 1 or args.debug:
+            raise
+        cause = (str(err).strip().splitlines() or [type(err).__name__])[0][:200]
+        has_ckpt = out is not None and (out / runner.CHECKPOINT_DIR / "latest.json").is_file()
+        where = (f"; the last checkpoint in {out}/{runner.CHECKPOINT_DIR} is intact: start every process "
+                 f"again with --resume") if has_ckpt else ""
+        print(f"error: {who}the processes lost each other (another process stopped or its host went "
+              f"away: {cause}){where}", file=sys.stderr)
+        _exit_now(1)
     except OSError as err:
         if args.debug:
             raise
