@@ -215,6 +215,26 @@ def test_resume_gives_the_same_numbers(smoke_run, tmp_path):
         np.testing.assert_array_equal(a[key], b[key], err_msg=key)
 
 
+def test_runs_at_once_default_comes_from_parallel(tmp_path, monkeypatch):
+    from aero_jax.sweep import parallel, runner
+    from aero_jax.sweep.checkpoint import Checkpointer
+
+    seen = {}
+
+    def two_at_once(n_runs, cores=None, processes=1, accelerator=False):
+        seen.update(n_runs=n_runs, processes=processes, accelerator=accelerator)
+        return 2
+
+    monkeypatch.setattr(parallel, "default_runs_at_once", two_at_once)
+    spec = sweep_config.load(str(write(tmp_path, SMOKE)))
+    out = tmp_path / "grouped"
+    runner.prepare_out_dir(out, resume=False, force=False)
+    assert runner.run_sweep(spec, out, stop_after_chunks=1) is None
+    assert seen == {"n_runs": 4, "processes": 1, "accelerator": False}  # a CPU host, one process
+    meta = Checkpointer(out / "checkpoint").latest()
+    assert meta["hash_parts"]["layout"]["runs_at_once"] == 2  # 4 runs as 2 groups of 2
+
+
 def test_a_finished_sweep_is_named_as_such(tmp_path):
     """The committed results/ablations/ is a finished sweep: the refusal says so and how on."""
     from aero_jax.sweep import runner
