@@ -55,12 +55,14 @@ class PPOConfig:
     performance knob, not SB3 semantics: the same steps in the same order, but XLA fuses
     across unrolled steps, so numbers differ at float-reassociation level (1e-6 in the
     parameters after 3 iterations). On XLA CPU two were 7-10 % faster for the update alone
-    but slower for the whole study program (0.85x, the benchmark's lever table)."""
+    but slower for the whole study program (0.86x, the benchmark's lever table)."""
 
     precision: str = dataclasses.field(default="f32", metadata={"pytree_node": False})
     """Matmul precision of the hidden-to-hidden layers (``networks.PRECISIONS``): ``"f32"``
     (default, SB3's numbers) or ``"bf16"`` (bf16 operands, f32 accumulation; parameters,
-    gradients and Adam state stay f32; the evaluations run in f32)."""
+    gradients and Adam state stay f32; the evaluations run in f32). bf16 learns the same as
+    f32 (``results/reference/ablations_bf16``: every |z| < 1) and is no faster on a 2-core
+    CPU with AMX (``results/reference/bench``); it is meant for accelerators."""
 
     learning_rate: float = knob(3e-4, **_POS)
     gamma: float = knob(0.99, 0.0, 1.0)
