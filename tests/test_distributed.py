@@ -6,6 +6,7 @@ the multi-process flags, which need no second process.
 
 from __future__ import annotations
 
+import errno
 import os
 import socket
 import subprocess
@@ -125,8 +126,13 @@ def test_a_killed_process_stops_the_others_at_once_and_resume_finishes(tmp_path)
     import signal
     import time
 
+    # Two chunks of 20 iterations (about 2.5 s of training each here). The kill must land in
+    # training, where a device collective notices it at once: a kill during a checkpoint save
+    # (orbax's barriers, 0.1-0.3 s) is noticed only at the heartbeat timeout, when JAX itself
+    # terminates the survivors (--heartbeat-timeout; CI once hit that window with 1-iteration chunks).
     sweep = tmp_path / "longer.toml"
-    sweep.write_text(TINY.replace("total_timesteps = 4096", "total_timesteps = 20480"))  # 10 chunks
+    sweep.write_text(TINY.replace("total_timesteps = 4096", "total_timesteps = 81920")
+                     .replace("chunk_iterations = 1", "chunk_iterations = 20"))
     out = tmp_path / "killed"
     port = _free_port()
     procs, logs = [], []
@@ -134,14 +140,14 @@ def test_a_killed_process_stops_the_others_at_once_and_resume_finishes(tmp_path)
         logs.append(open(tmp_path / f"kill.{i}.log", "w"))
         procs.append(subprocess.Popen(
             [sys.executable, "-m", "aero_jax.sweep", str(sweep), "--out", str(out), "--coordinator",
-             f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(i)],
+             f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(i), "--heartbeat-timeout", "20"],
             env=_env(2), stdout=logs[i], stderr=subprocess.STDOUT))
     try:
         deadline = time.time() + TIMEOUT_S
         while not (out / "checkpoint" / "latest.json").is_file():
             assert time.time() < deadline and procs[0].poll() is None, _logs(tmp_path, "kill", 2)
             time.sleep(0.05)
-        time.sleep(0.3)  # into the next chunk's training
+        time.sleep(0.3)  # past the barrier after the save, into the next chunk's training
         procs[1].send_signal(signal.SIGKILL)
         killed_at = time.time()
         code = procs[0].wait(timeout=TIMEOUT_S)
@@ -155,13 +161,46 @@ def test_a_killed_process_stops_the_others_at_once_and_resume_finishes(tmp_path)
             log.close()
     text = (tmp_path / "kill.0.log").read_text()
     errors = [line for line in text.splitlines() if line.startswith("error:")]
-    assert code == 1 and waited < 30, _logs(tmp_path, "kill", 2)
+    assert code == 1 and waited < 15, _logs(tmp_path, "kill", 2)  # the heartbeat would take 20 s
     assert len(errors) == 1 and "lost each other" in errors[0] and "--resume" in errors[0], text[-3000:]
     assert "Traceback" not in text and "Check failure" not in text, text[-3000:]
     assert not (out / ".lock").exists()
     codes = _launch([str(sweep), "--out", str(out), "--resume"], 2, tmp_path, "after")
     assert codes == [0, 0], _logs(tmp_path, "after", 2)
     assert (out / "manifest.json").is_file() and not (out / "checkpoint").exists()
+
+
+@pytest.mark.parametrize("raised, processes, needle", [
+    (TimeoutError("Timed out while waiting for async_commit_complete barrier."), 2, "lost each other"),
+    (RuntimeError("INTERNAL: Gloo: Connection closed by peer [127.0.0.1]:4711"), 2, "lost each other"),
+    (OSError(errno.ENOSPC, "No space left on device", "metrics.npz"), 2, "(the disk is full)"),
+    (TimeoutError("Timed out while waiting for async_commit_complete barrier."), 1, "Timed out while"),
+])
+def test_a_failure_in_training_is_one_line_and_with_several_processes_ends_this_one_at_once(
+        tmp_path, capsys, monkeypatch, raised, processes, needle):
+    # Several processes are faked (no second process): a failure must not return through Python's
+    # exit, whose jax.distributed shutdown barrier waits for peers that are dead or waiting for
+    # this process in a collective (with a dead peer: ~100 s, then a fatal abort). orbax's
+    # barrier raises TimeoutError (an OSError) when it loses a peer: that too is "lost each other".
+    from aero_jax.sweep import runner
+
+    monkeypatch.setattr(parallel, "process_count", lambda: processes)
+    monkeypatch.setattr(parallel, "gather_codes", lambda code: [code] * processes)
+    monkeypatch.setattr(runner, "run_sweep", lambda *a, **k: (_ for _ in ()).throw(raised))
+
+    def exit_now(code):
+        raise SystemExit(("exited at once", code))
+    monkeypatch.setattr(cli, "_exit_now", exit_now)
+    out = tmp_path / "out"
+    if processes > 1:
+        with pytest.raises(SystemExit) as stopped:
+            cli.main(["smoke", "--out", str(out)])
+        assert stopped.value.code == ("exited at once", 1)
+    else:
+        assert cli.main(["smoke", "--out", str(out)]) == 1
+    err = [line for line in capsys.readouterr().err.splitlines() if line.startswith("error:")]
+    assert len(err) == 1 and needle in err[0], err
+    assert not (out / ".lock").exists()
 
 
 @pytest.mark.parametrize("argv, env, needle", [

@@ -77,6 +77,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                       help="address of process 0 and a free port there, the same for every process")
     dist.add_argument("--num-processes", type=_positive, metavar="N", help="how many processes take part")
     dist.add_argument("--process-id", type=_natural, metavar="I", help="this process's id, 0 to N-1 (0 writes the outputs)")
+    dist.add_argument("--heartbeat-timeout", type=_positive, metavar="S", default=parallel.HEARTBEAT_TIMEOUT_S,
+                      help="seconds without a heartbeat after which JAX counts a process as dead (default "
+                           "%(default)s, JAX's): a death during a checkpoint save ends the others only then; "
+                           "one during training ends them at once")
     return p.parse_args(argv)
 
 
@@ -199,6 +203,18 @@ def _exit_now(code: int) -> None:
     os._exit(code)
 
 
+def _os_error(err: OSError, out: Path | None, who: str, debug: bool, owes_agreement: bool) -> int:
+    """A failed file operation (a full disk, a permission): one line, exit status 1."""
+    if debug:
+        raise err
+    hint = " (the disk is full)" if err.errno == errno.ENOSPC else ""
+    print(f"error: {who}{err.filename or out}: {err.strerror or err}{hint}; what was checkpointed is intact: "
+          f"fix the cause and rerun with --resume (--debug shows the traceback)", file=sys.stderr)
+    if owes_agreement:
+        parallel.gather_codes(_FAILED)
+    return 1
+
+
 def _at_least(low: int):
     """argparse type: an integer >= ``low``."""
     def parse(text: str) -> int:
@@ -259,7 +275,7 @@ def main(argv=None) -> int:
         devices = parallel.default_host_devices(share)
     parallel.configure_host_devices(devices)
     try:
-        parallel.maybe_initialize_distributed(setup)
+        parallel.maybe_initialize_distributed(setup, heartbeat_timeout_s=args.heartbeat_timeout)
     except parallel.DistributedError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -338,9 +354,13 @@ def main(argv=None) -> int:
                               if out is not None else "")
         print(f"\n{who}interrupted{where}", file=sys.stderr)
         return 130
-    except RuntimeError as err:
-        # A collective between processes failed (JAX raises JaxRuntimeError, a RuntimeError):
-        # another process died or its host went away. One process has no collectives.
+    except (RuntimeError, TimeoutError) as err:
+        # A collective between processes failed: JAX raises JaxRuntimeError (a RuntimeError)
+        # when a device collective loses its peer, orbax a TimeoutError when its barrier does
+        # (at the heartbeat timeout). Another process died or its host went away. One process
+        # has no collectives (and a TimeoutError there is an OSError like any other).
+        if n_processes == 1 and isinstance(err, TimeoutError):
+            return _os_error(err, out, who, args.debug, owes_agreement)
         if n_processes == 1 or args.debug:
             raise
         cause = (str(err).strip().splitlines() or [type(err).__name__])[0][:200]
@@ -351,14 +371,12 @@ def main(argv=None) -> int:
               f"away: {cause}){where}", file=sys.stderr)
         _exit_now(1)
     except OSError as err:
-        if args.debug:
-            raise
-        hint = " (the disk is full)" if err.errno == errno.ENOSPC else ""
-        print(f"error: {who}{err.filename or out}: {err.strerror or err}{hint}; what was checkpointed is intact: "
-              f"fix the cause and rerun with --resume (--debug shows the traceback)", file=sys.stderr)
-        if owes_agreement:
-            parallel.gather_codes(_FAILED)
-        return 1
+        code = _os_error(err, out, who, args.debug, owes_agreement)
+        if n_processes > 1:
+            # The others may be waiting for this process in a collective: Python's exit would
+            # wait for them in jax.distributed's shutdown barrier. Gone, it ends their wait.
+            _exit_now(code)
+        return code
     print((out / "table.md").read_text())
     print(f"[{spec.name}] done in {result.wall_s:.0f} s, peak memory {peak_rss_gib():.2f} GiB; results in {out}",
           file=sys.stderr)

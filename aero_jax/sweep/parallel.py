@@ -234,13 +234,24 @@ def distributed_requested() -> bool:
         return True
 
 
-def maybe_initialize_distributed(setup: DistributedSetup | None = None, timeout_s: int = 300) -> None:
+HEARTBEAT_TIMEOUT_S = 100
+"""JAX's default: a process silent this long [s] counts as dead, and JAX then terminates the others."""
+
+
+def maybe_initialize_distributed(setup: DistributedSetup | None = None, timeout_s: int = 300,
+                                 heartbeat_timeout_s: int = HEARTBEAT_TIMEOUT_S) -> None:
     """``jax.distributed.initialize`` as ``setup`` says (default: :func:`distributed_setup` of the
     environment); nothing for a single process. Call before the first JAX computation.
 
     Failures become one-line :class:`DistributedError` (no coordinator found, a process that
     did not join within ``timeout_s`` seconds, ...). On the CPU the processes' devices talk over
     gloo (``jax_cpu_collectives_implementation``, JAX's default).
+
+    How a dead process is noticed: a device collective (gloo) fails as soon as its peer's
+    sockets close, but orbax's checkpoint barriers go through JAX's coordination service, which
+    only learns of a death when ``heartbeat_timeout_s`` passes without a heartbeat; JAX then
+    terminates every other process itself (a fatal log, SIGABRT). Shorter detects a death
+    during a save sooner; too short declares a busy host dead.
     """
     import jax
 
@@ -249,7 +260,8 @@ def maybe_initialize_distributed(setup: DistributedSetup | None = None, timeout_
     if setup is None:
         return
     try:
-        jax.distributed.initialize(**setup.initialize_kwargs(), initialization_timeout=timeout_s)
+        jax.distributed.initialize(**setup.initialize_kwargs(), initialization_timeout=timeout_s,
+                                   heartbeat_timeout_seconds=heartbeat_timeout_s)
     except (ValueError, TypeError, RuntimeError) as err:  # XlaRuntimeError is a RuntimeError
         cause = (str(err).strip().splitlines() or [type(err).__name__])[0][:300].rstrip(".")
         hint = ""
