@@ -157,12 +157,8 @@ def write_outputs(result, out: Path, extra_rows: list[dict] | None = None) -> No
            ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction", "rollout_reward",
             "rollout_voltage", "episodes")},
     )
-    stats = report.arm_stats(result)
-    rows = report.table_rows(stats)
-    extra = extra_rows if extra_rows is not None else []
-    checkpoint.atomic_write_text(out / "table.csv", report.to_csv(rows, extra))
-    checkpoint.atomic_write_text(out / "table.md", report.to_markdown(rows, extra))
-    checkpoint.atomic_write_text(out / "table.tex", report.to_latex(rows, extra))
+    for name, text in report.table_texts(report.arm_stats(result), extra_rows or []).items():
+        checkpoint.atomic_write_text(out / name, text)
 
     tmp = out / ".curves.png"
     report.plot_curves(result, tmp)
@@ -185,6 +181,7 @@ def write_outputs(result, out: Path, extra_rows: list[dict] | None = None) -> No
         "chunk_wall_s": result.chunk_s, "chunk_iterations": min(result.spec.chunk_iterations, result.config.n_iterations),
         "arms": {a.name: a.as_dict() for a in result.spec.arms}, "seeds": result.spec.seeds,
         "overrides_for_every_arm": result.spec.global_overrides,
+        "reference_rows": list(extra_rows or []),  # the table's rows that are not arms (rerender reads them)
         "steps_per_run": result.config.steps_per_run, "iterations": result.config.n_iterations,
         "eval_freq": result.config.eval_freq, "ppo": dataclasses.asdict(result.config),
         "device": result.device, "compile_and_first_chunk_s": round(result.compile_s, 2),

@@ -208,6 +208,13 @@ def _cell_2(v) -> str:
     return "" if v is None or not np.isfinite(v) else f"{v:.2f}"
 
 
+def table_texts(stats: list[ArmStats], extra_rows: list[dict] = ()) -> dict[str, str]:
+    """``{file name: text}`` of a sweep's tables: ``table.csv``, ``table.md``, ``table.tex``."""
+    rows = table_rows(stats)
+    return {"table.csv": to_csv(rows, extra_rows), "table.md": to_markdown(rows, extra_rows),
+            "table.tex": to_latex(rows, extra_rows)}
+
+
 def to_latex(rows: list[dict], extra_rows: list[dict] = ()) -> str:
     """Table 2's layout in LaTeX (the paper's \\improve, \\decline, \\neutral macros)."""
     out = [r"\begin{tabular}{@{}l|ll|ll|ll@{}}", r"\toprule",
