@@ -118,36 +118,27 @@ def test_two_processes_stop_resume_and_match_one_process(tmp_path):
         assert a[key].tobytes() == b[key].tobytes(), key
 
 
-@pytest.mark.slow
-def test_a_killed_process_stops_the_others_at_once_and_resume_finishes(tmp_path):
-    # Process 1 is killed (SIGKILL) while the group trains; process 0's next collective fails.
-    # It must say so in one line and exit 1 at once (not wait ~100 s in jax.distributed's
-    # shutdown barrier and abort), release the lock, and leave a checkpoint --resume finishes.
+def _kill_process_1(tmp: Path, sweep: Path, out: Path, when, heartbeat_s: int) -> tuple[int, float, str]:
+    """Launch two processes on ``sweep``; SIGKILL process 1 once ``when(checkpoint dir)`` is true.
+
+    Returns process 0's exit code, the seconds it lived after the kill, and its log."""
     import signal
     import time
 
-    # Two chunks of 20 iterations (about 2.5 s of training each here). The kill must land in
-    # training, where a device collective notices it at once: a kill during a checkpoint save
-    # (orbax's barriers, 0.1-0.3 s) is noticed only at the heartbeat timeout, when JAX itself
-    # terminates the survivors (--heartbeat-timeout; CI once hit that window with 1-iteration chunks).
-    sweep = tmp_path / "longer.toml"
-    sweep.write_text(TINY.replace("total_timesteps = 4096", "total_timesteps = 81920")
-                     .replace("chunk_iterations = 1", "chunk_iterations = 20"))
-    out = tmp_path / "killed"
     port = _free_port()
     procs, logs = [], []
     for i in range(2):
-        logs.append(open(tmp_path / f"kill.{i}.log", "w"))
+        logs.append(open(tmp / f"kill.{i}.log", "w"))
         procs.append(subprocess.Popen(
             [sys.executable, "-m", "aero_jax.sweep", str(sweep), "--out", str(out), "--coordinator",
-             f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(i), "--heartbeat-timeout", "20"],
+             f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(i),
+             "--heartbeat-timeout", str(heartbeat_s)],
             env=_env(2), stdout=logs[i], stderr=subprocess.STDOUT))
     try:
         deadline = time.time() + TIMEOUT_S
-        while not (out / "checkpoint" / "latest.json").is_file():
-            assert time.time() < deadline and procs[0].poll() is None, _logs(tmp_path, "kill", 2)
-            time.sleep(0.05)
-        time.sleep(0.3)  # past the barrier after the save, into the next chunk's training
+        while not ((out / "checkpoint").is_dir() and when(out / "checkpoint")):
+            assert time.time() < deadline and procs[0].poll() is None, _logs(tmp, "kill", 2)
+            time.sleep(0.002)
         procs[1].send_signal(signal.SIGKILL)
         killed_at = time.time()
         code = procs[0].wait(timeout=TIMEOUT_S)
@@ -159,15 +150,72 @@ def test_a_killed_process_stops_the_others_at_once_and_resume_finishes(tmp_path)
             p.wait()
         for log in logs:
             log.close()
-    text = (tmp_path / "kill.0.log").read_text()
+    return code, waited, (tmp / "kill.0.log").read_text()
+
+
+def _resume_to_the_end(tmp: Path, sweep: Path, out: Path) -> None:
+    assert not (out / ".lock").exists()
+    codes = _launch([str(sweep), "--out", str(out), "--resume"], 2, tmp, "after")
+    assert codes == [0, 0], _logs(tmp, "after", 2)
+    assert (out / "manifest.json").is_file() and not (out / "checkpoint").exists()
+
+
+@pytest.mark.slow
+def test_a_killed_process_stops_the_others_at_once_and_resume_finishes(tmp_path):
+    # Process 1 is killed (SIGKILL) while the group trains; process 0's next collective fails.
+    # It must say so in one line and exit 1 at once (not wait ~100 s in jax.distributed's
+    # shutdown barrier and abort), release the lock, and leave a checkpoint --resume finishes.
+    # Two chunks of 20 iterations (about 2.5 s of training each here), so that the kill, 0.3 s
+    # after the first checkpoint, lands in training: a kill during a save is the next test's.
+    import time
+
+    sweep = tmp_path / "longer.toml"
+    sweep.write_text(TINY.replace("total_timesteps = 4096", "total_timesteps = 81920")
+                     .replace("chunk_iterations = 1", "chunk_iterations = 20"))
+    out = tmp_path / "killed"
+
+    def in_training(ckpt: Path) -> bool:
+        if not (ckpt / "latest.json").is_file():
+            return False
+        time.sleep(0.3)  # past the barrier after the save, into the next chunk's training
+        return True
+
+    code, waited, text = _kill_process_1(tmp_path, sweep, out, in_training, heartbeat_s=20)
     errors = [line for line in text.splitlines() if line.startswith("error:")]
     assert code == 1 and waited < 15, _logs(tmp_path, "kill", 2)  # the heartbeat would take 20 s
     assert len(errors) == 1 and "lost each other" in errors[0] and "--resume" in errors[0], text[-3000:]
     assert "Traceback" not in text and "Check failure" not in text, text[-3000:]
-    assert not (out / ".lock").exists()
-    codes = _launch([str(sweep), "--out", str(out), "--resume"], 2, tmp_path, "after")
-    assert codes == [0, 0], _logs(tmp_path, "after", 2)
-    assert (out / "manifest.json").is_file() and not (out / "checkpoint").exists()
+    _resume_to_the_end(tmp_path, sweep, out)
+
+
+@pytest.mark.slow
+def test_a_process_killed_during_a_save_ends_the_others_at_the_heartbeat_and_resume_finishes(tmp_path):
+    # Process 1 is killed just after process 0 began writing the second checkpoint (its orbax
+    # temporary directory appeared). Where the kill falls in orbax's barriers (coordination
+    # service, not gloo), process 0 learns of it only at the heartbeat timeout (5 s here): then
+    # our one line (exit 1) or JAX's own termination (SIGABRT, a fatal log) ends it, whichever
+    # comes first. Either way within the timeout plus a margin, and the last committed checkpoint
+    # resumes to the end. (CI once hit this window in the test above, with the default 100 s.)
+    import time
+
+    sweep = tmp_path / "tiny.toml"
+    sweep.write_text(TINY.replace("total_timesteps = 4096", "total_timesteps = 20480"))  # 10 chunks
+    out = tmp_path / "killed"
+
+    def in_second_save(ckpt: Path) -> bool:
+        if not any("step_000002" in p.name for p in ckpt.iterdir()):
+            return False
+        time.sleep(0.02)  # into orbax's barriers (0 here often still meets process 1 in a gather)
+        return True
+
+    code, waited, text = _kill_process_1(tmp_path, sweep, out, in_second_save, heartbeat_s=5)
+    assert code in (1, -6) and waited < 25, (code, waited, _logs(tmp_path, "kill", 2))
+    if code == 1:
+        errors = [line for line in text.splitlines() if line.startswith("error:")]
+        assert len(errors) == 1 and "lost each other" in errors[0], text[-3000:]
+    else:
+        assert "Terminating process because the JAX distributed service detected fatal errors" in text, text[-3000:]
+    _resume_to_the_end(tmp_path, sweep, out)
 
 
 @pytest.mark.parametrize("raised, processes, needle", [
