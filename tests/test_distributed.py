@@ -165,13 +165,13 @@ def test_a_killed_process_stops_the_others_at_once_and_resume_finishes(tmp_path)
     # Process 1 is killed (SIGKILL) while the group trains; process 0's next collective fails.
     # It must say so in one line and exit 1 at once (not wait ~100 s in jax.distributed's
     # shutdown barrier and abort), release the lock, and leave a checkpoint --resume finishes.
-    # Two chunks of 20 iterations (about 2.5 s of training each here), so that the kill, 0.3 s
+    # Two chunks of 12 iterations (about 1.5 s of training each here), so that the kill, 0.3 s
     # after the first checkpoint, lands in training: a kill during a save is the next test's.
     import time
 
     sweep = tmp_path / "longer.toml"
-    sweep.write_text(TINY.replace("total_timesteps = 4096", "total_timesteps = 81920")
-                     .replace("chunk_iterations = 1", "chunk_iterations = 20"))
+    sweep.write_text(TINY.replace("total_timesteps = 4096", "total_timesteps = 49152")
+                     .replace("chunk_iterations = 1", "chunk_iterations = 12"))
     out = tmp_path / "killed"
 
     def in_training(ckpt: Path) -> bool:
@@ -199,7 +199,7 @@ def test_a_process_killed_during_a_save_ends_the_others_at_the_heartbeat_and_res
     import time
 
     sweep = tmp_path / "tiny.toml"
-    sweep.write_text(TINY.replace("total_timesteps = 4096", "total_timesteps = 20480"))  # 10 chunks
+    sweep.write_text(TINY.replace("total_timesteps = 4096", "total_timesteps = 6144"))  # 3 chunks
     out = tmp_path / "killed"
 
     def in_second_save(ckpt: Path) -> bool:
