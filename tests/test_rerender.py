@@ -118,6 +118,7 @@ def test_hand_made_metrics_give_hand_computed_cells(tmp_path):
     (lambda out: (out / "manifest.json").write_text("{"), "manifest.json: unreadable"),
     (lambda out: (out / "metrics.npz").write_bytes(b"PK\x03\x04 not a zip"), "metrics.npz: unreadable"),
     (lambda out: (out / "manifest.json").write_text(json.dumps({"arms": {"a": {}}})), "are not metrics.npz's"),
+    (lambda out: (out / "manifest.json").write_text(json.dumps({"arms": {"a": {}, "b": {}}})), "without its label"),
 ])
 def test_a_directory_that_is_not_a_finished_sweep_is_one_line_and_the_others_are_done(tmp_path, capsys, damage, needle):
     bad = _hand_made(tmp_path, np.full((2, 2, 2), 5.0))

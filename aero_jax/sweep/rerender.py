@@ -1,15 +1,15 @@
 """``python -m aero_jax.sweep.rerender DIR [DIR ...] [--check]``: a finished sweep's tables again.
 
     python -m aero_jax.sweep.rerender results/reference/ablations_dead_zone_1V
-    python -m aero_jax.sweep.rerender --check results/reference/*/    # are they current?
+    python -m aero_jax.sweep.rerender --check results/reference/ablations results/reference/robustness
 
 Rewrites ``table.csv``, ``table.md`` and ``table.tex`` of each finished sweep directory from its
 ``metrics.npz`` and ``manifest.json`` with this version's report code, without training: after
 a change to how the table is computed (the steps' z below two successful runs, for one), a
 committed study follows without its checkpoint, which a finished sweep deletes. The rows that
 are not arms (a classical controller, a device run) come from the manifest, or, in manifests
-written before it recorded them, from the directory's own ``table.csv``. The figures stay as they are
-(the evaluation traces are not saved).
+written before it recorded them, from the directory's own ``table.csv``. The figures stay as
+they are (the evaluation traces are not saved).
 
 ``--check`` writes nothing. Exit status: 0 when done (with ``--check``: every table is what this
 code writes), 1 with ``--check`` when a table would change (named), 2 when a directory is not
@@ -39,7 +39,8 @@ def arm_stats_from_files(out) -> tuple[list[report.ArmStats], list[dict]]:
     The same statistics as :func:`aero_jax.sweep.report.arm_stats` of the run's result:
     ``metrics.npz`` keeps the arms in the sweep's order and the evaluation columns of
     ``deviation``/``voltage`` ``[arms, seeds, evaluations]`` and ``generalization`` ``[arms,
-    seeds, profiles]``; labels and references come from ``manifest.json``. Raises :class:`ConfigError` naming the file at fault.
+    seeds, profiles]``; labels and references come from ``manifest.json``. Raises
+    :class:`ConfigError` naming the file at fault.
     """
     out = Path(out)
     manifest_path, metrics_path = out / "manifest.json", out / "metrics.npz"
@@ -67,8 +68,11 @@ def arm_stats_from_files(out) -> tuple[list[report.ArmStats], list[dict]]:
                           f"{gen.shape}: expected [arms, seeds, evaluations] = {list(shape)}")
     # Every saved column is an evaluation, so the first one under 4 deg is the run's step.
     steps = ppo.steps_to_threshold(np.broadcast_to(eval_steps, dev.shape), dev, THRESHOLD_DEG)
-    stats = [report.ArmStats(a, arms_info[a]["label"], arms_info[a]["reference"], seeds, steps[i],
-                             dev[i, :, -1], volt[i, :, -1], gen[i].mean(axis=-1)) for i, a in enumerate(arms)]
+    try:
+        stats = [report.ArmStats(a, arms_info[a]["label"], arms_info[a]["reference"], seeds, steps[i],
+                                 dev[i, :, -1], volt[i, :, -1], gen[i].mean(axis=-1)) for i, a in enumerate(arms)]
+    except (KeyError, TypeError) as err:
+        raise ConfigError(f"{manifest_path}: an arm without its label or reference ({type(err).__name__}: {err})") from None
     return stats, _reference_rows(out, manifest, arms)
 
 
@@ -82,12 +86,16 @@ def _reference_rows(out: Path, manifest: dict, arms: list[str]) -> list[dict]:
     if not table.is_file():
         return []
     rows = []
-    with open(table, newline="") as fh:
-        for row in csv.DictReader(fh):
-            if row.get("arm") in arms:
-                continue
-            rows.append({k: (_number(v) if k not in ("arm", "reference") else v) for k, v in row.items()
-                         if v not in ("", None)})
+    try:
+        with open(table, newline="") as fh:
+            for row in csv.DictReader(fh):
+                if row.get("arm") in arms:
+                    continue
+                rows.append({k: (_number(v) if k not in ("arm", "reference") else v) for k, v in row.items()
+                             if v not in ("", None)})
+    except (OSError, ValueError, csv.Error) as err:
+        raise ConfigError(f"{table}: its rows that are not arms are unreadable ({type(err).__name__}: {err}); "
+                          f"the manifest records none") from None
     return rows
 
 
