@@ -161,10 +161,11 @@ def _resume_to_the_end(tmp: Path, sweep: Path, out: Path) -> None:
 
 
 @pytest.mark.slow
-def test_a_killed_process_stops_the_others_at_once_and_resume_finishes(tmp_path):
+def test_a_killed_process_stops_the_others_at_once(tmp_path):
     # Process 1 is killed (SIGKILL) while the group trains; process 0's next collective fails.
     # It must say so in one line and exit 1 at once (not wait ~100 s in jax.distributed's
-    # shutdown barrier and abort), release the lock, and leave a checkpoint --resume finishes.
+    # shutdown barrier and abort) and release the lock. (That --resume finishes after a kill is
+    # the next test's, where the kill also leaves orbax's temporary directory behind.)
     # Two chunks of 12 iterations (about 1.5 s of training each here), so that the kill, 0.3 s
     # after the first checkpoint, lands in training: a kill during a save is the next test's.
     import time
@@ -185,7 +186,7 @@ def test_a_killed_process_stops_the_others_at_once_and_resume_finishes(tmp_path)
     assert code == 1 and waited < 15, _logs(tmp_path, "kill", 2)  # the heartbeat would take 20 s
     assert len(errors) == 1 and "lost each other" in errors[0] and "--resume" in errors[0], text[-3000:]
     assert "Traceback" not in text and "Check failure" not in text, text[-3000:]
-    _resume_to_the_end(tmp_path, sweep, out)
+    assert not (out / ".lock").exists() and (out / "checkpoint" / "latest.json").is_file()
 
 
 @pytest.mark.slow

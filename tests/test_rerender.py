@@ -19,7 +19,7 @@ TINY = """
 seeds = 2
 total_timesteps = 4096
 eval_freq = 2048
-chunk_iterations = 2
+chunk_iterations = 1
 
 [ppo]
 hidden = [8, 8]
@@ -43,6 +43,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def finished(tmp_path_factory):
+    # The shapes of test_sweep_faults' sweep: the session's compilation cache has its program.
     tmp = tmp_path_factory.mktemp("rerender")
     (tmp / "tiny.toml").write_text(TINY)
     out = tmp / "out"
