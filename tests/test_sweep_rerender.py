@@ -43,7 +43,8 @@ REPO = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def finished(tmp_path_factory):
-    # The shapes of test_sweep_faults' sweep: the session's compilation cache has its program.
+    # The shapes of test_sweep_faults' sweep, which runs first (in name order): the session's
+    # compilation cache has the program.
     tmp = tmp_path_factory.mktemp("rerender")
     (tmp / "tiny.toml").write_text(TINY)
     out = tmp / "out"
