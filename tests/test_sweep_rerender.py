@@ -13,24 +13,11 @@ import numpy as np
 import pytest
 
 from aero_jax.sweep import cli, rerender
+from test_sweep_faults import TINY as FAULTS_TINY  # pytest puts tests/ on sys.path
 
-TINY = """
-[sweep]
-seeds = 2
-total_timesteps = 4096
-eval_freq = 2048
-chunk_iterations = 1
-
-[ppo]
-hidden = [8, 8]
-
-[arms.a]
-preset = "baseline"
-
-[arms.b]
-preset = "new_setting"
-reference = "a"
-
+# test_sweep_faults' sweep (it runs first, in name order: the session's compilation cache has
+# its program) with a row that is not an arm.
+TINY = FAULTS_TINY + """
 [[reference_rows]]
 arm = "LQI (model-based)"
 deviation_mean = 2.42
@@ -43,8 +30,6 @@ REPO = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def finished(tmp_path_factory):
-    # The shapes of test_sweep_faults' sweep, which runs first (in name order): the session's
-    # compilation cache has the program.
     tmp = tmp_path_factory.mktemp("rerender")
     (tmp / "tiny.toml").write_text(TINY)
     out = tmp / "out"
