@@ -62,7 +62,6 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from aero_jax.task import env as env_lib
 from aero_jax.task import formulation as fm

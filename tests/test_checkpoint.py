@@ -12,10 +12,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from aero_jax.sweep import checkpoint
-from aero_jax.sweep.checkpoint import (CheckpointError, CheckpointWarning, Checkpointer, atomic_savez,
-                                       atomic_write_json, atomic_write_text, load_policy,
-                                       read_policies_index, remove_stale_temps, save_policies)
+from aero_jax.learner import policy_files
+from aero_jax.learner.policy_files import load_policy, read_policies_index, save_policies
+from aero_jax.store import checkpointer as checkpoint
+from aero_jax.store import files
+from aero_jax.store.checkpointer import CheckpointError, CheckpointWarning, Checkpointer
+from aero_jax.store.files import atomic_savez, atomic_write_json, atomic_write_text
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -49,7 +51,7 @@ def _no_orbax(monkeypatch):
     """Make any orbax access fail the test: verification must come first."""
     def boom():
         raise AssertionError("orbax was asked to read a checkpoint that fails its checksums")
-    monkeypatch.setattr(checkpoint, "_checkpointer", boom)
+    monkeypatch.setattr(checkpoint, "orbax_checkpointer", boom)
 
 
 # --------------------------------------------------------------------------------------
@@ -147,7 +149,7 @@ def test_recomputed_pointer_hash_still_disagrees_with_the_step(ck, monkeypatch):
     obj = json.loads(pointer.read_text())
     obj["chunk"] = 7
     obj.pop(checkpoint._SELF_KEY)
-    obj[checkpoint._SELF_KEY] = checkpoint._sha256_bytes(checkpoint._canonical(obj))
+    obj[checkpoint._SELF_KEY] = checkpoint.sha256_bytes(checkpoint.canonical(obj))
     pointer.write_text(json.dumps(obj))
     _no_orbax(monkeypatch)
     with pytest.raises(CheckpointError, match="differs from the step's own record"):
@@ -203,7 +205,7 @@ def test_orbax_event_loop_error_carries_its_cause(ck, monkeypatch):
     class Broken:
         def restore(self, *args):
             raise RuntimeError("Event loop is closed")
-    monkeypatch.setattr(checkpoint, "_checkpointer", Broken)
+    monkeypatch.setattr(checkpoint, "orbax_checkpointer", Broken)
     with pytest.raises(CheckpointError, match="RuntimeError: Event loop is closed"):
         ck.restore(_tree(0))
 
@@ -221,7 +223,7 @@ def test_legacy_checkpoint_without_checksums_restores_with_a_warning(tmp_path):
 def test_hash_keys_removed_from_latest_json_are_noticed(ck):
     pointer = ck.directory / "latest.json"
     obj = json.loads(pointer.read_text())
-    for k in (checkpoint._SELF_KEY, checkpoint._MANIFEST_KEY):
+    for k in (checkpoint._SELF_KEY, checkpoint.MANIFEST_KEY):
         obj.pop(k)
     obj["chunk"] = 0
     pointer.write_text(json.dumps(obj))
@@ -243,8 +245,8 @@ def test_a_non_writer_makes_only_the_orbax_save(ck):
 def test_a_non_writer_leaves_the_policies_to_process_0(tmp_path):
     params = {"log_std": np.zeros((1, 2), np.float32)}
     save_policies(tmp_path, params, ["a"], {"a": {"preset": "baseline", "overrides": {}}}, 2, (8,), writer=False)
-    assert (tmp_path / (checkpoint.POLICIES_DIR + ".tmp")).is_dir()  # orbax wrote (as process 0 would commit)
-    assert not (tmp_path / checkpoint.POLICIES_DIR).exists() and not (tmp_path / checkpoint.POLICIES_INDEX).exists()
+    assert (tmp_path / (policy_files.POLICIES_DIR + ".tmp")).is_dir()  # orbax wrote (as process 0 would commit)
+    assert not (tmp_path / policy_files.POLICIES_DIR).exists() and not (tmp_path / policy_files.POLICIES_INDEX).exists()
 
 
 # --------------------------------------------------------------------------------------
@@ -312,7 +314,7 @@ def test_edited_policies_json_is_refused(policies):
 def test_atomic_writes_follow_the_umask(tmp_path, umask, mode):
     old = os.umask(umask)
     try:
-        assert checkpoint.current_umask() == umask
+        assert files.current_umask() == umask
         atomic_write_text(tmp_path / "a.txt", "x")
         atomic_write_json(tmp_path / "b.json", {"a": 1})
         atomic_savez(tmp_path / "c.npz", x=np.zeros(2))
@@ -342,22 +344,22 @@ def test_remove_stale_temps(tmp_path):
     for d in dirs:
         (d / "sub").mkdir(parents=True)
         (d / "sub" / "f").write_text("x")
-    removed = remove_stale_temps(tmp_path)
+    removed = files.remove_stale_temps(tmp_path, temp_dirs=(policy_files.STAGING_DIR,))
     assert removed == sorted(stale + dirs)
     assert all(p.exists() for p in keep) and not any(p.exists() for p in stale + dirs)
-    assert remove_stale_temps(tmp_path) == [] and remove_stale_temps(tmp_path / "nope") == []
+    assert files.remove_stale_temps(tmp_path, temp_dirs=(policy_files.STAGING_DIR,)) == [] and files.remove_stale_temps(tmp_path / "nope", temp_dirs=(policy_files.STAGING_DIR,)) == []
 
 
 def test_sigkill_during_an_atomic_write_leaves_a_temp_that_is_removed(tmp_path):
     """Kill a real writer between the write and the rename; the temp is found and removed."""
     code = ("import os, signal, sys\n"
-            "from aero_jax.sweep import checkpoint\n"
+            "from aero_jax.store import files\n"
             "os.replace = lambda *a: os.kill(os.getpid(), signal.SIGKILL)\n"
-            "checkpoint.atomic_write_text(sys.argv[1], 'half a table')\n")
+            "files.atomic_write_text(sys.argv[1], 'half a table')\n")
     target = tmp_path / "table.csv"
     proc = subprocess.run([sys.executable, "-c", code, str(target)], cwd=REPO, timeout=60,
                           env={**os.environ, "PYTHONPATH": str(REPO), "JAX_PLATFORMS": "cpu"})
     assert proc.returncode == -9
     left = list(tmp_path.glob(".table.csv.*.tmp"))
     assert len(left) == 1 and not target.exists()
-    assert remove_stale_temps(tmp_path) == left and not left[0].exists()
+    assert files.remove_stale_temps(tmp_path, temp_dirs=(policy_files.STAGING_DIR,)) == left and not left[0].exists()

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from aero_jax.task import env, formulation as fm
+from aero_jax.task import env
 
 PROFILE_DEG = np.array([0.0, 5.0, -5.0, 20.0, -20.0, 40.0, -40.0, 0.0])
 DEG40 = math.radians(40.0)

@@ -19,7 +19,8 @@ from aero_jax.learner import networks, ppo
 from aero_jax.hardware import train as train_mod
 from aero_jax.hardware.cli import main
 from aero_jax.hardware.logs import read_events
-from aero_jax.sweep import checkpoint
+from aero_jax.learner import policy_files
+from aero_jax.store import checkpointer, files
 
 SIM = ["--backend", "sim", "--no-realtime", "--log-level", "ERROR"]
 TINY = ["--n-steps", "64", "--batch-size", "16", "--n-epochs", "2"]
@@ -42,7 +43,7 @@ def sweep_dir(tmp_path_factory):
     rng = np.random.default_rng(0)
     stacked = jax.tree.map(lambda s: rng.normal(0, 0.1, (1, 2, *s.shape)).astype(np.float32), shapes)
     out = tmp_path_factory.mktemp("sweep") / "sweep"
-    checkpoint.save_policies(out, stacked, ["baseline"], {"baseline": {"preset": "baseline"}},
+    policy_files.save_policies(out, stacked, ["baseline"], {"baseline": {"preset": "baseline"}},
                              n_seeds=2, hidden=(64, 64))
     return out
 
@@ -52,12 +53,12 @@ def hardware_run(tmp_path):
     """A hardware run's folder (run.json and one checkpoint), written without training."""
     run = tmp_path / "hwrun"
     config = ppo.PPOConfig.from_defaults(where="test", n_steps=64, batch_size=16, n_epochs=2)
-    checkpoint.atomic_write_json(run / "run.json", {
+    files.atomic_write_json(run / "run.json", {
         "spec": {"preset": "baseline", "overrides": {}}, "config": train_mod.config_to_json(config),
         "seed": 0, "label": "test"})
     tree = train_mod._template(config)
     tree["params"]["log_std"] = np.full_like(tree["params"]["log_std"], -0.5)
-    checkpoint.Checkpointer(run / "checkpoints").save(64, tree, {"iteration": 1, "history": []})
+    checkpointer.Checkpointer(run / "checkpoints").save(64, tree, {"iteration": 1, "history": []})
     return run
 
 
@@ -85,7 +86,7 @@ def test_corrupt_run_json(capsys, tmp_path, hardware_run):
 def test_corrupt_policies_json(capsys, tmp_path):
     sweep = tmp_path / "sweep"
     sweep.mkdir()
-    (sweep / checkpoint.POLICIES_INDEX).write_text('{"arms": ')
+    (sweep / policy_files.POLICIES_INDEX).write_text('{"arms": ')
     out = tmp_path / "ev"
     _usage_error(capsys, ["eval", *SIM, "--policy", str(sweep), "--out", str(out)], "policies.json")
     assert not out.exists()
@@ -168,7 +169,7 @@ def _flip_a_byte(step_dir: Path) -> Path:
 def test_damaged_checkpoint_is_refused(capsys, tmp_path, hardware_run):
     """A flipped byte in a data file: the checkpointer's checksums refuse it (a ValueError
     subclass), the CLI says so in one line with exit 2."""
-    latest = checkpoint.Checkpointer(hardware_run / "checkpoints").latest()
+    latest = checkpointer.Checkpointer(hardware_run / "checkpoints").latest()
     _flip_a_byte(hardware_run / "checkpoints" / latest["path"])
     out = tmp_path / "ev"
     _usage_error(capsys, ["eval", *SIM, "--policy", str(hardware_run), "--out", str(out)], "--policy")

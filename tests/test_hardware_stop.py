@@ -19,19 +19,18 @@ import signal
 import threading
 import time
 
-import numpy as np
 import pytest
 
 from aero_jax.task import env as env_lib
 from aero_jax.learner import ppo
 from aero_jax.hardware import backend as bk
 from aero_jax.hardware import train as train_mod
-from aero_jax.hardware.host_env import Device, HostEnv
+from aero_jax.hardware.host_env import Device
 from aero_jax.hardware.logs import DiskFull, read_events
 from aero_jax.hardware.realtime import FakeClock
 from aero_jax.hardware.safety import PlausibilityCheck, SafetyConfig, safe_stop
 from aero_jax.hardware.sim import Faults, SimBackend, SimConfig, parse_fault
-from aero_jax.sweep import checkpoint
+from aero_jax.store import checkpointer
 
 SPEC = {"preset": "new_setting+action_penalty", "overrides": {}}
 TINY = ppo.PPOConfig(n_steps=64, batch_size=16, n_epochs=2, eval_freq=100_000)
@@ -301,7 +300,7 @@ def test_ctrl_c_during_the_first_update_waits_for_it(tmp_path, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         train_mod.train(sim, sim.clock, _setup(tmp_path, 128))
     assert calls == {"n": 1, "finished": 1}, "the jitted call was not torn down"
-    assert checkpoint.Checkpointer(tmp_path / "checkpoints").latest()["iteration"] == 1
+    assert checkpointer.Checkpointer(tmp_path / "checkpoints").latest()["iteration"] == 1
     assert [h["iteration"] for h in _metrics(tmp_path)] == [0]
     _assert_safe(sim)
 
@@ -309,18 +308,18 @@ def test_ctrl_c_during_the_first_update_waits_for_it(tmp_path, monkeypatch):
 def test_ctrl_c_over_the_checkpoint_keeps_metrics_in_step(tmp_path, monkeypatch):
     update, _ = _fake_update()
     monkeypatch.setattr(train_mod, "host_update", update)
-    real_save = checkpoint.Checkpointer.save
+    real_save = checkpointer.Checkpointer.save
 
     def save_then_ctrl_c(self, step, tree, meta=None):
         real_save(self, step, tree, meta)
         if step == 128:
             os.kill(os.getpid(), signal.SIGINT)  # arrives while the save is held
 
-    monkeypatch.setattr(checkpoint.Checkpointer, "save", save_then_ctrl_c)
+    monkeypatch.setattr(checkpointer.Checkpointer, "save", save_then_ctrl_c)
     sim = _sim()
     with pytest.raises(KeyboardInterrupt):
         train_mod.train(sim, sim.clock, _setup(tmp_path, 256))
-    latest = checkpoint.Checkpointer(tmp_path / "checkpoints").latest()
+    latest = checkpointer.Checkpointer(tmp_path / "checkpoints").latest()
     assert latest["iteration"] == 2
     assert [h["iteration"] for h in _metrics(tmp_path)] == [0, 1], "metrics.jsonl agrees with the checkpoint"
 

@@ -9,7 +9,8 @@ import jax
 import numpy as np
 import pytest
 
-from aero_jax.sweep import checkpoint
+from aero_jax.learner import policy_files
+from aero_jax.store import checkpointer
 from aero_jax.learner import networks, ppo
 from aero_jax.task import env as env_lib
 from aero_jax.hardware import train as train_mod
@@ -48,7 +49,7 @@ def test_short_training_run(trained_run):
     # EvalCallback steps 128 and 256 fall in rollouts 1 and 3 (steps 65-128, 193-256)
     assert [h["eval_step"] for h in history] == [-1, 128, -1, 256]
     assert all(np.isfinite(h["value_loss"]) for h in history)
-    assert checkpoint.Checkpointer(out / "checkpoints").latest()["step"] == 256
+    assert checkpointer.Checkpointer(out / "checkpoints").latest()["step"] == 256
     rows = _rows(out / "transitions.csv")
     assert [int(r["step"]) for r in rows if r["phase"] == "train"] == list(range(1, 257))
     assert sum(r["phase"] == "eval" for r in rows) == 2 * 800
@@ -80,12 +81,12 @@ def test_eval_command_on_a_hardware_run(trained_run, tmp_path):
 
 
 def test_eval_command_on_a_sweep_output(tmp_path):
-    """``--policy`` on a sweep directory (``checkpoint.save_policies``) with ``--arm/--seed``."""
+    """``--policy`` on a sweep directory (``policy_files.save_policies``) with ``--arm/--seed``."""
     shapes = jax.eval_shape(lambda k: networks.init_policy(k, (64, 64)),
                             jax.random.PRNGKey(0))
     rng = np.random.default_rng(0)
     stacked = jax.tree.map(lambda s: rng.normal(0, 0.1, (1, 2, *s.shape)).astype(np.float32), shapes)
-    checkpoint.save_policies(tmp_path / "sweep", stacked, ["baseline"], {"baseline": {"preset": "baseline"}},
+    policy_files.save_policies(tmp_path / "sweep", stacked, ["baseline"], {"baseline": {"preset": "baseline"}},
                              n_seeds=2, hidden=(64, 64))
     rc = main(["eval", "--backend", "sim", "--no-realtime", "--policy", str(tmp_path / "sweep"),
                "--arm", "baseline", "--seed", "1", "--out", str(tmp_path / "ev"), "--log-level", "WARNING"])
@@ -128,7 +129,7 @@ def test_interrupt_mid_rollout_and_resume(tmp_path, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         train_mod.train(sim, clock, _setup(tmp_path, 256))
     assert [c[0] for c in sim.calls][-2:] == ["disable", "close"] and not sim.amp_enabled
-    ck = checkpoint.Checkpointer(tmp_path / "checkpoints")
+    ck = checkpointer.Checkpointer(tmp_path / "checkpoints")
     assert ck.latest()["step"] == 128 and ck.latest()["iteration"] == 2
     rows = _rows(tmp_path / "transitions.csv")
     n_train = sum(r["phase"] == "train" for r in rows)

@@ -13,13 +13,16 @@ import pytest
 PACKAGE = Path(__file__).resolve().parent.parent / "aero_jax"
 
 # Layer -> the aero_jax subpackages it may import (besides itself). Lower layers first.
+# The I/O floor (store) imports nothing of aero_jax; the study (sweep) and the device side
+# (hardware, identify) stand side by side above the learner, neither importing the other's layer.
 ALLOWED = {
-    "task": {"config"},
-    "learner": {"config", "task"},
-    "sweep": {"config", "task", "learner"},
-    "tools": {"config", "task", "learner", "sweep", "gym", "gymnax", "tools"},  # the adapters: SB3 and rejax runs
-    "hardware": {"config", "task", "learner", "sweep"},
-    "identify": {"config", "task", "learner", "sweep", "hardware"},
+    "store": set(),
+    "task": {"config", "store"},
+    "learner": {"config", "store", "task"},
+    "sweep": {"config", "store", "task", "learner"},
+    "tools": {"config", "store", "task", "learner", "sweep", "gym", "gymnax", "tools"},  # the adapters: SB3 and rejax runs
+    "hardware": {"config", "store", "task", "learner"},
+    "identify": {"config", "store", "task", "learner", "hardware"},
 }
 
 
@@ -53,6 +56,16 @@ def test_each_layer_imports_only_what_sits_below_it(layer):
 
 def test_the_sweep_does_not_import_tools():
     assert not any("tools" in _imports(p) for p in (PACKAGE / "sweep").rglob("*.py"))
+
+
+def test_the_device_side_imports_nothing_of_the_study():
+    for layer in ("hardware", "identify"):
+        assert not any("sweep" in _imports(p) for p in (PACKAGE / layer).rglob("*.py")), layer
+
+
+def test_every_subpackage_has_a_layer():
+    subpackages = {p.parent.name for p in PACKAGE.glob("*/__init__.py")}
+    assert subpackages == set(ALLOWED), subpackages ^ set(ALLOWED)
 
 
 def test_importing_the_environment_loads_neither_orbax_nor_matplotlib():

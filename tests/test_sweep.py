@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from aero_jax.sweep import report, cli as sweep, spec as sweep_config
-from aero_jax.sweep.checkpoint import load_policy
+from aero_jax.learner.policy_files import load_policy
 from aero_jax.config import ConfigError
 
 SMOKE = """
@@ -217,7 +217,7 @@ def test_resume_gives_the_same_numbers(smoke_run, tmp_path):
 
 def test_runs_at_once_default_comes_from_parallel(tmp_path, monkeypatch):
     from aero_jax.sweep import parallel, runner
-    from aero_jax.sweep.checkpoint import Checkpointer
+    from aero_jax.store.checkpointer import Checkpointer
 
     seen = {}
 

@@ -255,17 +255,15 @@ def resolve_policy(path, arm, seed):
 
     Every problem with ``path`` (a damaged index, ``run.json`` or checkpoint, an unknown arm or
     seed, ``--arm``/``--seed`` given for a hardware run) is a :class:`UsageError`."""
-    from aero_jax.sweep import checkpoint
+    from aero_jax.learner import policy_files  # imports orbax's checkpoint support: slow
 
     path = Path(path)
-    if (path / checkpoint.POLICIES_INDEX).is_file():
-        index_file = path / checkpoint.POLICIES_INDEX
+    if (path / policy_files.POLICIES_INDEX).is_file():
         try:
-            index = json.loads(index_file.read_text())
-            arms, n_seeds = list(index["arms"]), int(index["seeds"])
-        except (OSError, ValueError, KeyError, TypeError) as err:
-            raise UsageError(f"{index_file}: not a readable policy index ({type(err).__name__}: "
-                             f"{_one_line(err)})") from None
+            index = policy_files.read_policies_index(path)
+        except (OSError, ValueError) as err:  # CheckpointError is a ValueError
+            raise UsageError(f"--policy {path}: {_one_line(err)}") from None
+        arms, n_seeds = index["arms"], index["seeds"]
         if arm is None:
             if len(arms) != 1:
                 raise UsageError(f"{path}: pick the run with --arm (one of: {', '.join(arms)}) "
@@ -273,7 +271,7 @@ def resolve_policy(path, arm, seed):
             arm = arms[0]
         seed = 0 if seed is None else seed
         try:
-            lp = checkpoint.load_policy(path, arm, seed)
+            lp = policy_files.load_policy(path, arm, seed)
             spec = index["specs"][arm]
         except (ValueError, KeyError, FileNotFoundError) as err:  # unknown arm/seed, damaged files
             raise UsageError(f"--policy {path}: {_one_line(err)}") from None
@@ -289,7 +287,7 @@ def resolve_policy(path, arm, seed):
         except (ValueError, FileNotFoundError) as err:  # damaged run.json or checkpoint, none yet
             raise UsageError(f"--policy {path}: {_one_line(err)}") from None
         return params, spec, tuple(config.hidden), f"{path} (hardware run)"
-    raise UsageError(f"--policy {path}: neither a sweep output (no {checkpoint.POLICIES_INDEX}) nor a "
+    raise UsageError(f"--policy {path}: neither a sweep output (no {policy_files.POLICIES_INDEX}) nor a "
                      f"hardware run (no run.json)")
 
 
@@ -305,9 +303,8 @@ def _env_params(spec, where, plant_file=None):
 def cmd_eval(args) -> int:
     import jax
 
-    from aero_jax.task import env as env_lib
     from aero_jax.learner import ppo
-    from aero_jax.sweep.checkpoint import atomic_write_json
+    from aero_jax.store.files import atomic_write_json
     from aero_jax.hardware.device_eval import run_device_eval
     from aero_jax.hardware.host_env import Device
     from aero_jax.hardware.logs import EventLog, TransitionLog, close_quietly

@@ -47,7 +47,7 @@ class DeviceEval:
                 "crashed": self.crashed_any, "settled": self.settled, "segments": self.segments}
 
     def save(self, path) -> None:
-        from aero_jax.sweep.checkpoint import atomic_savez
+        from aero_jax.store.files import atomic_savez
 
         atomic_savez(path, theta=self.theta, target=self.target, voltage=self.voltage,
                      crashed=self.crashed)

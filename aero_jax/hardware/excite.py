@@ -216,7 +216,7 @@ def run_excite(backend, clock, safety, out, cfg: ExciteConfig, plant, backend_in
     summary dict. A plan already in ``out`` must equal ``cfg`` (``ValueError`` otherwise)."""
     from aero_jax.hardware.host_env import Device
     from aero_jax.hardware.logs import EventLog, TransitionLog, close_quietly
-    from aero_jax.sweep.checkpoint import atomic_write_json
+    from aero_jax.store.files import atomic_write_json
 
     out = Path(out)
     plan = load_plan(out)

@@ -1,30 +1,30 @@
 """Figures of a hardware run: the evaluation trace (the paper's Fig. 3) and the learning curve
 (the paper's Fig. 2 for one run).
 
-The trace figure is the sweep report's (:func:`aero_jax.sweep.report.plot_trace`), the paper's
-real-system row is :data:`aero_jax.sweep.paper.REAL_SYSTEM`; matplotlib is imported when a
-figure is drawn (:func:`aero_jax.sweep.report.pyplot`), never at import.
+The trace figure is the sweep's (:func:`aero_jax.task.figures.plot_trace`), the paper's
+real-system row is :data:`aero_jax.task.paper.REAL_SYSTEM`; matplotlib is imported when a
+figure is drawn, never at import.
 """
 
 from __future__ import annotations
 
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 
-from aero_jax.sweep import paper, report
+from aero_jax.store.files import atomic_save_figure, pyplot
+from aero_jax.task import figures, paper
 from aero_jax.task.evaluation import THRESHOLD_DEG
 
 
 def plot_trace(path, theta, target, voltage, dt: float = 0.1, title: str = "") -> None:
-    """:func:`aero_jax.sweep.report.plot_trace` of the arrays ``[800]`` of a device evaluation."""
-    report.plot_trace(SimpleNamespace(theta=theta, target=target, voltage=voltage), path, title, dt=dt)
+    """:func:`aero_jax.task.figures.plot_trace` of the arrays ``[800]`` of a device evaluation."""
+    figures.plot_trace(SimpleNamespace(theta=theta, target=target, voltage=voltage), path, title, dt=dt)
 
 
 def plot_learning_curve(path, history: list[dict], label: str, show_paper: bool = True) -> None:
     """Mean deviation on the profile [deg] against training steps, device and model."""
-    plt = report.pyplot()
+    plt = pyplot()
     evals = [h for h in history if h.get("eval_step", -1) >= 0]
     fig, ax = plt.subplots(figsize=(7, 4))
     if evals:
@@ -49,6 +49,4 @@ def plot_learning_curve(path, history: list[dict], label: str, show_paper: bool 
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    atomic_save_figure(fig, path)

@@ -1,7 +1,7 @@
 """The policy in numpy: the forward pass of ``aero_jax.learner.networks`` without JAX in the loop.
 
 The params dict is the one :func:`aero_jax.learner.networks.init_policy` builds and
-:func:`aero_jax.sweep.checkpoint.load_policy` returns: ``{"actor": {"Dense_0": {"kernel", "bias"},
+:func:`aero_jax.learner.policy_files.load_policy` returns: ``{"actor": {"Dense_0": {"kernel", "bias"},
 ...}, "critic": {...}, "log_std": [act_dim]}``. Each MLP is Dense_0 .. Dense_n with tanh
 between and a linear head, as ``networks._dense_stack``; a test checks equality with
 ``networks.action_mean`` and ``networks.value``.

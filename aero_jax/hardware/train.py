@@ -17,7 +17,7 @@ One iteration, as SB3's ``learn`` loop does it with one environment, and as
    ``aero_jax.learner.networks`` with the collecting parameters, ``reward += gamma V(final obs)`` on
    truncation: SB3's timeout bootstrap, issue #633);
 4. the train state (params, Adam state, keys, host RNG, history) is checkpointed atomically
-   (:class:`aero_jax.sweep.checkpoint.Checkpointer`), so a crash loses at most the current rollout
+   (:class:`aero_jax.store.checkpointer.Checkpointer`), so a crash loses at most the current rollout
    and ``--resume`` continues from the last completed update. The update, the checkpoint and
    the metrics line form one section over which Ctrl-C and SIGTERM are held
    (:class:`~aero_jax.hardware.safety.DeferInterrupt`): an interrupt never tears down the jitted
@@ -54,8 +54,9 @@ import numpy as np
 from aero_jax.task import env as env_lib
 from aero_jax.task import evaluation
 from aero_jax.learner import networks, ppo
-from aero_jax.sweep import paper, report
-from aero_jax.sweep.checkpoint import Checkpointer, atomic_write_json, atomic_write_text
+from aero_jax.store.checkpointer import Checkpointer
+from aero_jax.store.files import atomic_write_json, atomic_write_text
+from aero_jax.task import figures, paper
 from aero_jax.hardware.device_eval import run_device_eval
 from aero_jax.hardware.host_env import Device, HostEnv
 from aero_jax.hardware.logs import DiskFull, EventLog, TransitionLog, close_quietly, set_aside_after
@@ -256,7 +257,7 @@ def write_outputs(out: Path, history: list[dict], setup_label: str, steps: int, 
             tr = np.load(npz)
             trace = evaluation.EvalTrace(theta=tr["theta"], target=tr["target"], voltage=tr["voltage"],
                                          crashed=tr.get("crashed"))
-            report.plot_trace(trace, out / "trace.png",
+            figures.plot_trace(trace, out / "trace.png",
                               f"{setup_label}, evaluation at {last['eval_step']:,} steps: "
                               f"{last['eval_deviation']:.2f} deg, {last['eval_voltage']:.2f} V")
     return summary

@@ -55,7 +55,7 @@ def plant_toml(report: dict, command: str = "") -> str:
 
 
 def write_plant_toml(path, report: dict, command: str = "") -> None:
-    from aero_jax.sweep.checkpoint import atomic_write_text
+    from aero_jax.store.files import atomic_write_text
 
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(path, plant_toml(report, command))

@@ -18,7 +18,7 @@ asks JAX to detect the cluster, ``AERO_JAX_DISTRIBUTED=0`` runs one process what
 
 Outputs (in ``--out``, default ``results/NAME/``): ``metrics.npz``, ``table.csv``, ``table.md``,
 ``table.tex``, ``curves.png``, ``eval_trace.png``, ``manifest.json``, ``policies/`` with
-``policies.json`` (``aero_jax.sweep.checkpoint.load_policy``). Every file is written atomically, and
+``policies.json`` (``aero_jax.learner.policy_files.load_policy``). Every file is written atomically, and
 only after training finished; until then ``checkpoint/`` holds the resumable state.
 """
 
@@ -28,12 +28,9 @@ import argparse
 import contextlib
 import dataclasses
 import errno
-import json
 import os
-import platform
 import shutil
 import sys
-from importlib import metadata
 from pathlib import Path
 
 from aero_jax.sweep import parallel
@@ -45,7 +42,6 @@ STOP_ENV = "AERO_JAX_STOP_AFTER_CHUNKS"
 EXIT_STOPPED = 3
 """Exit status after a stop by :data:`STOP_ENV`."""
 _FAILED = 9  # a process's code when it stopped before the processes agreed to run
-PACKAGES = ["jax", "jaxlib", "flax", "optax", "chex", "distrax", "numpy", "orbax-checkpoint", "matplotlib"]
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -99,47 +95,33 @@ def list_sweeps() -> str:
     return "\n".join(lines)
 
 
-def package_versions() -> dict:
-    out = {"python": platform.python_version()}
-    for name in PACKAGES:
-        try:
-            out[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            out[name] = None
-    return out
-
-
-def peak_rss_gib() -> float:
-    """This process's peak resident memory [GiB] so far (Linux reports ``ru_maxrss`` in KiB)."""
-    import resource
-
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
-
-
 def write_outputs(result, out: Path, extra_rows: list[dict] | None = None) -> None:
     """All of a finished sweep's files, each written atomically; ``manifest.json`` last.
 
     With several processes every process calls this: the policies are saved first, by an orbax
-    save every process takes part in (``checkpoint.save_policies(..., writer=)``), then
+    save every process takes part in (``policy_files.save_policies(..., writer=)``), then
     process 0 alone writes the rest and the others return.
     """
     import jax
     import numpy as np
 
-    from aero_jax.sweep import checkpoint, report
+    from aero_jax.learner import policy_files
+    from aero_jax.store import files, provenance
+    from aero_jax.sweep import report
+    from aero_jax.task import figures
 
     out = Path(out)
     arms = result.spec.arm_names
     policies = jax.tree.map(result.per_arm, result.final_params)
     writer = parallel.is_main_process()
-    checkpoint.save_policies(out, policies, arms,
+    policy_files.save_policies(out, policies, arms,
                              {a.name: {"preset": a.preset, "overrides": a.overrides} for a in result.spec.arms},
                              result.spec.seeds, result.config.hidden, writer=writer)
     if not writer:
         return
     m = result.metrics
     eval_cols = np.asarray(m.eval_step)[0] >= 0
-    checkpoint.atomic_savez(
+    files.atomic_savez(
         out / "metrics.npz",
         arms=np.asarray(arms), seeds=np.arange(result.spec.seeds),
         eval_steps=np.asarray(m.eval_step)[0, eval_cols],
@@ -158,24 +140,21 @@ def write_outputs(result, out: Path, extra_rows: list[dict] | None = None) -> No
             "rollout_voltage", "episodes")},
     )
     for name, text in report.table_texts(report.arm_stats(result), extra_rows or []).items():
-        checkpoint.atomic_write_text(out / name, text)
+        files.atomic_write_text(out / name, text)
 
-    tmp = out / ".curves.png"
-    report.plot_curves(result, tmp)
-    tmp.replace(out / "curves.png")
+    report.plot_curves(result, out / "curves.png")
     trace_arm = "new_setting+action_penalty" if "new_setting+action_penalty" in arms else arms[-1]
     a = arms.index(trace_arm)
     r = a * result.spec.seeds  # seed 0 of that arm
     trace = jax.tree.map(lambda x: x[r], result.final_trace)
     dev = float(result.final_eval.deviation_deg[r])
     volt = float(result.final_eval.voltage[r])
-    tmp = out / ".eval_trace.png"
-    report.plot_trace(trace, tmp, f"{trace_arm}, seed 0, final policy: {dev:.2f}° mean deviation, {volt:.2f} V mean |V|")
-    tmp.replace(out / "eval_trace.png")
+    figures.plot_trace(trace, out / "eval_trace.png",
+                       f"{trace_arm}, seed 0, final policy: {dev:.2f}° mean deviation, {volt:.2f} V mean |V|")
 
     diverged = [{"arm": arms[i // result.spec.seeds], "seed": int(i % result.spec.seeds), "step": int(s)}
                 for i, s in enumerate(result.diverged_at) if s >= 0]
-    checkpoint.atomic_write_json(out / "manifest.json", {
+    files.atomic_write_json(out / "manifest.json", {
         "sweep": result.spec.name, "sweep_file": result.spec.display_path(out),
         "config_hash": result.spec.config_hash(result.layout), "layout": result.layout,
         "chunk_wall_s": result.chunk_s, "chunk_iterations": min(result.spec.chunk_iterations, result.config.n_iterations),
@@ -185,9 +164,7 @@ def write_outputs(result, out: Path, extra_rows: list[dict] | None = None) -> No
         "steps_per_run": result.config.steps_per_run, "iterations": result.config.n_iterations,
         "eval_freq": result.config.eval_freq, "ppo": dataclasses.asdict(result.config),
         "device": result.device, "compile_and_first_chunk_s": round(result.compile_s, 2),
-        "wall_s": round(result.wall_s, 2), "peak_rss_gib": round(peak_rss_gib(), 2),
-        "packages": package_versions(),
-        "platform": platform.platform(), "diverged_runs": diverged,
+        "wall_s": round(result.wall_s, 2), **provenance.record(), "diverged_runs": diverged,
     })
 
 
@@ -238,11 +215,6 @@ def _stop_after_chunks() -> int | None:
     return int(text)
 
 
-def _display_path(path: Path, out: Path) -> str:
-    """A path as the manifest stores it: relative to the output directory (portable)."""
-    return os.path.relpath(Path(path).resolve(), Path(out).resolve())
-
-
 def main(argv=None) -> int:
     args = parse_args(argv)
     if args.list:
@@ -278,7 +250,9 @@ def main(argv=None) -> int:
         return 2
 
     from aero_jax.config import ConfigError
-    from aero_jax.sweep import checkpoint, runner
+    from aero_jax.learner import policy_files
+    from aero_jax.store import checkpointer, files, provenance
+    from aero_jax.sweep import runner
     from aero_jax.sweep.lock import LockedError, OutputLock, describe
 
     main_process = parallel.is_main_process()
@@ -305,7 +279,7 @@ def main(argv=None) -> int:
             if main_process:
                 if lock.took_over_from:
                     print(f"[{spec.name}] took over a stale lock of {describe(lock.took_over_from)}", file=sys.stderr)
-                for stale in checkpoint.remove_stale_temps(out):
+                for stale in files.remove_stale_temps(out, temp_dirs=(policy_files.STAGING_DIR,)):
                     print(f"[{spec.name}] removed {stale}, left by a killed write", file=sys.stderr)
                 state = runner.prepare_out_dir(out, resume=args.resume, force=args.force)
             if owes_agreement:
@@ -337,7 +311,7 @@ def main(argv=None) -> int:
                 return 0  # process 0 wrote the outputs
             # manifest.json (written last) marks the outputs complete; the resumable state can go.
             shutil.rmtree(out / runner.CHECKPOINT_DIR, ignore_errors=True)
-    except (ConfigError, checkpoint.CheckpointError, LockedError) as err:
+    except (ConfigError, checkpointer.CheckpointError, LockedError) as err:
         if created and out is not None and out.is_dir() and not any(out.iterdir()):
             out.rmdir()  # a refused run leaves nothing behind
         print(f"error: {who}{err}", file=sys.stderr)
@@ -375,7 +349,7 @@ def main(argv=None) -> int:
             _exit_now(code)
         return code
     print((out / "table.md").read_text())
-    print(f"[{spec.name}] done in {result.wall_s:.0f} s, peak memory {peak_rss_gib():.2f} GiB; results in {out}",
+    print(f"[{spec.name}] done in {result.wall_s:.0f} s, peak memory {provenance.peak_rss_gib():.2f} GiB; results in {out}",
           file=sys.stderr)
     return 0
 

@@ -135,7 +135,7 @@ def main(argv=None) -> int:
         return 2
     text = to_markdown(rows, labels, args.max_z)
     if args.out:
-        from aero_jax.sweep.checkpoint import atomic_write_text
+        from aero_jax.store.files import atomic_write_text
 
         atomic_write_text(args.out, text)
     print(text, end="")

@@ -1,36 +1,17 @@
-"""The paper's Table 2, as published (Schaefer et al.), for side-by-side comparisons.
+"""``python -m aero_jax.sweep.paper LABEL=TABLE.csv [...]``: the paper's Table 2 beside ours.
 
-``steps``: mean and std of the steps to 4 deg over the successful runs (None: n/a) and the
-success rate; ``deviation`` [deg] and ``voltage`` [V]: mean and std over 10 seeds after 1M
-steps. The obs-only and action-only normalization arms are not in the table (the paper
-reports them in words only).
+The paper's numbers are data in :mod:`aero_jax.task.paper`.
 """
 
-TABLE2 = {
-    "baseline": {"steps": (None, None, 0.0), "deviation": (6.88, 1.94), "voltage": (2.81, 0.37)},
-    "baseline+norm": {"steps": (63000, 22825, 1.0), "deviation": (2.91, 0.23), "voltage": (8.78, 5.42)},
-    "baseline+random_targets": {"steps": (940000, 0, 0.1), "deviation": (6.37, 1.66), "voltage": (2.84, 0.38)},
-    "baseline+long_episodes": {"steps": (886667, 26247, 0.3), "deviation": (5.47, 2.04), "voltage": (3.15, 0.79)},
-    "baseline+random_initial_pitch": {"steps": (872500, 83179, 0.4), "deviation": (4.80, 1.21), "voltage": (3.37, 0.55)},
-    "new_setting": {"steps": (40000, 11832, 1.0), "deviation": (3.05, 0.15), "voltage": (21.47, 2.28)},
-    "new_setting-norm": {"steps": (595000, 123119, 0.6), "deviation": (3.72, 1.27), "voltage": (3.84, 0.63)},
-    "new_setting-random_targets": {"steps": (42000, 22271, 1.0), "deviation": (2.88, 0.23), "voltage": (10.29, 6.36)},
-    "new_setting-long_episodes": {"steps": (35000, 9220, 1.0), "deviation": (2.97, 0.31), "voltage": (13.00, 6.12)},
-    "new_setting-random_initial_pitch": {"steps": (34000, 14967, 1.0), "deviation": (3.05, 0.16), "voltage": (21.30, 2.22)},
-    "new_setting+action_penalty": {"steps": (26000, 9165, 1.0), "deviation": (3.08, 0.23), "voltage": (4.29, 0.19)},
-}
-REAL_SYSTEM = {"steps_to_4": 200_000, "deviation": 3.58, "voltage": 3.85}
-"""The paper's last row, "New setting with action penalty on real system" (trained on the real
-Aero 2 for 250k steps): steps to 4 deg, deviation [deg] and voltage [V] (the hardware run's
-``summary.json`` keys). The one home of these numbers: the hardware summary and plots read them here."""
+import csv
+import sys
 
+from aero_jax.task.paper import TABLE2
 
 def comparison_markdown(tables) -> str:
     """The paper's Table 2 beside one or more of our runs of it, per arm: steps to 4 deg (success
     rate), deviation and voltage. ``tables`` is a ``table.csv`` path or ``{label: path}``
     (e.g. the default plant and a plant variant); arms missing from the paper show ``-``."""
-    import csv
-
     if not isinstance(tables, dict):
         tables = {"ours": tables}
     ours = {}
@@ -68,8 +49,6 @@ def comparison_markdown(tables) -> str:
 
 def main(argv=None) -> int:
     """``python -m aero_jax.sweep.paper LABEL=TABLE.csv [...]``: the comparison in markdown."""
-    import sys
-
     args = sys.argv[1:] if argv is None else argv
     tables = dict(a.split("=", 1) for a in args)
     print(comparison_markdown(tables), end="")

@@ -1,4 +1,5 @@
-"""Tables and figures of a sweep: the paper's Table 2 (csv, md, tex), Fig. 2 and Fig. 3.
+"""Tables and figures of a sweep: the paper's Table 2 (csv, md, tex) and Fig. 2 (Fig. 3 is
+:func:`aero_jax.task.figures.plot_trace`).
 
 The statistic is the paper's (Section V): z(X1, X2) = (mu1 - mu2) / sqrt(s1^2 + s2^2) of an
 arm against its reference arm; ``up`` (significantly better, smaller) for z < -1, ``down`` for
@@ -17,10 +18,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pathlib import Path
-
 from aero_jax.learner import ppo
+from aero_jax.store.files import atomic_save_figure, pyplot
 from aero_jax.task.evaluation import THRESHOLD_DEG
+
 TABLE_COLUMNS = [
     "arm", "reference", "seeds", "steps_to_4_mean", "steps_to_4_std", "success_rate",
     "deviation_mean", "deviation_std", "voltage_mean", "voltage_std", "z_steps", "z_deviation",
@@ -240,17 +241,6 @@ def to_latex(rows: list[dict], extra_rows: list[dict] = ()) -> str:
 # --------------------------------------------------------------------------------------
 
 
-def pyplot():
-    """``matplotlib.pyplot`` on the Agg backend (no display on a device host or in CI), imported
-    here, when a figure is drawn: importing the package never loads matplotlib."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def plot_curves(result, path) -> None:
     """Fig. 2: mean +- std of the evaluation deviation against training steps, per arm."""
     plt = pyplot()
@@ -259,7 +249,6 @@ def plot_curves(result, path) -> None:
     has = steps >= 0
     x = steps[has]
     dev = result.per_arm(np.asarray(m.eval_deviation)[:, has])  # [A, S, E]
-    n = len(result.spec.arms)
     groups = [("baseline", [i for i, a in enumerate(result.spec.arms) if a.name.startswith("baseline")]),
               ("new_setting", [i for i, a in enumerate(result.spec.arms) if not a.name.startswith("baseline")])]
     groups = [g for g in groups if g[1]]
@@ -279,35 +268,4 @@ def plot_curves(result, path) -> None:
         ax.legend(fontsize=7, loc="upper right")
     axes[0][0].set_ylabel("mean |θ − r| on the evaluation profile [°]")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
-def plot_trace(trace, path, title: str = "", dt: float = 0.1) -> None:
-    """Fig. 3: target and pitch [deg] (top) and voltage [V] (bottom) over the 80 s profile.
-
-    ``trace``: anything with ``theta``, ``target`` and ``voltage`` ``[800]`` (an
-    :class:`aero_jax.task.evaluation.EvalTrace`, a device evaluation). ``theta[t]`` is the pitch
-    after step t, at (t + 1) dt; ``target[t]`` is held during step t. NaN (a device run's steps
-    after a crash) is left blank. The one trace figure of the sweep report, the LQI reference
-    and the hardware runs.
-    """
-    plt = pyplot()
-    theta = np.asarray(trace.theta)
-    t = (np.arange(theta.shape[-1]) + 1) * dt
-    fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 5.5), sharex=True, gridspec_kw={"height_ratios": [3, 2]})
-    a1.step(t, np.rad2deg(np.asarray(trace.target)), "k--", where="pre", lw=1.2, label="target")
-    a1.plot(t, np.rad2deg(theta), "C0", lw=1.5, label="pitch")
-    a1.set_ylabel("angle [°]")
-    a1.legend(loc="upper right")
-    a1.grid(alpha=0.3)
-    if title:
-        a1.set_title(title, fontsize=10)
-    a2.plot(t, np.asarray(trace.voltage), "C3", lw=1)
-    a2.set_ylabel("voltage [V]")
-    a2.set_xlabel("time [s]")
-    a2.grid(alpha=0.3)
-    fig.tight_layout()
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    atomic_save_figure(fig, path)

@@ -107,7 +107,7 @@ def _number(text: str):
 def rerender(out, check: bool = False) -> list[str]:
     """Rewrite (unless ``check``) the tables of the finished sweep in ``out`` that differ from
     what this code writes; the names of those that differ(ed)."""
-    from aero_jax.sweep.checkpoint import atomic_write_text
+    from aero_jax.store.files import atomic_write_text
 
     out = Path(out)
     changed = []

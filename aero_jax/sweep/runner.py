@@ -36,7 +36,7 @@ from aero_jax.task import env as env_lib
 from aero_jax.task import evaluation
 from aero_jax.sweep import parallel
 from aero_jax.learner import ppo
-from aero_jax.sweep.checkpoint import Checkpointer
+from aero_jax.store.checkpointer import Checkpointer
 from aero_jax.config import ConfigError
 from aero_jax.task.formulation import EVAL_PROFILE_DEG
 from aero_jax.sweep.spec import SweepSpec

@@ -290,7 +290,7 @@ def write_report(rows: list[dict], levers: dict, sb3: float | None, out: Path, p
     to :func:`rejax_worker`'s row, ``studies`` are :func:`measured_study`'s dicts, ``grouping``
     is :func:`measure_grouping`'s; ``command`` the benchmark's arguments (default: this
     process's)."""
-    from aero_jax.sweep.checkpoint import atomic_write_text
+    from aero_jax.store.files import atomic_write_text
 
     out.mkdir(parents=True, exist_ok=True)
     rejax = {int(n): r for n, r in (rejax or {}).items()}  # JSON keys are strings

@@ -65,7 +65,7 @@ from flax import struct
 
 from aero_jax.task import env as env_lib
 from aero_jax.task import evaluation
-from aero_jax.sweep import report
+from aero_jax.task import figures
 from aero_jax.task import plant
 from aero_jax.task.env import EnvParams
 
@@ -367,7 +367,7 @@ def main(argv=None) -> None:
         },
     }
     (out / "rows.json").write_text(json.dumps(doc, indent=2) + "\n")
-    report.plot_trace(trace, out / "trace.png",
+    figures.plot_trace(trace, out / "trace.png",
                       f"LQI (model-based) on the 80 s profile: {row['deviation']:.2f} deg, {row['voltage']:.2f} V")
     print(f"wrote {out / 'rows.json'} and {out / 'trace.png'}")
 

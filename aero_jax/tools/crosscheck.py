@@ -69,11 +69,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from aero_jax.task import env as env_lib
 from aero_jax.task import evaluation
 from aero_jax.learner import ppo
 from aero_jax.sweep import report, spec
-from aero_jax.sweep.checkpoint import atomic_write_json, atomic_write_text
+from aero_jax.store.files import atomic_write_json, atomic_write_text, pyplot
 from aero_jax.task.env import EnvParams
 
 SWEEP = "ablations"
@@ -315,7 +314,7 @@ def write_csv(path: Path, columns, rows) -> None:
 def plot_curves(results: dict, path: Path, threshold: float = THRESHOLD_DEG) -> None:
     """One column per arm: mean +- std (over seeds) of the evaluation deviation (top) and of
     the mean |voltage| (bottom) against env steps, both trainers."""
-    plt = report.pyplot()
+    plt = pyplot()
     from matplotlib.ticker import FuncFormatter
 
     arms = list(results)

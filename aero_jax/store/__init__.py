@@ -1,0 +1,7 @@
+"""The I/O floor: files written atomically, checked reads, verified checkpoints, provenance.
+
+Every layer may use it and it imports no other part of aero_jax: :mod:`.files` (atomic writes of
+text, JSON, npz and figures; checked JSON reads; removal of what a killed write left behind),
+:mod:`.checkpointer` (numbered, checksum-verified orbax checkpoints), :mod:`.provenance` (the
+versions, machine and memory a result records).
+"""
