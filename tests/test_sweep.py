@@ -5,7 +5,6 @@ from __future__ import annotations
 import csv
 import json
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,27 +13,9 @@ from aero_jax.sweep import report, cli as sweep, spec as sweep_config
 from aero_jax.learner.policy_files import load_policy
 from aero_jax.config import ConfigError
 
-SMOKE = """
-[sweep]
-seeds = 2
-total_timesteps = 6144
-eval_freq = 2048
-chunk_iterations = 1
-
-[arms.baseline]
-preset = "baseline"
-
-[arms."baseline+norm"]
-preset = "baseline"
-reference = "baseline"
-overrides = { normalize_observation = true, normalize_action = true }
-"""
-
-
-def write(tmp_path: Path, text: str, name="s.toml") -> Path:
-    p = tmp_path / name
-    p.write_text(text)
-    return p
+# The smoke sweep: conftest's tiny sweep (sweep_toml) with SB3's network, the arms baseline and
+# baseline+norm, 3 rollouts.
+SMOKE = dict(total_timesteps=6144, hidden=None, arms="norm")
 
 
 # --------------------------------------------------------------------------------------
@@ -103,32 +84,32 @@ def test_steps_z_needs_two_successes_each_side():
 # --------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("text, needles", [
-    (SMOKE.replace('preset = "baseline"\nreference', 'preset = "basline"\nreference'),
+@pytest.mark.parametrize("edit, needles", [
+    (lambda t: t.replace('preset = "baseline"\nreference', 'preset = "basline"\nreference'),
      ["arms.baseline+norm", "basline", "valid presets", "new_setting"]),
-    (SMOKE.replace("seeds = 2", "sedes = 2"), ["[sweep]", "sedes", "valid keys", "seeds"]),
-    (SMOKE.replace("seeds = 2", 'seeds = "two"'), ["seeds", "int", "two"]),
-    (SMOKE.replace('reference = "baseline"', 'reference = "baseline_x"'),
+    (lambda t: t.replace("seeds = 2", "sedes = 2"), ["[sweep]", "sedes", "valid keys", "seeds"]),
+    (lambda t: t.replace("seeds = 2", 'seeds = "two"'), ["seeds", "int", "two"]),
+    (lambda t: t.replace('reference = "baseline"', 'reference = "baseline_x"'),
      ["reference", "baseline_x", "valid arms", "baseline"]),
-    (SMOKE.replace("normalize_action = true", "normalise_action = true"),
+    (lambda t: t.replace("normalize_action = true", "normalise_action = true"),
      ["arms.baseline+norm.overrides", "normalise_action", "valid fields", "normalize_action"]),
-    (SMOKE.replace("normalize_action = true", "normalize_action = 1"),
+    (lambda t: t.replace("normalize_action = true", "normalize_action = 1"),
      ["normalize_action", "true or false"]),
-    (SMOKE + "\n[ppo]\nlerning_rate = 1e-3\n", ["[ppo]", "lerning_rate", "valid fields", "learning_rate"]),
-    (SMOKE + "\n[extra]\nx = 1\n", ["[extra]", "valid tables"]),
+    (lambda t: t + "\n[ppo]\nlerning_rate = 1e-3\n", ["[ppo]", "lerning_rate", "valid fields", "learning_rate"]),
+    (lambda t: t + "\n[extra]\nx = 1\n", ["[extra]", "valid tables"]),
 ])
-def test_config_errors_name_file_key_and_choices(tmp_path, text, needles):
-    path = write(tmp_path, text)
+def test_config_errors_name_file_key_and_choices(tmp_path, sweep_toml, edit, needles):
+    path = sweep_toml.write(tmp_path, edit(sweep_toml.text(**SMOKE)))
     with pytest.raises(ConfigError) as err:
-        sweep_config.load(str(path))
+        sweep_config.build(str(path))
     msg = str(err.value)
     assert str(path) in msg
     for needle in needles:
         assert needle in msg, (needle, msg)
 
 
-def test_cli_errors_leave_nothing_behind(tmp_path, capsys):
-    path = write(tmp_path, SMOKE)
+def test_cli_errors_leave_nothing_behind(tmp_path, capsys, sweep_toml):
+    path = sweep_toml.write(tmp_path, **SMOKE)
     out = tmp_path / "out"
     assert sweep.main([str(path), "--arms", "baseline,nope", "--out", str(out)]) == 2
     assert "nope" in capsys.readouterr().err and not out.exists()
@@ -148,13 +129,13 @@ def test_shipped_sweeps_are_valid():
         "new_setting", "new_setting-norm", "new_setting-norm_obs", "new_setting-norm_action",
         "new_setting-random_targets", "new_setting-long_episodes", "new_setting-random_initial_pitch",
         "new_setting+action_penalty"]
-    assert spec.seeds == 10 and spec.ppo_config().n_iterations == 489
+    assert spec.seeds == 10 and spec.resolve().config.n_iterations == 489
     for a in spec.arms:
         assert a.reference == (None if a.name in ("baseline", "new_setting") else
                                ("baseline" if a.name.startswith("baseline") else "new_setting"))
     assert sweep_config.load("smoke").seeds == 2
     # --steps rounds up to whole rollouts, as SB3 does.
-    assert spec.select(steps=20000).ppo_config().steps_per_run == 10 * 2048
+    assert spec.select(steps=20000).resolve().config.steps_per_run == 10 * 2048
 
 
 # --------------------------------------------------------------------------------------
@@ -163,9 +144,9 @@ def test_shipped_sweeps_are_valid():
 
 
 @pytest.fixture(scope="module")
-def smoke_run(tmp_path_factory):
+def smoke_run(tmp_path_factory, sweep_toml):
     tmp = tmp_path_factory.mktemp("smoke")
-    path = write(tmp, SMOKE)
+    path = sweep_toml.write(tmp, **SMOKE)
     out = tmp / "out"
     assert sweep.main([str(path), "--out", str(out)]) == 0
     return path, out
@@ -204,7 +185,7 @@ def test_resume_gives_the_same_numbers(smoke_run, tmp_path):
     from aero_jax.sweep import runner
 
     path, full_out = smoke_run
-    spec = sweep_config.load(str(path))
+    spec = sweep_config.build(str(path))
     out = tmp_path / "resumed"
     runner.prepare_out_dir(out, resume=False, force=False)
     assert runner.run_sweep(spec, out, stop_after_chunks=2) is None  # "interrupted" after 2 of 3
@@ -215,7 +196,7 @@ def test_resume_gives_the_same_numbers(smoke_run, tmp_path):
         np.testing.assert_array_equal(a[key], b[key], err_msg=key)
 
 
-def test_runs_at_once_default_comes_from_parallel(tmp_path, monkeypatch):
+def test_runs_at_once_default_comes_from_parallel(tmp_path, monkeypatch, sweep_toml):
     from aero_jax.sweep import parallel, runner
     from aero_jax.store.checkpointer import Checkpointer
 
@@ -226,7 +207,7 @@ def test_runs_at_once_default_comes_from_parallel(tmp_path, monkeypatch):
         return 2
 
     monkeypatch.setattr(parallel, "default_runs_at_once", two_at_once)
-    spec = sweep_config.load(str(write(tmp_path, SMOKE)))
+    spec = sweep_config.build(str(sweep_toml.write(tmp_path, **SMOKE)))
     out = tmp_path / "grouped"
     runner.prepare_out_dir(out, resume=False, force=False)
     assert runner.run_sweep(spec, out, stop_after_chunks=1) is None

@@ -42,12 +42,9 @@ def test_per_arm_settings_in_one_program_equal_separate_runs():
     assert float(together["log_std"][1, 0]) != float(together["log_std"][0, 0])
 
 
-SWEEP = """
-[sweep]
-seeds = 2
-total_timesteps = 4096
-eval_freq = 2048
-
+# conftest's tiny sweep (sweep_toml) without chunk_iterations and [ppo], with these arms: b has
+# its own learning rate.
+ARMS = """
 [arms.a]
 preset = "baseline"
 
@@ -56,20 +53,20 @@ preset = "baseline"
 reference = "a"
 ppo = { learning_rate = 1e-3 }
 """
+SHAPE = dict(chunk_iterations=None, hidden=None)
 
 
-def test_arm_ppo_values_become_per_run_inputs(tmp_path):
-    path = tmp_path / "s.toml"
-    path.write_text(SWEEP)
-    spec = sweep_spec.load(str(path))
-    runs = spec.per_run_ppo()
+def test_arm_ppo_values_become_per_run_inputs(tmp_path, sweep_toml):
+    path = sweep_toml.write(tmp_path, arms=ARMS, **SHAPE)
+    spec = sweep_spec.build(str(path))
+    runs = spec.per_run_ppo
     assert list(runs) == ["learning_rate"]
     np.testing.assert_allclose(runs["learning_rate"], np.float32([3e-4, 3e-4, 1e-3, 1e-3]))
-    assert spec.config_hash() != sweep_spec.load(str(path)).with_overrides(["learning_rate=1e-4"]).config_hash()
+    assert spec.config_hash() != sweep_spec.build(str(path), sets=["learning_rate=1e-4"]).config_hash()
 
 
 def test_a_sweep_without_arm_settings_has_no_per_run_inputs(tmp_path):
-    assert sweep_spec.load("smoke").per_run_ppo() == {}
+    assert sweep_spec.build("smoke").per_run_ppo == {}
 
 
 @pytest.mark.parametrize("arm_ppo, needles", [
@@ -78,11 +75,10 @@ def test_a_sweep_without_arm_settings_has_no_per_run_inputs(tmp_path):
     ("{ learnin_rate = 1e-3 }", ["arms.b.ppo", "learnin_rate", "learning_rate"]),
     ("{ learning_rate = -1e-3 }", ["arms.b.ppo", "learning_rate", "(0, inf)"]),
 ])
-def test_arm_ppo_errors_name_the_arm_and_the_field(tmp_path, arm_ppo, needles):
-    path = tmp_path / "s.toml"
-    path.write_text(SWEEP.replace("{ learning_rate = 1e-3 }", arm_ppo))
+def test_arm_ppo_errors_name_the_arm_and_the_field(tmp_path, sweep_toml, arm_ppo, needles):
+    path = sweep_toml.write(tmp_path, arms=ARMS.replace("{ learning_rate = 1e-3 }", arm_ppo), **SHAPE)
     with pytest.raises(ConfigError) as err:
-        sweep_spec.load(str(path))
+        sweep_spec.build(str(path))
     for n in needles:
         assert n in str(err.value)
 
@@ -90,18 +86,17 @@ def test_arm_ppo_errors_name_the_arm_and_the_field(tmp_path, arm_ppo, needles):
 def test_set_and_plant_apply_to_every_arm(tmp_path):
     plant_file = tmp_path / "unit.toml"
     plant_file.write_text("[plant]\nthrust_scale = 0.8\nDp = 0.012\n\n[identification]\nnote = 'x'\n")
-    spec = sweep_spec.load("robustness").with_overrides(["dead_zone=0.5", "learning_rate=1e-4"], plant_file)
-    for p in spec.env_params():
+    spec = sweep_spec.build("robustness", sets=["dead_zone=0.5", "learning_rate=1e-4"], plant_file=plant_file)
+    for p in spec.arm_env_params:
         assert float(p.plant.dead_zone) == 0.5 and float(p.plant.thrust_scale) == 0.8
         assert float(p.plant.Dp) == 0.012
-    assert {c.learning_rate for c in spec.arm_ppo_configs()} == {1e-4}
-    assert spec.global_overrides["dead_zone"] == 0.5 and spec.global_overrides["plant_file"] == "unit.toml"
+    assert {c.learning_rate for c in spec.arm_configs} == {1e-4}
+    assert spec.spec.global_overrides["dead_zone"] == 0.5 and spec.spec.global_overrides["plant_file"] == "unit.toml"
 
 
 def test_set_takes_a_bare_word_as_a_string():
-    spec = sweep_spec.load("smoke").with_overrides(["precision=bf16"])
-    assert spec.ppo_config().precision == "bf16"
-    assert sweep_spec.load("smoke").with_overrides(['precision="bf16"']).ppo_config().precision == "bf16"
+    assert sweep_spec.build("smoke", sets=["precision=bf16"]).config.precision == "bf16"
+    assert sweep_spec.build("smoke", sets=['precision="bf16"']).config.precision == "bf16"
 
 
 @pytest.mark.parametrize("item, needles", [
@@ -115,7 +110,7 @@ def test_set_takes_a_bare_word_as_a_string():
 ])
 def test_set_errors(item, needles):
     with pytest.raises(ConfigError) as err:
-        sweep_spec.load("smoke").with_overrides([item])
+        sweep_spec.build("smoke", sets=[item])
     for n in needles:
         assert n in str(err.value)
 
@@ -124,7 +119,7 @@ def test_plant_file_errors(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text("[plant]\nthrust = 0.8\n")
     with pytest.raises(ConfigError, match="thrust.*valid fields"):
-        sweep_spec.load("smoke").with_overrides([], bad)
+        sweep_spec.build("smoke", plant_file=bad)
     empty = tmp_path / "empty.toml"
     empty.write_text("[identification]\n")
     with pytest.raises(ConfigError, match=r"\[plant\] table"):

@@ -16,29 +16,8 @@ from aero_jax.learner.ppo import PPOConfig
 from aero_jax.sweep import cli, report, runner, spec as sweep_spec
 from aero_jax.sweep.lock import OutputLock
 
-TINY = """
-[sweep]
-seeds = 2
-total_timesteps = 4096
-eval_freq = 2048
-chunk_iterations = 1
-
-[ppo]
-hidden = [8, 8]
-
-[arms.a]
-preset = "baseline"
-
-[arms.b]
-preset = "new_setting+action_penalty"
-reference = "a"
-"""
-
-
-def write(tmp_path, text, name="s.toml"):
-    p = tmp_path / name
-    p.write_text(text) if isinstance(text, str) else p.write_bytes(text)
-    return p
+# The sweep file of these tests is conftest's tiny sweep (sweep_toml: hidden [8, 8], arms a and b);
+# its session run (tiny_sweep_run) is the clean run the slow test compares with.
 
 
 @pytest.mark.parametrize("field, value, needle", [
@@ -83,15 +62,15 @@ def test_numpy_scalars_are_numbers():
     (lambda t: t.replace('preset = "baseline"', 'preset = "baseline"\noverrides = { episode_steps = nan }'),
      "episode_steps"),
 ])
-def test_sweep_file_errors(tmp_path, edit, needle):
-    path = write(tmp_path, edit(TINY))
+def test_sweep_file_errors(tmp_path, sweep_toml, edit, needle):
+    path = sweep_toml.write(tmp_path, edit(sweep_toml.text()))
     with pytest.raises(ConfigError) as err:
-        sweep_spec.load(str(path))
+        sweep_spec.build(str(path))
     assert str(path) in str(err.value) and needle in str(err.value)
 
 
-def test_a_non_utf8_sweep_file_is_named(tmp_path, capsys):
-    path = write(tmp_path, b"[sweep]\nseeds = 2 # \xff\xfe\n")
+def test_a_non_utf8_sweep_file_is_named(tmp_path, capsys, sweep_toml):
+    path = sweep_toml.write(tmp_path, b"[sweep]\nseeds = 2 # \xff\xfe\n")
     assert sweep_spec.planned_runs(str(path)) is None
     assert cli.main([str(path), "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err
@@ -102,40 +81,40 @@ def test_a_non_utf8_sweep_file_is_named(tmp_path, capsys):
     (["--max-parallel", "-1"], "--max-parallel"), (["--max-parallel", "0"], "--max-parallel"),
     (["--host-devices", "0"], "--host-devices"), (["--host-devices", "-1"], "--host-devices"),
 ])
-def test_nonsense_counts_are_refused(tmp_path, args, needle, capsys):
+def test_nonsense_counts_are_refused(tmp_path, args, needle, capsys, sweep_toml):
     with pytest.raises(SystemExit) as ex:
-        cli.main([str(write(tmp_path, TINY)), "--out", str(tmp_path / "o"), *args])
+        cli.main([str(sweep_toml.write(tmp_path)), "--out", str(tmp_path / "o"), *args])
     assert ex.value.code == 2 and needle in capsys.readouterr().err
 
 
-def test_out_an_existing_file_and_resume_with_force(tmp_path, capsys):
+def test_out_an_existing_file_and_resume_with_force(tmp_path, capsys, sweep_toml):
     f = tmp_path / "file"
     f.write_text("x")
-    assert cli.main([str(write(tmp_path, TINY)), "--out", str(f)]) == 2
+    assert cli.main([str(sweep_toml.write(tmp_path)), "--out", str(f)]) == 2
     assert "not a directory" in capsys.readouterr().err and f.read_text() == "x"
-    assert cli.main([str(write(tmp_path, TINY)), "--out", str(tmp_path / "o"), "--resume", "--force"]) == 2
+    assert cli.main([str(sweep_toml.write(tmp_path)), "--out", str(tmp_path / "o"), "--resume", "--force"]) == 2
     assert "give one" in capsys.readouterr().err
 
 
-def test_a_locked_output_directory_is_refused_naming_the_holder(tmp_path, capsys):
+def test_a_locked_output_directory_is_refused_naming_the_holder(tmp_path, capsys, sweep_toml):
     out = tmp_path / "o"
     out.mkdir()
     with OutputLock(out):
-        assert cli.main([str(write(tmp_path, TINY)), "--out", str(out)]) == 2
+        assert cli.main([str(sweep_toml.write(tmp_path)), "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert "lock" in err.lower() and "pid" in err.lower()
 
 
-def test_resume_with_other_chunking_or_layout_is_refused_naming_it(tmp_path):
-    spec = sweep_spec.load(str(write(tmp_path, TINY)))
-    other = sweep_spec.load(str(write(tmp_path, TINY.replace("chunk_iterations = 1", "chunk_iterations = 2"), "t.toml")))
+def test_resume_with_other_chunking_or_layout_is_refused_naming_it(tmp_path, sweep_toml):
+    spec = sweep_spec.build(str(sweep_toml.write(tmp_path)))
+    other = sweep_spec.build(str(sweep_toml.write(tmp_path, name="t.toml", chunk_iterations=2)))
     layout = {"devices": 2, "runs_at_once": 4}
     assert spec.config_hash(layout) != other.config_hash(layout)
     assert spec.config_hash(layout) != spec.config_hash({"devices": 4, "runs_at_once": 4})
-    text = runner._describe_difference(json.loads(json.dumps(spec.hash_parts(layout))), other.hash_parts(layout))
+    text = runner._describe_difference(json.loads(json.dumps(spec.hash_parts_with(layout))), other.hash_parts_with(layout))
     assert "chunk_iterations: 1 -> 2" in text
-    text = runner._describe_difference(json.loads(json.dumps(spec.hash_parts(layout))),
-                                       spec.hash_parts({"devices": 4, "runs_at_once": 4}))
+    text = runner._describe_difference(json.loads(json.dumps(spec.hash_parts_with(layout))),
+                                       spec.hash_parts_with({"devices": 4, "runs_at_once": 4}))
     assert "devices: 2 -> 4" in text
 
 
@@ -153,12 +132,10 @@ def test_arms_subset_without_its_reference_reports_without_z(tmp_path):
 
 
 @pytest.mark.slow
-def test_a_failure_after_training_is_rewritten_by_resume(tmp_path, monkeypatch, capsys):
+def test_a_failure_after_training_is_rewritten_by_resume(tmp_path, monkeypatch, capsys, tiny_sweep_run):
     """A full disk while writing the figures: exit 1 with one line, no manifest; --resume rewrites
     every output from the final checkpoint, without training, with the numbers of a clean run."""
-    path = write(tmp_path, TINY)
-    clean, out = tmp_path / "clean", tmp_path / "o"
-    assert cli.main([str(path), "--out", str(clean)]) == 0
+    path, clean, out = tiny_sweep_run.toml, tiny_sweep_run.out, tmp_path / "o"  # clean: the session's run
     capsys.readouterr()
 
     def full_disk(*a, **k):

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import dataclasses
 import errno
 import os
 import shutil
@@ -86,86 +85,13 @@ def list_sweeps() -> str:
     lines = []
     for name in sweep_config.available_sweeps():
         try:
-            s = sweep_config.load(name)
+            s = sweep_config.build(name).spec  # resolved: every value checked
             lines.append(f"{name}: {len(s.arms)} arms x {s.seeds} seeds x {s.total_timesteps:,} steps"
                          f" -- {s.description}")
             lines += [f"    {a.name}" + (f"  (vs {a.reference})" if a.reference else "") for a in s.arms]
         except ValueError as err:
             lines.append(f"{name}: INVALID: {err}")
     return "\n".join(lines)
-
-
-def write_outputs(result, out: Path, extra_rows: list[dict] | None = None) -> None:
-    """All of a finished sweep's files, each written atomically; ``manifest.json`` last.
-
-    With several processes every process calls this: the policies are saved first, by an orbax
-    save every process takes part in (``policy_files.save_policies(..., writer=)``), then
-    process 0 alone writes the rest and the others return.
-    """
-    import jax
-    import numpy as np
-
-    from aero_jax.learner import policy_files
-    from aero_jax.store import files, provenance
-    from aero_jax.sweep import report
-    from aero_jax.task import figures
-
-    out = Path(out)
-    arms = result.spec.arm_names
-    policies = jax.tree.map(result.per_arm, result.final_params)
-    writer = parallel.is_main_process()
-    policy_files.save_policies(out, policies, arms,
-                             {a.name: {"preset": a.preset, "overrides": a.overrides} for a in result.spec.arms},
-                             result.spec.seeds, result.config.hidden, writer=writer)
-    if not writer:
-        return
-    m = result.metrics
-    eval_cols = np.asarray(m.eval_step)[0] >= 0
-    files.atomic_savez(
-        out / "metrics.npz",
-        arms=np.asarray(arms), seeds=np.arange(result.spec.seeds),
-        eval_steps=np.asarray(m.eval_step)[0, eval_cols],
-        deviation=result.per_arm(np.asarray(m.eval_deviation)[:, eval_cols]),
-        voltage=result.per_arm(np.asarray(m.eval_voltage)[:, eval_cols]),
-        crashed=result.per_arm(np.asarray(m.eval_crashed)[:, eval_cols]),
-        final_deviation=result.per_arm(result.final_eval.deviation_deg),
-        final_voltage=result.per_arm(result.final_eval.voltage),
-        rise_time=result.per_arm(result.segments.rise_time),
-        overshoot=result.per_arm(result.segments.overshoot),
-        steady_state_error=result.per_arm(result.segments.steady_state_error),
-        generalization=result.per_arm(result.generalization),
-        diverged_at=result.per_arm(result.diverged_at),
-        **{f"train_{k}": result.per_arm(getattr(m, k)) for k in
-           ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction", "rollout_reward",
-            "rollout_voltage", "episodes")},
-    )
-    for name, text in report.table_texts(report.arm_stats(result), extra_rows or []).items():
-        files.atomic_write_text(out / name, text)
-
-    report.plot_curves(result, out / "curves.png")
-    trace_arm = "new_setting+action_penalty" if "new_setting+action_penalty" in arms else arms[-1]
-    a = arms.index(trace_arm)
-    r = a * result.spec.seeds  # seed 0 of that arm
-    trace = jax.tree.map(lambda x: x[r], result.final_trace)
-    dev = float(result.final_eval.deviation_deg[r])
-    volt = float(result.final_eval.voltage[r])
-    figures.plot_trace(trace, out / "eval_trace.png",
-                       f"{trace_arm}, seed 0, final policy: {dev:.2f}° mean deviation, {volt:.2f} V mean |V|")
-
-    diverged = [{"arm": arms[i // result.spec.seeds], "seed": int(i % result.spec.seeds), "step": int(s)}
-                for i, s in enumerate(result.diverged_at) if s >= 0]
-    files.atomic_write_json(out / "manifest.json", {
-        "sweep": result.spec.name, "sweep_file": result.spec.display_path(out),
-        "config_hash": result.spec.config_hash(result.layout), "layout": result.layout,
-        "chunk_wall_s": result.chunk_s, "chunk_iterations": min(result.spec.chunk_iterations, result.config.n_iterations),
-        "arms": {a.name: a.as_dict() for a in result.spec.arms}, "seeds": result.spec.seeds,
-        "overrides_for_every_arm": result.spec.global_overrides,
-        "reference_rows": list(extra_rows or []),  # the table's rows that are not arms (rerender reads them)
-        "steps_per_run": result.config.steps_per_run, "iterations": result.config.n_iterations,
-        "eval_freq": result.config.eval_freq, "ppo": dataclasses.asdict(result.config),
-        "device": result.device, "compile_and_first_chunk_s": round(result.compile_s, 2),
-        "wall_s": round(result.wall_s, 2), **provenance.record(), "diverged_runs": diverged,
-    })
 
 
 def _exit_now(code: int) -> None:
@@ -175,18 +101,6 @@ def _exit_now(code: int) -> None:
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(code)
-
-
-def _os_error(err: OSError, out: Path | None, who: str, debug: bool, owes_agreement: bool) -> int:
-    """A failed file operation (a full disk, a permission): one line, exit status 1."""
-    if debug:
-        raise err
-    hint = " (the disk is full)" if err.errno == errno.ENOSPC else ""
-    print(f"error: {who}{err.filename or out}: {err.strerror or err}{hint}; what was checkpointed is intact: "
-          f"fix the cause and rerun with --resume (--debug shows the traceback)", file=sys.stderr)
-    if owes_agreement:
-        parallel.gather_codes(_FAILED)
-    return 1
 
 
 def _at_least(low: int):
@@ -215,20 +129,15 @@ def _stop_after_chunks() -> int | None:
     return int(text)
 
 
-def main(argv=None) -> int:
-    args = parse_args(argv)
-    if args.list:
-        print(list_sweeps())
-        return 0
-    if not args.sweep:
-        print("error: give a sweep name or path (see --list)", file=sys.stderr)
-        return 2
-    if args.resume and args.force:
-        print("error: --resume continues a run and --force deletes it: give one", file=sys.stderr)
-        return 2
+def _start(args) -> int | None:
+    """Set up the processes and the XLA host devices; an exit status when that fails, else None.
+
+    The host device count must be set before JAX starts a backend, so it comes from the sweep
+    file's planned run count (read without JAX).
+    """
     try:
         setup = parallel.distributed_setup(args.coordinator, args.num_processes, args.process_id)
-        stop_after = _stop_after_chunks()
+        args.stop_after = _stop_after_chunks()
     except ValueError as err:  # parallel.DistributedError is one
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -248,110 +157,163 @@ def main(argv=None) -> int:
     except parallel.DistributedError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    return None
 
-    from aero_jax.config import ConfigError
+
+class _Session:
+    """One invocation's state that the failure handling needs: the output directory, whether
+    this run created it, whether this process still owes the others the agreement to start."""
+
+    def __init__(self):
+        self.out: Path | None = None
+        self.created = False
+        self.n_processes = parallel.process_count()
+        self.who = "" if self.n_processes == 1 else f"process {parallel.process_index()}/{self.n_processes}: "
+        # Several processes agree once, after process 0 prepared --out, that all go on (or all
+        # stop); a process that fails before that point still takes part in that agreement.
+        self.owes_agreement = self.n_processes > 1
+
+    def has_checkpoint(self) -> bool:
+        from aero_jax.sweep import runner
+
+        return self.out is not None and (self.out / runner.CHECKPOINT_DIR / "latest.json").is_file()
+
+    def agree(self, state: str | None) -> str:
+        """Every process learns process 0's state of ``--out``, or all stop together."""
+        from aero_jax.config import ConfigError
+
+        self.owes_agreement = False
+        states = ("fresh", "resume", "complete")
+        codes = parallel.gather_codes(states.index(state) if parallel.is_main_process() else 0)
+        if any(c == _FAILED for c in codes):
+            failed = ", ".join(str(i) for i, c in enumerate(codes) if c == _FAILED)
+            raise ConfigError(f"process(es) {failed} of {self.n_processes} stopped before training "
+                              f"(see their messages); nothing was trained")
+        return states[codes[0]]
+
+
+def _train(args, session: _Session) -> int:
+    """Resolve the sweep, take the output directory's lock, train or resume, write the outputs.
+    Raises what :func:`_failure` turns into an exit status."""
     from aero_jax.learner import policy_files
-    from aero_jax.store import checkpointer, files, provenance
-    from aero_jax.sweep import runner
-    from aero_jax.sweep.lock import LockedError, OutputLock, describe
+    from aero_jax.config import ConfigError
+    from aero_jax.store import files, provenance
+    from aero_jax.sweep import outputs, runner
+    from aero_jax.sweep import spec as sweep_config
+    from aero_jax.sweep.lock import OutputLock, describe
 
     main_process = parallel.is_main_process()
-    n_processes = parallel.process_count()
-    who = "" if n_processes == 1 else f"process {parallel.process_index()}/{n_processes}: "
-    # Several processes agree once, after process 0 prepared --out, that all go on (or all
-    # stop); a process that fails before that point still takes part in that agreement.
-    owes_agreement = n_processes > 1
-    out = None
-    created = False
-    try:
-        spec = sweep_config.load(args.sweep).select(
-            arms=args.arms.split(",") if args.arms else None, seeds=args.seeds, steps=args.steps,
-        ).with_overrides(args.set, args.plant)
-        out = args.out or DEFAULT_RESULTS / spec.name
-        if out.exists() and not out.is_dir():
-            raise ConfigError(f"--out {out}: exists and is not a directory")
+    sweep = sweep_config.build(args.sweep, arms=args.arms.split(",") if args.arms else None, seeds=args.seeds,
+                               steps=args.steps, sets=args.set, plant_file=args.plant)
+    out = session.out = args.out or DEFAULT_RESULTS / sweep.name
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out}: exists and is not a directory")
+    if main_process:
+        session.created = not out.exists()
+        out.mkdir(parents=True, exist_ok=True)
+    # Only process 0 holds the lock and touches --out; the others only read checkpoints.
+    with (OutputLock(out) if main_process else contextlib.nullcontext()) as lock:
+        state = None
         if main_process:
-            created = not out.exists()
-            out.mkdir(parents=True, exist_ok=True)
-        # Only process 0 holds the lock and touches --out; the others only read checkpoints.
-        with (OutputLock(out) if main_process else contextlib.nullcontext()) as lock:
-            state = None
+            if lock.took_over_from:
+                print(f"[{sweep.name}] took over a stale lock of {describe(lock.took_over_from)}", file=sys.stderr)
+            for stale in files.remove_stale_temps(out, temp_dirs=(policy_files.STAGING_DIR,)):
+                print(f"[{sweep.name}] removed {stale}, left by a killed write", file=sys.stderr)
+            state = runner.prepare_out_dir(out, resume=args.resume, force=args.force)
+        if session.owes_agreement:
+            state = session.agree(state)
+        if state == "complete":
             if main_process:
-                if lock.took_over_from:
-                    print(f"[{spec.name}] took over a stale lock of {describe(lock.took_over_from)}", file=sys.stderr)
-                for stale in files.remove_stale_temps(out, temp_dirs=(policy_files.STAGING_DIR,)):
-                    print(f"[{spec.name}] removed {stale}, left by a killed write", file=sys.stderr)
-                state = runner.prepare_out_dir(out, resume=args.resume, force=args.force)
-            if owes_agreement:
-                owes_agreement = False
-                states = ("fresh", "resume", "complete")
-                codes = parallel.gather_codes(states.index(state) if main_process else 0)
-                if any(c == _FAILED for c in codes):
-                    failed = ", ".join(str(i) for i, c in enumerate(codes) if c == _FAILED)
-                    raise ConfigError(f"process(es) {failed} of {n_processes} stopped before training "
-                                      f"(see their messages); nothing was trained")
-                state = states[codes[0]]
-            if state == "complete":
-                if main_process:
-                    print(f"[{spec.name}] {out} is complete already; nothing to resume", file=sys.stderr)
-                return 0
+                print(f"[{sweep.name}] {out} is complete already; nothing to resume", file=sys.stderr)
+            return 0
+        if main_process:
+            print(f"[{sweep.name}] {len(sweep.arms)} arms x {sweep.seeds} seeds x "
+                  f"{sweep.config.steps_per_run:,} steps on {runner.describe_devices()} -> {out}", file=sys.stderr)
+        result = runner.run_sweep(sweep, out, resume=args.resume, max_parallel=args.max_parallel,
+                                  stop_after_chunks=args.stop_after)
+        if result is None:
             if main_process:
-                print(f"[{spec.name}] {len(spec.arms)} arms x {spec.seeds} seeds x "
-                      f"{spec.ppo_config().steps_per_run:,} steps on {runner.describe_devices()} -> {out}",
-                      file=sys.stderr)
-            result = runner.run_sweep(spec, out, resume=args.resume, max_parallel=args.max_parallel,
-                                      stop_after_chunks=stop_after)
-            if result is None:
-                if main_process:
-                    print(f"[{spec.name}] stopped after {stop_after} chunk(s) ({STOP_ENV}); the checkpoint in "
-                          f"{out}/{runner.CHECKPOINT_DIR} is intact: continue with --resume", file=sys.stderr)
-                return EXIT_STOPPED
-            write_outputs(result, out, [dict(r) for r in spec.reference_rows])
-            if not main_process:
-                return 0  # process 0 wrote the outputs
-            # manifest.json (written last) marks the outputs complete; the resumable state can go.
-            shutil.rmtree(out / runner.CHECKPOINT_DIR, ignore_errors=True)
-    except (ConfigError, checkpointer.CheckpointError, LockedError) as err:
-        if created and out is not None and out.is_dir() and not any(out.iterdir()):
+                print(f"[{sweep.name}] stopped after {args.stop_after} chunk(s) ({STOP_ENV}); the checkpoint in "
+                      f"{out}/{runner.CHECKPOINT_DIR} is intact: continue with --resume", file=sys.stderr)
+            return EXIT_STOPPED
+        outputs.write_outputs(result, out, [dict(r) for r in sweep.spec.reference_rows])
+        if not main_process:
+            return 0  # process 0 wrote the outputs
+        # manifest.json (written last) marks the outputs complete; the resumable state can go.
+        shutil.rmtree(out / runner.CHECKPOINT_DIR, ignore_errors=True)
+    print((out / "table.md").read_text())
+    print(f"[{sweep.name}] done in {result.wall_s:.0f} s, peak memory {provenance.peak_rss_gib():.2f} GiB; "
+          f"results in {out}", file=sys.stderr)
+    return 0
+
+
+def _failure(err: BaseException, args, session: _Session) -> int:
+    """The one place a failure becomes one line and an exit status: 2 for input (nothing is left
+    behind), 1 for a file or a lost process, 130 for Ctrl-C. With several processes a process
+    that still owes the agreement reports its failure to the others, and a lost peer or a
+    failed file operation exits at once (:func:`_exit_now`): Python's exit would wait for the
+    others in ``jax.distributed``'s shutdown barrier."""
+    from aero_jax.config import ConfigError
+    from aero_jax.store.checkpointer import CheckpointError
+    from aero_jax.sweep import runner
+    from aero_jax.sweep.lock import LockedError
+
+    out, who, several = session.out, session.who, session.n_processes > 1
+    ckpt_dir = f"{out}/{runner.CHECKPOINT_DIR}"
+    if isinstance(err, (ConfigError, CheckpointError, LockedError)):
+        if session.created and out is not None and out.is_dir() and not any(out.iterdir()):
             out.rmdir()  # a refused run leaves nothing behind
         print(f"error: {who}{err}", file=sys.stderr)
-        if owes_agreement:
+        if session.owes_agreement:
             parallel.gather_codes(_FAILED)
         return 2
-    except KeyboardInterrupt:
-        has_ckpt = out is not None and (out / runner.CHECKPOINT_DIR / "latest.json").is_file()
-        where = f"; the last checkpoint in {out}/{runner.CHECKPOINT_DIR} is intact: continue with --resume" \
-            if has_ckpt else ("; it stopped before the first checkpoint: rerun (--force to clear the directory)"
-                              if out is not None else "")
+    if isinstance(err, KeyboardInterrupt):
+        where = (f"; the last checkpoint in {ckpt_dir} is intact: continue with --resume" if session.has_checkpoint()
+                 else ("; it stopped before the first checkpoint: rerun (--force to clear the directory)"
+                       if out is not None else ""))
         print(f"\n{who}interrupted{where}", file=sys.stderr)
         return 130
-    except (RuntimeError, TimeoutError) as err:
-        # A collective between processes failed: JAX raises JaxRuntimeError (a RuntimeError)
-        # when a device collective loses its peer, orbax a TimeoutError when its barrier does
-        # (at the heartbeat timeout). Another process died or its host went away. One process
-        # has no collectives (and a TimeoutError there is an OSError like any other).
-        if n_processes == 1 and isinstance(err, TimeoutError):
-            return _os_error(err, out, who, args.debug, owes_agreement)
-        if n_processes == 1 or args.debug:
-            raise
+    # A collective between processes failed: JAX raises JaxRuntimeError (a RuntimeError) when a
+    # device collective loses its peer, orbax a TimeoutError when its barrier does (at the
+    # heartbeat timeout). One process has no collectives (a TimeoutError there is an OSError).
+    if several and isinstance(err, (RuntimeError, TimeoutError)) and not args.debug:
         cause = (str(err).strip().splitlines() or [type(err).__name__])[0][:200]
-        has_ckpt = out is not None and (out / runner.CHECKPOINT_DIR / "latest.json").is_file()
-        where = (f"; the last checkpoint in {out}/{runner.CHECKPOINT_DIR} is intact: start every process "
-                 f"again with --resume") if has_ckpt else ""
+        where = (f"; the last checkpoint in {ckpt_dir} is intact: start every process again with --resume"
+                 if session.has_checkpoint() else "")
         print(f"error: {who}the processes lost each other (another process stopped or its host went "
               f"away: {cause}){where}", file=sys.stderr)
         _exit_now(1)
-    except OSError as err:
-        code = _os_error(err, out, who, args.debug, owes_agreement)
-        if n_processes > 1:
-            # The others may be waiting for this process in a collective: Python's exit would
-            # wait for them in jax.distributed's shutdown barrier. Gone, it ends their wait.
-            _exit_now(code)
+    if isinstance(err, OSError) and not args.debug:
+        hint = " (the disk is full)" if err.errno == errno.ENOSPC else ""
+        print(f"error: {who}{err.filename or out}: {err.strerror or err}{hint}; what was checkpointed is intact: "
+              f"fix the cause and rerun with --resume (--debug shows the traceback)", file=sys.stderr)
+        if session.owes_agreement:
+            parallel.gather_codes(_FAILED)
+        if several:
+            _exit_now(1)  # the others may be waiting for this process in a collective
+        return 1
+    raise err
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    if args.list:
+        print(list_sweeps())
+        return 0
+    if not args.sweep:
+        print("error: give a sweep name or path (see --list)", file=sys.stderr)
+        return 2
+    if args.resume and args.force:
+        print("error: --resume continues a run and --force deletes it: give one", file=sys.stderr)
+        return 2
+    code = _start(args)
+    if code is not None:
         return code
-    print((out / "table.md").read_text())
-    print(f"[{spec.name}] done in {result.wall_s:.0f} s, peak memory {provenance.peak_rss_gib():.2f} GiB; results in {out}",
-          file=sys.stderr)
-    return 0
+    session = _Session()
+    try:
+        return _train(args, session)
+    except (Exception, KeyboardInterrupt) as err:
+        return _failure(err, args, session)
 
 
 if __name__ == "__main__":

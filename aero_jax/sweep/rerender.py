@@ -29,7 +29,7 @@ import numpy as np
 
 from aero_jax.config import ConfigError
 from aero_jax.learner import ppo
-from aero_jax.sweep import report
+from aero_jax.sweep import outputs, report
 from aero_jax.task.evaluation import THRESHOLD_DEG
 
 
@@ -107,17 +107,7 @@ def _number(text: str):
 def rerender(out, check: bool = False) -> list[str]:
     """Rewrite (unless ``check``) the tables of the finished sweep in ``out`` that differ from
     what this code writes; the names of those that differ(ed)."""
-    from aero_jax.store.files import atomic_write_text
-
-    out = Path(out)
-    changed = []
-    for name, text in report.table_texts(*arm_stats_from_files(out)).items():
-        path = out / name
-        if not path.is_file() or path.read_text() != text:
-            changed.append(name)
-            if not check:
-                atomic_write_text(path, text)
-    return changed
+    return outputs.write_tables(Path(out), *arm_stats_from_files(out), check=check)
 
 
 def main(argv=None) -> int:

@@ -39,7 +39,7 @@ from aero_jax.learner import ppo
 from aero_jax.store.checkpointer import Checkpointer
 from aero_jax.config import ConfigError
 from aero_jax.task.formulation import EVAL_PROFILE_DEG
-from aero_jax.sweep.spec import SweepSpec
+from aero_jax.sweep.spec import ResolvedSweep
 
 CHECKPOINT_DIR = "checkpoint"
 LOCK_FILE = ".lock"  # aero_jax.sweep.lock.OutputLock's file
@@ -52,7 +52,7 @@ GENERALIZATION_SEED = 2024
 class SweepResult:
     """Host-side results of a finished sweep; the run axis ``[R]`` is arm-major (arm, seed)."""
 
-    spec: SweepSpec
+    spec: ResolvedSweep
     config: ppo.PPOConfig
     metrics: ppo.IterationMetrics  # [R, n_iterations]
     final_params: dict  # [R, ...]
@@ -78,16 +78,11 @@ class SweepResult:
 # --------------------------------------------------------------------------------------
 
 
-def run_keys(spec: SweepSpec) -> np.ndarray:
+def run_keys(spec: ResolvedSweep) -> np.ndarray:
     """PRNG keys ``[R, 2]``: run s of every arm starts from ``PRNGKey(seed_offset + s)``, as an
     SB3 study seeds run s of each arm with seed s."""
-    seeds = np.tile(np.arange(spec.seeds) + spec.seed_offset, len(spec.arms))
+    seeds = np.tile(np.arange(spec.seeds) + spec.spec.seed_offset, len(spec.arms))
     return np.stack([np.asarray(jax.random.PRNGKey(int(s))) for s in seeds])
-
-
-def run_env_params(spec: SweepSpec) -> env_lib.EnvParams:
-    """Env params ``[R]``, arm-major."""
-    return env_lib.stack([p for p in spec.env_params() for _ in range(spec.seeds)])
 
 
 def _pad_runs(tree, n_padded: int):
@@ -112,7 +107,7 @@ def generalization_profiles(n: int = N_GENERALIZATION_PROFILES, seed: int = GENE
 
 def make_chunk_fn(config: ppo.PPOConfig, n_chunk: int, mesh=None, per_device: bool = True):
     """``jit`` of ``(env_params [R], state [R], first_iteration, ppo_runs) -> (state, metrics
-    [R, n_chunk])``; ``ppo_runs`` is ``{traced PPO field: [R]}`` (:meth:`SweepSpec.per_run_ppo`,
+    [R, n_chunk])``; ``ppo_runs`` is ``{traced PPO field: [R]}`` (:attr:`ResolvedSweep.per_run_ppo`,
     often empty): each run trains with ``config`` and its own values of those fields.
 
     ``first_iteration`` is not batched, so both the evaluation ``cond`` inside an iteration and
@@ -180,7 +175,7 @@ def final_evaluation(env_params, params):
 class Progress:
     """Progress lines on stderr: iterations and steps done, elapsed, ETA, median deviation per arm."""
 
-    def __init__(self, spec: SweepSpec, config: ppo.PPOConfig, n_groups: int = 1, stream=None):
+    def __init__(self, spec: ResolvedSweep, config: ppo.PPOConfig, n_groups: int = 1, stream=None):
         self.spec, self.config = spec, config
         self.stream = stream  # None: sys.stderr at the time of printing (pytest swaps it)
         self.total = config.n_iterations * n_groups
@@ -273,13 +268,6 @@ def diverged_at(metrics: ppo.IterationMetrics, config: ppo.PPOConfig) -> np.ndar
     return np.where(first >= 0, (first + 1) * config.n_steps, -1)
 
 
-def _jaxlib_version() -> str:
-    """jaxlib's version: another XLA compiles another program (float-level differences)."""
-    import jaxlib
-
-    return getattr(jaxlib, "__version__", "?")
-
-
 def _describe_difference(old: dict | None, new: dict) -> str:
     """What differs between a checkpoint's hashed settings and this run's, in words."""
     if not isinstance(old, dict):
@@ -349,9 +337,156 @@ def _agree_on_resume(out: Path, ckpt: Checkpointer, resume: bool, config_hash: s
     return meta
 
 
-def run_sweep(spec: SweepSpec, out, resume: bool = False, max_parallel: int | None = None,
+@dataclasses.dataclass(frozen=True)
+class Plan:
+    """How a sweep's runs are laid out: ``group`` runs train at once (a multiple of the device
+    count), in ``n_groups`` successive groups of ``n_chunks`` compiled chunks of ``n_chunk``
+    iterations. ``layout`` is what of it changes the numbers (float summation order), recorded
+    in the configuration hash."""
+
+    n_runs: int
+    group: int
+    n_groups: int
+    n_chunk: int
+    n_chunks: int
+    n_iterations: int
+    layout: dict
+
+    @property
+    def n_rows(self) -> int:
+        """The run axis padded to whole groups."""
+        return self.n_groups * self.group
+
+
+def plan(sweep: ResolvedSweep, mesh, max_parallel: int | None = None) -> Plan:
+    """The layout of ``sweep`` on ``mesh``; ``max_parallel`` bounds the runs trained at once
+    (default :func:`aero_jax.sweep.parallel.default_runs_at_once`)."""
+    n_runs = sweep.n_runs
+    if max_parallel is None:
+        max_parallel = parallel.default_runs_at_once(n_runs, processes=jax.process_count(),
+                                                     accelerator=mesh.devices.flat[0].platform != "cpu")
+    group = parallel.padded_size(min(max_parallel, n_runs), mesh)
+    n_total = sweep.config.n_iterations
+    n_chunk = min(sweep.spec.chunk_iterations, n_total)
+    return Plan(n_runs=n_runs, group=group, n_groups=math.ceil(n_runs / group), n_chunk=n_chunk,
+                n_chunks=math.ceil(n_total / n_chunk), n_iterations=n_total,
+                layout={"devices": int(mesh.devices.size), "runs_at_once": int(group)})
+
+
+@dataclasses.dataclass
+class _Inputs:
+    """The padded host inputs of every run ``[n_rows, ...]`` and the compiled programs."""
+
+    env: env_lib.EnvParams
+    keys: np.ndarray
+    ppo_runs: dict
+    init_fn: object
+    chunk_fn: object
+
+    def rows(self, p: Plan, g: int, tree):
+        return jax.tree.map(lambda x: x[g * p.group:(g + 1) * p.group], tree)
+
+
+@dataclasses.dataclass
+class _Progress:
+    """Where training stands: the next (group, chunk), the host metrics and final parameters of
+    every row, the restored device state of the group in progress (None: start it fresh)."""
+
+    group: int
+    chunk: int
+    metrics: ppo.IterationMetrics
+    final_params: dict
+    state: object = None
+
+
+def _restore_or_init(sweep: ResolvedSweep, p: Plan, inputs: _Inputs, ckpt: Checkpointer, out: Path,
+                     resume: bool) -> _Progress:
+    """The training so far: from the checkpoint when resuming one of these settings (refused
+    with the difference named when its settings differ), else empty buffers."""
+    like = _checkpoint_like(sweep.config, inputs.rows(p, 0, inputs.env), inputs.keys[:p.group],
+                            inputs.rows(p, 0, inputs.ppo_runs), p.n_rows, inputs.init_fn)
+    config_hash = sweep.config_hash(p.layout)
+    meta = _agree_on_resume(out, ckpt, resume, config_hash)
+    if meta is None:
+        if resume and parallel.is_main_process():
+            print(f"[{sweep.name}] {out / CHECKPOINT_DIR}: no checkpoint yet; training from the start", file=sys.stderr)
+        return _Progress(0, 0, jax.tree.map(_unset, like["metrics"]), like["final_params"])
+    if meta.get("config_hash") != config_hash:
+        raise ConfigError(f"{out}: the checkpoint was made with another configuration "
+                          f"({_describe_difference(meta.get('hash_parts'), sweep.hash_parts_with(p.layout))}); "
+                          f"rerun with the same settings, or pass --force to start again")
+    tree, meta = ckpt.restore(like)
+    if parallel.is_main_process():
+        if meta["group"] >= p.n_groups:
+            print(f"[{sweep.name}] the checkpoint holds the finished training; writing the outputs from it",
+                  file=sys.stderr)
+        else:
+            print(f"[{sweep.name}] resuming at group {meta['group'] + 1}/{p.n_groups}, iteration "
+                  f"{meta['chunk'] * p.n_chunk}/{p.n_iterations}", file=sys.stderr)
+    return _Progress(meta["group"], meta["chunk"], tree["metrics"], tree["final_params"], tree["state"])
+
+
+def _train_group(sweep: ResolvedSweep, p: Plan, inputs: _Inputs, mesh, g: int, done: _Progress, ckpt: Checkpointer,
+                 progress: Progress, chunk_s: list, stop_after_chunks: int | None) -> int | None:
+    """Train group ``g`` from ``done``'s chunk to its end, writing into ``done``'s host buffers
+    and checkpointing after every chunk (the last one too: if anything fails after training, a
+    full disk or a plot, ``--resume`` rewrites every output from it without training again).
+    Returns the chunks left of ``stop_after_chunks`` (0: stop now)."""
+    rows = slice(g * p.group, (g + 1) * p.group)
+    env_g = parallel.shard_runs(inputs.rows(p, g, inputs.env), mesh)
+    ppo_g = parallel.shard_runs(inputs.rows(p, g, inputs.ppo_runs), mesh)
+    if done.state is not None:
+        state, first_chunk = parallel.shard_runs(done.state, mesh), done.chunk
+    else:
+        state, first_chunk = inputs.init_fn(env_g, parallel.shard_runs(inputs.keys[rows], mesh), ppo_g), 0
+    config_hash = sweep.config_hash(p.layout)
+    for c in range(first_chunk, p.n_chunks):
+        t0 = time.time()
+        state, m = inputs.chunk_fn(env_g, state, jnp.int32(c * p.n_chunk), ppo_g)
+        m = parallel.to_host(m)
+        chunk_s.append(round(time.time() - t0, 3))
+        lo, hi = c * p.n_chunk, min((c + 1) * p.n_chunk, p.n_iterations)
+        for dst, src in zip(jax.tree.leaves(done.metrics), jax.tree.leaves(m)):
+            dst[rows, lo:hi] = src[:, : hi - lo]
+        group_done = c + 1 == p.n_chunks
+        host_state = parallel.to_host(state)
+        if group_done:
+            for dst, src in zip(jax.tree.leaves(done.final_params), jax.tree.leaves(host_state.params)):
+                dst[rows] = src
+        nxt = (g + 1, 0) if group_done else (g, c + 1)
+        save_checkpoint(ckpt, g * p.n_chunks + c + 1,
+                        {"state": host_state, "metrics": done.metrics, "final_params": done.final_params},
+                        {"group": nxt[0], "chunk": nxt[1], "config_hash": config_hash, "sweep": sweep.name,
+                         "hash_parts": sweep.hash_parts_with(p.layout)})
+        if parallel.is_main_process():
+            progress.update(g * p.n_iterations + hi, _latest_eval(done.metrics, p.n_runs, len(sweep.arms), hi))
+        if stop_after_chunks is not None:
+            stop_after_chunks -= 1
+            if stop_after_chunks == 0:
+                return 0
+    done.state = None
+    return stop_after_chunks
+
+
+def _final_results(sweep: ResolvedSweep, p: Plan, inputs: _Inputs, done: _Progress, compile_s: float,
+                   wall_s: float, chunk_s: list) -> SweepResult:
+    """The finished runs (padding dropped) with their final evaluations. From host arrays:
+    every process evaluates every run on its own device, so to_host has nothing to gather."""
+    take = lambda tree: jax.tree.map(lambda x: np.asarray(x)[:p.n_runs], tree)
+    metrics, final_params = take(done.metrics), take(done.final_params)
+    ev, trace, seg, gen = parallel.to_host(jax.jit(jax.vmap(final_evaluation))(take(inputs.env), final_params))
+    return SweepResult(
+        spec=sweep, config=sweep.config, metrics=metrics, final_params=final_params,
+        diverged_at=diverged_at(metrics, sweep.config), final_eval=ev, final_trace=trace, segments=seg,
+        generalization=np.asarray(gen), compile_s=compile_s, wall_s=wall_s, device=describe_devices(),
+        chunk_s=chunk_s, layout=p.layout,
+    )
+
+
+def run_sweep(sweep: ResolvedSweep, out, resume: bool = False, max_parallel: int | None = None,
               stop_after_chunks: int | None = None, progress: Progress | None = None):
-    """Train every run of ``spec``, checkpointing into ``out/checkpoint`` after every chunk.
+    """Train every run of ``sweep``, checkpointing into ``out/checkpoint`` after every chunk:
+    restore or initialise, train each group, evaluate the final policies.
 
     ``max_parallel`` bounds the runs trained at once; more runs go in successive groups
     (default :func:`aero_jax.sweep.parallel.default_runs_at_once`: all on an accelerator,
@@ -361,107 +496,19 @@ def run_sweep(spec: SweepSpec, out, resume: bool = False, max_parallel: int | No
     gets the same result; only process 0 prints progress and writes files.
     """
     out = Path(out)
-    config = spec.ppo_config()
     mesh = parallel.run_mesh()
-    n_arms, n_runs = len(spec.arms), len(spec.arms) * spec.seeds
-    if max_parallel is None:
-        max_parallel = parallel.default_runs_at_once(n_runs, processes=jax.process_count(),
-                                                     accelerator=mesh.devices.flat[0].platform != "cpu")
-    group = parallel.padded_size(min(max_parallel, n_runs), mesh)
-    n_groups = math.ceil(n_runs / group)
-    n_rows = n_groups * group
-    n_total = config.n_iterations
-    n_chunk = min(spec.chunk_iterations, n_total)
-    n_chunks = math.ceil(n_total / n_chunk)
-
-    all_env = _pad_runs(run_env_params(spec), n_rows)
-    all_keys = _pad_runs(run_keys(spec), n_rows)
-    all_ppo = _pad_runs(spec.per_run_ppo(), n_rows)
-    init_fn = make_init_fn(config, mesh)
-    chunk_fn = make_chunk_fn(config, n_chunk, mesh)
+    p = plan(sweep, mesh, max_parallel)
+    init_fn = make_init_fn(sweep.config, mesh)
+    inputs = _Inputs(env=_pad_runs(sweep.run_env_params(), p.n_rows), keys=_pad_runs(run_keys(sweep), p.n_rows),
+                     ppo_runs=_pad_runs(sweep.per_run_ppo, p.n_rows), init_fn=init_fn,
+                     chunk_fn=make_chunk_fn(sweep.config, p.n_chunk, mesh))
     ckpt = Checkpointer(out / CHECKPOINT_DIR)
-    progress = progress or Progress(spec, config, n_groups)
-    main = parallel.is_main_process()
-    # The device count and the runs trained at once change float summation order, so a resume
-    # must use the same (tests/test_parallel.py shows the differences are real).
-    layout = {"devices": int(mesh.devices.size), "runs_at_once": int(group),
-              "jax": jax.__version__, "jaxlib": _jaxlib_version()}
-    config_hash = spec.config_hash(layout)
-
-    rows_of = lambda g, tree: jax.tree.map(lambda x: x[g * group:(g + 1) * group], tree)
-    start_group, start_chunk, state = 0, 0, None
-    like = _checkpoint_like(config, rows_of(0, all_env), all_keys[:group], rows_of(0, all_ppo), n_rows, init_fn)
-    metrics = jax.tree.map(_unset, like["metrics"])
-    final_params = like["final_params"]
-    meta = _agree_on_resume(out, ckpt, resume, config_hash)
-    if meta is not None:
-        if meta.get("config_hash") != config_hash:
-            raise ConfigError(f"{out}: the checkpoint was made with another configuration "
-                              f"({_describe_difference(meta.get('hash_parts'), spec.hash_parts(layout))}); "
-                              f"rerun with the same settings, or pass --force to start again")
-        tree, meta = ckpt.restore(like)
-        start_group, start_chunk = meta["group"], meta["chunk"]
-        metrics, final_params, state = tree["metrics"], tree["final_params"], tree["state"]
-        if not main:
-            pass
-        elif start_group >= n_groups:
-            print(f"[{spec.name}] the checkpoint holds the finished training; writing the outputs from it",
-                  file=sys.stderr)
-        else:
-            print(f"[{spec.name}] resuming at group {start_group + 1}/{n_groups}, iteration "
-                  f"{start_chunk * n_chunk}/{n_total}", file=sys.stderr)
-    elif resume and main:
-        print(f"[{spec.name}] {out / CHECKPOINT_DIR}: no checkpoint yet; training from the start", file=sys.stderr)
-
-    t_start = time.time()
-    compile_s = None
-    chunk_s = []  # wall time of every chunk this process trained [s] (the first one compiles)
-    for g in range(start_group, n_groups):
-        rows = slice(g * group, (g + 1) * group)
-        env_g = parallel.shard_runs(rows_of(g, all_env), mesh)
-        ppo_g = parallel.shard_runs(rows_of(g, all_ppo), mesh)
-        if g == start_group and state is not None:
-            state, first_chunk = parallel.shard_runs(state, mesh), start_chunk
-        else:
-            state, first_chunk = init_fn(env_g, parallel.shard_runs(all_keys[rows], mesh), ppo_g), 0
-        for c in range(first_chunk, n_chunks):
-            t0 = time.time()
-            state, m = chunk_fn(env_g, state, jnp.int32(c * n_chunk), ppo_g)
-            m = parallel.to_host(m)
-            chunk_s.append(round(time.time() - t0, 3))
-            compile_s = compile_s if compile_s is not None else time.time() - t0
-            lo, hi = c * n_chunk, min((c + 1) * n_chunk, n_total)
-            for dst, src in zip(jax.tree.leaves(metrics), jax.tree.leaves(m)):
-                dst[rows, lo:hi] = src[:, : hi - lo]
-            group_done = c + 1 == n_chunks
-            host_state = parallel.to_host(state)
-            if group_done:
-                for dst, src in zip(jax.tree.leaves(final_params), jax.tree.leaves(host_state.params)):
-                    dst[rows] = src
-            # The last chunk is checkpointed too: if anything fails after training (a full disk,
-            # a plot), --resume rewrites every output from it without training again.
-            nxt = (g + 1, 0) if group_done else (g, c + 1)
-            save_checkpoint(ckpt, g * n_chunks + c + 1,
-                            {"state": host_state, "metrics": metrics, "final_params": final_params},
-                            {"group": nxt[0], "chunk": nxt[1], "config_hash": config_hash, "sweep": spec.name,
-                             "hash_parts": spec.hash_parts(layout)})
-            if main:
-                progress.update(g * n_total + hi, _latest_eval(metrics, n_runs, n_arms, hi))
-            if stop_after_chunks is not None:
-                stop_after_chunks -= 1
-                if stop_after_chunks == 0:
-                    return None
-        state = None
-    wall = time.time() - t_start
-
-    take = lambda tree: jax.tree.map(lambda x: np.asarray(x)[:n_runs], tree)
-    metrics, final_params = take(metrics), take(final_params)
-    # From host arrays: every process evaluates every run on its own device, so to_host has
-    # nothing to gather (these arrays are fully addressable).
-    ev, trace, seg, gen = parallel.to_host(jax.jit(jax.vmap(final_evaluation))(take(all_env), final_params))
-    return SweepResult(
-        spec=spec, config=config, metrics=metrics, final_params=final_params,
-        diverged_at=diverged_at(metrics, config), final_eval=ev, final_trace=trace, segments=seg,
-        generalization=np.asarray(gen), compile_s=compile_s or 0.0, wall_s=wall, device=describe_devices(),
-        chunk_s=chunk_s, layout=layout,
-    )
+    progress = progress or Progress(sweep, sweep.config, p.n_groups)
+    done = _restore_or_init(sweep, p, inputs, ckpt, out, resume)
+    t_start, chunk_s = time.time(), []  # wall time of every chunk this process trained [s] (the first compiles)
+    for g in range(done.group, p.n_groups):
+        stop_after_chunks = _train_group(sweep, p, inputs, mesh, g, done, ckpt, progress, chunk_s, stop_after_chunks)
+        if stop_after_chunks == 0:
+            return None
+    compile_s = chunk_s[0] if chunk_s else 0.0
+    return _final_results(sweep, p, inputs, done, compile_s, time.time() - t_start, chunk_s)

@@ -39,13 +39,15 @@ import dataclasses
 import hashlib
 import json
 import os
+import platform
 import re
 import tomllib
 from pathlib import Path
 
+import jax
 import numpy as np
 
-from aero_jax.config import ConfigError, check_value, read_plant_file, read_toml, sweep_dir
+from aero_jax.config import ConfigError, check_value, read_toml, sweep_dir
 from aero_jax.learner import ppo as ppo_lib
 from aero_jax.learner.ppo import PPOConfig
 from aero_jax.task import env as env_lib
@@ -124,66 +126,20 @@ class SweepSpec:
     def arm(self, name: str) -> ArmSpec:
         return self.arms[self.arm_names.index(name)]
 
-    def ppo_config(self) -> PPOConfig:
-        """The sweep's PPO configuration (every arm's static fields, and the traced fields of
-        arms that do not set their own)."""
-        return PPOConfig.from_defaults(
-            where=f"{self.path}: [ppo]", total_timesteps=self.total_timesteps,
-            eval_freq=self.eval_freq, **self.ppo_overrides)
-
-    def arm_ppo_configs(self) -> list[PPOConfig]:
-        """Each arm's PPO configuration: the sweep's with the arm's own traced fields."""
-        base = self.ppo_config()
-        return [base.replace(**{k: check_value(PPOConfig, k, v, f"{self.path}: arms.{a.name}.ppo")
-                                for k, v in a.ppo.items()}) for a in self.arms]
-
-    def per_run_ppo(self) -> dict[str, np.ndarray]:
-        """``{traced PPO field: values [R] (arm-major)}`` for the fields some arm sets itself.
-
-        Only those become inputs of the compiled program; every other field stays a
-        compile-time constant, so a sweep without per-arm settings compiles the same program
-        (and gives the same bits) as before they existed."""
-        names = sorted({k for a in self.arms for k in a.ppo})
-        configs = self.arm_ppo_configs()
-        return {k: np.repeat(np.asarray([getattr(c, k) for c in configs], np.float32), self.seeds)
-                for k in names}
-
-    def env_params(self) -> list[env_lib.EnvParams]:
-        return [a.env_params(where=f"{self.path}: arms.{a.name}.overrides") for a in self.arms]
-
-    def config_hash(self, run_layout: dict | None = None) -> str:
-        """Hash of everything that determines the results: the arms (with their PPO settings),
-        seeds, budget, PPO configuration, the chunking (it sets where the compiled loop splits)
-        and ``run_layout`` (devices and runs at once, which change float summation order)."""
-        blob = json.dumps({
-            "arms": {a.name: a.as_dict() for a in self.arms}, "seeds": self.seeds,
-            "total_timesteps": self.total_timesteps, "eval_freq": self.eval_freq,
-            "seed_offset": self.seed_offset, "chunk_iterations": self.chunk_iterations,
-            "ppo": dataclasses.asdict(self.ppo_config()), "layout": run_layout or {},
-        }, sort_keys=True, default=str)
-        return hashlib.sha256(blob.encode()).hexdigest()[:16]
-
-    def hash_parts(self, run_layout: dict | None = None) -> dict:
-        """The hashed items one by one (to name what differs when a resume is refused)."""
-        return {"arms": {a.name: a.as_dict() for a in self.arms}, "seeds": self.seeds,
-                "total_timesteps": self.total_timesteps, "eval_freq": self.eval_freq,
-                "seed_offset": self.seed_offset, "chunk_iterations": self.chunk_iterations,
-                "ppo": {k: str(v) for k, v in dataclasses.asdict(self.ppo_config()).items()},
-                "layout": run_layout or {}}
+    def resolve(self) -> "ResolvedSweep":
+        """Everything the runner needs, built and validated once (:class:`ResolvedSweep`)."""
+        return ResolvedSweep.of(self)
 
     def with_overrides(self, sets: list[str] | None = None, plant_file=None) -> "SweepSpec":
         """``--set FIELD=VALUE`` (an environment field for every arm, or a PPO field for the
-        sweep) and ``--plant FILE.toml`` (plant fields for every arm) applied; each arm is
-        re-validated. The overrides win over the arms' own."""
+        sweep) and ``--plant FILE.toml`` (plant fields for every arm) applied; the overrides win
+        over the arms' own. The values are validated by :meth:`resolve`."""
         env_over, ppo_over = {}, {}
         if plant_file is not None:
-            table = read_plant_file(plant_file)
-            plant_fields = {f.name for f in dataclasses.fields(env_lib.Aero2Params)}
-            unknown = sorted(set(table) - plant_fields)
-            if unknown:
-                raise ConfigError(f"--plant {plant_file}: [plant] unknown field(s) {', '.join(unknown)}; valid "
-                                  f"fields: {', '.join(sorted(plant_fields))}")
-            env_over.update(table)
+            try:
+                env_over.update(env_lib.read_plant_overrides(plant_file))
+            except ConfigError as err:
+                raise ConfigError(f"--plant {err}") from None
         for item in sets or []:
             name, sep, text = item.partition("=")
             name = name.strip()
@@ -212,14 +168,9 @@ class SweepSpec:
             arms.append(dataclasses.replace(a, overrides={**own, **env_over}, ppo=arm_ppo))
         if "total_timesteps" in ppo_over or "eval_freq" in ppo_over:
             raise ConfigError("--set: total_timesteps and eval_freq are [sweep] keys; use --steps or the sweep file")
-        spec = dataclasses.replace(self, arms=tuple(arms), ppo_overrides={**self.ppo_overrides, **ppo_over},
+        return dataclasses.replace(self, arms=tuple(arms), ppo_overrides={**self.ppo_overrides, **ppo_over},
                                    global_overrides={**self.global_overrides, **env_over, **ppo_over,
                                                      **({"plant_file": Path(plant_file).name} if plant_file else {})})
-        spec.ppo_config()
-        spec.arm_ppo_configs()
-        for a in spec.arms:
-            a.env_params(where=f"--set/--plant on arm {a.name}")
-        return spec
 
     def select(self, arms: list[str] | None = None, seeds: int | None = None,
                steps: int | None = None) -> "SweepSpec":
@@ -299,7 +250,8 @@ def planned_runs(name_or_path: str, arms: list[str] | None = None, seeds: int | 
 
 
 def load(name_or_path: str) -> SweepSpec:
-    """Parse and validate a sweep file (every arm's params are built once to check them)."""
+    """Parse a sweep file and check its structure (tables, keys, types, presets, references);
+    the values are checked when it is resolved (:func:`build`, :meth:`SweepSpec.resolve`)."""
     path = resolve(name_or_path)
     raw = read_toml(path)
     packaged = Path(str(path)).resolve().parent == Path(str(sweep_dir())).resolve()
@@ -367,7 +319,142 @@ def load(name_or_path: str) -> SweepSpec:
         seed_offset=sweep.get("seed_offset", 0), ppo_overrides=ppo_overrides,
         description=sweep.get("description", ""), reference_rows=tuple(rows),
     )
-    spec.ppo_config()  # validates [ppo]
-    spec.arm_ppo_configs()  # validates every arm's PPO values
-    spec.env_params()  # validates every arm's overrides
     return spec
+
+
+def build(name_or_path: str, arms: list[str] | None = None, seeds: int | None = None, steps: int | None = None,
+          sets: list[str] | None = None, plant_file=None) -> "ResolvedSweep":
+    """A sweep file with the command line's selections and overrides, resolved: the one way in.
+
+    Raises :class:`aero_jax.config.ConfigError` naming the file (or the flag), the key and the
+    valid choices for anything wrong, before anything compiles.
+    """
+    return load(name_or_path).select(arms=arms, seeds=seeds, steps=steps).with_overrides(sets, plant_file).resolve()
+
+
+# --------------------------------------------------------------------------------------
+# The resolved sweep
+# --------------------------------------------------------------------------------------
+
+_ISA_FLAGS = ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512bw", "avx512vl", "avx512_bf16", "avx512_fp16",
+              "amx_bf16", "amx_tile", "asimd", "sve")
+"""CPU features XLA's CPU backend compiles for: another set, another program (float-level
+differences)."""
+_DEVICE_COUNT_FLAG = "--xla_force_host_platform_device_count"
+
+
+def numerics_settings() -> dict:
+    """The settings outside the sweep file that change the numbers: JAX's PRNG configuration and
+    x64 mode, ``XLA_FLAGS`` (less the host device count, which the layout records), the CPU
+    features XLA compiles for, and the jax/jaxlib versions. A resume must find them unchanged."""
+    import jaxlib
+
+    flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith(_DEVICE_COUNT_FLAG))
+    isa = []
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("flags", "Features")):
+                have = set(line.split(":", 1)[1].split())
+                isa = [f for f in _ISA_FLAGS if f in have]
+                break
+    except OSError:
+        pass
+    return {"jax": jax.__version__, "jaxlib": getattr(jaxlib, "__version__", "?"),
+            "jax_threefry_partitionable": bool(jax.config.jax_threefry_partitionable),
+            "jax_default_prng_impl": str(jax.config.jax_default_prng_impl),
+            "jax_enable_x64": bool(jax.config.jax_enable_x64), "xla_flags": flags,
+            "cpu_isa": ",".join(isa) or platform.machine()}
+
+
+def _env_record(params: env_lib.EnvParams) -> dict:
+    """Every field of an arm's resolved environment, as hashable text (the preset's and the plant
+    file's contents, not only their names)."""
+    f, p = params.formulation, params.plant
+    return {**{k.name: repr(np.asarray(getattr(f, k.name)).tolist()) for k in dataclasses.fields(f)},
+            **{k.name: repr(np.asarray(getattr(p, k.name)).tolist()) for k in dataclasses.fields(p)}}
+
+
+@dataclasses.dataclass(frozen=True)
+class ResolvedSweep:
+    """A sweep with every value checked and every derived input built, once.
+
+    ``spec`` is the declaration (arms, labels, references, reference rows, overrides);
+    ``config`` the sweep's :class:`PPOConfig` (the static fields of every arm); ``arm_configs``
+    each arm's config (its own traced fields); ``arm_env_params`` each arm's environment;
+    ``per_run_ppo`` ``{traced field: values [R] (arm-major)}`` for the fields some arm sets
+    itself (the only PPO inputs of the compiled program: a sweep without per-arm settings
+    compiles the same program as before they existed); ``hash_parts`` what determines the
+    numbers, less the run layout (:meth:`config_hash`).
+    """
+
+    spec: SweepSpec
+    config: PPOConfig
+    arm_configs: tuple[PPOConfig, ...]
+    arm_env_params: tuple[env_lib.EnvParams, ...]
+    per_run_ppo: dict
+    hash_parts: dict
+
+    @classmethod
+    def of(cls, spec: SweepSpec) -> "ResolvedSweep":
+        """Validate and build; :class:`ConfigError` names where each bad value came from."""
+        from_cli = {k for k in spec.global_overrides if k in ppo_lib.FIELDS}
+        file_ppo = {k: v for k, v in spec.ppo_overrides.items() if k not in from_cli}
+        cli_ppo = {k: v for k, v in spec.ppo_overrides.items() if k in from_cli}
+        PPOConfig.from_defaults(where=f"{spec.path}: [ppo]", **file_ppo)  # each value where it was written
+        PPOConfig.from_defaults(where="--set", **cli_ppo)
+        where = f"{spec.path}: [sweep] and [ppo]" + (" with --set" if cli_ppo else "")
+        config = PPOConfig.from_defaults(where=where, total_timesteps=spec.total_timesteps,
+                                         eval_freq=spec.eval_freq, **spec.ppo_overrides)
+        arm_configs = tuple(config.replace(**{k: check_value(PPOConfig, k, v, f"{spec.path}: arms.{a.name}.ppo")
+                                              for k, v in a.ppo.items()}) for a in spec.arms)
+        from_set = [k for k in spec.global_overrides if k not in ppo_lib.FIELDS]
+        env_params = tuple(a.env_params(where=f"{spec.path}: arms.{a.name}.overrides"
+                                        + (" with --set/--plant" if from_set else "")) for a in spec.arms)
+        names = sorted({k for a in spec.arms for k in a.ppo})
+        per_run = {k: np.repeat(np.asarray([getattr(c, k) for c in arm_configs], np.float32), spec.seeds)
+                   for k in names}
+        hash_parts = {
+            "arms": {a.name: a.as_dict() for a in spec.arms}, "seeds": spec.seeds,
+            "total_timesteps": spec.total_timesteps, "eval_freq": spec.eval_freq,
+            "seed_offset": spec.seed_offset, "chunk_iterations": spec.chunk_iterations,
+            "ppo": {k: str(v) for k, v in dataclasses.asdict(config).items()},
+            "env": {a.name: _env_record(p) for a, p in zip(spec.arms, env_params)},
+            "numerics": numerics_settings(),
+        }
+        return cls(spec=spec, config=config, arm_configs=arm_configs, arm_env_params=env_params,
+                   per_run_ppo=per_run, hash_parts=json.loads(json.dumps(hash_parts, default=str)))
+
+    # The declaration's names, for the runner and the report.
+    @property
+    def name(self) -> str:
+        return self.spec.name
+
+    @property
+    def arms(self) -> tuple[ArmSpec, ...]:
+        return self.spec.arms
+
+    @property
+    def arm_names(self) -> list[str]:
+        return self.spec.arm_names
+
+    @property
+    def seeds(self) -> int:
+        return self.spec.seeds
+
+    @property
+    def n_runs(self) -> int:
+        return len(self.spec.arms) * self.spec.seeds
+
+    def run_env_params(self) -> env_lib.EnvParams:
+        """Env params ``[R]``, arm-major."""
+        return env_lib.stack([p for p in self.arm_env_params for _ in range(self.seeds)])
+
+    def hash_parts_with(self, layout: dict | None) -> dict:
+        """:attr:`hash_parts` with the run layout (devices and runs at once, which change float
+        summation order)."""
+        return {**self.hash_parts, "layout": json.loads(json.dumps(layout or {}, default=str))}
+
+    def config_hash(self, layout: dict | None = None) -> str:
+        """The sha256 (16 hex digits) of :meth:`hash_parts_with` ``layout``."""
+        blob = json.dumps(self.hash_parts_with(layout), sort_keys=True)
+        return hashlib.sha256(blob.encode()).hexdigest()[:16]

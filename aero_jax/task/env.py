@@ -109,6 +109,18 @@ def validate_field(name: str, value: Any, where: str = "make_params") -> Any:
     return check_value(cls, name, value, where)
 
 
+def read_plant_overrides(plant_file) -> dict:
+    """The ``[plant]`` table of a plant-override file, its fields checked to be
+    :class:`Aero2Params` fields (the values are checked where they are applied); the one
+    reader of ``--plant FILE.toml``."""
+    table = read_plant_file(plant_file)
+    unknown = sorted(set(table) - _PLANT_FIELDS)
+    if unknown:
+        raise ConfigError(f"{plant_file}: [plant] unknown field(s) {', '.join(unknown)}; valid fields: "
+                          f"{', '.join(sorted(_PLANT_FIELDS))}")
+    return table
+
+
 def make_params(preset: str = "baseline", where: str = "make_params", plant_file=None,
                 **overrides) -> EnvParams:
     """Parameters of a preset from ``configs/presets.toml`` with field overrides.
@@ -122,13 +134,7 @@ def make_params(preset: str = "baseline", where: str = "make_params", plant_file
     presets = load_presets()
     if preset not in presets:
         raise ConfigError(f"{where}: unknown preset {preset!r}; valid presets: {', '.join(presets)}")
-    plant_over = {}
-    if plant_file is not None:
-        plant_over = read_plant_file(plant_file)
-        unknown = sorted(set(plant_over) - _PLANT_FIELDS)
-        if unknown:
-            raise ConfigError(f"{plant_file}: [plant] unknown field(s) {', '.join(unknown)}; valid fields: "
-                              f"{', '.join(sorted(_PLANT_FIELDS))}")
+    plant_over = {} if plant_file is None else read_plant_overrides(plant_file)
     f_kw, p_kw = {}, {}
     for source, table in ((f"configs/presets.toml [{preset}]", presets[preset]),
                           (str(plant_file), plant_over), (where, overrides)):
