@@ -52,7 +52,7 @@ def test_dare_against_the_scalar_closed_form():
 
 
 def test_linear_model_has_the_documented_dynamics(design):
-    # shared/reference/aero2-plant.md: natural frequency about 1.1 rad/s, damping about 0.16,
+    # docs/plant.md: natural frequency about 1.1 rad/s, damping about 0.16,
     # rotor time constant about 0.15 s.
     eig = np.linalg.eigvals(design.a)
     pair = eig[np.abs(eig.imag) > 0][0]

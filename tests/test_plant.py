@@ -1,6 +1,6 @@
 """Tests of aero_jax.task.plant against independent float64 numpy references.
 
-The reference constants below are typed in from ../shared/reference/aero2-plant.md (Quanser's
+The reference constants below are typed in from docs/plant.md (Quanser's
 aero2_parameters.m table), not read from the package, and the reference right-hand side is
 written from that note's model structure:
 
@@ -18,7 +18,7 @@ import pytest
 from aero_jax.task import plant
 from aero_jax.task.plant import Aero2Params, PlantState
 
-# --- reference constants (aero2-plant.md) ----------------------------------------------
+# --- reference constants (docs/plant.md) -----------------------------------------------
 REF = dict(
     Jp=0.0231, Dp=0.008, Mb=1.07, Dm=2.7e-3, Dt=0.16743, kt_p=0.0006, g=9.81, Rm=8.4,
     kt=0.042, km=0.042, kd=8e-5, Jr=4e-6, Jprop=4e-5,

@@ -1,5 +1,5 @@
 """Tests of aero_jax.learner.ppo and aero_jax.learner.networks against SB3's semantics
-(../shared/reference/sb3-ppo-semantics.md), with numpy references written here.
+(docs/ppo-semantics.md), with numpy references written here.
 
 The training tests use tiny shapes (64-step rollouts, 8-unit layers, one RK4 sub-step in the
 plant): none of the semantics checked depends on the defaults, and the compile time does.

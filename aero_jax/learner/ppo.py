@@ -1,7 +1,7 @@
 """PPO as Stable-Baselines3 runs it at its defaults, as pure functions of named pytrees.
 
-Every behaviour of ``../shared/reference/sb3-ppo-semantics.md`` maps to one function here (the
-README's table lists them). ``train(config, env_params, key)`` is one pure function, so
+Every behaviour of SB3's PPO maps to one function here (``docs/ppo-semantics.md`` lists them,
+with the tests that check them). ``train(config, env_params, key)`` is one pure function, so
 
     jax.jit(jax.vmap(jax.vmap(train, (None, None, 0)), (None, 0, None)))(config, arms, seeds)
 
@@ -53,16 +53,14 @@ class PPOConfig:
     minibatch_unroll: int = knob(1, 1, 64, integer=True, static=True)
     """Minibatch steps per iteration of the compiled minibatch loop (``lax.scan(unroll=)``). A
     performance knob, not SB3 semantics: the same steps in the same order, but XLA fuses
-    across unrolled steps, so numbers differ at float-reassociation level (1e-6 in the
-    parameters after 3 iterations). On XLA CPU two were 7-10 % faster for the update alone
-    but slower for the whole study program (0.86x, the benchmark's lever table)."""
+    across unrolled steps, so numbers differ at float-reassociation level. 1 by default:
+    unrolling made the study's program slower on the CPU (``results/reference/bench/README.md``)."""
 
     precision: str = dataclasses.field(default="f32", metadata={"pytree_node": False})
     """Matmul precision of the hidden-to-hidden layers (``networks.PRECISIONS``): ``"f32"``
     (default, SB3's numbers) or ``"bf16"`` (bf16 operands, f32 accumulation; parameters,
-    gradients and Adam state stay f32; the evaluations run in f32). bf16 learns the same as
-    f32 (``results/reference/ablations_bf16``: every |z| < 1) and is no faster on a 2-core
-    CPU with AMX (``results/reference/bench``); it is meant for accelerators."""
+    gradients and Adam state stay f32; the evaluations run in f32). Meant for accelerators: on
+    the CPU it learns the same and is no faster (``results/reference/bench/README.md``)."""
 
     learning_rate: float = knob(3e-4, **_POS)
     gamma: float = knob(0.99, 0.0, 1.0)

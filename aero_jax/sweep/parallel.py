@@ -13,14 +13,10 @@ Several processes (hosts): :func:`distributed_setup` decides from the command li
 only what is spread over processes; :func:`barrier` and :func:`gather_codes` keep the
 processes' host code in step.
 
-On a CPU host, XLA's batched dots of the small per-run matrices (64 x 64) spend more on
-thread-pool hand-offs than on arithmetic, so single-threaded host devices are faster, and
-several per core faster still: each device's share of the runs then keeps its working set
-(weights, Adam moments, minibatch activations) closer to the core's L2 cache, while more
-devices add per-op overhead. ``bench.md`` has the measured ratios against XLA's default at
-150 runs on 2 cores: two, three and four per core are within noise of each other, three was
-the fastest in one of two benchmarks.
-:func:`configure_host_devices` sets that up and must run before JAX initialises its backends.
+On a CPU host, several single-threaded host devices per core train the runs faster than XLA's
+one multi-threaded device (the measurements: ``results/reference/bench/README.md``,
+"Measurements behind the defaults"); :func:`configure_host_devices` sets that up and must run
+before JAX initialises its backends.
 """
 
 from __future__ import annotations
@@ -32,7 +28,8 @@ import numpy as np
 
 
 HOST_DEVICES_PER_CORE = 3
-"""The default number of XLA host devices per CPU core (measured, see the module docstring)."""
+"""The default number of XLA host devices per CPU core: the fastest count measured
+(``results/reference/bench/README.md``)."""
 
 
 def default_host_devices(n_runs: int | None = None, cores: int | None = None) -> int:
@@ -42,10 +39,9 @@ def default_host_devices(n_runs: int | None = None, cores: int | None = None) ->
     Every device gets ``ceil(n_runs / d)`` runs (padding runs fill the rest), and ``d`` devices
     share the cores, so the wall time goes as ``ceil(n_runs / d) * max(d, cores)``. Among the
     counts with the least of that, the least padding, then the most devices (smaller shares
-    were faster, ``bench.md``). 150 runs on 2 cores: 6 (25 each); 10 runs: 5; 1 run: 1, not 6
-    devices of which 5 train copies. The count changes the numbers at most at float level
-    (``tests/test_parallel.py``; bit for bit the same for the study on 4 and 6 devices and
-    for the sensitivity sweep on 4 and 5).
+    were faster). 150 runs on 2 cores: 6 (25 each); 10 runs: 5; 1 run: 1, not 6 devices of
+    which 5 train copies. The count changes the numbers at most at float level
+    (``tests/test_parallel.py``; the measurements: ``results/reference/bench/README.md``).
     """
     cores = cores or os.cpu_count() or 1
     most = HOST_DEVICES_PER_CORE * cores
@@ -61,13 +57,7 @@ def default_host_devices(n_runs: int | None = None, cores: int | None = None) ->
 
 RUNS_PER_HOST_DEVICE = 25
 """On a CPU host, the most runs one host device trains at once by default: the largest share
-measured to cost no more per run than smaller ones. ``python -m aero_jax.bench --grouping 2``
-on 2 cores (``results/reference/bench/bench.md``) trained the study's 150 runs in groups of
-150, 75, 50, 30 and 25 (6, 5, 5, 5 and 5 devices; shares of 25, 15, 10, 6 and 5 runs) in two
-interleaved rounds: 150 at once was the fastest or within 2 % of it in both (2.22 and 2.21 s
-per iteration of all 150 runs; 50 x 3: 2.35 and 2.59). Smaller shares keep each device's
-working set nearer the L2 cache (the batched dots alone run faster, ``bench.md``), but the
-program's per-op overhead grows with the number of groups and devices as fast."""
+measured to cost no more per run than smaller ones (``results/reference/bench/README.md``)."""
 
 
 def default_runs_at_once(n_runs: int, cores: int | None = None, processes: int = 1,
@@ -79,7 +69,7 @@ def default_runs_at_once(n_runs: int, cores: int | None = None, processes: int =
     every process), in as few equal groups as that allows: the study's 150 runs on 2 cores
     train at once (6 devices of 25), 300 as 2 groups of 150. A rule of the machine's shape,
     not a timing, so that a rerun groups (and sums) the same way: the grouping changes the
-    numbers at float level (``results/reference/ablations_bf16/f32_control``).
+    numbers at float level (``results/reference/bench/README.md``).
     """
     if accelerator:
         return n_runs
@@ -226,14 +216,6 @@ def expected_process_count(setup: DistributedSetup | None, env=None) -> int:
     return cluster[1] if cluster else 1
 
 
-def distributed_requested() -> bool:
-    """Whether this process is asked to be one of several (environment only, no flags)."""
-    try:
-        return distributed_setup() is not None
-    except DistributedError:
-        return True
-
-
 HEARTBEAT_TIMEOUT_S = 100
 """JAX's default: a process silent this long [s] counts as dead, and JAX then terminates the others."""
 
@@ -334,15 +316,6 @@ def shard_runs(tree, mesh):
         return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])
 
     return jax.tree.map(place, tree)
-
-
-def replicate(tree, mesh):
-    """Place a pytree fully replicated on every device of the mesh."""
-    import jax
-
-    sharding = replicated_sharding(mesh)
-    return jax.tree.map(lambda x: jax.make_array_from_callback(
-        np.shape(x), sharding, lambda idx: np.asarray(x)[idx]), tree)
 
 
 def to_host(tree):

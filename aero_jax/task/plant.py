@@ -4,7 +4,7 @@ Every constant is a field of :class:`Aero2Params` with its unit and source, so a
 variant (a parameter mismatch, a domain randomisation, a sensitivity sweep) is just other
 data: stack the params and ``vmap``.
 
-Sources (see ``../shared/reference/aero2-plant.md``):
+Sources (see ``docs/plant.md``):
 
 * [P]  Quanser Academic Resources, Aero_2 lab ``aero2_parameters.m`` (digital twin and
   pitch-parameter-estimation folders).
