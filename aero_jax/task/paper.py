@@ -23,3 +23,24 @@ REAL_SYSTEM = {"steps_to_4": 200_000, "deviation": 3.58, "voltage": 3.85}
 """The paper's last row, "New setting with action penalty on real system" (trained on the real
 Aero 2 for 250k steps): steps to 4 deg, deviation [deg] and voltage [V] (the hardware run's
 ``summary.json`` keys). The one home of these numbers: the hardware summary and plots read them here."""
+
+TABLE2_ARROWS = {
+    "baseline+norm": {"steps": "up", "deviation": "up", "voltage": "down"},
+    "baseline+random_targets": {"steps": "up", "deviation": "neutral", "voltage": "neutral"},
+    "baseline+long_episodes": {"steps": "up", "deviation": "neutral", "voltage": "neutral"},
+    "baseline+random_initial_pitch": {"steps": "up", "deviation": "neutral", "voltage": "neutral"},
+    "new_setting-norm": {"steps": "down", "deviation": "neutral", "voltage": "up"},
+    "new_setting-random_targets": {"steps": "neutral", "deviation": "neutral", "voltage": "up"},
+    "new_setting-long_episodes": {"steps": "neutral", "deviation": "neutral", "voltage": "up"},
+    "new_setting-random_initial_pitch": {"steps": "neutral", "deviation": "neutral", "voltage": "neutral"},
+    "new_setting+action_penalty": {"steps": "neutral", "deviation": "neutral", "voltage": "up"},
+}
+"""The paper's significance arrows of Table 2, typed in from its LaTeX (``\\improve`` -> ``"up"``,
+``\\decline`` -> ``"down"``, ``\\neutral`` -> ``"neutral"``, the strings of
+:func:`aero_jax.sweep.report.arrow`): per one-factor row, for steps to 4 deg, deviation and
+voltage, the row against its reference (the ``baseline+...`` rows against Baseline, the
+``new_setting...`` rows against New setting). The four Baseline rows' steps are "n/a" with an up
+arrow in the paper: Baseline never reached 4 deg, they did. The paper's printed z values
+follow from :data:`TABLE2`'s means and stds (e.g. New setting without normalization, steps:
+(595000 - 40000) / sqrt(123119^2 + 11832^2) = 4.49); ``python -m aero_jax.sweep.agreement``
+compares a study's pattern with this one."""
