@@ -210,16 +210,6 @@ def test_orbax_event_loop_error_carries_its_cause(ck, monkeypatch):
         ck.restore(_tree(0))
 
 
-def test_legacy_checkpoint_without_checksums_restores_with_a_warning(tmp_path):
-    c = Checkpointer(tmp_path / "ck")
-    c.save(1, _tree(1), {"chunk": 1})
-    (tmp_path / "ck" / "step_000001" / checkpoint.CHECKSUMS).unlink()
-    atomic_write_json(tmp_path / "ck" / "latest.json", {"chunk": 1, "step": 1, "path": "step_000001"})
-    with pytest.warns(CheckpointWarning, match="without checksums"):
-        tree, meta = c.restore(_tree(0))
-    assert _same(tree, _tree(1)) and meta["chunk"] == 1
-
-
 def test_hash_keys_removed_from_latest_json_are_noticed(ck):
     pointer = ck.directory / "latest.json"
     obj = json.loads(pointer.read_text())

@@ -12,29 +12,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from aero_jax.sweep import cli, rerender
-from test_sweep_faults import TINY as FAULTS_TINY  # pytest puts tests/ on sys.path
+from aero_jax.config import ConfigError
+from aero_jax.sweep import rerender
 
-# test_sweep_faults' sweep (it runs first, in name order: the session's compilation cache has
-# its program) with a row that is not an arm.
-TINY = FAULTS_TINY + """
-[[reference_rows]]
-arm = "LQI (model-based)"
-deviation_mean = 2.42
-voltage_mean = 4.15
-source = "python -m aero_jax.classical"
-"""
 TABLES = ("table.csv", "table.md", "table.tex")
 REPO = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture(scope="module")
-def finished(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("rerender")
-    (tmp / "tiny.toml").write_text(TINY)
-    out = tmp / "out"
-    assert cli.main([str(tmp / "tiny.toml"), "--out", str(out)]) == 0
-    return out, {name: (out / name).read_bytes() for name in TABLES}
+@pytest.fixture
+def finished(tiny_sweep_run):
+    """conftest's tiny sweep with a row that is not an arm (LQI, 2.42 deg at 4.15 V), trained once
+    per session (test_sweep_faults compares with the same run): its directory and its tables."""
+    return tiny_sweep_run.out, tiny_sweep_run.tables
 
 
 def test_the_files_give_the_tables_the_run_wrote(finished, capsys):
@@ -57,12 +46,17 @@ def test_stale_and_missing_tables_are_named_then_rewritten(finished, tmp_path, c
     assert {name: (out / name).read_bytes() for name in TABLES} == written
 
 
-def test_a_manifest_without_reference_rows_keeps_those_of_table_csv(finished):
+def test_a_manifest_without_reference_rows_is_refused_until_upgraded(finished):
+    from aero_jax.sweep import upgrade
+
     out, written = finished
     manifest = json.loads((out / "manifest.json").read_text())
     old = {k: v for k, v in manifest.items() if k != "reference_rows"}  # as manifests before it recorded them
     (out / "manifest.json").write_text(json.dumps(old))
     try:
+        with pytest.raises(ConfigError, match="python -m aero_jax.sweep.upgrade"):
+            rerender.rerender(out)
+        assert upgrade.upgrade(out) == ["manifest.json"]  # the rows come back from table.csv
         (out / "table.md").write_text("stale")
         assert rerender.rerender(out) == ["table.md"]
         assert {name: (out / name).read_bytes() for name in TABLES} == written

@@ -1,28 +1,41 @@
 """A sweep's trained policies on disk: ``policies/`` (orbax, with a checksum manifest) and
-their index ``policies.json``, and :func:`load_policy` to read one run's policy back.
+their index ``policies.json``, and :func:`load_policy` to read one run's policy back as a
+:class:`LoadedPolicy` you can use::
+
+    from aero_jax.learner.policy_files import load_policy
+    policy = load_policy("results/reference/ablations", "new_setting", 0)
+    volts = policy.act([theta, theta - theta_prev, r])      # [rad, rad per step, rad] -> V
+    action, _ = policy.predict(obs, deterministic=True)     # SB3's signature, action units
 
 ``policies.json`` records the arms, seeds, network widths and every arm's preset and overrides
 (enough to rebuild its :class:`aero_jax.env.EnvParams`), the sha256 of ``policies/``'s
 checksum manifest, and its own sha256; both are verified on load.
+
+:class:`DeployedMap` is the whole deployed function from the raw observation to the applied
+voltage (observation scaling, the actor's tanh MLP, action unscaling and clip) in float32
+numpy, as the environment computes it (``aero_jax.task.formulation.observe`` and
+``action_to_voltage``, ``aero_jax.learner.networks.action_mean``); ``aero_jax.export`` writes
+it as ONNX, C or npz.
 """
 
 from __future__ import annotations
 
 import os
 import shutil
-import warnings
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
 import jax
 import numpy as np
 
-from aero_jax.store.checkpointer import (CHECKSUMS, MANIFEST_KEY, CheckpointError, CheckpointWarning, canonical,
+from aero_jax.store.checkpointer import (CHECKSUMS, MANIFEST_KEY, CheckpointError, canonical, old_format,
                                          json_normal, orbax_checkpointer, orbax_restore, read_json_file,
                                          sha256_bytes, to_host, verify_checksums, write_checksums)
 from aero_jax.store.files import atomic_write_json, fsync_dir
 from aero_jax.task import env as env_lib
+from aero_jax.task import evaluation
 
 POLICIES_DIR = "policies"
 POLICIES_INDEX = "policies.json"
@@ -77,7 +90,9 @@ def _read_index(path: Path) -> dict:
         if sha256_bytes(canonical(rest)) != index[_INDEX_SELF_KEY]:
             raise CheckpointError(f"{index_file}: content differs from its recorded sha256; it was "
                                   f"edited or corrupted")
-    elif MANIFEST_KEY in index or (path / POLICIES_DIR / CHECKSUMS).exists():
+    elif MANIFEST_KEY not in index and not (path / POLICIES_DIR / CHECKSUMS).exists():
+        raise CheckpointError(old_format(index_file, "a policy index"))
+    else:
         raise CheckpointError(f"{index_file}: lacks its '{_INDEX_SELF_KEY}' although the policies "
                               f"have checksums; the index was edited")
     arms, seeds, specs = index.get("arms"), index.get("seeds"), index.get("specs")
@@ -96,23 +111,172 @@ def read_policies_index(path) -> dict:
     return {k: v for k, v in index.items() if k not in (MANIFEST_KEY, _INDEX_SELF_KEY)}
 
 
+OBS_LAYOUT = ("theta [rad]", "theta - theta_prev [rad per step]", "r [rad]")
+"""The raw observation: the pitch, its change over the last 0.1 s step and the target."""
+
+
+def _as_obs(obs) -> tuple[np.ndarray, bool]:
+    """``(obs [N, 3] float32, single)``; ValueError for another shape."""
+    x = np.asarray(obs, np.float32)
+    if x.ndim not in (1, 2) or x.shape[-1] != 3:
+        raise ValueError(f"observation of shape {x.shape}: expected [3] or [N, 3] = (theta [rad], "
+                         f"theta - theta_prev [rad per step], r [rad])")
+    return x.reshape(-1, 3), x.ndim == 1
+
+
+@dataclass(frozen=True, eq=False)
+class DeployedMap:
+    """The deployed policy, raw observation -> volts, as the environment computes it (float32)::
+
+        x     = obs / obs_scale                      # formulation.observe's scaling (1 when off)
+        h_i   = tanh(h_{i-1} @ kernel_i + bias_i)    # the actor's hidden layers, h_0 = x
+        mean  = h_n @ kernel_head + bias_head        # networks.action_mean, action units
+        volts = clip(mean, -action_bound, action_bound) * action_gain   # action_to_voltage
+
+    ``action_bound`` is 1 and ``action_gain`` ``max_voltage`` when the formulation normalizes
+    actions, else ``max_voltage`` and 1: volts lie in +-``max_voltage`` (24 V, the amplifier).
+    """
+
+    obs_scale: np.ndarray
+    """``[3]`` divisors of (theta, theta - theta_prev, r): (pitch_scale, velocity_scale,
+    pitch_scale) under observation normalization, else ones."""
+    layers: tuple
+    """``((kernel [n_in, n_out], bias [n_out]), ...)`` float32, tanh after all but the last."""
+    action_bound: np.float32
+    action_gain: np.float32
+    max_voltage: float
+    normalize_observation: bool
+    normalize_action: bool
+
+    @classmethod
+    def of(cls, params: dict, env_params) -> "DeployedMap":
+        """The map of a params dict (``{"actor": {"Dense_0": {"kernel", "bias"}, ...}, ...}``)
+        on the formulation of ``env_params`` (an :class:`aero_jax.env.EnvParams`)."""
+        f = env_params.formulation
+        norm_obs, norm_act = bool(f.normalize_observation), bool(f.normalize_action)
+        actor = params["actor"]
+        names = [f"Dense_{i}" for i in range(len(actor))]
+        if sorted(actor) != sorted(names):
+            raise ValueError(f"policy params: expected actor layers {names}, got {sorted(actor)}")
+        layers = tuple((np.asarray(actor[k]["kernel"], np.float32), np.asarray(actor[k]["bias"], np.float32))
+                       for k in names)
+        width = 3
+        for i, (kernel, bias) in enumerate(layers):
+            if kernel.ndim != 2 or kernel.shape[0] != width or bias.shape != kernel.shape[1:]:
+                raise ValueError(f"policy params: actor Dense_{i} has kernel {kernel.shape} and bias "
+                                 f"{bias.shape}; expected [{width}, n] and [n]")
+            width = kernel.shape[1]
+        if width != 1:
+            raise ValueError(f"policy params: the actor's head has {width} outputs; the voltage is one")
+        angle = float(f.pitch_scale) if norm_obs else 1.0
+        omega = float(f.velocity_scale) if norm_obs else 1.0
+        max_v = float(f.max_voltage)
+        return cls(obs_scale=np.asarray([angle, omega, angle], np.float32), layers=layers,
+                   action_bound=np.float32(1.0 if norm_act else max_v),
+                   action_gain=np.float32(max_v if norm_act else 1.0), max_voltage=max_v,
+                   normalize_observation=norm_obs, normalize_action=norm_act)
+
+    @property
+    def hidden(self) -> tuple:
+        return tuple(int(k.shape[1]) for k, _ in self.layers[:-1])
+
+    def mean(self, obs) -> np.ndarray:
+        """The actor's Gaussian mean ``[N, 1]`` in action units for raw ``obs [N, 3]``."""
+        x = np.asarray(obs, np.float32) / self.obs_scale
+        for i, (kernel, bias) in enumerate(self.layers):
+            x = x @ kernel + bias
+            if i < len(self.layers) - 1:
+                x = np.tanh(x)
+        return x
+
+    def clip(self, action) -> np.ndarray:
+        """An action clipped to the action Box (+-``action_bound``, action units)."""
+        return np.clip(np.asarray(action, np.float32), -self.action_bound, self.action_bound)
+
+    def to_volts(self, action) -> np.ndarray:
+        """``action_to_voltage``: clip to the Box, times ``action_gain`` [V]."""
+        return self.clip(action) * self.action_gain
+
+    def __call__(self, obs) -> np.ndarray:
+        """Volts ``[N]`` for raw observations ``[N, 3]``."""
+        return self.to_volts(self.mean(obs))[..., 0]
+
+
 @dataclass(frozen=True)
 class LoadedPolicy:
-    """One run's trained policy: numpy params and the environment it was trained on."""
+    """One run's trained policy: numpy params, the evaluation's environment and the training's.
+
+    :meth:`act` gives volts, :meth:`predict` SB3's ``(action, state)``; both take one raw
+    observation ``[3]`` = (theta [rad], theta - theta_prev [rad per step], r [rad]) or a batch
+    ``[N, 3]`` and apply the arm's observation scaling themselves.
+    """
 
     params: dict
     """``{"actor", "critic", "log_std"}`` as numpy arrays (see ``aero_jax.learner.networks``)."""
     env_params: Any
-    """The arm's :class:`aero_jax.env.EnvParams` (observation and action scaling)."""
+    """The arm's evaluation environment (:func:`aero_jax.task.evaluation.eval_params`: the
+    fixed profile from 0 deg, 800 steps, no action penalty, the arm's own observation and
+    action scaling and plant): what the sweep's evaluations ran on."""
     arm: str
     seed: int
     hidden: tuple
+    train_env_params: Any = None
+    """The arm's training environment (its preset and overrides as trained: for the New
+    setting random targets and the 1,000,000-step horizon)."""
+
+    @cached_property
+    def deployed(self) -> DeployedMap:
+        """The deployed map raw observation -> volts (what ``aero_jax.export`` writes)."""
+        return DeployedMap.of(self.params, self.env_params)
+
+    def act(self, obs) -> np.ndarray:
+        """The deterministic voltage [V] for raw observation(s): shape ``()`` for ``obs [3]``,
+        ``[N]`` for ``[N, 3]``.
+
+        The actor's mean (SB3's ``deterministic=True``), unscaled to volts when the arm
+        normalizes actions and clipped to +-``max_voltage``, exactly as the evaluation applies
+        it; float32 numpy, no JAX.
+        """
+        x, single = _as_obs(obs)
+        volts = self.deployed(x)
+        return volts[0] if single else volts
+
+    def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
+        """SB3's ``predict``: ``(action, state)``, the action in the env's action units (what
+        ``env.step`` takes: [-1, 1] when the arm normalizes actions, else volts), clipped to the
+        action Box as SB3 clips it; shape ``[1]`` for ``observation [3]``, ``[N, 1]`` for
+        ``[N, 3]``.
+
+        ``deterministic=True`` (the default here; SB3's is False) gives the Gaussian's mean;
+        False draws ``mean + exp(log_std) * eps`` from this policy's numpy generator (seeded
+        with the run's seed, reseeded by :meth:`set_random_seed`). ``state`` is returned as
+        given and ``episode_start`` is ignored: the policy has no memory (as SB3's MLP policy).
+        """
+        x, single = _as_obs(observation)
+        mean = self.deployed.mean(x)
+        if deterministic:
+            action = mean
+        else:
+            std = np.exp(np.asarray(self.params["log_std"], np.float32))
+            action = mean + std * self._rng.standard_normal(mean.shape, dtype=np.float32)
+        action = self.deployed.clip(action)
+        return (action[0] if single else action), state
+
+    def set_random_seed(self, seed: int) -> None:
+        """Reseed the generator of ``predict(..., deterministic=False)`` (SB3's name)."""
+        self.__dict__["_rng"] = np.random.default_rng(seed)
+
+    @cached_property
+    def _rng(self) -> np.random.Generator:
+        return np.random.default_rng(self.seed)
 
 
 def load_policy(path, arm: str, seed: int) -> LoadedPolicy:
     """Load the final policy of run (``arm``, ``seed``) of the sweep saved in ``path``.
 
-    ``path`` is a sweep's output directory (holding ``policies.json``). Raises ``ValueError``
+    ``path`` is a sweep's output directory (holding ``policies.json``). The policy's
+    ``env_params`` are the evaluation's (800 steps on the fixed profile), ``train_env_params``
+    the arm's training environment. Raises ``ValueError``
     naming the valid arms or seeds, :class:`CheckpointError` (a ``ValueError``) when
     ``policies.json`` or ``policies/`` is damaged or fails its checksums.
     """
@@ -124,17 +288,31 @@ def load_policy(path, arm: str, seed: int) -> LoadedPolicy:
     if not 0 <= seed < index["seeds"]:
         raise ValueError(f"{index_file}: seed {seed} out of range; valid seeds: 0..{index['seeds'] - 1}")
     ck_dir = path / POLICIES_DIR
-    if MANIFEST_KEY in index:
-        verify_checksums(ck_dir, index[MANIFEST_KEY])
-    elif not ck_dir.is_dir():
-        raise CheckpointError(f"{ck_dir}: missing; {index_file.name} has no policies to load")
-    else:
-        warnings.warn(CheckpointWarning(f"{ck_dir}: written without checksums (an older aero_jax); "
-                                        f"loaded unverified"), stacklevel=2)
+    if MANIFEST_KEY not in index:
+        raise CheckpointError(f"{index_file}: lacks '{MANIFEST_KEY}'; the index was edited")
+    verify_checksums(ck_dir, index[MANIFEST_KEY])
     stacked = orbax_restore(ck_dir)
     a = index["arms"].index(arm)
     params = jax.tree.map(lambda x: np.asarray(x[a, seed]), stacked)
     spec = index["specs"][arm]
-    env_params = env_lib.make_params(spec["preset"], where=str(index_file), **spec.get("overrides", {}))
-    return LoadedPolicy(params=params, env_params=env_params, arm=arm, seed=seed,
-                        hidden=tuple(index["hidden"]))
+    train_params = env_lib.make_params(spec["preset"], where=str(index_file), **spec.get("overrides", {}))
+    return LoadedPolicy(params=params, env_params=evaluation.eval_params(train_params), arm=arm, seed=seed,
+                        hidden=tuple(index["hidden"]), train_env_params=train_params)
+
+
+def upgrade_policies(path) -> bool:
+    """Give the policies of a sweep written by an older aero_jax (``policies.json`` without
+    hashes, ``policies/`` without a checksum manifest) today's integrity records, leaving
+    orbax's files as they are; True if it did. ``policies/`` must still be readable by orbax."""
+    path = Path(path)
+    index_file = path / POLICIES_INDEX
+    index, _ = read_json_file(index_file, "the policy index")
+    if not isinstance(index, dict) or _INDEX_SELF_KEY in index or MANIFEST_KEY in index:
+        return False
+    ck_dir = path / POLICIES_DIR
+    orbax_restore(ck_dir)  # refuse to bless what orbax cannot read
+    index = {**json_normal(index), MANIFEST_KEY: write_checksums(ck_dir)}
+    index[_INDEX_SELF_KEY] = sha256_bytes(canonical(index))
+    atomic_write_json(index_file, index)
+    _read_index(path)  # what was written reads back
+    return True

@@ -39,6 +39,14 @@ CHECKSUMS_FORMAT = "aero_jax-checksums-1"
 MANIFEST_KEY = "checksums_sha256"  # in latest.json / policies.json: sha256 of the manifest
 _SELF_KEY = "pointer_sha256"       # in latest.json: sha256 of its other fields
 _STEP_RE = re.compile(r"^step_(\d+)$")
+UPGRADE_COMMAND = "python -m aero_jax.sweep.upgrade"
+"""Rewrites files of older aero_jax versions (no checksums) in today's format."""
+
+
+def old_format(path, what: str) -> str:
+    """The one-line refusal of a file in an older aero_jax format, naming the upgrade command."""
+    return (f"{path}: {what} written by an older aero_jax (no checksums); rewrite it in today's format "
+            f"with {UPGRADE_COMMAND} DIR")
 
 
 class CheckpointError(ValueError):
@@ -233,6 +241,8 @@ class Checkpointer:
         elif MANIFEST_KEY in pointer or (self.directory / name / CHECKSUMS).exists():
             raise CheckpointError(f"{path}: lacks its '{_SELF_KEY}' although the checkpoint has "
                                   f"checksums; the pointer was edited")
+        else:
+            raise CheckpointError(old_format(path, "a checkpoint"))
         if not (self.directory / name).is_dir():
             raise CheckpointError(f"{path}: points at {name}, which does not exist in {self.directory}")
         return pointer
@@ -266,6 +276,22 @@ class Checkpointer:
         """
         pointer = self._read_pointer()
         return None if pointer is None else self._public(pointer)
+
+    def upgrade(self) -> bool:
+        """Give a checkpoint of an older aero_jax (a ``latest.json`` without hashes, a step without
+        ``checksums.json``) its checksum manifest and a self-hashed pointer, leaving orbax's files
+        as they are; True if it did. The step must still be readable by orbax."""
+        if not self._pointer.exists():
+            return False
+        pointer, _ = read_json_file(self._pointer, "the checkpoint pointer")
+        if not isinstance(pointer, dict) or _SELF_KEY in pointer or MANIFEST_KEY in pointer:
+            return False
+        name = pointer.get("path")
+        if not isinstance(name, str) or not _STEP_RE.match(name) or not (self.directory / name).is_dir():
+            raise CheckpointError(f"{self._pointer}: points at {name!r}, not a step directory of {self.directory}")
+        orbax_restore(self.directory / name)  # refuse to bless what orbax cannot read
+        self._commit(self.directory / name, pointer)
+        return True
 
     # ---- save --------------------------------------------------------------------------
 
@@ -310,11 +336,6 @@ class Checkpointer:
 
     def _restore_step(self, step_dir: Path, like, expected_sha: str | None, pointer: dict | None):
         """Verify then restore one step; ``(tree, meta)``. Raises CheckpointError."""
-        if pointer is not None and expected_sha is None and not (step_dir / CHECKSUMS).exists():
-            warnings.warn(CheckpointWarning(
-                f"{step_dir}: written without checksums (an older aero_jax); restored unverified"),
-                stacklevel=3)
-            return orbax_restore(step_dir, like), self._public(pointer)
         meta = verify_checksums(step_dir, expected_sha)
         if meta is None:
             raise CheckpointError(f"{step_dir / CHECKSUMS}: has no 'meta' record of the step")

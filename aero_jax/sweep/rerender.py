@@ -19,7 +19,6 @@ a finished sweep (one line naming the file; the other directories are still done
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import sys
 import zipfile
@@ -28,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from aero_jax.config import ConfigError
+from aero_jax.store.checkpointer import old_format
 from aero_jax.learner import ppo
 from aero_jax.sweep import outputs, report
 from aero_jax.task.evaluation import THRESHOLD_DEG
@@ -73,35 +73,18 @@ def arm_stats_from_files(out) -> tuple[list[report.ArmStats], list[dict]]:
                                  dev[i, :, -1], volt[i, :, -1], gen[i].mean(axis=-1)) for i, a in enumerate(arms)]
     except (KeyError, TypeError) as err:
         raise ConfigError(f"{manifest_path}: an arm without its label or reference ({type(err).__name__}: {err})") from None
-    return stats, _reference_rows(out, manifest, arms)
+    return stats, _reference_rows(manifest_path, manifest)
 
 
-def _reference_rows(out: Path, manifest: dict, arms: list[str]) -> list[dict]:
-    """The table's rows that are not arms: as the manifest records them or, in manifests written
-    before it did, as the directory's ``table.csv`` has them (what the run wrote, whatever its
-    sweep file says today)."""
-    if "reference_rows" in manifest:
-        return [dict(r) for r in manifest["reference_rows"]]
-    table = out / "table.csv"
-    if not table.is_file():
-        return []
-    rows = []
-    try:
-        with open(table, newline="") as fh:
-            for row in csv.DictReader(fh):
-                if row.get("arm") in arms:
-                    continue
-                rows.append({k: (_number(v) if k not in ("arm", "reference") else v) for k, v in row.items()
-                             if v not in ("", None)})
-    except (OSError, ValueError, csv.Error) as err:
-        raise ConfigError(f"{table}: its rows that are not arms are unreadable ({type(err).__name__}: {err}); "
-                          f"the manifest records none") from None
-    return rows
-
-
-def _number(text: str):
-    value = float(text)
-    return int(value) if value.is_integer() and "." not in text and "e" not in text.lower() else value
+def _reference_rows(manifest_path: Path, manifest: dict) -> list[dict]:
+    """The table's rows that are not arms, as the manifest records them."""
+    rows = manifest.get("reference_rows")
+    if rows is None:
+        raise ConfigError(old_format(manifest_path, "a manifest"))
+    if not isinstance(rows, list) or not all(isinstance(r, dict) and "arm" in r for r in rows):
+        raise ConfigError(f"{manifest_path}: 'reference_rows' must be a list of rows, each with an 'arm'; "
+                          f"it was edited")
+    return [dict(r) for r in rows]
 
 
 def rerender(out, check: bool = False) -> list[str]:
