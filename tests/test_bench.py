@@ -9,7 +9,8 @@ import sys
 import pytest
 
 from aero_jax.config import ConfigError
-from aero_jax.tools import bench, bench_parts
+from aero_jax.store import provenance
+from aero_jax.tools import bench, bench_parts, bench_render
 
 
 def row(runs, s_per_iteration, precision="f32", compile_s=10.0):
@@ -20,11 +21,11 @@ def row(runs, s_per_iteration, precision="f32", compile_s=10.0):
 
 def test_projection_by_hand():
     rows = [row(50, 0.75), row(150, 2.4), row(50, 0.8, "bf16", 12.0)]
-    p = bench.project_study(rows, "f32", 50)
+    p = bench_render.project_study(rows, "f32", 50)
     assert p["groups"] == 3 and p["projected_s"] == pytest.approx(10.0 + 3 * 489 * 0.75)
-    assert bench.project_study(rows, "f32", 150)["projected_s"] == pytest.approx(10.0 + 489 * 2.4)
-    assert bench.project_study(rows, "bf16", 50)["projected_s"] == pytest.approx(12.0 + 3 * 489 * 0.8)
-    assert bench.project_study(rows, "bf16", 150) is None
+    assert bench_render.project_study(rows, "f32", 150)["projected_s"] == pytest.approx(10.0 + 489 * 2.4)
+    assert bench_render.project_study(rows, "bf16", 50)["projected_s"] == pytest.approx(12.0 + 3 * 489 * 0.8)
+    assert bench_render.project_study(rows, "bf16", 150) is None
 
 
 def test_measured_study_reads_the_manifest(tmp_path):
@@ -36,7 +37,7 @@ def test_measured_study_reads_the_manifest(tmp_path):
     m = bench.measured_study(tmp_path)
     assert m["runs"] == 20 and m["precision"] == "bf16" and m["runs_at_once"] == 20
     assert m["median_s_per_iteration"] == pytest.approx(0.8)  # median of the five chunks / 10
-    text = bench.write_report([row(20, 0.75, "bf16", 12.0)], {}, None, tmp_path / "b", studies=[m])
+    text = bench_render.write_report([row(20, 0.75, "bf16", 12.0)], {}, None, tmp_path / "b", studies=[m])
     assert "**10.0 min**, the median chunk 0.800 s per iteration" in text
     assert f"projects {(12 + 489 * 0.75) / 60:.1f} min (1 x 489 x 0.750 s" in text
 
@@ -55,7 +56,7 @@ def test_report_puts_the_peers_side_by_side(tmp_path):
     rows = [row(1, 0.08), row(50, 0.75), row(150, 2.4), row(1, 0.09, "bf16"), row(50, 0.8, "bf16")]
     rejax = {1: {"runs": 1, "s_per_iteration": 0.2, "steps_per_s": 2048 / 0.2, "compile_s": 5.0},
              50: {"runs": 50, "s_per_iteration": 1.5, "steps_per_s": 50 * 2048 / 1.5, "compile_s": 5.0}}
-    text = bench.write_report(rows, {}, 1000.0, tmp_path, rejax=rejax)
+    text = bench_render.write_report(rows, {}, 1000.0, tmp_path, rejax=rejax)
     assert "| 50 | 0.750 | 1.500 | **2.00x** |" in text  # rejax 1.5 s against 0.75 s
     assert "| 1 | 0.080 | 0.200 | **2.50x** | 26x |" in text  # 2048 / 0.08 / 1000 = 25.6
     assert "| 150 | 2.400 | - | - |" in text
@@ -117,7 +118,7 @@ def test_report_numbers(tmp_path):
                "hidden_layer_grad_autodiff_us": 1200.0, "hidden_layer_grad_custom_vjp_us": 1000.0,
                "hidden_layer_grad_bf16_us": 800.0, "gflops forward x W": 50.0,
                "gflops weight gradient x^T g": 40.0, "gflops forward x W, bf16 operands": 90.0}
-    text = bench.write_report(rows, levers, 600.0, tmp_path, parts, kernels)
+    text = bench_render.write_report(rows, levers, 600.0, tmp_path, parts, kernels)
     assert "XLA devices: cpu." in text
     assert "| f32 | 150 x 1" in text  # (12 + 489 * 2) / 60:
     assert "| **16.5** | 12 s compile + 1 x 489 x 2.000 s |" in text
@@ -146,7 +147,7 @@ def test_kernel_times_tiny():
 
 def test_grouping_table_by_hand(tmp_path):
     grouping = {150: [2.4, 2.6, 2.5], 50: [2.0, 2.2, 2.1], 25: [2.5, 2.5, 2.5]}
-    text = bench.write_report([row(150, 2.5)], {}, None, tmp_path, grouping=grouping)
+    text = bench_render.write_report([row(150, 2.5)], {}, None, tmp_path, grouping=grouping)
     assert "3 interleaved rounds" in text
     assert "| 2.000, 2.200, 2.100 | 2.100 | 1.19x |" in text  # median 2.1 against 2.5
     assert "| 2.400, 2.600, 2.500 | 2.500 | 1.00x |" in text
@@ -188,9 +189,14 @@ def test_rerender_writes_the_same_report_from_bench_json(tmp_path, monkeypatch, 
     rows = [row(1, 0.08), row(150, 2.4), row(150, 2.6, "bf16")]
     levers = {name: {"s_per_iteration": 1.0 + i} for i, name in enumerate(bench.LEVERS)}  # not alphabetical
     grouping = {150: [2.4], 50: [2.2], 25: [2.5]}
-    first = bench.write_report(rows, levers, 800.0, tmp_path / "a", grouping=grouping, command=["--levers"])
+    first = bench_render.write_report(rows, levers, 800.0, tmp_path / "a", grouping=grouping, command=["--levers"])
     assert bench.main(["--rerender", str(tmp_path / "a" / "bench.json"), "--out", str(tmp_path / "b")]) == 0
     assert (tmp_path / "b" / "bench.md").read_text() == first  # order of levers and groupings kept
-    monkeypatch.setattr(bench, "machine", lambda: "another machine")
+    # bench.json keys the levers by their descriptions (every saved bench.json does); the code by ids
+    saved = json.loads((tmp_path / "a" / "bench.json").read_text())
+    assert list(saved["levers"]) == [lever.description for lever in bench.LEVERS.values()]
+    assert all(key.isidentifier() for key in bench.LEVERS)
+    assert "| 1 device, single-threaded Eigen | 2.000 | 0.50x |" in first
+    monkeypatch.setattr(provenance, "machine", lambda: "another machine")
     assert bench.main(["--rerender", str(tmp_path / "a" / "bench.json"), "--out", str(tmp_path / "c")]) == 2
     assert "measured on" in capsys.readouterr().err and not (tmp_path / "c").exists()

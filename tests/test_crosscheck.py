@@ -161,3 +161,34 @@ def test_stored_runs_are_reused(tmp_path, monkeypatch):
                     "--eval-freq", "2048", "--out", str(tmp_path)]  # in-process (--jobs 1): patched
     with pytest.raises(AssertionError, match="trained again"):
         crosscheck.main(other_budget)
+
+
+def test_main_from_stored_runs_writes_every_output(tmp_path, monkeypatch):
+    """Parse, take the stored runs (nothing trained, no SB3 needed), tabulate, write: the table,
+    the z scores, the curves and the manifest with the floor's versions and machine."""
+    monkeypatch.setattr(crosscheck, "_require_sb3", lambda torch_threads: None)
+    monkeypatch.setattr(crosscheck, "run_sb3", lambda *a, **k: pytest.fail("a stored SB3 run was trained"))
+    monkeypatch.setattr(crosscheck, "run_aero_jax", lambda *a, **k: pytest.fail("a stored run was trained"))
+    args = ["--steps", "4096", "--seeds", "2", "--arms", "baseline", "--eval-freq", "2048", "--out", str(tmp_path)]
+    config = crosscheck.ppo_config(crosscheck.parse_args(args))
+    key = {"steps": config.steps_per_run, "eval_freq": config.eval_freq}
+    run = lambda dev: {"step": [2048, 4096], "deviation": dev, "voltage": [2.0, 1.0],  # noqa: E731
+                       "crashed": [False, False], "seconds": 10.0}
+    runs = tmp_path / "runs"
+    runs.mkdir()
+    (runs / "baseline__aero_jax.json").write_text(json.dumps({"key": key, "seeds": [run([9.0, 3.0]), run([9.0, 5.0])]}))
+    for seed, dev in enumerate([[10.0, 3.5], [10.0, 4.5]]):
+        (runs / f"baseline__sb3__seed{seed}.json").write_text(json.dumps({"key": key, **run(dev)}))
+    out = crosscheck.main(args)
+    table = _read(tmp_path / "table.csv")
+    assert [(r["arm"], r["trainer"]) for r in table] == [("baseline", "aero_jax"), ("baseline", "sb3")]
+    assert float(table[0]["deviation_mean"]) == pytest.approx(4.0) and float(table[1]["success_rate"]) == 0.5
+    z = _read(tmp_path / "z.csv")
+    assert float(z[0]["z_deviation"]) == pytest.approx(report.z_score(4.0, 0.5, 4.0, 1.0))
+    assert len(_read(tmp_path / "curves.csv")) == 2 * 2 * 2  # trainers x seeds x evaluations
+    manifest = json.loads((tmp_path / "manifest.json").read_text())
+    assert manifest == json.loads(json.dumps(out["manifest"], default=float))
+    assert manifest["seconds"] == {"baseline": {"aero_jax": 20.0, "sb3": 20.0}}
+    assert manifest["versions"]["jax"] and "stable_baselines3" in manifest["versions"]
+    assert set(manifest["machine"]) == {"platform", "processor"}
+    assert (tmp_path / "curves.png").read_bytes()[:4] == b"\x89PNG"

@@ -23,20 +23,24 @@ the same invocation, so that the ratios are side by side. ``--levers`` also time
 program under the XLA CPU settings this project chose between, splits an iteration into
 rollout, update and evaluation (per precision), and times the code-level levers and the
 update's dots on their own (:mod:`aero_jax.tools.bench_parts`).
-Writes ``results/bench/bench.md``, ``bench.json`` and ``scaling.png``.
+Writes ``results/bench/bench.md``, ``bench.json`` and ``scaling.png``
+(:mod:`aero_jax.tools.bench_render`, which also re-renders a saved ``bench.json``).
+
+This module measures: the command line, the worker processes and what each times.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
-import platform
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+from aero_jax.store import provenance
 from aero_jax.sweep import parallel  # no JAX import: the workers configure XLA's devices first
 
 CHUNK = 5
@@ -45,34 +49,59 @@ PRECISIONS = ("f32", "bf16")
 OUT = Path("results") / "bench"  # under the current directory, like the sweep's outputs
 
 CORES = os.cpu_count() or 1
+
+
+@dataclasses.dataclass(frozen=True)
+class Lever:
+    """One XLA CPU setting of the 150-run program (:data:`LEVERS`)."""
+
+    description: str
+    """What the report's row says (and ``bench.json`` keys the measurement by)."""
+    devices: int
+    single_threaded_eigen: bool = True
+    per_device: bool = True
+    """One program per device (the sweep's), not XLA's partitioner splitting one program."""
+    minibatch_unroll: int | None = None
+    precision: str | None = None
+    """None: the study's f32, so the scaling series' 150-run row can stand in for it."""
+    xla_flags: str = ""
+
+
 LEVERS = {
-    "1 device, multi-threaded Eigen (XLA's default)": {"devices": 1, "single_threaded_eigen": False},
-    "1 device, single-threaded Eigen": {"devices": 1, "single_threaded_eigen": True},
-    "one host device per core, single-threaded Eigen": {"devices": CORES, "single_threaded_eigen": True},
-    "two host devices per core, single-threaded Eigen, XLA's partitioner splits the program": {
-        "devices": 2 * CORES, "single_threaded_eigen": True, "per_device": False},
-    "two host devices per core, single-threaded Eigen, per-device program": {
-        "devices": 2 * CORES, "single_threaded_eigen": True},
-    "three host devices per core, single-threaded Eigen, per-device program (aero_jax's default for 150 at once)": {
-        "devices": 3 * CORES, "single_threaded_eigen": True},
-    "four host devices per core, single-threaded Eigen, per-device program": {
-        "devices": 4 * CORES, "single_threaded_eigen": True},
-    "three host devices per core, the minibatch loop unrolled x2 (`PPOConfig.minibatch_unroll`)": {
-        "devices": 3 * CORES, "single_threaded_eigen": True, "minibatch_unroll": 2},
-    "three host devices per core, bf16 hidden-layer matmuls (`PPOConfig.precision`)": {
-        "devices": 3 * CORES, "single_threaded_eigen": True, "precision": "bf16"},
-    "one host device per core, YNNPACK off (Eigen dots)": {
-        "devices": CORES, "single_threaded_eigen": True, "xla_flags": "--xla_cpu_experimental_ynn_fusion_type="},
+    "xla_default": Lever("1 device, multi-threaded Eigen (XLA's default)", 1, single_threaded_eigen=False),
+    "one_device": Lever("1 device, single-threaded Eigen", 1),
+    "device_per_core": Lever("one host device per core, single-threaded Eigen", CORES),
+    "two_per_core_partitioner": Lever(
+        "two host devices per core, single-threaded Eigen, XLA's partitioner splits the program",
+        2 * CORES, per_device=False),
+    "two_per_core": Lever("two host devices per core, single-threaded Eigen, per-device program", 2 * CORES),
+    "three_per_core": Lever("three host devices per core, single-threaded Eigen, per-device program "
+                            "(aero_jax's default for 150 at once)", 3 * CORES),
+    "four_per_core": Lever("four host devices per core, single-threaded Eigen, per-device program", 4 * CORES),
+    "three_per_core_unroll2": Lever(
+        "three host devices per core, the minibatch loop unrolled x2 (`PPOConfig.minibatch_unroll`)",
+        3 * CORES, minibatch_unroll=2),
+    "three_per_core_bf16": Lever(
+        "three host devices per core, bf16 hidden-layer matmuls (`PPOConfig.precision`)", 3 * CORES,
+        precision="bf16"),
+    "device_per_core_no_ynnpack": Lever("one host device per core, YNNPACK off (Eigen dots)", CORES,
+                                        xla_flags="--xla_cpu_experimental_ynn_fusion_type="),
 }
-"""XLA CPU settings compared at 150 runs."""
+"""XLA CPU settings compared at 150 runs, by a short id (the report's order)."""
+
+GROUPINGS = (150, 75, 50, 30, 25)
+"""Runs at once compared for the study's 150 runs by ``--grouping`` (each divides 150)."""
+
+
+def _log(message: str) -> None:
+    """Progress on stderr (stdout carries the report, and a worker's one JSON line)."""
+    print(message, file=sys.stderr)
 
 
 def worker(n_runs: int, devices: int, single_threaded_eigen: bool, per_device: bool = True,
            minibatch_unroll: int | None = None, precision: str = "f32") -> dict:
     """Time the chunk program for ``n_runs`` runs in this (fresh) process."""
     parallel.configure_host_devices(devices, single_threaded_eigen=single_threaded_eigen)
-    import resource
-
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -111,7 +140,7 @@ def worker(n_runs: int, devices: int, single_threaded_eigen: bool, per_device: b
         "steps_per_s": n_runs * CHUNK * config.n_steps / timed,
         "s_per_iteration": per_iteration,
         "compile_s": max(first - timed, 0.0),
-        "peak_rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
+        "peak_rss_gib": provenance.peak_rss_gib(),
     }
 
 
@@ -196,22 +225,6 @@ def sb3_steps_per_s(steps: int = 8192) -> float | None:
     return steps / (time.perf_counter() - t0)
 
 
-def machine() -> str:
-    cpu = "unknown CPU"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{cpu}, {os.cpu_count()} cores, {platform.system()} {platform.machine()}"
-
-
-GROUPINGS = (150, 75, 50, 30, 25)
-"""Runs at once compared for the study's 150 runs by ``--grouping`` (each divides 150)."""
-
-
 def measure_grouping(rounds: int, single_threaded_eigen: bool, log=None) -> dict:
     """The study's 150 runs trained in groups of each of :data:`GROUPINGS`, measured in
     ``rounds`` interleaved rounds (one fresh worker per group size and round, so the VM's
@@ -226,50 +239,74 @@ def measure_grouping(rounds: int, single_threaded_eigen: bool, log=None) -> dict
     return out
 
 
-def _grouping_lines(grouping: dict | None) -> list[str]:
-    if not grouping:
-        return []
-    import statistics
-
-    med = {int(g): statistics.median(v) for g, v in grouping.items()}
-    default = parallel.default_runs_at_once(STUDY_RUNS)
-    base = med.get(STUDY_RUNS)
-    rounds = len(next(iter(grouping.values())))
-    lines = ["", f"## Grouping the study's {STUDY_RUNS} runs (f32, {rounds} interleaved rounds)", "",
-             f"| runs at once | host devices | s per iteration of all {STUDY_RUNS} (each round) | median | "
-             "speed vs all at once |", "|---|---|---|---|---|"]
-    for g, values in grouping.items():
-        g = int(g)
-        mark = " (default here)" if g == default else ""
-        lines.append(f"| {g} x {STUDY_RUNS // g}{mark} | {parallel.default_host_devices(g)} | "
-                     + ", ".join(f"{v:.3f}" for v in values)
-                     + f" | {med[g]:.3f} | " + (f"{base / med[g]:.2f}x" if base else "-") + " |")
-    return lines
+def measure_scaling(runs: list[int], precisions: list[str], devices: int | None,
+                    single_threaded_eigen: bool) -> list[dict]:
+    """One :func:`worker` row per precision and run count (``devices`` None: the sweep's)."""
+    rows = []
+    for prec in precisions:
+        for n in runs:
+            r = run_worker(n, devices or parallel.default_host_devices(n), single_threaded_eigen, precision=prec)
+            rows.append(r)
+            _log(f"{n:4d} runs, {prec}: {r['steps_per_s']:10,.0f} env-steps/s, {r['s_per_iteration']:.3f} s/iteration, "
+                 f"compile {r['compile_s']:.1f} s, peak {r['peak_rss_gib']:.2f} GiB")
+    return rows
 
 
-def project_study(rows: list[dict], precision: str, runs_at_once: int) -> dict | None:
-    """The full study's projected wall time [s] at ``precision`` when trained ``runs_at_once``
-    runs at a time, from the scaling row of that many runs: compile + groups x 489 x its time
-    per iteration (None without that row)."""
-    row = next((r for r in rows if r["runs"] == runs_at_once and r.get("precision", "f32") == precision), None)
-    if row is None:
-        return None
-    groups = -(-STUDY_RUNS // runs_at_once)
-    return {"precision": precision, "runs_at_once": runs_at_once, "groups": groups,
-            "s_per_iteration": row["s_per_iteration"], "compile_s": row["compile_s"],
-            "projected_s": row["compile_s"] + groups * STUDY_ITERATIONS * row["s_per_iteration"]}
+def measure_rejax(runs: list[int]) -> dict:
+    """``{run count: rejax's row}`` (empty without rejax)."""
+    rejax = {}
+    for n in runs:
+        row = run_rejax(n)
+        if row is None:
+            _log("rejax is not installed (pip install -e '.[gymnax]'): no rejax rows")
+            break
+        rejax[n] = row
+        _log(f"{n:4d} runs, rejax: {row['s_per_iteration']:.3f} s/iteration")
+    return rejax
+
+
+def measure_levers(rows: list[dict], study_devices: int, single_threaded_eigen: bool) -> dict:
+    """``{lever id: row}`` for :data:`LEVERS` at 150 runs: a fresh worker each, except where the
+    scaling series already measured that setting (``rows``' 150-run row of its precision)."""
+    scaled = {p: next((r for r in rows if r["runs"] == STUDY_RUNS and r.get("precision") == p), None)
+              for p in PRECISIONS}
+    levers = {}
+    for key, lv in LEVERS.items():
+        same_setting = (not lv.xla_flags and lv.per_device and lv.minibatch_unroll is None
+                        and lv.devices == study_devices and lv.single_threaded_eigen == single_threaded_eigen)
+        measured = scaled["bf16"] if lv.precision == "bf16" else (scaled["f32"] if lv.precision is None else None)
+        if same_setting and measured:
+            levers[key] = measured  # the scaling series already measured this setting
+        else:
+            levers[key] = run_worker(STUDY_RUNS, lv.devices, lv.single_threaded_eigen, lv.xla_flags,
+                                     per_device=lv.per_device, minibatch_unroll=lv.minibatch_unroll,
+                                     precision=lv.precision or "f32")
+        _log(f"{lv.description}: {levers[key]['s_per_iteration']:.3f} s/iteration")
+    return levers
+
+
+def measure_parts(precisions: list[str], study_devices: int, single_threaded_eigen: bool) -> tuple[dict, dict]:
+    """``(components, kernels)``: an iteration split into its parts at 150 runs for f32 and each
+    of ``precisions`` (:func:`bench_parts.component_times`), and :func:`bench_parts.kernel_times`
+    on one device with its per-device share of the runs."""
+    parts = {prec: run_worker(STUDY_RUNS, study_devices, single_threaded_eigen, kind="--parts-worker",
+                              precision=prec) for prec in dict.fromkeys(["f32", *precisions])}
+    kernels = run_worker(STUDY_RUNS // study_devices, 1, True, kind="--kernels-worker")
+    _log(f"components: {parts}\nkernels: {kernels}")
+    return parts, kernels
 
 
 def measured_study(study_dir: Path) -> dict:
     """What a finished sweep's ``manifest.json`` says about its time: wall [s], compile and first
     chunk, the median chunk's time per iteration, precision and grouping."""
     from aero_jax.config import ConfigError
+    from aero_jax.store.files import FileFormatError, read_json
 
     path = Path(study_dir) / "manifest.json"
     try:
-        m = json.loads(path.read_text())
-    except (OSError, ValueError) as err:
-        raise ConfigError(f"--study {study_dir}: cannot read {path} ({err})") from None
+        m = read_json(path, "a sweep's manifest")
+    except FileFormatError as err:
+        raise ConfigError(f"--study {study_dir}: cannot read {err}") from None
     chunks = sorted(m.get("chunk_wall_s") or [])
     if not chunks or "layout" not in m:
         raise ConfigError(f"--study {study_dir}: {path} has no chunk_wall_s/layout (a run before they were recorded)")
@@ -282,211 +319,43 @@ def measured_study(study_dir: Path) -> dict:
             "median_s_per_iteration": chunks[len(chunks) // 2] / per_chunk, "iterations": m.get("iterations")}
 
 
-def write_report(rows: list[dict], levers: dict, sb3: float | None, out: Path, parts: dict | None = None,
-                 kernels: dict | None = None, rejax: dict | None = None, studies: list[dict] | None = None,
-                 grouping: dict | None = None, command: list[str] | None = None) -> str:
-    """``bench.md``, ``bench.json`` and ``scaling.png`` in ``out``; returns the markdown.
-    ``parts`` maps a precision to :func:`bench_parts.component_times`, ``rejax`` a run count
-    to :func:`rejax_worker`'s row, ``studies`` are :func:`measured_study`'s dicts, ``grouping``
-    is :func:`measure_grouping`'s; ``command`` the benchmark's arguments (default: this
-    process's)."""
-    from aero_jax.store.files import atomic_write_text
-
-    out.mkdir(parents=True, exist_ok=True)
-    rejax = {int(n): r for n, r in (rejax or {}).items()}  # JSON keys are strings
-    grouping = {int(g): v for g, v in grouping.items()} if grouping else None
-    command = sys.argv[1:] if command is None else command
-    precisions = list(dict.fromkeys(r.get("precision", "f32") for r in rows))
-    kinds = sorted({r["device_kind"] for r in rows if "device_kind" in r}) or ["unknown"]
-    lines = ["# aero_jax benchmark", "", f"Machine: {machine()}; XLA devices: {', '.join(kinds)}.",
-             f"Command: `python -m aero_jax.bench {' '.join(command)}`; every row is one fresh process, "
-             "all measured in this one run.", "",
-             "| parallel runs | precision | XLA devices | env-steps/s (aggregate, with updates and evaluations) | "
-             "s per PPO iteration | compile [s] | peak RSS [GiB] |", "|---|---|---|---|---|---|---|"]
-    for r in rows:
-        lines.append(f"| {r['runs']} | {r.get('precision', 'f32')} | {r.get('devices', '?')} | {r['steps_per_s']:,.0f} | "
-                     f"{r['s_per_iteration']:.3f} | {r['compile_s']:.1f} | {r['peak_rss_gib']:.2f} |")
-    lines += _peer_lines(rows, rejax, sb3)
-    default_group = parallel.default_runs_at_once(STUDY_RUNS)
-    projections = []
-    for prec in precisions:
-        for at_once in dict.fromkeys([default_group, STUDY_RUNS]):
-            proj = project_study(rows, prec, at_once)
-            if proj:
-                projections.append(proj)
-    if projections:
-        lines += ["", f"## The full study ({STUDY_RUNS} runs x {STUDY_ITERATIONS} iterations)", "",
-                  "| precision | runs at once | projected [min] | from |", "|---|---|---|---|"]
-        for pr in projections:
-            default = " (the sweep's default here)" if pr["runs_at_once"] == default_group else ""
-            lines.append(f"| {pr['precision']} | {pr['runs_at_once']} x {pr['groups']}{default} | "
-                         f"**{pr['projected_s'] / 60:.1f}** | {pr['compile_s']:.0f} s compile + {pr['groups']} x "
-                         f"{STUDY_ITERATIONS} x {pr['s_per_iteration']:.3f} s |")
-    one = next((r for r in rows if r["runs"] == 1 and r.get("precision", "f32") == "f32"), None)
-    full = next((r for r in rows if r["runs"] == STUDY_RUNS and r.get("precision", "f32") == "f32"), None)
-    if one and full:
-        lines += ["", f"{STUDY_RUNS} runs in one program against 1 run: "
-                      f"{full['steps_per_s'] / one['steps_per_s']:.1f}x the aggregate throughput."]
-    for st in studies or []:
-        row = next((r for r in rows if r["runs"] == st["runs_at_once"] and r.get("precision", "f32") == st["precision"]), None)
-        text = (f"Measured: `{st['dir']}` ({st['sweep']}, {st['runs']} runs x {st['iterations']} iterations, "
-                f"{st['precision']}, {st['runs_at_once']} at once on {st['devices']} devices): "
-                f"**{st['wall_s'] / 60:.1f} min**, the median chunk {st['median_s_per_iteration']:.3f} s per iteration")
-        if row:
-            groups = -(-st["runs"] // st["runs_at_once"])
-            proj = row["compile_s"] + groups * st["iterations"] * row["s_per_iteration"]
-            text += (f"; this benchmark projects {proj / 60:.1f} min ({groups} x {st['iterations']} x "
-                     f"{row['s_per_iteration']:.3f} s + compile; the sweep also checkpoints every chunk)")
-        lines += ["", text + "."]
-    lines += _grouping_lines(grouping)
-    if levers:
-        base = levers[next(iter(levers))]["s_per_iteration"]
-        lines += ["", f"## XLA CPU levers, {STUDY_RUNS} runs, side by side", "",
-                  "| setting | s per iteration | speed-up vs the first row |", "|---|---|---|"]
-        for name, r in levers.items():
-            lines.append(f"| {name} | {r['s_per_iteration']:.3f} | {base / r['s_per_iteration']:.2f}x |")
-    lines += _parts_lines(parts, kernels)
-    text = "\n".join(lines) + "\n"
-    atomic_write_text(out / "bench.md", text)
-    # Not key-sorted: the order of the levers, groupings and kernels is the report's order.
-    atomic_write_text(out / "bench.json", json.dumps({"machine": machine(), "command": command, "rows": rows,
-                                           "rejax": rejax, "sb3_steps_per_s": sb3, "projections": projections,
-                                           "studies": studies, "grouping": grouping, "levers": levers, "components": parts,
-                                           "kernels": kernels}, indent=2, default=str) + "\n")
-    _plot(rows, rejax, sb3, out / "scaling.png")
-    return text
+def measure(args: argparse.Namespace) -> dict:
+    """Every measurement ``args`` ask for, in :func:`bench_render.write_report`'s keywords (a
+    bad ``--study`` is refused, as a ``ConfigError``, before anything is measured)."""
+    studies = [measured_study(d) for d in args.study]
+    single = args.eigen == "single"
+    rows = measure_scaling(args.runs, args.precision, args.devices, single)
+    rejax = measure_rejax(args.runs) if args.vs_rejax else {}
+    grouping = measure_grouping(args.grouping, single, _log) if args.grouping else None
+    levers, parts, kernels = {}, None, None
+    if args.levers:
+        study_devices = args.devices or parallel.default_host_devices(STUDY_RUNS)
+        levers = measure_levers(rows, study_devices, single)
+        parts, kernels = measure_parts(args.precision, study_devices, single)
+    sb3 = sb3_steps_per_s() if args.vs_sb3 else None
+    return {"rows": rows, "levers": levers, "sb3": sb3, "parts": parts, "kernels": kernels, "rejax": rejax,
+            "studies": studies, "grouping": grouping}
 
 
-def _peer_lines(rows: list[dict], rejax: dict, sb3: float | None) -> list[str]:
-    """aero_jax (f32, the study's numbers) beside rejax at each run count, and one SB3 process."""
-    f32 = {r["runs"]: r for r in rows if r.get("precision", "f32") == "f32"}
-    if not (rejax or sb3) or not f32:
-        return []
-    lines = ["", "## Side by side with the peers (aero_jax in f32)", "",
-             "| parallel runs | aero_jax s per iteration | rejax s per iteration | aero_jax / rejax speed | "
-             "aero_jax / one SB3 process (env-steps/s) |", "|---|---|---|---|---|"]
-    for n, r in f32.items():
-        rj = rejax.get(n)
-        cells = [str(n), f"{r['s_per_iteration']:.3f}",
-                 f"{rj['s_per_iteration']:.3f}" if rj else "-",
-                 f"**{rj['s_per_iteration'] / r['s_per_iteration']:.2f}x**" if rj else "-",
-                 f"{r['steps_per_s'] / sb3:.0f}x" if sb3 else "-"]
-        lines.append("| " + " | ".join(cells) + " |")
-    if rejax:
-        lines += ["", "rejax: `rejax.PPO` with SB3's shapes (2,048 steps, 10 epochs x 32 minibatches of 64, "
-                      "64-64 tanh, clipping, GAE) on `aero_jax.gymnax` (New setting), `jit(vmap(train))` over the runs, "
-                      "XLA's default CPU settings, evaluations left out."]
-    if sb3:
-        lines += ["", f"SB3 PPO at its defaults on the same dynamics (aero_jax.gym, 1 torch thread, one process): "
-                      f"{sb3:,.0f} env-steps/s."]
-    return lines
+def worker_command(args: argparse.Namespace) -> int:
+    """The hidden worker modes (``--worker``, ``--rejax-worker``, ``--parts-worker``,
+    ``--kernels-worker``): one measurement in this process, printed as one JSON line."""
+    precision = args.precision[0]
+    if args.rejax_worker:
+        result = rejax_worker(args.rejax_worker)
+    elif args.worker:
+        devices = args.devices or parallel.default_host_devices(args.worker)
+        result = worker(args.worker, devices, args.eigen == "single", not args.partitioner,
+                        args.minibatch_unroll, precision)
+    else:
+        from aero_jax.tools import bench_parts
 
-
-def _parts_lines(parts: dict | None, kernels: dict | None) -> list[str]:
-    from aero_jax.tools.bench_parts import dot_floor_minutes
-
-    lines = []
-    if parts:
-        first = next(iter(parts.values()))
-        names = list(parts)
-        lines += ["", f"## One iteration at {first['runs']} runs, by part (each jitted alone)", "",
-                  "| part | " + " | ".join(f"{p} [s]" for p in names) + " | " + " | ".join(f"{p} share" for p in names) + " |",
-                  "|---|" + "---|" * (2 * len(names))]
-        for name, key in [("rollout (2,048 steps)", "rollout_s"), ("update (10 epochs x 32 minibatches)", "update_s"),
-                          ("evaluation (800 steps, every 4.9 iterations)", "evaluation_s_per_iteration")]:
-            totals = {p: v["rollout_s"] + v["update_s"] + v["evaluation_s_per_iteration"] for p, v in parts.items()}
-            lines.append(f"| {name} | " + " | ".join(f"{parts[p][key]:.3f}" for p in names) + " | "
-                         + " | ".join(f"{parts[p][key] / totals[p]:.0%}" for p in names) + " |")
-    if kernels:
-        r = kernels["runs"]
-        lines += ["", f"## Code-level levers and the update's dots ({r} runs on one single-threaded device, "
-                      "the per-device share of 150 runs)", "",
-                  "| kernel | before | after | speed-up |", "|---|---|---|---|",
-                  f"| epoch permutation of 2,048 (`jax.random.permutation` -> `permutation.permutation`) | "
-                  f"{kernels['permutation_jax_ms']:.1f} ms | {kernels['permutation_aero_jax_ms']:.1f} ms | "
-                  f"{kernels['permutation_jax_ms'] / kernels['permutation_aero_jax_ms']:.1f}x |",
-                  f"| 64 x 64 layer, forward + weight gradient (autodiff -> `networks.dense`) | "
-                  f"{kernels['hidden_layer_grad_autodiff_us']:.0f} us | {kernels['hidden_layer_grad_custom_vjp_us']:.0f} us | "
-                  f"{kernels['hidden_layer_grad_autodiff_us'] / kernels['hidden_layer_grad_custom_vjp_us']:.2f}x |"]
-        if "hidden_layer_grad_bf16_us" in kernels:
-            lines.append(f"| 64 x 64 layer, forward + weight gradient (`networks.dense` -> `networks.dense_bf16`) | "
-                         f"{kernels['hidden_layer_grad_custom_vjp_us']:.0f} us | {kernels['hidden_layer_grad_bf16_us']:.0f} us | "
-                         f"{kernels['hidden_layer_grad_custom_vjp_us'] / kernels['hidden_layer_grad_bf16_us']:.2f}x |")
-        lines += ["", "| batched dot [runs, 64, 64] x [runs, 64, 64] | GFLOPS on one core |", "|---|---|"]
-        rates = {k.removeprefix("gflops "): v for k, v in kernels.items() if k.startswith("gflops ")}
-        for name, v in rates.items():
-            lines.append(f"| {name} | {v:.1f} |")
-        f32_rates = {k: v for k, v in rates.items() if "bf16" not in k}
-        best = max(f32_rates.values())
-        lines += ["", f"The update's 64 x 64 dots alone (6 per run and minibatch: forward, input and weight "
-                      f"gradient of the actor's and the critic's hidden layer) take "
-                      f"**{dot_floor_minutes(best, CORES):.1f} min** of the full study at the best f32 rate above on "
-                      f"all {CORES} cores."]
-    return lines
-
-
-def _plot(rows, rejax: dict, sb3: float | None, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6.4, 4.2))
-    for prec in dict.fromkeys(r.get("precision", "f32") for r in rows):
-        rs = [r for r in rows if r.get("precision", "f32") == prec]
-        ax.plot([r["runs"] for r in rs], [r["steps_per_s"] for r in rs], "o-", label=f"aero_jax ({prec})")
-    if rejax:
-        ns = sorted(rejax)
-        ax.plot(ns, [rejax[n]["steps_per_s"] for n in ns], "s--", label="rejax PPO (vmap)")
-    if sb3:
-        ax.axhline(sb3, color="gray", ls=":", label="SB3 PPO, one process")
-    ax.set_xscale("log")
-    ax.set_yscale("log")
-    ax.set_xlabel("parallel runs in one program")
-    ax.set_ylabel("aggregate env-steps/s (with updates)")
-    ax.set_title(machine()[:60], fontsize=8)
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    tmp = path.with_name("." + path.name)
-    fig.savefig(tmp, dpi=120, format="png")
-    plt.close(fig)
-    tmp.replace(path)
-
-
-def rerender(path: Path, out: Path) -> int:
-    """``--rerender``: the report of a saved ``bench.json`` by the current report code, with its
-    own command line and machine (the machine line is this one's: run it where it was measured)."""
-    try:
-        saved = json.loads(Path(path).read_text())
-        rows = saved["rows"]
-    except (OSError, ValueError, KeyError, TypeError) as err:
-        print(f"error: --rerender {path}: not a readable bench.json ({err})", file=sys.stderr)
-        return 2
-    if saved.get("machine") != machine():
-        print(f"error: --rerender {path}: measured on {saved.get('machine')!r}, this is {machine()!r}",
-              file=sys.stderr)
-        return 2
-    print(write_report(rows, _ordered(saved.get("levers") or {}, list(LEVERS)), saved.get("sb3_steps_per_s"), out,
-                       _ordered(saved.get("components"), list(PRECISIONS)), _ordered(saved.get("kernels"), KERNEL_ORDER),
-                       saved.get("rejax"), saved.get("studies"),
-                       _ordered(saved.get("grouping"), [str(g) for g in GROUPINGS]), saved.get("command") or []))
+        parallel.configure_host_devices(args.devices or parallel.default_host_devices(STUDY_RUNS),
+                                        single_threaded_eigen=args.eigen == "single")
+        result = (bench_parts.component_times(args.parts_worker, precision) if args.parts_worker
+                  else bench_parts.kernel_times(args.kernels_worker))
+    print(json.dumps(result))
     return 0
-
-
-KERNEL_ORDER = ["runs", "permutation_jax_ms", "permutation_aero_jax_ms", "hidden_layer_grad_autodiff_us",
-                "hidden_layer_grad_custom_vjp_us", "hidden_layer_grad_bf16_us",
-                *[f"gflops {n}{b}" for b in ("", ", bf16 operands")
-                  for n in ("forward x W", "input gradient g W^T", "weight gradient x^T g")]]
-"""The order of :func:`bench_parts.kernel_times`'s keys (a key-sorted bench.json lost it)."""
-
-
-def _ordered(d: dict | None, order: list[str]) -> dict | None:
-    """``d`` with the keys of ``order`` first, in that order (the rest after, as they come)."""
-    if d is None:
-        return None
-    rank = {k: i for i, k in enumerate(order)}
-    return dict(sorted(d.items(), key=lambda kv: rank.get(str(kv[0]), len(rank))))
 
 
 def _csv_list(text: str, cast, valid=None, what="value") -> list:
@@ -503,7 +372,8 @@ def _csv_list(text: str, cast, valid=None, what="value") -> list:
     return values
 
 
-def main(argv=None) -> int:
+def parse_args(argv=None) -> argparse.Namespace:
+    """The command line (the suppressed options are the worker processes')."""
     p = argparse.ArgumentParser(prog="python -m aero_jax.bench", description=__doc__.split("\n")[0])
     p.add_argument("--runs", default=[1, 10, 50, 150], type=lambda t: _csv_list(t, int, what="run count"),
                    help="comma-separated parallel run counts (default 1,10,50,150)")
@@ -530,76 +400,26 @@ def main(argv=None) -> int:
     p.add_argument("--minibatch-unroll", type=int, help=argparse.SUPPRESS)
     p.add_argument("--parts-worker", type=int, help=argparse.SUPPRESS)
     p.add_argument("--kernels-worker", type=int, help=argparse.SUPPRESS)
-    args = p.parse_args(argv)
-    precision = args.precision[0]
-    if args.rerender:
-        return rerender(args.rerender, args.out)
-    if args.rejax_worker:
-        print(json.dumps(rejax_worker(args.rejax_worker)))
-        return 0
-    if args.worker or args.parts_worker or args.kernels_worker:
-        from aero_jax.tools import bench_parts
+    return p.parse_args(argv)
 
-        if args.worker:
-            devices = args.devices or parallel.default_host_devices(args.worker)
-            print(json.dumps(worker(args.worker, devices, args.eigen == "single", not args.partitioner,
-                                    args.minibatch_unroll, precision)))
-            return 0
-        parallel.configure_host_devices(args.devices or parallel.default_host_devices(STUDY_RUNS),
-                                        single_threaded_eigen=args.eigen == "single")
-        result = (bench_parts.component_times(args.parts_worker, precision) if args.parts_worker
-                  else bench_parts.kernel_times(args.kernels_worker))
-        print(json.dumps(result))
-        return 0
+
+def main(argv=None) -> int:
+    """Parse, measure, render (or re-render a saved ``bench.json``, or be one worker)."""
+    args = parse_args(argv)
+    from aero_jax.tools import bench_render  # here: it imports this module's constants
+
+    if args.rerender:
+        return bench_render.rerender(args.rerender, args.out)
+    if args.rejax_worker or args.worker or args.parts_worker or args.kernels_worker:
+        return worker_command(args)
     from aero_jax.config import ConfigError
 
     try:
-        studies = [measured_study(d) for d in args.study]
+        measured = measure(args)
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    rows, rejax = [], {}
-    for prec in args.precision:
-        for n in args.runs:
-            rows.append(run_worker(n, args.devices or parallel.default_host_devices(n), args.eigen == "single",
-                                   precision=prec))
-            r = rows[-1]
-            print(f"{n:4d} runs, {prec}: {r['steps_per_s']:10,.0f} env-steps/s, {r['s_per_iteration']:.3f} s/iteration, "
-                  f"compile {r['compile_s']:.1f} s, peak {r['peak_rss_gib']:.2f} GiB", file=sys.stderr)
-    if args.vs_rejax:
-        for n in args.runs:
-            row = run_rejax(n)
-            if row is None:
-                print("rejax is not installed (pip install -e '.[gymnax]'): no rejax rows", file=sys.stderr)
-                break
-            rejax[n] = row
-            print(f"{n:4d} runs, rejax: {row['s_per_iteration']:.3f} s/iteration", file=sys.stderr)
-    grouping = None
-    if args.grouping:
-        grouping = measure_grouping(args.grouping, args.eigen == "single", lambda m: print(m, file=sys.stderr))
-    levers, parts, kernels = {}, None, None
-    study_devices = args.devices or parallel.default_host_devices(STUDY_RUNS)
-    if args.levers:
-        default = next((r for r in rows if r["runs"] == STUDY_RUNS and r.get("precision") == "f32"), None)
-        bf16 = next((r for r in rows if r["runs"] == STUDY_RUNS and r.get("precision") == "bf16"), None)
-        for name, kw in LEVERS.items():
-            flags, per_device, unroll = kw.get("xla_flags", ""), kw.get("per_device", True), kw.get("minibatch_unroll")
-            same_setting = (not flags and per_device and unroll is None and kw["devices"] == study_devices
-                            and kw["single_threaded_eigen"] == (args.eigen == "single"))
-            measured = bf16 if kw.get("precision") == "bf16" else (default if "precision" not in kw else None)
-            if same_setting and measured:
-                levers[name] = measured  # the scaling series already measured this setting
-            else:
-                levers[name] = run_worker(STUDY_RUNS, kw["devices"], kw["single_threaded_eigen"], flags,
-                                          per_device=per_device, minibatch_unroll=unroll,
-                                          precision=kw.get("precision", "f32"))
-            print(f"{name}: {levers[name]['s_per_iteration']:.3f} s/iteration", file=sys.stderr)
-        parts = {prec: run_worker(STUDY_RUNS, study_devices, args.eigen == "single", kind="--parts-worker",
-                                  precision=prec) for prec in dict.fromkeys(["f32", *args.precision])}
-        kernels = run_worker(STUDY_RUNS // study_devices, 1, True, kind="--kernels-worker")
-        print(f"components: {parts}\nkernels: {kernels}", file=sys.stderr)
-    sb3 = sb3_steps_per_s() if args.vs_sb3 else None
-    print(write_report(rows, levers, sb3, args.out, parts, kernels, rejax, studies, grouping))
+    print(bench_render.write_report(out=args.out, **measured))
     return 0
 
 

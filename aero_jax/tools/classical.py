@@ -63,6 +63,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from aero_jax.store.files import atomic_write_text
 from aero_jax.task import env as env_lib
 from aero_jax.task import evaluation
 from aero_jax.task import figures
@@ -366,7 +367,7 @@ def main(argv=None) -> None:
             "closed_loop_eigenvalue_moduli": np.sort(np.abs(eig)).tolist(),
         },
     }
-    (out / "rows.json").write_text(json.dumps(doc, indent=2) + "\n")
+    atomic_write_text(out / "rows.json", json.dumps(doc, indent=2) + "\n")
     figures.plot_trace(trace, out / "trace.png",
                       f"LQI (model-based) on the 80 s profile: {row['deviation']:.2f} deg, {row['voltage']:.2f} V")
     print(f"wrote {out / 'rows.json'} and {out / 'trace.png'}")

@@ -72,7 +72,8 @@ import numpy as np
 from aero_jax.task import evaluation
 from aero_jax.learner import ppo
 from aero_jax.sweep import report, spec
-from aero_jax.store.files import atomic_write_json, atomic_write_text, pyplot
+from aero_jax.store import provenance
+from aero_jax.store.files import atomic_save_figure, atomic_write_json, atomic_write_text, pyplot, read_json
 from aero_jax.task.env import EnvParams
 
 SWEEP = "ablations"
@@ -82,6 +83,8 @@ ARMS = ("baseline", "baseline+norm", "new_setting+action_penalty")
 
 TRAINERS = ("sb3", "aero_jax")
 THRESHOLD_DEG = evaluation.THRESHOLD_DEG
+SB3_PACKAGES = ("stable_baselines3", "torch", "gymnasium")
+"""The SB3 side's packages, whose versions the manifest records beside the floor's."""
 
 
 @functools.cache
@@ -217,9 +220,10 @@ def _run_key(steps: int, eval_freq: int) -> dict:
 
 
 def _load_run(path: Path, steps: int, eval_freq: int) -> dict | None:
+    """The stored run at ``path`` if it was trained with this budget (None: train it)."""
     if not path.exists():
         return None
-    record = json.loads(path.read_text())
+    record = read_json(path, "a stored cross-check run")
     return record if record.get("key") == _run_key(steps, eval_freq) else None
 
 
@@ -342,21 +346,21 @@ def plot_curves(results: dict, path: Path, threshold: float = THRESHOLD_DEG) -> 
     axes[1][0].set_ylabel("evaluation mean |voltage| [V] (mean +- std)")
     axes[0][0].legend(loc="upper right", fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    atomic_save_figure(fig, path, dpi=120)  # a reader never sees half a PNG
 
 
-def _versions() -> dict:
-    out = {"python": sys.version.split()[0], "jax": jax.__version__, "numpy": np.__version__}
-    for name in ("stable_baselines3", "torch", "gymnasium"):
-        try:
-            out[name] = __import__(name).__version__
-        except ImportError:
-            out[name] = None
-    return out
+def _log(message: str) -> None:
+    print(message, flush=True)
 
 
-def main(argv=None) -> dict:
+# --------------------------------------------------------------------------------------
+# CLI
+# --------------------------------------------------------------------------------------
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    """The command line, checked; ``arms`` and ``trainers`` as lists (the arm names are checked
+    by :func:`arm_params`)."""
     parser = argparse.ArgumentParser(description="SB3 PPO vs aero_jax PPO on the same formulations.")
     parser.add_argument("--steps", type=int, default=200_000, help="env steps per run (SB3 total_timesteps)")
     parser.add_argument("--seeds", type=int, default=5, help="seeds per arm and trainer (0..N-1)")
@@ -372,82 +376,99 @@ def main(argv=None) -> dict:
     args = parser.parse_args(argv)
     if args.jobs < 1:
         parser.error(f"--jobs must be >= 1, got {args.jobs}")
-
-    arms = [a for a in args.arms.split(",") if a]
-    trainers = [t for t in args.trainers.split(",") if t]
-    for t in trainers:
+    args.arms = [a for a in args.arms.split(",") if a]
+    args.trainers = [t for t in args.trainers.split(",") if t]
+    for t in args.trainers:
         if t not in TRAINERS:
             parser.error(f"unknown trainer {t!r}; valid: {', '.join(TRAINERS)}")
-    params = {a: arm_params(a) for a in arms}  # validates the arm names before any training
+    return args
+
+
+def ppo_config(args: argparse.Namespace) -> ppo.PPOConfig:
+    """Both trainers' PPO settings: the defaults with ``--steps`` and ``--eval-freq``."""
     overrides = {"total_timesteps": args.steps}
     if args.eval_freq is not None:
         overrides["eval_freq"] = args.eval_freq
-    config = ppo.PPOConfig.from_defaults(**overrides)
-    if "sb3" in trainers:
-        try:
-            import stable_baselines3  # noqa: F401
-            import torch
-        except ImportError as err:
-            sys.exit(f"crosscheck: the SB3 side needs the [sb3] extra (pip install -e '.[sb3]'): {err}")
-        torch.set_num_threads(args.torch_threads)
+    return ppo.PPOConfig.from_defaults(**overrides)
 
-    out = Path(args.out)
-    runs_dir = out / "runs"
+
+def _require_sb3(torch_threads: int) -> None:
+    """Exit with a one-line message without the [sb3] extra; set torch's threads otherwise."""
+    try:
+        import stable_baselines3  # noqa: F401
+        import torch
+    except ImportError as err:
+        sys.exit(f"crosscheck: the SB3 side needs the [sb3] extra (pip install -e '.[sb3]'): {err}")
+    torch.set_num_threads(torch_threads)
+
+
+def run_aero_jax_arm(arm: str, params: EnvParams, config: ppo.PPOConfig, seeds: int, runs_dir: Path) -> Curves:
+    """The aero_jax side of ``arm``: its stored runs if they match the budget, trained (and
+    stored) otherwise; a stored record with fewer than ``seeds`` seeds is refused."""
+    path = runs_dir / f"{arm}__aero_jax.json"
+    record = _load_run(path, config.steps_per_run, config.eval_freq)
+    if record is None:
+        c = run_aero_jax(config, params, seeds)
+        record = {"seeds": [{"step": c.step.tolist(), "deviation": d.tolist(), "voltage": v.tolist(),
+                             "crashed": k.tolist(), "seconds": c.seconds / seeds}
+                            for d, v, k in zip(c.deviation, c.voltage, c.crashed)]}
+        atomic_write_json(path, {"key": _run_key(config.steps_per_run, config.eval_freq), **record})
+        _log(f"arm {arm}: aero_jax {seeds} seeds in {c.seconds:.0f} s (compile included)")
+    if len(record["seeds"]) < seeds:
+        raise SystemExit(f"crosscheck: {path} holds {len(record['seeds'])} seeds, fewer than --seeds "
+                         f"{seeds}; delete it to train them")
+    return _curves(record["seeds"][:seeds])
+
+
+def train(args: argparse.Namespace, params: dict[str, EnvParams], config: ppo.PPOConfig,
+          runs_dir: Path) -> dict[str, dict[str, Curves]]:
+    """``{arm: {trainer: Curves}}`` for the trainers of ``args``, every run stored in ``runs_dir``
+    (and taken from there where it already is)."""
     runs_dir.mkdir(parents=True, exist_ok=True)
-
-    def log(msg):
-        print(msg, flush=True)
-
-    results: dict[str, dict[str, Curves]] = {a: {} for a in arms}
-    if "aero_jax" in trainers:
-        for arm in arms:
-            path = runs_dir / f"{arm}__aero_jax.json"
-            record = _load_run(path, config.steps_per_run, config.eval_freq)
-            if record is None:
-                c = run_aero_jax(config, params[arm], args.seeds)
-                record = {"seeds": [{"step": c.step.tolist(), "deviation": d.tolist(), "voltage": v.tolist(),
-                                     "crashed": k.tolist(), "seconds": c.seconds / args.seeds}
-                                    for d, v, k in zip(c.deviation, c.voltage, c.crashed)]}
-                atomic_write_json(path, {"key": _run_key(config.steps_per_run, config.eval_freq), **record})
-                log(f"arm {arm}: aero_jax {args.seeds} seeds in {c.seconds:.0f} s (compile included)")
-            if len(record["seeds"]) < args.seeds:
-                raise SystemExit(f"crosscheck: {path} holds {len(record['seeds'])} seeds, fewer than --seeds "
-                                 f"{args.seeds}; delete it to train them")
-            results[arm]["aero_jax"] = _curves(record["seeds"][:args.seeds])
-    if "sb3" in trainers:
+    results: dict[str, dict[str, Curves]] = {a: {} for a in params}
+    if "aero_jax" in args.trainers:
+        for arm in params:
+            results[arm]["aero_jax"] = run_aero_jax_arm(arm, params[arm], config, args.seeds, runs_dir)
+    if "sb3" in args.trainers:
         sb3 = run_sb3_all(params, config.steps_per_run, args.seeds, config.eval_freq, runs_dir, args.jobs,
-                          args.torch_threads, log)
-        for arm in arms:
+                          args.torch_threads, _log)
+        for arm in params:
             results[arm]["sb3"] = sb3[arm]
+    return results
 
+
+def z_row(arm: str, a: dict, b: dict) -> dict:
+    """The z scores of :func:`summarize`'s statistics ``a`` (SB3) against ``b`` (aero_jax)."""
+    z = lambda name: report.z_score(a[f"{name}_mean"], a[f"{name}_std"], b[f"{name}_mean"], b[f"{name}_std"])  # noqa: E731
+    return {"arm": arm, "z_steps": z("steps_to_4"), "z_deviation": z("deviation"), "z_voltage": z("voltage")}
+
+
+def tabulate(results: dict[str, dict[str, Curves]]) -> tuple[list[dict], list[dict], list[dict]]:
+    """The rows of ``table.csv``, ``z.csv`` (arms with both trainers) and ``curves.csv``."""
     table, zrows, curve_rows = [], [], []
-    for arm in arms:
-        summary = {t: summarize(c) for t, c in results[arm].items()}
+    for arm, by_trainer in results.items():
+        summary = {t: summarize(c) for t, c in by_trainer.items()}
         for t, s in summary.items():
             table.append({"arm": arm, "trainer": t, **s})
-            c = results[arm][t]
-            for i in range(c.deviation.shape[0]):
-                for j, step in enumerate(c.step):
-                    curve_rows.append({"arm": arm, "trainer": t, "seed": i, "step": int(step),
-                                       "deviation": float(c.deviation[i, j]), "voltage": float(c.voltage[i, j]),
-                                       "crashed": bool(c.crashed[i, j])})
+            c = by_trainer[t]
+            curve_rows += [{"arm": arm, "trainer": t, "seed": i, "step": int(step),
+                            "deviation": float(c.deviation[i, j]), "voltage": float(c.voltage[i, j]),
+                            "crashed": bool(c.crashed[i, j])}
+                           for i in range(c.deviation.shape[0]) for j, step in enumerate(c.step)]
         if len(summary) == 2:
-            a, b = summary["sb3"], summary["aero_jax"]
-            zrows.append({
-                "arm": arm,
-                "z_steps": report.z_score(a["steps_to_4_mean"], a["steps_to_4_std"], b["steps_to_4_mean"], b["steps_to_4_std"]),
-                "z_deviation": report.z_score(a["deviation_mean"], a["deviation_std"], b["deviation_mean"], b["deviation_std"]),
-                "z_voltage": report.z_score(a["voltage_mean"], a["voltage_std"], b["voltage_mean"], b["voltage_std"]),
-            })
-    write_csv(out / "table.csv", TABLE_COLUMNS, table)
-    write_csv(out / "z.csv", Z_COLUMNS, zrows)
-    write_csv(out / "curves.csv", ["arm", "trainer", "seed", "step", "deviation", "voltage", "crashed"], curve_rows)
-    plot_curves(results, out / ".curves.png")
-    (out / ".curves.png").replace(out / "curves.png")  # atomic: a reader never sees half a PNG
-    manifest = {
+            zrows.append(z_row(arm, summary["sb3"], summary["aero_jax"]))
+    return table, zrows, curve_rows
+
+
+def build_manifest(args: argparse.Namespace, argv, config: ppo.PPOConfig,
+                   results: dict[str, dict[str, Curves]]) -> dict:
+    """``manifest.json``: arguments, arms, PPO config, timings, versions and machine (the floor's,
+    under this manifest's keys)."""
+    arms = list(results)
+    return {
         "command": "python -m aero_jax.crosscheck " + " ".join(sys.argv[1:] if argv is None else argv),
         "arms": {a: {"preset": arm_spec(a).preset, "overrides": arm_spec(a).overrides} for a in arms},
-        "trainers": trainers,
+        "trainers": args.trainers,
         "steps_per_run": config.steps_per_run,
         "seeds": args.seeds,
         "eval_freq": config.eval_freq,
@@ -460,16 +481,41 @@ def main(argv=None) -> dict:
                                  for a in arms},
         "torch_threads": args.torch_threads,
         "jobs": args.jobs,
-        "versions": _versions(),
-        "machine": {"platform": platform.platform(), "processor": platform.processor()},
+        "versions": provenance.package_versions(SB3_PACKAGES),
+        "machine": {"platform": platform.platform(), "processor": provenance.cpu_model()},
         "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
     }
+
+
+def write_outputs(out: Path, results: dict[str, dict[str, Curves]], table: list[dict], zrows: list[dict],
+                  curve_rows: list[dict], manifest: dict) -> None:
+    """``table.csv``, ``z.csv``, ``curves.csv``, ``curves.png`` and ``manifest.json`` in ``out``
+    (each written atomically), and the table and z scores on stdout."""
+    write_csv(out / "table.csv", TABLE_COLUMNS, table)
+    write_csv(out / "z.csv", Z_COLUMNS, zrows)
+    write_csv(out / "curves.csv", ["arm", "trainer", "seed", "step", "deviation", "voltage", "crashed"], curve_rows)
+    plot_curves(results, out / "curves.png")
     atomic_write_text(out / "manifest.json", json.dumps(manifest, indent=2, default=float) + "\n")
-    log(f"wrote {out}/table.csv, z.csv, curves.csv, curves.png, manifest.json")
+    _log(f"wrote {out}/table.csv, z.csv, curves.csv, curves.png, manifest.json")
     for row in table:
-        log("  " + ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()))
+        _log("  " + ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()))
     for row in zrows:
-        log("  " + ", ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()))
+        _log("  " + ", ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()))
+
+
+def main(argv=None) -> dict:
+    """Parse, train (or take the stored runs), tabulate, write the outputs; returns the table,
+    the z scores and the manifest."""
+    args = parse_args(argv)
+    params = {a: arm_params(a) for a in args.arms}  # validates the arm names before any training
+    config = ppo_config(args)
+    if "sb3" in args.trainers:
+        _require_sb3(args.torch_threads)
+    out = Path(args.out)
+    results = train(args, params, config, out / "runs")
+    table, zrows, curve_rows = tabulate(results)
+    manifest = build_manifest(args, argv, config, results)
+    write_outputs(out, results, table, zrows, curve_rows, manifest)
     return {"table": table, "z": zrows, "manifest": manifest}
 
 
