@@ -216,6 +216,26 @@ def test_runs_at_once_default_comes_from_parallel(tmp_path, monkeypatch, sweep_t
     assert meta["hash_parts"]["layout"]["runs_at_once"] == 2  # 4 runs as 2 groups of 2
 
 
+@pytest.mark.slow
+def test_a_resume_at_a_group_boundary_starts_the_next_group_fresh(tmp_path, sweep_toml):
+    """Stopped right after group 0 ended (4 runs as 2 groups of 2, 3 chunks each), the resume
+    trains group 1 from its own initial state (it once continued from group 0's): the numbers of
+    the uninterrupted grouped run, bit for bit."""
+    import jax
+
+    from aero_jax.sweep import runner
+
+    spec = sweep_config.build(str(sweep_toml.write(tmp_path, **SMOKE)))
+    for name in ("full", "stopped"):
+        runner.prepare_out_dir(tmp_path / name, resume=False, force=False)
+    full = runner.run_sweep(spec, tmp_path / "full", max_parallel=2)
+    assert runner.run_sweep(spec, tmp_path / "stopped", max_parallel=2, stop_after_chunks=3) is None
+    resumed = runner.run_sweep(spec, tmp_path / "stopped", max_parallel=2, resume=True)
+    for a, b in zip(jax.tree.leaves((full.metrics, full.final_params)),
+                    jax.tree.leaves((resumed.metrics, resumed.final_params))):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_a_finished_sweep_is_named_as_such(tmp_path):
     """The committed results/ablations/ is a finished sweep: the refusal says so and how on."""
     from aero_jax.sweep import runner

@@ -423,7 +423,9 @@ def _restore_or_init(sweep: ResolvedSweep, p: Plan, inputs: _Inputs, ckpt: Check
         else:
             print(f"[{sweep.name}] resuming at group {meta['group'] + 1}/{p.n_groups}, iteration "
                   f"{meta['chunk'] * p.n_chunk}/{p.n_iterations}", file=sys.stderr)
-    return _Progress(meta["group"], meta["chunk"], tree["metrics"], tree["final_params"], tree["state"])
+    # At a group boundary (chunk 0) the saved state is the previous group's: the next group starts fresh.
+    state = tree["state"] if meta["chunk"] > 0 else None
+    return _Progress(meta["group"], meta["chunk"], tree["metrics"], tree["final_params"], state)
 
 
 def _train_group(sweep: ResolvedSweep, p: Plan, inputs: _Inputs, mesh, g: int, done: _Progress, ckpt: Checkpointer,
