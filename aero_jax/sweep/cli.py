@@ -144,7 +144,7 @@ def _start(args) -> int | None:
     from aero_jax.sweep import spec as sweep_config  # imports JAX; the backends start later, at the first array
 
     devices = args.host_devices
-    runs = sweep_config.planned_runs(args.sweep, args.arms.split(",") if args.arms else None, args.seeds)
+    runs = sweep_config.planned_runs(args.sweep, args.arms.split(",") if args.arms is not None else None, args.seeds)
     if devices is None and runs:
         # Each process's share of the runs (all of them on one process).
         processes = parallel.expected_process_count(setup)
@@ -203,7 +203,7 @@ def _train(args, session: _Session) -> int:
     from aero_jax.sweep.lock import OutputLock, describe
 
     main_process = parallel.is_main_process()
-    sweep = sweep_config.build(args.sweep, arms=args.arms.split(",") if args.arms else None, seeds=args.seeds,
+    sweep = sweep_config.build(args.sweep, arms=args.arms.split(",") if args.arms is not None else None, seeds=args.seeds,
                                steps=args.steps, sets=args.set, plant_file=args.plant)
     out = session.out = args.out or DEFAULT_RESULTS / sweep.name
     if out.exists() and not out.is_dir():

@@ -176,7 +176,10 @@ class SweepSpec:
                steps: int | None = None) -> "SweepSpec":
         """The command line's ``--arms``, ``--seeds``, ``--steps`` applied."""
         spec = self
-        if arms:
+        if arms is not None:
+            if not arms or any(not a.strip() for a in arms):
+                raise ConfigError(f"--arms {','.join(arms)!r}: give one or more arm names, separated by commas; "
+                                  f"valid arms in {self.path}: {', '.join(self.arm_names)}")
             unknown = [a for a in arms if a not in self.arm_names]
             if unknown:
                 raise ConfigError(f"--arms: unknown arm(s) {', '.join(unknown)}; valid arms in "
@@ -249,16 +252,8 @@ def planned_runs(name_or_path: str, arms: list[str] | None = None, seeds: int | 
         return None
 
 
-def load(name_or_path: str) -> SweepSpec:
-    """Parse a sweep file and check its structure (tables, keys, types, presets, references);
-    the values are checked when it is resolved (:func:`build`, :meth:`SweepSpec.resolve`)."""
-    path = resolve(name_or_path)
-    raw = read_toml(path)
-    packaged = Path(str(path)).resolve().parent == Path(str(sweep_dir())).resolve()
-    where = f"sweeps/{path.name}" if packaged else str(path)
-    for key in raw:
-        if key not in _TOP_KEYS:
-            raise ConfigError(f"{where}: unknown table [{key}]; valid tables: {', '.join(sorted(_TOP_KEYS))}")
+def _sweep_table(raw: dict, where: str) -> dict:
+    """The checked ``[sweep]`` table."""
     sweep = raw.get("sweep", {})
     if not isinstance(sweep, dict):
         raise ConfigError(f"{where}: [sweep] must be a table")
@@ -269,42 +264,60 @@ def load(name_or_path: str) -> SweepSpec:
     if not 0 <= sweep.get("seed_offset", 0) <= SEED_OFFSET_MAX:
         raise ConfigError(f"{where}: [sweep] seed_offset = {sweep['seed_offset']} is outside its valid range "
                           f"[0, {SEED_OFFSET_MAX}] (PRNGKey takes seeds modulo 2^32)")
+    return sweep
+
+
+def _arm(name: str, table, where: str, presets: list[str]) -> ArmSpec:
+    """One checked ``[arms.NAME]`` table."""
+    w = f"{where}: arms.{name}"
+    if not name.strip() or "," in name:
+        raise ConfigError(f"{w!r}: an arm's name must be non-empty and without commas (--arms a,b selects by it)")
+    if not isinstance(table, dict):
+        raise ConfigError(f"{w}: must be a table with keys {', '.join(sorted(_ARM_KEYS))}")
+    _check_keys(w, table, _ARM_KEYS)
+    if "preset" not in table:
+        raise ConfigError(f"{w}: missing key 'preset'; valid presets: {', '.join(presets)}")
+    if table["preset"] not in presets:
+        raise ConfigError(f"{w}: preset {table['preset']!r} unknown; valid presets: {', '.join(presets)}")
+    arm_ppo = dict(table.get("ppo", {}))
+    for key in arm_ppo:
+        if key in ppo_lib.STATIC_FIELDS:
+            raise ConfigError(f"{w}.ppo: {key} is a static PPO field (it sets shapes or loop lengths, the "
+                              f"same for every run of one program); set it in [ppo] or run the arm as its "
+                              f"own sweep; an arm may set: {', '.join(ppo_lib.TRACED_FIELDS)}")
+        if key not in ppo_lib.TRACED_FIELDS:
+            raise ConfigError(f"{w}.ppo: unknown PPO field {key!r}; an arm may set: "
+                              f"{', '.join(ppo_lib.TRACED_FIELDS)}")
+    return ArmSpec(name=name, preset=table["preset"], overrides=dict(table.get("overrides", {})),
+                   reference=table.get("reference"), label=table.get("label", name), ppo=arm_ppo)
+
+
+def _arms(raw: dict, where: str) -> tuple[ArmSpec, ...]:
+    """The checked arms, each reference an arm of the sweep."""
     arms_raw = raw.get("arms")
     if not isinstance(arms_raw, dict) or not arms_raw:
         raise ConfigError(f"{where}: needs at least one [arms.NAME] table")
     presets = env_lib.preset_names()
-    arms = []
-    for name, table in arms_raw.items():
-        w = f"{where}: arms.{name}"
-        if not isinstance(table, dict):
-            raise ConfigError(f"{w}: must be a table with keys {', '.join(sorted(_ARM_KEYS))}")
-        _check_keys(w, table, _ARM_KEYS)
-        if "preset" not in table:
-            raise ConfigError(f"{w}: missing key 'preset'; valid presets: {', '.join(presets)}")
-        if table["preset"] not in presets:
-            raise ConfigError(f"{w}: preset {table['preset']!r} unknown; valid presets: {', '.join(presets)}")
-        arm_ppo = dict(table.get("ppo", {}))
-        for key in arm_ppo:
-            if key in ppo_lib.STATIC_FIELDS:
-                raise ConfigError(f"{w}.ppo: {key} is a static PPO field (it sets shapes or loop lengths, the "
-                                  f"same for every run of one program); set it in [ppo] or run the arm as its "
-                                  f"own sweep; an arm may set: {', '.join(ppo_lib.TRACED_FIELDS)}")
-            if key not in ppo_lib.TRACED_FIELDS:
-                raise ConfigError(f"{w}.ppo: unknown PPO field {key!r}; an arm may set: "
-                                  f"{', '.join(ppo_lib.TRACED_FIELDS)}")
-        arms.append(ArmSpec(name=name, preset=table["preset"], overrides=dict(table.get("overrides", {})),
-                            reference=table.get("reference"), label=table.get("label", name), ppo=arm_ppo))
+    arms = tuple(_arm(name, table, where, presets) for name, table in arms_raw.items())
     names = [a.name for a in arms]
     for a in arms:
         if a.reference is not None and a.reference not in names:
             raise ConfigError(f"{where}: arms.{a.name}: reference {a.reference!r} is not an arm of "
                               f"this sweep; valid arms: {', '.join(names)}")
+    return arms
+
+
+def _ppo_table(raw: dict, where: str) -> dict:
     ppo_overrides = raw.get("ppo", {})
     if not isinstance(ppo_overrides, dict):
         raise ConfigError(f"{where}: [ppo] must be a table")
     for key in ("total_timesteps", "eval_freq"):
         if key in ppo_overrides:
             raise ConfigError(f"{where}: [ppo] {key}: set it in [sweep] (it is the sweep's budget)")
+    return ppo_overrides
+
+
+def _reference_rows(raw: dict, where: str) -> tuple[dict, ...]:
     rows = raw.get("reference_rows", [])
     if not isinstance(rows, list) or not all(isinstance(r, dict) for r in rows):
         raise ConfigError(f"{where}: reference_rows must be an array of tables ([[reference_rows]])")
@@ -312,14 +325,27 @@ def load(name_or_path: str) -> SweepSpec:
         _check_keys(f"{where}: reference_rows[{i}]", row, _REFERENCE_ROW_KEYS)
         if "arm" not in row:
             raise ConfigError(f"{where}: reference_rows[{i}]: missing key 'arm' (the row's name)")
-    spec = SweepSpec(
-        name=path.name[:-5] if path.name.endswith(".toml") else path.name, path=where, arms=tuple(arms),
+    return tuple(rows)
+
+
+def load(name_or_path: str) -> SweepSpec:
+    """Parse a sweep file and check its structure (tables, keys, types, presets, references);
+    the values are checked when it is resolved (:func:`build`, :meth:`SweepSpec.resolve`)."""
+    path = resolve(name_or_path)
+    raw = read_toml(path)
+    packaged = Path(str(path)).resolve().parent == Path(str(sweep_dir())).resolve()
+    where = f"sweeps/{path.name}" if packaged else str(path)
+    for key in raw:
+        if key not in _TOP_KEYS:
+            raise ConfigError(f"{where}: unknown table [{key}]; valid tables: {', '.join(sorted(_TOP_KEYS))}")
+    sweep = _sweep_table(raw, where)
+    return SweepSpec(
+        name=path.name[:-5] if path.name.endswith(".toml") else path.name, path=where, arms=_arms(raw, where),
         seeds=sweep.get("seeds", DEFAULT_SEEDS), total_timesteps=sweep.get("total_timesteps", 1_000_000),
         eval_freq=sweep.get("eval_freq", 10_000), chunk_iterations=sweep.get("chunk_iterations", 10),
-        seed_offset=sweep.get("seed_offset", 0), ppo_overrides=ppo_overrides,
-        description=sweep.get("description", ""), reference_rows=tuple(rows),
+        seed_offset=sweep.get("seed_offset", 0), ppo_overrides=_ppo_table(raw, where),
+        description=sweep.get("description", ""), reference_rows=_reference_rows(raw, where),
     )
-    return spec
 
 
 def build(name_or_path: str, arms: list[str] | None = None, seeds: int | None = None, steps: int | None = None,

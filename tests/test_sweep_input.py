@@ -1,0 +1,64 @@
+"""What the resolved sweep refuses or records before anything compiles: empty arm names, and the
+settings outside the sweep file that change the numbers (preset contents, JAX's PRNG, x64, XLA
+flags), which the configuration hash must cover so that a resume under other ones is refused."""
+
+from __future__ import annotations
+
+import pytest
+
+from aero_jax.config import ConfigError
+from aero_jax.sweep import cli
+from aero_jax.sweep import spec as sweep_spec
+
+
+@pytest.mark.parametrize("arms", ["", ",", "a,", " "])
+def test_empty_arm_names_are_refused(arms, tmp_path, sweep_toml, capsys):
+    path = sweep_toml.write(tmp_path)
+    assert cli.main([str(path), "--arms", arms, "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert "--arms" in err and "valid arms" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("name", ['""', '"a,b"'])
+def test_an_arm_named_empty_or_with_a_comma_is_refused(name, tmp_path, sweep_toml):
+    path = sweep_toml.write(tmp_path, arms=f'\n[arms.{name}]\npreset = "baseline"\n')
+    with pytest.raises(ConfigError, match="non-empty and without commas"):
+        sweep_spec.load(str(path))
+
+
+def test_the_hash_covers_the_presets_contents_not_only_their_names(tmp_path, sweep_toml, monkeypatch):
+    from aero_jax import config
+    from aero_jax.task import env as env_lib
+
+    path = sweep_toml.write(tmp_path, arms="penalty")
+    before = sweep_spec.build(str(path))
+    presets = {k: dict(v) for k, v in config.load_presets().items()}
+    presets["new_setting+action_penalty"]["action_penalty"] = 0.5
+    monkeypatch.setattr(env_lib, "load_presets", lambda: presets)  # as AERO_JAX_CONFIGS or an edited file would
+    after = sweep_spec.build(str(path))
+    assert before.config_hash() != after.config_hash()
+    assert before.hash_parts["env"]["new_setting+action_penalty"]["action_penalty"] != \
+        after.hash_parts["env"]["new_setting+action_penalty"]["action_penalty"]
+
+
+@pytest.mark.parametrize("setting, value", [("jax_threefry_partitionable", False), ("jax_default_prng_impl", "rbg")])
+def test_the_hash_covers_jax_prng_settings(setting, value, tmp_path, sweep_toml):
+    import jax
+
+    path = sweep_toml.write(tmp_path)
+    before = sweep_spec.build(str(path)).config_hash()
+    old = getattr(jax.config, setting)
+    jax.config.update(setting, value)
+    try:
+        assert sweep_spec.build(str(path)).config_hash() != before
+    finally:
+        jax.config.update(setting, old)
+
+
+def test_the_hash_covers_xla_flags_but_not_the_device_count(tmp_path, sweep_toml, monkeypatch):
+    path = sweep_toml.write(tmp_path)
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=4")
+    before = sweep_spec.build(str(path)).config_hash()  # the layout records the device count
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=4 --xla_cpu_max_isa=SSE4_2")
+    assert sweep_spec.build(str(path)).config_hash() != before
