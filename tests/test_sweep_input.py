@@ -20,11 +20,16 @@ def test_empty_arm_names_are_refused(arms, tmp_path, sweep_toml, capsys):
     assert not (tmp_path / "out").exists()
 
 
-@pytest.mark.parametrize("name", ['""', '"a,b"'])
-def test_an_arm_named_empty_or_with_a_comma_is_refused(name, tmp_path, sweep_toml):
-    path = sweep_toml.write(tmp_path, arms=f'\n[arms.{name}]\npreset = "baseline"\n')
-    with pytest.raises(ConfigError, match="non-empty and without commas"):
+def test_an_arm_named_empty_is_refused(tmp_path, sweep_toml):
+    path = sweep_toml.write(tmp_path, arms='\n[arms.""]\npreset = "baseline"\n')
+    with pytest.raises(ConfigError, match="must not be empty"):
         sweep_spec.load(str(path))
+
+
+def test_an_arm_whose_name_has_commas_can_be_selected(tmp_path, sweep_toml):
+    path = sweep_toml.write(tmp_path, arms='\n[arms."a|x,y"]\npreset = "baseline"\n[arms.b]\npreset = "baseline"\n')
+    assert sweep_spec.load(str(path)).select(arms="a|x,y".split(",")).arm_names == ["a|x,y"]
+    assert sweep_spec.load(str(path)).select(arms=["b"]).arm_names == ["b"]
 
 
 def test_the_hash_covers_the_presets_contents_not_only_their_names(tmp_path, sweep_toml, monkeypatch):

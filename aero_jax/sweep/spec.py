@@ -180,6 +180,8 @@ class SweepSpec:
             if not arms or any(not a.strip() for a in arms):
                 raise ConfigError(f"--arms {','.join(arms)!r}: give one or more arm names, separated by commas; "
                                   f"valid arms in {self.path}: {', '.join(self.arm_names)}")
+            if ",".join(arms) in self.arm_names:  # one arm whose name has commas (--arms "a|b,c")
+                arms = [",".join(arms)]
             unknown = [a for a in arms if a not in self.arm_names]
             if unknown:
                 raise ConfigError(f"--arms: unknown arm(s) {', '.join(unknown)}; valid arms in "
@@ -270,8 +272,8 @@ def _sweep_table(raw: dict, where: str) -> dict:
 def _arm(name: str, table, where: str, presets: list[str]) -> ArmSpec:
     """One checked ``[arms.NAME]`` table."""
     w = f"{where}: arms.{name}"
-    if not name.strip() or "," in name:
-        raise ConfigError(f"{w!r}: an arm's name must be non-empty and without commas (--arms a,b selects by it)")
+    if not name.strip():
+        raise ConfigError(f"{where}: arms.{name!r}: an arm's name must not be empty")
     if not isinstance(table, dict):
         raise ConfigError(f"{w}: must be a table with keys {', '.join(sorted(_ARM_KEYS))}")
     _check_keys(w, table, _ARM_KEYS)
