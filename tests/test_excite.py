@@ -8,22 +8,14 @@ import numpy as np
 import pytest
 
 from aero_jax.hardware.backend import HardwareFault
-from aero_jax.hardware.excite import ExciteConfig, finished_segments, run_excite, segment_signals
+from aero_jax.hardware.cli import main
+from aero_jax.hardware.excite import ExciteConfig, finished_segments, segment_signals
 from aero_jax.hardware.logs import read_events, read_transitions
-from aero_jax.hardware.realtime import FakeClock
 from aero_jax.hardware.safety import SafetyConfig
-from aero_jax.hardware.sim import Faults, SimBackend, SimConfig
-from aero_jax.task import env as env_lib
+from aero_jax.hardware.sim import Faults, SimConfig
 
-PLANT = env_lib.make_params("baseline").plant
 SAFETY = SafetyConfig(max_voltage=24.0, pitch_limit=math.radians(55.0))
-
-
-def _run(out, cfg, faults=None, safety=SAFETY, mismatch=None):
-    clock = FakeClock()
-    backend = SimBackend(PLANT, clock, SimConfig(mismatch=mismatch or {}, faults=faults or Faults()))
-    summary = run_excite(backend, clock, safety, out, cfg, PLANT, {"name": "sim", "latency_s": 0.02})
-    return summary, backend
+"""The excitation's limits (the ``twin.excite`` default): 24 V, 55 deg."""
 
 
 def test_signals_stay_in_range_and_are_deterministic():
@@ -36,9 +28,9 @@ def test_signals_stay_in_range_and_are_deterministic():
         assert all(np.array_equal(a, b) for a, b in zip((ref, prbs, release), again))
 
 
-def test_excite_logs_every_period_and_stops_safely(tmp_path):
+def test_excite_logs_every_period_and_stops_safely(tmp_path, twin):
     cfg = ExciteConfig(seconds=40.0)  # two segments
-    summary, backend = _run(tmp_path, cfg, mismatch={"thrust_scale": 0.8, "Dm": 1.3})
+    summary, backend = twin.excite(tmp_path, cfg, SimConfig(mismatch={"thrust_scale": 0.8, "Dm": 1.3}))
     assert summary["complete"] and summary["aborted"] == []
     log = read_transitions(tmp_path / "transitions.csv")
     phases = log["phase"]
@@ -53,26 +45,26 @@ def test_excite_logs_every_period_and_stops_safely(tmp_path):
     assert events.count("segment_done") == 2 and "stopped" in events
 
 
-def test_restart_after_a_fault_keeps_the_log_and_continues(tmp_path):
+def test_restart_after_a_fault_keeps_the_log_and_continues(tmp_path, twin):
     cfg = ExciteConfig(seconds=60.0)  # three segments
     with pytest.raises(HardwareFault):
-        _run(tmp_path, cfg, faults=Faults(drop_read_at=450))  # inside segment 1
+        twin.excite(tmp_path, cfg, SimConfig(faults=Faults(drop_read_at=450)))  # inside segment 1
     first = (tmp_path / "transitions.csv").read_bytes()
     assert finished_segments(tmp_path / "events.jsonl") == {0}
-    summary, backend = _run(tmp_path, cfg)
+    summary, backend = twin.excite(tmp_path, cfg)
     assert summary["complete"] and summary["done_now"] == 2
     assert (tmp_path / "transitions.csv").read_bytes().startswith(first)  # nothing logged was lost
     assert finished_segments(tmp_path / "events.jsonl") == {0, 1, 2}
-    again, _ = _run(tmp_path, cfg)  # complete: nothing more to do
+    again, _ = twin.excite(tmp_path, cfg)  # complete: nothing more to do
     assert again["done_now"] == 0
     with pytest.raises(ValueError, match="another plan"):
-        _run(tmp_path, ExciteConfig(seconds=60.0, prbs_v=1.0))
+        twin.excite(tmp_path, ExciteConfig(seconds=60.0, prbs_v=1.0))
 
 
-def test_safety_limit_aborts_the_segment_at_zero_volts(tmp_path):
+def test_safety_limit_aborts_the_segment_at_zero_volts(tmp_path, twin):
     safety = SafetyConfig(max_voltage=24.0, pitch_limit=math.radians(20.0))
     cfg = ExciteConfig(seconds=20.0, ops_deg=(35.0,))
-    summary, backend = _run(tmp_path, cfg, safety=safety)
+    summary, backend = twin.excite(tmp_path, cfg, safety=safety)
     assert summary["aborted"] == [0]
     log = read_transitions(tmp_path / "transitions.csv")
     i = log["safety_stop"].index("1")
@@ -81,8 +73,6 @@ def test_safety_limit_aborts_the_segment_at_zero_volts(tmp_path):
 
 
 def test_cli_excite_runs_and_rejects_bad_input(tmp_path, capsys):
-    from aero_jax.hardware.cli import main
-
     out = tmp_path / "run"
     assert main(["excite", "--backend", "sim", "--no-realtime", "--out", str(out), "--seconds", "20",
                  "--log-level", "WARNING"]) == 0

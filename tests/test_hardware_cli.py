@@ -11,11 +11,10 @@ import json
 import sys
 from pathlib import Path
 
-import jax
 import numpy as np
 import pytest
 
-from aero_jax.learner import networks, ppo
+from aero_jax.learner import ppo
 from aero_jax.hardware import train as train_mod
 from aero_jax.hardware.cli import main
 from aero_jax.hardware.logs import read_events
@@ -34,18 +33,6 @@ def _usage_error(capsys, argv, *words):
     for w in words:
         assert w in err, (w, err)
     return err
-
-
-@pytest.fixture(scope="module")
-def sweep_dir(tmp_path_factory):
-    """A sweep output with one arm and two seeds of random policies."""
-    shapes = jax.eval_shape(lambda k: networks.init_policy(k, (64, 64)), jax.random.PRNGKey(0))
-    rng = np.random.default_rng(0)
-    stacked = jax.tree.map(lambda s: rng.normal(0, 0.1, (1, 2, *s.shape)).astype(np.float32), shapes)
-    out = tmp_path_factory.mktemp("sweep") / "sweep"
-    policy_files.save_policies(out, stacked, ["baseline"], {"baseline": {"preset": "baseline"}},
-                             n_seeds=2, hidden=(64, 64))
-    return out
 
 
 @pytest.fixture()
@@ -92,11 +79,11 @@ def test_corrupt_policies_json(capsys, tmp_path):
     assert not out.exists()
 
 
-def test_unknown_arm_and_seed(capsys, tmp_path, sweep_dir):
+def test_unknown_arm_and_seed(capsys, tmp_path, random_policy_sweep):
     out = tmp_path / "ev"
-    _usage_error(capsys, ["eval", *SIM, "--policy", str(sweep_dir), "--arm", "nope", "--out", str(out)],
+    _usage_error(capsys, ["eval", *SIM, "--policy", str(random_policy_sweep), "--arm", "nope", "--out", str(out)],
                  "'nope'", "baseline")
-    _usage_error(capsys, ["eval", *SIM, "--policy", str(sweep_dir), "--arm", "baseline", "--seed", "5",
+    _usage_error(capsys, ["eval", *SIM, "--policy", str(random_policy_sweep), "--arm", "baseline", "--seed", "5",
                           "--out", str(out)], "seed", "0..1")
     assert not out.exists()
 
@@ -138,11 +125,11 @@ def test_existing_checkpoint_without_resume_writes_nothing(capsys, hardware_run)
 
 @pytest.mark.parametrize("fault, error", [("slip@25", "ImplausibleReading"), ("amp@25", "AmplifierFault"),
                                           ("drop@25", "SensorReadError"), ("logfail@25", "OSError")])
-def test_fault_rehearsal_on_the_twin(capsys, tmp_path, sweep_dir, fault, error):
+def test_fault_rehearsal_on_the_twin(capsys, tmp_path, random_policy_sweep, fault, error):
     """``eval --fault`` on the twin: the run stops safely in the settling phase (exit 1, one
     line), and the event log (where it could be written) says why."""
     out = tmp_path / "ev"
-    rc = main(["eval", *SIM, "--policy", str(sweep_dir), "--arm", "baseline", "--out", str(out),
+    rc = main(["eval", *SIM, "--policy", str(random_policy_sweep), "--arm", "baseline", "--out", str(out),
                "--fault", fault])
     assert rc == 1
     err = capsys.readouterr().err.strip()

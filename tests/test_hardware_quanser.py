@@ -110,14 +110,6 @@ def make_fake_hil(counts=(0,), reload_ok=True, fail_read_at=None, amp_fault_at=N
     return mod
 
 
-class Events:
-    def __init__(self):
-        self.log = []
-
-    def __call__(self, event, level=None, **fields):
-        self.log.append((event, fields))
-
-
 def names(log):
     return [n for n, _ in log]
 
@@ -158,8 +150,7 @@ def test_pitch_sign():
     assert be.read().pitch == pytest.approx(2 * math.pi * 40 / 2880)
 
 
-def _session(hil, n_periods, error=None):
-    events = Events()
+def _session(events, hil, n_periods, error=None):
     be = QuanserBackend(hil_module=hil)
     device = Device(be, FakeClock(), SafetyConfig(max_voltage=18.0, stuck_steps=0), None, events)
     with pytest.raises(error) if error else _nullcontext():
@@ -193,9 +184,9 @@ def _check_shutdown(log):
 
 
 @pytest.mark.parametrize("how", ["normal", "ctrl-c"])
-def test_shutdown_order_and_voltage_limit(how):
+def test_shutdown_order_and_voltage_limit(how, twin):
     hil = make_fake_hil(counts=tuple(range(0, 100, 3)))
-    events = _session(hil, 5, KeyboardInterrupt if how == "ctrl-c" else None)
+    events = _session(twin.events(), hil, 5, KeyboardInterrupt if how == "ctrl-c" else None)
     _check_shutdown(hil.log)
     driven = [args[1][0] for name, args in hil.log if name == "write_analog"]
     assert max(abs(v) for v in driven) == 18.0, "clamped to the user limit"
@@ -205,16 +196,16 @@ def test_shutdown_order_and_voltage_limit(how):
     assert steps == ["0 V written", "amplifier disabled", "device closed"]
 
 
-def test_failed_read_stops_safely():
+def test_failed_read_stops_safely(twin):
     hil = make_fake_hil(counts=tuple(range(50)), fail_read_at=4)
-    events = _session(hil, 10, SensorReadError)
+    events = _session(twin.events(), hil, 10, SensorReadError)
     _check_shutdown(hil.log)
     assert any("SensorReadError" in f.get("reason", "") for e, f in events.log if e == "safe_stop")
 
 
-def test_watchdog_expiry_stops_safely():
+def test_watchdog_expiry_stops_safely(twin):
     hil = make_fake_hil(counts=tuple(range(50)), reload_ok=False)
-    _session(hil, 3, WatchdogExpired)
+    _session(twin.events(), hil, 3, WatchdogExpired)
     _check_shutdown(hil.log)
 
 
@@ -289,9 +280,9 @@ def test_disable_turns_the_amplifier_off_even_when_the_analog_write_fails():
     assert n.index("write_digital") < n.index("write_analog_failed") < n.index("watchdog_stop")
 
 
-def test_unplugged_card_mid_run_still_disables_and_closes():
+def test_unplugged_card_mid_run_still_disables_and_closes(twin):
     hil = make_fake_hil(counts=tuple(range(0, 60, 2)))
-    events = Events()
+    events = twin.events()
     be = QuanserBackend(hil_module=hil)
     device = Device(be, FakeClock(), SafetyConfig(stuck_steps=0), None, events)
     with pytest.raises(KeyboardInterrupt):
@@ -308,9 +299,9 @@ def test_unplugged_card_mid_run_still_disables_and_closes():
     assert failed == ["0 V written", "amplifier disabled"] and ok == ["device closed"]
 
 
-def test_amplifier_fault_is_read_back_and_stops_the_run():
+def test_amplifier_fault_is_read_back_and_stops_the_run(twin):
     hil = make_fake_hil(counts=tuple(range(50)), amp_fault_at=4)
-    events = _session(hil, 10, AmplifierFault)
+    events = _session(twin.events(), hil, 10, AmplifierFault)
     _check_shutdown(hil.log)
     assert any("AmplifierFault" in f.get("reason", "") for e, f in events.log if e == "safe_stop")
 

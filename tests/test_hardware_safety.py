@@ -125,25 +125,17 @@ def test_exception_in_the_loop(tmp_path):
 # --------------------------------------------------------------------------------------
 
 
-class Events:
-    def __init__(self):
-        self.log = []
-
-    def __call__(self, event, level=None, **fields):
-        self.log.append((event, fields))
-
-
-def _env(safety, preset="new_setting+action_penalty"):
+def _env(twin, safety, preset="new_setting+action_penalty"):
     clock = FakeClock()
     ep = env_lib.make_params(preset)
     sim = SimBackend(ep.plant, clock, SimConfig.ideal(watchdog_timeout=0))
-    events = Events()
+    events = twin.events()
     device = Device(sim, clock, safety, None, events)
     return sim, device, HostEnv(device, ep, seed=0), events
 
 
-def test_voltage_clamped_to_user_limit_and_nan_gives_zero():
-    sim, device, env, _ = _env(SafetyConfig(max_voltage=10.0, pitch_limit=math.radians(80)))
+def test_voltage_clamped_to_user_limit_and_nan_gives_zero(twin):
+    sim, device, env, _ = _env(twin, SafetyConfig(max_voltage=10.0, pitch_limit=math.radians(80)))
     with device:
         env.start_episode(settle=None)
         assert env.step(np.float32(1.0)).voltage == pytest.approx(10.0)  # 24 V asked
@@ -155,8 +147,8 @@ def test_voltage_clamped_to_user_limit_and_nan_gives_zero():
 
 
 @pytest.mark.parametrize("mode", ["terminate", "truncate"])
-def test_pitch_limit_stops_motors_at_once_and_ends_the_episode(mode):
-    sim, device, env, events = _env(SafetyConfig(pitch_limit=math.radians(45.0), stop_mode=mode))
+def test_pitch_limit_stops_motors_at_once_and_ends_the_episode(mode, twin):
+    sim, device, env, events = _env(twin, SafetyConfig(pitch_limit=math.radians(45.0), stop_mode=mode))
     with device:
         env.start_episode(settle=None)
         for t in range(200):
@@ -180,14 +172,14 @@ def test_pitch_limit_stops_motors_at_once_and_ends_the_episode(mode):
         assert obs.shape == (3,)
 
 
-def test_device_exit_on_open_failure_still_closes():
+def test_device_exit_on_open_failure_still_closes(twin):
     class FailingOpen(SimBackend):
         def enable(self):
             raise bk.SensorReadError("amplifier fault at start-up")
 
     clock = FakeClock()
     sim = FailingOpen(env_lib.make_params("baseline").plant, clock, SimConfig())
-    events = Events()
+    events = twin.events()
     with pytest.raises(bk.SensorReadError):
         with Device(sim, clock, SafetyConfig(), None, events):
             pass

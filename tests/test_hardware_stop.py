@@ -32,22 +32,9 @@ from aero_jax.hardware.safety import PlausibilityCheck, SafetyConfig, safe_stop
 from aero_jax.hardware.sim import Faults, SimBackend, SimConfig, parse_fault
 from aero_jax.store import checkpointer
 
-SPEC = {"preset": "new_setting+action_penalty", "overrides": {}}
 TINY = ppo.PPOConfig(n_steps=64, batch_size=16, n_epochs=2, eval_freq=100_000)
-PLANT = env_lib.make_params(SPEC["preset"]).plant
+PLANT = env_lib.make_params("new_setting+action_penalty").plant
 STEPS = ["0 V written", "amplifier disabled", "device closed"]
-
-
-class Events:
-    """An event sink that records, and raises ``fail_with`` for the events in ``fail_on``."""
-
-    def __init__(self, fail_on=(), fail_with=None):
-        self.log, self.fail_on, self.fail_with = [], set(fail_on), fail_with
-
-    def __call__(self, event, level=None, **fields):
-        if self.fail_with is not None and (event in self.fail_on or "*" in self.fail_on):
-            raise self.fail_with
-        self.log.append((event, fields))
 
 
 def _device(sim, events, **safety):
@@ -70,11 +57,11 @@ def _drive(device, volts=24.0, n=5):
 # --------------------------------------------------------------------------------------
 
 
-def test_failing_event_log_cannot_skip_the_stop():
+def test_failing_event_log_cannot_skip_the_stop(twin):
     """ENOSPC on every event write (the disk is full): the motors still get 0 V, the amplifier
     goes off and the device closes; the error that ended the run is the one that surfaces."""
-    sim = SimBackend(PLANT, FakeClock(), SimConfig(seed=1))
-    events = Events()
+    sim = twin.sim(seed=1)
+    events = twin.events()
     device = _device(sim, events)
     with pytest.raises(RuntimeError, match="boom"):
         with device:
@@ -86,7 +73,7 @@ def test_failing_event_log_cannot_skip_the_stop():
 
 
 @pytest.mark.parametrize("signame", ["SIGINT", "SIGTERM"])
-def test_second_signal_during_the_stop_is_ignored(signame):
+def test_second_signal_during_the_stop_is_ignored(signame, twin):
     """A second Ctrl-C (or a SIGTERM) arriving while the amplifier is being disabled: every
     step still runs, the signal is logged as ignored, and the handlers come back after."""
     sig = getattr(signal, signame)
@@ -103,7 +90,7 @@ def test_second_signal_during_the_stop_is_ignored(signame):
     old_term = signal.signal(signal.SIGTERM, term)
     try:
         sim = SignalOnDisable(PLANT, FakeClock(), SimConfig(seed=1))
-        events = Events()
+        events = twin.events()
         with pytest.raises(KeyboardInterrupt):
             with _device(sim, events) as device:
                 _drive(device)
@@ -118,7 +105,7 @@ def test_second_signal_during_the_stop_is_ignored(signame):
     assert ignored and ignored[0]["signals"] == [signame]
 
 
-def test_safe_stop_attempts_every_step_even_after_keyboard_interrupt():
+def test_safe_stop_attempts_every_step_even_after_keyboard_interrupt(twin):
     class Backend:
         name = "stub"
 
@@ -134,7 +121,7 @@ def test_safe_stop_attempts_every_step_even_after_keyboard_interrupt():
         def close(self):
             self.done.append("close")
 
-    be, events = Backend(), Events()
+    be, events = Backend(), twin.events()
     try:
         failed = safe_stop(be, events, "test")
     except KeyboardInterrupt:
@@ -145,11 +132,11 @@ def test_safe_stop_attempts_every_step_even_after_keyboard_interrupt():
     assert [e for e, _ in events.log][:2] == ["safe_stop", "shutdown_failed"]
 
 
-def test_a_device_that_stops_answering_is_a_fault_not_a_hang():
+def test_a_device_that_stops_answering_is_a_fault_not_a_hang(twin):
     """Every call hangs from read 8 on: the read times out (BackendTimeout), each shutdown step
     is attempted and times out in turn, and the host is free in well under a second."""
-    sim = SimBackend(PLANT, FakeClock(), SimConfig(seed=1, faults=Faults(hang_from=8, hang_s=30)))
-    events = Events()
+    sim = twin.sim(seed=1, faults=Faults(hang_from=8, hang_s=30))
+    events = twin.events()
     t0 = time.perf_counter()
     try:
         with pytest.raises(bk.BackendTimeout, match="read"):
@@ -167,11 +154,11 @@ def test_a_device_that_stops_answering_is_a_fault_not_a_hang():
     assert not sim.amp_enabled and not sim.is_open
 
 
-def test_ctrl_c_twice_while_every_call_hangs():
+def test_ctrl_c_twice_while_every_call_hangs(twin):
     """Ctrl-C while a read hangs, a second one during the (hung) shutdown: the sequence still
     attempts every step and returns; the interrupt surfaces once."""
-    sim = SimBackend(PLANT, FakeClock(), SimConfig(seed=1, faults=Faults(hang_from=3, hang_s=30)))
-    events = Events()
+    sim = twin.sim(seed=1, faults=Faults(hang_from=3, hang_s=30))
+    events = twin.events()
     pid = os.getpid()
     timers = [threading.Timer(0.1, os.kill, (pid, signal.SIGINT)),
               threading.Timer(0.4, os.kill, (pid, signal.SIGINT))]
@@ -195,12 +182,11 @@ def test_ctrl_c_twice_while_every_call_hangs():
 # --------------------------------------------------------------------------------------
 
 
-def test_encoder_slip_is_a_fault_that_ends_the_run(tmp_path):
+def test_encoder_slip_is_a_fault_that_ends_the_run(tmp_path, twin):
     """+60 deg for good at read 30: an ImplausibleReading ends the run (not "normal end")."""
-    sim = SimBackend(PLANT, FakeClock(), SimConfig(seed=3, faults=Faults(slip_at=30)))
+    sim = twin.sim(seed=3, faults=Faults(slip_at=30))
     zeros = train_mod._template(TINY)["params"]  # a policy that holds 0 V; no init compile
-    setup = train_mod.TrainSetup(out=tmp_path, steps=64, spec=SPEC, config=TINY, safety=SafetyConfig(),
-                                 init_params=zeros)
+    setup = twin.train_setup(tmp_path, 64, seed=0, init_params=zeros)
     with pytest.raises(bk.ImplausibleReading, match="jumped"):
         train_mod.train(sim, sim.clock, setup)
     _assert_safe(sim)
@@ -221,20 +207,20 @@ def test_plausibility_bounds():
         check.update(math.radians(130), 100.0)
 
 
-def test_no_false_alarm_under_full_bang_bang_drive():
+def test_no_false_alarm_under_full_bang_bang_drive(twin):
     """24 V bang-bang near the beam's resonance, a 30 % lighter beam, noise and quantisation:
     the fastest the twin moves stays inside the plausibility bound."""
-    sim = SimBackend(PLANT, FakeClock(), SimConfig(seed=2, mismatch={"Jp": 0.7, "Dp": 0.5}))
-    device = _device(sim, Events(), pitch_limit=math.radians(89))
+    sim = twin.sim(seed=2, mismatch={"Jp": 0.7, "Dp": 0.5})
+    device = _device(sim, twin.events(), pitch_limit=math.radians(89))
     with device:
         for k in range(400):
             device.period(24.0 if (k // 7) % 2 == 0 else -24.0)
     assert device.exit_reason == "normal end"
 
 
-def test_amplifier_trip_on_the_twin_is_read_back():
-    sim = SimBackend(PLANT, FakeClock(), SimConfig(seed=1, faults=Faults(amp_fault_at=6)))
-    events = Events()
+def test_amplifier_trip_on_the_twin_is_read_back(twin):
+    sim = twin.sim(seed=1, faults=Faults(amp_fault_at=6))
+    events = twin.events()
     with pytest.raises(bk.AmplifierFault):
         with _device(sim, events) as device:
             _drive(device, n=20)
@@ -273,15 +259,6 @@ def _fake_update(on_call=None):
     return update, calls
 
 
-def _setup(out, steps, resume=False, **kw):
-    return train_mod.TrainSetup(out=out, steps=steps, spec=SPEC, config=TINY, safety=SafetyConfig(),
-                                seed=1, resume=resume, **kw)
-
-
-def _sim(seed=7, faults=None):
-    return SimBackend(PLANT, FakeClock(), SimConfig(seed=seed, faults=faults or Faults()))
-
-
 def _metrics(out):
     return [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
 
@@ -291,21 +268,21 @@ def _train_steps(path):
         return [int(r["step"]) for r in csv.DictReader(fh) if r["phase"] == "train"]
 
 
-def test_ctrl_c_during_the_first_update_waits_for_it(tmp_path, monkeypatch):
+def test_ctrl_c_during_the_first_update_waits_for_it(tmp_path, monkeypatch, twin):
     """SIGINT while the update "compiles": the update finishes, the checkpoint and its metrics
     line are written, then the interrupt surfaces (the CLI turns it into exit 130)."""
     update, calls = _fake_update(lambda n: os.kill(os.getpid(), signal.SIGINT))
     monkeypatch.setattr(train_mod, "host_update", update)
-    sim = _sim()
+    sim = twin.sim()
     with pytest.raises(KeyboardInterrupt):
-        train_mod.train(sim, sim.clock, _setup(tmp_path, 128))
+        train_mod.train(sim, sim.clock, twin.train_setup(tmp_path, 128))
     assert calls == {"n": 1, "finished": 1}, "the jitted call was not torn down"
     assert checkpointer.Checkpointer(tmp_path / "checkpoints").latest()["iteration"] == 1
     assert [h["iteration"] for h in _metrics(tmp_path)] == [0]
     _assert_safe(sim)
 
 
-def test_ctrl_c_over_the_checkpoint_keeps_metrics_in_step(tmp_path, monkeypatch):
+def test_ctrl_c_over_the_checkpoint_keeps_metrics_in_step(tmp_path, monkeypatch, twin):
     update, _ = _fake_update()
     monkeypatch.setattr(train_mod, "host_update", update)
     real_save = checkpointer.Checkpointer.save
@@ -316,19 +293,19 @@ def test_ctrl_c_over_the_checkpoint_keeps_metrics_in_step(tmp_path, monkeypatch)
             os.kill(os.getpid(), signal.SIGINT)  # arrives while the save is held
 
     monkeypatch.setattr(checkpointer.Checkpointer, "save", save_then_ctrl_c)
-    sim = _sim()
+    sim = twin.sim()
     with pytest.raises(KeyboardInterrupt):
-        train_mod.train(sim, sim.clock, _setup(tmp_path, 256))
+        train_mod.train(sim, sim.clock, twin.train_setup(tmp_path, 256))
     latest = checkpointer.Checkpointer(tmp_path / "checkpoints").latest()
     assert latest["iteration"] == 2
     assert [h["iteration"] for h in _metrics(tmp_path)] == [0, 1], "metrics.jsonl agrees with the checkpoint"
 
 
-def test_abandoned_rollout_is_set_aside_on_resume(tmp_path, monkeypatch):
+def test_abandoned_rollout_is_set_aside_on_resume(tmp_path, monkeypatch, twin):
     """Interrupted 20 periods into rollout 2: after the resume transitions.csv holds each
     training step once (1..192), the lost attempt's rows (and its stop row) are in
     transitions.abandoned.csv, and a clean session ends in a ``stop`` row with 0 V."""
-    sim = _sim()
+    sim = twin.sim()
     update, _ = _fake_update(lambda n: setattr(sim, "_ctrl_c_at", sim.n_reads + 20))
     monkeypatch.setattr(train_mod, "host_update", update)
     real_read = sim.read
@@ -340,11 +317,11 @@ def test_abandoned_rollout_is_set_aside_on_resume(tmp_path, monkeypatch):
 
     sim.read = read
     with pytest.raises(KeyboardInterrupt):
-        train_mod.train(sim, sim.clock, _setup(tmp_path, 192))
+        train_mod.train(sim, sim.clock, twin.train_setup(tmp_path, 192))
     lost = _train_steps(tmp_path / "transitions.csv")
     assert lost[-1] > 64 and lost == list(range(1, len(lost) + 1))
-    sim2 = _sim()
-    train_mod.train(sim2, sim2.clock, _setup(tmp_path, 192, resume=True))
+    sim2 = twin.sim()
+    train_mod.train(sim2, sim2.clock, twin.train_setup(tmp_path, 192, resume=True))
     assert _train_steps(tmp_path / "transitions.csv") == list(range(1, 193))
     assert _train_steps(tmp_path / "transitions.abandoned.csv") == list(range(65, lost[-1] + 1))
     with open(tmp_path / "transitions.csv", newline="") as fh:
@@ -358,25 +335,25 @@ def test_abandoned_rollout_is_set_aside_on_resume(tmp_path, monkeypatch):
     moved = [e for e in events if e["event"] == "transitions_set_aside"]
     assert len(moved) == 1 and moved[0]["after_step"] == 64
     # a finished run resumed again moves nothing (its closing rows belong to it)
-    train_mod.train(_sim(), FakeClock(), _setup(tmp_path, 192, resume=True))
+    train_mod.train(twin.sim(), FakeClock(), twin.train_setup(tmp_path, 192, resume=True))
     assert _train_steps(tmp_path / "transitions.csv") == list(range(1, 193))
     assert [r["phase"] for r in csv.DictReader(open(tmp_path / "transitions.csv"))][-1] == "stop"
     assert [h["iteration"] for h in _metrics(tmp_path)] == [0, 1, 2]
 
 
-def test_full_disk_stops_the_run_safely(tmp_path):
+def test_full_disk_stops_the_run_safely(tmp_path, twin):
     """ENOSPC on both logs from transition row 40: the run stops with the error, the device is
     safe, and nothing hides the error."""
-    sim = _sim()
+    sim = twin.sim()
     with pytest.raises(OSError) as err:
-        train_mod.train(sim, sim.clock, _setup(tmp_path, 64, log_fault=DiskFull(40)))
+        train_mod.train(sim, sim.clock, twin.train_setup(tmp_path, 64, log_fault=DiskFull(40)))
     assert err.value.errno == errno.ENOSPC
     _assert_safe(sim)
     assert [c[0] for c in sim.calls][-2:] == ["disable", "close"]
 
 
-def test_nothing_written_when_validation_fails(tmp_path):
+def test_nothing_written_when_validation_fails(tmp_path, twin):
     out = tmp_path / "run"
     with pytest.raises(ValueError, match="--steps"):
-        train_mod.train(_sim(), FakeClock(), _setup(out, 0))
+        train_mod.train(twin.sim(), FakeClock(), twin.train_setup(out, 0))
     assert not out.exists()

@@ -2,31 +2,19 @@
 
 from __future__ import annotations
 
-import csv
 import json
 
-import jax
 import numpy as np
 import pytest
 
-from aero_jax.learner import policy_files
 from aero_jax.store import checkpointer
-from aero_jax.learner import networks, ppo
-from aero_jax.task import env as env_lib
 from aero_jax.hardware import train as train_mod
 from aero_jax.hardware.cli import main
 from aero_jax.hardware.logs import read_events
 from aero_jax.hardware.realtime import FakeClock
-from aero_jax.hardware.safety import SafetyConfig
-from aero_jax.hardware.sim import SimBackend, SimConfig
 
 TINY = ["--n-steps", "64", "--batch-size", "16", "--n-epochs", "2"]
 SPEC = {"preset": "new_setting+action_penalty", "overrides": {}}
-
-
-def _rows(path):
-    with open(path, newline="") as fh:
-        return list(csv.DictReader(fh))
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +26,7 @@ def trained_run(tmp_path_factory):
     return out
 
 
-def test_short_training_run(trained_run):
+def test_short_training_run(trained_run, twin):
     out = trained_run
     summary = json.loads((out / "summary.json").read_text())
     assert {"arm", "steps_to_4", "deviation", "voltage", "steps"} <= set(summary)
@@ -50,7 +38,7 @@ def test_short_training_run(trained_run):
     assert [h["eval_step"] for h in history] == [-1, 128, -1, 256]
     assert all(np.isfinite(h["value_loss"]) for h in history)
     assert checkpointer.Checkpointer(out / "checkpoints").latest()["step"] == 256
-    rows = _rows(out / "transitions.csv")
+    rows = twin.rows(out / "transitions.csv")
     assert [int(r["step"]) for r in rows if r["phase"] == "train"] == list(range(1, 257))
     assert sum(r["phase"] == "eval" for r in rows) == 2 * 800
     # every train row: the applied voltage is the clipped action times 24 V, within the limit
@@ -80,34 +68,22 @@ def test_eval_command_on_a_hardware_run(trained_run, tmp_path):
         "0 V written", "amplifier disabled", "device closed"]
 
 
-def test_eval_command_on_a_sweep_output(tmp_path):
+def test_eval_command_on_a_sweep_output(tmp_path, random_policy_sweep):
     """``--policy`` on a sweep directory (``policy_files.save_policies``) with ``--arm/--seed``."""
-    shapes = jax.eval_shape(lambda k: networks.init_policy(k, (64, 64)),
-                            jax.random.PRNGKey(0))
-    rng = np.random.default_rng(0)
-    stacked = jax.tree.map(lambda s: rng.normal(0, 0.1, (1, 2, *s.shape)).astype(np.float32), shapes)
-    policy_files.save_policies(tmp_path / "sweep", stacked, ["baseline"], {"baseline": {"preset": "baseline"}},
-                             n_seeds=2, hidden=(64, 64))
-    rc = main(["eval", "--backend", "sim", "--no-realtime", "--policy", str(tmp_path / "sweep"),
+    rc = main(["eval", "--backend", "sim", "--no-realtime", "--policy", str(random_policy_sweep),
                "--arm", "baseline", "--seed", "1", "--out", str(tmp_path / "ev"), "--log-level", "WARNING"])
     assert rc == 0
     m = json.loads((tmp_path / "ev" / "eval_metrics.json").read_text())
     assert m["spec"] == {"preset": "baseline"} and "seed=1" in m["policy"]
 
 
-def _setup(out, steps, resume=False):
-    return train_mod.TrainSetup(
-        out=out, steps=steps, spec=SPEC, resume=resume, safety=SafetyConfig(), seed=1, label="resume test",
-        config=ppo.PPOConfig(n_steps=64, batch_size=16, n_epochs=2, eval_freq=128))
+def _setup(twin, out, steps, resume=False):
+    return twin.train_setup(out, steps, resume=resume, eval_freq=128, label="resume test")
 
 
-def _sim(clock):
-    return SimBackend(env_lib.make_params(SPEC["preset"]).plant, clock, SimConfig(seed=7))
-
-
-def test_interrupt_mid_rollout_and_resume(tmp_path, monkeypatch):
+def test_interrupt_mid_rollout_and_resume(tmp_path, monkeypatch, twin):
     clock = FakeClock()
-    sim = _sim(clock)
+    sim = twin.sim(clock)
     real_update = train_mod.host_update
     calls = {"n": 0}
 
@@ -127,19 +103,19 @@ def test_interrupt_mid_rollout_and_resume(tmp_path, monkeypatch):
     sim.read = read
     monkeypatch.setattr(train_mod, "host_update", update_then_arm)
     with pytest.raises(KeyboardInterrupt):
-        train_mod.train(sim, clock, _setup(tmp_path, 256))
+        train_mod.train(sim, clock, _setup(twin, tmp_path, 256))
     assert [c[0] for c in sim.calls][-2:] == ["disable", "close"] and not sim.amp_enabled
     ck = checkpointer.Checkpointer(tmp_path / "checkpoints")
     assert ck.latest()["step"] == 128 and ck.latest()["iteration"] == 2
-    rows = _rows(tmp_path / "transitions.csv")
+    rows = twin.rows(tmp_path / "transitions.csv")
     n_train = sum(r["phase"] == "train" for r in rows)
     assert 128 < n_train < 192, "the interrupted rollout's rows are on disk"
     with pytest.raises(FileExistsError):
-        train_mod.train(_sim(FakeClock()), FakeClock(), _setup(tmp_path, 256))
+        train_mod.train(twin.sim(FakeClock()), FakeClock(), _setup(twin, tmp_path, 256))
 
     monkeypatch.setattr(train_mod, "host_update", real_update)
     clock2 = FakeClock()
-    summary = train_mod.train(_sim(clock2), clock2, _setup(tmp_path, 256, resume=True))
+    summary = train_mod.train(twin.sim(clock2), clock2, _setup(twin, tmp_path, 256, resume=True))
     assert summary["steps"] == 256
     history = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert [h["iteration"] for h in history] == [0, 1, 2, 3], "each update once, none lost"
@@ -148,12 +124,12 @@ def test_interrupt_mid_rollout_and_resume(tmp_path, monkeypatch):
     events = read_events(tmp_path / "events.jsonl")
     assert [e["event"] for e in events].count("resume") == 1
     assert any(e["event"] == "safe_stop" and "Ctrl-C" in e["reason"] for e in events)
-    rows = _rows(tmp_path / "transitions.csv")
+    rows = twin.rows(tmp_path / "transitions.csv")
     steps = [int(r["step"]) for r in rows if r["phase"] == "train"]
     # each step once in transitions.csv; the lost partial rollout (steps 129..) moved aside
     assert steps == list(range(1, 257))
-    aside = [int(r["step"]) for r in _rows(tmp_path / "transitions.abandoned.csv") if r["phase"] == "train"]
+    aside = [int(r["step"]) for r in twin.rows(tmp_path / "transitions.abandoned.csv") if r["phase"] == "train"]
     assert aside == list(range(129, n_train + 1))
     # a finished run resumed again does nothing on the device
-    summary2 = train_mod.train(_sim(FakeClock()), FakeClock(), _setup(tmp_path, 256, resume=True))
+    summary2 = train_mod.train(twin.sim(FakeClock()), FakeClock(), _setup(twin, tmp_path, 256, resume=True))
     assert summary2["steps"] == 256

@@ -9,14 +9,11 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import math
 
 import pytest
 
-from aero_jax.hardware.excite import ExciteConfig, run_excite
-from aero_jax.hardware.realtime import FakeClock
-from aero_jax.hardware.safety import SafetyConfig
-from aero_jax.hardware.sim import SimBackend, SimConfig, with_mismatch
+from aero_jax.hardware.excite import ExciteConfig
+from aero_jax.hardware.sim import SimConfig, with_mismatch
 from aero_jax.identify import FitOptions, LogError, identify
 from aero_jax.identify.cli import main
 from aero_jax.identify.logs import read_log
@@ -29,19 +26,12 @@ TRUE_PLANT = with_mismatch(NOMINAL, TRUTH)
 FAST = FitOptions(adam_steps=60, lm_steps=12)
 
 
-def _excite(out, sim_config, seconds=60.0):
-    clock = FakeClock()
-    backend = SimBackend(NOMINAL, clock, sim_config)
-    info = {"name": "sim", "latency_s": sim_config.latency_s}
-    run_excite(backend, clock, SafetyConfig(max_voltage=24.0, pitch_limit=math.radians(55.0)), out,
-               ExciteConfig(seconds=seconds), NOMINAL, info)
-    return out
-
-
 @pytest.fixture(scope="module")
-def noisy_log(tmp_path_factory):
+def noisy_log(tmp_path_factory, twin):
     """The twin as it is: encoder noise, 0.125 deg counts, 20 ms latency."""
-    return _excite(tmp_path_factory.mktemp("noisy"), SimConfig(mismatch=dict(TRUTH), seed=1))
+    out = tmp_path_factory.mktemp("noisy")
+    twin.excite(out, ExciteConfig(seconds=60.0), SimConfig(mismatch=dict(TRUTH), seed=1))
+    return out
 
 
 @pytest.fixture(scope="module")
@@ -53,8 +43,9 @@ def _rel_errors(report):
     return {k: report["plant"][k] / float(getattr(TRUE_PLANT, k)) - 1.0 for k in TRUTH}
 
 
-def test_recovers_known_parameters_noise_free(tmp_path):
-    log = _excite(tmp_path, SimConfig.ideal(mismatch=dict(TRUTH)), seconds=40.0)
+def test_recovers_known_parameters_noise_free(tmp_path, twin):
+    twin.excite(tmp_path, ExciteConfig(seconds=40.0), SimConfig.ideal(mismatch=dict(TRUTH)))
+    log = tmp_path
     report = identify([log], options=FAST)
     err = _rel_errors(report)
     assert all(abs(e) < 0.005 for e in err.values()), err  # stated tolerance: 0.5 %
@@ -87,12 +78,6 @@ def test_plant_file_is_read_by_make_params(noisy_report, tmp_path):
 # --- bad input -----------------------------------------------------------------------
 
 
-def _rows(log_dir):
-    with open(log_dir / "transitions.csv", newline="") as fh:
-        rows = list(csv.DictReader(fh))
-    return rows
-
-
 def _write(path, rows, columns=None):
     columns = columns or list(rows[0])
     with open(path, "w", newline="") as fh:
@@ -109,8 +94,8 @@ def _cli_error(capsys, *argv):
     return err
 
 
-def test_bad_logs_are_refused_naming_the_file(noisy_log, tmp_path, capsys):
-    rows = _rows(noisy_log)
+def test_bad_logs_are_refused_naming_the_file(noisy_log, tmp_path, capsys, twin):
+    rows = twin.rows(noisy_log / "transitions.csv")
     out = str(tmp_path / "x.toml")
     missing = _write(tmp_path / "missing.csv", rows, [c for c in rows[0] if c != "voltage_v"])
     assert "missing column(s) voltage_v" in _cli_error(capsys, str(missing), "--out", out)
@@ -142,10 +127,10 @@ def test_bad_arguments_are_refused(noisy_log, tmp_path, capsys):
     assert "must end in .toml" in _cli_error(capsys, str(noisy_log), "--out", str(tmp_path / "x.txt"))
 
 
-def test_read_log_splits_at_stops_and_clock_gaps(noisy_log):
+def test_read_log_splits_at_stops_and_clock_gaps(noisy_log, twin):
     data = read_log(noisy_log / "transitions.csv")
     assert len(data.stretches) == 1  # one session: one stretch (the stop row ends it)
-    rows = _rows(noisy_log)
+    rows = twin.rows(noisy_log / "transitions.csv")
     n = sum(r["phase"] != "stop" for r in rows)
     assert sum(len(s.pitch) for s in data.stretches) == n
     with pytest.raises(LogError, match="too short"):
@@ -167,13 +152,11 @@ def test_a_null_direction_is_reported_not_identifiable(noisy_log):
 
 
 @pytest.mark.slow
-def test_dead_zone_and_latency_recovered_when_asked(tmp_path):
+def test_dead_zone_and_latency_recovered_when_asked(tmp_path, twin):
     plant = NOMINAL.replace(dead_zone=0.6)
-    clock = FakeClock()
     cfg = SimConfig(mismatch={"thrust_scale": 0.8}, latency_s=0.03, seed=2)
-    backend = SimBackend(plant, clock, cfg)
-    run_excite(backend, clock, SafetyConfig(max_voltage=24.0, pitch_limit=math.radians(55.0)), tmp_path,
-               ExciteConfig(seconds=60.0), NOMINAL, {"name": "quanser"})  # no latency recorded
+    twin.excite(tmp_path, ExciteConfig(seconds=60.0), cfg, plant=plant, model=NOMINAL,
+                info={"name": "quanser"})  # no latency recorded
     report = identify([tmp_path], fields=("thrust_scale", "dead_zone"),
                       options=dataclasses.replace(FAST, adam_steps=150))
     ident = report["identification"]

@@ -1,5 +1,10 @@
 """The hardware adapter: evaluate and train policies on a Quanser Aero 2 (or its twin).
 
+    python -m aero_jax.hardware eval   --backend sim|quanser --policy PATH  # the 80 s profile
+    python -m aero_jax.hardware train  --backend sim|quanser --steps N --out DIR
+    python -m aero_jax.hardware check  --backend quanser                  # the pitch encoder's sign
+    python -m aero_jax.hardware excite --backend sim|quanser --out DIR    # data for aero_jax.identify
+
 Modules, bottom up:
 
 * :mod:`~aero_jax.hardware.backend`: the six-call device protocol, the fault types, and
@@ -16,7 +21,11 @@ Modules, bottom up:
   formulation on the host (the ``aero_jax.task.formulation`` functions with ``xp=numpy``);
 * :mod:`~aero_jax.hardware.device_eval`: the 80 s profile on the device;
 * :mod:`~aero_jax.hardware.train`: PPO with host rollouts and the jitted SB3 update;
-* :mod:`~aero_jax.hardware.plots`, :mod:`~aero_jax.hardware.cli`.
+* :mod:`~aero_jax.hardware.excite`: the excitation experiment for the identification;
+* :mod:`~aero_jax.hardware.plots`: the evaluation trace and the learning curve;
+* :mod:`~aero_jax.hardware.options`: the options every subcommand shares, their checks
+  (:class:`~aero_jax.hardware.options.UsageError`) and the device they build;
+* :mod:`~aero_jax.hardware.cli`: the subcommands (``excite``'s is in its module).
 
 Nothing here imports ``quanser`` until the quanser backend opens.
 """

@@ -18,6 +18,7 @@ import math
 import jax
 import numpy as np
 
+from aero_jax.store.files import atomic_savez
 from aero_jax.task import evaluation
 from aero_jax.task import formulation as fm
 from aero_jax.hardware.host_env import Device, HostEnv
@@ -47,8 +48,6 @@ class DeviceEval:
                 "crashed": self.crashed_any, "settled": self.settled, "segments": self.segments}
 
     def save(self, path) -> None:
-        from aero_jax.store.files import atomic_savez
-
         atomic_savez(path, theta=self.theta, target=self.target, voltage=self.voltage,
                      crashed=self.crashed)
 

@@ -43,7 +43,15 @@ import json
 import math
 from pathlib import Path
 
+import jax.numpy as jnp
 import numpy as np
+
+from aero_jax.hardware import options
+from aero_jax.hardware.host_env import Device
+from aero_jax.hardware.logs import EventLog, TransitionLog, close_quietly
+from aero_jax.store.files import atomic_write_json
+from aero_jax.task import env as env_lib
+from aero_jax.task.plant import steady_state_voltage
 
 PLAN_FILE = "excite.json"
 DEFAULT_OPS_DEG = (0.0, 15.0, -15.0, 35.0, -35.0, 8.0, -25.0, 25.0, -8.0)
@@ -140,10 +148,6 @@ def segment_signals(cfg: ExciteConfig, index: int, theta_start: float, dt: float
 
 def feedforward(plant, ref):
     """Nominal holding voltage of each reference angle ``ref [n]`` [rad] -> ``[n]`` [V]."""
-    import jax.numpy as jnp
-
-    from aero_jax.task.plant import steady_state_voltage
-
     return np.asarray(steady_state_voltage(plant, jnp.asarray(ref, jnp.float32)), np.float64)
 
 
@@ -214,10 +218,6 @@ def run_excite(backend, clock, safety, out, cfg: ExciteConfig, plant, backend_in
                log_fault=None) -> dict:
     """Run (or continue) the plan ``cfg`` in ``out`` inside a :class:`Device`. Returns a
     summary dict. A plan already in ``out`` must equal ``cfg`` (``ValueError`` otherwise)."""
-    from aero_jax.hardware.host_env import Device
-    from aero_jax.hardware.logs import EventLog, TransitionLog, close_quietly
-    from aero_jax.store.files import atomic_write_json
-
     out = Path(out)
     plan = load_plan(out)
     if plan is not None and ExciteConfig.from_json(plan["config"]) != cfg:
@@ -251,30 +251,27 @@ def run_excite(backend, clock, safety, out, cfg: ExciteConfig, plant, backend_in
 
 
 def cmd_excite(args) -> int:
-    """The ``excite`` subcommand (``aero_jax.hardware.cli``)."""
-    from aero_jax.hardware import cli
-    from aero_jax.task import env as env_lib
-
-    cli.validate_args(args)
+    """The ``excite`` subcommand (``aero_jax.hardware.cli``); ``options.UsageError`` for bad input."""
+    options.validate_args(args)
     cfg = ExciteConfig(seconds=args.seconds, segment_s=args.segment_s, prbs_v=args.prbs_v, seed=args.excite_seed)
     try:
         cfg.validate()
         plan = load_plan(args.out)
     except ValueError as err:
-        raise cli.UsageError(cli._one_line(err)) from None
+        raise options.UsageError(options.one_line(err)) from None
     if plan is not None and ExciteConfig.from_json(plan["config"]) != cfg:
-        raise cli.UsageError(f"{Path(args.out) / PLAN_FILE}: holds another plan ({plan['config']}); rerun "
-                             f"with the same arguments to continue it, or choose a new --out")
+        raise options.UsageError(f"{Path(args.out) / PLAN_FILE}: holds another plan ({plan['config']}); "
+                                 f"rerun with the same arguments to continue it, or choose a new --out")
     plant = env_lib.make_params("baseline").plant  # the nominal model: only the feed-forward uses it
-    safety = cli.safety_from_args(args)
-    backend, clock, info = cli.build_device(args, plant)
-    summary = run_excite(backend, clock, safety, args.out, cfg, plant, info, cli.log_fault_from_args(args))
+    safety = options.safety_from_args(args)
+    backend, clock, info = options.build_device(args, plant)
+    summary = run_excite(backend, clock, safety, args.out, cfg, plant, info, options.log_fault_from_args(args))
     print(json.dumps(summary))
     return 0
 
 
 def add_arguments(p) -> None:
-    """The ``excite`` options beyond the device's common ones."""
+    """The ``excite`` options beyond the device's (:func:`options.add_device_arguments`)."""
     p.add_argument("--out", required=True, help="output directory (an existing one is continued)")
     p.add_argument("--seconds", type=float, default=ExciteConfig.seconds,
                    help="excitation time, settling not counted [s] (whole segments)")

@@ -16,6 +16,7 @@
 
 from __future__ import annotations
 
+import csv
 import datetime
 import errno
 import json
@@ -188,8 +189,6 @@ def set_aside_after(path, keep_bytes: int) -> int:
 
 def read_transitions(path) -> dict[str, list[str]]:
     """The transition log as ``{column: [values as str]}`` (for tests and plots)."""
-    import csv
-
     with open(path, newline="") as fh:
         rows = list(csv.DictReader(fh))
     return {c: [r[c] for r in rows] for c in TRANSITION_COLUMNS}

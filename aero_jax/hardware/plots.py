@@ -41,6 +41,7 @@ def plot_learning_curve(path, history: list[dict], label: str, show_paper: bool 
     ax.set_xlabel("training steps")
     ax.set_ylabel("mean deviation on the profile [deg]")
     ax.set_yscale("log")
+    # Here, not at the top: matplotlib is loaded only when a figure is drawn (pyplot() above).
     from matplotlib.ticker import FixedLocator, FormatStrFormatter, NullFormatter
 
     ax.yaxis.set_major_locator(FixedLocator([1, 2, 3, 4, 5, 7, 10, 20, 30, 50, 100, 150]))

@@ -1,6 +1,6 @@
 """The real Quanser Aero 2 through Quanser's HIL Python API (``quanser.hardware.HIL``).
 
-Channel map and sequences from ``../shared/reference/aero2-plant.md`` (Quanser's PAL
+Channel map and sequences from ``docs/plant.md`` (Quanser's PAL
 ``pal.products.aero2.Aero2`` and the HIL SDK examples):
 
 * board type ``quanser_aero2_usb``, identifier ``"0"`` (the QLabs virtual Aero 2 is
@@ -137,7 +137,7 @@ class QuanserBackend:
         card = hil.HIL()
         card.open(self.board_type, self.board_id)
         self.card = card
-        # Start-up order (aero2-plant.md): 0 V first, then zero the pitch encoder, then the
+        # Start-up order (docs/plant.md): 0 V first, then zero the pitch encoder, then the
         # watchdog's expiration states; the amplifier is enabled only by enable().
         self._write(0.0)
         card.set_encoder_counts(self._pitch, 1, np.zeros(1, dtype=np.int32))

@@ -39,7 +39,7 @@ from aero_jax.hardware.backend import AmplifierFault, Reading, SensorReadError, 
 from aero_jax.task.plant import Aero2Params
 
 COUNTS_PER_REV = 2880
-"""Pitch encoder counts per revolution (aero2-plant.md: 2 pi counts / 2880, 0.125 deg)."""
+"""Pitch encoder counts per revolution (docs/plant.md: 2 pi counts / 2880, 0.125 deg)."""
 RAD_PER_COUNT = 2.0 * math.pi / COUNTS_PER_REV
 
 _TIME_EPS = 1e-9
@@ -47,7 +47,7 @@ _TIME_EPS = 1e-9
 
 
 # --------------------------------------------------------------------------------------
-# The plant, ported from aero_jax/plant.py (keep the two in step; the parity test checks)
+# The plant, ported from aero_jax/task/plant.py (keep the two in step; the parity test checks)
 # --------------------------------------------------------------------------------------
 
 

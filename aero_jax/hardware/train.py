@@ -35,7 +35,13 @@ period), ``events.jsonl``, ``metrics.jsonl`` (one line per update), ``evals/eval
 (each evaluation's trace), ``trace.png`` (the last evaluation), ``learning_curve.png`` and
 ``summary.json`` (``arm``, ``steps_to_4``, ``deviation`` [deg] and ``voltage`` [V] of the last
 evaluation, ``steps``, the same policy's numbers on the JAX model, safety stops, overruns,
-``wall_s`` and ``device_time_s``: the device clock's time, simulated with ``--no-realtime``).
+``wall_s`` and ``device_time_s``: the device clock's time, simulated with ``--no-realtime``;
+the session's ``packages``, ``platform``, ``machine`` and ``peak_rss_gib``:
+:func:`aero_jax.store.provenance.record`).
+
+:func:`train` conducts: :func:`_open` (check, set aside, resume or start), :func:`_iteration`
+per rollout (:func:`_evaluate`, :func:`_collect`, :func:`_update`, :func:`_checkpoint`),
+:func:`_finish` (the summary and plots).
 """
 
 from __future__ import annotations
@@ -54,6 +60,7 @@ import numpy as np
 from aero_jax.task import env as env_lib
 from aero_jax.task import evaluation
 from aero_jax.learner import networks, ppo
+from aero_jax.store import provenance
 from aero_jax.store.checkpointer import Checkpointer
 from aero_jax.store.files import atomic_write_json, atomic_write_text
 from aero_jax.task import figures, paper
@@ -249,7 +256,7 @@ def write_outputs(out: Path, history: list[dict], setup_label: str, steps: int, 
         **extra,
     }
     atomic_write_json(out / "summary.json", summary)
-    atomic_write_text(out / "metrics.jsonl", "".join(json.dumps(h) + "\n" for h in history))
+    _write_metrics(out, history)
     if evals:
         plot_learning_curve(out / "learning_curve.png", history, setup_label)
         npz = out / "evals" / f"eval_{last['eval_step']:07d}.npz"
@@ -264,26 +271,91 @@ def write_outputs(out: Path, history: list[dict], setup_label: str, steps: int, 
 
 
 # --------------------------------------------------------------------------------------
-# The loop
+# The loop: open (resume or start), iterate (evaluate, collect, update), finish
 # --------------------------------------------------------------------------------------
 
 
-def train(backend, clock, setup: TrainSetup) -> dict:
-    """Train on ``backend`` (opened here) with ``clock``; returns the summary dict."""
+@dataclasses.dataclass
+class _Run:
+    """A training run between iterations: what the pieces of :func:`train` share."""
+
+    setup: TrainSetup
+    clock: object
+    events: EventLog
+    ck: Checkpointer
+    config: ppo.PPOConfig
+    rng: np.random.Generator
+    wall0: float
+    """``time.perf_counter()`` at the start of this session."""
+    clock0: float
+    """The device clock at the start of this session."""
+    params: dict | None = None
+    opt_state: object = None
+    key: jax.Array | None = None
+    history: list[dict] = dataclasses.field(default_factory=list)
+    iteration: int = 0
+    wall_before: float = 0.0
+    """Wall time of earlier sessions of this run [s]."""
+    device_before: float = 0.0
+    """Device time of earlier sessions of this run [s]."""
+    label: str = ""
+    env_params: object = None
+
+    @property
+    def out(self) -> Path:
+        return Path(self.setup.out)
+
+    @property
+    def T(self) -> int:
+        return self.config.n_steps
+
+    @property
+    def n_iter(self) -> int:
+        return math.ceil(self.setup.steps / self.T)
+
+    def wall_s(self) -> float:
+        return self.wall_before + time.perf_counter() - self.wall0
+
+    def device_time_s(self) -> float:
+        return self.device_before + self.clock.now() - self.clock0
+
+
+@dataclasses.dataclass
+class _Buffers:
+    """One rollout's host arrays (``T`` transitions), refilled every iteration."""
+
+    obs: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    final_obs: np.ndarray
+    voltage: np.ndarray
+
+    @classmethod
+    def zeros(cls, T: int) -> "_Buffers":
+        return cls(np.zeros((T, 3), np.float32), np.zeros((T, 1), np.float32), np.zeros(T, np.float32),
+                   np.zeros(T, bool), np.zeros(T, bool), np.zeros((T, 3), np.float32), np.zeros(T, np.float32))
+
+    def arrays(self) -> tuple:
+        """In :func:`host_update`'s order."""
+        return (self.obs, self.actions, self.rewards, self.terminated, self.truncated, self.final_obs,
+                self.voltage)
+
+
+def _write_metrics(out: Path, history: list[dict]) -> None:
+    atomic_write_text(out / "metrics.jsonl", "".join(json.dumps(h) + "\n" for h in history))
+
+
+def _open(setup: TrainSetup, clock) -> _Run:
+    """Check ``setup`` against ``setup.out`` (before anything is written), set aside the rows of
+    an abandoned attempt, then resume from the latest checkpoint or start afresh."""
     out = Path(setup.out)
     meta = validate_setup(setup)  # before anything is written
     out.mkdir(parents=True, exist_ok=True)
-    config = setup.config
-    T = config.n_steps
     ck = Checkpointer(out / "checkpoints")
-    run_file = out / "run.json"
     wall0 = time.perf_counter()
-
     rng = np.random.default_rng(setup.seed)
-    history: list[dict] = []
-    iteration = 0
-    wall_before = 0.0
-    device_before = 0.0  # device time of earlier sessions of this run [s]
     clock0 = clock.now()
     # The rows after the last checkpoint belong to an attempt that is abandoned now, unless
     # that attempt ended cleanly after it (its closing rows are then part of the record).
@@ -292,133 +364,171 @@ def train(backend, clock, setup: TrainSetup) -> dict:
     if moved:
         events("transitions_set_aside", rows=moved, to="transitions.abandoned.csv",
                after_step=(meta or {}).get("step", 0))
+    run = _Run(setup=setup, clock=clock, events=events, ck=ck, config=setup.config, rng=rng,
+               wall0=wall0, clock0=clock0)
     if setup.resume and meta is not None:
-        config = read_run_file(run_file)["config_obj"]
-        T = config.n_steps
-        tree, meta = ck.restore(_template(config))
-        params, opt_state, key = tree["params"], tree["opt_state"], jnp.asarray(tree["key"])
-        iteration, history, wall_before = meta["iteration"], meta["history"], meta.get("wall_s", 0.0)
-        device_before = meta.get("device_time_s", 0.0)
-        rng.bit_generator.state = meta["rng"]
-        # The checkpoint's history is the record: a line appended after it (none should be,
-        # the two are written in one deferred section) or one missing goes now.
-        atomic_write_text(out / "metrics.jsonl", "".join(json.dumps(h) + "\n" for h in history))
-        events("resume", iteration=iteration, steps=meta["step"])
+        _resume(run)
     else:
-        key = jax.random.PRNGKey(setup.seed)
-        key, k_init = jax.random.split(key)
-        if setup.init_params is not None:
-            params = jax.tree.map(jnp.asarray, setup.init_params)
+        _start(run)
+    run.label = setup.label or read_run_file(out / "run.json").get("label", "")
+    run.env_params = setup.env_params
+    return run
+
+
+def _resume(run: _Run) -> None:
+    """The latest checkpoint's train state, RNG and history into ``run``."""
+    run.config = read_run_file(run.out / "run.json")["config_obj"]
+    tree, meta = run.ck.restore(_template(run.config))
+    run.params, run.opt_state, run.key = tree["params"], tree["opt_state"], jnp.asarray(tree["key"])
+    run.iteration, run.history = meta["iteration"], meta["history"]
+    run.wall_before, run.device_before = meta.get("wall_s", 0.0), meta.get("device_time_s", 0.0)
+    run.rng.bit_generator.state = meta["rng"]
+    # The checkpoint's history is the record: a line appended after it (none should be,
+    # the two are written in one deferred section) or one missing goes now.
+    _write_metrics(run.out, run.history)
+    run.events("resume", iteration=run.iteration, steps=meta["step"])
+
+
+def _start(run: _Run) -> None:
+    """A fresh train state (``setup.init_params`` or SB3's init) and ``run.json``."""
+    setup, config = run.setup, run.config
+    key = jax.random.PRNGKey(setup.seed)
+    run.key, k_init = jax.random.split(key)
+    if setup.init_params is not None:
+        run.params = jax.tree.map(jnp.asarray, setup.init_params)
+    else:
+        run.params = _init_policy(k_init, tuple(config.hidden), log_std_init=config.log_std_init)
+    run.opt_state = ppo.make_optimizer(config).init(run.params)
+    atomic_write_json(run.out / "run.json", {
+        "spec": setup.spec, "config": config_to_json(config), "seed": setup.seed,
+        "safety": dataclasses.asdict(setup.safety), "label": setup.label,
+        "init_from": setup.init_from, "backend": setup.backend_info,
+    })
+
+
+def _evaluate(run: _Run, device: Device, policy: NumpyPolicy, it: int, eval_step: int) -> dict:
+    """EvalCallback's evaluation: the 80 s profile on the device (its trace saved) and the same
+    policy on the JAX model; the history entry's ``eval_*`` and ``model_*`` fields."""
+    ev = run_device_eval(device, run.env_params, policy, iteration=it)
+    ev.save(run.out / "evals" / f"eval_{eval_step:07d}.npz")
+    model = jax.device_get(_model_eval(run.params, run.env_params))
+    fields = dict(eval_step=int(eval_step), eval_deviation=ev.deviation_deg, eval_voltage=ev.voltage_mean,
+                  eval_crashed=ev.crashed_any, eval_settled=ev.settled,
+                  model_deviation=float(model.deviation_deg), model_voltage=float(model.voltage))
+    run.events("eval", step=int(eval_step), deviation_deg=round(ev.deviation_deg, 4),
+               voltage=round(ev.voltage_mean, 4), model_deviation_deg=round(float(model.deviation_deg), 4))
+    return fields
+
+
+def _collect(run: _Run, train_env: HostEnv, policy: NumpyPolicy, obs, buf: _Buffers, it: int):
+    """Rollout ``it``: ``T`` transitions on the device into ``buf``; returns the last obs."""
+    steps_before = it * run.T
+    for t in range(run.T):
+        eps = run.rng.standard_normal(1, dtype=np.float32)
+        action, _ = policy.sample(obs, eps)
+        res = train_env.step(action, phase="train", iteration=it, step=steps_before + t + 1)
+        buf.obs[t], buf.actions[t] = obs, action
+        buf.rewards[t], buf.terminated[t], buf.truncated[t] = res.reward, res.terminated, res.truncated
+        buf.final_obs[t], buf.voltage[t] = res.obs, res.voltage
+        if res.done:  # SB3's DummyVecEnv resets at once and returns the reset obs
+            obs = train_env.start_episode(settle=train_env.reset_mode(res.safety_stop or res.terminated))
         else:
-            params = _init_policy(k_init, tuple(config.hidden), log_std_init=config.log_std_init)
-        opt_state = ppo.make_optimizer(config).init(params)
-        atomic_write_json(run_file, {
-            "spec": setup.spec, "config": config_to_json(config), "seed": setup.seed,
-            "safety": dataclasses.asdict(setup.safety), "label": setup.label,
-            "init_from": setup.init_from, "backend": setup.backend_info,
-        })
-    label = setup.label or read_run_file(run_file).get("label", "")
-    n_iter = math.ceil(setup.steps / T)
-    env_params = setup.env_params
-    dt = float(env_params.plant.dt)
+            obs = res.obs
+    return obs
 
-    def finish():
-        return write_outputs(out, history, label, len(history) * T,
-                             {"wall_s": round(wall_before + time.perf_counter() - wall0, 1),
-                              "device_time_s": round(device_before + clock.now() - clock0, 1),
-                              "backend": setup.backend_info.get("name")})
 
-    if iteration >= n_iter:
-        events("nothing_to_do", iteration=iteration, n_iterations=n_iter)
-        events.close()
-        return finish()
+def _update(run: _Run, buf: _Buffers, last_obs, it: int) -> tuple[dict, dict]:
+    """The jitted PPO update on ``buf`` into ``run``; ``(aux, stats)`` on the host.
+    ``FloatingPointError`` if it produced non-finite parameters or losses."""
+    run.key, k_update = jax.random.split(run.key)
+    run.params, run.opt_state, aux, stats = host_update(
+        run.config, run.params, run.opt_state, *buf.arrays(), last_obs, k_update)
+    aux, stats = jax.device_get((aux, stats))
+    if not bool(stats["finite"]):
+        raise FloatingPointError(f"PPO update {it} produced non-finite parameters or "
+                                 f"losses; the last finite state is checkpointed")
+    return aux, stats
 
-    transitions = TransitionLog(out / "transitions.csv", fault=setup.log_fault)
-    device = Device(backend, clock, setup.safety, transitions, events, period=dt)
-    policy = NumpyPolicy(to_numpy(params))
-    obs_buf = np.zeros((T, 3), np.float32)
-    act_buf = np.zeros((T, 1), np.float32)
-    rew_buf = np.zeros(T, np.float32)
-    term_buf = np.zeros(T, bool)
-    trunc_buf = np.zeros(T, bool)
-    final_buf = np.zeros((T, 3), np.float32)
-    volt_buf = np.zeros(T, np.float32)
+
+def _checkpoint(run: _Run, entry: dict, it: int, step: int, rows_bytes: int) -> None:
+    """``entry`` into the history, the train state checkpointed, the metrics line appended."""
+    run.history.append({k: (_f(v) if isinstance(v, float) else v) for k, v in entry.items()})
+    run.ck.save(step, {"params": run.params, "opt_state": run.opt_state, "key": run.key}, {
+        "iteration": it + 1, "history": run.history, "rng": run.rng.bit_generator.state,
+        "wall_s": run.wall_s(), "device_time_s": run.device_time_s(), "transitions_bytes": rows_bytes})
+    with open(run.out / "metrics.jsonl", "a") as fh:
+        fh.write(json.dumps(run.history[-1]) + "\n")
+
+
+def _iteration(run: _Run, device: Device, train_env: HostEnv, transitions: TransitionLog, buf: _Buffers,
+               policy: NumpyPolicy, obs, it: int):
+    """One PPO iteration as SB3's ``learn`` has it (module docstring, steps 1-4); returns the
+    next ``(policy, obs)``."""
+    t_iter = time.perf_counter()
+    # EvalCallback's timing, as ppo.ppo_iteration has it.
+    steps_after, eval_step, has_eval = ppo.eval_callback_step(run.config, it)
+    entry = {"iteration": it, "steps": steps_after, "eval_step": -1}
+    if has_eval:
+        entry.update(_evaluate(run, device, policy, it, eval_step))
+    if not device.enabled:  # after the update or the evaluation: 0 V, amplifier off
+        device.resume()
+        obs = train_env.observe_now()  # the episode continues from a fresh reading
+    device.ticker.new_phase()
+    stops_before = device.safety_stops
+    obs = _collect(run, train_env, policy, obs, buf, it)
+    device.pause("ppo update")
+    transitions.sync()
+    rows_bytes = transitions.tell()  # the rows this checkpoint continues from
+    # One section with Ctrl-C and SIGTERM held: the jitted update (never torn down
+    # mid-compile), the checkpoint, the metrics line. A signal is delivered after.
+    with DeferInterrupt():
+        t_update = time.perf_counter()
+        aux, stats = _update(run, buf, obs, it)
+        policy = NumpyPolicy(to_numpy(run.params))
+        entry.update({k: float(v) for k, v in aux.items()})
+        entry.update(rollout_reward=float(stats["rollout_reward"]),
+                     rollout_voltage=float(stats["rollout_voltage"]),
+                     episodes=int(stats["episodes"]),
+                     safety_stops=device.safety_stops - stops_before,
+                     overruns_total=device.ticker.overruns_total,
+                     update_s=round(time.perf_counter() - t_update, 3),
+                     iteration_s=round(time.perf_counter() - t_iter, 3))
+        _checkpoint(run, entry, it, steps_after, rows_bytes)
+    if (it + 1) % 10 == 0 or it + 1 == run.n_iter:
+        last_eval = next((h for h in reversed(run.history) if h["eval_step"] >= 0), {})
+        log.info("iteration %d/%d, %d steps, last eval %s deg", it + 1, run.n_iter, steps_after,
+                 last_eval.get("eval_deviation"))
+    return policy, obs
+
+
+def _finish(run: _Run) -> dict:
+    """``summary.json``, ``metrics.jsonl`` and the plots (:func:`write_outputs`); the summary."""
+    return write_outputs(run.out, run.history, run.label, len(run.history) * run.T,
+                         {"wall_s": round(run.wall_s(), 1), "device_time_s": round(run.device_time_s(), 1),
+                          "backend": run.setup.backend_info.get("name"), **provenance.record()})
+
+
+def train(backend, clock, setup: TrainSetup) -> dict:
+    """Train on ``backend`` (opened here) with ``clock``; returns the summary dict."""
+    run = _open(setup, clock)
+    if run.iteration >= run.n_iter:
+        run.events("nothing_to_do", iteration=run.iteration, n_iterations=run.n_iter)
+        run.events.close()
+        return _finish(run)
+    transitions = TransitionLog(run.out / "transitions.csv", fault=setup.log_fault)
+    device = Device(backend, clock, setup.safety, transitions, run.events, period=float(run.env_params.plant.dt))
+    policy = NumpyPolicy(to_numpy(run.params))
+    buf = _Buffers.zeros(run.T)
     try:
         with device:
-            train_env = HostEnv(device, env_params, noise=lambda: rng.random(env_lib.NOISE_DIM, dtype=np.float32))
+            train_env = HostEnv(device, run.env_params,
+                                noise=lambda: run.rng.random(env_lib.NOISE_DIM, dtype=np.float32))
             obs = train_env.start_episode(settle=None)  # the beam rests where it was zeroed
-            for it in range(iteration, n_iter):
-                t_iter = time.perf_counter()
-                steps_before = it * T
-                # EvalCallback's timing, as ppo.ppo_iteration has it.
-                steps_after, eval_step, has_eval = ppo.eval_callback_step(config, it)
-                entry = {"iteration": it, "steps": steps_after, "eval_step": -1}
-                if has_eval:
-                    ev = run_device_eval(device, env_params, policy, iteration=it)
-                    ev.save(out / "evals" / f"eval_{eval_step:07d}.npz")
-                    model = jax.device_get(_model_eval(params, env_params))
-                    entry.update(eval_step=int(eval_step), eval_deviation=ev.deviation_deg,
-                                 eval_voltage=ev.voltage_mean, eval_crashed=ev.crashed_any,
-                                 eval_settled=ev.settled, model_deviation=float(model.deviation_deg),
-                                 model_voltage=float(model.voltage))
-                    events("eval", step=int(eval_step), deviation_deg=round(ev.deviation_deg, 4),
-                           voltage=round(ev.voltage_mean, 4), model_deviation_deg=round(float(model.deviation_deg), 4))
-                if not device.enabled:  # after the update or the evaluation: 0 V, amplifier off
-                    device.resume()
-                    obs = train_env.observe_now()  # the episode continues from a fresh reading
-                device.ticker.new_phase()
-                stops_before = device.safety_stops
-                for t in range(T):
-                    eps = rng.standard_normal(1, dtype=np.float32)
-                    action, _ = policy.sample(obs, eps)
-                    res = train_env.step(action, phase="train", iteration=it, step=steps_before + t + 1)
-                    obs_buf[t], act_buf[t] = obs, action
-                    rew_buf[t], term_buf[t], trunc_buf[t] = res.reward, res.terminated, res.truncated
-                    final_buf[t], volt_buf[t] = res.obs, res.voltage
-                    if res.done:  # SB3's DummyVecEnv resets at once and returns the reset obs
-                        obs = train_env.start_episode(settle=train_env.reset_mode(
-                            res.safety_stop or res.terminated))
-                    else:
-                        obs = res.obs
-                device.pause("ppo update")
-                transitions.sync()
-                rows_bytes = transitions.tell()  # the rows this checkpoint continues from
-                # One section with Ctrl-C and SIGTERM held: the jitted update (never torn down
-                # mid-compile), the checkpoint, the metrics line. A signal is delivered after.
-                with DeferInterrupt():
-                    t_update = time.perf_counter()
-                    key, k_update = jax.random.split(key)
-                    params, opt_state, aux, stats = host_update(
-                        config, params, opt_state, obs_buf, act_buf, rew_buf, term_buf, trunc_buf,
-                        final_buf, volt_buf, obs, k_update)
-                    aux, stats = jax.device_get((aux, stats))
-                    if not bool(stats["finite"]):
-                        raise FloatingPointError(f"PPO update {it} produced non-finite parameters or "
-                                                 f"losses; the last finite state is checkpointed")
-                    policy = NumpyPolicy(to_numpy(params))
-                    entry.update({k: float(v) for k, v in aux.items()})
-                    entry.update(rollout_reward=float(stats["rollout_reward"]),
-                                 rollout_voltage=float(stats["rollout_voltage"]),
-                                 episodes=int(stats["episodes"]),
-                                 safety_stops=device.safety_stops - stops_before,
-                                 overruns_total=device.ticker.overruns_total,
-                                 update_s=round(time.perf_counter() - t_update, 3),
-                                 iteration_s=round(time.perf_counter() - t_iter, 3))
-                    history.append({k: (_f(v) if isinstance(v, float) else v) for k, v in entry.items()})
-                    ck.save(steps_after, {"params": params, "opt_state": opt_state, "key": key}, {
-                        "iteration": it + 1, "history": history, "rng": rng.bit_generator.state,
-                        "wall_s": wall_before + time.perf_counter() - wall0,
-                        "device_time_s": device_before + clock.now() - clock0,
-                        "transitions_bytes": rows_bytes})
-                    with open(out / "metrics.jsonl", "a") as fh:
-                        fh.write(json.dumps(history[-1]) + "\n")
-                if (it + 1) % 10 == 0 or it + 1 == n_iter:
-                    last_eval = next((h for h in reversed(history) if h["eval_step"] >= 0), {})
-                    log.info("iteration %d/%d, %d steps, last eval %s deg", it + 1, n_iter, steps_after,
-                             last_eval.get("eval_deviation"))
+            for it in range(run.iteration, run.n_iter):
+                policy, obs = _iteration(run, device, train_env, transitions, buf, policy, obs, it)
         # A clean end: the rows after the last checkpoint (the safe stop's) are not abandoned.
         transitions.sync()
-        atomic_write_json(out / CLEAN_END_FILE, {"step": len(history) * T, "bytes": transitions.tell()})
+        atomic_write_json(run.out / CLEAN_END_FILE, {"step": len(run.history) * run.T, "bytes": transitions.tell()})
     finally:
-        close_quietly(transitions, events)
-    return finish()
+        close_quietly(transitions, run.events)
+    return _finish(run)

@@ -17,8 +17,12 @@ import shlex
 import sys
 from pathlib import Path
 
+from aero_jax.config import ConfigError
 from aero_jax.identify.fit import DEFAULT_FIT, FitOptions
+from aero_jax.identify.logs import LogError
 from aero_jax.identify.model import fittable_fields
+from aero_jax.identify.report import plot_fit, write_plant_toml
+from aero_jax.identify.run import identify
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -42,9 +46,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    from aero_jax.config import ConfigError
-    from aero_jax.identify.logs import LogError
-
     try:
         fields = [f.strip() for f in args.fit.split(",") if f.strip()]
         if not fields:
@@ -64,14 +65,10 @@ def main(argv=None) -> int:
             raise ValueError(f"--out {out}: is a directory; name the .toml file to write")
         options = dataclasses.replace(FitOptions(), window_s=args.window_s, holdout_every=args.holdout_every,
                                       rel_std_limit=args.rel_std_limit)
-        from aero_jax.identify.run import identify
-
         report = identify(args.logs, fields, options=options, latency=args.latency)
     except (LogError, ConfigError, ValueError, FloatingPointError) as err:
         print(f"error: {' '.join(str(err).split())}", file=sys.stderr)
         return 2
-    from aero_jax.identify.report import plot_fit, write_plant_toml
-
     command = "python -m aero_jax.identify " + " ".join(shlex.quote(a) for a in (argv or sys.argv[1:]))
     write_plant_toml(out, report, command)
     if args.plot:

@@ -106,20 +106,39 @@ def fit(model: M.Model, w: Windows, options: FitOptions = FitOptions(), z0=None)
     z = np.zeros(P) if z0 is None else np.asarray(z0, np.float64)
     l = np.zeros((w.n, 2))
     history = []
-    if options.adam_steps > 0:  # stage 1: optax.adam on the gradient J^T r
-        opt = optax.adam(options.adam_lr)
-        params = {"z": jnp.asarray(z, jnp.float32), "l": jnp.asarray(l, jnp.float32)}
-        state = opt.init(params)
-        for _ in range(options.adam_steps):
-            r, jz, jl = blocks(params["z"], params["l"])
-            history.append(0.5 * float(np.sum(r * r)))
-            grad = {"z": jnp.asarray(np.einsum("wri,wr->i", jz, r), jnp.float32),
-                    "l": jnp.asarray(np.einsum("wri,wr->wi", jl, r), jnp.float32)}
-            updates, state = opt.update(grad, state, params)
-            params = optax.apply_updates(params, updates)
-        z, l = np.asarray(params["z"], np.float64), np.asarray(params["l"], np.float64)
+    if options.adam_steps > 0:
+        z, l = _adam_stage(blocks, z, l, options, history)
+    z, l, loss, r, jz, jl = _lm_stage(blocks, z, l, options, history)
+    if not math.isfinite(loss):
+        raise FloatingPointError("the simulation of the windows is not finite at the start of the fit")
+    S = _schur(jz, jl, r, 0.0)[0]
+    n_res = r.size
+    dof = max(n_res - P - l.size, 1)
+    s2 = 2.0 * loss / dof
+    cov = _covariance(S, s2)
+    return FitResult(model.specs, z, l, loss, cov, S, s2, n_res, history)
 
-    lam = 1e-3  # stage 2: Levenberg-Marquardt
+
+def _adam_stage(blocks, z, l, options: FitOptions, history: list):
+    """Stage 1: ``optax.adam`` on the gradient ``J^T r`` (``blocks(z, l) -> (r, jz, jl)``);
+    the new ``(z, l)``, each step's loss appended to ``history``."""
+    opt = optax.adam(options.adam_lr)
+    params = {"z": jnp.asarray(z, jnp.float32), "l": jnp.asarray(l, jnp.float32)}
+    state = opt.init(params)
+    for _ in range(options.adam_steps):
+        r, jz, jl = blocks(params["z"], params["l"])
+        history.append(0.5 * float(np.sum(r * r)))
+        grad = {"z": jnp.asarray(np.einsum("wri,wr->i", jz, r), jnp.float32),
+                "l": jnp.asarray(np.einsum("wri,wr->wi", jl, r), jnp.float32)}
+        updates, state = opt.update(grad, state, params)
+        params = optax.apply_updates(params, updates)
+    return np.asarray(params["z"], np.float64), np.asarray(params["l"], np.float64)
+
+
+def _lm_stage(blocks, z, l, options: FitOptions, history: list):
+    """Stage 2: Levenberg-Marquardt steps with the per-window states eliminated (Schur); the
+    final ``(z, l, loss, r, jz, jl)``, each accepted step's loss appended to ``history``."""
+    lam = 1e-3
     r, jz, jl = blocks(z, l)
     loss = 0.5 * float(np.sum(r * r)) if np.all(np.isfinite(r)) else math.inf
     for _ in range(options.lm_steps):
@@ -142,14 +161,7 @@ def fit(model: M.Model, w: Windows, options: FitOptions = FitOptions(), z0=None)
             lam *= 10.0
             if lam > 1e6:
                 break
-    if not math.isfinite(loss):
-        raise FloatingPointError("the simulation of the windows is not finite at the start of the fit")
-    S = _schur(jz, jl, r, 0.0)[0]
-    n_res = r.size
-    dof = max(n_res - P - l.size, 1)
-    s2 = 2.0 * loss / dof
-    cov = _covariance(S, s2)
-    return FitResult(model.specs, z, l, loss, cov, S, s2, n_res, history)
+    return z, l, loss, r, jz, jl
 
 
 def _covariance(S, s2):

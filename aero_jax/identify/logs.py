@@ -94,6 +94,14 @@ def read_log(path, dt: float = 0.1, min_periods: int = 60) -> LogData:
     """Read and check one transition log (see the module docstring). ``min_periods``: the
     shortest usable contiguous stretch (one window with its lead-in)."""
     path = Path(path)
+    out = _stretches(path, _read_rows(path), dt)
+    _check_usable(path, out, dt, min_periods)
+    latency, source = _latency(path)
+    return LogData(path=path, stretches=out, latency_s=latency, latency_source=source)
+
+
+def _read_rows(path: Path) -> list[dict]:
+    """The log's rows as dicts; LogError if it is not CSV or lacks a required column."""
     try:
         with open(path, newline="") as fh:
             reader = csv.DictReader(fh)
@@ -107,6 +115,12 @@ def read_log(path, dt: float = 0.1, min_periods: int = 60) -> LogData:
     if missing:
         raise LogError(f"{path}: missing column(s) {', '.join(missing)}; a transition log has "
                        f"{', '.join(REQUIRED_COLUMNS)} (python -m aero_jax.hardware writes them)")
+    return rows
+
+
+def _stretches(path: Path, rows: list[dict], dt: float) -> list[Stretch]:
+    """The contiguous stretches of ``rows``: cut at the safe stop's rows and at clock gaps other
+    than about one period; LogError for a NaN or blank value."""
     stretches, current, start = [], [], 1
     prev_clock = None
     bad = []
@@ -137,8 +151,13 @@ def read_log(path, dt: float = 0.1, min_periods: int = 60) -> LogData:
                        f"a damaged log; remove those rows or rerun the experiment")
     if current:
         stretches.append((start, current))
-    out = [Stretch(str(path), s, np.array([p for p, _ in c]), np.array([v for _, v in c]))
-           for s, c in stretches if c]
+    return [Stretch(str(path), s, np.array([p for p, _ in c]), np.array([v for _, v in c]))
+            for s, c in stretches if c]
+
+
+def _check_usable(path: Path, out: list[Stretch], dt: float, min_periods: int) -> None:
+    """LogError if no stretch is long enough, or the voltage does not excite the plant (all 0 V,
+    or saturated)."""
     longest = max((len(s.pitch) for s in out), default=0)
     if longest < min_periods:
         raise LogError(f"{path}: too short: the longest contiguous stretch is {longest} periods "
@@ -154,8 +173,6 @@ def read_log(path, dt: float = 0.1, min_periods: int = 60) -> LogData:
         raise LogError(f"{path}: the voltage is saturated at +-{vmax:.3g} V in {100 * saturated:.0f}% of the "
                        f"driven periods: the response cannot be told from the limit; rerun the excitation "
                        f"with a smaller --prbs-v or a larger --max-voltage")
-    latency, source = _latency(path)
-    return LogData(path=path, stretches=out, latency_s=latency, latency_source=source)
 
 
 @dataclasses.dataclass

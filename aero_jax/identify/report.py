@@ -13,6 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
+from aero_jax.identify import fit as F
+from aero_jax.store.files import atomic_save_figure, atomic_write_text, pyplot
+
 
 def _toml_value(v) -> str:
     if isinstance(v, bool):
@@ -55,8 +58,6 @@ def plant_toml(report: dict, command: str = "") -> str:
 
 
 def write_plant_toml(path, report: dict, command: str = "") -> None:
-    from aero_jax.store.files import atomic_write_text
-
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(path, plant_toml(report, command))
 
@@ -64,13 +65,6 @@ def write_plant_toml(path, report: dict, command: str = "") -> None:
 def plot_fit(path, report: dict, n_windows: int = 8, title: str = "") -> None:
     """Measured against simulated pitch (identified and nominal model, free run from each
     window's start) and the applied voltage, for ``n_windows`` held-out windows in a row."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from aero_jax.identify import fit as F
-
     _, held = report["_windows"]
     if held.n == 0:
         return
@@ -79,6 +73,7 @@ def plot_fit(path, report: dict, n_windows: int = 8, title: str = "") -> None:
     sims = {k: F.predictions(m, z, w)[0] for k, (m, z) in report["_models"].items()}
     W = w.length
     dt = 0.1
+    plt = pyplot()
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(11, 6), sharex=True, height_ratios=(2, 1))
     for i in range(w.n):
         t = (i * (W + 2) + np.arange(W + 1)) * dt
@@ -94,5 +89,4 @@ def plot_fit(path, report: dict, n_windows: int = 8, title: str = "") -> None:
     ax2.set_ylabel("voltage [V]")
     ax2.set_xlabel(f"time [s] ({w.n} windows of {W * dt:g} s, gaps between them)")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    atomic_save_figure(fig, path, dpi=110)

@@ -13,6 +13,7 @@ import numpy as np
 from aero_jax.identify import fit as F
 from aero_jax.identify import logs as L
 from aero_jax.identify import model as M
+from aero_jax.task import env as env_lib
 
 DEFAULT_LATENCY_GUESS = 0.02
 """Start value of a fitted latency [s] (the twin's default)."""
@@ -48,6 +49,18 @@ def split(w: L.Windows, every: int):
     return w.take(idx[~held]), w.take(idx[held])
 
 
+def thin_and_split(w: L.Windows, datas, options: F.FitOptions):
+    """``(train, held_out)`` of ``w`` thinned evenly to ``options.max_windows`` (the fit's cost is
+    linear in the windows); ``LogError`` if too few remain to fit."""
+    if w.n > options.max_windows:
+        w = w.take(np.linspace(0, w.n - 1, options.max_windows).round().astype(int))
+    train, held = split(w, options.holdout_every)
+    if train.n < 4:
+        raise L.LogError(f"{', '.join(str(d.path) for d in datas)}: too short: {w.n} windows of "
+                         f"{options.window_s:g} s; the fit needs at least 6")
+    return train, held
+
+
 def resolve_latency(datas, fields, latency):
     """``(fields, latency guess [s], source)``: the logged latency unless given or fitted; fitted
     (``latency`` added to ``fields``) where the logs do not record one."""
@@ -73,18 +86,11 @@ def identify(paths, fields=F.DEFAULT_FIT, base=None, options: F.FitOptions = F.F
 
     Returns ``{"plant": {field: value}, "identification": {...}, "_windows": (train, held),
     "_models": {...}}``; the keys starting with ``_`` are for the plots, not the file."""
-    from aero_jax.task import env as env_lib
-
     base = base or env_lib.make_params("baseline").plant
     for name in fields:
         M.field_spec(name, base)  # ValueError naming the valid fields
     w, datas = load_windows(paths, base, options)
-    if w.n > options.max_windows:  # evenly thinned: the fit's cost is linear in the windows
-        w = w.take(np.linspace(0, w.n - 1, options.max_windows).round().astype(int))
-    train, held = split(w, options.holdout_every)
-    if train.n < 4:
-        raise L.LogError(f"{', '.join(str(d.path) for d in datas)}: too short: {w.n} windows of "
-                         f"{options.window_s:g} s; the fit needs at least 6")
+    train, held = thin_and_split(w, datas, options)
     fields, lat, lat_source = resolve_latency(datas, fields, latency)
     model, result, first, fixed = F.fit_identifiable(base, fields, lat, train, options)
     values = result.values() if result is not None else {}

@@ -23,7 +23,19 @@ import shutil
 import time
 from pathlib import Path
 
+import jax
 import numpy as np
+
+from aero_jax.hardware.excite import ExciteConfig, run_excite
+from aero_jax.hardware.realtime import FakeClock
+from aero_jax.hardware.safety import SafetyConfig
+from aero_jax.hardware.sim import SimBackend, SimConfig, with_mismatch
+from aero_jax.identify.report import plot_fit, write_plant_toml
+from aero_jax.identify.run import identify
+from aero_jax.learner import ppo
+from aero_jax.store.files import atomic_save_figure, atomic_write_text, pyplot
+from aero_jax.task import env as env_lib
+from aero_jax.task import evaluation
 
 TRUTH = {"thrust_scale": 0.8, "Dp": 1.5, "Dm": 1.3, "Jprop": 1.3}
 """The twin's mismatch: factors on the nominal Aero2Params fields."""
@@ -31,12 +43,7 @@ PRESET = "new_setting+action_penalty"
 
 
 def run_excitation(out: Path, seconds: float, seed: int):
-    from aero_jax.hardware.excite import ExciteConfig, run_excite
-    from aero_jax.hardware.realtime import FakeClock
-    from aero_jax.hardware.safety import SafetyConfig
-    from aero_jax.hardware.sim import SimBackend, SimConfig
-    from aero_jax.task import env as env_lib
-
+    """The excitation experiment on the twin with the plant ``TRUTH`` (its summary dict)."""
     plant = env_lib.make_params("baseline").plant
     clock = FakeClock()
     cfg = SimConfig(mismatch=dict(TRUTH), seed=seed)  # default noise, quantisation, latency
@@ -48,11 +55,8 @@ def run_excitation(out: Path, seconds: float, seed: int):
 
 
 def plot_params(path, report, truth_plant, nominal_plant):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    """Identified against true values of the fitted fields (over nominal), 2-sigma bars."""
+    plt = pyplot()
     ident = report["identification"]
     names = ident["fitted"]
     fig, ax = plt.subplots(figsize=(7, 3.5))
@@ -69,19 +73,12 @@ def plot_params(path, report, truth_plant, nominal_plant):
     ax.set_title("identified vs true plant of the twin")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    atomic_save_figure(fig, path, dpi=110)
 
 
 def train_and_evaluate(plant_file, truth_plant, seeds: int, steps: int):
     """Deviation [deg] and voltage [V] on the true plant of policies trained on the nominal and
     on the identified model: ``{"nominal": {...}, "identified": {...}}``, plus traces."""
-    import jax
-
-    from aero_jax.learner import ppo
-    from aero_jax.task import env as env_lib
-    from aero_jax.task import evaluation
-
     models = {"nominal": env_lib.make_params(PRESET), "identified": env_lib.make_params(PRESET, plant_file=plant_file)}
     n_steps = ppo.PPOConfig().n_steps
     per_run = math.ceil(steps / n_steps) * n_steps  # one EvalCallback run, at the end
@@ -116,11 +113,8 @@ def train_and_evaluate(plant_file, truth_plant, seeds: int, steps: int):
 
 
 def plot_closed_loop(path, results):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    """Each policy's deviation on the true plant and the best seed's evaluation trace."""
+    plt = pyplot()
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 3.8), width_ratios=(1, 2.4))
     colors = {"nominal": "C3", "identified": "C0"}
     for j, (n, r) in enumerate(results.items()):
@@ -142,8 +136,7 @@ def plot_closed_loop(path, results):
     ax2.legend(fontsize=8, loc="lower left")
     ax2.set_title("evaluation profile on the mismatched twin")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    atomic_save_figure(fig, path, dpi=110)
 
 
 def main(argv=None) -> int:
@@ -155,12 +148,6 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=150_000, help="PPO steps per run")
     p.add_argument("--sim-seed", type=int, default=0)
     args = p.parse_args(argv)
-
-    from aero_jax.hardware.sim import with_mismatch
-    from aero_jax.identify.report import plot_fit, write_plant_toml
-    from aero_jax.identify.run import identify
-    from aero_jax.task import env as env_lib
-
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
@@ -197,7 +184,7 @@ def main(argv=None) -> int:
         "wall_s": {"excite": t_excite, "identify": t_identify, "train_and_eval": train_info["wall_s"],
                    "total": time.time() - t0},
     }
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     print(json.dumps({"parameters": summary["parameters"], "error_deg": summary["error_deg"],
                       "mean_deviation_deg_true_plant": {n: r["mean_deviation_deg_true_plant"] for n, r in closed.items()},
                       "wall_s": summary["wall_s"]}, indent=1))

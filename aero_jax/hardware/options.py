@@ -1,0 +1,188 @@
+"""What every device subcommand shares: its options, their checks, the device they build.
+
+:func:`add_device_arguments` adds the ``device`` and ``sim backend`` argument groups;
+:func:`validate_args` checks them before a file is written or JAX does any work;
+:func:`safety_from_args`, :func:`faults_from_args`, :func:`build_device` and
+:func:`log_fault_from_args` turn them into the objects a run needs. Every bad input is a
+:class:`UsageError` (one line naming the argument; the command line prints it and exits
+with 2). :mod:`aero_jax.hardware.cli` and :mod:`aero_jax.hardware.excite` both build on it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+from aero_jax.hardware.logs import DiskFull
+from aero_jax.hardware.quanser import QuanserBackend, import_hil
+from aero_jax.hardware.realtime import FakeClock, RealClock
+from aero_jax.hardware.safety import ABSOLUTE_MAX_VOLTAGE, QUANSER_RECOMMENDED_VOLTAGE, SafetyConfig
+from aero_jax.hardware.sim import Faults, SimBackend, SimConfig, parse_fault
+
+
+class UsageError(Exception):
+    """Bad input: ``main`` prints the one-line message and exits with 2."""
+
+
+def one_line(err: BaseException) -> str:
+    """``err``'s message on one line (its type's name if it has none)."""
+    text = str(err).strip() or type(err).__name__
+    return " ".join(text.split())
+
+
+def parse_kv(text: str):
+    """``KEY=VALUE`` -> ``(key, value)``, the value read as JSON where it is JSON (argparse type)."""
+    if "=" not in text:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    k, v = text.split("=", 1)
+    try:
+        value = json.loads(v)
+    except json.JSONDecodeError:
+        value = v
+    return k.strip(), value
+
+
+def add_device_arguments(p: argparse.ArgumentParser) -> None:
+    """The ``device`` and ``sim backend`` groups and ``--log-level`` (every subcommand has them)."""
+    g = p.add_argument_group("device")
+    g.add_argument("--backend", choices=("sim", "quanser"), required=True)
+    g.add_argument("--plant", type=Path, default=None, metavar="FILE.toml",
+                   help="plant overrides ([plant] table, e.g. from python -m aero_jax.identify) for the "
+                        "model: the sim twin's plant and the in-simulation evaluations")
+    g.add_argument("--no-realtime", action="store_true",
+                   help="sim only: a fake clock, as fast as the CPU allows")
+    g.add_argument("--max-voltage", type=float, default=None,
+                   help=f"voltage limit [V] (<= {ABSOLUTE_MAX_VOLTAGE:g}); default {ABSOLUTE_MAX_VOLTAGE:g} on "
+                        f"sim, {QUANSER_RECOMMENDED_VOLTAGE:g} (Quanser's recommendation) on quanser")
+    g.add_argument("--safety-pitch-deg", type=float, default=55.0,
+                   help="|pitch| at which the loop writes 0 V and ends the episode [deg]; keep it "
+                        "below the mechanical stop")
+    g.add_argument("--safety-stop", choices=("terminate", "truncate"), default="terminate",
+                   help="how the learner sees a safety stop (SafetyConfig.stop_mode)")
+    g.add_argument("--stop-cap", type=float, default=100.0,
+                   help="termination scaling cap at a safety stop [steps] (1/(1-gamma))")
+    g.add_argument("--max-overruns", type=int, default=10, help="overruns allowed per rollout/evaluation")
+    g.add_argument("--watchdog-s", type=float, default=0.5, help="HIL watchdog timeout [s]")
+    g.add_argument("--stuck-steps", type=int, default=50,
+                   help="periods of an unchanged reading under a varying drive = stuck sensor (0: off)")
+    g.add_argument("--board-id", default="0", help='quanser board identifier ("0"; QLabs: '
+                                                  '"0@tcpip://localhost:18950")')
+    g.add_argument("--pitch-sign", type=float, default=1.0, choices=(1.0, -1.0),
+                   help="quanser: -1 if positive voltage lowers the encoder pitch (see `check`)")
+    g.add_argument("--amp-fault-inputs", default="0,1", metavar="CH,CH|none",
+                   help="quanser: digital inputs read back as the amplifier fault flags (1 = fault); "
+                        "'none' to skip the read-back")
+    g.add_argument("--call-timeout-s", type=float, default=None,
+                   help="deadline of one backend call [s] (default 1; 0: none): a device that stops "
+                        "answering becomes a fault")
+    s = p.add_argument_group("sim backend (the hardware twin)")
+    s.add_argument("--sensor-noise-deg", type=float, default=0.0625, help="encoder noise std [deg]")
+    s.add_argument("--no-quantize", action="store_true", help="report the exact angle, not encoder counts")
+    s.add_argument("--latency-s", type=float, default=0.02, help="actuation dead time [s] (k steps: k*0.1)")
+    s.add_argument("--mismatch", type=parse_kv, nargs="*", default=[], metavar="FIELD=FACTOR",
+                   help="multiply Aero2Params fields of the twin, e.g. Jp=1.1 Dp=0.8")
+    s.add_argument("--sim-seed", type=int, default=0)
+    s.add_argument("--fault", action="append", default=[], metavar="NAME[@READ]",
+                   help="inject a fault into the twin at read READ (default 20; one read per 0.1 s), "
+                        "repeatable; NAME: drop, stale, stuck, overrun, watchdog, hang, slip, amp, logfail")
+    p.add_argument("--log-level", default="INFO")
+
+
+def safety_from_args(args) -> SafetyConfig:
+    """The :class:`SafetyConfig` of the ``device`` options (UsageError if a value is bad)."""
+    vmax = args.max_voltage
+    if vmax is None:
+        vmax = QUANSER_RECOMMENDED_VOLTAGE if args.backend == "quanser" else ABSOLUTE_MAX_VOLTAGE
+    extra = {} if args.call_timeout_s is None else {"call_timeout_s": args.call_timeout_s}
+    try:
+        return SafetyConfig(max_voltage=vmax, pitch_limit=math.radians(args.safety_pitch_deg),
+                            stop_mode=args.safety_stop, stop_cap=args.stop_cap,
+                            max_overruns=args.max_overruns, watchdog_timeout=args.watchdog_s,
+                            stuck_steps=args.stuck_steps, **extra)
+    except ValueError as err:
+        raise UsageError(one_line(err)) from None
+
+
+def faults_from_args(args) -> Faults:
+    """The twin's :class:`~aero_jax.hardware.sim.Faults` from ``--fault`` (UsageError if bad)."""
+    faults = Faults()
+    for text in args.fault:
+        try:
+            faults = parse_fault(text, faults)
+        except ValueError as err:
+            raise UsageError(one_line(err)) from None
+    return faults
+
+
+def amp_inputs(text: str) -> tuple:
+    """The channels of ``--amp-fault-inputs`` (``()`` for ``none``; UsageError if bad)."""
+    if str(text).strip().lower() in ("none", ""):
+        return ()
+    try:
+        chans = tuple(int(c) for c in str(text).split(","))
+    except ValueError:
+        chans = (-1,)
+    if any(c < 0 for c in chans):
+        raise UsageError(f"--amp-fault-inputs: expected comma-separated channel numbers >= 0 or 'none', "
+                         f"got {text!r}")
+    return chans
+
+
+def validate_args(args) -> None:
+    """Everything that can be checked before a file is written or JAX does any work: one
+    :class:`UsageError` per problem, naming the argument, the value and the valid choices."""
+    if args.no_realtime and args.backend != "sim":
+        raise UsageError("--no-realtime is for the sim backend only: the real Aero 2 runs in real time")
+    if args.fault and args.backend != "sim":
+        raise UsageError(f"--fault is for the sim backend only (got --backend {args.backend}): faults are "
+                         f"rehearsed on the twin")
+    faults_from_args(args)
+    amp_inputs(args.amp_fault_inputs)
+    safety_from_args(args)
+    if getattr(args, "steps", 1) is not None and getattr(args, "steps", 1) <= 0:
+        raise UsageError(f"--steps must be a positive number of training steps, got {args.steps}")
+    out = getattr(args, "out", None)
+    if out is not None and Path(out).exists() and not Path(out).is_dir():
+        raise UsageError(f"--out {out}: exists and is not a directory; choose a directory path")
+    policy = getattr(args, "policy", None)
+    if policy is not None and not Path(policy).is_dir():
+        raise UsageError(f"--policy {policy}: no such directory (a sweep output with "
+                         f"policies.json, or a hardware run with run.json)")
+    if args.backend == "quanser":
+        try:
+            import_hil()
+        except ImportError as err:
+            raise UsageError(f"--backend quanser: {one_line(err)}") from None
+
+
+def build_device(args, plant_params):
+    """``(backend, clock, info)`` from the command line; ``info`` is what the run records."""
+    if args.no_realtime and args.backend != "sim":
+        raise UsageError("--no-realtime is for the sim backend only: the real Aero 2 runs in real time")
+    clock = FakeClock() if args.no_realtime else RealClock()
+    if args.backend == "sim":
+        faults = faults_from_args(args)
+        try:
+            cfg = SimConfig(sensor_noise_std=math.radians(args.sensor_noise_deg), quantize=not args.no_quantize,
+                            latency_s=args.latency_s, mismatch=dict(args.mismatch), seed=args.sim_seed,
+                            watchdog_timeout=args.watchdog_s, faults=faults)
+            backend = SimBackend(plant_params, clock, cfg)
+        except ValueError as err:
+            raise UsageError(one_line(err)) from None
+        info = {"name": "sim", "realtime": not args.no_realtime, "sensor_noise_deg": args.sensor_noise_deg,
+                "quantize": cfg.quantize, "latency_s": cfg.latency_s, "mismatch": cfg.mismatch,
+                "seed": cfg.seed, "faults": list(args.fault)}
+        return backend, clock, info
+    info = {"name": "quanser", "board_id": args.board_id, "watchdog_s": args.watchdog_s,
+            "pitch_sign": args.pitch_sign, "amp_fault_inputs": list(amp_inputs(args.amp_fault_inputs))}
+    return (QuanserBackend(board_id=args.board_id, watchdog_timeout=args.watchdog_s,
+                           pitch_sign=args.pitch_sign, amp_fault_inputs=amp_inputs(args.amp_fault_inputs)),
+            clock, info)
+
+
+def log_fault_from_args(args) -> DiskFull | None:
+    """A :class:`~aero_jax.hardware.logs.DiskFull` for ``--fault logfail@N``, else None."""
+    at = faults_from_args(args).log_fail_at if args.backend == "sim" else None
+    return None if at is None else DiskFull(at)
