@@ -112,7 +112,8 @@ def manifest_record(result, out: Path, extra_rows: list[dict]) -> dict:
         "reference_rows": list(extra_rows),  # the table's rows that are not arms (rerender reads them)
         "steps_per_run": config.steps_per_run, "iterations": config.n_iterations,
         "eval_freq": config.eval_freq, "ppo": dataclasses.asdict(config),
-        "device": result.device, "compile_and_first_chunk_s": round(result.compile_s, 2),
+        "device": result.device, "compile_s": round(result.compile_s, 2),
+        "compile_and_first_chunk_s": round(result.compile_s + (result.chunk_s[0] if result.chunk_s else 0.0), 2),
         "wall_s": round(result.wall_s, 2), **provenance.record(), "diverged_runs": diverged,
     }
 

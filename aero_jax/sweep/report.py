@@ -241,31 +241,55 @@ def to_latex(rows: list[dict], extra_rows: list[dict] = ()) -> str:
 # --------------------------------------------------------------------------------------
 
 
+LOG_TICKS_DEG = (0.5, 1, 2, 3, 4, 5, 7, 10, 15, 20, 30, 50, 100)
+"""Labelled ticks of the deviation's log axis: readable from the threshold to a Baseline's ~16 deg."""
+
+
 def plot_curves(result, path) -> None:
-    """Fig. 2: mean +- std of the evaluation deviation against training steps, per arm."""
-    plt = pyplot()
+    """Fig. 2 of a finished sweep: :func:`plot_deviation_curves` of its evaluations."""
     m = result.metrics
     steps = np.asarray(m.eval_step)[0]
     has = steps >= 0
-    x = steps[has]
-    dev = result.per_arm(np.asarray(m.eval_deviation)[:, has])  # [A, S, E]
-    groups = [("baseline", [i for i, a in enumerate(result.spec.arms) if a.name.startswith("baseline")]),
-              ("new_setting", [i for i, a in enumerate(result.spec.arms) if not a.name.startswith("baseline")])]
+    plot_deviation_curves(steps[has], result.per_arm(np.asarray(m.eval_deviation)[:, has]),
+                          [a.name for a in result.spec.arms], [a.label for a in result.spec.arms],
+                          result.spec.seeds, path)
+
+
+def plot_deviation_curves(steps, dev, names: list[str], labels: list[str], seeds: int, path,
+                          title_note: str = "") -> None:
+    """Mean +- std over seeds of the evaluation deviation [deg] ``dev [arms, seeds, evaluations]``
+    against the training steps ``[evaluations]``: the Baseline's arms and the New setting's side by
+    side, a labelled log axis, the legends below the curves (they never cover one)."""
+    plt = pyplot()
+    from matplotlib.ticker import FixedLocator, FormatStrFormatter, NullFormatter
+
+    groups = [("baseline", [i for i, a in enumerate(names) if a.startswith("baseline")]),
+              ("new_setting", [i for i, a in enumerate(names) if not a.startswith("baseline")])]
     groups = [g for g in groups if g[1]]
-    fig, axes = plt.subplots(1, len(groups), figsize=(7 * len(groups), 4.8), squeeze=False, sharey=True)
+    rows = max(len(idx) for _, idx in groups)
+    fig, axes = plt.subplots(1, len(groups), figsize=(7 * len(groups), 4.6 + 0.22 * rows), squeeze=False,
+                             sharey=True)
     cmap = plt.get_cmap("tab20")
+    finite = np.asarray(dev)[np.isfinite(dev)]
+    hi = max(float(finite.max()) * 1.3 if finite.size else 20.0, 2 * THRESHOLD_DEG)
+    lo = min(float(finite.min()) / 1.3 if finite.size else 1.0, THRESHOLD_DEG / 2)
     for ax, (title, idx) in zip(axes[0], groups):
         for j, i in enumerate(idx):
-            mu, sd = np.nanmean(dev[i], axis=0), np.nanstd(dev[i], axis=0)
+            with np.errstate(invalid="ignore"):
+                mu, sd = np.nanmean(dev[i], axis=0), np.nanstd(dev[i], axis=0)
             c = cmap(j % 20)
-            ax.plot(x, mu, color=c, label=result.spec.arms[i].label, lw=1.5)
-            ax.fill_between(x, mu - sd, mu + sd, color=c, alpha=0.15)
+            ax.plot(steps, mu, color=c, label=labels[i], lw=1.5)
+            ax.fill_between(steps, np.maximum(mu - sd, lo), mu + sd, color=c, alpha=0.15)
         ax.axhline(THRESHOLD_DEG, color="k", ls="--", lw=1, label="4° threshold")
         ax.set_xlabel("training steps")
-        ax.set_title(f"{title} arms ({result.spec.seeds} seeds, mean ± std)")
+        ax.set_title(f"{title} arms ({seeds} seeds, mean ± std){title_note}", fontsize=10)
         ax.set_yscale("log")
+        ax.set_ylim(lo, hi)
+        ax.yaxis.set_major_locator(FixedLocator([t for t in LOG_TICKS_DEG if lo <= t <= hi]))
+        ax.yaxis.set_major_formatter(FormatStrFormatter("%g"))
+        ax.yaxis.set_minor_formatter(NullFormatter())
         ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=7, loc="upper right")
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2, frameon=False)
     axes[0][0].set_ylabel("mean |θ − r| on the evaluation profile [°]")
     fig.tight_layout()
     atomic_save_figure(fig, path)

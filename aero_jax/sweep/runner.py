@@ -39,6 +39,7 @@ from aero_jax.learner import ppo
 from aero_jax.store.checkpointer import Checkpointer
 from aero_jax.config import ConfigError
 from aero_jax.task.formulation import EVAL_PROFILE_DEG
+from aero_jax.sweep.live_log import LiveLog
 from aero_jax.sweep.spec import ResolvedSweep
 
 CHECKPOINT_DIR = "checkpoint"
@@ -61,10 +62,10 @@ class SweepResult:
     final_trace: evaluation.EvalTrace  # [R, 800]
     segments: evaluation.SegmentMetrics  # [R, n_segments]
     generalization: np.ndarray  # [R, N_GENERALIZATION_PROFILES] mean deviation [deg]
-    compile_s: float  # wall time of the first chunk (compilation + one chunk)
+    compile_s: float  # wall time of compiling the chunk program [s] (0 when nothing was trained)
     wall_s: float  # wall time of the training loop, compilation included
     device: str
-    chunk_s: list = dataclasses.field(default_factory=list)  # wall time per chunk [s]
+    chunk_s: list = dataclasses.field(default_factory=list)  # wall time per chunk [s], every session's
     layout: dict = dataclasses.field(default_factory=dict)  # devices and runs at once
 
     def per_arm(self, x) -> np.ndarray:
@@ -180,15 +181,22 @@ class Progress:
         self.stream = stream  # None: sys.stderr at the time of printing (pytest swaps it)
         self.total = config.n_iterations * n_groups
         self.t0 = time.time()
-        self.first = None  # (time, done) after the first chunk, which includes compilation
+        self.start = None  # (time, done) when this session's training began (after compilation)
+
+    def started(self, done: int) -> None:
+        """Training (not compilation) begins now, ``done`` iterations in."""
+        self.start = (time.time(), done)
+
+    def compiled(self, seconds: float, runs_at_once: int) -> None:
+        print(f"[{self.spec.name}] compiled the training program in {seconds:.0f} s ({runs_at_once} runs at once); "
+              f"first ETA after the first chunk", file=self.stream or sys.stderr, flush=True)
 
     def update(self, done: int, latest_dev: np.ndarray | None) -> None:
         now = time.time()
-        if self.first is None:
-            self.first, eta = (now, done), "after the first chunk"
-        else:
-            rate = (done - self.first[1]) / max(now - self.first[0], 1e-9)
-            eta = _hms((self.total - done) / rate) if rate > 0 else "?"
+        if self.start is None:
+            self.start = (self.t0, 0)
+        rate = (done - self.start[1]) / max(now - self.start[0], 1e-9)
+        eta = _hms((self.total - done) / rate) if rate > 0 else "?"
         line = (f"[{self.spec.name}] iteration {done}/{self.total} "
                 f"({100.0 * done / self.total:.0f}%, {done * self.config.n_steps:,} steps per run) | "
                 f"elapsed {_hms(now - self.t0)} | ETA {eta}")
@@ -382,6 +390,7 @@ class _Inputs:
     ppo_runs: dict
     init_fn: object
     chunk_fn: object
+    compiled: object = None  # chunk_fn compiled for the group shapes (on the first group trained)
 
     def rows(self, p: Plan, g: int, tree):
         return jax.tree.map(lambda x: x[g * p.group:(g + 1) * p.group], tree)
@@ -397,6 +406,7 @@ class _Progress:
     metrics: ppo.IterationMetrics
     final_params: dict
     state: object = None
+    chunk_s: list = dataclasses.field(default_factory=list)  # wall time of every chunk so far [s], all sessions
 
 
 def _restore_or_init(sweep: ResolvedSweep, p: Plan, inputs: _Inputs, ckpt: Checkpointer, out: Path,
@@ -416,6 +426,7 @@ def _restore_or_init(sweep: ResolvedSweep, p: Plan, inputs: _Inputs, ckpt: Check
                           f"({_describe_difference(meta.get('hash_parts'), sweep.hash_parts_with(p.layout))}); "
                           f"rerun with the same settings, or pass --force to start again")
     tree, meta = ckpt.restore(like)
+    chunk_s = [float(x) for x in meta.get("chunk_wall_s", [])]
     if parallel.is_main_process():
         if meta["group"] >= p.n_groups:
             print(f"[{sweep.name}] the checkpoint holds the finished training; writing the outputs from it",
@@ -425,11 +436,11 @@ def _restore_or_init(sweep: ResolvedSweep, p: Plan, inputs: _Inputs, ckpt: Check
                   f"{meta['chunk'] * p.n_chunk}/{p.n_iterations}", file=sys.stderr)
     # At a group boundary (chunk 0) the saved state is the previous group's: the next group starts fresh.
     state = tree["state"] if meta["chunk"] > 0 else None
-    return _Progress(meta["group"], meta["chunk"], tree["metrics"], tree["final_params"], state)
+    return _Progress(meta["group"], meta["chunk"], tree["metrics"], tree["final_params"], state, chunk_s)
 
 
 def _train_group(sweep: ResolvedSweep, p: Plan, inputs: _Inputs, mesh, g: int, done: _Progress, ckpt: Checkpointer,
-                 progress: Progress, chunk_s: list, stop_after_chunks: int | None) -> int | None:
+                 progress: Progress, log: LiveLog | None, stop_after_chunks: int | None) -> int | None:
     """Train group ``g`` from ``done``'s chunk to its end, writing into ``done``'s host buffers
     and checkpointing after every chunk (the last one too: if anything fails after training, a
     full disk or a plot, ``--resume`` rewrites every output from it without training again).
@@ -442,11 +453,18 @@ def _train_group(sweep: ResolvedSweep, p: Plan, inputs: _Inputs, mesh, g: int, d
     else:
         state, first_chunk = inputs.init_fn(env_g, parallel.shard_runs(inputs.keys[rows], mesh), ppo_g), 0
     config_hash = sweep.config_hash(p.layout)
+    if inputs.compiled is None:  # timed apart from training, so the first chunk gives the ETA
+        t0 = time.time()
+        inputs.compiled = inputs.chunk_fn.lower(env_g, state, jnp.int32(0), ppo_g).compile()
+        if parallel.is_main_process():
+            progress.compiled(time.time() - t0, p.group)
+        progress.started(g * p.n_iterations + first_chunk * p.n_chunk)
+    runs = range(g * p.group, min((g + 1) * p.group, p.n_runs))
     for c in range(first_chunk, p.n_chunks):
         t0 = time.time()
-        state, m = inputs.chunk_fn(env_g, state, jnp.int32(c * p.n_chunk), ppo_g)
+        state, m = inputs.compiled(env_g, state, jnp.int32(c * p.n_chunk), ppo_g)
         m = parallel.to_host(m)
-        chunk_s.append(round(time.time() - t0, 3))
+        done.chunk_s.append(round(time.time() - t0, 3))
         lo, hi = c * p.n_chunk, min((c + 1) * p.n_chunk, p.n_iterations)
         for dst, src in zip(jax.tree.leaves(done.metrics), jax.tree.leaves(m)):
             dst[rows, lo:hi] = src[:, : hi - lo]
@@ -459,7 +477,9 @@ def _train_group(sweep: ResolvedSweep, p: Plan, inputs: _Inputs, mesh, g: int, d
         save_checkpoint(ckpt, g * p.n_chunks + c + 1,
                         {"state": host_state, "metrics": done.metrics, "final_params": done.final_params},
                         {"group": nxt[0], "chunk": nxt[1], "config_hash": config_hash, "sweep": sweep.name,
-                         "hash_parts": sweep.hash_parts_with(p.layout)})
+                         "hash_parts": sweep.hash_parts_with(p.layout), "chunk_wall_s": done.chunk_s})
+        if log is not None:
+            log.append(done.metrics, runs, lo, hi, done.chunk_s[-1])
         if parallel.is_main_process():
             progress.update(g * p.n_iterations + hi, _latest_eval(done.metrics, p.n_runs, len(sweep.arms), hi))
         if stop_after_chunks is not None:
@@ -471,7 +491,7 @@ def _train_group(sweep: ResolvedSweep, p: Plan, inputs: _Inputs, mesh, g: int, d
 
 
 def _final_results(sweep: ResolvedSweep, p: Plan, inputs: _Inputs, done: _Progress, compile_s: float,
-                   wall_s: float, chunk_s: list) -> SweepResult:
+                   wall_s: float) -> SweepResult:
     """The finished runs (padding dropped) with their final evaluations. From host arrays:
     every process evaluates every run on its own device, so to_host has nothing to gather."""
     take = lambda tree: jax.tree.map(lambda x: np.asarray(x)[:p.n_runs], tree)
@@ -481,12 +501,12 @@ def _final_results(sweep: ResolvedSweep, p: Plan, inputs: _Inputs, done: _Progre
         spec=sweep, config=sweep.config, metrics=metrics, final_params=final_params,
         diverged_at=diverged_at(metrics, sweep.config), final_eval=ev, final_trace=trace, segments=seg,
         generalization=np.asarray(gen), compile_s=compile_s, wall_s=wall_s, device=describe_devices(),
-        chunk_s=chunk_s, layout=p.layout,
+        chunk_s=done.chunk_s, layout=p.layout,
     )
 
 
 def run_sweep(sweep: ResolvedSweep, out, resume: bool = False, max_parallel: int | None = None,
-              stop_after_chunks: int | None = None, progress: Progress | None = None):
+              stop_after_chunks: int | None = None, progress: Progress | None = None, log_dir: bool = True):
     """Train every run of ``sweep``, checkpointing into ``out/checkpoint`` after every chunk:
     restore or initialise, train each group, evaluate the final policies.
 
@@ -495,7 +515,8 @@ def run_sweep(sweep: ResolvedSweep, out, resume: bool = False, max_parallel: int
     cache-sized groups on a CPU host).
     Returns a :class:`SweepResult`, or None when stopped by ``stop_after_chunks`` (this is
     how the tests interrupt a sweep). With several processes every one calls this alike and
-    gets the same result; only process 0 prints progress and writes files.
+    gets the same result; only process 0 prints progress and writes files. With ``log_dir``
+    process 0 keeps ``out/progress.csv`` and ``out/tb/`` (:mod:`aero_jax.sweep.live_log`) current.
     """
     out = Path(out)
     mesh = parallel.run_mesh()
@@ -507,10 +528,25 @@ def run_sweep(sweep: ResolvedSweep, out, resume: bool = False, max_parallel: int
     ckpt = Checkpointer(out / CHECKPOINT_DIR)
     progress = progress or Progress(sweep, sweep.config, p.n_groups)
     done = _restore_or_init(sweep, p, inputs, ckpt, out, resume)
-    t_start, chunk_s = time.time(), []  # wall time of every chunk this process trained [s] (the first compiles)
-    for g in range(done.group, p.n_groups):
-        stop_after_chunks = _train_group(sweep, p, inputs, mesh, g, done, ckpt, progress, chunk_s, stop_after_chunks)
-        if stop_after_chunks == 0:
-            return None
-    compile_s = chunk_s[0] if chunk_s else 0.0
-    return _final_results(sweep, p, inputs, done, compile_s, time.time() - t_start, chunk_s)
+    log = _open_log(sweep, p, done, out) if parallel.is_main_process() and log_dir else None
+    t_start = time.time()
+    try:
+        for g in range(done.group, p.n_groups):
+            stop_after_chunks = _train_group(sweep, p, inputs, mesh, g, done, ckpt, progress, log, stop_after_chunks)
+            if stop_after_chunks == 0:
+                return None
+    finally:
+        if log is not None:
+            log.close()
+    compile_s = progress.start[0] - t_start if progress.start else 0.0
+    return _final_results(sweep, p, inputs, done, compile_s, time.time() - t_start)
+
+
+def _open_log(sweep: ResolvedSweep, p: Plan, done: _Progress, out: Path) -> LiveLog:
+    """The live logs, rebuilt from what the checkpoint holds (nothing on a fresh start)."""
+    log = LiveLog(out, sweep.arm_names, sweep.seeds, sweep.config.n_steps)
+    trained = [(range(g * p.group, min((g + 1) * p.group, p.n_runs)),
+                p.n_iterations if g < done.group else min(done.chunk * p.n_chunk, p.n_iterations))
+               for g in range(min(done.group + 1, p.n_groups))]
+    log.rebuild(done.metrics, [t for t in trained if t[1] > 0], done.chunk_s)
+    return log
