@@ -78,3 +78,38 @@ def test_bad_input_is_one_line_and_exit_2(tables, tmp_path, capsys, args, needle
 def test_read_table_names_the_file(tmp_path):
     with pytest.raises(ConfigError, match="nope.csv"):
         compare.read_table(tmp_path / "nope.csv")
+
+
+# ---- bad input: one line, exit 2 (each passed or tracebacked before) ---------------------
+
+
+def _table_text(**cells) -> str:
+    row = {"arm": "a", "seeds": "10", "success_rate": "1.0", "steps_to_4_mean": "20000", "steps_to_4_std": "1000",
+           "deviation_mean": "3.0", "deviation_std": "0.2", "voltage_mean": "4.0", "voltage_std": "0.3", **cells}
+    return ",".join(row) + "\n" + ",".join(row.values()) + "\n"
+
+
+@pytest.mark.parametrize("cells, needle", [
+    ({"deviation_mean": "nan"}, "not a finite number"),
+    ({"deviation_std": "inf"}, "not a finite number"),
+    ({"voltage_mean": "abc"}, "not a number"),
+    ({"deviation_mean": ""}, "not a number"),
+])
+def test_a_bad_candidate_cell_is_refused_naming_line_and_column(tmp_path, capsys, cells, needle):
+    ref, cand = tmp_path / "ref.csv", tmp_path / "cand.csv"
+    ref.write_text(_table_text())
+    cand.write_text(_table_text(**cells))
+    assert compare.main([str(ref), str(cand)]) == 2
+    err = capsys.readouterr().err
+    assert needle in err and "line 2" in err and str(cand) in err and len(err.strip().splitlines()) == 1
+
+
+def test_duplicate_arms_non_utf8_and_an_unwritable_out_are_refused(tmp_path, capsys):
+    ref, dup, raw = tmp_path / "ref.csv", tmp_path / "dup.csv", tmp_path / "raw.csv"
+    ref.write_text(_table_text())
+    dup.write_text(_table_text() + _table_text().splitlines()[1] + "\n")
+    raw.write_bytes(b"arm,seeds\n\xff\xfe,1\n")
+    assert compare.main([str(ref), str(dup)]) == 2 and "appears twice" in capsys.readouterr().err
+    assert compare.main([str(ref), str(raw)]) == 2 and "not UTF-8" in capsys.readouterr().err
+    assert compare.main([str(ref), str(ref), "--out", str(tmp_path)]) == 2  # a directory
+    assert "--out" in capsys.readouterr().err

@@ -26,6 +26,7 @@ import sys
 from pathlib import Path
 
 from aero_jax.config import ConfigError
+from aero_jax.store.files import atomic_write_text
 from aero_jax.sweep.report import MIN_SUCCESSES_FOR_Z, z_score
 
 METRICS = [("steps", "steps to 4°", "steps_to_4"), ("deviation", "deviation °", "deviation"),
@@ -34,17 +35,41 @@ METRICS = [("steps", "steps to 4°", "steps_to_4"), ("deviation", "deviation °"
 
 
 def read_table(path) -> dict[str, dict]:
-    """``{arm: row}`` of a sweep's ``table.csv`` (reference rows without a success rate left out)."""
+    """``{arm: row}`` of a sweep's ``table.csv`` (reference rows without a success rate left out).
+
+    Every number a comparison reads must be finite (or the cell empty, where the table means
+    "n/a"), every arm appear once: anything else is a :class:`ConfigError` naming the file, row
+    and column."""
     path = Path(path)
     try:
-        with open(path, newline="") as fh:
+        with open(path, newline="", encoding="utf-8") as fh:
             rows = list(csv.DictReader(fh))
-    except OSError as err:
-        raise ConfigError(f"{path}: cannot read ({err.strerror or err})") from None
+    except UnicodeDecodeError as err:
+        raise ConfigError(f"{path}: not UTF-8 text (byte {err.start}); not a table.csv") from None
+    except (OSError, csv.Error) as err:
+        raise ConfigError(f"{path}: cannot read ({getattr(err, 'strerror', None) or err})") from None
     need = {"arm", "seeds", "success_rate", "deviation_mean", "deviation_std"}
     if not rows or not need <= set(rows[0]):
         raise ConfigError(f"{path}: not a sweep table.csv (needs the columns {', '.join(sorted(need))})")
-    return {r["arm"]: r for r in rows if r.get("success_rate") not in (None, "")}
+    out = {}
+    numeric = ["seeds", "success_rate", *(f"{col}_{k}" for _, _, col in METRICS for k in ("mean", "std"))]
+    for i, r in enumerate(rows, start=2):  # line 1 is the header
+        if r.get("success_rate") in (None, ""):
+            continue
+        if r["arm"] in out:
+            raise ConfigError(f"{path}: line {i}: arm {r['arm']!r} appears twice")
+        for col in numeric:
+            v = r.get(col)
+            if v in (None, "") and col not in ("seeds", "success_rate", "deviation_mean", "deviation_std"):
+                continue
+            try:
+                x = float(v)
+            except (TypeError, ValueError):
+                raise ConfigError(f"{path}: line {i}, {col} = {v!r}: not a number") from None
+            if not math.isfinite(x):
+                raise ConfigError(f"{path}: line {i}, {col} = {v!r}: not a finite number")
+        out[r["arm"]] = r
+    return out
 
 
 def _num(v):
@@ -135,9 +160,11 @@ def main(argv=None) -> int:
         return 2
     text = to_markdown(rows, labels, args.max_z)
     if args.out:
-        from aero_jax.store.files import atomic_write_text
-
-        atomic_write_text(args.out, text)
+        try:
+            atomic_write_text(args.out, text)
+        except OSError as err:
+            print(f"error: --out {args.out}: {err.strerror or err}", file=sys.stderr)
+            return 2
     print(text, end="")
     return 0 if worst_z(rows)[0] < args.max_z else 1
 
