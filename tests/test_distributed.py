@@ -18,21 +18,9 @@ import pytest
 
 from aero_jax.sweep import cli, parallel
 
-TINY = """
-[sweep]
-seeds = 2
-total_timesteps = 4096
-eval_freq = 2048
-chunk_iterations = 1
-
-[arms.baseline]
-preset = "baseline"
-
-[arms."baseline+norm"]
-preset = "baseline"
-reference = "baseline"
-overrides = { normalize_observation = true, normalize_action = true }
-"""
+# conftest's tiny sweep (sweep_toml) with SB3's network and the arms baseline and baseline+norm:
+# 2 x 2 runs, two chunks of one iteration unless a test says otherwise.
+SHAPE = dict(hidden=None, arms="norm")
 TIMEOUT_S = 240  # per launch; a hung collective fails the test instead of hanging it
 
 
@@ -83,9 +71,8 @@ def _logs(tmp: Path, tag: str, processes: int) -> str:
 
 
 @pytest.mark.slow
-def test_two_processes_stop_resume_and_match_one_process(tmp_path):
-    sweep = tmp_path / "tiny.toml"
-    sweep.write_text(TINY)
+def test_two_processes_stop_resume_and_match_one_process(tmp_path, sweep_toml):
+    sweep = sweep_toml.write(tmp_path, name="tiny.toml", **SHAPE)
     out = tmp_path / "two"
 
     # Two processes, stopped after the first of two chunks: process 0 committed the checkpoint.
@@ -104,7 +91,7 @@ def test_two_processes_stop_resume_and_match_one_process(tmp_path):
     assert "resuming at group 1/1, iteration 1/2" in resumed and "2 process(es)" in resumed, logs
     assert "| Method |" in resumed and "| Method |" not in other, logs  # only process 0 prints the table
     assert "[tiny]" not in other, logs  # nor progress lines
-    assert not (out / "checkpoint").exists() and (out / "manifest.json").is_file(), logs
+    assert (out / "checkpoint" / "latest.json").is_file() and (out / "manifest.json").is_file(), logs  # the final state kept
 
     # One process with the same 4 devices, uninterrupted.
     one = tmp_path / "one"
@@ -157,11 +144,11 @@ def _resume_to_the_end(tmp: Path, sweep: Path, out: Path) -> None:
     assert not (out / ".lock").exists()
     codes = _launch([str(sweep), "--out", str(out), "--resume"], 2, tmp, "after")
     assert codes == [0, 0], _logs(tmp, "after", 2)
-    assert (out / "manifest.json").is_file() and not (out / "checkpoint").exists()
+    assert (out / "manifest.json").is_file() and (out / "checkpoint" / "latest.json").is_file()  # the final state kept
 
 
 @pytest.mark.slow
-def test_a_killed_process_stops_the_others_at_once(tmp_path):
+def test_a_killed_process_stops_the_others_at_once(tmp_path, sweep_toml):
     # Process 1 is killed (SIGKILL) while the group trains; process 0's next collective fails.
     # It must say so in one line and exit 1 at once (not wait ~100 s in jax.distributed's
     # shutdown barrier and abort) and release the lock. (That --resume finishes after a kill is
@@ -170,9 +157,7 @@ def test_a_killed_process_stops_the_others_at_once(tmp_path):
     # after the first checkpoint, lands in training: a kill during a save is the next test's.
     import time
 
-    sweep = tmp_path / "longer.toml"
-    sweep.write_text(TINY.replace("total_timesteps = 4096", "total_timesteps = 49152")
-                     .replace("chunk_iterations = 1", "chunk_iterations = 12"))
+    sweep = sweep_toml.write(tmp_path, name="longer.toml", total_timesteps=49152, chunk_iterations=12, **SHAPE)
     out = tmp_path / "killed"
 
     def in_training(ckpt: Path) -> bool:
@@ -190,7 +175,7 @@ def test_a_killed_process_stops_the_others_at_once(tmp_path):
 
 
 @pytest.mark.slow
-def test_a_process_killed_during_a_save_ends_the_others_at_the_heartbeat_and_resume_finishes(tmp_path):
+def test_a_process_killed_during_a_save_ends_the_others_at_the_heartbeat_and_resume_finishes(tmp_path, sweep_toml):
     # Process 1 is killed just after process 0 began writing the second checkpoint (its orbax
     # temporary directory appeared). Where the kill falls in orbax's barriers (coordination
     # service, not gloo), process 0 learns of it only at the heartbeat timeout (5 s here): then
@@ -199,8 +184,7 @@ def test_a_process_killed_during_a_save_ends_the_others_at_the_heartbeat_and_res
     # resumes to the end. (CI once hit this window in the test above, with the default 100 s.)
     import time
 
-    sweep = tmp_path / "tiny.toml"
-    sweep.write_text(TINY.replace("total_timesteps = 4096", "total_timesteps = 6144"))  # 3 chunks
+    sweep = sweep_toml.write(tmp_path, name="tiny.toml", total_timesteps=6144, **SHAPE)  # 3 chunks
     out = tmp_path / "killed"
 
     def in_second_save(ckpt: Path) -> bool:

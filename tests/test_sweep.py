@@ -116,9 +116,9 @@ def test_cli_errors_leave_nothing_behind(tmp_path, capsys, sweep_toml):
     assert sweep.main(["no_such_sweep"]) == 2
     assert "valid sweeps" in capsys.readouterr().err
     out.mkdir()
-    (out / "keep.txt").write_text("x")
+    (out / "table.md").write_text("x")  # a file a sweep writes
     assert sweep.main([str(path), "--out", str(out)]) == 2  # exists: refused without --force
-    assert "--resume" in capsys.readouterr().err and (out / "keep.txt").exists()
+    assert "--resume" in capsys.readouterr().err and (out / "table.md").exists()
 
 
 def test_shipped_sweeps_are_valid():
@@ -157,7 +157,7 @@ def test_smoke_sweep_outputs(smoke_run):
     for name in ("metrics.npz", "table.csv", "table.md", "table.tex", "curves.png", "eval_trace.png",
                  "manifest.json", "policies.json"):
         assert (out / name).is_file(), name
-    assert not (out / "checkpoint").exists()
+    assert [p.name for p in (out / "checkpoint").iterdir() if p.name.startswith("step_")] == ["step_000003"]  # the final one
     with open(out / "table.csv") as fh:
         rows = list(csv.DictReader(fh))
     arms = [r for r in rows if r["arm"] in ("baseline", "baseline+norm")]

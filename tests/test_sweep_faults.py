@@ -153,5 +153,5 @@ def test_a_failure_after_training_is_rewritten_by_resume(tmp_path, monkeypatch, 
     a, b = np.load(clean / "metrics.npz"), np.load(out / "metrics.npz")
     for k in a.files:
         assert np.array_equal(a[k], b[k], equal_nan=a[k].dtype.kind == "f"), k
-    assert (out / "manifest.json").is_file() and not (out / "checkpoint").exists()
+    assert (out / "manifest.json").is_file() and (out / "checkpoint" / "latest.json").is_file()  # the final state kept
     assert oct((out / "table.csv").stat().st_mode & 0o777) in ("0o644", "0o664", "0o640", "0o600")

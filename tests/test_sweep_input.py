@@ -67,3 +67,56 @@ def test_the_hash_covers_xla_flags_but_not_the_device_count(tmp_path, sweep_toml
     before = sweep_spec.build(str(path)).config_hash()  # the layout records the device count
     monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=4 --xla_cpu_max_isa=SSE4_2")
     assert sweep_spec.build(str(path)).config_hash() != before
+
+
+# ---- an output directory: what --force deletes, what --resume on a finished one does ----------
+
+
+def _copy(run, tmp_path):
+    import shutil
+
+    out = tmp_path / "out"
+    shutil.copytree(run.out, out)
+    return out
+
+
+def test_force_never_deletes_what_a_sweep_did_not_write(tmp_path, sweep_toml, capsys):
+    out = tmp_path / "mine"
+    (out / "sub").mkdir(parents=True)
+    (out / "thesis.tex").write_text("years of work")
+    path = sweep_toml.write(tmp_path)
+    for flags in ([], ["--force"], ["--resume"]):
+        assert cli.main([str(path), "--out", str(out), *flags]) == 2
+        err = capsys.readouterr().err
+        assert "did not write" in err and "thesis.tex" in err and "sub/" in err
+    assert (out / "thesis.tex").read_text() == "years of work" and (out / "sub").is_dir()
+
+
+def test_resume_on_a_finished_output_of_other_settings_is_refused(tmp_path, tiny_sweep_run, capsys):
+    out = _copy(tiny_sweep_run, tmp_path)
+    toml = str(tiny_sweep_run.toml)
+    assert cli.main([toml, "--out", str(out), "--resume"]) == 0  # the same settings: complete
+    assert "complete already" in capsys.readouterr().err
+    for flags in (["--steps", "16384"], ["--set", "learning_rate=1e-3"], ["--seeds", "3", "--set", "dead_zone=1.0"]):
+        assert cli.main([toml, "--out", str(out), "--resume", *flags]) == 2
+        err = capsys.readouterr().err
+        assert "other settings" in err and len(err.strip().splitlines()) == 1
+    assert cli.main(["smoke", "--out", str(out), "--resume"]) == 2  # another sweep's output
+
+
+def test_resume_on_a_finished_output_rewrites_what_is_missing_from_its_final_checkpoint(tmp_path, tiny_sweep_run):
+    import shutil
+
+    import numpy as np
+
+    out = _copy(tiny_sweep_run, tmp_path)
+    (out / "metrics.npz").unlink()
+    (out / "table.csv").unlink()
+    shutil.rmtree(out / "policies")
+    assert cli.main([str(tiny_sweep_run.toml), "--out", str(out), "--resume"]) == 0
+    a, b = np.load(tiny_sweep_run.out / "metrics.npz"), np.load(out / "metrics.npz")
+    assert all(np.array_equal(a[k], b[k], equal_nan=a[k].dtype.kind == "f") for k in a.files)
+    assert (out / "table.csv").read_bytes() == tiny_sweep_run.tables["table.csv"] and (out / "policies").is_dir()
+    shutil.rmtree(out / "checkpoint")
+    (out / "table.md").unlink()
+    assert cli.main([str(tiny_sweep_run.toml), "--out", str(out), "--resume"]) == 2  # nothing to rewrite it from

@@ -332,6 +332,15 @@ class Checkpointer:
             if p not in survivors:  # older ones, uncommitted ones, and orphans beyond ``step``
                 shutil.rmtree(p, ignore_errors=True)
 
+    def prune_to_latest(self) -> None:
+        """Delete every step but the one ``latest.json`` points at (a finished run's last state)."""
+        pointer = self._read_pointer()
+        if pointer is None:
+            return
+        for _, p in self._steps():
+            if p.name != pointer["path"]:
+                shutil.rmtree(p, ignore_errors=True)
+
     # ---- restore -----------------------------------------------------------------------
 
     def _restore_step(self, step_dir: Path, like, expected_sha: str | None, pointer: dict | None):

@@ -18,8 +18,9 @@ asks JAX to detect the cluster, ``AERO_JAX_DISTRIBUTED=0`` runs one process what
 
 Outputs (in ``--out``, default ``results/NAME/``): ``metrics.npz``, ``table.csv``, ``table.md``,
 ``table.tex``, ``curves.png``, ``eval_trace.png``, ``manifest.json``, ``policies/`` with
-``policies.json`` (``aero_jax.learner.policy_files.load_policy``). Every file is written atomically, and
-only after training finished; until then ``checkpoint/`` holds the resumable state.
+``policies.json`` (``aero_jax.learner.policy_files.load_policy``), written atomically after training;
+``progress.csv`` and ``tb/`` (TensorBoard) after every chunk; ``checkpoint/`` the resumable state (a finished
+sweep keeps its final step, so that ``--resume`` rewrites a lost output; delete it to save space).
 """
 
 from __future__ import annotations
@@ -28,7 +29,6 @@ import argparse
 import contextlib
 import errno
 import os
-import shutil
 import sys
 from pathlib import Path
 
@@ -198,6 +198,7 @@ def _train(args, session: _Session) -> int:
     from aero_jax.learner import policy_files
     from aero_jax.config import ConfigError
     from aero_jax.store import files, provenance
+    from aero_jax.store.checkpointer import Checkpointer
     from aero_jax.sweep import outputs, runner
     from aero_jax.sweep import spec as sweep_config
     from aero_jax.sweep.lock import OutputLock, describe
@@ -223,8 +224,10 @@ def _train(args, session: _Session) -> int:
         if session.owes_agreement:
             state = session.agree(state)
         if state == "complete":
+            runner.check_finished(sweep, out, runner.plan(sweep, parallel.run_mesh(), args.max_parallel).layout)
             if main_process:
-                print(f"[{sweep.name}] {out} is complete already; nothing to resume", file=sys.stderr)
+                print(f"[{sweep.name}] {out} is complete already and of these settings; nothing to resume",
+                      file=sys.stderr)
             return 0
         if main_process:
             print(f"[{sweep.name}] {len(sweep.arms)} arms x {sweep.seeds} seeds x "
@@ -239,8 +242,8 @@ def _train(args, session: _Session) -> int:
         outputs.write_outputs(result, out, [dict(r) for r in sweep.spec.reference_rows])
         if not main_process:
             return 0  # process 0 wrote the outputs
-        # manifest.json (written last) marks the outputs complete; the resumable state can go.
-        shutil.rmtree(out / runner.CHECKPOINT_DIR, ignore_errors=True)
+        # The final checkpoint stays (one step): --resume rewrites a lost output from it.
+        Checkpointer(out / runner.CHECKPOINT_DIR).prune_to_latest()
     print((out / "table.md").read_text())
     print(f"[{sweep.name}] done in {result.wall_s:.0f} s, peak memory {provenance.peak_rss_gib():.2f} GiB; "
           f"results in {out}", file=sys.stderr)

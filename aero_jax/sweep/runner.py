@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import re
 import shutil
 import sys
 import time
@@ -212,16 +213,31 @@ def _hms(seconds: float) -> str:
     return f"{seconds // 3600:d}:{seconds % 3600 // 60:02d}:{seconds % 60:02d}"
 
 
+OUTPUTS = ("metrics.npz", "table.csv", "table.md", "table.tex", "curves.png", "eval_trace.png", "policies.json",
+           "policies", "manifest.json")
+"""What a finished sweep holds (``manifest.json`` is written last)."""
+WRITTEN = frozenset({*OUTPUTS, CHECKPOINT_DIR, LOCK_FILE, "policies.tmp", "progress.csv", "tb", "live"})
+"""Every name a sweep writes in its output directory: ``--force`` deletes these and nothing else."""
+_TEMP_NAME = re.compile(r"^\..+\.[a-z0-9_]{8}\.tmp$")  # store.files' temporary files
+
+
 def prepare_out_dir(out: Path, resume: bool, force: bool) -> str:
     """Make ``out`` ready; returns ``"fresh"``, ``"resume"`` or ``"complete"``.
 
-    An existing, non-empty directory is refused unless ``resume`` (continue, or rewrite missing
-    outputs) or ``force`` (everything in it is deleted but the lock file of this run).
-    ``manifest.json`` is written last, so it marks a complete output set.
+    A directory holding anything a sweep does not write is refused whatever the flags (``--force``
+    must only ever delete what a sweep wrote). A sweep's directory is refused unless ``resume``
+    (continue; or, when finished, rewrite what is missing from the final checkpoint, which a
+    finished sweep keeps) or ``force`` (the sweep's files are deleted, the lock of this run kept).
     """
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out {out}: exists and is not a directory")
     entries = [p for p in out.iterdir() if p.name != LOCK_FILE] if out.exists() else []
+    foreign = sorted(p.name + ("/" if p.is_dir() else "") for p in entries
+                     if p.name not in WRITTEN and not _TEMP_NAME.match(p.name))
+    if foreign:
+        raise ConfigError(f"--out {out}: holds files a sweep did not write ({', '.join(foreign[:5])}"
+                          f"{', ...' if len(foreign) > 5 else ''}); nothing was changed: give --out a new or empty "
+                          f"directory")
     complete = (out / "manifest.json").is_file()
     if entries and force:
         for p in entries:
@@ -229,7 +245,13 @@ def prepare_out_dir(out: Path, resume: bool, force: bool) -> str:
         entries = []
     if entries:
         if resume:
-            return "complete" if complete and not (out / CHECKPOINT_DIR).exists() else "resume"
+            missing = [name for name in OUTPUTS if not (out / name).exists()]
+            if complete and not missing:
+                return "complete"
+            if not (out / CHECKPOINT_DIR / "latest.json").is_file() and complete:
+                raise ConfigError(f"--out {out}: a finished sweep without {', '.join(missing)} and without the "
+                                  f"final checkpoint to rewrite them from; --force to train it again")
+            return "resume"
         what = "holds a finished sweep" if complete else "holds an interrupted sweep"
         raise ConfigError(f"--out {out}: the directory {what}; pass --resume to continue it (or rewrite what is "
                           f"missing), --force to delete it and start again, or --out DIR to write elsewhere")
@@ -237,6 +259,16 @@ def prepare_out_dir(out: Path, resume: bool, force: bool) -> str:
         raise ConfigError(f"--out {out}: nothing to resume (no output directory or it is empty); drop --resume")
     out.mkdir(parents=True, exist_ok=True)
     return "fresh"
+
+
+def check_finished(sweep: ResolvedSweep, out: Path, layout: dict) -> None:
+    """Refuse a finished output of other settings than ``sweep`` on ``layout`` (its manifest's
+    configuration hash differs), naming what differs."""
+    manifest = json.loads((out / "manifest.json").read_text())
+    if manifest.get("config_hash") != sweep.config_hash(layout):
+        diff = _describe_difference(manifest.get("hash_parts"), sweep.hash_parts_with(layout))
+        raise ConfigError(f"--out {out}: holds a finished sweep of other settings ({diff}); --out DIR to write "
+                          f"elsewhere, or --force to replace it")
 
 
 def _unset(x: np.ndarray) -> np.ndarray:
