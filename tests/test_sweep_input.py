@@ -120,3 +120,72 @@ def test_resume_on_a_finished_output_rewrites_what_is_missing_from_its_final_che
     shutil.rmtree(out / "checkpoint")
     (out / "table.md").unlink()
     assert cli.main([str(tiny_sweep_run.toml), "--out", str(out), "--resume"]) == 2  # nothing to rewrite it from
+
+
+# ---- settings the study cannot run under, and checkpoints a resume must not lose --------------
+
+
+def _run_cli(args, env=None, cwd=None):
+    import os
+    import subprocess
+    import sys
+
+    e = {**os.environ, **(env or {})}
+    return subprocess.run([sys.executable, "-m", "aero_jax.sweep", *args], capture_output=True, text=True,
+                          env=e, cwd=cwd, timeout=300)
+
+
+@pytest.mark.parametrize("env, needle", [({"JAX_ENABLE_X64": "1"}, "JAX_ENABLE_X64"),
+                                         ({"JAX_PLATFORMS": "cuda"}, "JAX_PLATFORMS")])
+def test_jax_settings_the_study_cannot_run_under_are_one_line(tmp_path, sweep_toml, env, needle):
+    out = _run_cli([str(sweep_toml.write(tmp_path)), "--out", str(tmp_path / "out")], env)
+    assert out.returncode == 2, out.stderr[-2000:]
+    lines = [ln for ln in out.stderr.strip().splitlines() if ln.startswith("error:")]
+    assert len(lines) == 1 and needle in lines[0] and "Traceback" not in out.stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_host_devices_beyond_the_machine_or_beside_xla_flags_are_refused(tmp_path, sweep_toml, capsys, monkeypatch):
+    path = str(sweep_toml.write(tmp_path))
+    assert cli.main([path, "--host-devices", "1000", "--out", str(tmp_path / "o")]) == 2
+    assert "at most" in capsys.readouterr().err
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+    assert cli.main([path, "--host-devices", "2", "--out", str(tmp_path / "o")]) == 2
+    assert "give one" in capsys.readouterr().err and not (tmp_path / "o").exists()
+
+
+def test_fallback_needs_resume(capsys):
+    assert cli.main(["smoke", "--fallback"]) == 2 and "--resume" in capsys.readouterr().err
+
+
+def test_a_deleted_pointer_beside_committed_steps_is_refused_and_fallback_resumes(tmp_path):
+    import numpy as np
+
+    from aero_jax.store.checkpointer import CheckpointError, Checkpointer
+
+    ck = Checkpointer(tmp_path / "ck")
+    for k in (1, 2):
+        ck.save(k, {"w": np.full(3, k, np.float32)}, {"chunk": k})
+    (tmp_path / "ck" / "latest.json").unlink()
+    with pytest.raises(CheckpointError, match="--fallback"):
+        ck.latest()  # it was None: the run started again from nothing and pruned both steps
+    assert ck.latest(fallback=True)["chunk"] == 2
+    with pytest.warns(UserWarning):
+        tree, meta = ck.restore({"w": np.zeros(3, np.float32)}, fallback=True)
+    assert float(tree["w"][0]) == 2 and meta["chunk"] == 2
+
+
+def test_an_unwritable_out_says_nothing_was_checkpointed(tmp_path, sweep_toml, capsys):
+    import os
+
+    if os.geteuid() == 0:
+        parent = tmp_path / "ro"
+        parent.mkdir()
+        out = parent / "file_not_dir" / "out"
+        (parent / "file_not_dir").write_text("x")  # root writes anywhere; a file in the path fails for anyone
+    else:
+        out = tmp_path / "ro" / "out"
+        (tmp_path / "ro").mkdir(mode=0o500)
+    code = cli.main([str(sweep_toml.write(tmp_path)), "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code in (1, 2) and "intact" not in err and len(err.strip().splitlines()) == 1

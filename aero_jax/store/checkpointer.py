@@ -40,6 +40,8 @@ MANIFEST_KEY = "checksums_sha256"  # in latest.json / policies.json: sha256 of t
 _SELF_KEY = "pointer_sha256"       # in latest.json: sha256 of its other fields
 _STEP_RE = re.compile(r"^step_(\d+)$")
 UPGRADE_COMMAND = "python -m aero_jax.sweep.upgrade"
+FALLBACK_HINT = "resume with --resume --fallback (restore(..., fallback=True))"
+"""How the commands let a user resume from an older intact step, named in the refusals."""
 """Rewrites files of older aero_jax versions (no checksums) in today's format."""
 
 
@@ -267,15 +269,34 @@ class Checkpointer:
     def _public(pointer: dict) -> dict:
         return {k: v for k, v in pointer.items() if k not in (MANIFEST_KEY, _SELF_KEY)}
 
-    def latest(self) -> dict | None:
-        """The metadata of the latest committed checkpoint (with ``step`` and ``path``), or None.
+    def latest(self, fallback: bool = False) -> dict | None:
+        """The metadata of the latest committed checkpoint (with ``step`` and ``path``), or None
+        when there is none.
 
         Checks ``latest.json`` itself (readable JSON object, a ``path`` to an existing step, its
         own sha256) but not the step's files; :meth:`restore` checks those. Raises
-        :class:`CheckpointError` when the pointer is damaged.
+        :class:`CheckpointError` when the pointer is damaged, or missing beside committed steps
+        (it was deleted: starting afresh would lose them). With ``fallback`` those cases give the
+        metadata of the newest intact step instead (what :meth:`restore` with ``fallback`` restores).
         """
-        pointer = self._read_pointer()
-        return None if pointer is None else self._public(pointer)
+        try:
+            pointer = self._read_pointer()
+        except CheckpointError:
+            if not fallback:
+                raise
+            pointer = None
+        if pointer is not None:
+            return self._public(pointer)
+        committed = self._older_candidates(None)
+        if not committed:
+            return None
+        if not fallback:
+            raise CheckpointError(f"{self._pointer}: missing beside the committed {committed[0].name}; the pointer "
+                                  f"was deleted: {FALLBACK_HINT} from the newest intact step")
+        intact = self._find_intact(None)
+        if intact is None:
+            raise CheckpointError(f"{self.directory}: no intact checkpoint to fall back to")
+        return verify_checksums(intact)
 
     def upgrade(self) -> bool:
         """Give a checkpoint of an older aero_jax (a ``latest.json`` without hashes, a step without
@@ -366,10 +387,12 @@ class Checkpointer:
         restored instead, with a :class:`CheckpointWarning` and ``meta["fallback_from"]``
         giving the reason. Raises ``FileNotFoundError`` when there is no ``latest.json``.
         """
-        if not self._pointer.exists():
+        if not self._pointer.exists() and not self._older_candidates(None):
             raise FileNotFoundError(f"{self.directory}: no checkpoint to resume from")
         pointer, below = None, None
         try:
+            if not self._pointer.exists():
+                raise CheckpointError(f"{self._pointer}: missing beside committed steps; the pointer was deleted")
             pointer = self._read_pointer()
             below = pointer["step"]
             return self._restore_step(self.directory / pointer["path"], like,
@@ -380,8 +403,7 @@ class Checkpointer:
             intact = self._find_intact(below)
             if intact is None:
                 raise CheckpointError(f"{first}; no older intact checkpoint to fall back to") from first
-            raise CheckpointError(f"{first}; an intact checkpoint {intact.name} exists: "
-                                  f"restore with fallback=True to resume from it",
+            raise CheckpointError(f"{first}; an intact checkpoint {intact.name} exists: {FALLBACK_HINT} from it",
                                   fallback=intact.name) from first
         for cand in self._older_candidates(below):
             try:

@@ -41,6 +41,8 @@ STOP_ENV = "AERO_JAX_STOP_AFTER_CHUNKS"
 EXIT_STOPPED = 3
 """Exit status after a stop by :data:`STOP_ENV`."""
 _FAILED = 9  # a process's code when it stopped before the processes agreed to run
+MAX_HOST_DEVICES_PER_CORE = 8
+"""``--host-devices`` above this many per core only pads runs (the default is three)."""
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -54,6 +56,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--out", type=Path, help="output directory (default results/NAME/)")
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
     p.add_argument("--force", action="store_true", help="overwrite an existing output directory")
+    p.add_argument("--fallback", action="store_true",
+                   help="with --resume: when the newest checkpoint is damaged (or its latest.json deleted), "
+                        "resume from the newest intact one")
     p.add_argument("--set", action="append", metavar="FIELD=VALUE", default=[],
                    help="override an environment field (formulation or plant) for every arm, or a PPO "
                         "field for the sweep; repeatable (e.g. --set dead_zone=1.0 --set learning_rate=1e-4)")
@@ -144,6 +149,16 @@ def _start(args) -> int | None:
     from aero_jax.sweep import spec as sweep_config  # imports JAX; the backends start later, at the first array
 
     devices = args.host_devices
+    set_by_flags = "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", "")
+    if devices is not None and set_by_flags:
+        print("error: --host-devices and XLA_FLAGS' --xla_force_host_platform_device_count both set the host "
+              "device count: give one", file=sys.stderr)
+        return 2
+    if devices is not None and devices > MAX_HOST_DEVICES_PER_CORE * (os.cpu_count() or 1):
+        print(f"error: --host-devices {devices}: at most {MAX_HOST_DEVICES_PER_CORE} per core "
+              f"({MAX_HOST_DEVICES_PER_CORE * (os.cpu_count() or 1)} here); more only pad the runs and cost time",
+              file=sys.stderr)
+        return 2
     runs = sweep_config.planned_runs(args.sweep, args.arms.split(",") if args.arms is not None else None, args.seeds)
     if devices is None and runs:
         # Each process's share of the runs (all of them on one process).
@@ -156,6 +171,26 @@ def _start(args) -> int | None:
         parallel.maybe_initialize_distributed(setup, heartbeat_timeout_s=args.heartbeat_timeout)
     except parallel.DistributedError as err:
         print(f"error: {err}", file=sys.stderr)
+        return 2
+    return _check_backend()
+
+
+def _check_backend() -> int | None:
+    """The JAX settings the study cannot run under, refused with one line (exit 2) before anything
+    else starts a backend: 64-bit mode (the plant's scan carry is float32, and the numbers would
+    not be the study's), a platform that is not there (``JAX_PLATFORMS=cuda`` on a CPU host)."""
+    import jax
+
+    if jax.config.jax_enable_x64:
+        print("error: JAX_ENABLE_X64 is on: the study computes in float32 (as SB3's torch does); unset it",
+              file=sys.stderr)
+        return 2
+    try:
+        jax.devices()
+    except Exception as err:  # RuntimeError for an unknown platform; jax 0.10 may assert instead
+        cause = (str(err).strip().splitlines() or [type(err).__name__])[0][:200] or type(err).__name__
+        print(f"error: JAX cannot start its backend ({cause}); check JAX_PLATFORMS "
+              f"(now {os.environ.get('JAX_PLATFORMS', 'unset')!r}) and the installed jaxlib", file=sys.stderr)
         return 2
     return None
 
@@ -233,7 +268,7 @@ def _train(args, session: _Session) -> int:
             print(f"[{sweep.name}] {len(sweep.arms)} arms x {sweep.seeds} seeds x "
                   f"{sweep.config.steps_per_run:,} steps on {runner.describe_devices()} -> {out}", file=sys.stderr)
         result = runner.run_sweep(sweep, out, resume=args.resume, max_parallel=args.max_parallel,
-                                  stop_after_chunks=args.stop_after)
+                                  stop_after_chunks=args.stop_after, fallback=args.fallback)
         if result is None:
             if main_process:
                 print(f"[{sweep.name}] stopped after {args.stop_after} chunk(s) ({STOP_ENV}); the checkpoint in "
@@ -288,8 +323,10 @@ def _failure(err: BaseException, args, session: _Session) -> int:
         _exit_now(1)
     if isinstance(err, OSError) and not args.debug:
         hint = " (the disk is full)" if err.errno == errno.ENOSPC else ""
-        print(f"error: {who}{err.filename or out}: {err.strerror or err}{hint}; what was checkpointed is intact: "
-              f"fix the cause and rerun with --resume (--debug shows the traceback)", file=sys.stderr)
+        then = ("what was checkpointed is intact: fix the cause and rerun with --resume" if session.has_checkpoint()
+                else "nothing was checkpointed: fix the cause and rerun")
+        print(f"error: {who}{err.filename or out}: {err.strerror or err}{hint}; {then} (--debug shows the traceback)",
+              file=sys.stderr)
         if session.owes_agreement:
             parallel.gather_codes(_FAILED)
         if several:
@@ -308,6 +345,9 @@ def main(argv=None) -> int:
         return 2
     if args.resume and args.force:
         print("error: --resume continues a run and --force deletes it: give one", file=sys.stderr)
+        return 2
+    if args.fallback and not args.resume:
+        print("error: --fallback chooses the checkpoint a --resume continues from: give --resume too", file=sys.stderr)
         return 2
     code = _start(args)
     if code is not None:

@@ -354,14 +354,14 @@ def save_checkpoint(ckpt: Checkpointer, step: int, tree, meta: dict) -> None:
     parallel.barrier(f"aero_jax checkpoint {ckpt.directory.resolve()} step {step}")
 
 
-def _agree_on_resume(out: Path, ckpt: Checkpointer, resume: bool, config_hash: str):
+def _agree_on_resume(out: Path, ckpt: Checkpointer, resume: bool, config_hash: str, fallback: bool = False):
     """Whether to resume, decided by every process alike; the checkpoint's metadata or None.
 
     Several processes must make the same choice (or their collectives diverge and they hang),
     so each reports what it sees of ``out`` and all stop with the same error when any differs:
     that happens when ``out`` is not on a filesystem every process shares.
     """
-    meta = ckpt.latest() if resume else None
+    meta = ckpt.latest(fallback=fallback) if resume else None
     if parallel.process_count() == 1:
         return meta
     sees_out = parallel.is_main_process() or (out / LOCK_FILE).is_file()
@@ -442,13 +442,13 @@ class _Progress:
 
 
 def _restore_or_init(sweep: ResolvedSweep, p: Plan, inputs: _Inputs, ckpt: Checkpointer, out: Path,
-                     resume: bool) -> _Progress:
+                     resume: bool, fallback: bool = False) -> _Progress:
     """The training so far: from the checkpoint when resuming one of these settings (refused
     with the difference named when its settings differ), else empty buffers."""
     like = _checkpoint_like(sweep.config, inputs.rows(p, 0, inputs.env), inputs.keys[:p.group],
                             inputs.rows(p, 0, inputs.ppo_runs), p.n_rows, inputs.init_fn)
     config_hash = sweep.config_hash(p.layout)
-    meta = _agree_on_resume(out, ckpt, resume, config_hash)
+    meta = _agree_on_resume(out, ckpt, resume, config_hash, fallback)
     if meta is None:
         if resume and parallel.is_main_process():
             print(f"[{sweep.name}] {out / CHECKPOINT_DIR}: no checkpoint yet; training from the start", file=sys.stderr)
@@ -457,7 +457,7 @@ def _restore_or_init(sweep: ResolvedSweep, p: Plan, inputs: _Inputs, ckpt: Check
         raise ConfigError(f"{out}: the checkpoint was made with another configuration "
                           f"({_describe_difference(meta.get('hash_parts'), sweep.hash_parts_with(p.layout))}); "
                           f"rerun with the same settings, or pass --force to start again")
-    tree, meta = ckpt.restore(like)
+    tree, meta = ckpt.restore(like, fallback=fallback)
     chunk_s = [float(x) for x in meta.get("chunk_wall_s", [])]
     if parallel.is_main_process():
         if meta["group"] >= p.n_groups:
@@ -538,7 +538,8 @@ def _final_results(sweep: ResolvedSweep, p: Plan, inputs: _Inputs, done: _Progre
 
 
 def run_sweep(sweep: ResolvedSweep, out, resume: bool = False, max_parallel: int | None = None,
-              stop_after_chunks: int | None = None, progress: Progress | None = None, log_dir: bool = True):
+              stop_after_chunks: int | None = None, progress: Progress | None = None, log_dir: bool = True,
+              fallback: bool = False):
     """Train every run of ``sweep``, checkpointing into ``out/checkpoint`` after every chunk:
     restore or initialise, train each group, evaluate the final policies.
 
@@ -549,6 +550,8 @@ def run_sweep(sweep: ResolvedSweep, out, resume: bool = False, max_parallel: int
     how the tests interrupt a sweep). With several processes every one calls this alike and
     gets the same result; only process 0 prints progress and writes files. With ``log_dir``
     process 0 keeps ``out/progress.csv`` and ``out/tb/`` (:mod:`aero_jax.sweep.live_log`) current.
+    ``fallback`` resumes from the newest intact checkpoint when the latest is damaged or its
+    pointer deleted (``--fallback``).
     """
     out = Path(out)
     mesh = parallel.run_mesh()
@@ -559,7 +562,7 @@ def run_sweep(sweep: ResolvedSweep, out, resume: bool = False, max_parallel: int
                      chunk_fn=make_chunk_fn(sweep.config, p.n_chunk, mesh))
     ckpt = Checkpointer(out / CHECKPOINT_DIR)
     progress = progress or Progress(sweep, sweep.config, p.n_groups)
-    done = _restore_or_init(sweep, p, inputs, ckpt, out, resume)
+    done = _restore_or_init(sweep, p, inputs, ckpt, out, resume, fallback)
     log = _open_log(sweep, p, done, out) if parallel.is_main_process() and log_dir else None
     t_start = time.time()
     try:
