@@ -189,3 +189,11 @@ def test_an_unwritable_out_says_nothing_was_checkpointed(tmp_path, sweep_toml, c
     code = cli.main([str(sweep_toml.write(tmp_path)), "--out", str(out)])
     err = capsys.readouterr().err
     assert code in (1, 2) and "intact" not in err and len(err.strip().splitlines()) == 1
+
+
+def test_a_budget_beyond_the_machines_memory_is_refused_before_anything_is_allocated(tmp_path, sweep_toml, capsys):
+    path = sweep_toml.write(tmp_path, total_timesteps=10**15)
+    assert cli.main([str(path), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert "GiB" in err and "this machine has" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "out").exists()

@@ -241,6 +241,7 @@ def _train(args, session: _Session) -> int:
     main_process = parallel.is_main_process()
     sweep = sweep_config.build(args.sweep, arms=args.arms.split(",") if args.arms is not None else None, seeds=args.seeds,
                                steps=args.steps, sets=args.set, plant_file=args.plant)
+    runner.check_host_memory(sweep, sweep.n_runs, sweep.config.n_iterations)  # before --out is touched
     out = session.out = args.out or DEFAULT_RESULTS / sweep.name
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out {out}: exists and is not a directory")

@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import re
 import shutil
 import sys
@@ -398,6 +399,24 @@ class Plan:
         return self.n_groups * self.group
 
 
+_METRIC_BYTES_PER_ITERATION = 4 * len(dataclasses.fields(ppo.IterationMetrics))
+_HOST_COPIES = 3  # the buffers, the checkpoint's host copy, orbax's serialisation
+
+
+def check_host_memory(sweep: ResolvedSweep, n_rows: int, n_iterations: int) -> None:
+    """Refuse, before anything is allocated, a sweep whose per-iteration metrics alone would not
+    fit in half this machine's memory (``total_timesteps = 10**15`` asked for terabytes)."""
+    need = _HOST_COPIES * n_rows * n_iterations * _METRIC_BYTES_PER_ITERATION
+    try:
+        have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return
+    if need > have / 2:
+        raise ConfigError(f"{sweep.spec.path}: {n_rows} runs x {n_iterations:,} iterations "
+                          f"(total_timesteps {sweep.spec.total_timesteps:,}) need about {need / 2**30:,.1f} GiB for "
+                          f"their metrics alone; this machine has {have / 2**30:.1f} GiB: fewer steps or runs")
+
+
 def plan(sweep: ResolvedSweep, mesh, max_parallel: int | None = None) -> Plan:
     """The layout of ``sweep`` on ``mesh``; ``max_parallel`` bounds the runs trained at once
     (default :func:`aero_jax.sweep.parallel.default_runs_at_once`)."""
@@ -408,6 +427,7 @@ def plan(sweep: ResolvedSweep, mesh, max_parallel: int | None = None) -> Plan:
     group = parallel.padded_size(min(max_parallel, n_runs), mesh)
     n_total = sweep.config.n_iterations
     n_chunk = min(sweep.spec.chunk_iterations, n_total)
+    check_host_memory(sweep, math.ceil(n_runs / group) * group, n_total)
     return Plan(n_runs=n_runs, group=group, n_groups=math.ceil(n_runs / group), n_chunk=n_chunk,
                 n_chunks=math.ceil(n_total / n_chunk), n_iterations=n_total,
                 layout={"devices": int(mesh.devices.size), "runs_at_once": int(group)})
