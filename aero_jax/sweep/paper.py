@@ -49,9 +49,20 @@ def comparison_markdown(tables) -> str:
 
 def main(argv=None) -> int:
     """``python -m aero_jax.sweep.paper LABEL=TABLE.csv [...]``: the comparison in markdown."""
-    args = sys.argv[1:] if argv is None else argv
-    tables = dict(a.split("=", 1) for a in args)
-    print(comparison_markdown(tables), end="")
+    import argparse
+
+    p = argparse.ArgumentParser(prog="python -m aero_jax.sweep.paper", description=__doc__.split("\n\n")[0])
+    p.add_argument("tables", nargs="+", metavar="LABEL=TABLE.csv", help="one of our runs' table.csv, labelled")
+    args = p.parse_args(argv)
+    bad = [t for t in args.tables if "=" not in t]
+    if bad:
+        print(f"error: {bad[0]!r}: expected LABEL=TABLE.csv", file=sys.stderr)
+        return 2
+    try:
+        print(comparison_markdown(dict(a.split("=", 1) for a in args.tables)), end="")
+    except (OSError, KeyError, ValueError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     return 0
 
 

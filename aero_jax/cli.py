@@ -1,0 +1,55 @@
+"""``aero-jax COMMAND ...``: every command of the package behind one console script.
+
+    aero-jax sweep ablations            # = python -m aero_jax.sweep ablations
+    aero-jax hardware eval --backend sim --policy results/reference/ablations --arm new_setting --seed 0
+    aero-jax export results/reference/ablations --arm new_setting+action_penalty --seed 0 --format onnx --out p.onnx
+
+Each command is its module's ``main`` with the rest of the command line; ``python -m`` works as
+before. The modules are imported when their command runs (``aero-jax --help`` starts no JAX).
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+COMMANDS = {
+    "sweep": ("aero_jax.sweep.cli", "a study of arms x seeds in one compiled program"),
+    "peek": ("aero_jax.sweep.peek", "the curves and evaluations so far of a running study"),
+    "compare": ("aero_jax.sweep.compare", "two runs of the same arms with the paper's z"),
+    "agreement": ("aero_jax.sweep.agreement", "a study's Table 2 pattern against the paper's, cell by cell"),
+    "rerender": ("aero_jax.sweep.rerender", "a finished study's tables again, from its files"),
+    "upgrade": ("aero_jax.sweep.upgrade", "outputs of an older aero_jax in today's format"),
+    "paper": ("aero_jax.sweep.paper", "the paper's Table 2 beside ours"),
+    "export": ("aero_jax.export.cli", "a trained policy as ONNX, C99 or npz"),
+    "hardware": ("aero_jax.hardware.cli", "check, evaluate, train or excite the Aero 2 (or its twin)"),
+    "identify": ("aero_jax.identify.cli", "a unit's plant constants from excitation logs"),
+    "bench": ("aero_jax.tools.bench", "throughput against rejax and SB3"),
+    "crosscheck": ("aero_jax.tools.crosscheck", "SB3's PPO against ours, side by side"),
+    "classical": ("aero_jax.tools.classical", "the model-based LQI reference"),
+}
+
+
+def usage() -> str:
+    width = max(map(len, COMMANDS))
+    rows = "\n".join(f"  {name:<{width}}  {what}" for name, (_, what) in COMMANDS.items())
+    return f"usage: aero-jax COMMAND [ARGS ...]   (aero-jax COMMAND --help for its options)\n\ncommands:\n{rows}\n"
+
+
+def main(argv=None) -> int:
+    args = sys.argv[1:] if argv is None else list(argv)
+    if not args or args[0] in ("-h", "--help", "help"):
+        print(usage(), end="")
+        return 0
+    name, rest = args[0], args[1:]
+    if name not in COMMANDS:
+        print(f"error: unknown command {name!r}; valid commands: {', '.join(COMMANDS)}", file=sys.stderr)
+        return 2
+    module = importlib.import_module(COMMANDS[name][0])
+    sys.argv = [f"aero-jax {name}", *rest]  # what the command's argparse names itself after
+    code = module.main(rest)
+    return code if isinstance(code, int) else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
