@@ -216,24 +216,55 @@ def table_texts(stats: list[ArmStats], extra_rows: list[dict] = ()) -> dict[str,
             "table.tex": to_latex(rows, extra_rows)}
 
 
+LATEX_PREAMBLE = r"""% Table 2 of an aero_jax study. A document of its own: pdflatex table.tex. To use the table in a
+% paper, copy what stands between the two "tabular" lines and put these packages and the paper's
+% three macros (\providecommand: they stay yours if you have them) into your preamble.
+\documentclass{article}
+\usepackage[margin=1cm,landscape]{geometry}
+\usepackage{amsmath,amssymb}
+\usepackage{booktabs}
+\usepackage[detect-all]{siunitx}
+\usepackage{xcolor}
+\definecolor{improvement}{RGB}{34,139,34}
+\definecolor{decline}{RGB}{220,20,60}
+\providecommand{\improve}{\textcolor{improvement}{\hfill $\uparrow$}}
+\providecommand{\decline}{\textcolor{decline}{\hfill $\downarrow$}}
+\providecommand{\neutral}{\hfill $\sim$}
+\pagestyle{empty}
+\begin{document}
+% ---- tabular ----"""
+LATEX_END = "% ---- end of tabular ----\n\\end{document}\n"
+"""The document around :func:`to_latex`'s tabular: the packages and the paper's macros it uses."""
+
+
+_TEX_SPECIAL = {"&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#", "_": r"\_", "{": r"\{", "}": r"\}",
+                "~": r"\textasciitilde{}", "^": r"\textasciicircum{}", "\\": r"\textbackslash{}", "|": r"\textbar{}"}
+
+
+def _tex_text(s: str) -> str:
+    """A label as LaTeX text (an arm name's ``_`` or ``|`` would not compile or print as written)."""
+    return "".join(_TEX_SPECIAL.get(c, c) for c in str(s))
+
+
 def to_latex(rows: list[dict], extra_rows: list[dict] = ()) -> str:
-    """Table 2's layout in LaTeX (the paper's \\improve, \\decline, \\neutral macros)."""
-    out = [r"\begin{tabular}{@{}l|ll|ll|ll@{}}", r"\toprule",
+    """Table 2's layout as a LaTeX document of its own (:data:`LATEX_PREAMBLE`: the packages and the
+    paper's \\improve, \\decline, \\neutral macros declared)."""
+    out = [LATEX_PREAMBLE, r"\begin{tabular}{@{}l|ll|ll|ll@{}}", r"\toprule",
            r"\textbf{Method} & \textbf{steps to \ang{4}} & $\boldsymbol{z}$ & \textbf{deviation (\unit{\degree})} "
            r"& $\boldsymbol{z}$ & \textbf{voltage (V)} & $\boldsymbol{z}$ \\ \midrule"]
     tex = lambda s: s.replace("±", r"$\pm$").replace("%", r"\%")
     for r in rows:
-        out.append(f"{r['_label']} & {tex(_steps_text(r))} & {_z_text(r, 'z_steps', _ARROWS_TEX)} & "
+        out.append(f"{_tex_text(r['_label'])} & {tex(_steps_text(r))} & {_z_text(r, 'z_steps', _ARROWS_TEX)} & "
                    f"{tex(_mean_std(r['deviation_mean'], r['deviation_std']))} & "
                    f"{_z_text(r, 'z_deviation', _ARROWS_TEX)} & "
                    f"{tex(_mean_std(r['voltage_mean'], r['voltage_std']))} & "
                    f"{_z_text(r, 'z_voltage', _ARROWS_TEX)} \\\\")
     for r in extra_rows:
         steps = "" if r.get("steps_to_4_mean") is None else f"{r['steps_to_4_mean']:.0f}"
-        out.append(f"{r['arm']} & {steps} & & {_cell_2(r.get('deviation_mean'))} & & "
+        out.append(f"{_tex_text(r['arm'])} & {steps} & & {_cell_2(r.get('deviation_mean'))} & & "
                    f"{_cell_2(r.get('voltage_mean'))} & \\\\")
     out += [r"\bottomrule", r"\end{tabular}"]
-    return "\n".join(out) + "\n"
+    return "\n".join(out) + "\n" + LATEX_END
 
 
 # --------------------------------------------------------------------------------------
