@@ -10,6 +10,7 @@ of a finished study from its files.
 from __future__ import annotations
 
 import dataclasses
+import sys
 from pathlib import Path
 
 import jax
@@ -120,3 +121,21 @@ def manifest_record(result, out: Path, extra_rows: list[dict]) -> dict:
 
 def write_manifest(result, out: Path, extra_rows: list[dict]) -> None:
     files.atomic_write_json(Path(out) / MANIFEST, manifest_record(result, out, extra_rows))
+
+
+def over_directories(dirs, rewrite, check: bool, errors: tuple, words: tuple[str, str, str]) -> int:
+    """Run ``rewrite(dir, check=check) -> [changed names]`` on each directory on its own (one that
+    fails stops no other), print one line each; the exit status of ``rerender`` and ``upgrade``: 2
+    when a directory failed (``errors``), 1 with ``check`` when something would change, else 0.
+    ``words``: (would change, changed, current)."""
+    stale = failed = 0
+    for out in dirs:
+        try:
+            changed = rewrite(out, check=check)
+        except errors as err:
+            print(f"error: {err}", file=sys.stderr)
+            failed += 1
+            continue
+        stale += bool(changed)
+        print(f"{out}: {', '.join(changed)} {words[0] if check else words[1]}" if changed else f"{out}: {words[2]}")
+    return 2 if failed else (1 if check and stale else 0)

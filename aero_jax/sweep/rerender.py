@@ -98,18 +98,8 @@ def main(argv=None) -> int:
     p.add_argument("dirs", nargs="+", type=Path, metavar="DIR", help="a finished sweep's output directory")
     p.add_argument("--check", action="store_true", help="write nothing; exit 1 when a table would change")
     args = p.parse_args(argv)
-    stale = failed = 0
-    for out in args.dirs:  # each directory on its own: one that is not a sweep stops no other
-        try:
-            changed = rerender(out, check=args.check)
-        except ConfigError as err:
-            print(f"error: {err}", file=sys.stderr)
-            failed += 1
-            continue
-        stale += bool(changed)
-        verb = "would change" if args.check else "rewritten"
-        print(f"{out}: {', '.join(changed)} {verb}" if changed else f"{out}: tables current")
-    return 2 if failed else (1 if args.check and stale else 0)
+    return outputs.over_directories(args.dirs, rerender, args.check, (ConfigError,),
+                                    ("would change", "rewritten", "tables current"))
 
 
 if __name__ == "__main__":

@@ -34,6 +34,7 @@ from aero_jax.config import ConfigError
 from aero_jax.learner import policy_files
 from aero_jax.store import files
 from aero_jax.store.checkpointer import POINTER, Checkpointer, CheckpointError
+from aero_jax.sweep.outputs import over_directories
 
 MANIFEST = "manifest.json"
 CHECKPOINT_DIRS = ("checkpoint", "checkpoints")
@@ -119,18 +120,8 @@ def main(argv=None) -> int:
     p.add_argument("dirs", nargs="+", type=Path, metavar="DIR", help="a sweep output or hardware run directory")
     p.add_argument("--check", action="store_true", help="write nothing; exit 1 when something would change")
     args = p.parse_args(argv)
-    stale = failed = 0
-    for out in args.dirs:
-        try:
-            changed = upgrade(out, check=args.check)
-        except (ConfigError, CheckpointError, OSError) as err:
-            print(f"error: {err}", file=sys.stderr)
-            failed += 1
-            continue
-        stale += bool(changed)
-        verb = "would be upgraded" if args.check else "upgraded"
-        print(f"{out}: {', '.join(changed)} {verb}" if changed else f"{out}: current")
-    return 2 if failed else (1 if args.check and stale else 0)
+    return over_directories(args.dirs, upgrade, args.check, (ConfigError, CheckpointError, OSError),
+                            ("would be upgraded", "upgraded", "current"))
 
 
 if __name__ == "__main__":
