@@ -344,7 +344,7 @@ def _study_name(path: Path) -> str:
 def plot_series(points, path) -> None:
     """The series' figure: one panel per :data:`SERIES_PANELS` against the dead band (ours: mean
     ± std over the seeds), the paper's value as a dashed line with its ± std band, and a panel
-    of notes."""
+    of notes. (One long function on purpose: five short panels that share one style and scale.)"""
     from aero_jax.store.files import atomic_save_figure, pyplot
 
     plt = pyplot()
