@@ -353,3 +353,25 @@ def test_sigkill_during_an_atomic_write_leaves_a_temp_that_is_removed(tmp_path):
     left = list(tmp_path.glob(".table.csv.*.tmp"))
     assert len(left) == 1 and not target.exists()
     assert files.remove_stale_temps(tmp_path, temp_dirs=(policy_files.STAGING_DIR,)) == left and not left[0].exists()
+
+
+@pytest.mark.parametrize("error, code", [
+    (ValueError("RESOURCE_EXHAUSTED: Error writing local file: No space left on device [OS error: 28]"), 28),
+    (RuntimeError("Event loop is closed"), 5),
+])
+def test_a_failed_orbax_save_is_an_os_error_in_one_line(tmp_path, monkeypatch, error, code):
+    class Failing:
+        def save(self, *args, **kwargs):
+            raise error
+
+        def wait_until_finished(self):
+            pass
+
+    monkeypatch.setattr(checkpoint, "orbax_checkpointer", Failing)
+    with pytest.raises(OSError) as err:
+        Checkpointer(tmp_path / "ck").save(1, _tree(1), {"chunk": 1})
+    assert err.value.errno == code and "orbax could not save" in str(err.value) and "\n" not in str(err.value)
+    assert not (tmp_path / "ck" / "latest.json").exists()
+    with pytest.raises(OSError):
+        save_policies(tmp_path / "pol", {"log_std": np.zeros((1, 2), np.float32)}, ["a"],
+                      {"a": {"preset": "baseline"}}, 2, (8,))

@@ -197,3 +197,26 @@ def test_a_budget_beyond_the_machines_memory_is_refused_before_anything_is_alloc
     err = capsys.readouterr().err
     assert "GiB" in err and "this machine has" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "out").exists()
+
+
+def test_a_full_disk_during_orbax_save_is_one_line_and_the_resume_finishes(tmp_path, sweep_toml, capsys, monkeypatch):
+    from aero_jax.store import checkpointer
+
+    real = checkpointer.orbax_checkpointer
+
+    class FullDisk:
+        def save(self, *args, **kwargs):
+            raise ValueError("RESOURCE_EXHAUSTED: Error writing local file: No space left on device [OS error: 28]")
+
+        def wait_until_finished(self):
+            pass
+
+    path, out = sweep_toml.write(tmp_path), tmp_path / "out"
+    monkeypatch.setattr(checkpointer, "orbax_checkpointer", FullDisk)
+    assert cli.main([str(path), "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.strip().splitlines() if ln.startswith("error")]
+    assert len(lines) == 1 and "disk is full" in lines[0] and "Traceback" not in err
+    assert "nothing was checkpointed" in lines[0]
+    monkeypatch.setattr(checkpointer, "orbax_checkpointer", real)
+    assert cli.main([str(path), "--out", str(out), "--resume"]) == 0

@@ -50,7 +50,8 @@ def test_a_manifest_without_reference_rows_is_refused_until_upgraded(finished):
     from aero_jax.sweep import upgrade
 
     out, written = finished
-    manifest = json.loads((out / "manifest.json").read_text())
+    raw = (out / "manifest.json").read_bytes()  # the session's run: put back as it was
+    manifest = json.loads(raw)
     old = {k: v for k, v in manifest.items() if k != "reference_rows"}  # as manifests before it recorded them
     (out / "manifest.json").write_text(json.dumps(old))
     try:
@@ -61,7 +62,7 @@ def test_a_manifest_without_reference_rows_is_refused_until_upgraded(finished):
         assert rerender.rerender(out) == ["table.md"]
         assert {name: (out / name).read_bytes() for name in TABLES} == written
     finally:
-        (out / "manifest.json").write_text(json.dumps(manifest))
+        (out / "manifest.json").write_bytes(raw)
 
 
 def _hand_made(tmp_path: Path, deviation, steps=(2048, 4096)) -> Path:
@@ -121,3 +122,35 @@ def test_the_committed_studies_tables_are_what_this_code_writes():
     if not dirs:
         pytest.skip("no committed results in this tree (an installed wheel)")
     assert rerender.main(["--check", *map(str, dirs)]) == 0
+
+
+def test_damaged_or_edited_inputs_are_one_line_each(tmp_path, capsys):
+    out = _hand_made(tmp_path, np.ones((2, 2, 2)))
+    manifest = json.loads((out / "manifest.json").read_text())
+    cases = []
+    for edit in ({"reference_rows": [{"arm": "LQI", "deviation_mean": "abc"}]},
+                 {"reference_rows": [{"arm": "LQI", "voltage_mean": float("nan")}]},
+                 {"reference_rows": [{"arm": "LQI", "colour": 1}]}):
+        (out / "manifest.json").write_text(json.dumps({**manifest, **edit}))
+        cases.append(rerender.main([str(out)]))
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    z = dict(np.load(out / "metrics.npz"))
+    np.savez(out / "metrics.npz", **{**z, "seeds": np.array(2)})  # 0-d
+    cases.append(rerender.main([str(out)]))
+    assert cases == [2, 2, 2, 2]
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 4 and all(line.startswith("error:") for line in err), err
+
+
+def test_a_read_only_directory_is_one_line(tmp_path, capsys):
+    import os
+
+    out = _hand_made(tmp_path, np.ones((2, 2, 2)))
+    os.chmod(out, 0o500)
+    try:
+        if os.access(out, os.W_OK):
+            pytest.skip("root writes into read-only directories")
+        assert rerender.main([str(out)]) == 2
+        assert "error:" in capsys.readouterr().err
+    finally:
+        os.chmod(out, 0o700)

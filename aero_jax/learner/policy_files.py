@@ -31,8 +31,8 @@ import jax
 import numpy as np
 
 from aero_jax.store.checkpointer import (CHECKSUMS, MANIFEST_KEY, CheckpointError, canonical, old_format,
-                                         json_normal, orbax_checkpointer, orbax_restore, read_json_file,
-                                         sha256_bytes, to_host, verify_checksums, write_checksums)
+                                         json_normal, orbax_restore, orbax_save, read_json_file,
+                                         sha256_bytes, verify_checksums, write_checksums)
 from aero_jax.store.files import atomic_write_json, fsync_dir
 from aero_jax.task import env as env_lib
 from aero_jax.task import evaluation
@@ -59,9 +59,7 @@ def save_policies(out_dir, params, arms: list[str], arm_specs: dict[str, dict], 
     tmp_dir = out_dir / STAGING_DIR
     if writer:
         shutil.rmtree(tmp_dir, ignore_errors=True)
-    ck = orbax_checkpointer()
-    ck.save(tmp_dir.resolve(), to_host(params))
-    ck.wait_until_finished()
+    orbax_save(tmp_dir, params)
     if not writer:
         return
     manifest_sha = write_checksums(tmp_dir)

@@ -20,6 +20,7 @@ step's own (from its manifest), so its fields match the tree.
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import re
@@ -169,6 +170,40 @@ def orbax_restore(directory: Path, like=None):
         cause = str(err).strip().splitlines()[0] if str(err).strip() else ""
         raise CheckpointError(f"{directory}: orbax could not restore it ({type(err).__name__}: "
                               f"{cause[:300]})") from err
+
+
+_DISK_FULL = ("RESOURCE_EXHAUSTED", "No space left on device", "ENOSPC", "Disk quota exceeded")
+
+
+def orbax_save(directory: Path, tree) -> None:
+    """orbax's save of ``tree`` to ``directory``, waited for. Whatever orbax or tensorstore raises
+    becomes an ``OSError`` (``ENOSPC`` for a full disk): a failed save is a fault of the file
+    system, reported in one line by the commands, never a traceback of orbax's threads. Ctrl-C
+    while orbax's threads write stops their work before it propagates."""
+    ck = orbax_checkpointer()
+    try:
+        ck.save(Path(directory).resolve(), to_host(tree))
+        ck.wait_until_finished()
+    except KeyboardInterrupt:
+        _quiet_close(ck)
+        raise
+    except OSError:
+        raise
+    except Exception as err:  # ValueError(RESOURCE_EXHAUSTED...), RuntimeError(Event loop is closed), ...
+        text = str(err)
+        if isinstance(err, RuntimeError) and not any(s in text for s in (*_DISK_FULL, "Event loop is closed")):
+            raise  # a lost peer process (JAX's collectives): the commands report that as such
+        cause = (text.strip().splitlines() or [type(err).__name__])[0][:300]
+        code = errno.ENOSPC if any(s in text for s in _DISK_FULL) else errno.EIO
+        raise OSError(code, f"orbax could not save it ({type(err).__name__}: {cause})", str(directory)) from err
+
+
+def _quiet_close(ck) -> None:
+    """Close an interrupted orbax checkpointer, swallowing what its dying threads raise."""
+    try:
+        ck.close()
+    except BaseException:  # noqa: BLE001 - shutting down after Ctrl-C: nothing of this matters
+        pass
 
 
 def orbax_checkpointer():
@@ -329,9 +364,7 @@ class Checkpointer:
         target = self.directory / f"step_{step:06d}"
         if writer and target.exists():  # a leftover of an interrupted save of this same step
             shutil.rmtree(target)
-        ck = orbax_checkpointer()
-        ck.save(target.resolve(), to_host(tree))
-        ck.wait_until_finished()
+        orbax_save(target, tree)
         if not writer:
             return
         self._commit(target, {**(meta or {}), "step": step, "path": target.name})

@@ -29,7 +29,7 @@ import numpy as np
 from aero_jax.config import ConfigError
 from aero_jax.store.checkpointer import old_format
 from aero_jax.learner import ppo
-from aero_jax.sweep import outputs, report
+from aero_jax.sweep import outputs, report, spec
 from aero_jax.task.evaluation import THRESHOLD_DEG
 
 
@@ -58,7 +58,7 @@ def arm_stats_from_files(out) -> tuple[list[report.ArmStats], list[dict]]:
             eval_steps, dev, volt, gen = (z[k] for k in ("eval_steps", "deviation", "voltage", "generalization"))
     except FileNotFoundError:
         raise ConfigError(f"{metrics_path}: missing") from None
-    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as err:
+    except (OSError, ValueError, KeyError, TypeError, IndexError, EOFError, zipfile.BadZipFile) as err:
         raise ConfigError(f"{metrics_path}: unreadable ({type(err).__name__}: {err})") from None
     if not isinstance(arms_info, dict) or sorted(arms_info) != sorted(arms):  # the manifest's keys are sorted
         raise ConfigError(f"{manifest_path}: its arms {list(arms_info)} are not metrics.npz's {arms}")
@@ -84,6 +84,8 @@ def _reference_rows(manifest_path: Path, manifest: dict) -> list[dict]:
     if not isinstance(rows, list) or not all(isinstance(r, dict) and "arm" in r for r in rows):
         raise ConfigError(f"{manifest_path}: 'reference_rows' must be a list of rows, each with an 'arm'; "
                           f"it was edited")
+    for i, row in enumerate(rows):  # the sweep file's rules: a hand-edited value is refused, not printed
+        spec.check_reference_row(f"{manifest_path}: reference_rows[{i}]", row)
     return [dict(r) for r in rows]
 
 
@@ -98,7 +100,7 @@ def main(argv=None) -> int:
     p.add_argument("dirs", nargs="+", type=Path, metavar="DIR", help="a finished sweep's output directory")
     p.add_argument("--check", action="store_true", help="write nothing; exit 1 when a table would change")
     args = p.parse_args(argv)
-    return outputs.over_directories(args.dirs, rerender, args.check, (ConfigError,),
+    return outputs.over_directories(args.dirs, rerender, args.check, (ConfigError, OSError),
                                     ("would change", "rewritten", "tables current"))
 
 

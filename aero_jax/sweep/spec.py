@@ -324,10 +324,18 @@ def _reference_rows(raw: dict, where: str) -> tuple[dict, ...]:
     if not isinstance(rows, list) or not all(isinstance(r, dict) for r in rows):
         raise ConfigError(f"{where}: reference_rows must be an array of tables ([[reference_rows]])")
     for i, row in enumerate(rows):
-        _check_keys(f"{where}: reference_rows[{i}]", row, _REFERENCE_ROW_KEYS)
-        if "arm" not in row:
-            raise ConfigError(f"{where}: reference_rows[{i}]: missing key 'arm' (the row's name)")
+        check_reference_row(f"{where}: reference_rows[{i}]", row)
     return tuple(rows)
+
+
+def check_reference_row(where: str, row: dict) -> None:
+    """A row that is not an arm: known keys of their types, an ``arm`` name, finite numbers."""
+    _check_keys(where, row, _REFERENCE_ROW_KEYS)
+    if "arm" not in row:
+        raise ConfigError(f"{where}: missing key 'arm' (the row's name)")
+    for key, value in row.items():
+        if isinstance(value, float) and not np.isfinite(value):
+            raise ConfigError(f"{where}: {key} = {value!r} must be a finite number")
 
 
 def load(name_or_path: str) -> SweepSpec:
