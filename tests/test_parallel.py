@@ -12,20 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-SWEEP = """
-[sweep]
-seeds = 3
-total_timesteps = 4096
-eval_freq = 2048
-chunk_iterations = 1
-
-[arms.baseline]
-preset = "baseline"
-
-[arms."new_setting+action_penalty"]
-preset = "new_setting+action_penalty"
-reference = "baseline"
-"""
+# conftest's tiny sweep (sweep_toml) with 3 seeds, SB3's network and the arms baseline and
+# new_setting+action_penalty: 6 runs, which 3 and 4 devices share out differently.
+SHAPE = dict(seeds=3, hidden=None, arms="penalty")
 
 
 def run(tmp_path: Path, name: str, devices: int, *extra: str) -> dict:
@@ -39,9 +28,9 @@ def run(tmp_path: Path, name: str, devices: int, *extra: str) -> dict:
 
 
 @pytest.fixture(scope="module")
-def results(tmp_path_factory):
+def results(tmp_path_factory, sweep_toml):
     tmp = tmp_path_factory.mktemp("parallel")
-    (tmp / "p.toml").write_text(SWEEP)
+    sweep_toml.write(tmp, name="p.toml", **SHAPE)
     return {
         "1 device": run(tmp, "one", 1),
         "4 devices": run(tmp, "four", 4),  # 6 runs padded to 8 over 4 devices
