@@ -41,9 +41,28 @@ does (SB3 adds gamma * V(terminal_observation) to the reward of a timeout). On t
 setting's 1,000,000-step horizon it practically never happens. Results of a gymnax trainer
 are therefore not an SB3 replication; aero_jax's own PPO (:mod:`aero_jax.learner.ppo`) is.
 
-rejax's default evaluation reads ``env_params.max_steps_in_episode`` (gymnax's name for the
-horizon); aero_jax's ``EnvParams`` calls it ``formulation.episode_steps``. Where ``EnvParams``
-has no such attribute, use :func:`rejax_eval_callback` (``algo.replace(eval_callback=...)``).
+rejax as its documentation shows works unchanged, its default evaluation included::
+
+    import jax
+    from rejax import PPO
+    from aero_jax import gymnax as aero_gymnax
+
+    env, params = aero_gymnax.make("new_setting")
+    algo = PPO.create(env=env, env_params=params, total_timesteps=1_000_000, num_envs=1,
+                      num_steps=2048, num_epochs=10, num_minibatches=32, eval_freq=20_480)
+    train_state, (lengths, returns) = jax.jit(algo.train)(jax.random.PRNGKey(0))
+
+:func:`make` and :attr:`Aero2Pitch.default_params` return :class:`Aero2PitchParams`, aero_jax's
+``EnvParams`` with gymnax's ``max_steps_in_episode``, which rejax's default evaluation reads as
+the length of an evaluation episode: ``min(episode_steps, 800)``, the horizon capped at the
+paper's 80 s evaluation (the New setting's 1,000,000-step horizon would run each of rejax's 128
+evaluation episodes for 100,000 s). The fields are ``EnvParams``' and nothing else, so every
+aero_jax function takes them; plain ``EnvParams`` (from :func:`aero_jax.env.make_params`) work
+in every method too, and :meth:`Aero2PitchParams.of` converts one (rejax's default evaluation
+needs it; ``jax.tree.map`` does not stack the two types together). rejax evaluates on the
+training environment (random targets for the New setting), not on the paper's profile
+(:mod:`aero_jax.task.evaluation`). For another evaluation length or number of episodes use
+:func:`rejax_eval_callback` (``algo.replace(eval_callback=...)``).
 
 Spaces: observation ``Box((3,), float32)`` = (theta, theta - theta_prev, r), bounded as in
 :func:`aero_jax.gym.observation_bounds`; action ``Box((1,), float32)`` of +-1 when
@@ -63,9 +82,12 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from flax import struct
+
 from aero_jax.task import env as env_lib
 from aero_jax.task import formulation as fm
 from aero_jax.task.env import EnvParams, EnvState
+from aero_jax.task.evaluation import EVAL_STEPS
 
 try:  # absolute import: this module's own name does not shadow the gymnax package
     from gymnax.environments import environment as _gx_env
@@ -91,8 +113,8 @@ except ImportError:  # the optional extra is not installed
         def contains(self, x: jax.Array) -> jax.Array:
             return jnp.logical_and(jnp.all(x >= self.low), jnp.all(x <= self.high))
 
-__all__ = ["Aero2Pitch", "make", "observation_high", "rejax_eval_callback", "Box", "HAVE_GYMNAX",
-           "STEP_RETURNS_TRUNCATED", "ENV_NAME"]
+__all__ = ["Aero2Pitch", "Aero2PitchParams", "make", "observation_high", "rejax_eval_callback", "Box",
+           "HAVE_GYMNAX", "STEP_RETURNS_TRUNCATED", "ENV_NAME"]
 
 ENV_NAME = "Aero2Pitch-v0"
 
@@ -133,8 +155,30 @@ def observation_high(params: EnvParams) -> jax.Array:
     return (high * (1.0 + 1e-5)).astype(jnp.float32)
 
 
+@struct.dataclass
+class Aero2PitchParams(EnvParams):
+    """aero_jax's :class:`~aero_jax.env.EnvParams` (the same fields, nothing added) with
+    gymnax's ``max_steps_in_episode``, which rejax's default evaluation reads."""
+
+    @property
+    def max_steps_in_episode(self):
+        """Length of one evaluation episode [steps]: ``min(episode_steps, 800)``, the horizon
+        capped at the paper's 80 s evaluation. A Python int for concrete params, an array for
+        traced or stacked ones (rejax reads it inside its jitted ``train``)."""
+        steps = self.formulation.episode_steps
+        if isinstance(steps, int):
+            return min(steps, EVAL_STEPS)
+        return jnp.minimum(steps, EVAL_STEPS)
+
+    @classmethod
+    def of(cls, params: EnvParams) -> "Aero2PitchParams":
+        """``params`` (an ``EnvParams``) as :class:`Aero2PitchParams`: the same leaves."""
+        return cls(formulation=params.formulation, plant=params.plant)
+
+
 class Aero2Pitch(_Base):
-    """The Aero 2 pitch task as a gymnax environment; params are :class:`EnvParams`.
+    """The Aero 2 pitch task as a gymnax environment; params are :class:`EnvParams`
+    (:class:`Aero2PitchParams` from :func:`make` and :attr:`default_params`).
 
     Args:
         preset: a preset of ``configs/presets.toml`` (``"baseline"``, ``"new_setting"``, ...),
@@ -149,13 +193,15 @@ class Aero2Pitch(_Base):
     def __init__(self, preset: str = "baseline", **overrides: Any):
         super().__init__()
         self.preset = preset
-        self._default_params = env_lib.make_params(preset, where=f"aero_jax.gymnax.{ENV_NAME}", **overrides)
+        self._default_params = Aero2PitchParams.of(
+            env_lib.make_params(preset, where=f"aero_jax.gymnax.{ENV_NAME}", **overrides))
 
     # ---- gymnax's properties -------------------------------------------------------------
 
     @property
-    def default_params(self) -> EnvParams:
-        """The preset's :class:`EnvParams` with the constructor's overrides."""
+    def default_params(self) -> Aero2PitchParams:
+        """The preset's :class:`EnvParams` with the constructor's overrides, as
+        :class:`Aero2PitchParams` (with gymnax's ``max_steps_in_episode``)."""
         return self._default_params
 
     @property
@@ -244,21 +290,22 @@ class Aero2Pitch(_Base):
         return Box(low=-high, high=high, shape=(3,), dtype=jnp.float32)
 
 
-def make(preset: str = "baseline", **overrides: Any) -> tuple[Aero2Pitch, EnvParams]:
+def make(preset: str = "baseline", **overrides: Any) -> tuple[Aero2Pitch, Aero2PitchParams]:
     """``(env, env.default_params)``, like ``gymnax.make``: the keyword arguments are those of
-    :func:`aero_jax.env.make_params`."""
+    :func:`aero_jax.env.make_params`; the params are :class:`Aero2PitchParams`."""
     env = Aero2Pitch(preset, **overrides)
     return env, env.default_params
 
 
 def rejax_eval_callback(num_seeds: int = 128, max_steps: int | None = None):
-    """rejax's default evaluation callback with the horizon taken from the formulation.
+    """rejax's default evaluation callback with the number of episodes and their length chosen.
 
-    rejax's own reads ``env_params.max_steps_in_episode``, which aero_jax's ``EnvParams``
-    may lack. Use as ``algo = algo.replace(eval_callback=rejax_eval_callback())``. An episode
-    is evaluated for at most ``max_steps`` steps (default ``episode_steps``; give a smaller
-    number for the New setting's 1,000,000-step horizon). Returns ``(lengths, returns)``
-    ``[num_seeds]`` like rejax's.
+    rejax's own (128 episodes of ``env_params.max_steps_in_episode`` steps) works on
+    :class:`Aero2PitchParams`; this one also takes plain ``EnvParams``. Use as
+    ``algo = algo.replace(eval_callback=rejax_eval_callback(...))``. An episode is evaluated
+    for at most ``max_steps`` steps (default ``episode_steps``; give a smaller number for the
+    New setting's 1,000,000-step horizon). Returns ``(lengths, returns)`` ``[num_seeds]`` like
+    rejax's.
     """
     from rejax.evaluate import evaluate  # the optional extra
 

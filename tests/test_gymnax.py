@@ -1,5 +1,6 @@
 """The gymnax environment: step-for-step equality with aero_jax.env on the same key, its spaces,
-a vmap over stacked formulations, and a few iterations of rejax's PPO on it."""
+a vmap over stacked formulations, gymnax's ``max_steps_in_episode``, and rejax's PPO on it (as
+rejax's documentation shows it, default evaluation included, and with aero_jax's callback)."""
 
 import math
 
@@ -174,8 +175,8 @@ def test_rejax_ppo_trains_a_few_iterations():
         num_minibatches=2, total_timesteps=2 * num_envs * num_steps, eval_freq=2 * num_envs * num_steps,
         skip_initial_evaluation=True, agent_kwargs={"activation": "tanh", "hidden_layer_sizes": (8, 8)},
     )
-    if not hasattr(params, "max_steps_in_episode"):  # rejax's default evaluation reads it
-        algo = algo.replace(eval_callback=aero_gymnax.rejax_eval_callback(num_seeds=4))
+    # The callback for another number or length of evaluation episodes (default: rejax's own).
+    algo = algo.replace(eval_callback=aero_gymnax.rejax_eval_callback(num_seeds=4))
     rng = jax.random.key(0)
     ts, (lengths, returns) = jax.jit(algo.train)(rng)
     assert int(ts.global_step) == 2 * num_envs * num_steps  # two PPO iterations
@@ -186,3 +187,50 @@ def test_rejax_ppo_trains_a_few_iterations():
     initial = jax.tree.leaves(algo.init_state(rng).actor_ts.params)
     assert all(np.all(np.isfinite(np.asarray(x))) for x in trained)
     assert any(not np.array_equal(np.asarray(a), np.asarray(b)) for a, b in zip(trained, initial))
+
+
+def test_params_carry_gymnax_max_steps_in_episode():
+    """rejax's default evaluation reads ``env_params.max_steps_in_episode``: the horizon capped
+    at the paper's 800-step evaluation; concrete, traced and stacked alike."""
+    from aero_jax.task.evaluation import EVAL_STEPS
+
+    assert EVAL_STEPS == 800
+    for preset, overrides, expected in [("new_setting", {}, 800), ("baseline", {}, 800),
+                                        ("baseline", {"episode_steps": 16}, 16)]:
+        env, params = aero_gymnax.make(preset, **overrides)
+        assert isinstance(params, aero_gymnax.Aero2PitchParams) and isinstance(params, env_lib.EnvParams)
+        assert params.max_steps_in_episode == expected and type(params.max_steps_in_episode) is int
+        assert int(jax.jit(lambda p: p.max_steps_in_episode)(params)) == expected
+        # The same leaves as make_params gives: every aero_jax function takes them.
+        plain = env_lib.make_params(preset, **overrides)
+        _assert_trees_equal(params, plain)
+        _assert_trees_equal(aero_gymnax.Aero2PitchParams.of(plain), params)
+    stacked = env_lib.stack([aero_gymnax.make("baseline", episode_steps=16)[1], aero_gymnax.make("new_setting")[1]])
+    np.testing.assert_array_equal(stacked.max_steps_in_episode, [16, 800])
+    # replace (as aero_jax.task.evaluation.eval_params does) keeps the type.
+    assert isinstance(params.replace(plant=params.plant), aero_gymnax.Aero2PitchParams)
+
+
+@pytest.mark.slow
+def test_rejax_as_its_documentation_shows():
+    """The README's lines, budgets made tiny: rejax's own default evaluation (128 episodes of
+    ``max_steps_in_episode`` steps) runs on the New setting without any aero_jax callback."""
+    pytest.importorskip("rejax")
+    if hasattr(gx_environment.Environment, "is_truncated"):
+        pytest.skip("rejax 0.1.x unpacks gymnax < 1.0's five-element step")
+    # --- the README's lines (only the budgets differ) ---
+    import jax
+    from rejax import PPO
+    from aero_jax import gymnax as aero_gymnax
+
+    env, params = aero_gymnax.make("new_setting")
+    algo = PPO.create(env=env, env_params=params, total_timesteps=128, num_envs=2, num_steps=32,
+                      num_epochs=2, num_minibatches=2, eval_freq=64)
+    train_state, (lengths, returns) = jax.jit(algo.train)(jax.random.PRNGKey(0))
+    # --- end ---
+    assert int(train_state.global_step) == 128
+    # Evaluations at steps 0, 64 and 128, each rejax's 128 episodes of the capped 800 steps (the
+    # New setting's horizon is 1,000,000 steps and its pitch limit is never reached).
+    assert lengths.shape == returns.shape == (3, 128)
+    np.testing.assert_array_equal(np.asarray(lengths), 800)
+    assert np.all(np.isfinite(np.asarray(returns))) and np.all(np.asarray(returns) < 0)

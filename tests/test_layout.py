@@ -23,6 +23,7 @@ ALLOWED = {
     "tools": {"config", "store", "task", "learner", "sweep", "gym", "gymnax", "tools"},  # the adapters: SB3 and rejax runs
     "hardware": {"config", "store", "task", "learner"},
     "identify": {"config", "store", "task", "learner", "hardware"},
+    "export": {"config", "store", "task", "learner"},  # a sweep's policies to ONNX, C, npz
 }
 
 
