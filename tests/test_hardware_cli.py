@@ -8,6 +8,7 @@ fault into the twin; the run then stops safely with exit code 1.
 from __future__ import annotations
 
 import json
+import logging
 import sys
 from pathlib import Path
 
@@ -15,6 +16,7 @@ import numpy as np
 import pytest
 
 from aero_jax.learner import ppo
+from aero_jax.hardware import cli
 from aero_jax.hardware import train as train_mod
 from aero_jax.hardware.cli import main
 from aero_jax.hardware.logs import read_events
@@ -174,3 +176,38 @@ def test_train_with_a_plant_file_records_it_and_uses_it(tmp_path):
     assert rc == 0
     run = json.loads((out / "run.json").read_text())
     assert run["spec"]["overrides"] == {"thrust_scale": 0.8}
+
+
+# --------------------------------------------------------------------------------------
+# Issue 23: one log format across the commands; eval's outputs under ./results
+# --------------------------------------------------------------------------------------
+
+
+def test_check_and_eval_log_their_shutdown_in_one_format(caplog, tmp_path, random_policy_sweep):
+    caplog.set_level(logging.DEBUG, logger="aero_jax.hardware")
+    assert main(["check", *SIM]) == 0
+    check = [r for r in caplog.records if r.name == "aero_jax.hardware"]
+    caplog.clear()
+    assert main(["eval", *SIM, "--policy", str(random_policy_sweep), "--arm", "baseline",
+                 "--out", str(tmp_path / "ev")]) == 0
+    ev = [r for r in caplog.records if r.name == "aero_jax.hardware"]
+
+    def shutdown(records):
+        return [r.getMessage() for r in records if r.getMessage().split(" ")[0] in ("safe_stop", "shutdown")]
+
+    assert shutdown(check) == shutdown(ev) == ['safe_stop reason="normal end"', 'shutdown step="0 V written"',
+                                               'shutdown step="amplifier disabled"', 'shutdown step="device closed"']
+    assert not [r.getMessage() for r in check if "{" in r.getMessage()]  # no dicts: key=value, as eval has it
+    assert not [r.getMessage() for r in check if r.levelno >= logging.WARNING]  # check's own 0 V is no warning
+    assert logging.getLogger("jax").level >= logging.WARNING  # at --log-level INFO: no "Unable to initialize backend"
+
+
+def test_eval_writes_under_results_by_default(tmp_path, monkeypatch, random_policy_sweep):
+    monkeypatch.chdir(tmp_path)
+    assert main(["eval", *SIM, "--policy", str(random_policy_sweep), "--arm", "baseline", "--seed", "1"]) == 0
+    out = tmp_path / "results" / "hardware_eval" / "sweep_baseline_seed1_sim"
+    assert json.loads((out / "eval_metrics.json").read_text())["deviation_deg"] > 0
+    assert [p.name for p in tmp_path.iterdir()] == ["results"]  # no ./hardware_eval
+    # one evaluation a folder: the next default is a new one
+    assert cli.default_eval_out("sweep_baseline_seed1", "sim") == Path("results/hardware_eval/sweep_baseline_seed1_sim_2")
+    assert cli.default_eval_out("a/b|c", "sim", root=tmp_path) == tmp_path / "a_b_c_sim"

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import csv
 import json
+import logging
 
 import numpy as np
 import pytest
 
-from aero_jax.store import checkpointer
+from aero_jax.store import checkpointer, scalar_log
 from aero_jax.hardware import train as train_mod
 from aero_jax.hardware.cli import main
 from aero_jax.hardware.logs import read_events
@@ -17,11 +19,14 @@ TINY = ["--n-steps", "64", "--batch-size", "16", "--n-epochs", "2"]
 SPEC = {"preset": "new_setting+action_penalty", "overrides": {}}
 
 
+RUN = ["--steps", "256", "--eval-freq", "128", "--log-level", "WARNING", *TINY]
+"""The module's training run: 4 rollouts of 64, evaluations at 128 and 256."""
+
+
 @pytest.fixture(scope="module")
 def trained_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("hw") / "run"
-    rc = main(["train", "--backend", "sim", "--no-realtime", "--steps", "256", "--out", str(out),
-               "--eval-freq", "128", "--log-level", "WARNING", *TINY])
+    rc = main(["train", "--backend", "sim", "--no-realtime", "--out", str(out), *RUN])
     assert rc == 0
     return out
 
@@ -133,3 +138,106 @@ def test_interrupt_mid_rollout_and_resume(tmp_path, monkeypatch, twin):
     # a finished run resumed again does nothing on the device
     summary2 = train_mod.train(twin.sim(FakeClock()), FakeClock(), _setup(twin, tmp_path, 256, resume=True))
     assert summary2["steps"] == 256
+
+
+# --------------------------------------------------------------------------------------
+# Issue 23: the live logs (progress.csv, tb/) and the progress line
+# --------------------------------------------------------------------------------------
+
+
+def _events(run_dir) -> dict:
+    """``{tag: [(step, value)]}`` of a TensorBoard run directory, read with TensorBoard's reader."""
+    ea = pytest.importorskip("tensorboard.backend.event_processing.event_accumulator")
+    acc = ea.EventAccumulator(str(run_dir), size_guidance={ea.SCALARS: 0})
+    acc.Reload()
+    return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+
+
+def _progress(out, drop=("time/fps",)) -> list[dict]:
+    with open(out / "progress.csv", newline="") as fh:
+        return [{k: v for k, v in row.items() if k not in drop} for row in csv.DictReader(fh)]
+
+
+def _history(out) -> list[dict]:
+    return [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_training_writes_the_sweeps_live_logs(trained_run):
+    from aero_jax.sweep import live_log
+
+    out, history = trained_run, _history(trained_run)
+    rows = _progress(out, drop=())
+    assert list(rows[0])[:len(live_log.COLUMNS)] == live_log.COLUMNS  # the sweep's columns first
+    assert [int(r["env_steps"]) for r in rows] == [64, 128, 192, 256]
+    assert {r["arm"] for r in rows} == {"new_setting+action_penalty (hardware twin)"} and rows[0]["seed"] == "0"
+    assert [r["eval/mean_deviation_deg"] != "" for r in rows] == [False, True, False, True]
+    ev = _events(out / "tb")
+    assert set(ev) == set(train_mod.LIVE_TAGS)
+    assert [s for s, _ in ev["train/value_loss"]] == [64, 128, 192, 256]
+    np.testing.assert_allclose([v for _, v in ev["train/value_loss"]], [h["value_loss"] for h in history], rtol=1e-6)
+    np.testing.assert_allclose([v for _, v in ev["train/entropy_loss"]], [-h["entropy"] for h in history], rtol=1e-6)
+    assert [s for s, _ in ev["eval/mean_deviation_deg"]] == [128, 256]
+    assert ev["eval/mean_deviation_deg"][-1][1] == pytest.approx(history[-1]["eval_deviation"], rel=1e-6)
+    summary = json.loads((out / "summary.json").read_text())
+    assert sum(v for _, v in ev["rollout/safety_stops"]) == summary["safety_stops"]
+
+
+@pytest.mark.parametrize("kill_in", [2, 4], ids=["second update", "last update"])
+def test_a_run_killed_between_checkpoint_and_live_log_resumes_to_whole_logs(trained_run, tmp_path, monkeypatch,
+                                                                            kill_in):
+    """A kill after update ``kill_in``'s checkpoint, halfway through its log row: the resume
+    rewrites the logs from the checkpoint's history, so every step is there once. Killed after the
+    last update, the logs equal the uninterrupted run's; killed earlier, the steps up to the
+    checkpoint are the uninterrupted run's and the rest the resumed session's (the twin starts a
+    new session at rest, as a real beam would)."""
+    real_append = scalar_log.ScalarLog.append
+    calls = []
+
+    def killed(self, rows):
+        calls.append(1)
+        if len(calls) == kill_in:
+            with open(self.out / scalar_log.PROGRESS, "a") as fh:
+                fh.write("new_setting+action_penalty (hardware twin),0,1,12")
+            raise KeyboardInterrupt
+        real_append(self, rows)
+
+    monkeypatch.setattr(scalar_log.ScalarLog, "append", killed)
+    out = tmp_path / "run"
+    argv = ["train", "--backend", "sim", "--no-realtime", "--out", str(out), *RUN]
+    assert main(argv) == 130
+    monkeypatch.setattr(scalar_log.ScalarLog, "append", real_append)
+    assert main([*argv, "--resume"]) == 0
+    got, want = _events(out / "tb"), _events(trained_run / "tb")
+    got.pop("time/fps"), want.pop("time/fps")
+    assert {tag: [s for s, _ in v] for tag, v in got.items()} == {tag: [s for s, _ in v] for tag, v in want.items()}
+    if kill_in == 4:
+        assert got == want
+        assert _progress(out) == _progress(trained_run)
+        return
+    assert {tag: [e for e in v if e[0] <= 128] for tag, v in got.items()} == \
+           {tag: [e for e in v if e[0] <= 128] for tag, v in want.items()}
+    assert _progress(out)[:2] == _progress(trained_run)[:2]
+    history = _history(out)
+    assert [h["iteration"] for h in history] == [0, 1, 2, 3]
+    rows = [train_mod.live_row(h, "x", 0, 64) for h in history]  # what the record says, step by step
+    for tag, events in got.items():
+        assert events == [(r.step, pytest.approx(r.values[tag], rel=1e-6)) for r in rows
+                          if not np.isnan(r.values[tag])], tag
+
+
+def test_progress_lines_give_an_eta_and_count_the_safety_stops(tmp_path, twin, caplog):
+    """One line per update (steps done of the total, elapsed, ETA, the rollout's safety stops);
+    a safety stop while learning is expected: in events.jsonl and counted, not a warning."""
+    caplog.set_level(logging.DEBUG, logger="aero_jax.hardware")
+    clock = FakeClock()
+    summary = train_mod.train(twin.sim(clock), clock, twin.train_setup(tmp_path, 256, eval_freq=128))
+    records = [r for r in caplog.records if r.name == "aero_jax.hardware"]
+    lines = [r.getMessage() for r in records if r.getMessage().startswith("iteration ")]
+    assert [line.split(":")[0] for line in lines] == [f"iteration {k}/4" for k in (1, 2, 3, 4)]
+    assert all("elapsed" in line and "ETA" in line and "steps/s" in line for line in lines)
+    assert lines[-1].startswith("iteration 4/4: 256/256 steps (100%)") and "ETA 0:00:00" in lines[-1]
+    stops = [e for e in read_events(tmp_path / "events.jsonl")
+             if e["event"] == "motors_stopped" and e["why"] == "safety pitch limit"]
+    assert len(stops) == summary["safety_stops"] > 0
+    assert sum(int(line.split(" safety stops")[0].rsplit(" ", 1)[1]) for line in lines) == summary["safety_stops"]
+    assert not [r.getMessage() for r in records if r.levelno >= logging.WARNING]

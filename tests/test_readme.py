@@ -104,7 +104,7 @@ def test_readme_commands_name_modules_and_flags_that_exist(monkeypatch):
         known |= flags
     # Flags in prose (`--set FIELD=VALUE`, a usage line's continuation) are those of a command shown.
     prose = {f for line in shell_lines(text) for s in segments(line)
-             if not re.search(r"\bpip\b|\bpytest\b", s) for f in FLAG.findall(s)}
+             if not re.search(r"\bpip\b|\bpytest\b|\btensorboard\b", s) for f in FLAG.findall(s)}
     assert not sorted(prose - known), f"flags of no README command: {sorted(prose - known)}"
 
 

@@ -15,12 +15,15 @@ Modules, bottom up:
 * :mod:`~aero_jax.hardware.realtime`: clocks and the 0.1 s deadline loop with overrun counting;
 * :mod:`~aero_jax.hardware.safety`: limits, stuck-sensor and plausibility checks, the safe-stop
   sequence that always completes, the deferred-interrupt section;
-* :mod:`~aero_jax.hardware.logs`: the crash-proof transition and event logs;
+* :mod:`~aero_jax.hardware.logs`: the crash-proof transition and event logs (the one
+  ``EVENT key=value`` line format of every command);
 * :mod:`~aero_jax.hardware.policy_np`: the policy's forward pass in numpy;
 * :mod:`~aero_jax.hardware.host_env`: the device in its real-time loop, and the problem
   formulation on the host (the ``aero_jax.task.formulation`` functions with ``xp=numpy``);
 * :mod:`~aero_jax.hardware.device_eval`: the 80 s profile on the device;
-* :mod:`~aero_jax.hardware.train`: PPO with host rollouts and the jitted SB3 update;
+* :mod:`~aero_jax.hardware.train`: PPO with host rollouts and the jitted SB3 update, a progress
+  line with the ETA per update, and the sweep's live logs (``progress.csv``, ``tb/``:
+  :mod:`aero_jax.store.scalar_log`);
 * :mod:`~aero_jax.hardware.excite`: the excitation experiment for the identification;
 * :mod:`~aero_jax.hardware.plots`: the evaluation trace and the learning curve;
 * :mod:`~aero_jax.hardware.options`: the options every subcommand shares, their checks

@@ -1,13 +1,16 @@
 """``python -m aero_jax.hardware {eval,train,check,excite}``: the device commands.
 
     python -m aero_jax.hardware eval   --backend sim|quanser --policy PATH [--arm A --seed S] [--out DIR]
+                                       # default DIR: ./results/hardware_eval/POLICY[_ARM_seedS]_BACKEND
     python -m aero_jax.hardware train  --backend sim|quanser [--policy PATH] --steps N --out DIR
                                        [--resume] [--no-realtime]
     python -m aero_jax.hardware check  --backend quanser     # the sign of the pitch encoder
     python -m aero_jax.hardware excite --backend sim|quanser --out DIR [--seconds N]  # for identify
 
 ``--policy`` is a sweep's output directory (``policies.json``: pick the run with ``--arm`` and
-``--seed``) or a hardware run's own directory (its latest checkpoint). ``excite`` records the
+``--seed``) or a hardware run's own directory (its latest checkpoint). ``eval`` writes under
+``./results/hardware_eval/`` by default, as the sweep does under ``./results/NAME`` (a name
+already taken gets ``_2``, ``_3``, ...). ``excite`` records the
 data ``python -m aero_jax.identify`` fits the plant to (:mod:`aero_jax.hardware.excite`).
 
 On the twin, ``--fault NAME[@READ]`` (repeatable) rehearses a fault: drop, stale, stuck,
@@ -27,6 +30,7 @@ import math
 import signal
 import sys
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 
@@ -60,7 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--policy", required=True, help="sweep output dir or hardware run dir")
     e.add_argument("--arm", default=None, help="the arm of a sweep output")
     e.add_argument("--seed", type=int, default=None, help="the seed index in a sweep output (default 0)")
-    e.add_argument("--out", default="hardware_eval")
+    e.add_argument("--out", default=None, help=f"default ./{EVAL_ROOT}/POLICY[_ARM_seedS]_BACKEND")
 
     t = sub.add_parser("train", help="PPO on the device")
     add_device_arguments(t)
@@ -93,8 +97,34 @@ def build_parser() -> argparse.ArgumentParser:
 # --------------------------------------------------------------------------------------
 
 
-def resolve_policy(path, arm, seed):
-    """``(params numpy dict, spec, hidden, description)`` of a sweep run or a hardware run.
+class ResolvedPolicy(NamedTuple):
+    params: dict
+    """numpy params."""
+    spec: dict
+    hidden: tuple
+    source: str
+    """What was loaded, in words (recorded)."""
+    name: str
+    """A short name for a folder: ``POLICY_ARM_seedS`` (a sweep's run) or ``RUN`` (a hardware run)."""
+
+
+EVAL_ROOT = "results/hardware_eval"
+"""Where ``eval`` writes without ``--out`` (relative to the current directory)."""
+
+
+def default_eval_out(name: str, backend: str, root=EVAL_ROOT) -> Path:
+    """``root/NAME_BACKEND``, or with ``_2``, ``_3``, ... if that is taken (one evaluation a
+    folder: the logs of a folder are appended to)."""
+    base = Path(root) / "".join(c if c.isalnum() or c in "+-._" else "_" for c in f"{name}_{backend}")
+    out, k = base, 1
+    while out.exists():
+        k += 1
+        out = base.with_name(f"{base.name}_{k}")
+    return out
+
+
+def resolve_policy(path, arm, seed) -> ResolvedPolicy:
+    """``(params numpy dict, spec, hidden, description, name)`` of a sweep run or a hardware run.
 
     Every problem with ``path`` (a damaged index, ``run.json`` or checkpoint, an unknown arm or
     seed, ``--arm``/``--seed`` given for a hardware run) is a :class:`UsageError`."""
@@ -116,7 +146,8 @@ def resolve_policy(path, arm, seed):
             spec = index["specs"][arm]
         except (ValueError, KeyError, FileNotFoundError) as err:  # unknown arm/seed, damaged files
             raise UsageError(f"--policy {path}: {one_line(err)}") from None
-        return lp.params, spec, tuple(lp.hidden), f"{path} arm={arm} seed={seed}"
+        return ResolvedPolicy(lp.params, spec, tuple(lp.hidden), f"{path} arm={arm} seed={seed}",
+                              f"{path.resolve().name}_{arm}_seed{seed}")
     if (path / "run.json").is_file():
         if arm is not None or seed is not None:
             raise UsageError(f"--policy {path} is a hardware run (one policy, its latest checkpoint): "
@@ -125,7 +156,7 @@ def resolve_policy(path, arm, seed):
             params, spec, config = load_run_policy(path)
         except (ValueError, FileNotFoundError) as err:  # damaged run.json or checkpoint, none yet
             raise UsageError(f"--policy {path}: {one_line(err)}") from None
-        return params, spec, tuple(config.hidden), f"{path} (hardware run)"
+        return ResolvedPolicy(params, spec, tuple(config.hidden), f"{path} (hardware run)", path.resolve().name)
     raise UsageError(f"--policy {path}: neither a sweep output (no {policy_files.POLICIES_INDEX}) nor a "
                      f"hardware run (no run.json)")
 
@@ -139,12 +170,13 @@ def _env_params(spec, where, plant_file=None):
 
 def cmd_eval(args) -> int:
     validate_args(args)
-    params, spec, _, source = resolve_policy(args.policy, args.arm, args.seed)
+    params, spec, _, source, name = resolve_policy(args.policy, args.arm, args.seed)
     env_params = _env_params(spec, str(args.policy), args.plant)
     backend, clock, info = build_device(args, env_params.plant)
     safety = safety_from_args(args)
     log_fault = log_fault_from_args(args)
-    out = Path(args.out)  # validated: everything above wrote nothing
+    # validated: everything above wrote nothing
+    out = Path(args.out) if args.out is not None else default_eval_out(name, info["name"])
     out.mkdir(parents=True, exist_ok=True)
     events = EventLog(out / "events.jsonl", clock, fault=log_fault)
     transitions = TransitionLog(out / "transitions.csv", fault=log_fault)
@@ -174,7 +206,7 @@ def cmd_train(args) -> int:
     if args.policy is not None:
         if args.preset is not None or overrides:
             raise UsageError("--policy brings its own formulation; drop --preset/--set")
-        init_params, spec, hidden, init_from = resolve_policy(args.policy, args.arm, args.seed)
+        init_params, spec, hidden, init_from, _ = resolve_policy(args.policy, args.arm, args.seed)
     else:
         if args.arm is not None or args.seed is not None:
             raise UsageError("--arm and --seed pick a policy from the sweep output given as --policy; "
@@ -214,17 +246,13 @@ def cmd_train(args) -> int:
 
 def cmd_check(args) -> int:
     """Hold 0 V for 1 s, apply ``+volts`` to motor 0 (``-volts`` to motor 1), report the pitch
-    change and its sign, 0 V, settle, stop."""
-
-    class _Events:
-        def __call__(self, event, level=logging.INFO, **f):
-            logging.getLogger("aero_jax.hardware").log(level, "%s %s", event, f)
-
+    change and its sign, 0 V, settle, stop. No files: the events go to ``logging`` only, in the
+    format of the other commands (an :class:`EventLog` without a file)."""
     validate_args(args)
     plant = env_lib.make_params("baseline").plant
     backend, clock, _ = build_device(args, plant)
     safety = safety_from_args(args)
-    with Device(backend, clock, safety, None, _Events(), period=float(plant.dt)) as device:
+    with Device(backend, clock, safety, None, EventLog(None, clock), period=float(plant.dt)) as device:
         device.hold(10, "hold")
         before = device.theta
         for _ in range(max(1, int(round(args.seconds / float(plant.dt))))):
@@ -232,7 +260,7 @@ def cmd_check(args) -> int:
             if abs(device.theta) >= safety.pitch_limit:
                 break
         moved = device.theta - before
-        device.stop_motors("check done")
+        device.stop_motors("check done", level=logging.INFO)
         device.settle()
     sign = "+1 (as the model assumes)" if moved > 0 else "-1: pass --pitch-sign -1"
     print(json.dumps({"volts": args.volts, "pitch_change_deg": round(math.degrees(moved), 3),
@@ -245,6 +273,9 @@ def main(argv=None) -> int:
     logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     logging.getLogger("absl").setLevel(logging.WARNING)  # orbax logs ~10 INFO lines per save
+    # JAX's INFO lines ("Unable to initialize backend 'tpu'") are not the device's news; its
+    # warnings (a GPU present but unusable) still show.
+    logging.getLogger("jax").setLevel(max(logging.WARNING, logging.getLogger().level))
 
     def _term(signum, frame):  # SIGTERM takes the same safe-stop path as Ctrl-C
         raise SystemExit(128 + signum)

@@ -145,7 +145,7 @@ class Device:
         self.voltage = 0.0
         self.backend.disable()
         self.enabled = False
-        self.events("pause", why=why)
+        self.events("pause", level=logging.DEBUG, why=why)  # routine: every update, in events.jsonl
         if self.transitions is not None:
             self.transitions.sync()
 
@@ -160,7 +160,7 @@ class Device:
         self.voltage = 0.0
         self.backend.enable()
         self.enabled = True
-        self.events("enabled")
+        self.events("enabled", level=logging.DEBUG)
         self.ticker.start()
         self.stuck.reset()
         # No plausible.reset() here: the gap in the stamps over the pause widens the allowed
@@ -185,11 +185,13 @@ class Device:
         self.prev_theta, self.theta = self.theta, reading.pitch
         return reading.pitch
 
-    def stop_motors(self, why: str) -> None:
-        """0 V now, without waiting for the period (the safety stop)."""
+    def stop_motors(self, why: str, level: int = logging.WARNING) -> None:
+        """0 V now, without waiting for the period (the safety stop). ``level``: of the
+        ``logging`` line (the event is in the event log whatever it is); a stop that is
+        expected, such as a limit reached while learning, is not a warning."""
         self.backend.write_voltage(0.0)
         self.voltage = 0.0
-        self.events("motors_stopped", level=logging.WARNING, why=why,
+        self.events("motors_stopped", level=level, why=why,
                     pitch_deg=round(math.degrees(self.theta), 3))
 
     def hold(self, n: int, phase: str) -> None:
@@ -356,7 +358,10 @@ class HostEnv:
         terminated = bool(np.abs(theta) >= f.pitch_limit)
         safety_stop = (not terminated) and abs(float(theta)) >= d.safety.pitch_limit
         if terminated or safety_stop:
-            d.stop_motors("pitch limit" if terminated else "safety pitch limit")
+            # While learning a limit is part of exploring (counted in train's iteration line);
+            # in an evaluation it is the policy's crash: a warning.
+            d.stop_motors("pitch limit" if terminated else "safety pitch limit",
+                          level=logging.DEBUG if phase == "train" else logging.WARNING)
             d.safety_stops += int(safety_stop)
         stop_terminates = safety_stop and d.safety.stop_mode == "terminate"
         # The reward pairs the pitch reached with the target the agent was shown when it acted.

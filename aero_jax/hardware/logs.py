@@ -6,7 +6,9 @@
   already stepped. ``fsync`` (which also survives a power cut) runs at the end of each rollout,
   each evaluation and at close, not every step: on a laptop disk it costs milliseconds.
 * :class:`EventLog`: one JSON object per line (start-up, overruns, safety stops, each step of
-  the shutdown sequence with its reason), mirrored to the ``logging`` module.
+  the shutdown sequence with its reason), mirrored to the ``logging`` module as one line
+  ``EVENT key=value ...`` (:func:`format_event`: the format of every device command; ``check``,
+  which keeps no files, has an event log without a file).
 * :class:`DiskFull`: fault injection, both logs failing with ENOSPC from a given row on.
 * :func:`set_aside_after`: on a resume, the rows written after the last checkpoint (the
   abandoned rollout, its evaluation and its safe stop) move from ``transitions.csv`` to
@@ -111,14 +113,28 @@ class TransitionLog:
                 self._fh.close()
 
 
+def format_event(event: str, fields: dict) -> str:
+    """The ``logging`` line of an event: ``EVENT key=value ...``, a string value holding a space,
+    a quote or an ``=`` (or empty) in JSON quotes, so that the fields read back unambiguously."""
+    parts = [event]
+    for k, v in fields.items():
+        if isinstance(v, str) and (not v or any(c.isspace() or c in "='\"" for c in v)):
+            v = json.dumps(v)
+        parts.append(f"{k}={v}")
+    return " ".join(parts)
+
+
 class EventLog:
-    """Append-only JSON lines of events, each flushed as written; ``clock`` gives sim time."""
+    """Append-only JSON lines of events, each flushed as written; ``clock`` gives sim time.
+    ``path=None``: no file, only the ``logging`` lines (``check``)."""
 
     def __init__(self, path, clock=None, fault: DiskFull | None = None):
         self.fault = fault
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh = open(self.path, "a", buffering=1)
+        self.path = None if path is None else Path(path)
+        self._fh = None
+        if self.path is not None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._fh = open(self.path, "a", buffering=1)
         self.clock = clock
         self.counts: dict[str, int] = {}
 
@@ -130,12 +146,13 @@ class EventLog:
         rec.update(fields)
         if self.fault is not None:
             self.fault.check(self.path)
-        if not self._fh.closed:
+        if self._fh is not None and not self._fh.closed:
             self._fh.write(json.dumps(rec, default=str) + "\n")
-        log.log(level, "%s %s", event, " ".join(f"{k}={v}" for k, v in fields.items()))
+        if log.isEnabledFor(level):
+            log.log(level, "%s", format_event(event, fields))
 
     def close(self) -> None:
-        if not self._fh.closed:
+        if self._fh is not None and not self._fh.closed:
             try:
                 self._fh.flush()
                 os.fsync(self._fh.fileno())

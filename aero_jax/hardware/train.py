@@ -31,7 +31,10 @@ after that point, those of the abandoned attempt, to ``transitions.abandoned.csv
 rewrites ``metrics.jsonl`` from the checkpoint's history.
 
 Output directory: ``run.json`` (what was run), ``checkpoints/``, ``transitions.csv`` (every
-period), ``events.jsonl``, ``metrics.jsonl`` (one line per update), ``evals/eval_NNNNNN.npz``
+period), ``events.jsonl``, ``metrics.jsonl`` (one line per update), the live logs the sweep
+writes too (:mod:`aero_jax.store.scalar_log`: ``progress.csv`` and TensorBoard events under
+``tb/``, SB3's scalar names, one row and step per update, rewritten from the checkpoint's history
+on a resume: ``tensorboard --logdir OUT/tb`` while it trains), ``evals/eval_NNNNNN.npz``
 (each evaluation's trace), ``trace.png`` (the last evaluation), ``learning_curve.png`` and
 ``summary.json`` (``arm``, ``steps_to_4``, ``deviation`` [deg] and ``voltage`` [V] of the last
 evaluation, ``steps``, the same policy's numbers on the JAX model, safety stops, overruns,
@@ -60,7 +63,7 @@ import numpy as np
 from aero_jax.task import env as env_lib
 from aero_jax.task import evaluation
 from aero_jax.learner import networks, ppo
-from aero_jax.store import provenance
+from aero_jax.store import provenance, scalar_log
 from aero_jax.store.checkpointer import Checkpointer
 from aero_jax.store.files import atomic_write_json, atomic_write_text
 from aero_jax.task import figures, paper
@@ -72,6 +75,26 @@ from aero_jax.hardware.policy_np import NumpyPolicy, to_numpy
 from aero_jax.hardware.safety import DeferInterrupt, SafetyConfig
 
 log = logging.getLogger("aero_jax.hardware")
+
+LIVE_KEYS = ["arm", "seed", "iteration", "env_steps"]
+LIVE_TAGS = [*scalar_log.SCALARS, scalar_log.FPS, "eval/model_mean_deviation_deg", "rollout/safety_stops"]
+"""The live logs' columns: the sweep's (``aero_jax.sweep.live_log.COLUMNS``; ``arm`` is the run's
+label, ``seed`` its ``--train-seed``), then the device's own: the same policy's deviation on the
+JAX model at each evaluation, the safety stops of the rollout. ``time/fps``: env steps per
+second of the iteration's wall time (evaluation and update included)."""
+
+
+def live_row(h: dict, label: str, seed: int, n_steps: int) -> scalar_log.Row:
+    """The live-log row of one history entry of rollouts of ``n_steps`` (TensorBoard step: the
+    env steps after it)."""
+    values = scalar_log.sb3_values(h, evaluated=h.get("eval_step", -1) >= 0)
+    it_s = h.get("iteration_s")
+    values[scalar_log.FPS] = n_steps / it_s if it_s else math.nan
+    model = h.get("model_deviation") if h.get("eval_step", -1) >= 0 else None
+    values["eval/model_mean_deviation_deg"] = math.nan if model is None else float(model)
+    values["rollout/safety_stops"] = float(h.get("safety_stops", 0))
+    return scalar_log.Row(keys=(label, seed, int(h["iteration"]), int(h["steps"])), run=(), step=int(h["steps"]),
+                          values=values)
 
 
 # --------------------------------------------------------------------------------------
@@ -299,7 +322,16 @@ class _Run:
     device_before: float = 0.0
     """Device time of earlier sessions of this run [s]."""
     label: str = ""
+    seed: int = 0
+    """The run's ``--train-seed`` (run.json's)."""
     env_params: object = None
+    live: scalar_log.ScalarLog | None = None
+    """``progress.csv`` and ``tb/``: one row per history entry."""
+    session_steps0: int = 0
+    """Env steps done when this session started (the ETA's rate counts this session's only)."""
+    rate_from: tuple[float, int] | None = None
+    """``(perf_counter, env steps)`` at the end of this session's first iteration: the ETA's
+    rate is measured from there (the first iteration carries the update's compile)."""
 
     @property
     def out(self) -> Path:
@@ -370,8 +402,14 @@ def _open(setup: TrainSetup, clock) -> _Run:
         _resume(run)
     else:
         _start(run)
-    run.label = setup.label or read_run_file(out / "run.json").get("label", "")
+    recorded = read_run_file(out / "run.json")
+    run.label = setup.label or recorded.get("label", "")
+    run.seed = int(recorded.get("seed", setup.seed))
     run.env_params = setup.env_params
+    run.session_steps0 = run.iteration * run.T
+    # The live logs are the checkpoint's history, rewritten: rows of an abandoned attempt go.
+    run.live = scalar_log.ScalarLog(out, LIVE_KEYS, LIVE_TAGS)
+    run.live.rebuild(live_row(h, run.label, run.seed, run.T) for h in run.history)
     return run
 
 
@@ -494,11 +532,39 @@ def _iteration(run: _Run, device: Device, train_env: HostEnv, transitions: Trans
                      update_s=round(time.perf_counter() - t_update, 3),
                      iteration_s=round(time.perf_counter() - t_iter, 3))
         _checkpoint(run, entry, it, steps_after, rows_bytes)
-    if (it + 1) % 10 == 0 or it + 1 == run.n_iter:
-        last_eval = next((h for h in reversed(run.history) if h["eval_step"] >= 0), {})
-        log.info("iteration %d/%d, %d steps, last eval %s deg", it + 1, run.n_iter, steps_after,
-                 last_eval.get("eval_deviation"))
+        run.live.append([live_row(run.history[-1], run.label, run.seed, run.T)])
+    log.info("%s", progress_line(run, it))
     return policy, obs
+
+
+def _hms(seconds: float) -> str:
+    if not math.isfinite(seconds):
+        return "?"
+    s = int(round(seconds))
+    return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}"
+
+
+def progress_line(run: _Run, it: int) -> str:
+    """The line after iteration ``it``: steps done of the total, elapsed time (all sessions), the
+    ETA from this session's measured rate (evaluations and updates included; from the end of the
+    session's first iteration on, which it records in ``run.rate_from``), the rollout's
+    episodes and safety stops (expected while learning: counted here, each in events.jsonl),
+    the last evaluation."""
+    h = run.history[-1]
+    done, total = int(h["steps"]), run.n_iter * run.T
+    now = time.perf_counter()
+    t0, steps0 = run.rate_from or (run.wall0, run.session_steps0)
+    rate = (done - steps0) / (now - t0) if now > t0 and done > steps0 else math.nan
+    if run.rate_from is None:
+        run.rate_from = (now, done)
+    eta = (total - done) / rate if rate > 0 else math.nan
+    last = next((e for e in reversed(run.history) if e.get("eval_step", -1) >= 0), None)
+    ev = ("no evaluation yet" if last is None or last.get("eval_deviation") is None else
+          f"last eval {last['eval_deviation']:.2f} deg at {last['eval_step']:,} steps")
+    speed = f"{rate:,.0f}" if math.isfinite(rate) else "?"
+    return (f"iteration {it + 1}/{run.n_iter}: {done:,}/{total:,} steps ({100 * done / total:.0f}%), "
+            f"elapsed {_hms(run.wall_s())}, ETA {_hms(eta)} at {speed} steps/s; "
+            f"{h.get('episodes', 0)} episodes, {h.get('safety_stops', 0)} safety stops; {ev}")
 
 
 def _finish(run: _Run) -> dict:
@@ -513,8 +579,12 @@ def train(backend, clock, setup: TrainSetup) -> dict:
     run = _open(setup, clock)
     if run.iteration >= run.n_iter:
         run.events("nothing_to_do", iteration=run.iteration, n_iterations=run.n_iter)
-        run.events.close()
+        close_quietly(run.events, run.live)
         return _finish(run)
+    log.info("training %s steps: %d rollouts of %d%s; live logs %s and %s (tensorboard --logdir %s)",
+             f"{run.n_iter * run.T:,}", run.n_iter, run.T,
+             f", resuming after rollout {run.iteration}" if run.iteration else "",
+             run.out / scalar_log.PROGRESS, run.out / scalar_log.TB_DIR, run.out / scalar_log.TB_DIR)
     transitions = TransitionLog(run.out / "transitions.csv", fault=setup.log_fault)
     device = Device(backend, clock, setup.safety, transitions, run.events, period=float(run.env_params.plant.dt))
     policy = NumpyPolicy(to_numpy(run.params))
@@ -530,5 +600,5 @@ def train(backend, clock, setup: TrainSetup) -> dict:
         transitions.sync()
         atomic_write_json(run.out / CLEAN_END_FILE, {"step": len(run.history) * run.T, "bytes": transitions.tell()})
     finally:
-        close_quietly(transitions, run.events)
+        close_quietly(transitions, run.events, run.live)
     return _finish(run)

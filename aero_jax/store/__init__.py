@@ -3,5 +3,6 @@
 Every layer may use it and it imports no other part of aero_jax: :mod:`.files` (atomic writes of
 text, JSON, npz and figures; checked JSON reads; removal of what a killed write left behind),
 :mod:`.checkpointer` (numbered, checksum-verified orbax checkpoints), :mod:`.provenance` (the
-versions, machine and memory a result records).
+versions, machine and memory a result records), :mod:`.scalar_log` (training scalars as
+``progress.csv`` and TensorBoard events, rebuilt on resume).
 """
