@@ -22,6 +22,7 @@ COMMANDS = {
     "upgrade": ("aero_jax.sweep.upgrade", "outputs of an older aero_jax in today's format"),
     "paper": ("aero_jax.sweep.paper", "the paper's Table 2 beside ours"),
     "export": ("aero_jax.export.cli", "a trained policy as ONNX, C99 or npz"),
+    "tune": ("aero_jax.tune.cli", "a hyperparameter search, each batch of trials x seeds one program"),
     "hardware": ("aero_jax.hardware.cli", "check, evaluate, train or excite the Aero 2 (or its twin)"),
     "identify": ("aero_jax.identify.cli", "a unit's plant constants from excitation logs"),
     "bench": ("aero_jax.tools.bench", "throughput against rejax and SB3"),

@@ -24,6 +24,7 @@ ALLOWED = {
     "hardware": {"config", "store", "task", "learner"},
     "identify": {"config", "store", "task", "learner", "hardware"},
     "export": {"config", "store", "task", "learner"},  # a sweep's policies to ONNX, C, npz
+    "tune": {"config", "store", "task", "learner", "sweep"},  # the hyperparameter search over sweeps
 }
 
 

@@ -220,3 +220,33 @@ def test_a_full_disk_during_orbax_save_is_one_line_and_the_resume_finishes(tmp_p
     assert "nothing was checkpointed" in lines[0]
     monkeypatch.setattr(checkpointer, "orbax_checkpointer", real)
     assert cli.main([str(path), "--out", str(out), "--resume"]) == 0
+
+
+def test_ctrl_c_during_an_orbax_save_is_one_line_and_closes_orbax(tmp_path, sweep_toml, capsys, monkeypatch):
+    from aero_jax.store import checkpointer
+
+    closed = []
+
+    class Interrupted:
+        def save(self, *args, **kwargs):
+            raise KeyboardInterrupt
+
+        def wait_until_finished(self):
+            pass
+
+        def close(self):
+            closed.append(True)
+            raise RuntimeError("orbax's threads complain on the way out")
+
+    monkeypatch.setattr(checkpointer, "orbax_checkpointer", Interrupted)
+    assert cli.main([str(sweep_toml.write(tmp_path)), "--out", str(tmp_path / "out")]) == 130
+    err = capsys.readouterr().err
+    assert closed == [True] and "Traceback" not in err and "threads complain" not in err
+    assert [ln for ln in err.strip().splitlines() if "interrupted" in ln]
+
+
+def test_an_eval_freq_error_names_the_sweep_table(tmp_path, sweep_toml):
+    path = sweep_toml.write(tmp_path, eval_freq=100)
+    with pytest.raises(ConfigError, match=r"\[sweep\]") as err:
+        sweep_spec.build(str(path))
+    assert "eval_freq" in str(err.value)

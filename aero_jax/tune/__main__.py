@@ -1,0 +1,5 @@
+import sys
+
+from aero_jax.tune.cli import main
+
+sys.exit(main())

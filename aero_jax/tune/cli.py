@@ -1,0 +1,149 @@
+"""``python -m aero_jax.tune SPEC.toml``: a hyperparameter search whose batches each train as one program.
+
+    python -m aero_jax.tune baseline_dead_zone_1V           # an example of aero_jax/tune/examples/
+    python -m aero_jax.tune my_search.toml --out /tmp/search
+    python -m aero_jax.tune my_search.toml --out /tmp/search --resume   # after Ctrl-C or a crash
+    python -m aero_jax.tune --list
+
+The file names a formulation (a preset with overrides, optionally a plant file), a space over
+PPO's fields, an objective over S seeds per trial and K trials per batch (``aero_jax.tune.spec``).
+Optuna (TPE or random sampling, ``pip install aero_jax[tune]``) asks K trials; their K x S runs
+train as one sweep (``python -m aero_jax.sweep``'s trainer and files, checkpointed by chunk); each
+trial's objective, the mean over its seeds, is told back. The study lives in ``--out/optuna.db``
+(Optuna's SQLite storage) beside the batches; ``--resume`` skips the finished batches and continues
+the running one from its checkpoint. Outputs (``--out``, default ``results/tuning/NAME/``):
+``trials.csv``, ``best.toml`` (the best configurations as a sweep file to rerun at more seeds),
+Optuna's optimization history, parameter importances and parallel coordinates (``*.png``).
+
+A bad file (an unknown field or objective, a range outside a field's valid range, a trial count
+that does not fill the last batch) is one line and exit status 2, before anything compiles.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+DEFAULT_RESULTS = Path("results") / "tuning"
+EXIT_STOPPED = 3
+"""Exit status after a stop by ``AERO_JAX_STOP_AFTER_CHUNKS`` (as ``python -m aero_jax.sweep``)."""
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m aero_jax.tune", description=__doc__.split("\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("spec", nargs="?", help="a search file (.toml) or the name of an example")
+    p.add_argument("--list", action="store_true", help="list the example searches")
+    p.add_argument("--out", type=Path, help="the search's directory (default results/tuning/NAME/)")
+    p.add_argument("--resume", action="store_true", help="continue the search in --out")
+    p.add_argument("--max-parallel", type=int, metavar="N",
+                   help="train at most this many runs of a batch at once (as python -m aero_jax.sweep)")
+    p.add_argument("--no-plots", action="store_true", help="skip Optuna's plots")
+    p.add_argument("--debug", action="store_true", help="show tracebacks instead of one-line errors")
+    return p.parse_args(argv)
+
+
+def list_examples() -> str:
+    from aero_jax.tune import spec as tune_spec
+
+    lines = []
+    for name in tune_spec.available_examples():
+        try:
+            s = tune_spec.load(name)
+            lines.append(f"{name}: {s.preset}, {s.n_trials} trials x {s.seeds} seeds x {s.total_timesteps:,} steps, "
+                         f"{s.trials_per_batch} per batch, objective {s.objective} -- {s.description}")
+        except ValueError as err:
+            lines.append(f"{name}: INVALID: {err}")
+    return "\n".join(lines)
+
+
+def _stop_after_chunks() -> int | None:
+    from aero_jax.config import ConfigError
+    from aero_jax.sweep.cli import STOP_ENV
+
+    text = os.environ.get(STOP_ENV, "").strip()
+    if not text:
+        return None
+    if not text.isdigit() or int(text) < 1:
+        raise ConfigError(f"{STOP_ENV}={text!r}: give a number of chunks >= 1, or unset it")
+    return int(text)
+
+
+def _configure_devices(spec, max_parallel: int | None) -> None:
+    """The XLA host device count for a batch's runs, set before JAX starts a backend."""
+    from aero_jax.sweep import parallel
+
+    runs = spec.runs_per_batch
+    at_once = max_parallel or parallel.default_runs_at_once(runs)
+    parallel.configure_host_devices(parallel.default_host_devices(min(runs, at_once)))
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    if args.list:
+        print(list_examples())
+        return 0
+    if not args.spec:
+        print("error: give a search file or the name of an example (see --list)", file=sys.stderr)
+        return 2
+    if args.max_parallel is not None and args.max_parallel < 1:
+        print(f"error: --max-parallel {args.max_parallel} must be >= 1", file=sys.stderr)
+        return 2
+    from aero_jax.config import ConfigError
+    from aero_jax.store.checkpointer import CheckpointError
+    from aero_jax.store.files import FileFormatError
+    from aero_jax.sweep.lock import LockedError
+
+    out = None
+    created = False
+    try:
+        try:
+            import optuna  # noqa: F401 - the search's one optional dependency
+        except ImportError:
+            raise ConfigError("python -m aero_jax.tune needs Optuna: pip install 'aero_jax[tune]' "
+                              "(or pip install optuna)") from None
+        from aero_jax.tune import spec as tune_spec
+
+        stop = _stop_after_chunks()
+        spec = tune_spec.load(args.spec)
+        _configure_devices(spec, args.max_parallel)
+        import jax
+
+        if jax.config.jax_enable_x64:
+            raise ConfigError("JAX_ENABLE_X64 is on: the study computes in float32 (as SB3's torch does); unset it")
+        spec.check_formulation()
+        from aero_jax.sweep.lock import OutputLock
+        from aero_jax.tune import search
+
+        out = args.out or DEFAULT_RESULTS / spec.name
+        if out.exists() and not out.is_dir():
+            raise ConfigError(f"--out {out}: exists and is not a directory")
+        created = not out.exists()
+        out.mkdir(parents=True, exist_ok=True)
+        with OutputLock(out):
+            finished = search.run_search(spec, out, resume=args.resume, stop_after_chunks=stop,
+                                         max_parallel=args.max_parallel, plots=not args.no_plots)
+        return 0 if finished else EXIT_STOPPED
+    except (ConfigError, FileFormatError, CheckpointError, LockedError) as err:
+        if args.debug:
+            raise
+        if created and out is not None and out.is_dir() and not any(out.iterdir()):
+            out.rmdir()  # a refused search leaves nothing behind
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        where = f": --resume continues it (python -m aero_jax.tune {args.spec} --out {out} --resume)" if out else ""
+        print(f"\ninterrupted{where}", file=sys.stderr)
+        return 130
+    except OSError as err:
+        if args.debug:
+            raise
+        print(f"error: {err.filename or out}: {err.strerror or err}; --resume continues from what was "
+              f"checkpointed (--debug shows the traceback)", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
