@@ -149,7 +149,8 @@ def _c_array(name: str, a: np.ndarray) -> str:
 
 def c_sources(m: DeployedMap, name: str = DEFAULT_NAME, header_name: str | None = None,
               doc: dict | None = None) -> tuple[str, str]:
-    """``(header, source)`` of the C99 function ``int NAME(const float obs[3], float *volts)``."""
+    """``(header, source)`` of the C99 function ``int NAME(const float obs[3], float *volts)``.
+    (Long because most of it is the two files' text, kept in one piece to read as C.)"""
     if not _C_IDENT.match(name):
         raise ValueError(f"--name {name!r}: not a C identifier (letters, digits, _; not starting with a digit)")
     macro = name.upper()

@@ -277,20 +277,9 @@ def _static_combinations(spec_path: str, fixed: dict, static: tuple, budget: dic
         PPOConfig.from_defaults(where=where, **budget, **fixed, **values)
 
 
-def load(name_or_path: str) -> TuneSpec:
-    """Parse and check a search file (everything but the environment's values, which
-    :meth:`TuneSpec.check_formulation` checks: that needs JAX's backend)."""
-    from aero_jax.task import env as env_lib
-
-    path = resolve(name_or_path)
-    packaged = Path(str(path)).resolve().parent == Path(str(examples_dir())).resolve()
-    where = f"aero_jax/tune/{EXAMPLES}/{path.name}" if packaged else str(path)  # no machine's paths
-    raw = read_toml(path)
-    for key in raw:
-        if key not in _TOP_TABLES:
-            raise ConfigError(f"{where}: unknown table [{key}]; valid tables: {', '.join(_TOP_TABLES)}")
-        if not isinstance(raw[key], dict):
-            raise ConfigError(f"{where}: [{key}] must be a table")
+def _search_table(raw: dict, where: str, presets: list[str]) -> dict:
+    """The checked ``[search]`` table, with the derived ``n_batches``, ``seed_offset`` and
+    ``best_seed_offset``."""
     search = raw.get("search")
     if not search:
         raise ConfigError(f"{where}: needs a [search] table (preset, objective, seeds, trials_per_batch, trials)")
@@ -301,7 +290,6 @@ def load(name_or_path: str) -> TuneSpec:
     for key in ("preset", "objective", "seeds", "trials_per_batch"):
         if key not in search:
             raise ConfigError(f"{where}: [search] missing key {key!r}")
-    presets = env_lib.preset_names()
     if search["preset"] not in presets:
         raise ConfigError(f"{where}: [search] preset {search['preset']!r} unknown; valid presets: {', '.join(presets)}")
     compare_with = search.get("compare_with")
@@ -334,6 +322,13 @@ def load(name_or_path: str) -> TuneSpec:
         if not 0 <= value <= SEED_OFFSET_MAX:
             raise ConfigError(f"{where}: [search] {key} = {value} is outside its valid range [0, {SEED_OFFSET_MAX}]")
 
+    return {**search, "n_batches": n_batches, "seed_offset": seed_offset, "best_seed_offset": best_seed_offset,
+            "sampler": sampler}
+
+
+def _fixed_and_space(raw: dict, where: str, search: dict):
+    """The fixed ``[ppo]`` settings, the search space and the budget, every static combination
+    a valid PPOConfig."""
     fixed = dict(raw.get("ppo", {}))
     for key in BUDGET_KEYS:
         if key in fixed:
@@ -351,6 +346,11 @@ def load(name_or_path: str) -> TuneSpec:
     budget = {"total_timesteps": search.get("total_timesteps", 1_000_000), "eval_freq": search.get("eval_freq", 10_000)}
     _static_combinations(where, fixed, tuple(p for p in space if p.static), budget)
 
+    return fixed, space, budget
+
+
+def _plant(search: dict, path: Path, where: str, env_lib) -> tuple[dict, dict]:
+    """``(overrides with the plant file's values first, the plant file's values)``."""
     overrides = dict(search.get("overrides", {}))
     plant_file, plant_values = search.get("plant"), {}
     if plant_file is not None:
@@ -363,10 +363,34 @@ def load(name_or_path: str) -> TuneSpec:
         twice = sorted(set(plant_values) & set(overrides))
         if twice:
             raise ConfigError(f"{where}: [search] overrides set {twice[0]}, which the plant file {plant_file} sets too")
+    return {**plant_values, **overrides}, plant_values
+
+
+def load(name_or_path: str) -> TuneSpec:
+    """Parse and check a search file (everything but the environment's values, which
+    :meth:`TuneSpec.check_formulation` checks: that needs JAX's backend)."""
+    from aero_jax.task import env as env_lib
+
+    path = resolve(name_or_path)
+    packaged = Path(str(path)).resolve().parent == Path(str(examples_dir())).resolve()
+    where = f"aero_jax/tune/{EXAMPLES}/{path.name}" if packaged else str(path)  # no machine's paths
+    raw = read_toml(path)
+    for key in raw:
+        if key not in _TOP_TABLES:
+            raise ConfigError(f"{where}: unknown table [{key}]; valid tables: {', '.join(_TOP_TABLES)}")
+        if not isinstance(raw[key], dict):
+            raise ConfigError(f"{where}: [{key}] must be a table")
+    presets = env_lib.preset_names()
+    search = _search_table(raw, where, presets)
+    seeds, k, n_batches = search["seeds"], search["trials_per_batch"], search["n_batches"]
+    seed_offset, best_seed_offset, sampler = search["seed_offset"], search["best_seed_offset"], search["sampler"]
+    compare_with, plant_file = search.get("compare_with"), search.get("plant")
+    fixed, space, budget = _fixed_and_space(raw, where, search)
+    overrides, plant_values = _plant(search, path, where, env_lib)
     record = json.loads(json.dumps({**raw, "plant_values": plant_values}, default=str))
     return TuneSpec(
         path=where, name=path.name[:-5] if path.name.endswith(".toml") else path.name, preset=search["preset"],
-        overrides={**plant_values, **overrides}, objective=search["objective"], seeds=seeds, trials_per_batch=k,
+        overrides=overrides, objective=search["objective"], seeds=seeds, trials_per_batch=k,
         n_batches=n_batches, sampler=sampler, sampler_seed=search.get("sampler_seed", 0),
         startup_trials=search.get("startup_trials", 10), total_timesteps=budget["total_timesteps"],
         eval_freq=budget["eval_freq"], chunk_iterations=search.get("chunk_iterations", 10), seed_offset=seed_offset,
