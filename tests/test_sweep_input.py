@@ -147,6 +147,7 @@ def test_jax_settings_the_study_cannot_run_under_are_one_line(tmp_path, sweep_to
 
 def test_host_devices_beyond_the_machine_or_beside_xla_flags_are_refused(tmp_path, sweep_toml, capsys, monkeypatch):
     path = str(sweep_toml.write(tmp_path))
+    monkeypatch.setenv("XLA_FLAGS", "")  # an earlier in-process run of the CLI set the device count there
     assert cli.main([path, "--host-devices", "1000", "--out", str(tmp_path / "o")]) == 2
     assert "at most" in capsys.readouterr().err
     monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
