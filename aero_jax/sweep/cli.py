@@ -33,6 +33,8 @@ import sys
 from pathlib import Path
 
 from aero_jax.sweep import parallel
+# Everything that imports JAX is imported inside the functions below: XLA's host device count must be
+# in XLA_FLAGS before JAX starts (parallel imports JAX lazily for the same reason).
 
 DEFAULT_RESULTS = Path("results")
 """Default parent of a sweep's output directory: ./results/NAME under the current directory."""
