@@ -211,3 +211,39 @@ def test_eval_writes_under_results_by_default(tmp_path, monkeypatch, random_poli
     # one evaluation a folder: the next default is a new one
     assert cli.default_eval_out("sweep_baseline_seed1", "sim") == Path("results/hardware_eval/sweep_baseline_seed1_sim_2")
     assert cli.default_eval_out("a/b|c", "sim", root=tmp_path) == tmp_path / "a_b_c_sim"
+
+
+# ---- bad numbers and malformed options: one line, exit 2, nothing driven or written ----------
+# (each passed, crashed or printed argparse's 25 lines of usage before)
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["eval", "--mismatch", "Jp=0"], "finite number > 0"),
+    (["eval", "--mismatch", "Jp=NaN"], "finite number > 0"),
+    (["eval", "--mismatch", "Jp=-1"], "finite number > 0"),
+    (["eval", "--mismatch", "Jp=abc"], "--mismatch Jp"),
+    (["eval", "--mismatch", "Jp"], "KEY=VALUE"),
+    (["eval", "--mismatch", "Jq=2"], "unknown plant field"),
+    (["check", "--watchdog-s", "-1"], "--watchdog-s"),
+    (["check", "--watchdog-s", "nan"], "--watchdog-s"),
+    (["check", "--latency-s", "-1"], "--latency-s"),
+    (["check", "--sensor-noise-deg", "nan"], "--sensor-noise-deg"),
+    (["check", "--volts", "nan"], "--volts"),
+    (["check", "--volts", "0"], "at least"),
+    (["check", "--seconds", "-1"], "--seconds"),
+    (["check", "--seconds", "0.1"], "--seconds"),
+    (["check", "--seconds", "nan"], "--seconds"),
+    (["train", "--steps", "nan"], "--steps"),
+    (["train", "--steps", "1000000000000"], "--steps"),
+])
+def test_bad_numbers_are_one_line_before_anything_runs(argv, needle, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    reference = Path(__file__).resolve().parent.parent / "results" / "reference" / "ablations"
+    extra = {"eval": ["--policy", str(reference)], "train": ["--out", str(tmp_path / "run")], "check": []}[argv[0]]
+    try:
+        code = cli.main([argv[0], "--backend", "sim", *extra, *argv[1:]])
+    except SystemExit as exited:  # argparse's own refusals
+        code = exited.code
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and needle in err[0], err
+    assert not any(tmp_path.iterdir())  # no run directory, no ./results/hardware_eval

@@ -40,8 +40,8 @@ from aero_jax.hardware.backend import HardwareFault
 from aero_jax.hardware.device_eval import run_device_eval
 from aero_jax.hardware.host_env import Device
 from aero_jax.hardware.logs import EventLog, TransitionLog, close_quietly
-from aero_jax.hardware.options import (UsageError, add_device_arguments, build_device, log_fault_from_args,
-                                       one_line, parse_kv, safety_from_args, validate_args)
+from aero_jax.hardware.options import (OneLineParser, UsageError, add_device_arguments, build_device,
+                                       log_fault_from_args, one_line, parse_kv, safety_from_args, validate_args)
 from aero_jax.hardware.plots import plot_trace
 from aero_jax.hardware.policy_np import NumpyPolicy
 from aero_jax.hardware.train import TrainSetup, load_run_policy, train, validate_setup
@@ -55,9 +55,9 @@ DEFAULT_PRESET = "new_setting+action_penalty"
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m aero_jax.hardware", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser = OneLineParser(prog="python -m aero_jax.hardware", description=__doc__,
+                           formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
 
     e = sub.add_parser("eval", help="the 80 s evaluation profile on the device")
     add_device_arguments(e)

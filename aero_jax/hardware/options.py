@@ -11,6 +11,7 @@ with 2). :mod:`aero_jax.hardware.cli` and :mod:`aero_jax.hardware.excite` both b
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -20,6 +21,7 @@ from aero_jax.hardware.quanser import QuanserBackend, import_hil
 from aero_jax.hardware.realtime import FakeClock, RealClock
 from aero_jax.hardware.safety import ABSOLUTE_MAX_VOLTAGE, QUANSER_RECOMMENDED_VOLTAGE, SafetyConfig
 from aero_jax.hardware.sim import Faults, SimBackend, SimConfig, parse_fault
+from aero_jax.task.plant import Aero2Params
 
 
 class UsageError(Exception):
@@ -130,9 +132,59 @@ def amp_inputs(text: str) -> tuple:
     return chans
 
 
+NUMERIC_RANGES = {
+    # flag: (lowest, highest, whether the lowest is allowed); every value must also be finite
+    "max_voltage": (0.0, ABSOLUTE_MAX_VOLTAGE, False), "safety_pitch_deg": (0.0, 90.0, False),
+    "stop_cap": (0.0, math.inf, False), "watchdog_s": (0.0, 10.0, False), "call_timeout_s": (0.0, 600.0, False),
+    "sensor_noise_deg": (0.0, 10.0, True), "latency_s": (0.0, 1.0, True), "max_overruns": (0, 10**6, True),
+    "stuck_steps": (1, 10**6, True), "steps": (1, 10**9, True),
+}
+CHECK_RANGES = {"volts": (-ABSOLUTE_MAX_VOLTAGE, ABSOLUTE_MAX_VOLTAGE, True), "seconds": (0.5, 60.0, True)}
+EXCITE_RANGES = {"seconds": (0.0, 4 * 3600.0, False), "segment_s": (0.0, 600.0, False), "prbs_v": (0.0, ABSOLUTE_MAX_VOLTAGE, False)}
+"""The valid values of the numeric options every subcommand has (a NaN passed every ``<= 0`` check:
+the twin's watchdog was silently off); ``CHECK_RANGES`` and ``EXCITE_RANGES`` those of one subcommand
+(``check --seconds`` needs at least 5 samples to decide the pitch's sign)."""
+CHECK_MIN_VOLTS = 1.0
+"""``check --volts``: below this the beam may not move past the encoder's resolution (0 V 'decided' +1)."""
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """An ``ArgumentParser`` whose usage errors are one line (``error: ...``, exit 2), not argparse's
+    25 lines of usage; ``--help`` still prints the usage."""
+
+    def error(self, message):
+        self.exit(2, f"error: {self.prog}: {message}\n")
+
+
+def _check_ranges(args) -> None:
+    command = getattr(args, "command", None)
+    ranges = {**NUMERIC_RANGES, **(CHECK_RANGES if command == "check" else EXCITE_RANGES if command == "excite" else {})}
+    for name, (lo, hi, lo_ok) in ranges.items():
+        value = getattr(args, name, None)
+        if value is None:
+            continue
+        flag = "--" + name.replace("_", "-")
+        above = value >= lo if lo_ok else value > lo
+        if not (math.isfinite(value) and above and value <= hi):
+            raise UsageError(f"{flag} {value}: must be a finite number in {'[' if lo_ok else '('}{lo:g}, {hi:g}]")
+    volts = getattr(args, "volts", None) if command == "check" else None
+    if volts is not None and abs(volts) < CHECK_MIN_VOLTS:
+        raise UsageError(f"--volts {volts}: |V| must be at least {CHECK_MIN_VOLTS:g} to move the beam and decide "
+                         f"the pitch's sign")
+    plant_fields = sorted(f.name for f in dataclasses.fields(Aero2Params))
+    for field, factor in getattr(args, "mismatch", None) or []:
+        if field not in plant_fields:
+            raise UsageError(f"--mismatch {field}=...: unknown plant field; valid fields: {', '.join(plant_fields)}")
+        if not (isinstance(factor, (int, float)) and not isinstance(factor, bool) and math.isfinite(factor)
+                and factor > 0):
+            raise UsageError(f"--mismatch {field}={factor!r}: the factor must be a finite number > 0 "
+                             f"(it multiplies the plant's {field})")
+
+
 def validate_args(args) -> None:
     """Everything that can be checked before a file is written or JAX does any work: one
     :class:`UsageError` per problem, naming the argument, the value and the valid choices."""
+    _check_ranges(args)
     if args.no_realtime and args.backend != "sim":
         raise UsageError("--no-realtime is for the sim backend only: the real Aero 2 runs in real time")
     if args.fault and args.backend != "sim":
