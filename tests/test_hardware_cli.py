@@ -247,3 +247,16 @@ def test_bad_numbers_are_one_line_before_anything_runs(argv, needle, tmp_path, c
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and needle in err[0], err
     assert not any(tmp_path.iterdir())  # no run directory, no ./results/hardware_eval
+
+
+def test_a_hung_device_whose_stop_cannot_complete_says_so_and_exits_4(tmp_path, capsys, monkeypatch):
+    """A hung backend (every call times out): the stop's 0 V, disable and close fail; the command
+    said "stopped safely after a fault" (exit 1). Only the HIL watchdog can cut the drive now."""
+    monkeypatch.chdir(tmp_path)
+    reference = Path(__file__).resolve().parent.parent / "results" / "reference" / "ablations"
+    code = cli.main(["eval", "--backend", "sim", "--no-realtime", "--policy", str(reference), "--arm", "new_setting",
+                     "--seed", "0", "--fault", "hang", "--call-timeout-s", "0.5", "--out", str(tmp_path / "ev")])
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("error")]
+    assert code == cli.EXIT_STOP_FAILED and len(err) == 1
+    assert "could not complete" in err[0] and "0 V written" in err[0] and "watchdog" in err[0]
+    assert "stopped safely" not in " ".join(err)

@@ -17,7 +17,10 @@ On the twin, ``--fault NAME[@READ]`` (repeatable) rehearses a fault: drop, stale
 overrun, watchdog, hang, slip, amp, logfail (``aero_jax.hardware.sim.FAULT_NAMES``).
 
 Exit codes: 0 done; 2 bad input (one line naming the argument or file, nothing written);
-1 the run was stopped safely by a fault (one line, details in events.jsonl); 130 Ctrl-C.
+1 the run was stopped safely by a fault (one line, details in events.jsonl); 130 Ctrl-C;
+4 the stop itself could not complete (a hung or unplugged device: 0 V, the amplifier's disable or
+the close failed; from then on only the HIL watchdog, ``--watchdog-s``, cuts the drive), whatever
+else happened.
 The options every subcommand shares, and their checks: :mod:`aero_jax.hardware.options`.
 """
 
@@ -38,7 +41,7 @@ from aero_jax.config import ConfigError, read_plant_file
 from aero_jax.hardware import excite
 from aero_jax.hardware.backend import HardwareFault
 from aero_jax.hardware.device_eval import run_device_eval
-from aero_jax.hardware.host_env import Device
+from aero_jax.hardware.host_env import INCOMPLETE_STOPS, Device
 from aero_jax.hardware.logs import EventLog, TransitionLog, close_quietly
 from aero_jax.hardware.options import (OneLineParser, UsageError, add_device_arguments, build_device,
                                        log_fault_from_args, one_line, parse_kv, safety_from_args, validate_args)
@@ -281,21 +284,41 @@ def main(argv=None) -> int:
         raise SystemExit(128 + signum)
 
     old_term = signal.signal(signal.SIGTERM, _term)
+    del INCOMPLETE_STOPS[:]
     try:
-        return COMMANDS[args.command](args)
+        return _unless_the_stop_failed(COMMANDS[args.command](args), args)
     except UsageError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
+        if INCOMPLETE_STOPS:
+            return _unless_the_stop_failed(130, args)
         print("interrupted: the stop sequence ran (0 V, amplifier disabled, device closed; each step "
               "and any failure in events.jsonl)", file=sys.stderr)
         return 130
     except (HardwareFault, OSError) as err:  # the device is stopped: Device's exit ran the sequence
+        if INCOMPLETE_STOPS:
+            return _unless_the_stop_failed(1, args)
         print(f"stopped safely after a fault: {type(err).__name__}: {one_line(err)} (see events.jsonl)",
               file=sys.stderr)
         return 1
     finally:
         signal.signal(signal.SIGTERM, old_term)
+
+
+EXIT_STOP_FAILED = 4
+
+
+def _unless_the_stop_failed(code: int, args) -> int:
+    """``code``, unless a safe stop of this command could not complete: then one line with the
+    truth and :data:`EXIT_STOP_FAILED`."""
+    if not INCOMPLETE_STOPS:
+        return code
+    failed = sorted({step for stop in INCOMPLETE_STOPS for step in stop})
+    print(f"error: the stop could not complete (failed: {', '.join(failed)}): the drive may still be on; only the "
+          f"HIL watchdog ({getattr(args, 'watchdog_s', '?')} s) cuts it now: check the device before anything else "
+          f"(details in events.jsonl)", file=sys.stderr)
+    return EXIT_STOP_FAILED
 
 
 COMMANDS = {"eval": cmd_eval, "train": cmd_train, "check": cmd_check, "excite": excite.cmd_excite}

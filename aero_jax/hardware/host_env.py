@@ -57,6 +57,11 @@ from aero_jax.hardware.safety import (
 )
 
 
+INCOMPLETE_STOPS: list[list[str]] = []
+"""The failed steps of every safe stop in this process that could not complete (a hung or unplugged
+backend): the commands' exit status says so, never "stopped safely" (:mod:`aero_jax.hardware.cli`)."""
+
+
 def host_formulation(f: fm.Formulation) -> fm.Formulation:
     """The formulation pytree with numpy leaves, for the ``xp=numpy`` calls.
 
@@ -130,6 +135,8 @@ class Device:
         self.exit_reason = reason
         with hold_signals():
             failed = safe_stop(self.backend, self.events, reason)
+            if failed:
+                INCOMPLETE_STOPS.append(failed)
             self.voltage = 0.0
             self.enabled = False
             if self.transitions is not None:
