@@ -260,3 +260,34 @@ def test_a_hung_device_whose_stop_cannot_complete_says_so_and_exits_4(tmp_path, 
     assert code == cli.EXIT_STOP_FAILED and len(err) == 1
     assert "could not complete" in err[0] and "0 V written" in err[0] and "watchdog" in err[0]
     assert "stopped safely" not in " ".join(err)
+
+
+def _tiny_train(out, *extra):
+    return main(["train", "--backend", "sim", "--no-realtime", "--steps", "64", "--n-steps", "64", "--batch-size", "32",
+                 "--n-epochs", "1", "--eval-freq", "100000", "--out", str(out), *extra])
+
+
+def test_resume_with_other_ppo_settings_or_seed_is_refused(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert _tiny_train(out) == 0
+    capsys.readouterr()
+    for flags in (["--n-steps", "128", "--batch-size", "32", "--n-epochs", "1"], ["--train-seed", "3"]):
+        args = ["train", "--backend", "sim", "--no-realtime", "--steps", "128", "--eval-freq", "100000",
+                "--out", str(out), "--resume", *flags]
+        assert main(args) == 2
+        err = capsys.readouterr().err
+        assert "--resume" in err and "trained with" in err and len(err.strip().splitlines()) == 1
+
+
+def test_a_checkpoint_copied_from_another_run_is_refused(tmp_path, capsys):
+    import shutil
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert _tiny_train(a) == 0 and _tiny_train(b, "--train-seed", "1") == 0
+    shutil.rmtree(b / "checkpoints")
+    shutil.copytree(a / "checkpoints", b / "checkpoints")
+    capsys.readouterr()
+    code = main(["train", "--backend", "sim", "--no-realtime", "--steps", "128", "--eval-freq", "100000",
+                 "--out", str(b), "--resume"])
+    err = capsys.readouterr().err
+    assert code in (1, 2) and "another run" in err and "Traceback" not in err

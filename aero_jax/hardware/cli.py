@@ -47,7 +47,7 @@ from aero_jax.hardware.options import (OneLineParser, UsageError, add_device_arg
                                        log_fault_from_args, one_line, parse_kv, safety_from_args, validate_args)
 from aero_jax.hardware.plots import plot_trace
 from aero_jax.hardware.policy_np import NumpyPolicy
-from aero_jax.hardware.train import TrainSetup, load_run_policy, train, validate_setup
+from aero_jax.hardware.train import TrainSetup, load_run_policy, read_run_file, train, validate_setup
 from aero_jax.learner import policy_files
 from aero_jax.learner import ppo
 from aero_jax.store import provenance
@@ -80,7 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--steps", type=int, required=True, help="training steps (rounded up to whole rollouts)")
     t.add_argument("--out", required=True)
     t.add_argument("--resume", action="store_true")
-    t.add_argument("--train-seed", type=int, default=0)
+    t.add_argument("--train-seed", type=int, default=None, help="the run's seed (default 0; a resume keeps the run's)")
     t.add_argument("--label", default=None, help="the run's name in summary.json")
     for name in ("n_steps", "batch_size", "n_epochs", "eval_freq"):
         t.add_argument("--" + name.replace("_", "-"), type=int, default=None, dest=name,
@@ -202,6 +202,25 @@ def cmd_eval(args) -> int:
     return 0
 
 
+def _check_resume_settings(args, ppo_over: dict) -> None:
+    """``--resume`` with a PPO setting or ``--train-seed`` other than the run's was ignored
+    silently (the run's are used): refused, naming the difference."""
+    run_file = Path(args.out) / "run.json"
+    if not args.resume or not run_file.is_file():
+        return
+    try:
+        run = read_run_file(run_file)
+    except ValueError as err:
+        raise UsageError(one_line(err)) from None
+    given = {**ppo_over, **({"seed": args.train_seed} if args.train_seed is not None else {})}
+    recorded = {**run["config"], "seed": run.get("seed", 0)}
+    for key, value in given.items():
+        if key in recorded and recorded[key] != value:
+            flag = "--train-seed" if key == "seed" else "--" + key.replace("_", "-")
+            raise UsageError(f"--resume {flag} {value}: the run in {args.out} trained with {key} = {recorded[key]} "
+                             f"({run_file.name}); drop {flag} to continue it, or train into another --out")
+
+
 def cmd_train(args) -> int:
     validate_args(args)
     init_params, init_from = None, None
@@ -223,6 +242,7 @@ def cmd_train(args) -> int:
             raise UsageError(one_line(err)) from None
     ppo_over = {k: getattr(args, k) for k in ("n_steps", "batch_size", "n_epochs", "eval_freq")
                 if getattr(args, k) is not None}
+    _check_resume_settings(args, ppo_over)
     if hidden is not None:
         ppo_over["hidden"] = list(hidden)
     try:
@@ -230,7 +250,7 @@ def cmd_train(args) -> int:
     except ValueError as err:
         raise UsageError(one_line(err)) from None
     setup = TrainSetup(out=Path(args.out), steps=args.steps, spec=spec, config=config,
-                       safety=safety_from_args(args), seed=args.train_seed, resume=args.resume,
+                       safety=safety_from_args(args), seed=args.train_seed or 0, resume=args.resume,
                        init_params=init_params, init_from=init_from, label="",
                        log_fault=log_fault_from_args(args))
     env_params = _env_params(spec, "hardware train")
@@ -290,6 +310,9 @@ def main(argv=None) -> int:
     except UsageError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    except ValueError as err:  # a damaged or foreign checkpoint or run.json (CheckpointError is one)
+        print(f"error: {one_line(err)}", file=sys.stderr)
+        return _unless_the_stop_failed(2, args)
     except KeyboardInterrupt:
         if INCOMPLETE_STOPS:
             return _unless_the_stop_failed(130, args)

@@ -54,6 +54,7 @@ import json
 import logging
 import math
 import time
+import uuid
 from pathlib import Path
 
 import jax
@@ -323,6 +324,7 @@ class _Run:
     """Device time of earlier sessions of this run [s]."""
     label: str = ""
     seed: int = 0
+    run_id: str = ""  # run.json's: every checkpoint of the run carries it
     """The run's ``--train-seed`` (run.json's)."""
     env_params: object = None
     live: scalar_log.ScalarLog | None = None
@@ -403,6 +405,7 @@ def _open(setup: TrainSetup, clock) -> _Run:
     else:
         _start(run)
     recorded = read_run_file(out / "run.json")
+    run.run_id = recorded.get("run_id", "")
     run.label = setup.label or recorded.get("label", "")
     run.seed = int(recorded.get("seed", setup.seed))
     run.env_params = setup.env_params
@@ -415,8 +418,12 @@ def _open(setup: TrainSetup, clock) -> _Run:
 
 def _resume(run: _Run) -> None:
     """The latest checkpoint's train state, RNG and history into ``run``."""
-    run.config = read_run_file(run.out / "run.json")["config_obj"]
+    recorded = read_run_file(run.out / "run.json")
+    run.config = recorded["config_obj"]
     tree, meta = run.ck.restore(_template(run.config))
+    if recorded.get("run_id") and meta.get("run_id") != recorded["run_id"]:
+        raise ValueError(f"{run.ck.directory}: step {meta['step']} belongs to another run (its run_id is not "
+                         f"{run.out / 'run.json'}'s): checkpoints copied between runs are not resumed")
     run.params, run.opt_state, run.key = tree["params"], tree["opt_state"], jnp.asarray(tree["key"])
     run.iteration, run.history = meta["iteration"], meta["history"]
     run.wall_before, run.device_before = meta.get("wall_s", 0.0), meta.get("device_time_s", 0.0)
@@ -438,7 +445,7 @@ def _start(run: _Run) -> None:
         run.params = _init_policy(k_init, tuple(config.hidden), log_std_init=config.log_std_init)
     run.opt_state = ppo.make_optimizer(config).init(run.params)
     atomic_write_json(run.out / "run.json", {
-        "spec": setup.spec, "config": config_to_json(config), "seed": setup.seed,
+        "spec": setup.spec, "config": config_to_json(config), "seed": setup.seed, "run_id": uuid.uuid4().hex,
         "safety": dataclasses.asdict(setup.safety), "label": setup.label,
         "init_from": setup.init_from, "backend": setup.backend_info,
     })
@@ -493,7 +500,8 @@ def _checkpoint(run: _Run, entry: dict, it: int, step: int, rows_bytes: int) -> 
     run.history.append({k: (_f(v) if isinstance(v, float) else v) for k, v in entry.items()})
     run.ck.save(step, {"params": run.params, "opt_state": run.opt_state, "key": run.key}, {
         "iteration": it + 1, "history": run.history, "rng": run.rng.bit_generator.state,
-        "wall_s": run.wall_s(), "device_time_s": run.device_time_s(), "transitions_bytes": rows_bytes})
+        "wall_s": run.wall_s(), "device_time_s": run.device_time_s(), "transitions_bytes": rows_bytes,
+        **({"run_id": run.run_id} if run.run_id else {})})
     with open(run.out / "metrics.jsonl", "a") as fh:
         fh.write(json.dumps(run.history[-1]) + "\n")
 
