@@ -291,3 +291,20 @@ def test_a_checkpoint_copied_from_another_run_is_refused(tmp_path, capsys):
                  "--out", str(b), "--resume"])
     err = capsys.readouterr().err
     assert code in (1, 2) and "another run" in err and "Traceback" not in err
+
+
+def test_fallback_resumes_a_run_whose_newest_checkpoint_is_damaged(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert _tiny_train(out, "--steps", "128") == 0
+    newest = sorted((out / "checkpoints").glob("step_*"))[-1]
+    victim = max((p for p in newest.rglob("*") if p.is_file() and p.name != "checksums.json"), key=lambda p: p.stat().st_size)
+    raw = bytearray(victim.read_bytes())
+    raw[len(raw) // 2] ^= 0x01
+    victim.write_bytes(bytes(raw))
+    capsys.readouterr()
+    resume = ["train", "--backend", "sim", "--no-realtime", "--steps", "192", "--eval-freq", "100000",
+              "--out", str(out), "--resume"]
+    assert main(resume) == 2
+    err = capsys.readouterr().err
+    assert "--fallback" in err and len(err.strip().splitlines()) == 1
+    assert main([*resume, "--fallback"]) == 0

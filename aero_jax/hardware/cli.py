@@ -80,6 +80,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--steps", type=int, required=True, help="training steps (rounded up to whole rollouts)")
     t.add_argument("--out", required=True)
     t.add_argument("--resume", action="store_true")
+    t.add_argument("--fallback", action="store_true",
+                   help="with --resume: when the newest checkpoint is damaged (or latest.json deleted), resume "
+                        "from the newest intact one")
     t.add_argument("--train-seed", type=int, default=None, help="the run's seed (default 0; a resume keeps the run's)")
     t.add_argument("--label", default=None, help="the run's name in summary.json")
     for name in ("n_steps", "batch_size", "n_epochs", "eval_freq"):
@@ -203,6 +206,12 @@ def cmd_eval(args) -> int:
 
 
 def _check_resume_settings(args, ppo_over: dict) -> None:
+    if args.fallback and not args.resume:
+        raise UsageError("--fallback chooses the checkpoint a --resume continues from: give --resume too")
+    _check_run_settings(args, ppo_over)
+
+
+def _check_run_settings(args, ppo_over: dict) -> None:
     """``--resume`` with a PPO setting or ``--train-seed`` other than the run's was ignored
     silently (the run's are used): refused, naming the difference."""
     run_file = Path(args.out) / "run.json"
@@ -251,6 +260,7 @@ def cmd_train(args) -> int:
         raise UsageError(one_line(err)) from None
     setup = TrainSetup(out=Path(args.out), steps=args.steps, spec=spec, config=config,
                        safety=safety_from_args(args), seed=args.train_seed or 0, resume=args.resume,
+                       fallback=args.fallback,
                        init_params=init_params, init_from=init_from, label="",
                        log_fault=log_fault_from_args(args))
     env_params = _env_params(spec, "hardware train")

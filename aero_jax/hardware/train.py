@@ -142,6 +142,7 @@ class TrainSetup:
     safety: SafetyConfig
     seed: int = 0
     resume: bool = False
+    fallback: bool = False  # a damaged newest checkpoint (or a deleted latest.json): resume from the newest intact one
     init_params: dict | None = None
     """Start from these policy params (numpy); None: SB3's fresh init."""
     init_from: str | None = None
@@ -235,7 +236,7 @@ def validate_setup(setup: TrainSetup) -> dict | None:
         raise ValueError(f"--out {out}: exists and is not a directory; choose a directory")
     if setup.steps <= 0:
         raise ValueError(f"--steps must be a positive number of training steps, got {setup.steps}")
-    meta = Checkpointer(out / "checkpoints").latest() if out.is_dir() else None
+    meta = Checkpointer(out / "checkpoints").latest(fallback=setup.fallback) if out.is_dir() else None
     if meta is not None and not setup.resume:
         raise FileExistsError(f"{out}: holds a checkpoint at step {meta['step']}; pass --resume to "
                               f"continue it or choose another --out")
@@ -420,7 +421,7 @@ def _resume(run: _Run) -> None:
     """The latest checkpoint's train state, RNG and history into ``run``."""
     recorded = read_run_file(run.out / "run.json")
     run.config = recorded["config_obj"]
-    tree, meta = run.ck.restore(_template(run.config))
+    tree, meta = run.ck.restore(_template(run.config), fallback=run.setup.fallback)
     if recorded.get("run_id") and meta.get("run_id") != recorded["run_id"]:
         raise ValueError(f"{run.ck.directory}: step {meta['step']} belongs to another run (its run_id is not "
                          f"{run.out / 'run.json'}'s): checkpoints copied between runs are not resumed")
