@@ -308,3 +308,26 @@ def test_fallback_resumes_a_run_whose_newest_checkpoint_is_damaged(tmp_path, cap
     err = capsys.readouterr().err
     assert "--fallback" in err and len(err.strip().splitlines()) == 1
     assert main([*resume, "--fallback"]) == 0
+
+
+def test_a_torn_event_line_is_ended_before_the_next_run_appends(tmp_path):
+    import json as _json
+
+    from aero_jax.hardware.logs import EventLog, read_events
+
+    path = tmp_path / "events.jsonl"
+    path.write_text('{"event": "a"}\n{"event": "half a li')  # a kill (a full disk) mid-line
+    log = EventLog(path)
+    log("resume", steps=64)
+    log.close()
+    lines = path.read_text().splitlines()
+    assert _json.loads(lines[-1])["event"] == "resume" and lines[1] == '{"event": "half a li'
+    assert [r["event"] for r in read_events(path)] == ["a", "resume"]
+
+
+def test_a_file_fault_before_any_device_opened_says_nothing_was_driven(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")  # a path below a file cannot be created, for root too
+    code = _tiny_train(blocker / "run")
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code in (1, 2) and len(err) == 1 and "stopped safely" not in err[0] and "events.jsonl" not in err[0], err

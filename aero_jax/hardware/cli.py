@@ -41,7 +41,7 @@ from aero_jax.config import ConfigError, read_plant_file
 from aero_jax.hardware import excite
 from aero_jax.hardware.backend import HardwareFault
 from aero_jax.hardware.device_eval import run_device_eval
-from aero_jax.hardware.host_env import INCOMPLETE_STOPS, Device
+from aero_jax.hardware.host_env import DEVICES_OPENED, INCOMPLETE_STOPS, Device
 from aero_jax.hardware.logs import EventLog, TransitionLog, close_quietly
 from aero_jax.hardware.options import (OneLineParser, UsageError, add_device_arguments, build_device,
                                        log_fault_from_args, one_line, parse_kv, safety_from_args, validate_args)
@@ -314,7 +314,7 @@ def main(argv=None) -> int:
         raise SystemExit(128 + signum)
 
     old_term = signal.signal(signal.SIGTERM, _term)
-    del INCOMPLETE_STOPS[:]
+    del INCOMPLETE_STOPS[:], DEVICES_OPENED[:]
     try:
         return _unless_the_stop_failed(COMMANDS[args.command](args), args)
     except UsageError as err:
@@ -332,6 +332,10 @@ def main(argv=None) -> int:
     except (HardwareFault, OSError) as err:  # the device is stopped: Device's exit ran the sequence
         if INCOMPLETE_STOPS:
             return _unless_the_stop_failed(1, args)
+        if not DEVICES_OPENED:  # a read-only --out, a full disk before the start: no device, no events.jsonl
+            print(f"error: {type(err).__name__}: {one_line(err)}; no device was opened, nothing was driven",
+                  file=sys.stderr)
+            return 1
         print(f"stopped safely after a fault: {type(err).__name__}: {one_line(err)} (see events.jsonl)",
               file=sys.stderr)
         return 1

@@ -57,6 +57,8 @@ from aero_jax.hardware.safety import (
 )
 
 
+DEVICES_OPENED: list[str] = []
+"""Every device this process began to open: a fault before the first says "nothing was driven"."""
 INCOMPLETE_STOPS: list[list[str]] = []
 """The failed steps of every safe stop in this process that could not complete (a hung or unplugged
 backend): the commands' exit status says so, never "stopped safely" (:mod:`aero_jax.hardware.cli`)."""
@@ -112,6 +114,7 @@ class Device:
             self.events("startup", backend=self.backend.name, voltage_limit=self.safety.voltage_limit,
                         pitch_limit_deg=round(math.degrees(self.safety.pitch_limit), 3),
                         realtime=getattr(self.clock, "realtime", None))
+            DEVICES_OPENED.append(self.backend.name)  # before open: a failed open still ran the stop
             self.backend.open()
             self.events("opened", note="0 V written, pitch encoder zeroed, watchdog configured")
             self.resume()

@@ -124,6 +124,19 @@ def format_event(event: str, fields: dict) -> str:
     return " ".join(parts)
 
 
+def _torn_tail(path: Path) -> bool:
+    """Whether ``path`` exists and its last line lacks its newline."""
+    try:
+        with open(path, "rb") as fh:
+            fh.seek(0, os.SEEK_END)
+            if fh.tell() == 0:
+                return False
+            fh.seek(-1, os.SEEK_END)
+            return fh.read(1) != b"\n"
+    except OSError:
+        return False
+
+
 class EventLog:
     """Append-only JSON lines of events, each flushed as written; ``clock`` gives sim time.
     ``path=None``: no file, only the ``logging`` lines (``check``)."""
@@ -134,7 +147,10 @@ class EventLog:
         self._fh = None
         if self.path is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
+            torn = _torn_tail(self.path)
             self._fh = open(self.path, "a", buffering=1)
+            if torn:  # a killed write (a full disk) left half a line: end it, so the next line is whole JSON
+                self._fh.write("\n")
         self.clock = clock
         self.counts: dict[str, int] = {}
 
@@ -211,6 +227,14 @@ def read_transitions(path) -> dict[str, list[str]]:
     return {c: [r[c] for r in rows] for c in TRANSITION_COLUMNS}
 
 
+def _json_or_none(line: str):
+    """A line's record, or None for a blank line or one torn by a killed write."""
+    try:
+        return json.loads(line) if line.strip() else None
+    except json.JSONDecodeError:
+        return None
+
+
 def read_events(path) -> list[dict]:
     with open(path) as fh:
-        return [json.loads(line) for line in fh if line.strip()]
+        return [rec for rec in map(_json_or_none, fh) if rec is not None]
