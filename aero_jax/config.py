@@ -70,6 +70,22 @@ def load_presets() -> dict[str, dict]:
     return read_toml(config_dir() / "presets.toml")
 
 
+def resolve_named_toml(name_or_path: str, directory, kind: str) -> Path:
+    """A path to a ``.toml`` file, or the name of one in ``directory`` (``ablations``); a
+    :class:`ConfigError` naming the valid names otherwise. ``kind``: "sweep", "search", ..."""
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.exists():
+        if not p.is_file():
+            raise ConfigError(f"{p}: no such {kind} file")
+        return p
+    candidate = Path(str(directory)) / f"{name_or_path}.toml"
+    if not candidate.is_file():
+        names = sorted(q.name[:-5] for q in Path(str(directory)).iterdir() if q.name.endswith(".toml"))
+        raise ConfigError(f"unknown {kind} {name_or_path!r}; valid {kind}s: {', '.join(names)} "
+                          f"(or a path to a .toml file)")
+    return candidate
+
+
 def read_plant_file(path) -> dict:
     """The ``[plant]`` table of a plant-override file (``--plant FILE.toml``; what
     ``python -m aero_jax.identify`` writes): ``{Aero2Params field: value}``. Other tables

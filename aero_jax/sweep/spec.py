@@ -47,7 +47,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from aero_jax.config import ConfigError, check_value, read_toml, sweep_dir
+from aero_jax.config import ConfigError, check_value, read_toml, resolve_named_toml, sweep_dir
 from aero_jax.learner import ppo as ppo_lib
 from aero_jax.learner.ppo import PPOConfig
 from aero_jax.task import env as env_lib
@@ -217,16 +217,7 @@ def available_sweeps() -> list[str]:
 
 def resolve(name_or_path: str) -> Path:
     """A sweep name (``ablations``) or a path to a TOML file."""
-    p = Path(name_or_path)
-    if p.suffix == ".toml" or p.exists():
-        if not p.is_file():
-            raise ConfigError(f"{p}: no such sweep file")
-        return p
-    candidate = sweep_dir() / f"{name_or_path}.toml"
-    if not candidate.is_file():
-        raise ConfigError(f"unknown sweep {name_or_path!r}; valid sweeps: {', '.join(available_sweeps())} "
-                          f"(or a path to a .toml file)")
-    return candidate
+    return resolve_named_toml(name_or_path, sweep_dir(), "sweep")
 
 
 def _check_keys(where: str, table: dict, schema: dict) -> None:

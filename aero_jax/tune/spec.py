@@ -54,7 +54,7 @@ import re
 from importlib import resources
 from pathlib import Path
 
-from aero_jax.config import ConfigError, check_value, is_number, read_toml
+from aero_jax.config import ConfigError, check_value, is_number, read_toml, resolve_named_toml
 from aero_jax.learner import ppo as ppo_lib
 from aero_jax.learner.ppo import PPOConfig
 from aero_jax.sweep.spec import SEED_OFFSET_MAX
@@ -99,16 +99,7 @@ def available_examples() -> list[str]:
 
 def resolve(name_or_path: str):
     """A path to a spec file, or the name of an example (``baseline``)."""
-    p = Path(name_or_path)
-    if p.suffix == ".toml" or p.exists():
-        if not p.is_file():
-            raise ConfigError(f"{p}: no such search file")
-        return p
-    candidate = examples_dir() / f"{name_or_path}.toml"
-    if not candidate.is_file():
-        raise ConfigError(f"unknown search {name_or_path!r}; the examples: {', '.join(available_examples())} "
-                          f"(or a path to a .toml file)")
-    return candidate
+    return resolve_named_toml(name_or_path, examples_dir(), "search")
 
 
 @dataclasses.dataclass(frozen=True)
