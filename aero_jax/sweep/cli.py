@@ -126,7 +126,7 @@ def _at_least(low: int):
 _positive, _natural = _at_least(1), _at_least(0)
 
 
-def _stop_after_chunks() -> int | None:
+def stop_after_chunks() -> int | None:
     """:data:`STOP_ENV` as a count of chunks, None when unset; ValueError (one line) otherwise."""
     text = os.environ.get(STOP_ENV, "").strip()
     if not text:
@@ -144,7 +144,7 @@ def _start(args) -> int | None:
     """
     try:
         setup = parallel.distributed_setup(args.coordinator, args.num_processes, args.process_id)
-        args.stop_after = _stop_after_chunks()
+        args.stop_after = stop_after_chunks()
     except ValueError as err:  # parallel.DistributedError is one
         print(f"error: {err}", file=sys.stderr)
         return 2

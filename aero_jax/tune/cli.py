@@ -22,7 +22,6 @@ that does not fill the last batch) is one line and exit status 2, before anythin
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
 
@@ -60,15 +59,14 @@ def list_examples() -> str:
 
 
 def _stop_after_chunks() -> int | None:
+    """The sweep's testing hook (:func:`aero_jax.sweep.cli.stop_after_chunks`), as a ConfigError."""
     from aero_jax.config import ConfigError
-    from aero_jax.sweep.cli import STOP_ENV
+    from aero_jax.sweep.cli import stop_after_chunks
 
-    text = os.environ.get(STOP_ENV, "").strip()
-    if not text:
-        return None
-    if not text.isdigit() or int(text) < 1:
-        raise ConfigError(f"{STOP_ENV}={text!r}: give a number of chunks >= 1, or unset it")
-    return int(text)
+    try:
+        return stop_after_chunks()
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
 
 
 def _configure_devices(spec, max_parallel: int | None) -> None:
