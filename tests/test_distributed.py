@@ -277,3 +277,53 @@ def test_cluster_detection_and_precedence():
     assert parallel.distributed_setup(env={"AERO_JAX_DISTRIBUTED": "1"}).initialize_kwargs() == {}
     with pytest.raises(parallel.DistributedError, match="out of range"):
         parallel.distributed_setup(num_processes=2, process_id=5, env=slurm)
+
+
+def test_a_gloo_allgather_failure_from_to_host_is_the_one_line_and_releases_the_lock(tmp_path, capsys, monkeypatch):
+    """Issue 27: kill -9 of process 1 surfaced once in 3 runs as ``ValueError: UNKNOWN: Gloo
+    AllGather failed ... Connection reset by peer`` from ``parallel.to_host``'s all-gather, which
+    the CLI did not catch (a traceback, then 85 s and a SIGABRT). Two processes are faked: the
+    agreement's all-gather answers, the next one fails as gloo's did."""
+    import jax
+    from jax.experimental import multihost_utils
+
+    from aero_jax.sweep import runner
+
+    calls = []
+
+    def allgather(x, tiled=False):
+        calls.append(x)
+        if len(calls) == 1:  # the start-up agreement: both processes say "fresh"
+            return np.zeros(2, np.int32)
+        raise ValueError("UNKNOWN: Gloo AllGather failed: [../third_party/gloo/gloo/transport/tcp/pair.cc:534] "
+                         "Read error [127.0.0.1]:4711: Connection reset by peer")
+
+    monkeypatch.setattr(jax, "process_count", lambda: 2)
+    monkeypatch.setattr(multihost_utils, "process_allgather", allgather)
+    monkeypatch.setattr(runner, "run_sweep", lambda *a, **k: parallel.gather_codes(0))
+
+    def exit_now(code):
+        raise SystemExit(("exited at once", code))
+    monkeypatch.setattr(cli, "_exit_now", exit_now)
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit) as stopped:
+        cli.main(["smoke", "--out", str(out)])
+    assert stopped.value.code == ("exited at once", 1)
+    err = [line for line in capsys.readouterr().err.splitlines() if line.startswith("error:")]
+    assert len(err) == 1 and "lost each other" in err[0] and "Gloo AllGather failed" in err[0], err
+    assert not (out / ".lock").exists()
+
+
+def test_every_collective_failure_is_peer_lost(monkeypatch):
+    import jax
+    from jax.experimental import multihost_utils
+
+    def fail(*a, **k):
+        raise ValueError("UNKNOWN: Gloo AllGather failed: Connection reset by peer")
+    monkeypatch.setattr(jax, "process_count", lambda: 2)
+    monkeypatch.setattr(multihost_utils, "process_allgather", fail)
+    monkeypatch.setattr(multihost_utils, "sync_global_devices", fail)
+    with pytest.raises(parallel.PeerLost, match="Gloo AllGather failed"):
+        parallel.gather_codes(0)
+    with pytest.raises(parallel.PeerLost, match="barrier"):
+        parallel.barrier("x")

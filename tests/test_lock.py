@@ -103,3 +103,18 @@ def test_release_survives_a_hand_removed_lock_file(tmp_path):
     with pytest.raises(RuntimeError, match="acquired twice"):
         with OutputLock(tmp_path) as again:
             again.acquire()
+
+
+def test_a_holder_aborted_as_jax_does_leaves_a_stale_lock_taken_over_with_a_line(tmp_path):
+    """Issue 27: SIGSTOP of process 1 made process 0 hang until JAX's heartbeat timeout, then JAX
+    aborted it (a fatal log, SIGABRT: no Python code runs, the ``.lock`` file stays). The kernel
+    drops the flock of a dead process, so the file is a stale lock: the next run takes it over and
+    says so (the CLI prints "took over a stale lock of pid ..."; test_a_killed_holder_... for kill -9)."""
+    out = tmp_path / "out"
+    script = HOLDER.replace("sys.stdin.read()\n", "import os; os.abort()\n")
+    proc = subprocess.run([sys.executable, "-c", script, str(out)], cwd=REPO, capture_output=True, text=True,
+                          env={**os.environ, "PYTHONPATH": str(REPO)}, timeout=60)
+    assert proc.returncode == -signal.SIGABRT and (out / LOCK_NAME).exists()
+    dead = read_holder(out)
+    with OutputLock(out) as lock:
+        assert lock.took_over_from == dead and dead["pid"] != os.getpid()

@@ -316,8 +316,11 @@ def _failure(err: BaseException, args, session: _Session) -> int:
         return 130
     # A collective between processes failed: JAX raises JaxRuntimeError (a RuntimeError) when a
     # device collective loses its peer, orbax a TimeoutError when its barrier does (at the
-    # heartbeat timeout). One process has no collectives (a TimeoutError there is an OSError).
-    if several and isinstance(err, (RuntimeError, TimeoutError)) and not args.debug:
+    # heartbeat timeout), and parallel's own collectives raise PeerLost (a RuntimeError; gloo's
+    # ValueError "Gloo AllGather failed ... Connection reset by peer" among them). One process
+    # has no collectives (a TimeoutError there is an OSError).
+    if (isinstance(err, parallel.PeerLost) or several and isinstance(err, (RuntimeError, TimeoutError))) \
+            and not args.debug:
         cause = (str(err).strip().splitlines() or [type(err).__name__])[0][:200]
         where = (f"; the last checkpoint in {ckpt_dir} is intact: start every process again with --resume"
                  if session.has_checkpoint() else "")

@@ -318,6 +318,24 @@ def shard_runs(tree, mesh):
     return jax.tree.map(place, tree)
 
 
+class PeerLost(RuntimeError):
+    """A collective between processes failed: a peer died, stopped or lost its connection.
+
+    jaxlib raises such a failure as ``JaxRuntimeError`` (a RuntimeError) or, from a gloo
+    all-gather whose peer reset its socket, as ``ValueError: UNKNOWN: Gloo AllGather failed ...
+    Connection reset by peer``; both become this one type, which the CLI reports in one line
+    (the ValueError escaped it as a traceback and a SIGABRT, issue 27)."""
+
+
+def _collective(what: str, fn, *args, **kwargs):
+    """``fn(*args, **kwargs)``, a collective over processes; its failure is :class:`PeerLost`."""
+    try:
+        return fn(*args, **kwargs)
+    except (RuntimeError, ValueError) as err:
+        cause = (str(err).strip().splitlines() or [type(err).__name__])[0][:300]
+        raise PeerLost(f"{what} between the processes failed ({type(err).__name__}: {cause})") from err
+
+
 def to_host(tree):
     """A pytree of (possibly multi-process sharded) arrays as numpy, the same on every process.
 
@@ -335,7 +353,8 @@ def to_host(tree):
     if spread:
         from jax.experimental import multihost_utils
 
-        gathered = multihost_utils.process_allgather([leaves[i] for i in spread], tiled=True)
+        gathered = _collective("gathering the runs' results", multihost_utils.process_allgather,
+                               [leaves[i] for i in spread], tiled=True)
         for i, x in zip(spread, gathered):
             out[i] = np.asarray(x)
     return jax.tree.unflatten(treedef, out)
@@ -370,7 +389,7 @@ def barrier(name: str) -> None:
     if jax.process_count() > 1:
         from jax.experimental import multihost_utils
 
-        multihost_utils.sync_global_devices(name)
+        _collective(f"the barrier {name!r}", multihost_utils.sync_global_devices, name)
 
 
 def gather_codes(code: int) -> list[int]:
@@ -384,4 +403,5 @@ def gather_codes(code: int) -> list[int]:
         return [int(code)]
     from jax.experimental import multihost_utils
 
-    return [int(c) for c in np.asarray(multihost_utils.process_allgather(np.int32(code))).reshape(-1)]
+    codes = _collective("agreeing on how to go on", multihost_utils.process_allgather, np.int32(code))
+    return [int(c) for c in np.asarray(codes).reshape(-1)]
