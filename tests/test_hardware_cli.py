@@ -331,3 +331,101 @@ def test_a_file_fault_before_any_device_opened_says_nothing_was_driven(tmp_path,
     code = _tiny_train(blocker / "run")
     err = capsys.readouterr().err.strip().splitlines()
     assert code in (1, 2) and len(err) == 1 and "stopped safely" not in err[0] and "events.jsonl" not in err[0], err
+
+
+# --------------------------------------------------------------------------------------
+# Issue 27: Ctrl-C at any point of the start-up, Ctrl-C repeated, a wrong zero on the command line
+# --------------------------------------------------------------------------------------
+
+REPO = Path(__file__).resolve().parent.parent
+REFERENCE = REPO / "results" / "reference" / "ablations"
+TRAIN_ARGV = ["train", "--backend", "sim", "--no-realtime", "--n-steps", "64", "--batch-size", "32", "--n-epochs", "1",
+              "--eval-freq", "100000", "--steps", "64", "--log-level", "WARNING"]
+
+
+def _launch(argv, out):
+    import os
+    import subprocess
+
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    return subprocess.Popen([sys.executable, "-m", "aero_jax.hardware", *argv, "--out", str(out)], cwd=REPO, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _events(out):
+    path = out / "events.jsonl"
+    return [e["event"] for e in read_events(path)] if path.is_file() else []
+
+
+def _assert_interrupted_cleanly(proc, out):
+    stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 130, (proc.returncode, stderr[-2000:])
+    assert "Traceback" not in stderr and "Exception ignored" not in stderr, stderr[-2000:]
+    events = _events(out)
+    if "startup" in events:  # the device began to open: the stop ran, and it is the log's end
+        assert "safe_stop" in events and events[-1] == "stopped", events
+    else:
+        assert "nothing was driven" in stderr, stderr[-2000:]
+    return events
+
+
+@pytest.mark.parametrize("delay_s", [0.3, 1.5, 3.0])
+def test_ctrl_c_at_any_point_of_the_start_up_exits_130_and_never_drives_on(delay_s, tmp_path):
+    """The issue's probe: ``train`` on the twin, SIGINT after ``delay_s``. It landed in JAX's
+    ``_xla_gc_callback`` ("Exception ignored ... KeyboardInterrupt") at 4 of 6 delays, and the
+    device then opened and trained to the end, exit 0. Now: exit 130 at every delay; a device
+    that began to open was stopped (the event log ends with the stop), else nothing was driven."""
+    import signal
+    import time
+
+    out = tmp_path / "run"
+    proc = _launch(TRAIN_ARGV, out)
+    time.sleep(delay_s)
+    if proc.poll() is not None:
+        pytest.skip(f"the run ended within {delay_s} s, before the interrupt")
+    proc.send_signal(signal.SIGINT)
+    events = _assert_interrupted_cleanly(proc, out)
+    assert not (out / "summary.json").is_file() or "safe_stop" in events
+
+
+@pytest.mark.parametrize("command", ["eval", "train"])
+def test_ctrl_c_repeated_while_the_device_runs_exits_130_in_one_line(command, tmp_path):
+    """A burst of Ctrl-Cs once the device has opened (the first starts the stop; the others land
+    in the stop, in the CLI's handler and in Python's exit): ``eval`` exited -2 (a second
+    KeyboardInterrupt escaped), ``train`` 130 plus an ``atexit ... KeyboardInterrupt`` traceback."""
+    import signal
+    import time
+
+    out = tmp_path / "run"
+    argv = (["eval", "--backend", "sim", "--policy", str(REFERENCE), "--arm", "new_setting", "--seed", "0",
+             "--log-level", "WARNING"] if command == "eval" else [*TRAIN_ARGV[:-6], "--steps", "100000",
+                                                                  "--eval-freq", "100000", "--log-level", "WARNING"])
+    proc = _launch(argv, out)
+    deadline = time.monotonic() + 60
+    while "opened" not in _events(out) and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert proc.poll() is None, proc.communicate()[1][-2000:]
+    for _ in range(40):  # 2 s of Ctrl-C every 50 ms, past the stop and into the exit
+        if proc.poll() is not None:
+            break
+        proc.send_signal(signal.SIGINT)
+        time.sleep(0.05)
+    events = _assert_interrupted_cleanly(proc, out)
+    assert "safe_stop" in events
+
+
+def test_a_wrong_zero_is_refused_on_the_command_line_before_any_drive(tmp_path, capsys):
+    code = main(["eval", *SIM, "--policy", str(REFERENCE), "--arm", "new_setting", "--fault", "slip@0",
+                 "--out", str(tmp_path / "ev")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 1 and len(err) == 1 and "ZeroMismatch" in err[0] and "zero disagrees" in err[0], err
+    assert not (tmp_path / "ev" / "eval_metrics.json").exists()
+
+
+def test_a_wrong_zero_past_the_start_check_ends_training_after_two_settle_timeouts(tmp_path, capsys):
+    """``--fault slip@0`` with the start check off: the beam never settles where the zero says; the
+    run used to go on for 12.8 device-hours. Now two settle timeouts in a row end it, exit 1."""
+    code = _tiny_train(tmp_path / "run", "--fault", "slip@0", "--zero-tol-deg", "0", "--log-level", "ERROR")
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert code == 1 and len(err) == 1 and "RecoveryLimitExceeded" in err[0] and "settle timeouts" in err[0], err
+    assert sum(e["event"] == "settle_timeout" for e in read_events(tmp_path / "run" / "events.jsonl")) == 2

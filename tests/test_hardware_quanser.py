@@ -13,60 +13,101 @@ from aero_jax.hardware.backend import AmplifierFault, HardwareFault, SensorReadE
 from aero_jax.hardware.host_env import Device
 from aero_jax.hardware.quanser import INSTALL_HINT, QuanserBackend, import_hil
 from aero_jax.hardware.realtime import FakeClock
-from aero_jax.hardware.safety import SafetyConfig
+from aero_jax.hardware.safety import SafetyConfig, safe_stop
 
 
 class HILError(Exception):
     pass
 
 
-def make_fake_hil(counts=(0,), reload_ok=True, fail_read_at=None, amp_fault_at=None):
+def make_fake_hil(counts=(0,), reload_ok=True, fail_read_at=None, amp_fault_at=None, expired=False,
+                  unplug_at_read=None, hang_at_read=None, refuse_expiration_states=False, unplug_at_drive_write=None):
     """A stand-in for ``quanser.hardware``: ``module.log`` lists ``(name, args)`` of each call.
 
     ``module.unplug()`` makes every later analog write fail as a USB disconnect does
-    (``HILError(-1044)``); ``amp_fault_at``: from this encoder read on, the amplifier fault
-    inputs read 1.
+    (``HILError(-1044)``); ``module.unplug(everything=True)`` (or ``unplug_at_read``: at that
+    encoder read; ``unplug_at_drive_write``: at that non-zero analog write, which fails) every call.
+    ``module.hang()`` (or ``hang_at_read``) makes every later call block
+    until ``module.release()``: a device that stopped answering. ``amp_fault_at``: from this
+    encoder read on, the amplifier fault inputs read 1. A watchdog that has expired
+    (``expired=True``: one left by a killed run; ``module.expire()``; a failed reload) refuses
+    every I/O call until ``watchdog_clear``, as Quanser documents. ``refuse_expiration_states``:
+    a card that does not let them be configured.
     """
+    import threading
+
     log = []
-    state = {"unplugged": False}
+    state = {"unplugged": False, "everything": False, "expired": bool(expired)}
+    released = threading.Event()
+    hanging = threading.Event()
 
     class DigitalState:
         LOW = 0
         HIGH = 1
         TRISTATE = 2
 
+    def io(name, *args):
+        """Every call goes through here: hang, unplug, expired watchdog."""
+        if hanging.is_set() and not released.is_set():
+            log.append((name + "_hanging", ()))
+            released.wait(30)
+        if state["everything"]:
+            log.append((name + "_failed", ()))
+            raise HILError("-1044: the device was disconnected")
+        if state["expired"] and name not in ("watchdog_clear", "watchdog_is_expired", "close", "open"):
+            log.append((name + "_refused", ()))
+            raise HILError("-1073: the watchdog has expired; clear it before any further I/O")
+
     class HIL:
         def __init__(self):
             self.reads = 0
-            self.expired = False
 
         def _rec(self, name, *args):
             log.append((name, tuple(np.asarray(a).tolist() if isinstance(a, np.ndarray) else a for a in args)))
 
         def open(self, board_type, board_id):
+            io("open")
             self._rec("open", board_type, board_id)
 
         def write_analog(self, channels, n, buf):
+            if unplug_at_drive_write is not None and buf[0] != 0.0:
+                state["drive_writes"] = state.get("drive_writes", 0) + 1
+                if state["drive_writes"] == unplug_at_drive_write:
+                    state["everything"] = True
+            io("write_analog")
             assert len(channels) == n == len(buf)
             if state["unplugged"]:
                 self._rec("write_analog_failed", channels, buf)
                 raise HILError("-1044: the device was disconnected")
             self._rec("write_analog", channels, buf)
 
+        def set_digital_directions(self, inputs, n_in, outputs, n_out):
+            io("set_digital_directions")
+            assert (0 if inputs is None else len(inputs)) == n_in and len(outputs) == n_out
+            self._rec("set_digital_directions", inputs, outputs)
+
         def read_digital(self, channels, n, buf):
+            io("read_digital")
             assert len(channels) == n == len(buf)
             self._rec("read_digital", channels)
             fault = amp_fault_at is not None and self.reads > amp_fault_at
             buf[:] = 1 if fault else 0
 
         def write_digital(self, channels, n, buf):
+            io("write_digital")
             assert len(channels) == n == len(buf)
             self._rec("write_digital", channels, buf)
 
         def set_encoder_counts(self, channels, n, buf):
+            io("set_encoder_counts")
             self._rec("set_encoder_counts", channels, buf)
 
         def read_encoder(self, channels, n, buf):
+            if unplug_at_read is not None and self.reads == unplug_at_read:
+                state["everything"] = True
+            if hang_at_read is not None and self.reads == hang_at_read:
+                hanging.set()
+            io("read_encoder")
             self._rec("read_encoder", channels)
             if fail_read_at is not None and self.reads == fail_read_at:
                 raise HILError("-1234: device disconnected")
@@ -74,39 +115,57 @@ def make_fake_hil(counts=(0,), reload_ok=True, fail_read_at=None, amp_fault_at=N
             self.reads += 1
 
         def watchdog_set_analog_expiration_state(self, channels, n, volts):
+            io("watchdog_set_analog_expiration_state")
+            if refuse_expiration_states:
+                raise HILError("-1077: the card does not support watchdog expiration states")
             self._rec("watchdog_set_analog_expiration_state", channels, volts)
 
         def watchdog_set_digital_expiration_state(self, channels, n, states):
+            io("watchdog_set_digital_expiration_state")
             self._rec("watchdog_set_digital_expiration_state", channels, states)
 
         def watchdog_start(self, timeout):
+            io("watchdog_start")
             self._rec("watchdog_start", timeout)
 
         def watchdog_reload(self):
+            io("watchdog_reload")
             self._rec("watchdog_reload")
+            if not reload_ok:
+                state["expired"] = True
             return reload_ok
 
         def watchdog_is_expired(self):
-            return self.expired
+            io("watchdog_is_expired")
+            return state["expired"]
 
         def watchdog_clear(self):
+            io("watchdog_clear")
             self._rec("watchdog_clear")
+            state["expired"] = False
 
         def watchdog_stop(self):
+            io("watchdog_stop")
             self._rec("watchdog_stop")
 
         def task_stop_all(self):
+            io("task_stop_all")
             self._rec("task_stop_all")
 
         def task_delete_all(self):
+            io("task_delete_all")
             self._rec("task_delete_all")
 
         def close(self):
+            io("close")
             self._rec("close")
 
     mod = types.ModuleType("quanser.hardware")
     mod.HIL, mod.HILError, mod.DigitalState, mod.log = HIL, HILError, DigitalState, log
-    mod.unplug = lambda: state.update(unplugged=True)
+    mod.unplug = lambda everything=False: state.update(unplugged=True, everything=everything)
+    mod.expire = lambda: state.update(expired=True)
+    mod.hang = hanging.set
+    mod.release = released.set
     return mod
 
 
@@ -119,11 +178,14 @@ def test_startup_channels_and_order():
     be = QuanserBackend(hil_module=hil, watchdog_timeout=0.4)
     be.open()
     assert hil.log[0] == ("open", ("quanser_aero2_usb", "0"))
-    assert hil.log[1] == ("write_analog", ([0, 1], [0.0, -0.0]))  # 0 V before anything else
-    assert hil.log[2] == ("set_encoder_counts", ([2], [0]))  # pitch encoder zeroed
-    assert hil.log[3] == ("watchdog_set_analog_expiration_state", ([0, 1], [0.0, 0.0]))
-    assert hil.log[4] == ("watchdog_set_digital_expiration_state", ([0, 1], [0, 0]))  # amps off
-    assert "write_digital" not in names(hil.log), "the amplifier stays off until enable()"
+    assert hil.log[1] == ("watchdog_clear", ()), "QUARC's start-up: the watchdog cleared before any write"
+    assert hil.log[2] == ("write_analog", ([0, 1], [0.0, -0.0]))  # 0 V before anything else
+    assert hil.log[3] == ("set_digital_directions", (None, [0, 1]))  # the enables are outputs
+    assert hil.log[4] == ("write_digital", ([0, 1], [0, 0]))  # and low
+    assert hil.log[5] == ("set_encoder_counts", ([2], [0]))  # pitch encoder zeroed
+    assert hil.log[6] == ("watchdog_set_analog_expiration_state", ([0, 1], [0.0, 0.0]))
+    assert hil.log[7] == ("watchdog_set_digital_expiration_state", ([0, 1], [0, 0]))  # amps off
+    assert ("write_digital", ([0, 1], [1, 1])) not in hil.log, "the amplifier stays off until enable()"
     hil.log.clear()
     be.enable()
     n = names(hil.log)
@@ -152,7 +214,8 @@ def test_pitch_sign():
 
 def _session(events, hil, n_periods, error=None):
     be = QuanserBackend(hil_module=hil)
-    device = Device(be, FakeClock(), SafetyConfig(max_voltage=18.0, stuck_steps=0), None, events)
+    # The fake's counts move from the first read: no start-up zero check here (it has its own test).
+    device = Device(be, FakeClock(), SafetyConfig(max_voltage=18.0, stuck_steps=0, zero_tol=0), None, events)
     with pytest.raises(error) if error else _nullcontext():
         with device:
             for k in range(n_periods):
@@ -284,7 +347,7 @@ def test_unplugged_card_mid_run_still_disables_and_closes(twin):
     hil = make_fake_hil(counts=tuple(range(0, 60, 2)))
     events = twin.events()
     be = QuanserBackend(hil_module=hil)
-    device = Device(be, FakeClock(), SafetyConfig(stuck_steps=0), None, events)
+    device = Device(be, FakeClock(), SafetyConfig(stuck_steps=0, zero_tol=0), None, events)
     with pytest.raises(KeyboardInterrupt):
         with device:
             device.period(24.0)
@@ -313,3 +376,87 @@ def test_amplifier_read_back_can_be_turned_off():
     be.enable()
     be.read()
     assert "read_digital" not in names(hil.log)
+
+
+# --------------------------------------------------------------------------------------
+# Issue 27: an expired watchdog, HIL errors from every call, an unplugged or hung card
+# --------------------------------------------------------------------------------------
+
+
+def _fake_sdk(monkeypatch, hil):
+    pkg = types.ModuleType("quanser")
+    pkg.hardware = hil
+    monkeypatch.setitem(sys.modules, "quanser", pkg)
+    monkeypatch.setitem(sys.modules, "quanser.hardware", hil)
+
+
+def test_a_watchdog_left_expired_by_a_killed_run_is_cleared_before_any_write():
+    """Quanser: once the watchdog has expired the card refuses I/O until it is cleared, and
+    QUARC's start-up clears it right after opening. The old open() wrote 0 V first: the first run
+    after a killed one failed at open (a raw HILError)."""
+    hil = make_fake_hil(expired=True)
+    be = QuanserBackend(hil_module=hil)
+    be.open()
+    be.enable()
+    assert names(hil.log)[:3] == ["open", "watchdog_clear", "write_analog"]
+    assert not any(n.endswith("_refused") for n in names(hil.log))
+
+
+def test_the_stop_after_a_watchdog_expiry_clears_it_and_completes(twin):
+    hil = make_fake_hil(counts=(0,))
+    be = QuanserBackend(hil_module=hil)
+    be.open()
+    be.enable()
+    hil.expire()  # the card refuses I/O from now on
+    with pytest.raises(HardwareFault):
+        be.write_voltage(5.0)  # a drive command on an expired card is a fault ...
+    assert safe_stop(be, twin.events(), "test") == []  # ... and the stop clears it and completes
+    assert hil.log[-1] == ("close", ())
+
+
+@pytest.mark.parametrize("call", ["write_voltage", "enable", "disable", "read", "open", "close"])
+def test_a_hil_error_from_any_call_is_a_hardware_fault(call):
+    """A USB unplug: every HIL call raises HILError; each backend call turns it into a
+    HardwareFault naming the call (write, enable and disable let it through as a HILError, and
+    ``check`` ended in a traceback)."""
+    hil = make_fake_hil(counts=(0,))
+    be = QuanserBackend(hil_module=hil)
+    if call != "open":
+        be.open()
+        be.enable()
+    hil.unplug(everything=True)
+    fn = {"write_voltage": lambda: be.write_voltage(3.0)}.get(call, getattr(be, call))
+    with pytest.raises(HardwareFault):
+        fn()
+
+
+def test_a_card_that_refuses_the_expiration_states_is_refused_unless_asked():
+    hil = make_fake_hil(refuse_expiration_states=True)
+    with pytest.raises(HardwareFault, match="--watchdog-states card-default"):
+        QuanserBackend(hil_module=hil).open()
+    assert ("write_digital", ([0, 1], [1, 1])) not in hil.log, "nothing was enabled"
+    be = QuanserBackend(hil_module=make_fake_hil(refuse_expiration_states=True), require_expiration_states=False)
+    be.open()
+    assert not be.expiration_states_set
+
+
+@pytest.mark.parametrize("fault", ["unplug", "hang"])
+def test_check_on_an_unplugged_or_hung_card_is_one_line_and_exit_4(fault, monkeypatch, capsys):
+    """``check`` on the fake card, which is unplugged (every call fails) or stops answering (every
+    call hangs) while the drive is on: one line saying the stop could not complete, exit 4 (an
+    unplug was a HILError traceback)."""
+    from aero_jax.hardware.cli import main
+
+    hil = make_fake_hil(counts=(0,), **({"unplug_at_drive_write": 3} if fault == "unplug" else {"hang_at_read": 19}))
+    _fake_sdk(monkeypatch, hil)
+    try:
+        code = main(["check", "--backend", "quanser", "--seconds", "0.5", "--call-timeout-s", "0.2",
+                     "--log-level", "CRITICAL"])
+    finally:
+        hil.release()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 4 and len(err) == 1 and "the stop could not complete" in err[0] and "watchdog" in err[0], err
+    driven = [args[1][0] for name, args in hil.log if name == "write_analog"]
+    assert 3.0 in driven, "the fault came while the drive was on"
+    if fault == "unplug":
+        assert "write_analog_failed" in names(hil.log), "a failed drive write (HILError) was a traceback"

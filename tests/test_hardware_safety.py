@@ -86,7 +86,7 @@ def check_safe_stop(sim, out, reason_part):
 FAULTS = {
     "dropped read": (Faults(drop_read_at=30), bk.SensorReadError, {}),
     "stale read": (Faults(stale_from=30, stale_count=3), bk.StaleReadError, {}),
-    "stuck sensor": (Faults(stuck_from=5), bk.StuckSensorError, {"stuck_steps": 15}),
+    "stuck sensor": (Faults(stuck_from=20), bk.StuckSensorError, {"stuck_steps": 15}),
     "timing overruns": (Faults(overrun_from=20, overrun_count=10, overrun_s=0.25),
                         bk.OverrunLimitExceeded, {"max_overruns": 3}),
     "watchdog expiry": (Faults(overrun_from=25, overrun_count=1, overrun_s=0.8), bk.WatchdogExpired, {}),
@@ -184,3 +184,99 @@ def test_device_exit_on_open_failure_still_closes(twin):
         with Device(sim, clock, SafetyConfig(), None, events):
             pass
     assert [c[0] for c in sim.calls][-2:] == ["disable", "close"]
+
+
+# --------------------------------------------------------------------------------------
+# Issue 27: a wrong zero, recoveries that never succeed, a stuck sensor caught within a second
+# --------------------------------------------------------------------------------------
+
+
+def _driven(sim) -> list[float]:
+    return [c[1] for c in sim.calls if c[0] == "write_voltage" and c[1] != 0.0]
+
+
+def test_a_zero_that_disagrees_with_the_beam_at_rest_is_refused_at_start(twin):
+    """``--fault slip@0``: from the first read on the encoder reads 60 deg more than the beam.
+    The old start accepted it (eval and train exited 0; train drove 768 safety stops)."""
+    sim = twin.sim(faults=Faults(slip_at=0))
+    with pytest.raises(bk.ZeroMismatch, match="zero disagrees"):
+        with Device(sim, sim.clock, SafetyConfig(), None, twin.events()):
+            pass
+    assert _driven(sim) == [] and not sim.is_open and not sim.amp_enabled
+
+
+def test_a_beam_moving_when_it_was_zeroed_is_refused_at_start(twin):
+    sim = twin.sim(initial_theta=math.radians(20.0))  # zeroed at 20 deg: the beam falls back to rest
+    with pytest.raises(bk.ZeroMismatch, match="not at rest|reads"):
+        with Device(sim, sim.clock, SafetyConfig(), None, twin.events()):
+            pass
+    assert _driven(sim) == []
+
+
+def test_a_beam_at_rest_passes_the_zero_check_and_it_is_logged(twin):
+    sim = twin.sim()
+    events = twin.events()
+    with Device(sim, sim.clock, SafetyConfig(), None, events):
+        pass
+    assert [f["periods"] for e, f in events.log if e == "zero_checked"] == [5]
+
+
+def test_settle_timeouts_in_a_row_end_the_run(twin):
+    """A wrong zero that the start did not see (its check off here): 0 V never brings the beam to
+    where the encoder says rest is. The run used to retry for ever (769 settle timeouts,
+    46,217 s of device time); ``max_settle_timeouts`` in a row end it."""
+    sim = twin.sim(faults=Faults(slip_at=0))
+    device = Device(sim, sim.clock, SafetyConfig(zero_tol=0.0, settle_timeout_steps=50), None, twin.events())
+    with pytest.raises(bk.RecoveryLimitExceeded, match="2 settle timeouts in a row"):
+        with device:
+            assert device.settle() is False  # the first one is logged and the run goes on
+            device.settle()
+    assert not sim.is_open
+
+
+def test_quick_safety_stops_in_a_row_end_the_run_and_a_real_episode_breaks_the_streak(twin):
+    sim = twin.sim()
+    device = Device(sim, sim.clock, SafetyConfig(max_quick_stops=3), None, twin.events())
+    with pytest.raises(bk.RecoveryLimitExceeded, match="3 safety stops in a row"):
+        with device:
+            device.count_safety_stop(0)
+            device.count_safety_stop(1)
+            device.count_safety_stop(50)  # a stop late in its episode: learning, not a wrong zero
+            device.count_safety_stop(0)
+            device.count_safety_stop(0)
+            assert device.quick_stops_in_a_row == 2
+            device.count_safety_stop(2)
+
+
+def test_a_stuck_sensor_is_caught_within_a_second_of_a_drive_change(twin):
+    """The encoder freezes, then the drive steps to 10 V: the beam climbs blind. The old check (the
+    voltage's std over 50 periods) needed 5 s of varying drive and missed a steady one; the eval
+    probe of issue 27 drove the beam to 34 deg for 30 s before it stopped."""
+    sim = twin.sim(sensor_noise_std=0.0, faults=Faults(stuck_from=20))
+    device = Device(sim, sim.clock, SafetyConfig(), None, twin.events())
+    with pytest.raises(bk.StuckSensorError, match="mean drive moved"):
+        with device:
+            for k in range(200):
+                device.period(0.0 if k < 30 else 10.0)
+    assert k - 30 <= 10, f"caught {k - 30} periods after the step"
+
+
+@pytest.mark.parametrize("drive", ["square 4 V at 5 Hz", "square 24 V at 5 Hz", "random 24 V", "steps of 3 V",
+                                   "inside a 2 V dead band", "a steady hold", "a PD controller"])
+def test_the_fast_stuck_check_raises_no_false_alarm_on_a_working_sensor(drive, twin):
+    rng = np.random.default_rng(0)
+    fn = {"square 4 V at 5 Hz": lambda k, d: 4.0 if k % 2 else -4.0,
+          "square 24 V at 5 Hz": lambda k, d: 24.0 if k % 2 else -24.0,
+          "random 24 V": lambda k, d: rng.uniform(-24, 24),
+          "steps of 3 V": lambda k, d: [0.0, 3.0, 0.0, -3.0][(k // 20) % 4],
+          "inside a 2 V dead band": lambda k, d: [1.5, -1.5][(k // 20) % 2],
+          "a steady hold": lambda k, d: 2.0,
+          "a PD controller": lambda k, d: 20 * (0.3 - d.theta) - 100 * (d.theta - d.prev_theta)}[drive]
+    plant = twin.plant().replace(dead_zone=2.0) if "dead band" in drive else None
+    sim = twin.sim(plant=plant, sensor_noise_std=0.0)
+    device = Device(sim, sim.clock, SafetyConfig(stuck_steps=0), None, twin.events())  # the fast check alone
+    with device:
+        for k in range(400):
+            if abs(device.period(fn(k, device))) > math.radians(50):
+                device.stop_motors("test")
+                device.settle(mode="recover")

@@ -157,7 +157,7 @@ def test_a_device_that_stops_answering_is_a_fault_not_a_hang(twin):
 def test_ctrl_c_twice_while_every_call_hangs(twin):
     """Ctrl-C while a read hangs, a second one during the (hung) shutdown: the sequence still
     attempts every step and returns; the interrupt surfaces once."""
-    sim = twin.sim(seed=1, faults=Faults(hang_from=3, hang_s=30))
+    sim = twin.sim(seed=1, faults=Faults(hang_from=9, hang_s=30))  # after the start's 7 reads
     events = twin.events()
     pid = os.getpid()
     timers = [threading.Timer(0.1, os.kill, (pid, signal.SIGINT)),

@@ -28,15 +28,25 @@ Modules, bottom up:
 * :mod:`~aero_jax.hardware.plots`: the evaluation trace and the learning curve;
 * :mod:`~aero_jax.hardware.options`: the options every subcommand shares, their checks
   (:class:`~aero_jax.hardware.options.UsageError`) and the device they build;
-* :mod:`~aero_jax.hardware.cli`: the subcommands (``excite``'s is in its module).
+* :mod:`~aero_jax.hardware.cli`: the subcommands (``excite``'s is in its module);
+* :mod:`~aero_jax.hardware.interrupts`: Ctrl-C recorded as well as raised (a ``KeyboardInterrupt``
+  lost in a garbage-collection callback is raised again where it matters).
 
-Nothing here imports ``quanser`` until the quanser backend opens.
+Nothing here imports ``quanser`` until the quanser backend opens, and importing the package
+imports nothing else (the names below load on first use): ``python -m aero_jax.hardware`` takes
+over Ctrl-C before JAX is imported.
 """
 
-from aero_jax.hardware.backend import Backend, HardwareFault, Reading
-from aero_jax.hardware.realtime import FakeClock, RealClock, Ticker
-from aero_jax.hardware.safety import SafetyConfig
-from aero_jax.hardware.sim import Faults, SimBackend, SimConfig
+import importlib
 
-__all__ = ["Backend", "FakeClock", "Faults", "HardwareFault", "RealClock", "Reading",
-           "SafetyConfig", "SimBackend", "SimConfig", "Ticker"]
+_EXPORTS = {"Backend": "backend", "HardwareFault": "backend", "Reading": "backend",
+            "FakeClock": "realtime", "RealClock": "realtime", "Ticker": "realtime",
+            "SafetyConfig": "safety", "Faults": "sim", "SimBackend": "sim", "SimConfig": "sim"}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name):
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(f"aero_jax.hardware.{_EXPORTS[name]}"), name)
+    raise AttributeError(f"module 'aero_jax.hardware' has no attribute {name!r}")

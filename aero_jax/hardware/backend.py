@@ -87,6 +87,16 @@ class AmplifierFault(HardwareFault):
     """The amplifier reports a fault, or is off while the host drives it (read-back)."""
 
 
+class ZeroMismatch(HardwareFault):
+    """At start-up the beam at rest does not read the rest pitch it was zeroed at (a wrong zero,
+    an encoder that slipped, a beam that was moving or held when the encoder was zeroed)."""
+
+
+class RecoveryLimitExceeded(HardwareFault):
+    """The beam failed to come back too many times in a row (settle timeouts, or safety stops
+    right after each episode start): the zero is wrong or the device changed."""
+
+
 @runtime_checkable
 class Backend(Protocol):
     """One Aero 2 pitch axis (see the module docstring for the contract of each call)."""
@@ -142,7 +152,9 @@ class TimedBackend:
     (``slow_timeout_s``, default ``SLOW_CALL_FACTOR * timeout_s``, for ``open`` and ``close``); a call that misses its deadline raises
     :class:`BackendTimeout` here and its worker is abandoned (a daemon thread: it may never
     return), so the next call, the safe stop's included, gets a fresh worker. The wait is on
-    the caller's thread and is interrupted by Ctrl-C. ``timeout_s <= 0`` calls directly.
+    the caller's thread (under the device commands Ctrl-C is recorded and acted on at the next
+    period, :mod:`aero_jax.hardware.interrupts`, so a wait ends at its deadline at the latest).
+    ``timeout_s <= 0`` calls directly.
 
     A call that is still running on an abandoned worker may overlap the next call; that risk is
     taken because the alternative, waiting, is a host that hangs with the amplifier on.

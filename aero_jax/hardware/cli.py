@@ -42,6 +42,7 @@ from aero_jax.hardware import excite
 from aero_jax.hardware.backend import HardwareFault
 from aero_jax.hardware.device_eval import run_device_eval
 from aero_jax.hardware.host_env import DEVICES_OPENED, INCOMPLETE_STOPS, Device
+from aero_jax.hardware.interrupts import INTERRUPTS
 from aero_jax.hardware.logs import EventLog, TransitionLog, close_quietly
 from aero_jax.hardware.options import (OneLineParser, UsageError, add_device_arguments, build_device,
                                        log_fault_from_args, one_line, parse_kv, safety_from_args, validate_args)
@@ -315,8 +316,14 @@ def main(argv=None) -> int:
 
     old_term = signal.signal(signal.SIGTERM, _term)
     del INCOMPLETE_STOPS[:], DEVICES_OPENED[:]
+    INTERRUPTS.install()  # Ctrl-C recorded as well as raised (python -m installed it before the imports)
     try:
-        return _unless_the_stop_failed(COMMANDS[args.command](args), args)
+        INTERRUPTS.check()  # one that arrived during the imports and was lost
+        code = COMMANDS[args.command](args)
+        if INTERRUPTS.pending:  # its KeyboardInterrupt was lost after the device had stopped
+            print("interrupted (Ctrl-C): the command had stopped the device; see events.jsonl", file=sys.stderr)
+            code = 130
+        return _unless_the_stop_failed(code, args)
     except UsageError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -326,6 +333,9 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         if INCOMPLETE_STOPS:
             return _unless_the_stop_failed(130, args)
+        if not DEVICES_OPENED:
+            print("interrupted before the device was opened: nothing was driven", file=sys.stderr)
+            return 130
         print("interrupted: the stop sequence ran (0 V, amplifier disabled, device closed; each step "
               "and any failure in events.jsonl)", file=sys.stderr)
         return 130
@@ -341,6 +351,7 @@ def main(argv=None) -> int:
         return 1
     finally:
         signal.signal(signal.SIGTERM, old_term)
+        INTERRUPTS.uninstall()  # in-process callers get their handler back (python -m keeps ours)
 
 
 EXIT_STOP_FAILED = 4

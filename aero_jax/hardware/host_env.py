@@ -44,9 +44,12 @@ import numpy as np
 
 from aero_jax.task import formulation as fm
 from aero_jax.task.env import NOISE_DIM, EnvParams
-from aero_jax.hardware.backend import SensorReadError, StaleReadError, TimedBackend
+from aero_jax.hardware.backend import (RecoveryLimitExceeded, SensorReadError, StaleReadError, TimedBackend,
+                                       ZeroMismatch)
+from aero_jax.hardware.interrupts import INTERRUPTS
 from aero_jax.hardware.realtime import Ticker
 from aero_jax.hardware.safety import (
+    QUICK_STOP_STEPS,
     PlausibilityCheck,
     SafetyConfig,
     StuckDetector,
@@ -90,7 +93,8 @@ class Device:
         self.transitions = transitions
         self.events = events
         self.ticker = Ticker(clock, period, safety.max_overruns, on_overrun=self._log_overrun)
-        self.stuck = StuckDetector(safety.stuck_steps, safety.stuck_voltage_std)
+        self.stuck = StuckDetector(safety.stuck_steps, safety.stuck_voltage_std, safety.stuck_fast_steps,
+                                   safety.stuck_voltage_shift)
         self.plausible = PlausibilityCheck(safety.max_pitch_rate, safety.max_pitch_reading)
         self.theta = 0.0
         """Latest pitch reading [rad]."""
@@ -106,10 +110,15 @@ class Device:
         self.last_tick = None
         self.last_compute_s = 0.0
         self.safety_stops = 0
+        self.settle_timeouts_in_a_row = 0
+        self.quick_stops_in_a_row = 0
 
     # --- life cycle ---------------------------------------------------------------------
 
     def __enter__(self) -> "Device":
+        # A Ctrl-C whose KeyboardInterrupt was lost in the start-up (a gc callback of JAX's
+        # compiles) ends the command here, before anything is opened or driven.
+        INTERRUPTS.check()
         try:
             self.events("startup", backend=self.backend.name, voltage_limit=self.safety.voltage_limit,
                         pitch_limit_deg=round(math.degrees(self.safety.pitch_limit), 3),
@@ -117,7 +126,9 @@ class Device:
             DEVICES_OPENED.append(self.backend.name)  # before open: a failed open still ran the stop
             self.backend.open()
             self.events("opened", note="0 V written, pitch encoder zeroed, watchdog configured")
-            self.resume()
+            self.resume(fresh_velocity=False)
+            self.check_zero()
+            self.hold(1, "hold")  # the first logged period: a fresh velocity, as every resume has
         except BaseException as err:
             self.shutdown(describe_exit(err))
             raise
@@ -181,10 +192,51 @@ class Device:
         if fresh_velocity:
             self.hold(1, "hold")
 
+    def check_zero(self) -> None:
+        """The start-up check of the zero: ``safety.start_check_steps`` periods at 0 V, over which
+        the beam must rest (readings within ``rest_tol``) at the pitch it was zeroed at (within
+        ``zero_tol`` of 0). The encoder is zeroed where the beam rests at open; a reading far
+        from 0 right after is a zero that disagrees with the beam (an encoder slip, a beam held
+        or swinging when it was zeroed), and every pitch the run would see is off by it: refused
+        (:class:`ZeroMismatch`) before any drive. Its periods are recorded in the event log
+        (``zero_checked``, or the refusal), not in the transition log, which begins as before with
+        the hold that measures a fresh velocity (the identification cuts its windows from there)."""
+        s = self.safety
+        if s.zero_tol <= 0 or s.start_check_steps <= 0:
+            return
+        seen = [self.theta]
+        for _ in range(s.start_check_steps):
+            seen.append(self.period(0.0))
+        worst = max(seen, key=abs)
+        span = max(seen) - min(seen)
+        if abs(worst) > s.zero_tol or span > s.rest_tol:
+            why = (f"reads {math.degrees(worst):.2f} deg at 0 V right after the encoder was zeroed at rest "
+                   f"(tolerance {math.degrees(s.zero_tol):g} deg)" if abs(worst) > s.zero_tol else
+                   f"moved {math.degrees(span):.2f} deg at 0 V right after the encoder was zeroed (tolerance "
+                   f"{math.degrees(s.rest_tol):g} deg): it was not at rest")
+            raise ZeroMismatch(f"{self.backend.name}: the beam {why}; the zero disagrees with the beam's rest "
+                               f"pose, so the run is refused before any drive: let the beam hang at rest, check "
+                               f"the encoder, and start again")
+        self.events("zero_checked", level=logging.DEBUG, periods=s.start_check_steps,
+                    pitch_deg=round(math.degrees(worst), 3), span_deg=round(math.degrees(span), 3))
+
+    def count_safety_stop(self, ep_step: int) -> None:
+        """A safety stop at step ``ep_step`` of its episode; ``safety.max_quick_stops`` in a row,
+        each within ``QUICK_STOP_STEPS`` of its episode's start, end the run."""
+        self.safety_stops += 1
+        self.quick_stops_in_a_row = self.quick_stops_in_a_row + 1 if ep_step < QUICK_STOP_STEPS else 0
+        limit = self.safety.max_quick_stops
+        if limit and self.quick_stops_in_a_row >= limit:
+            raise RecoveryLimitExceeded(
+                f"{self.quick_stops_in_a_row} safety stops in a row, each within {QUICK_STOP_STEPS} periods of "
+                f"its episode's start (limit {limit}): the beam reads beyond the limit as soon as it is driven; "
+                f"a wrong zero or a changed device, not learning: check the zero and the encoder")
+
     # --- one period ---------------------------------------------------------------------
 
     def period(self, voltage: float):
         """Write ``voltage`` [V] (clamped), wait for the deadline, read. Returns the pitch [rad]."""
+        INTERRUPTS.check()  # a Ctrl-C whose KeyboardInterrupt was lost stops the drive at the next period
         now = self.clock.now()
         self.last_compute_s = now - self._t_read
         v = self.safety.clamp(voltage)
@@ -229,9 +281,17 @@ class Device:
                 ready = abs(theta) <= s.settle_tol and abs(theta - self.prev_theta) <= s.settle_rate
             ok = ok + 1 if ready else 0
             if ok >= s.settle_steps:
+                self.settle_timeouts_in_a_row = 0
                 return True
+        self.settle_timeouts_in_a_row += 1
         self.events("settle_timeout", level=logging.WARNING, periods=s.settle_timeout_steps, mode=mode,
-                    pitch_deg=round(math.degrees(self.theta), 3))
+                    pitch_deg=round(math.degrees(self.theta), 3), in_a_row=self.settle_timeouts_in_a_row)
+        if s.max_settle_timeouts and self.settle_timeouts_in_a_row >= s.max_settle_timeouts:
+            raise RecoveryLimitExceeded(
+                f"{self.settle_timeouts_in_a_row} settle timeouts in a row (limit {s.max_settle_timeouts}; "
+                f"{s.settle_timeout_steps * self.ticker.period:g} s each at 0 V, last pitch reading "
+                f"{math.degrees(self.theta):.1f} deg): the beam does not come back where the zero says it "
+                f"rests; a wrong zero or a changed device: check the zero and the encoder")
         return False
 
     def log_row(self, **row) -> None:
@@ -372,7 +432,10 @@ class HostEnv:
             # in an evaluation it is the policy's crash: a warning.
             d.stop_motors("pitch limit" if terminated else "safety pitch limit",
                           level=logging.DEBUG if phase == "train" else logging.WARNING)
-            d.safety_stops += int(safety_stop)
+            if safety_stop:
+                d.count_safety_stop(self.time)
+        elif self.time >= QUICK_STOP_STEPS:
+            d.quick_stops_in_a_row = 0  # an episode that got going: the streak is broken
         stop_terminates = safety_stop and d.safety.stop_mode == "terminate"
         # The reward pairs the pitch reached with the target the agent was shown when it acted.
         deviation = float(np.abs(theta - self.target))

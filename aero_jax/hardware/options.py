@@ -69,6 +69,17 @@ def add_device_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--watchdog-s", type=float, default=0.5, help="HIL watchdog timeout [s]")
     g.add_argument("--stuck-steps", type=int, default=50,
                    help="periods of an unchanged reading under a varying drive = stuck sensor (0: off)")
+    g.add_argument("--stuck-fast-steps", type=int, default=8,
+                   help="the fast stuck-sensor check: an unchanged reading while the mean drive of the last N "
+                        "periods moved by >= 3 V from the first N of the run, to >= 3 V (0: off)")
+    g.add_argument("--zero-tol-deg", type=float, default=5.0,
+                   help="start-up: the beam at rest at 0 V must read within this of its zeroed rest pitch (0) "
+                        "[deg], else the zero is refused before any drive (0: no check)")
+    g.add_argument("--max-settle-timeouts", type=int, default=2,
+                   help="settle timeouts in a row (60 s each at 0 V) that end the run (0: no limit)")
+    g.add_argument("--max-quick-stops", type=int, default=10,
+                   help="safety stops in a row, each within 3 periods of its episode's start, that end the run "
+                        "(0: no limit)")
     g.add_argument("--board-id", default="0", help='quanser board identifier ("0"; QLabs: '
                                                   '"0@tcpip://localhost:18950")')
     g.add_argument("--pitch-sign", type=float, default=1.0, choices=(1.0, -1.0),
@@ -76,6 +87,10 @@ def add_device_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--amp-fault-inputs", default="0,1", metavar="CH,CH|none",
                    help="quanser: digital inputs read back as the amplifier fault flags (1 = fault); "
                         "'none' to skip the read-back")
+    g.add_argument("--watchdog-states", choices=("required", "card-default"), default="required",
+                   help="quanser: 'required' (default) refuses to run when the card will not take the watchdog's "
+                        "expiration states (0 V, amplifiers off); 'card-default' runs with the card's own expiry "
+                        "behaviour (see docs/hardware.md)")
     g.add_argument("--call-timeout-s", type=float, default=None,
                    help="deadline of one backend call [s] (default 1; 0: none): a device that stops "
                         "answering becomes a fault")
@@ -102,7 +117,9 @@ def safety_from_args(args) -> SafetyConfig:
         return SafetyConfig(max_voltage=vmax, pitch_limit=math.radians(args.safety_pitch_deg),
                             stop_mode=args.safety_stop, stop_cap=args.stop_cap,
                             max_overruns=args.max_overruns, watchdog_timeout=args.watchdog_s,
-                            stuck_steps=args.stuck_steps, **extra)
+                            stuck_steps=args.stuck_steps, stuck_fast_steps=args.stuck_fast_steps,
+                            zero_tol=math.radians(args.zero_tol_deg), max_settle_timeouts=args.max_settle_timeouts,
+                            max_quick_stops=args.max_quick_stops, **extra)
     except ValueError as err:
         raise UsageError(one_line(err)) from None
 
@@ -137,7 +154,8 @@ NUMERIC_RANGES = {
     "max_voltage": (0.0, ABSOLUTE_MAX_VOLTAGE, False), "safety_pitch_deg": (0.0, 90.0, False),
     "stop_cap": (0.0, math.inf, False), "watchdog_s": (0.0, 10.0, False), "call_timeout_s": (0.0, 600.0, False),
     "sensor_noise_deg": (0.0, 10.0, True), "latency_s": (0.0, 1.0, True), "max_overruns": (0, 10**6, True),
-    "stuck_steps": (1, 10**6, True), "steps": (1, 10**9, True),
+    "stuck_steps": (1, 10**6, True), "steps": (1, 10**9, True), "stuck_fast_steps": (0, 10**6, True),
+    "zero_tol_deg": (0.0, 90.0, True), "max_settle_timeouts": (0, 10**6, True), "max_quick_stops": (0, 10**6, True),
 }
 CHECK_RANGES = {"volts": (-ABSOLUTE_MAX_VOLTAGE, ABSOLUTE_MAX_VOLTAGE, True), "seconds": (0.5, 60.0, True)}
 EXCITE_RANGES = {"seconds": (0.0, 4 * 3600.0, False), "segment_s": (0.0, 600.0, False), "prbs_v": (0.0, ABSOLUTE_MAX_VOLTAGE, False)}
@@ -228,9 +246,11 @@ def build_device(args, plant_params):
                 "seed": cfg.seed, "faults": list(args.fault)}
         return backend, clock, info
     info = {"name": "quanser", "board_id": args.board_id, "watchdog_s": args.watchdog_s,
-            "pitch_sign": args.pitch_sign, "amp_fault_inputs": list(amp_inputs(args.amp_fault_inputs))}
+            "pitch_sign": args.pitch_sign, "amp_fault_inputs": list(amp_inputs(args.amp_fault_inputs)),
+            "watchdog_states": args.watchdog_states}
     return (QuanserBackend(board_id=args.board_id, watchdog_timeout=args.watchdog_s,
-                           pitch_sign=args.pitch_sign, amp_fault_inputs=amp_inputs(args.amp_fault_inputs)),
+                           pitch_sign=args.pitch_sign, amp_fault_inputs=amp_inputs(args.amp_fault_inputs),
+                           require_expiration_states=args.watchdog_states == "required"),
             clock, info)
 
 

@@ -8,7 +8,15 @@ Channel map and sequences from ``docs/plant.md`` (Quanser's PAL
 * analog outputs 0, 1: the motor voltages, written ``[+V, -V]`` (the rotors in opposition);
 * digital outputs 0, 1: the amplifier enables;
 * encoder 2: the pitch, ``2 pi counts / 2880`` rad;
-* start-up: 0 V, pitch encoder counts to 0 (the rest pose becomes 0 rad), watchdog, amplifier;
+* start-up (QUARC's generated start-up for ``quanser_aero2_usb``, ``docs/hardware.md``): the
+  watchdog cleared right after the card opens (a watchdog left expired by a killed run makes
+  the card refuse every output until it is cleared), 0 V, the amplifier enables set as
+  outputs (``set_digital_directions``) and written low, the pitch encoder's counts to 0 (the
+  rest pose becomes 0 rad), the watchdog's expiration states (0 V, amplifiers low; a card that
+  refuses them is refused unless ``require_expiration_states=False``, CLI ``--watchdog-states
+  card-default``), then, in :meth:`QuanserBackend.enable`, the watchdog and the amplifier;
+* every HIL call that fails (``HILError``: a USB unplug, an expired watchdog) is a
+  :class:`~aero_jax.hardware.backend.HardwareFault` naming the call;
 * shutdown: 0 V, amplifier disabled, watchdog stopped, tasks stopped and deleted, card closed;
   :meth:`QuanserBackend.disable` turns the amplifier off *before* it writes 0 V, each step in
   its own ``try`` (a USB disconnect that fails the analog write must not keep the amplifier on);
@@ -39,7 +47,7 @@ HIL calls assumed (names and signatures from Quanser's Python HIL documentation,
 ``read_encoder(channels, n, buffer)``, ``watchdog_set_analog_expiration_state(channels, n,
 voltages)``, ``watchdog_set_digital_expiration_state(channels, n, states)`` with
 ``DigitalState.LOW``, ``watchdog_start(timeout_s)``, ``watchdog_reload() -> bool`` (False:
-it had expired), ``watchdog_is_expired()``, ``watchdog_clear()``, ``watchdog_stop()``,
+it had expired), ``watchdog_is_expired()``, ``watchdog_clear()``, ``watchdog_stop()``, ``set_digital_directions(inputs, n_in, outputs, n_out)``,
 ``task_stop_all()``, ``task_delete_all()``, ``read_digital(channels, n, buffer)``, ``close()``,
 and the exception ``HILError``.
 """
@@ -109,8 +117,8 @@ class QuanserBackend:
 
     def __init__(self, board_id: str = "0", board_type: str = BOARD_TYPE,
                  watchdog_timeout: float = 0.5, pitch_sign: float = 1.0, hil_module=None,
-                 amp_fault_inputs=AMP_FAULT_INPUTS):
-        if watchdog_timeout <= 0:
+                 amp_fault_inputs=AMP_FAULT_INPUTS, require_expiration_states: bool = True):
+        if not watchdog_timeout > 0:  # NaN too
             raise ValueError("quanser: watchdog_timeout must be > 0 s (the watchdog is what keeps "
                              "a dead host from leaving a motor driven)")
         self.board_id = str(board_id)
@@ -128,6 +136,11 @@ class QuanserBackend:
         self._faults = _u32(self.amp_fault_inputs)
         self._fault_buf = np.zeros(len(self.amp_fault_inputs), dtype=np.int8)
         self.amp_enabled = False
+        self.require_expiration_states = bool(require_expiration_states)
+        self.expiration_states_set = False
+        self.watchdog_expired = False
+        """A reload found the watchdog expired: the stop clears it before its writes."""
+        """Whether the card took the watchdog's expiration states at :meth:`open`."""
 
     # --- protocol -----------------------------------------------------------------------
 
@@ -135,26 +148,28 @@ class QuanserBackend:
         hil = self._hil or import_hil()
         self._hil = hil
         card = hil.HIL()
-        card.open(self.board_type, self.board_id)
+        self._hil_call("open", card.open, self.board_type, self.board_id)
         self.card = card
-        # Start-up order (docs/plant.md): 0 V first, then zero the pitch encoder, then the
-        # watchdog's expiration states; the amplifier is enabled only by enable().
+        # Start-up order (QUARC's, docs/hardware.md): the watchdog cleared before any write (an
+        # expired one refuses them), 0 V, the enables as outputs and low, the pitch encoder
+        # zeroed, the watchdog's expiration states; the amplifier is enabled only by enable().
+        self._clear_watchdog()
         self._write(0.0)
-        card.set_encoder_counts(self._pitch, 1, np.zeros(1, dtype=np.int32))
-        card.watchdog_set_analog_expiration_state(self._motors, 2, np.zeros(2, dtype=np.float64))
-        low = getattr(getattr(hil, "DigitalState", None), "LOW", 0)
-        card.watchdog_set_digital_expiration_state(self._amps, 2, np.array([low, low], dtype=np.int32))
-        log.info("quanser: opened %s %s; 0 V written, pitch encoder zeroed, watchdog %.2f s configured",
-                 self.board_type, self.board_id, self.watchdog_timeout)
+        self._hil_call("set_digital_directions", card.set_digital_directions, None, 0, self._amps, 2)
+        self._hil_call("write_digital", card.write_digital, self._amps, 2, np.array([0, 0], dtype=np.int8))
+        self._hil_call("set_encoder_counts", card.set_encoder_counts, self._pitch, 1, np.zeros(1, dtype=np.int32))
+        self._set_expiration_states()
+        log.info("quanser: opened %s %s; watchdog cleared, 0 V written, amplifiers off, pitch encoder zeroed, "
+                 "watchdog %.2f s configured", self.board_type, self.board_id, self.watchdog_timeout)
 
     def enable(self) -> None:
         card = self._require_card()
         self._write(0.0)
-        if card.watchdog_is_expired():
-            card.watchdog_clear()  # the card refuses output writes until an expiry is cleared
-        card.watchdog_start(self.watchdog_timeout)
+        if self._hil_call("watchdog_is_expired", card.watchdog_is_expired):
+            self._clear_watchdog()  # the card refuses output writes until an expiry is cleared
+        self._hil_call("watchdog_start", card.watchdog_start, self.watchdog_timeout)
         self.watchdog_running = True
-        card.write_digital(self._amps, 2, np.array([1, 1], dtype=np.int8))
+        self._hil_call("write_digital", card.write_digital, self._amps, 2, np.array([1, 1], dtype=np.int8))
         self.amp_enabled = True
         self._check_amplifier()
 
@@ -165,7 +180,8 @@ class QuanserBackend:
         except Exception as err:  # HILError and anything else: a failed read
             raise SensorReadError(f"quanser: read_encoder failed: {err}") from err
         stamp = time.perf_counter()
-        if self.watchdog_running and not card.watchdog_reload():
+        if self.watchdog_running and not self._hil_call("watchdog_reload", card.watchdog_reload):
+            self.watchdog_expired = True  # the card now refuses I/O until the watchdog is cleared
             raise WatchdogExpired("quanser: the HIL watchdog expired before it was reloaded")
         if self.amp_enabled:
             self._check_amplifier()
@@ -175,7 +191,14 @@ class QuanserBackend:
 
     def write_voltage(self, voltage: float) -> None:
         self._require_card()
-        self._write(float(voltage))
+        try:
+            self._write(float(voltage))
+        except HardwareFault:
+            if float(voltage) != 0.0 or not self._clear_if_expired():
+                raise
+            # The stop after an expiry: the card holds its expiration states (0 V, amplifiers
+            # off) and refuses writes until cleared; cleared, 0 V keeps it safe.
+            self._write(0.0)
 
     def disable(self) -> None:
         """Amplifier off, then 0 V, then the watchdog stopped, each attempted whatever the one
@@ -184,6 +207,10 @@ class QuanserBackend:
         card = self._require_card()
         failed = []
         self.amp_enabled = False
+        try:  # an expired watchdog refuses every write until cleared (its outputs are safe meanwhile)
+            self._clear_if_expired()
+        except Exception as err:
+            failed.append(f"watchdog clear: {err!r}")
         steps = [("amplifier off", lambda: card.write_digital(self._amps, 2, np.array([0, 0], dtype=np.int8))),
                  ("0 V", lambda: self._write(0.0))]
         if self.watchdog_running:
@@ -210,7 +237,7 @@ class QuanserBackend:
                     fn()
                 except Exception as err:  # keep going: closing the card matters more
                     log.warning("quanser: %s failed during close: %s", name, err)
-        card.close()
+        self._hil_call("close", card.close)
 
     # --- internals ----------------------------------------------------------------------
 
@@ -234,5 +261,57 @@ class QuanserBackend:
         return self.card
 
     def _write(self, voltage):
-        # The motors act in opposition: motor 0 gets +V, motor 1 gets -V.
-        self.card.write_analog(self._motors, 2, np.array([voltage, -voltage], dtype=np.float64))
+        # The motors act in opposition: motor 0 gets +V, motor 1 gets -V (docs/hardware.md).
+        self._hil_call("write_analog", self.card.write_analog, self._motors, 2,
+                       np.array([voltage, -voltage], dtype=np.float64))
+
+    def _hil_call(self, what, fn, *args):
+        """``fn(*args)``; any failure (``HILError``: a USB unplug, an expired watchdog, ...) becomes
+        a :class:`HardwareFault` naming the call, so that the command stops with its one line."""
+        try:
+            return fn(*args)
+        except HardwareFault:
+            raise
+        except Exception as err:
+            raise HardwareFault(f"quanser: {what} failed: {type(err).__name__}: {err}") from err
+
+    def _clear_watchdog(self):
+        """``watchdog_clear``, as QUARC calls it right after opening the card; an error is ignored
+        when the watchdog is not expired (QUARC ignores QERR_HIL_WATCHDOG_CLEAR: nothing to clear)."""
+        card = self.card
+        try:
+            card.watchdog_clear()
+        except Exception as err:
+            if self._hil_call("watchdog_is_expired", card.watchdog_is_expired):
+                raise HardwareFault(f"quanser: the HIL watchdog has expired (a run before this one was killed or "
+                                    f"hung) and watchdog_clear failed ({err}): the card refuses every output until "
+                                    f"it is cleared; unplug and replug the Aero 2") from err
+
+    def _clear_if_expired(self) -> bool:
+        """Clear the watchdog if it has expired (a failed reload said so, or the card does);
+        whether it was."""
+        expired = self.watchdog_expired or bool(self._hil_call("watchdog_is_expired", self.card.watchdog_is_expired))
+        if expired:
+            self._clear_watchdog()
+            self.watchdog_expired = False
+        return expired
+
+    def _set_expiration_states(self):
+        """The watchdog's expiration states: both motors 0 V, both amplifier enables low. Quanser
+        warns that not every card lets them be configured (docs/hardware.md); a refusal ends the
+        start-up unless ``require_expiration_states`` is False."""
+        card, hil = self.card, self._hil
+        low = getattr(getattr(hil, "DigitalState", None), "LOW", 0)
+        try:
+            card.watchdog_set_analog_expiration_state(self._motors, 2, np.zeros(2, dtype=np.float64))
+            card.watchdog_set_digital_expiration_state(self._amps, 2, np.array([low, low], dtype=np.int32))
+            self.expiration_states_set = True
+        except Exception as err:
+            if self.require_expiration_states:
+                raise HardwareFault(
+                    f"quanser: the card refused the watchdog's expiration states ({type(err).__name__}: {err}): "
+                    f"on an expired watchdog it would not be known to cut the drive; nothing was driven. Pass "
+                    f"--watchdog-states card-default to run with the card's own expiry behaviour "
+                    f"(docs/hardware.md)") from err
+            log.warning("quanser: the card refused the watchdog's expiration states (%s); running with its own "
+                        "expiry behaviour (--watchdog-states card-default)", err)

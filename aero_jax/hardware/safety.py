@@ -64,6 +64,31 @@ class SafetyConfig:
     0 disables the check."""
     stuck_voltage_std: float = 3.0
     """... where "varied" means the std of the applied voltage over those periods >= this [V]."""
+    stuck_fast_steps: int = 8
+    """The fast stuck-sensor check: a reading unchanged while the mean applied voltage over the
+    last this-many periods (0.8 s) differs by at least ``stuck_voltage_shift`` from its mean over
+    the first this-many periods of the unchanged run (a sustained change of the drive by that
+    much moves the beam by many encoder counts within a second: a frozen reading under it is a
+    sensor the policy is driving blind). Means, not the span: a drive chattering at several Hz
+    averages out and may leave the beam within one count. 0 disables it; the slow std check
+    above still runs."""
+    stuck_voltage_shift: float = 3.0
+    """... the shift of the mean drive [V], which must also end at least this far from 0 (a drive
+    that stays inside a motor dead band moves nothing). On the twin 3 V held moves the beam by a
+    count within 2-3 periods even behind a 2.5 V dead band, and 3 V holds about 34 deg."""
+    zero_tol: float = math.radians(5.0)
+    """Start-up check: the beam at rest at 0 V must read within this of the rest pitch it was
+    zeroed at (0) [rad]; otherwise the zero is refused (:class:`ZeroMismatch`). 0 disables it."""
+    rest_tol: float = math.radians(0.5)
+    """... and must be at rest: its readings over the check span at most this [rad]."""
+    start_check_steps: int = 5
+    """... over this many periods at 0 V (0.5 s)."""
+    max_settle_timeouts: int = 2
+    """Settle timeouts in a row that end the run (:class:`RecoveryLimitExceeded`): a beam that
+    does not come back at 0 V (a wrong zero) would otherwise be retried for hours. 0: no limit."""
+    max_quick_stops: int = 10
+    """Safety stops in a row, each within ``QUICK_STOP_STEPS`` periods of its episode's start,
+    that end the run (the beam reads beyond the limit as soon as it is driven). 0: no limit."""
     max_pitch_rate: float = 6.0
     """Fastest plausible pitch rate [rad/s]: a reading that moved faster than this since the
     previous one is an :class:`ImplausibleReading` (an encoder slip). The twin's plant reaches
@@ -100,6 +125,13 @@ class SafetyConfig:
             raise ValueError(f"safety: stop_cap must be >= 1 step, got {self.stop_cap}")
         if self.max_overruns < 0:
             raise ValueError(f"safety: max_overruns must be >= 0, got {self.max_overruns}")
+        for name in ("stuck_fast_steps", "start_check_steps", "max_settle_timeouts", "max_quick_stops"):
+            if int(getattr(self, name)) < 0:
+                raise ValueError(f"safety: {name} must be >= 0 (0: off), got {getattr(self, name)}")
+        for name in ("stuck_voltage_shift", "zero_tol", "rest_tol"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"safety: {name} must be a finite number >= 0, got {v}")
         for name in ("max_pitch_rate", "max_pitch_reading", "call_timeout_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
@@ -118,9 +150,17 @@ class SafetyConfig:
         return min(lim, max(-lim, v))
 
 
+QUICK_STOP_STEPS = 3
+"""A safety stop within this many periods of its episode's start counts towards
+``SafetyConfig.max_quick_stops``."""
+
+
 class StuckDetector:
     """Raises :class:`StuckSensorError` when the same reading repeats ``steps`` times in a row
-    while the applied voltage over those periods has a std >= ``voltage_std`` [V].
+    while the applied voltage over those periods has a std >= ``voltage_std`` [V], or
+    while the mean voltage of the last ``fast_steps`` periods differs from that of the run's first
+    ``fast_steps`` by >= ``voltage_shift`` [V] and is itself that far from 0 (the fast check, ``SafetyConfig.stuck_fast_steps``:
+    with the std check alone a stuck sensor drove the twin's beam for 15-30 s before it was caught).
 
     The beam can legitimately hold still (at rest under 0 V, or holding a target under a
     steady voltage); it cannot stay within one encoder count while the drive swings by volts
@@ -128,25 +168,43 @@ class StuckDetector:
     raise ``steps`` or disable it (0) if it does.
     """
 
-    def __init__(self, steps: int, voltage_std: float):
+    def __init__(self, steps: int, voltage_std: float, fast_steps: int = 0, voltage_shift: float = math.inf):
         self.steps = int(steps)
         self.voltage_std = float(voltage_std)
+        self.fast_steps = int(fast_steps)
+        self.voltage_shift = float(voltage_shift)
         self.reset()
 
     def reset(self) -> None:
         self._last = None
-        self._run = collections.deque(maxlen=max(self.steps, 1))
+        self._n = 0
+        self._first: list[float] = []
+        self._run = collections.deque(maxlen=max(self.steps, self.fast_steps, 1))
 
     def update(self, value, voltage: float) -> None:
-        if self.steps <= 0:
+        if self.steps <= 0 and self.fast_steps <= 0:
             return
         if value != self._last:
             self._last = value
             self._run.clear()
-        self._run.append(float(voltage))
-        if len(self._run) >= self.steps and float(np.std(self._run)) >= self.voltage_std:
+            self._first, self._n = [], 0
+        v = float(voltage)
+        self._run.append(v)
+        self._n += 1
+        k = self.fast_steps
+        if len(self._first) < k:
+            self._first.append(v)
+        if k > 0 and self._n >= 2 * k:
+            before = sum(self._first) / k
+            now = sum(list(self._run)[-k:]) / k
+            if abs(now - before) >= self.voltage_shift and abs(now) >= self.voltage_shift:
+                raise StuckSensorError(
+                    f"pitch reading {value} unchanged for {self._n} periods while the mean drive moved from "
+                    f"{before:.1f} V to {now:.1f} V (by and to >= {self.voltage_shift:g} V over {k} periods): the sensor "
+                    f"is stuck, the drive was blind")
+        if 0 < self.steps <= self._n and float(np.std(self._run)) >= self.voltage_std:
             raise StuckSensorError(
-                f"pitch reading {value} unchanged for {len(self._run)} periods while the voltage "
+                f"pitch reading {value} unchanged for {self._n} periods while the voltage "
                 f"varied (std {np.std(self._run):.1f} V >= {self.voltage_std} V)")
 
 
