@@ -114,6 +114,7 @@ class Aero2PitchEnv(gymnasium.Env):
         elif overrides:
             raise ValueError(f"{ENV_ID}: give either params or overrides, not both")
         self.params = params
+        self._noise_dim = env_lib.noise_dim(params)  # more uniforms when the plant is randomised
         # Device arrays once, here: Python-scalar leaves would be converted on every call.
         self._device_params = jax.tree.map(jnp.asarray, params)
         f = params.formulation
@@ -125,7 +126,7 @@ class Aero2PitchEnv(gymnasium.Env):
 
     def _noise(self) -> np.ndarray:
         # Uniforms in [0, 1) as float32, like jax.random.uniform in env.reset/env.step.
-        return self.np_random.random(env_lib.NOISE_DIM, dtype=np.float32)
+        return self.np_random.random(self._noise_dim, dtype=np.float32)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         """``(obs [3] float32, {})``: a new episode drawn from ``np_random``."""

@@ -237,7 +237,7 @@ def collect_rollout(config: PPOConfig, params, env_params: EnvParams, env_state:
     T = config.n_steps
     k_act, k_env = jax.random.split(key)
     eps = jax.random.normal(k_act, (T, 1))
-    env_noise = jax.random.uniform(k_env, (T, env_lib.NOISE_DIM))
+    env_noise = env_lib.draw_noise(k_env, env_params, (T,))
     std = jnp.exp(params["log_std"])
 
     def one_step(carry, xs):

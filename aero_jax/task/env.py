@@ -19,9 +19,15 @@ before the reset (SB3 bootstraps timeouts from it), ``info["voltage"]`` the appl
 Parameters of different presets stack with ``jax.tree.map(lambda *x: jnp.stack(x), *params)``
 and run through one ``jax.vmap(env.step)``: every knob is an array, none is a code path.
 
-Randomness: ``step`` and ``reset`` draw ``NOISE_DIM`` uniforms from their key and hand them to
-:func:`step_with_noise` / :func:`reset_with_noise`. Training loops that pre-draw all of a
-rollout's randomness in one call (much cheaper than splitting keys each step) call those.
+Randomness: ``step`` and ``reset`` draw :func:`noise_dim` uniforms from their key
+(:func:`draw_noise`) and hand them to :func:`step_with_noise` / :func:`reset_with_noise`.
+Training loops that pre-draw all of a rollout's randomness in one call (much cheaper than
+splitting keys each step) call those.
+
+Domain randomisation (:mod:`aero_jax.task.randomization`): params with ``randomization`` set
+draw each episode's plant at reset from ``N_RANDOM`` further uniforms, hold it in
+``state.plant_params`` and report it as ``info["plant"]``. Without it (``None``, the default)
+the state, the noise and the program are those of a fixed plant.
 """
 
 from __future__ import annotations
@@ -37,18 +43,22 @@ from flax import struct
 
 from aero_jax.task import formulation as fm
 from aero_jax.task import plant
+from aero_jax.task import randomization as rnd
 from aero_jax.config import ConfigError, check_value, is_number, load_presets, read_plant_file
 from aero_jax.task.formulation import Formulation
 from aero_jax.task.plant import Aero2Params, PlantState
 
 __all__ = [
     "NOISE_DIM", "EnvParams", "EnvState", "Formulation", "Aero2Params", "PlantState", "ANGLE_FIELDS",
+    "PlantRanges", "noise_dim", "draw_noise",
     "preset_names", "field_names", "validate_field", "make_params", "stack",
     "reset", "reset_with_noise", "step", "step_with_noise", "step_no_reset",
 ]
 
 NOISE_DIM = 4
-"""Uniforms per step: target redraw, new target value, reset pitch, reset target."""
+"""Uniforms per step: target redraw, new target value, reset pitch, reset target (a randomised
+environment draws ``N_RANDOM`` more: :func:`noise_dim`)."""
+PlantRanges = rnd.PlantRanges
 
 
 @struct.dataclass
@@ -57,6 +67,9 @@ class EnvParams:
 
     formulation: Formulation = dataclasses.field(default_factory=Formulation)
     plant: Aero2Params = dataclasses.field(default_factory=Aero2Params)
+    randomization: Any = None
+    """:class:`PlantRanges` of the plant drawn per episode around ``plant``, or None (a fixed
+    plant). ``plant`` stays the nominal one, which the evaluations run on."""
 
 
 @struct.dataclass
@@ -72,6 +85,9 @@ class EnvState:
     """Steps taken since the last reset [int32]."""
     voltage_history: jax.Array
     """Ring buffer ``[PENALTY_BUFFER]`` of normalised applied voltages V / max_voltage."""
+    plant_params: Any = None
+    """The episode's :class:`Aero2Params` drawn at reset when the params randomise; else None
+    (the step uses ``params.plant``)."""
 
 
 # --------------------------------------------------------------------------------------
@@ -122,14 +138,16 @@ def read_plant_overrides(plant_file) -> dict:
 
 
 def make_params(preset: str = "baseline", where: str = "make_params", plant_file=None,
-                **overrides) -> EnvParams:
+                randomize: dict | None = None, **overrides) -> EnvParams:
     """Parameters of a preset from ``configs/presets.toml`` with field overrides.
 
     Override names are :class:`Formulation` or :class:`Aero2Params` field names; an angle
     field may be given in degrees as ``NAME_deg`` (``end_stop_deg=60``). ``plant_file`` is a
     plant-override TOML (its ``[plant]`` table, :func:`aero_jax.config.read_plant_file`),
-    applied before ``overrides``. Raises ``ConfigError`` (a ``ValueError``) for an unknown
-    preset or field (listing the valid ones), an out-of-range value or a field given twice.
+    applied before ``overrides``. ``randomize`` is a ranges table ``{field: {low, high, log,
+    factor}}`` (:func:`aero_jax.task.randomization.resolve`, around the resulting plant).
+    Raises ``ConfigError`` (a ``ValueError``) for an unknown preset or field (listing the valid
+    ones), an out-of-range value or a field given twice.
     """
     presets = load_presets()
     if preset not in presets:
@@ -157,6 +175,8 @@ def make_params(preset: str = "baseline", where: str = "make_params", plant_file
                 raise ConfigError(f"{where}: unknown field {key!r}; valid fields: {', '.join(field_names())}")
     params = EnvParams(formulation=Formulation(**f_kw), plant=Aero2Params(**p_kw))
     _check_consistency(params, where)
+    if randomize:
+        params = params.replace(randomization=rnd.resolve(randomize, params.plant, f"{where}: randomize"))
     return params
 
 
@@ -187,9 +207,30 @@ def stack(params_list) -> Any:
 # --------------------------------------------------------------------------------------
 
 
+def noise_dim(params: EnvParams) -> int:
+    """Uniforms per step or reset of ``params``: ``NOISE_DIM``, plus ``N_RANDOM`` when the plant
+    is randomised."""
+    return NOISE_DIM + (rnd.N_RANDOM if params.randomization is not None else 0)
+
+
+def draw_noise(key: jax.Array, params: EnvParams, shape: tuple = ()) -> jax.Array:
+    """``[*shape, noise_dim(params)]`` uniforms from ``key``: the first ``NOISE_DIM`` exactly as
+    without randomisation (the plant's uniforms come from ``fold_in(key, 1)``, so a fixed-plant
+    run draws the numbers it always drew)."""
+    noise = jax.random.uniform(key, (*shape, NOISE_DIM))
+    if params.randomization is None:
+        return noise
+    plant_u = jax.random.uniform(jax.random.fold_in(key, 1), (*shape, rnd.N_RANDOM))
+    return jnp.concatenate([noise, plant_u], axis=-1)
+
+
 def reset_with_noise(noise: jax.Array, params: EnvParams):
-    """Reset from pre-drawn uniforms ``noise [NOISE_DIM]`` (slots 2, 3 are used)."""
+    """Reset from pre-drawn uniforms ``noise [noise_dim(params)]`` (slots 2, 3; and the plant's
+    ``NOISE_DIM:`` when randomised)."""
     f = params.formulation
+    drawn = None
+    if params.randomization is not None:
+        drawn = rnd.draw(params.randomization, params.plant, noise[NOISE_DIM:NOISE_DIM + rnd.N_RANDOM])
     theta0 = jnp.asarray(fm.initial_pitch(f, noise[2]), jnp.float32)
     target0 = jnp.asarray(fm.initial_target(f, noise[3]), jnp.float32)
     state = EnvState(
@@ -198,13 +239,14 @@ def reset_with_noise(noise: jax.Array, params: EnvParams):
         target=target0,
         time=jnp.zeros((), jnp.int32),
         voltage_history=jnp.zeros((fm.PENALTY_BUFFER,), jnp.float32),
+        plant_params=drawn,
     )
     return fm.observe(f, theta0, theta0, target0), state
 
 
 def reset(key: jax.Array, params: EnvParams):
     """``obs [3], state``: a new episode (initial pitch and target per the formulation)."""
-    return reset_with_noise(jax.random.uniform(key, (NOISE_DIM,)), params)
+    return reset_with_noise(draw_noise(key, params), params)
 
 
 def step_no_reset(noise: jax.Array, state: EnvState, action, params: EnvParams):
@@ -212,7 +254,8 @@ def step_no_reset(noise: jax.Array, state: EnvState, action, params: EnvParams):
     step reached even when the episode ends (for hosts that reset themselves: gymnasium)."""
     f = params.formulation
     voltage = fm.action_to_voltage(f, action)
-    new_plant = plant.step(params.plant, state.plant, voltage)
+    plant_params = params.plant if state.plant_params is None else state.plant_params
+    new_plant = plant.step(plant_params, state.plant, voltage)
     theta = new_plant.theta
 
     history = fm.push_voltage(state.voltage_history, state.time, voltage / f.max_voltage)
@@ -228,14 +271,16 @@ def step_no_reset(noise: jax.Array, state: EnvState, action, params: EnvParams):
     next_obs = fm.observe(f, theta, state.plant.theta, target)
     next_state = EnvState(
         plant=new_plant, prev_theta=state.plant.theta, target=target, time=time,
-        voltage_history=history,
+        voltage_history=history, plant_params=state.plant_params,
     )
     info = {"voltage": voltage, "theta": theta, "deviation": deviation, "penalty": penalty}
+    if state.plant_params is not None:
+        info["plant"] = state.plant_params  # the plant this step ran on (drawn at its episode's reset)
     return next_obs, next_state, rew.astype(jnp.float32), terminated, truncated, info
 
 
 def step_with_noise(noise: jax.Array, state: EnvState, action, params: EnvParams):
-    """:func:`step` with its randomness given as pre-drawn uniforms ``noise [NOISE_DIM]``."""
+    """:func:`step` with its randomness given as pre-drawn uniforms ``noise [noise_dim(params)]``."""
     next_obs, next_state, rew, terminated, truncated, info = step_no_reset(noise, state, action, params)
     done = terminated | truncated
     reset_obs, reset_state = reset_with_noise(noise, params)
@@ -246,4 +291,4 @@ def step_with_noise(noise: jax.Array, state: EnvState, action, params: EnvParams
 
 def step(key: jax.Array, state: EnvState, action, params: EnvParams):
     """``obs, state, reward, terminated, truncated, info`` after applying ``action`` for 0.1 s."""
-    return step_with_noise(jax.random.uniform(key, (NOISE_DIM,)), state, action, params)
+    return step_with_noise(draw_noise(key, params), state, action, params)

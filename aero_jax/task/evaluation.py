@@ -60,12 +60,13 @@ class EvalMetrics:
 
 
 def eval_params(params: EnvParams) -> EnvParams:
-    """The evaluation environment of a run: the Baseline's task, the run's own scaling."""
+    """The evaluation environment of a run: the Baseline's task, the run's own scaling, on the
+    run's nominal plant (a randomised run is evaluated on the plant its ranges are around)."""
     f = params.formulation.replace(
         random_targets=False, random_initial_pitch=False, episode_steps=EVAL_STEPS,
         action_penalty=0.0,
     )
-    return params.replace(formulation=f)
+    return params.replace(formulation=f, randomization=None)
 
 
 def rollout(policy: Callable[[jax.Array], jax.Array], params: EnvParams) -> EvalTrace:
