@@ -36,6 +36,7 @@ from aero_jax.store.checkpointer import (CHECKSUMS, MANIFEST_KEY, CheckpointErro
 from aero_jax.store.files import atomic_write_json, fsync_dir
 from aero_jax.task import env as env_lib
 from aero_jax.task import evaluation
+from aero_jax.task.randomization import resolve as resolve_ranges
 
 POLICIES_DIR = "policies"
 POLICIES_INDEX = "policies.json"
@@ -285,17 +286,42 @@ def load_policy(path, arm: str, seed: int) -> LoadedPolicy:
         raise ValueError(f"{index_file}: unknown arm {arm!r}; valid arms: {', '.join(index['arms'])}")
     if not 0 <= seed < index["seeds"]:
         raise ValueError(f"{index_file}: seed {seed} out of range; valid seeds: 0..{index['seeds'] - 1}")
-    ck_dir = path / POLICIES_DIR
-    if MANIFEST_KEY not in index:
-        raise CheckpointError(f"{index_file}: lacks '{MANIFEST_KEY}'; the index was edited")
-    verify_checksums(ck_dir, index[MANIFEST_KEY])
-    stacked = orbax_restore(ck_dir)
+    stacked = _restore_checked(path, index)
     a = index["arms"].index(arm)
     params = jax.tree.map(lambda x: np.asarray(x[a, seed]), stacked)
-    spec = index["specs"][arm]
-    train_params = env_lib.make_params(spec["preset"], where=str(index_file), **spec.get("overrides", {}))
+    train_params = arm_train_params(index, arm, index_file)
     return LoadedPolicy(params=params, env_params=evaluation.eval_params(train_params), arm=arm, seed=seed,
                         hidden=tuple(index["hidden"]), train_env_params=train_params)
+
+
+def load_all_policies(path) -> tuple[dict, dict]:
+    """Every final policy of the sweep saved in ``path``: ``(params [n_arms, n_seeds, ...],
+    index)`` (``index`` as :func:`read_policies_index`), checksums verified. Raises as
+    :func:`load_policy`."""
+    path = Path(path)
+    index = _read_index(path)
+    stacked = jax.tree.map(np.asarray, _restore_checked(path, index))
+    return stacked, {k: v for k, v in index.items() if k not in (MANIFEST_KEY, _INDEX_SELF_KEY)}
+
+
+def arm_train_params(index: dict, arm: str, where) -> Any:
+    """The training :class:`aero_jax.env.EnvParams` of ``arm`` rebuilt from a policy index
+    (its preset, overrides and plant ranges)."""
+    spec = index["specs"][arm]
+    params = env_lib.make_params(spec["preset"], where=str(where), **spec.get("overrides", {}))
+    if spec.get("randomize"):
+        params = params.replace(randomization=resolve_ranges(spec["randomize"], params.plant,
+                                                             f"{where}: specs.{arm}.randomize"))
+    return params
+
+
+def _restore_checked(path: Path, index: dict):
+    """``policies/`` restored after its checksums were verified against the index."""
+    if MANIFEST_KEY not in index:
+        raise CheckpointError(f"{path / POLICIES_INDEX}: lacks '{MANIFEST_KEY}'; the index was edited")
+    ck_dir = path / POLICIES_DIR
+    verify_checksums(ck_dir, index[MANIFEST_KEY])
+    return orbax_restore(ck_dir)
 
 
 def upgrade_policies(path) -> bool:

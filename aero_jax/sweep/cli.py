@@ -67,6 +67,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--plant", type=Path, metavar="FILE.toml",
                    help="a plant-override file ([plant] table, e.g. from python -m aero_jax.identify) "
                         "applied to every arm")
+    p.add_argument("--randomize-from", type=Path, metavar="FILE.toml",
+                   help="train every arm on plants drawn per episode from an identification's ranges "
+                        "(python -m aero_jax.identify's file: [plant] value +- K [identification.std]); "
+                        "needs --randomize-k")
+    p.add_argument("--randomize-k", type=float, metavar="K",
+                   help="standard deviations each --randomize-from range spans on either side")
     p.add_argument("--max-parallel", type=_positive,
                    help="train at most this many runs at once (default: all on an accelerator; on a CPU "
                         "host up to 25 per host device, in equal groups: 150 runs on 2 cores at once, 300 as 2 x 150)")
@@ -242,7 +248,8 @@ def _train(args, session: _Session) -> int:
 
     main_process = parallel.is_main_process()
     sweep = sweep_config.build(args.sweep, arms=args.arms.split(",") if args.arms is not None else None, seeds=args.seeds,
-                               steps=args.steps, sets=args.set, plant_file=args.plant)
+                               steps=args.steps, sets=args.set, plant_file=args.plant,
+                               randomize_from=args.randomize_from, randomize_k=args.randomize_k)
     runner.check_host_memory(sweep, sweep.n_runs, sweep.config.n_iterations)  # before --out is touched
     out = session.out = args.out or DEFAULT_RESULTS / sweep.name
     if out.exists() and not out.is_dir():

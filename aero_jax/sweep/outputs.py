@@ -38,7 +38,8 @@ def write_outputs(result, out: Path, extra_rows: list[dict] | None = None) -> No
     spec = result.spec
     writer = parallel.is_main_process()
     policy_files.save_policies(out, jax.tree.map(result.per_arm, result.final_params), spec.arm_names,
-                               {a.name: {"preset": a.preset, "overrides": a.overrides} for a in spec.arms},
+                               {a.name: {"preset": a.preset, "overrides": a.overrides,
+                                         **({"randomize": a.randomize} if a.randomize else {})} for a in spec.arms},
                                spec.seeds, result.config.hidden, writer=writer)
     if not writer:
         return

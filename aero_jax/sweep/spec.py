@@ -19,6 +19,8 @@ the valid choices. Format (see ``sweeps/ablations.toml``)::
     label = "Baseline with normalization"
     overrides = { normalize_observation = true, normalize_action = true }
     ppo = { learning_rate = 1e-4 }  # this arm's PPO settings (traced fields only)
+    randomize = { thrust_scale = { low = 0.7, high = 1.3 }, Dp = { low = 0.7, high = 1.5, factor = true } }
+    randomize_from = { file = "identified_plant.toml", k = 3 }  # value +- k std of an identification
 
     [[reference_rows]]          # rows that are not arms (a classical controller, a device run)
     arm = "LQI (model-based)"
@@ -30,7 +32,13 @@ An arm's ``ppo`` may set any of ``PPOConfig``'s traced fields (``ppo.TRACED_FIEL
 are stacked along the run axis and train in the same compiled program. A static field
 (``ppo.STATIC_FIELDS``: shapes and loop lengths) in an arm is refused; put it in ``[ppo]``.
 The command line's ``--set FIELD=VALUE`` and ``--plant FILE.toml`` apply one override to
-every arm (:meth:`SweepSpec.with_overrides`).
+every arm (:meth:`SweepSpec.with_overrides`); ``--randomize-from FILE.toml --randomize-k K``
+gives every arm the ranges of an identification (:meth:`SweepSpec.with_randomization`).
+
+An arm's ``randomize`` table draws each training episode's plant from ranges
+(:mod:`aero_jax.task.randomization`; ``randomize_from`` reads them from an identification, its
+path relative to the working directory like ``--plant``'s, and an explicit ``randomize`` entry
+wins for its field); the evaluations stay on the arm's nominal plant.
 """
 
 from __future__ import annotations
@@ -51,6 +59,8 @@ from aero_jax.config import ConfigError, check_value, read_toml, resolve_named_t
 from aero_jax.learner import ppo as ppo_lib
 from aero_jax.learner.ppo import PPOConfig
 from aero_jax.task import env as env_lib
+from aero_jax.task.randomization import PlantRanges, ranges_from_identification
+from aero_jax.task.randomization import resolve as resolve_ranges
 
 DEFAULT_SEEDS = 10
 """Seeds per arm when ``[sweep] seeds`` is not given (the paper's 10)."""
@@ -59,7 +69,8 @@ _SWEEP_KEYS = {
     "seeds": int, "total_timesteps": int, "eval_freq": int, "chunk_iterations": int,
     "seed_offset": int, "description": str,
 }
-_ARM_KEYS = {"preset": str, "reference": str, "label": str, "overrides": dict, "ppo": dict}
+_ARM_KEYS = {"preset": str, "reference": str, "label": str, "overrides": dict, "ppo": dict, "randomize": dict,
+             "randomize_from": dict}
 _TOP_KEYS = {"sweep", "ppo", "arms", "reference_rows"}
 _REFERENCE_ROW_KEYS = {"arm": str, "seeds": int, "steps_to_4_mean": (int, float), "deviation_mean": (int, float),
                        "voltage_mean": (int, float), "generalization_mean": (int, float), "source": str}
@@ -80,14 +91,26 @@ class ArmSpec:
     label: str
     ppo: dict = dataclasses.field(default_factory=dict)
     """This arm's values of traced PPO fields (``ppo.TRACED_FIELDS``)."""
+    randomize: dict = dataclasses.field(default_factory=dict)
+    """Ranges of the plant drawn per training episode (``{field: {low, high, log, factor}}``,
+    an identification's already turned into absolute ranges); empty: a fixed plant."""
+    randomize_from: dict = dataclasses.field(default_factory=dict)
+    """Where identification ranges came from (``{"file": name, "k": k}``), for the record."""
 
-    def env_params(self, where: str = "") -> env_lib.EnvParams:
-        return env_lib.make_params(self.preset, where=where, **self.overrides)
+    def env_params(self, where: str = "", arm_where: str = "") -> env_lib.EnvParams:
+        """The arm's environment; ``where`` names the overrides in errors, ``arm_where`` the arm."""
+        params = env_lib.make_params(self.preset, where=where, **self.overrides)
+        if not self.randomize:
+            return params
+        return params.replace(randomization=resolve_ranges(self.randomize, params.plant, f"{arm_where}.randomize"))
 
     def as_dict(self) -> dict:
         d = {"preset": self.preset, "overrides": self.overrides, "reference": self.reference,
              "label": self.label}
-        return {**d, "ppo": self.ppo} if self.ppo else d  # (absent when empty: old hashes hold)
+        # Each key only when set, so the hashes of sweeps that predate it hold.
+        extra = {k: v for k, v in (("ppo", self.ppo), ("randomize", self.randomize),
+                                    ("randomize_from", self.randomize_from)) if v}
+        return {**d, **extra}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -171,6 +194,22 @@ class SweepSpec:
         return dataclasses.replace(self, arms=tuple(arms), ppo_overrides={**self.ppo_overrides, **ppo_over},
                                    global_overrides={**self.global_overrides, **env_over, **ppo_over,
                                                      **({"plant_file": Path(plant_file).name} if plant_file else {})})
+
+    def with_randomization(self, randomize_from=None, k=None) -> "SweepSpec":
+        """``--randomize-from FILE.toml --randomize-k K``: every arm trains on the ranges value
+        +- K std of the identification in FILE (its fields replace the arm's own ranges of the
+        same fields). Both flags or neither."""
+        if randomize_from is None and k is None:
+            return self
+        if randomize_from is None or k is None:
+            raise ConfigError("--randomize-from and --randomize-k go together: the file of an identification "
+                              "and how many standard deviations each range spans (e.g. --randomize-k 3)")
+        table = ranges_from_identification(randomize_from, k, "--randomize-k")
+        origin = {"file": Path(randomize_from).name, "k": float(k)}
+        arms = tuple(dataclasses.replace(a, randomize={**a.randomize, **table}, randomize_from=origin)
+                     for a in self.arms)
+        return dataclasses.replace(self, arms=arms, global_overrides={**self.global_overrides,
+                                                                      "randomize_from": origin})
 
     def select(self, arms: list[str] | None = None, seeds: int | None = None,
                steps: int | None = None) -> "SweepSpec":
@@ -281,8 +320,24 @@ def _arm(name: str, table, where: str, presets: list[str]) -> ArmSpec:
         if key not in ppo_lib.TRACED_FIELDS:
             raise ConfigError(f"{w}.ppo: unknown PPO field {key!r}; an arm may set: "
                               f"{', '.join(ppo_lib.TRACED_FIELDS)}")
+    randomize, origin = _arm_randomization(w, table)
     return ArmSpec(name=name, preset=table["preset"], overrides=dict(table.get("overrides", {})),
-                   reference=table.get("reference"), label=table.get("label", name), ppo=arm_ppo)
+                   reference=table.get("reference"), label=table.get("label", name), ppo=arm_ppo,
+                   randomize=randomize, randomize_from=origin)
+
+
+def _arm_randomization(w: str, table: dict) -> tuple[dict, dict]:
+    """An arm's ``randomize`` table with its ``randomize_from`` identification folded in (the
+    values are checked against the nominal plant when the sweep is resolved)."""
+    own = dict(table.get("randomize", {}))
+    source = table.get("randomize_from")
+    if source is None:
+        return own, {}
+    if set(source) != {"file", "k"} or not isinstance(source["file"], str):
+        raise ConfigError(f"{w}.randomize_from: must be {{ file = \"PLANT.toml\", k = STDS }} (an identification's "
+                          f"plant file and how many standard deviations each range spans); got {source!r}")
+    derived = ranges_from_identification(source["file"], source["k"], f"{w}.randomize_from")
+    return {**derived, **own}, {"file": Path(source["file"]).name, "k": float(source["k"])}
 
 
 def _arms(raw: dict, where: str) -> tuple[ArmSpec, ...]:
@@ -350,13 +405,15 @@ def load(name_or_path: str) -> SweepSpec:
 
 
 def build(name_or_path: str, arms: list[str] | None = None, seeds: int | None = None, steps: int | None = None,
-          sets: list[str] | None = None, plant_file=None) -> "ResolvedSweep":
+          sets: list[str] | None = None, plant_file=None, randomize_from=None,
+          randomize_k=None) -> "ResolvedSweep":
     """A sweep file with the command line's selections and overrides, resolved: the one way in.
 
     Raises :class:`aero_jax.config.ConfigError` naming the file (or the flag), the key and the
     valid choices for anything wrong, before anything compiles.
     """
-    return load(name_or_path).select(arms=arms, seeds=seeds, steps=steps).with_overrides(sets, plant_file).resolve()
+    spec = load(name_or_path).select(arms=arms, seeds=seeds, steps=steps).with_overrides(sets, plant_file)
+    return spec.with_randomization(randomize_from, randomize_k).resolve()
 
 
 # --------------------------------------------------------------------------------------
@@ -397,8 +454,11 @@ def _env_record(params: env_lib.EnvParams) -> dict:
     """Every field of an arm's resolved environment, as hashable text (the preset's and the plant
     file's contents, not only their names)."""
     f, p = params.formulation, params.plant
-    return {**{k.name: repr(np.asarray(getattr(f, k.name)).tolist()) for k in dataclasses.fields(f)},
-            **{k.name: repr(np.asarray(getattr(p, k.name)).tolist()) for k in dataclasses.fields(p)}}
+    record = {**{k.name: repr(np.asarray(getattr(f, k.name)).tolist()) for k in dataclasses.fields(f)},
+              **{k.name: repr(np.asarray(getattr(p, k.name)).tolist()) for k in dataclasses.fields(p)}}
+    if params.randomization is not None:  # (absent without ranges: the hashes of fixed plants hold)
+        record["randomization"] = repr(params.randomization.table())
+    return record
 
 
 @dataclasses.dataclass(frozen=True)
@@ -436,7 +496,12 @@ class ResolvedSweep:
                                               for k, v in a.ppo.items()}) for a in spec.arms)
         from_set = [k for k in spec.global_overrides if k not in ppo_lib.FIELDS]
         env_params = tuple(a.env_params(where=f"{spec.path}: arms.{a.name}.overrides"
-                                        + (" with --set/--plant" if from_set else "")) for a in spec.arms)
+                                        + (" with --set/--plant" if from_set else ""),
+                                        arm_where=f"{spec.path}: arms.{a.name}") for a in spec.arms)
+        if any(p.randomization is not None for p in env_params):
+            # One program: the fixed-plant arms draw their nominal plant (PlantRanges.none()).
+            env_params = tuple(p if p.randomization is not None else p.replace(randomization=PlantRanges.none())
+                               for p in env_params)
         names = sorted({k for a in spec.arms for k in a.ppo})
         per_run = {k: np.repeat(np.asarray([getattr(c, k) for c in arm_configs], np.float32), spec.seeds)
                    for k in names}
