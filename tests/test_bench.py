@@ -200,3 +200,11 @@ def test_rerender_writes_the_same_report_from_bench_json(tmp_path, monkeypatch, 
     monkeypatch.setattr(provenance, "machine", lambda: "another machine")
     assert bench.main(["--rerender", str(tmp_path / "a" / "bench.json"), "--out", str(tmp_path / "c")]) == 2
     assert "measured on" in capsys.readouterr().err and not (tmp_path / "c").exists()
+
+
+def test_memory_per_run_is_the_least_squares_line_of_the_f32_rows():
+    rows = [dict(runs=n, precision="f32", peak_rss_gib=0.75 + n * 0.003) for n in (1, 150, 600)]
+    rows.append(dict(runs=300, precision="bf16", peak_rss_gib=99.0))  # another series: left out
+    base, per_run = bench_render.memory_per_run(rows)
+    assert base == pytest.approx(0.75) and per_run == pytest.approx(0.003)
+    assert bench_render.memory_per_run(rows[:1]) is None

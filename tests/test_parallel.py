@@ -89,6 +89,53 @@ def test_default_runs_at_once_by_hand(n_runs, cores, processes, accelerator, wan
 
     assert parallel.default_runs_at_once(n_runs, cores, processes, accelerator) == want
 
+
+GIB = 2**30
+
+
+@pytest.mark.parametrize("memory, n_steps, accelerator, devices, want_cap", [
+    (24 * GIB, 2048, False, 6, (12 - 1) * 1024 // 3),   # this machine: (12 GiB - 1 GiB) / 3 MiB = 3754
+    (4 * GIB, 2048, False, 6, (2 - 1) * 1024 // 3),     # a 4 GiB host: 341 runs
+    (4 * GIB, 4096, False, 6, (2 - 1) * 1024 // 6),     # rollouts twice as long: half as many
+    (GIB, 2048, False, 1, 1),                           # not even the process fits: one at a time
+    (80 * GIB, 2048, True, 1, 40 * 1024 // 3),          # one 80 GiB accelerator: half of it, no host base
+    (16 * GIB, 2048, True, 4, 4 * (8 * 1024 // 3)),     # four 16 GiB accelerators
+    (None, 2048, False, 6, None),                       # unknown memory: no cap
+])
+def test_memory_cap_by_hand(memory, n_steps, accelerator, devices, want_cap):
+    from aero_jax.sweep import parallel
+
+    cap = parallel.memory_runs_cap(memory, parallel.run_bytes(n_steps), devices, accelerator)
+    assert cap == want_cap
+
+
+@pytest.mark.parametrize("n_runs, cores, accelerator, memory_cap, want", [
+    (600, 2, True, 341, 300),    # an accelerator that holds 341: two equal groups of 300
+    (600, 8, False, 341, 300),   # an 8-core host (core cap 600) with 4 GiB: two groups of 300
+    (600, 2, False, 341, 150),   # a 2-core host with 4 GiB: the core cap (150) binds first
+    (150, 2, False, 3754, 150),  # this machine: memory does not bind
+    (10, 2, True, 1, 1),
+])
+def test_runs_that_do_not_fit_in_memory_train_in_equal_groups(n_runs, cores, accelerator, memory_cap, want):
+    from aero_jax.sweep import parallel
+
+    assert parallel.default_runs_at_once(n_runs, cores, 1, accelerator, memory_cap=memory_cap) == want
+
+
+def test_a_small_machine_plans_its_sweep_in_groups(monkeypatch, tmp_path, sweep_toml):
+    """The plan of a 4-run sweep on a host whose memory fits 2 runs: 2 groups of 2."""
+    import jax
+
+    from aero_jax.sweep import parallel, runner
+    from aero_jax.sweep import spec as sweep_config
+
+    monkeypatch.setattr(parallel, "machine_memory_bytes",
+                        lambda accelerator=False: int((parallel.BASE_BYTES + 2.5 * parallel.RUN_BYTES) / parallel.MEMORY_SHARE))
+    spec = sweep_config.build(str(sweep_toml.write(tmp_path)))
+    mesh = jax.sharding.Mesh(np.asarray(jax.devices()[:1]), ("runs",))
+    p = runner.plan(spec, mesh)
+    assert (p.group, p.n_groups, p.layout["runs_at_once"]) == (2, 2, 2)
+
 def test_planned_runs_from_the_toml_alone(tmp_path):
     from aero_jax.sweep import spec as sweep_config
 

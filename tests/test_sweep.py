@@ -202,7 +202,7 @@ def test_runs_at_once_default_comes_from_parallel(tmp_path, monkeypatch, sweep_t
 
     seen = {}
 
-    def two_at_once(n_runs, cores=None, processes=1, accelerator=False):
+    def two_at_once(n_runs, cores=None, processes=1, accelerator=False, memory_cap=None):
         seen.update(n_runs=n_runs, processes=processes, accelerator=accelerator)
         return 2
 

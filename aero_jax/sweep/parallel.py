@@ -60,21 +60,69 @@ RUNS_PER_HOST_DEVICE = 25
 measured to cost no more per run than smaller ones (``results/reference/bench/README.md``)."""
 
 
+RUN_BYTES = 3 * 2**20
+"""Memory one run adds to a training process at SB3's ``n_steps`` (2,048) [bytes]: the
+benchmark's peak resident memory grows by about 2.9 MiB per run from 1 to 600 runs
+(``results/reference/bench/README.md``, "Memory per run"), rounded up. Scaled by ``n_steps``."""
+BASE_BYTES = 2**30
+"""A training process before its runs (0.75 GiB measured at one run), rounded up [bytes]."""
+MEMORY_SHARE = 0.5
+"""The share of the machine's memory (an accelerator's, on one) a sweep plans its runs into."""
+
+
+def run_bytes(n_steps: int) -> int:
+    """:data:`RUN_BYTES` for rollouts of ``n_steps`` steps (the rollout buffers scale with it)."""
+    return int(RUN_BYTES * max(n_steps / 2048, 1 / 16))
+
+
+def memory_runs_cap(memory_bytes: int | None, per_run: int, devices: int = 1, accelerator: bool = False) -> int | None:
+    """How many runs fit at once in ``memory_bytes`` (a host's physical memory, or one
+    accelerator's, of which there are ``devices``), or None when the size is unknown:
+    ``(MEMORY_SHARE memory - BASE_BYTES) / per_run`` on a host, ``MEMORY_SHARE memory /
+    per_run`` per accelerator. A fixed property of the machine (not its free memory), so a
+    resume plans the same groups."""
+    if not memory_bytes:
+        return None
+    if accelerator:
+        return max(1, int(MEMORY_SHARE * memory_bytes // per_run)) * devices
+    return max(1, int((MEMORY_SHARE * memory_bytes - BASE_BYTES) // per_run))
+
+
+def machine_memory_bytes(accelerator: bool = False) -> int | None:
+    """Physical memory of this host, or (``accelerator``) of its first device
+    (``memory_stats()["bytes_limit"]``); None where the platform does not say."""
+    if accelerator:
+        import jax
+
+        try:
+            return int((jax.local_devices()[0].memory_stats() or {}).get("bytes_limit", 0)) or None
+        except Exception:  # noqa: BLE001 - a backend without memory_stats
+            return None
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
 def default_runs_at_once(n_runs: int, cores: int | None = None, processes: int = 1,
-                         accelerator: bool = False) -> int:
+                         accelerator: bool = False, memory_cap: int | None = None) -> int:
     """How many of ``n_runs`` runs a sweep trains at once when ``--max-parallel`` is not given.
 
     On accelerators, all of them (one program, the largest batch). On CPU hosts at most
     :data:`RUNS_PER_HOST_DEVICE` per host device (:data:`HOST_DEVICES_PER_CORE` per core, on
-    every process), in as few equal groups as that allows: the study's 150 runs on 2 cores
-    train at once (6 devices of 25), 300 as 2 groups of 150. A rule of the machine's shape,
-    not a timing, so that a rerun groups (and sums) the same way: the grouping changes the
-    numbers at float level (``results/reference/bench/README.md``).
+    every process). Either way at most ``memory_cap`` (:func:`memory_runs_cap`), and in as few
+    equal groups as that allows: the study's 150 runs on 2 cores train at once (6 devices of
+    25), 300 as 2 groups of 150. A rule of the machine's shape, not a timing, so that a rerun
+    groups (and sums) the same way: the grouping changes the numbers at float level
+    (``results/reference/bench/README.md``).
     """
     if accelerator:
-        return n_runs
-    cores = cores or os.cpu_count() or 1
-    cap = RUNS_PER_HOST_DEVICE * HOST_DEVICES_PER_CORE * cores * processes
+        cap = n_runs
+    else:
+        cores = cores or os.cpu_count() or 1
+        cap = RUNS_PER_HOST_DEVICE * HOST_DEVICES_PER_CORE * cores * processes
+    if memory_cap is not None:
+        cap = max(1, min(cap, memory_cap))
     groups = -(-n_runs // cap)
     return -(-n_runs // groups)
 

@@ -422,8 +422,13 @@ def plan(sweep: ResolvedSweep, mesh, max_parallel: int | None = None) -> Plan:
     (default :func:`aero_jax.sweep.parallel.default_runs_at_once`)."""
     n_runs = sweep.n_runs
     if max_parallel is None:
-        max_parallel = parallel.default_runs_at_once(n_runs, processes=jax.process_count(),
-                                                     accelerator=mesh.devices.flat[0].platform != "cpu")
+        accelerator = mesh.devices.flat[0].platform != "cpu"
+        memory_cap = parallel.memory_runs_cap(parallel.machine_memory_bytes(accelerator),
+                                              parallel.run_bytes(sweep.config.n_steps), mesh.devices.size, accelerator)
+        if memory_cap is not None and not accelerator:
+            memory_cap *= jax.process_count()  # each process has its own host memory
+        max_parallel = parallel.default_runs_at_once(n_runs, processes=jax.process_count(), accelerator=accelerator,
+                                                     memory_cap=memory_cap)
     group = parallel.padded_size(min(max_parallel, n_runs), mesh)
     n_total = sweep.config.n_iterations
     n_chunk = min(sweep.spec.chunk_iterations, n_total)

@@ -1,6 +1,6 @@
 """``python -m aero_jax.bench``: throughput of the compiled study, measured, not guessed.
 
-For each number of parallel runs (default 1, 10, 50, 150) and matmul precision (``--precision
+For each number of parallel runs (default 1, 10, 50, 150, 300, 600) and matmul precision (``--precision
 f32,bf16``, :attr:`aero_jax.learner.ppo.PPOConfig.precision`) a fresh worker process compiles
 the sweep's chunk program (``runner.make_chunk_fn``: rollouts, PPO updates and the in-graph
 evaluations, exactly what ``python -m aero_jax.sweep`` runs), times it, and reports
@@ -375,8 +375,9 @@ def _csv_list(text: str, cast, valid=None, what="value") -> list:
 def parse_args(argv=None) -> argparse.Namespace:
     """The command line (the suppressed options are the worker processes')."""
     p = argparse.ArgumentParser(prog="python -m aero_jax.bench", description=__doc__.split("\n")[0])
-    p.add_argument("--runs", default=[1, 10, 50, 150], type=lambda t: _csv_list(t, int, what="run count"),
-                   help="comma-separated parallel run counts (default 1,10,50,150)")
+    p.add_argument("--runs", default=[1, 10, 50, 150, 300, 600], type=lambda t: _csv_list(t, int, what="run count"),
+                   help="comma-separated parallel run counts (default 1,10,50,150,300,600: the study's 150 and "
+                        "the larger batches of a search)")
     p.add_argument("--precision", default=["f32"], type=lambda t: _csv_list(t, str, PRECISIONS, "precision"),
                    help="comma-separated matmul precisions of the scaling series: f32, bf16 (PPOConfig.precision)")
     p.add_argument("--levers", action="store_true", help="also time the XLA CPU settings side by side")

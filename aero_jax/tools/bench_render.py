@@ -13,6 +13,8 @@ import statistics
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from aero_jax.store import provenance
 from aero_jax.store.files import FileFormatError, atomic_save_figure, atomic_write_text, pyplot, read_json
 from aero_jax.sweep import parallel
@@ -92,7 +94,24 @@ def _scaling_lines(rows: list[dict], command: list[str]) -> list[str]:
     for r in rows:
         lines.append(f"| {r['runs']} | {r.get('precision', 'f32')} | {r.get('devices', '?')} | {r['steps_per_s']:,.0f} | "
                      f"{r['s_per_iteration']:.3f} | {r['compile_s']:.1f} | {r['peak_rss_gib']:.2f} |")
+    fit = memory_per_run(rows)
+    if fit is not None:
+        base, per_run = fit
+        lines += ["", f"Memory: the peak resident memory of the f32 rows grows by {per_run * 1024:.2f} MiB per run "
+                      f"from {base:.2f} GiB (least squares), about {1 / per_run:,.0f} runs per GiB "
+                      "(the sweep's grouping rule: `aero_jax.sweep.parallel.RUN_BYTES`)."]
     return lines
+
+
+def memory_per_run(rows: list[dict]) -> tuple[float, float] | None:
+    """``(base GiB, GiB per run)``: the least-squares line of the f32 rows' peak resident memory
+    against their run count; None with fewer than two run counts."""
+    pts = [(r["runs"], r["peak_rss_gib"]) for r in rows if r.get("precision", "f32") == "f32" and "peak_rss_gib" in r]
+    if len({n for n, _ in pts}) < 2:
+        return None
+    n, gib = (np.asarray(v, float) for v in zip(*pts))
+    slope, base = np.polyfit(n, gib, 1)
+    return float(base), float(slope)
 
 
 def _peer_lines(rows: list[dict], rejax: dict, sb3: float | None) -> list[str]:
