@@ -21,6 +21,7 @@ COMMANDS = {
     "rerender": ("aero_jax.sweep.rerender", "a finished study's tables again, from its files"),
     "upgrade": ("aero_jax.sweep.upgrade", "outputs of an older aero_jax in today's format"),
     "paper": ("aero_jax.sweep.paper", "the paper's Table 2 beside ours"),
+    "robustness-map": ("aero_jax.sweep.robustness_map", "a study's final policies on a grid of plants"),
     "export": ("aero_jax.export.cli", "a trained policy as ONNX, C99 or npz"),
     "tune": ("aero_jax.tune.cli", "a hyperparameter search, each batch of trials x seeds one program"),
     "hardware": ("aero_jax.hardware.cli", "check, evaluate, train or excite the Aero 2 (or its twin)"),
