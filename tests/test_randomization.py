@@ -214,6 +214,9 @@ def test_robustness_map_matches_the_sweeps_own_evaluation_and_a_direct_one(mixed
     assert all(f"| {a} |" in table for a in "ac")
     for name in ("map.png", "a.png", "c.png", "table.csv", "manifest.json"):
         assert (out / name).stat().st_size > 0
+    (out / "table.md").unlink()
+    assert robustness_map.main([str(out), "--rerender"]) == 0  # from the map's own files
+    assert (out / "table.md").read_text() == table
 
 
 def _mean(params, obs):

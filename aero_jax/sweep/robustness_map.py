@@ -16,8 +16,9 @@ Writes to ``DIR/robustness_map/`` (or ``--out``): ``robustness_map.npz`` (every 
 ``ARM.png`` per arm (the median deviation over seeds per plant on the profile and on the random
 profiles, and the fraction of seeds under 4 deg, with the nominal plant and the arm's training
 ranges marked), ``table.md`` and ``table.csv`` (per arm: the nominal figures, the median and the
-worst case over the grid) and ``manifest.json``. Exit status 2 with one line for a bad grid or a
-directory that is not a finished study.
+worst case over the grid) and ``manifest.json``; ``robustness_map MAPDIR --rerender`` writes the
+tables and figures again from those files. Exit status 2 with one line for a bad grid or a directory that
+is not a finished study.
 """
 
 from __future__ import annotations
@@ -213,9 +214,18 @@ def main(argv=None) -> int:
                    help="seeded random 80 s profiles per plant (the study's generalization set)")
     p.add_argument("--arms", help="comma-separated subset of the study's arms")
     p.add_argument("--out", type=Path, help=f"output directory (default STUDY/{DEFAULT_SUBDIR})")
+    p.add_argument("--rerender", action="store_true",
+                   help="STUDY is a map's directory: write its tables and figures again from its files")
     args = p.parse_args(argv)
     from aero_jax.sweep import robustness_render as render
 
+    if args.rerender:
+        try:
+            render.write_views(render.load(args.study), args.study)
+        except ValueError as err:
+            print(f"error: {' '.join(str(err).split())}", file=sys.stderr)
+            return 2
+        return 0
     try:
         if not (args.study / "manifest.json").is_file():
             raise ConfigError(f"{args.study}: no manifest.json: not a finished study (its manifest is written last)")

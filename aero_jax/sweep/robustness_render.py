@@ -85,21 +85,19 @@ def arrays(result) -> dict:
 
 def _panels(result, i: int):
     """The three per-plant statistics of arm ``i``: (title, array, kind)."""
-    return (("median deviation, 80 s profile (°)", np.median(result.deviation[i], axis=0), "deg"),
-            ("median deviation, random profiles (°)", np.median(result.random_deviation[i], axis=0), "deg"),
+    return (("median deviation over seeds, 80 s profile (°)", np.median(result.deviation[i], axis=0), "deg"),
+            ("the same on the random profiles (°)", np.median(result.random_deviation[i], axis=0), "deg"),
             (f"fraction of seeds < {THRESHOLD_DEG:g}°", np.mean(result.deviation[i] < THRESHOLD_DEG, axis=0), "frac"))
 
 
 def plot_map(result, path, arms: list[int] | None = None) -> None:
     """Heatmaps (two axes) or curves (one axis) of the arms ``arms`` (all by default), a row each."""
     plt = files.pyplot()
-    from matplotlib.colors import LogNorm
     from matplotlib.patches import Rectangle
 
     arms = list(range(len(result.arms))) if arms is None else arms
     two = len(result.axes) == 2
     fig, axs = plt.subplots(len(arms), 3, figsize=(14, 3.6 * len(arms)), squeeze=False)
-    norm = LogNorm(vmin=0.5, vmax=60.0)
     for row, i in enumerate(arms):
         for col, (title, data, kind) in enumerate(_panels(result, i)):
             ax = axs[row, col]
@@ -107,15 +105,16 @@ def plot_map(result, path, arms: list[int] | None = None) -> None:
             if two:
                 y = result.axes[0]
                 extent = _extent(x.values) + _extent(y.values)
-                im = ax.imshow(data, origin="lower", aspect="auto", extent=extent, cmap="viridis_r" if kind == "deg"
-                               else "RdYlGn", norm=norm if kind == "deg" else None,
-                               vmin=None if kind == "deg" else 0.0, vmax=None if kind == "deg" else 1.0)
-                cb = fig.colorbar(im, ax=ax)
-                if kind == "deg":
-                    ticks = [t for t in (0.5, 1, 2, 4, 8, 16, 32, 60)]
-                    cb.set_ticks(ticks)
-                    cb.set_ticklabels([f"{t:g}" for t in ticks])
-                ax.set_ylabel(y.label)
+                # Deviations on a linear 0-2x threshold scale (darker is worse, beyond saturates),
+                # with the 4 deg contour: the question is which plants a policy still holds.
+                deg = kind == "deg"
+                im = ax.imshow(data, origin="lower", aspect="auto", extent=extent,
+                               cmap="magma_r" if deg else "RdYlGn", vmin=0.0,
+                               vmax=2 * THRESHOLD_DEG if deg else 1.0)
+                fig.colorbar(im, ax=ax, extend="max" if deg else "neither")
+                if deg and np.nanmin(data) < THRESHOLD_DEG < np.nanmax(data) and min(data.shape) > 1:
+                    ax.contour(x.values, y.values, data, levels=[THRESHOLD_DEG], colors="white", linewidths=1.2)
+                ax.set_ylabel(f"{result.arms[i]}\n{y.label}" if col == 0 else y.label, fontsize=8 if col == 0 else None)
                 ax.plot(*result.nominal_point[i][::-1], marker="+", color="red", markersize=12, mew=2)
                 box = result.ranges.get(result.arms[i], {})
                 if y.field in box or x.field in box:
@@ -131,9 +130,9 @@ def plot_map(result, path, arms: list[int] | None = None) -> None:
                 if x.field in result.ranges.get(result.arms[i], {}):
                     ax.axvspan(*result.ranges[result.arms[i]][x.field], color="red", alpha=0.1)
             ax.set_xlabel(x.label)
-            ax.set_title(f"{result.arms[i]}: {title}", fontsize=9)
-    fig.suptitle("Final policies on plants they were not trained on (+: nominal plant; dashed: training ranges)",
-                 fontsize=10)
+            ax.set_title(title, fontsize=9)
+    fig.suptitle("Final policies on plants they were not trained on (+: nominal plant; red dashes: training "
+                 f"ranges; white: {THRESHOLD_DEG:g}° contour)", fontsize=10)
     fig.tight_layout()
     files.atomic_save_figure(fig, path)
     plt.close(fig)
@@ -150,15 +149,40 @@ def _span(box: dict, axis, nominal: float) -> tuple[float, float]:
     return tuple(box[axis.field]) if axis.field in box else (nominal, nominal)
 
 
-def write(result, out: Path, study: Path, argv: list[str], record: dict) -> None:
-    """``robustness_map.npz``, ``table.md``, ``table.csv``, ``map.png``, ``ARM.png`` and
-    ``manifest.json`` (last) under ``out``, each written atomically."""
-    files.atomic_savez(out / "robustness_map.npz", **arrays(result))
+def write_views(result, out: Path) -> None:
+    """``table.md``, ``table.csv``, ``map.png`` and ``ARM.png`` under ``out`` (atomic)."""
     files.atomic_write_text(out / "table.md", table_markdown(result))
     files.atomic_write_text(out / "table.csv", table_csv(result))
     plot_map(result, out / "map.png")
     for i, arm in enumerate(result.arms):
         plot_map(result, out / f"{_file_name(arm)}.png", arms=[i])
+
+
+def load(out: Path):
+    """The :class:`~aero_jax.sweep.robustness_map.MapResult` a map directory holds (its npz and
+    manifest), for :func:`write_views` again; ``ValueError`` naming the file if unreadable."""
+    from aero_jax.sweep.robustness_map import Axis, MapResult
+
+    try:
+        manifest = files.read_json(out / "manifest.json", "the map's manifest")
+        with np.load(out / "robustness_map.npz") as z:
+            a = {k: z[k] for k in z.files}
+        axes = [Axis(str(f), a[f"axis{k}_values"], bool(fac)) for k, (f, fac) in enumerate(zip(a["fields"], a["factor"]))]
+        return MapResult(arms=[str(x) for x in a["arms"]], seeds=len(a["seeds"]), axes=axes, deviation=a["deviation"],
+                         voltage=a["voltage"], crashed=a["crashed"], random_deviation=a["random_deviation"],
+                         nominal_deviation=a["nominal_deviation"], nominal_voltage=a["nominal_voltage"],
+                         nominal_random_deviation=a["nominal_random_deviation"],
+                         ranges=manifest["training_ranges"], nominal_point=a["nominal_point"],
+                         wall_s=float(manifest["wall_s"]))
+    except (OSError, KeyError, TypeError, files.FileFormatError) as err:
+        raise ValueError(f"{out}: not a robustness map ({type(err).__name__}: {err})") from None
+
+
+def write(result, out: Path, study: Path, argv: list[str], record: dict) -> None:
+    """``robustness_map.npz``, the views (:func:`write_views`) and ``manifest.json`` (last)
+    under ``out``, each written atomically."""
+    files.atomic_savez(out / "robustness_map.npz", **arrays(result))
+    write_views(result, out)
     files.atomic_write_json(out / "manifest.json", {
         "command": "python -m aero_jax.sweep.robustness_map " + " ".join(argv),
         "study": str(study), "arms": result.arms, "seeds": result.seeds,
