@@ -61,11 +61,12 @@ measured to cost no more per run than smaller ones (``results/reference/bench/RE
 
 
 RUN_BYTES = 3 * 2**20
-"""Memory one run adds to a training process at SB3's ``n_steps`` (2,048) [bytes]: the
-benchmark's peak resident memory grows by about 2.9 MiB per run from 1 to 600 runs
-(``results/reference/bench/README.md``, "Memory per run"), rounded up. Scaled by ``n_steps``."""
+"""Memory one run adds to a training process at SB3's shapes (``n_steps`` 2,048) [bytes]: the
+benchmark's peak resident memory grows by 2.0 MiB per run from 1 to 600 runs at once
+(``results/reference/bench_scale/README.md``), planned with half as much again. Scaled by
+``n_steps``."""
 BASE_BYTES = 2**30
-"""A training process before its runs (0.75 GiB measured at one run), rounded up [bytes]."""
+"""A training process before its runs (0.84-0.87 GiB measured), rounded up [bytes]."""
 MEMORY_SHARE = 0.5
 """The share of the machine's memory (an accelerator's, on one) a sweep plans its runs into."""
 
