@@ -15,7 +15,7 @@ overrides, ``NAME_deg`` for angles). The gymnax params pytree *is* aero_jax's
 :class:`~aero_jax.env.EnvParams`, so formulations stack (:func:`aero_jax.env.stack`) and vmap
 as data through one compiled step, as they do in aero_jax's own trainer.
 
-This is not a second implementation: :meth:`Aero2Pitch.step` draws ``NOISE_DIM`` uniforms from
+This is not a second implementation: :meth:`Aero2Pitch.step` draws ``env.noise_dim(params)`` uniforms from
 its key and calls :func:`aero_jax.env.step_with_noise`, exactly as :func:`aero_jax.env.step`
 does, so on the same key it returns the same observation, state, reward, termination and
 truncation (the plant, formulation, target signal and horizon are aero_jax's). gymnax's own
@@ -173,7 +173,7 @@ class Aero2PitchParams(EnvParams):
     @classmethod
     def of(cls, params: EnvParams) -> "Aero2PitchParams":
         """``params`` (an ``EnvParams``) as :class:`Aero2PitchParams`: the same leaves."""
-        return cls(formulation=params.formulation, plant=params.plant)
+        return cls(formulation=params.formulation, plant=params.plant, randomization=params.randomization)
 
 
 class Aero2Pitch(_Base):
@@ -220,7 +220,7 @@ class Aero2Pitch(_Base):
         """One 0.1 s step with automatic reset: :func:`aero_jax.env.step` on the same key.
 
         Args:
-            key: PRNG key; ``NOISE_DIM`` uniforms are drawn from it (target redraw, new target,
+            key: PRNG key; ``env.noise_dim(params)`` uniforms are drawn from it (target redraw, new target,
                 reset pitch, reset target), as in :func:`aero_jax.env.step`.
             state: :class:`EnvState`.
             action: shape ``(1,)`` (gymnax trainers) or ``()``, in the formulation's action
@@ -233,7 +233,7 @@ class Aero2Pitch(_Base):
             state are already those of the next episode (module docstring for ``info``).
         """
         params = self.default_params if params is None else params
-        noise = jax.random.uniform(key, (env_lib.NOISE_DIM,))
+        noise = env_lib.draw_noise(key, params)
         obs, state, reward, terminated, truncated, info = env_lib.step_with_noise(
             noise, state, _scalar_action(action), params)
         info = {**info, "terminated": terminated, "truncated": truncated}
@@ -255,7 +255,7 @@ class Aero2Pitch(_Base):
         ``(obs, state, reward, terminated, info)`` (gymnax >= 1.0 takes truncation from
         :meth:`is_truncated`).
         """
-        noise = jax.random.uniform(key, (env_lib.NOISE_DIM,))
+        noise = env_lib.draw_noise(key, params)
         obs, state, reward, terminated, truncated, info = env_lib.step_no_reset(
             noise, state, _scalar_action(action), params)
         info = {**info, "terminated": terminated, "truncated": truncated}

@@ -270,3 +270,22 @@ def test_randomize_from_gives_every_arm_the_identifications_ranges(tmp_path, swe
             {"low": 0.75, "high": 0.85, "log": False}, rel=1e-6)
         assert float(p.plant.thrust_scale) == 1.0  # the ranges, not the nominal: evaluated as declared
     assert resolved.hash_parts["arms"]["a"]["randomize_from"] == {"file": "ident.toml", "k": 2.5}
+
+
+def test_the_gymnax_and_gymnasium_adapters_carry_the_ranges():
+    """Both adapters draw the episode's plant as the functional environment does."""
+    from aero_jax import gym as aero_gym
+    from aero_jax import gymnax as aero_gymnax
+
+    g_env, g_params = aero_gymnax.make("new_setting", randomize=RANGES)
+    key = jax.random.PRNGKey(4)
+    _, state = g_env.reset(key, g_params)
+    _, want = env.reset(key, env.make_params("new_setting", randomize=RANGES))
+    assert float(state.plant_params.thrust_scale) == float(want.plant_params.thrust_scale)
+    _, state, _, _, info = g_env.step(jax.random.PRNGKey(5), state, jnp.zeros((1,)), g_params)[:5]
+    assert "plant" in info
+
+    e = aero_gym.Aero2PitchEnv("new_setting", randomize=RANGES)
+    e.reset(seed=0)
+    assert 0.7 <= float(e.state.plant_params.thrust_scale) < 1.3
+    e.step(np.zeros(1, np.float32))
