@@ -89,10 +89,11 @@ def test_each_episode_runs_on_its_drawn_plant():
     fixed_state = state.replace(plant_params=None)
     actions = jnp.asarray(np.sin(np.arange(30) / 3.0), jnp.float32)
     thetas, plants = [], []
+    step = jax.jit(env.step_with_noise)
     for t, a in enumerate(actions):
         noise = jax.random.uniform(jax.random.PRNGKey(100 + t), (env.noise_dim(p),))
-        _, state, _, _, _, info = env.step_with_noise(noise, state, a, p)
-        _, fixed_state, _, _, _, finfo = env.step_with_noise(noise[:env.NOISE_DIM], fixed_state, a, fixed)
+        _, state, _, _, _, info = step(noise, state, a, p)
+        _, fixed_state, _, _, _, finfo = step(noise[:env.NOISE_DIM], fixed_state, a, fixed)
         thetas.append((float(info["theta"]), float(finfo["theta"])))
         plants.append(float(info["plant"].thrust_scale))
     got, want = np.asarray(thetas).T
