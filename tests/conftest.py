@@ -1,4 +1,5 @@
-"""Session-wide test setup: one persistent XLA compilation cache for this test session.
+"""Session-wide test setup: one persistent XLA compilation cache for this test session, and
+Python's own SIGINT handler.
 
 Many tests compile the same small programs again: every launch of ``python -m aero_jax.sweep``
 in a subprocess (a stop and its resume, each of several processes) and in-process runs of the
@@ -14,12 +15,20 @@ from __future__ import annotations
 import atexit
 import os
 import shutil
+import signal
 import tempfile
 
 if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     _CACHE = tempfile.mkdtemp(prefix="aero_jax_test_xla_cache_")
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE
     atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
+
+# A shell that starts pytest in the background without job control (``cmd &`` in a script)
+# starts it with SIGINT ignored, and Python then keeps SIG_IGN instead of installing its
+# KeyboardInterrupt handler. The Ctrl-C tests (test_hardware_stop, test_hardware_cli) test the
+# commands under a terminal's Ctrl-C, so the session starts from Python's own handler.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 # ---- sweep fixtures --------------------------------------------------------------------------
