@@ -36,7 +36,6 @@ from aero_jax.store.checkpointer import (CHECKSUMS, MANIFEST_KEY, CheckpointErro
 from aero_jax.store.files import atomic_write_json, fsync_dir
 from aero_jax.task import env as env_lib
 from aero_jax.task import evaluation
-from aero_jax.task.randomization import resolve as resolve_ranges
 
 POLICIES_DIR = "policies"
 POLICIES_INDEX = "policies.json"
@@ -308,11 +307,8 @@ def arm_train_params(index: dict, arm: str, where) -> Any:
     """The training :class:`aero_jax.env.EnvParams` of ``arm`` rebuilt from a policy index
     (its preset, overrides and plant ranges)."""
     spec = index["specs"][arm]
-    params = env_lib.make_params(spec["preset"], where=str(where), **spec.get("overrides", {}))
-    if spec.get("randomize"):
-        params = params.replace(randomization=resolve_ranges(spec["randomize"], params.plant,
-                                                             f"{where}: specs.{arm}.randomize"))
-    return params
+    return env_lib.make_params(spec["preset"], where=f"{where}: specs.{arm}", randomize=spec.get("randomize"),
+                               **spec.get("overrides", {}))
 
 
 def _restore_checked(path: Path, index: dict):
