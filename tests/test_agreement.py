@@ -1,4 +1,4 @@
-"""``python -m aero_jax.sweep.agreement``: the paper's Table 2 arrows against a study's, by hand."""
+"""``python -m aero_jax.analysis.agreement``: the paper's Table 2 arrows against a study's, by hand."""
 
 import csv
 import math
@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from aero_jax.sweep import agreement
+from aero_jax.analysis import agreement
 from aero_jax.sweep.report import EXTRA_COLUMNS, TABLE_COLUMNS, steps_z, z_score
 from aero_jax.task.paper import TABLE2, TABLE2_ARROWS
 

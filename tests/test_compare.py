@@ -1,11 +1,11 @@
-"""``python -m aero_jax.sweep.compare``: z per arm and metric between two runs, hand-worked."""
+"""``python -m aero_jax.analysis.compare``: z per arm and metric between two runs, hand-worked."""
 
 import math
 
 import pytest
 
 from aero_jax.config import ConfigError
-from aero_jax.sweep import compare
+from aero_jax.analysis import compare
 
 HEADER = ("arm,reference,seeds,steps_to_4_mean,steps_to_4_std,success_rate,deviation_mean,deviation_std,"
           "voltage_mean,voltage_std,z_steps,z_deviation,z_voltage,generalization_mean,generalization_std\n")

@@ -121,7 +121,7 @@ def test_a_study_killed_between_checkpoint_and_log_resumes_to_the_same_logs(tmp_
 
 
 def test_peek_draws_the_evaluations_so_far_from_the_log(tmp_path, capsys):
-    from aero_jax.sweep import peek
+    from aero_jax.analysis import peek
 
     m = _metrics(n_runs=4, n_it=4, seed=2)  # evaluations at iterations 1 and 3
     log = LiveLog(tmp_path, ["a", "b"], seeds=2, n_steps=100)

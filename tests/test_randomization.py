@@ -192,7 +192,7 @@ def test_fixed_arms_compute_as_without_randomised_neighbours(mixed_sweep, tiny_s
 
 def test_robustness_map_matches_the_sweeps_own_evaluation_and_a_direct_one(mixed_sweep):
     from aero_jax.learner.policy_files import load_policy
-    from aero_jax.sweep import robustness_map
+    from aero_jax.analysis import robustness_map
 
     rc = robustness_map.main([str(mixed_sweep), "--grid", "thrust_scale=0.6:1.0:2", "--grid", "Dp*=1:2:2",
                               "--random-profiles", "2"])
@@ -234,7 +234,7 @@ def _mean(params, obs):
     ("dead_zone=-1:2:4", "--grid dead_zone (arm a): dead_zone = -1.0 is outside its valid range"),
 ])
 def test_robustness_map_refuses_a_bad_grid_in_one_line(mixed_sweep, capsys, grid, message):
-    from aero_jax.sweep import robustness_map
+    from aero_jax.analysis import robustness_map
 
     assert robustness_map.main([str(mixed_sweep), "--grid", grid, "--out", str(mixed_sweep / "bad")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
@@ -243,7 +243,7 @@ def test_robustness_map_refuses_a_bad_grid_in_one_line(mixed_sweep, capsys, grid
 
 
 def test_robustness_map_refuses_an_unfinished_study(tmp_path, capsys):
-    from aero_jax.sweep import robustness_map
+    from aero_jax.analysis import robustness_map
 
     assert robustness_map.main([str(tmp_path)]) == 2
     assert "no manifest.json: not a finished study" in capsys.readouterr().err

@@ -1,4 +1,4 @@
-"""``python -m aero_jax.sweep.rerender``: a finished sweep's tables from its metrics.npz and
+"""``python -m aero_jax.analysis.rerender``: a finished sweep's tables from its metrics.npz and
 manifest.json. A run's tables (from its in-memory result) and the rerendered ones (from the
 files) must agree byte for byte; hand-made metrics give hand-computed cells; stale or missing
 tables are named by --check and rewritten; bad directories are one-line errors."""
@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from aero_jax.config import ConfigError
-from aero_jax.sweep import rerender
+from aero_jax.analysis import rerender
 
 TABLES = ("table.csv", "table.md", "table.tex")
 REPO = Path(__file__).resolve().parents[1]
@@ -47,7 +47,7 @@ def test_stale_and_missing_tables_are_named_then_rewritten(finished, tmp_path, c
 
 
 def test_a_manifest_without_reference_rows_is_refused_until_upgraded(finished):
-    from aero_jax.sweep import upgrade
+    from aero_jax.analysis import upgrade
 
     out, written = finished
     raw = (out / "manifest.json").read_bytes()  # the session's run: put back as it was
@@ -55,7 +55,7 @@ def test_a_manifest_without_reference_rows_is_refused_until_upgraded(finished):
     old = {k: v for k, v in manifest.items() if k != "reference_rows"}  # as manifests before it recorded them
     (out / "manifest.json").write_text(json.dumps(old))
     try:
-        with pytest.raises(ConfigError, match="python -m aero_jax.sweep.upgrade"):
+        with pytest.raises(ConfigError, match="python -m aero_jax.analysis.upgrade"):
             rerender.rerender(out)
         assert upgrade.upgrade(out) == ["manifest.json"]  # the rows come back from table.csv
         (out / "table.md").write_text("stale")
@@ -117,7 +117,7 @@ def test_a_directory_that_is_not_a_finished_sweep_is_one_line_and_the_others_are
 
 
 def test_the_committed_studies_tables_are_what_this_code_writes():
-    # After a change to the report, rerun `python -m aero_jax.sweep.rerender` on these.
+    # After a change to the report, rerun `python -m aero_jax.analysis.rerender` on these.
     dirs = sorted(p.parent for p in (REPO / "results").rglob("metrics.npz") if (p.parent / "manifest.json").is_file())
     if not dirs:
         pytest.skip("no committed results in this tree (an installed wheel)")

@@ -14,10 +14,10 @@ from aero_jax.config import ConfigError
 from aero_jax.learner import policy_files
 from aero_jax.store.checkpointer import CHECKSUMS, CheckpointError, Checkpointer
 from aero_jax.store.files import atomic_write_json
-from aero_jax.sweep import rerender, upgrade
+from aero_jax.analysis import rerender, upgrade
 
 REPO = Path(__file__).resolve().parent.parent
-COMMAND = "python -m aero_jax.sweep.upgrade"
+COMMAND = "python -m aero_jax.analysis.upgrade"
 
 
 def _old_policies(tmp_path) -> dict:

@@ -40,7 +40,7 @@ CHECKSUMS_FORMAT = "aero_jax-checksums-1"
 MANIFEST_KEY = "checksums_sha256"  # in latest.json / policies.json: sha256 of the manifest
 _SELF_KEY = "pointer_sha256"       # in latest.json: sha256 of its other fields
 _STEP_RE = re.compile(r"^step_(\d+)$")
-UPGRADE_COMMAND = "python -m aero_jax.sweep.upgrade"
+UPGRADE_COMMAND = "python -m aero_jax.analysis.upgrade"
 FALLBACK_HINT = "resume with --resume --fallback (restore(..., fallback=True))"
 """How the commands let a user resume from an older intact step, named in the refusals."""
 """Rewrites files of older aero_jax versions (no checksums) in today's format."""

@@ -1,7 +1,6 @@
-"""The study: a TOML sweep resolved once (:mod:`.spec`), every arm x seed trained in one compiled
-program in resumable, checkpointed chunks (:mod:`.runner`, :mod:`.parallel`), its live logs
-(:mod:`.live_log`), outputs (:mod:`.outputs`) and tables (:mod:`.report`), driven by
-``python -m aero_jax.sweep`` (:mod:`.cli`); around a study: :mod:`.peek` (the evaluations so far),
-:mod:`.compare` (two runs side by side), :mod:`.agreement` (the paper's Table 2 pattern against
-ours), :mod:`.rerender` (the tables again from the files), :mod:`.upgrade` (older outputs in
-today's format), :mod:`.paper` (the paper's Table 2 beside ours)."""
+"""The engine that runs a study: a TOML sweep resolved once (:mod:`.spec`), every arm x seed
+trained in one compiled program in resumable, checkpointed chunks (:mod:`.runner`,
+:mod:`.parallel`), the output lock (:mod:`.lock`), its live logs (:mod:`.live_log`), outputs
+(:mod:`.outputs`) and tables (:mod:`.report`), driven by ``python -m aero_jax.sweep``
+(:mod:`.cli`). The readers of a finished study live in :mod:`aero_jax.analysis`; their old paths
+here (``aero_jax.sweep.peek`` and the rest) are shims for one release (:mod:`._moved`)."""

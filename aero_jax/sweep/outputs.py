@@ -3,7 +3,7 @@
 ``policies/`` and ``policies.json`` (every run's final policy), ``metrics.npz`` (training
 curves, evaluations, final metrics), ``table.csv|md|tex`` (Table 2's layout), ``curves.png``
 (Fig. 2), ``eval_trace.png`` (Fig. 3), ``manifest.json`` (what was run, where, how long).
-:func:`write_tables` is shared with :mod:`aero_jax.sweep.rerender`, which rewrites the tables
+:func:`write_tables` is shared with :mod:`aero_jax.analysis.rerender`, which rewrites the tables
 of a finished study from its files.
 """
 

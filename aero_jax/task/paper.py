@@ -42,5 +42,5 @@ voltage, the row against its reference (the ``baseline+...`` rows against Baseli
 ``new_setting...`` rows against New setting). The four Baseline rows' steps are "n/a" with an up
 arrow in the paper: Baseline never reached 4 deg, they did. The paper's printed z values
 follow from :data:`TABLE2`'s means and stds (e.g. New setting without normalization, steps:
-(595000 - 40000) / sqrt(123119^2 + 11832^2) = 4.49); ``python -m aero_jax.sweep.agreement``
+(595000 - 40000) / sqrt(123119^2 + 11832^2) = 4.49); ``python -m aero_jax.analysis.agreement``
 compares a study's pattern with this one."""

@@ -3,7 +3,7 @@ of :mod:`aero_jax.tools.bench`, and ``--rerender`` (the same files again from a 
 ``bench.json``, by the current report code).
 
 ``bench.json`` keys the lever measurements by their descriptions (the report's rows, the form
-every saved ``bench.json`` has); in memory they are keyed by :data:`bench.LEVERS`' ids.
+every saved ``bench.json`` has); in memory they are keyed by :data:`bench_levers.LEVERS`' ids.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import numpy as np
 from aero_jax.store import provenance
 from aero_jax.store.files import FileFormatError, atomic_save_figure, atomic_write_text, pyplot, read_json
 from aero_jax.sweep import parallel
-from aero_jax.tools.bench import CORES, GROUPINGS, LEVERS, PRECISIONS, STUDY_ITERATIONS, STUDY_RUNS
+from aero_jax.tools.bench_levers import CORES, GROUPINGS, LEVERS, PRECISIONS, STUDY_ITERATIONS, STUDY_RUNS
 
 KERNEL_ORDER = ["runs", "permutation_jax_ms", "permutation_aero_jax_ms", "hidden_layer_grad_autodiff_us",
                 "hidden_layer_grad_custom_vjp_us", "hidden_layer_grad_bf16_us",
@@ -53,7 +53,7 @@ def write_report(rows: list[dict], levers: dict, sb3: float | None, out: Path, p
                  kernels: dict | None = None, rejax: dict | None = None, studies: list[dict] | None = None,
                  grouping: dict | None = None, command: list[str] | None = None) -> str:
     """``bench.md``, ``bench.json`` and ``scaling.png`` in ``out``; returns the markdown.
-    ``levers`` maps a :data:`~aero_jax.tools.bench.LEVERS` id (or any other name, shown as it is)
+    ``levers`` maps a :data:`~aero_jax.tools.bench_levers.LEVERS` id (or any other name, shown as it is)
     to its row, ``parts`` a precision to :func:`bench_parts.component_times`, ``rejax`` a run
     count to :func:`bench.rejax_worker`'s row; ``studies`` are :func:`bench.measured_study`'s
     dicts, ``grouping`` is :func:`bench.measure_grouping`'s; ``command`` the benchmark's

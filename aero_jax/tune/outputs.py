@@ -12,6 +12,7 @@ import numpy as np
 
 from aero_jax.learner.ppo import PPOConfig
 from aero_jax.store import files
+from aero_jax.tune import batches
 from aero_jax.tune.spec import OBJECTIVES, TuneSpec, arm_name, toml_key, toml_value
 
 TRIALS_CSV = "trials.csv"
@@ -27,13 +28,11 @@ def fmt(v) -> str:
 def rows(spec: TuneSpec, out: Path, study) -> list[dict]:
     """One row per recorded trial: number, batch, program, state, objective (what Optuna was
     told), the objective per seed, the mean of every objective and the success rate, the params."""
-    from aero_jax.tune import search
-
     trials = {t.number: t for t in study.get_trials(deepcopy=False)}
     table = []
-    for record in search.batch_records(out):
-        bdir = search.batch_dir(out, record["batch"])
-        values = search.batch_values(spec, bdir, record)
+    for record in batches.batch_records(out):
+        bdir = batches.batch_dir(out, record["batch"])
+        values = batches.batch_values(spec, bdir, record)
         for e in record["trials"]:
             t, v = trials.get(e["number"]), values.get(e["number"])
             row = {"number": e["number"], "batch": record["batch"], "program": e["program"],
@@ -165,9 +164,7 @@ def write_tables(spec: TuneSpec, out: Path, study) -> list[dict]:
 def write_plots(study, out: Path, target_name: str = "Objective Value") -> list[str]:
     """Optuna's optimization history, parameter importances and parallel coordinates (its
     matplotlib versions); a note for each that Optuna could not draw (too few trials)."""
-    from aero_jax.tune.search import _optuna
-
-    optuna = _optuna()
+    optuna = batches._optuna()
     plt = files.pyplot()  # the Agg backend, before Optuna imports pyplot
     from optuna.visualization import matplotlib as vis
 

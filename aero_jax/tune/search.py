@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import json
 import sys
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -36,25 +35,13 @@ from aero_jax.sweep import runner
 from aero_jax.sweep import spec as sweep_spec
 from aero_jax.tune import objective
 from aero_jax.tune import outputs as tune_outputs
+from aero_jax.tune.batches import (  # noqa: F401 (search's public names)
+    DB_FILE, TRIALS_FILE, _optuna, batch_dir, batch_records, batch_values, read_batch)
 from aero_jax.tune.spec import TuneSpec, arm_name, differences, toml_key, toml_value
 
 STUDY_NAME = "aero_jax.tune"
-DB_FILE = "optuna.db"
 RECORD_FILE = "search.json"
-TRIALS_FILE = "trials.json"
 LOCK_FILE = ".lock"
-
-
-def batch_dir(out: Path, b: int) -> Path:
-    return Path(out) / f"batch_{b:03d}"
-
-
-def _optuna():
-    import optuna
-
-    optuna.logging.set_verbosity(optuna.logging.WARNING)
-    warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
-    return optuna
 
 
 def sampler_for(spec: TuneSpec, batch: int):
@@ -75,21 +62,6 @@ def storage(out: Path):
 def load_study(out: Path, sampler=None, store=None):
     optuna = _optuna()
     return optuna.load_study(study_name=STUDY_NAME, storage=store or storage(out), sampler=sampler)
-
-
-def read_batch(bdir: Path) -> dict | None:
-    path = Path(bdir) / TRIALS_FILE
-    return files.read_json(path, "a batch's trial record") if path.is_file() else None
-
-
-def batch_records(out: Path) -> list[dict]:
-    """Every batch's ``trials.json``, in order."""
-    records = []
-    for bdir in sorted(Path(out).glob("batch_[0-9][0-9][0-9]")):
-        record = read_batch(bdir)
-        if record is not None:
-            records.append(record)
-    return records
 
 
 # --------------------------------------------------------------------------------------
@@ -238,21 +210,6 @@ def train_program(bdir: Path, program: dict, stop: int | None, max_parallel: int
     sweep_outputs.write_outputs(result, out)
     ckpt.prune_to_latest()
     return True, None if stop is None else stop - (len(result.chunk_s) - before)
-
-
-def batch_values(spec: TuneSpec, bdir: Path, record: dict) -> dict[int, dict[str, np.ndarray]]:
-    """``{trial number: {objective: [seeds]}}`` from the batch's finished programs."""
-    values = {}
-    for program in record["programs"]:
-        out = bdir / program["name"]
-        if not (out / sweep_outputs.MANIFEST).is_file():
-            continue
-        arms, vals = objective.run_values(out)
-        for e in record["trials"]:
-            if e["program"] == program["name"]:
-                i = arms.index(e["arm"])
-                values[e["number"]] = {k: v[i] for k, v in vals.items()}
-    return values
 
 
 def tell_batch(spec: TuneSpec, study, bdir: Path, record: dict) -> None:
