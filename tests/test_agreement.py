@@ -79,7 +79,8 @@ def test_the_papers_own_means_agree_in_all_27_cells(tmp_path, capsys):
     assert all(cells(path)[arm, "steps"] == ("up", "up") for arm, ref in agreement.ROWS if ref == "baseline")
     assert agreement.main([str(path)]) == 0
     out = capsys.readouterr().out
-    assert "agree in 27 of 27 cells (steps to 4° 9 of 9, deviation 9 of 9, voltage 9 of 9)." in out
+    assert "agree in 27 of 27 cells (steps to 4° 9 of 9, deviation 9 of 9, voltage 9 of 9), under the paper's rule" in out
+    assert "The same table: 27 of 27 under the strict rule" in out and "no resampling" in out
     assert out.count("| yes |") == 27 and "| no |" not in out
     assert "| baseline+norm | steps to 4° | ↑ better | ↑ better | n/a (100% vs 0% reached 4°) | yes |" in out
 
@@ -99,7 +100,7 @@ def test_a_flipped_cell_is_counted_and_named(tmp_path, capsys):
     assert agreement.main([str(tmp_path), "--out", str(out_md)]) == 2  # tmp_path has no table.csv
     assert agreement.main([str(path), "--out", str(out_md)]) == 0
     out = capsys.readouterr().out
-    assert "agree in 25 of 27 cells (steps to 4° 9 of 9, deviation 8 of 9, voltage 8 of 9)." in out
+    assert "agree in 25 of 27 cells (steps to 4° 9 of 9, deviation 8 of 9, voltage 8 of 9), under the paper's rule" in out
     assert "| new_setting-random_initial_pitch | deviation | ∼ neither | ↓ worse | +1.14 | no |" in out
     assert "| baseline+norm | voltage | ↓ worse | ∼ neither | +0.00 | no |" in out
     assert out_md.read_text() in out
@@ -107,21 +108,40 @@ def test_a_flipped_cell_is_counted_and_named(tmp_path, capsys):
 
 def test_na_steps_cells(tmp_path):
     rows = paper_rows()
-    # Baseline reaching 4 deg once (as under the 1 V dead band): its one run has no spread, so
-    # no z of steps against it; both sides reached 4 deg: neither (the paper, at 0%: better).
+    # Baseline reaching 4 deg once (as under the 1 V dead band), 930000 +- 0. The paper's rule
+    # takes z from the single run: each Baseline row against it, e.g. + norm (63000 - 930000) /
+    # sqrt(22825^2 + 0) = -37.98: better, as the paper's (Baseline at 0%: "n/a", better). The
+    # strict rule has no z from one run: both sides reached 4 deg, neither. + random targets has
+    # a single success itself (940000 +- 0): both spreads 0, no z under either rule, neither;
+    # + long episodes (886667 - 930000) / 26247 = -1.65, better; + random initial pitch
+    # (872500 - 930000) / 83179 = -0.69, neither.
     rows["baseline"].update(steps_to_4_mean=930000, steps_to_4_std=0, success_rate=0.1)
     # An arm that never reaches 4 deg against a reference that does: worse (the paper: worse).
     rows["new_setting-norm"].update(steps_to_4_mean="", steps_to_4_std="", success_rate=0.0)
-    # One success against ten: no z (one run has no spread), both reached 4 deg: neither (paper too).
+    # One success (500000 +- 0) against ten at 40000 +- 11832: the paper's rule scores it,
+    # (500000 - 40000) / 11832 = 38.88, worse (the paper, with ten successes: neither).
     rows["new_setting-random_targets"].update(steps_to_4_mean=500000, steps_to_4_std=0, success_rate=0.1)
-    c = cells(write(tmp_path / "na.csv", rows))
-    z = {(arm, m): zz for arm, m, _, _, zz in agreement.agreement(tmp_path / "na.csv").cells}
+    path = write(tmp_path / "na.csv", rows)
+    c = cells(path)
+    z = {(arm, m): zz for arm, m, _, _, zz in agreement.agreement(path).cells}
+    strict = agreement.agreement(path, rule="strict")
+    cs = {(arm, m): (p, o) for arm, m, p, o, _ in strict.cells}
+    zs = {(arm, m): zz for arm, m, _, _, zz in strict.cells}
+    assert z["baseline+norm", "steps"] == pytest.approx((63000 - 930000) / 22825)
+    assert z["new_setting-random_targets", "steps"] == pytest.approx((500000 - 40000) / 11832)
     for arm, ref in agreement.ROWS:
         if ref == "baseline":
-            assert c[arm, "steps"] == ("up", "neutral") and math.isnan(z[arm, "steps"])
+            ours = "up" if arm in ("baseline+norm", "baseline+long_episodes") else "neutral"
+            assert c[arm, "steps"] == ("up", ours) and cs[arm, "steps"] == ("up", "neutral")
+            assert math.isnan(zs[arm, "steps"])
+    assert math.isnan(z["baseline+random_targets", "steps"])
     assert c["new_setting-norm", "steps"] == ("down", "down") and math.isnan(z["new_setting-norm", "steps"])
-    assert c["new_setting-random_targets", "steps"] == ("neutral", "neutral")
-    assert sum(p == o for p, o in c.values()) == 23  # the four Baseline rows' steps only
+    assert c["new_setting-random_targets", "steps"] == ("neutral", "down")
+    assert cs["new_setting-random_targets", "steps"] == ("neutral", "neutral")
+    assert z["baseline+long_episodes", "steps"] == pytest.approx((886667 - 930000) / 26247)
+    assert sum(p == o for p, o in c.values()) == 24  # + random targets, + random initial pitch, the one success
+    assert sum(p == o for p, o in cs.values()) == 23  # the four Baseline rows' steps
+    assert agreement.agreement(path).counts == {"paper": 24, "strict": 23} == strict.counts
 
     # Neither side reaching 4 deg: neither (the paper: better, for Baseline + long episodes).
     rows = paper_rows()
@@ -140,11 +160,12 @@ def test_the_rebuilt_steps_give_steps_z_of_the_row():
     assert sa.steps_stats() == pytest.approx((85000.0, 191742.0))
     assert steps_z(sb, sa) == pytest.approx(z_score(315000.0, 70035.7, 85000.0, 191742.0))
     one = agreement.Arm("c", 10, 1, (930000.0, 0.0), (1.0, 0.1), (1.0, 0.1), {}).stats()
-    assert math.isnan(steps_z(one, sa)) and one.success_rate == pytest.approx(0.1)
+    assert steps_z(one, sa) == pytest.approx(z_score(930000.0, 0.0, 85000.0, 191742.0))  # the paper's rule
+    assert math.isnan(steps_z(one, sa, min_successes=2)) and one.success_rate == pytest.approx(0.1)
 
 
-@pytest.mark.parametrize("committed, count", [(NOMINAL, 19), (DEAD_BAND_1V, 16)])
-def test_committed_studies(committed, count):
+@pytest.mark.parametrize("committed, count, strict", [(NOMINAL, 19, 19), (DEAD_BAND_1V, 19, 16)])
+def test_committed_studies(committed, count, strict):
     # By hand from the z columns of the committed tables (|z| > 1: an arrow), against
     # TABLE2_ARROWS:
     # Nominal plant (results/reference/ablations), Baseline reaches 4 deg in 10 of 10:
@@ -157,8 +178,11 @@ def test_committed_studies(committed, count):
     #   -0.34, +0.24 (yes, yes), voltage +0.29 (paper up: no); - random initial pitch -0.33,
     #   +0.71, +0.60 (yes x3); + action penalty -0.31 (yes), deviation -1.09 up (paper neither:
     #   no), voltage -1.44 up (yes): 11 of 15. Total 19 of 27.
-    # 1 V dead band: Baseline reaches 4 deg once (10%): no steps z against it, and every
-    #   Baseline row reached 4 deg too: neither, where the paper (Baseline 0%) has up: 0 of 4.
+    # 1 V dead band: Baseline reaches 4 deg once (10%). The strict rule has no steps z against
+    #   it, and every Baseline row reached 4 deg too: neither, where the paper (Baseline 0%) has
+    #   up: 0 of 4. The paper's rule takes z from the single run (930000 +- 0): every Baseline
+    #   row reached 4 deg sooner with a spread far below the difference, z << -1: up, 3 of 4
+    #   (+ long episodes at 30% has its mean at 930000 too: z 0, neither).
     #   Deviation: + norm -0.89 (paper up: no), + random targets -1.02 up (paper neither: no),
     #   + long episodes +0.01 (yes), + random initial pitch -0.16 (yes): 2 of 4. Voltage: +1.68
     #   down (yes), +1.06 down (paper neither: no), +0.00 (yes), +0.17 (yes): 3 of 4.
@@ -166,9 +190,11 @@ def test_committed_studies(committed, count):
     #   - random targets +0.47, -0.52 (yes, yes), voltage -0.48 (paper up: no); - long episodes
     #   +0.33, -0.03 (yes, yes), voltage -0.01 (paper up: no); - random initial pitch -0.14,
     #   -0.00, +0.04 (yes x3); + action penalty +0.19 (yes), deviation -1.68 up (paper
-    #   neither: no), voltage -2.25 up (yes): 11 of 15. Total 5 + 11 = 16 of 27.
-    result = agreement.agreement(committed)
-    assert result.count == count
+    #   neither: no), voltage -2.25 up (yes): 11 of 15. Total 5 + 11 = 16 of 27 (strict), 19 (paper).
+    result = agreement.agreement(committed, resamples=50)
+    assert result.count == count and result.counts == {"paper": count, "strict": strict}
+    lo, hi = result.resample_range()
+    assert 0 <= lo <= hi <= 27 and len(result.resampled) == 50
     # Our pattern from the means and stds is the one the table's own z columns give.
     table = result.table
     own = agreement.table_z_pattern(table)
@@ -178,9 +204,14 @@ def test_committed_studies(committed, count):
 
 
 def test_committed_studies_on_the_command_line(capsys):
-    assert agreement.main([str(NOMINAL), str(DEAD_BAND_1V / "table.csv")]) == 0
+    assert agreement.main([str(NOMINAL), str(DEAD_BAND_1V / "table.csv"), "--resamples", "20"]) == 0
     out = capsys.readouterr().out
-    assert "agree in 19 of 27 cells" in out and "agree in 16 of 27 cells" in out
+    assert out.count("agree in 19 of 27 cells") == 2 and "16 of 27 under the strict rule" in out
+    assert "(90 % of resamples " in out
+    assert "| baseline+random_targets | steps to 4° | ↑ better | ↑ better | -" in out
+    assert agreement.main([str(DEAD_BAND_1V), "--rule", "strict", "--resamples", "0"]) == 0
+    out = capsys.readouterr().out
+    assert "agree in 16 of 27 cells" in out and "19 of 27 under the paper's rule" in out
     assert "| baseline+norm | steps to 4° | ↑ better | ∼ neither | n/a (100% vs 10% reached 4°) | no |" in out
 
 
@@ -246,26 +277,58 @@ def _md_row(band, study):
     t = {r["arm"]: r for r in csv.DictReader(open(study / "table.csv"))}
     b, nn, ap = t["baseline"], t["new_setting-norm"], t["new_setting+action_penalty"]
     f = lambda r, k: f"{float(r[k + '_mean']):.2f} ± {float(r[k + '_std']):.2f}"
+    k = lambda r: f"{round(float(r['success_rate']) * int(r['seeds']))} of {r['seeds']}"
     steps = f"{float(nn['steps_to_4_mean']):,.0f} ± {float(nn['steps_to_4_std']):,.0f}"
-    return (f"| {band} | `{study / 'table.csv'}` | {{n}} | {float(b['success_rate']):.0%} | {f(b, 'deviation')} | "
-            f"{steps} ({float(nn['success_rate']):.0%}) | {f(ap, 'voltage')} |")
+    return (f"| {band} | `{study / 'table.csv'}` | {{n}} | {{strict}} | {k(b)} | {f(b, 'deviation')} | "
+            f"{steps} ({k(nn)}) | {f(ap, 'voltage')} |")
 
 
 def test_the_dead_band_series(tmp_path, capsys):
     out_dir = tmp_path / "series"
-    assert agreement.main(["--series", f"1.0={DEAD_BAND_1V}", f"0={NOMINAL}", "--out-dir", str(out_dir)]) == 0
+    assert agreement.main(["--series", f"1.0={DEAD_BAND_1V}", f"0={NOMINAL}", "--out-dir", str(out_dir),
+                           "--resamples", "0"]) == 0
     png, md = out_dir / "dead_zone_series.png", out_dir / "dead_zone_series.md"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
     lines = md.read_text().splitlines()
     rows = [line for line in lines if line.startswith("| 0 |") or line.startswith("| 1 |")]
-    # Sorted by the dead band; the numbers as in the CSVs: nominal Baseline 100%, 2.96 ± 0.59,
-    # New setting - norm 315,000 ± 70,036 (100%), penalized voltage 2.92 ± 0.13; 1 V: 10%,
-    # 7.70 ± 4.62, 617,000 ± 94,239 (100%), 3.69 ± 0.16.
-    assert rows == [_md_row("0", NOMINAL).format(n=19), _md_row("1", DEAD_BAND_1V).format(n=16)]
-    assert rows[0].endswith("| 19 | 100% | 2.96 ± 0.59 | 315,000 ± 70,036 (100%) | 2.92 ± 0.13 |")
-    assert rows[1].endswith("| 16 | 10% | 7.70 ± 4.62 | 617,000 ± 94,239 (100%) | 3.69 ± 0.16 |")
-    assert "| paper | Table 2 | 27 | 0% | 6.88 ± 1.94 | 595,000 ± 123,119 (60%) | 4.29 ± 0.19 |" in lines
+    # Sorted by the dead band; the numbers as in the CSVs: nominal Baseline 10 of 10, 2.96 ± 0.59,
+    # New setting - norm 315,000 ± 70,036 (10 of 10), penalized voltage 2.92 ± 0.13; 1 V: 1 of 10,
+    # 7.70 ± 4.62, 617,000 ± 94,239 (10 of 10), 3.69 ± 0.16. Agreement 19 and 19 (paper's rule),
+    # 19 and 16 (strict).
+    assert rows == [_md_row("0", NOMINAL).format(n=19, strict=19), _md_row("1", DEAD_BAND_1V).format(n=19, strict=16)]
+    assert rows[0].endswith("| 19 | 19 | 10 of 10 | 2.96 ± 0.59 | 315,000 ± 70,036 (10 of 10) | 2.92 ± 0.13 |")
+    assert rows[1].endswith("| 19 | 16 | 1 of 10 | 7.70 ± 4.62 | 617,000 ± 94,239 (10 of 10) | 3.69 ± 0.16 |")
+    assert "| paper | Table 2 | 27 | 27 | 0 of 10 | 6.88 ± 1.94 | 595,000 ± 123,119 (6 of 10) | 4.29 ± 0.19 |" in lines
     assert md.read_text() in capsys.readouterr().out
+
+
+def test_resampled_counts_by_hand(tmp_path):
+    # Each resample is the study's runs drawn with replacement: rebuilt here from the same draws
+    # as a table.csv of means and population stds, and counted through the file reader.
+    rng = np.random.default_rng(5)
+    per_seed = {}
+    for arm, p in TABLE2.items():
+        sm, ss, rate = p["steps"]
+        k = round(10 * rate)
+        ok = rng.normal(sm, max(ss, 1.0), k) if sm is not None else np.zeros(0)
+        steps = np.concatenate([np.maximum(ok, 0), -np.ones(10 - k)])
+        per_seed[arm] = agreement.ArmStats(arm, arm, None, 10, steps, rng.normal(*p["deviation"], 10),
+                                           rng.normal(*p["voltage"], 10))
+    counts = agreement.resample_counts(per_seed, resamples=6, seed=3)
+    draw = np.random.default_rng(3)
+    idx = {a: draw.integers(0, 10, size=(6, 10)) for a in agreement.ARMS}
+    for b in range(6):
+        rows = {}
+        for a in agreement.ARMS:
+            s, i = per_seed[a], idx[a][b]
+            st, dv, vo = s.steps[i], s.deviation[i], s.voltage[i]
+            ok = st[st >= 0]
+            rows[a] = {"arm": a, "reference": REFERENCE.get(a, ""), "seeds": 10, "success_rate": ok.size / 10,
+                       "steps_to_4_mean": ok.mean() if ok.size else "", "steps_to_4_std": ok.std() if ok.size else "",
+                       "deviation_mean": dv.mean(), "deviation_std": dv.std(), "voltage_mean": vo.mean(),
+                       "voltage_std": vo.std()}
+        assert agreement.agreement(write(tmp_path / f"r{b}.csv", rows)).count == counts[b], b
+    assert len(set(counts.tolist())) > 1  # the seeds move the count
 
 
 @pytest.mark.parametrize("args, needle", [

@@ -46,13 +46,66 @@ def test_z_per_metric_by_hand(tables):
 
 def test_verdict_and_exit_status(tables, tmp_path, capsys):
     out = tmp_path / "cmp.md"
-    assert compare.main([str(tables[0]), str(tables[1]), "--labels", "f32,bf16", "--out", str(out)]) == 0
+    # The candidate's extra arm c fails the verdict unless only the common arms are compared.
+    assert compare.main([str(tables[0]), str(tables[1]), "--labels", "f32,bf16"]) == 1
+    assert "- in the candidate only: c" in capsys.readouterr().out
+    assert compare.main([str(tables[0]), str(tables[1]), "--labels", "f32,bf16", "--out", str(out),
+                         "--common-only"]) == 0
     text = out.read_text()
     assert "steps to 4° (f32)" in text and "n/a" in text
-    assert "All |z| < 1 (largest 0.71, b: voltage)" in text  # (3.5 - 3.0) / sqrt(0.5) = 0.707
+    assert "every |z| < 1 (largest 0.71, b: voltage)" in text  # (3.5 - 3.0) / sqrt(0.5) = 0.707
+    assert "the arms both tables hold compared (--common-only)" in text
+    assert "1 of 10 / 3 of 10" in text  # the success counts as the counts they are
     assert text == capsys.readouterr().out
-    assert compare.main([str(tables[0]), str(tables[1]), "--max-z", "0.65"]) == 1
-    assert "**+0.71**" in capsys.readouterr().out
+    assert compare.main([str(tables[0]), str(tables[1]), "--max-z", "0.65", "--common-only"]) == 1
+    out = capsys.readouterr().out
+    assert "**+0.71**" in out and "- b: voltage |z| = 0.71 >= 0.65" in out
+
+
+def test_welch_from_the_tables_stats_by_hand(tables):
+    # b's voltage: 3.0 +- 0.5 against 3.5 +- 0.5, population stds over 10 seeds: sample std
+    # 0.5 sqrt(10/9) = 0.52705, t = 0.5 / sqrt(2 * 0.52705^2 / 10) = 2.1213, df 18 (equal
+    # spreads), p = 2 t.sf(2.1213, 18) = 0.0481.
+    from scipy.stats import t as student
+
+    rows = compare.compare(compare.read_table(tables[0]), compare.read_table(tables[1]))
+    b = rows[1]
+    t = 0.5 / math.sqrt(2 * (0.5 * math.sqrt(10 / 9)) ** 2 / 10)
+    assert t == pytest.approx(2.1213, abs=1e-4)
+    assert b["voltage"][5] == pytest.approx(2 * student.sf(t, 18), rel=1e-9)
+    assert b["voltage"][5] == pytest.approx(0.0481, abs=1e-4)
+
+
+def test_different_runs_are_not_called_the_same(tmp_path, capsys):
+    # The #37 case: one seed each (every spread 0), 8.41 against 17.60 deg: no z exists, and the
+    # verdict must not pass; a success rate of 10 of 10 against 0 of 10 fails on its own
+    # (Fisher p = 1.1e-5); a reference arm missing from the candidate fails too.
+    one = table(tmp_path / "one.csv", ["a,,1,20000,0,1,8.41,0,3.0,0,,,,8.0,0\n"])
+    other = table(tmp_path / "other.csv", ["a,,1,30000,0,1,17.60,0,5.0,0,,,,9.0,0\n"])
+    assert compare.main([str(one), str(other)]) == 1
+    out = capsys.readouterr().out
+    assert "a: deviation 8.41 against 17.6 with no spread to compare them by (z undefined)" in out
+    assert "The same within" not in out
+    assert compare.main([str(one), str(one)]) == 0  # identical constants are the same
+    capsys.readouterr()
+    ok = table(tmp_path / "ok.csv", ["a,,10,20000,1000,1,3.0,0.3,3.0,0.3,,,,3.0,0.3\n",
+                                     "b,,10,20000,1000,1,3.0,0.3,3.0,0.3,,,,3.0,0.3\n"])
+    fail = table(tmp_path / "fail.csv", ["a,,10,,,0,3.0,0.3,3.0,0.3,,,,3.0,0.3\n"])
+    assert compare.main([str(ok), str(fail)]) == 1
+    out = capsys.readouterr().out
+    assert "a: reached 4° in 10 of 10 against 0 of 10 (Fisher p = 1.1e-05 < 0.05)" in out
+    assert "- in the reference only: b" in out
+
+
+def test_a_byte_order_mark_is_read_and_a_negative_std_refused(tmp_path, capsys):
+    rows = ["a,,10,30000,4000,1,3.0,0.3,4.0,0.4,,,,2.5,0.5\n"]
+    bom = tmp_path / "bom.csv"
+    bom.write_bytes(b"\xef\xbb\xbf" + (HEADER + rows[0]).encode())
+    assert list(compare.read_table(bom)) == ["a"]
+    neg = table(tmp_path / "neg.csv", ["a,,10,30000,4000,1,3.0,-0.3,4.0,0.4,,,,2.5,0.5\n"])
+    assert compare.main([str(bom), str(neg)]) == 2
+    err = capsys.readouterr().err
+    assert "deviation_std = '-0.3': must be >= 0" in err and err.count("\n") == 1
 
 
 @pytest.mark.parametrize("args, needle", [

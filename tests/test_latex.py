@@ -31,7 +31,7 @@ def test_every_macro_and_environment_it_uses_is_declared():
     body = tex.split("\\begin{document}")[1]
     used = set(re.findall(r"\\([A-Za-z]+)", body))
     from_packages = {"begin", "end", "toprule", "midrule", "bottomrule", "textbf", "boldsymbol", "ang", "unit",
-                     "degree", "pm", "hfill", "textbackslash", "textbar", "textasciitilde", "textasciicircum"}
+                     "degree", "pm", "hfill", "bigskip", "textbackslash", "textbar", "textasciitilde", "textasciicircum"}
     declared = set(re.findall(r"\\providecommand\{\\([A-Za-z]+)\}", tex))
     assert used - from_packages <= declared, used - from_packages - declared
     assert {"improve", "decline", "neutral"} <= declared

@@ -19,13 +19,13 @@ ALLOWED = {
     "store": set(),
     "task": {"config", "store"},
     "learner": {"config", "store", "task"},
-    "sweep": {"config", "store", "task", "learner"},
-    "analysis": {"config", "store", "task", "learner", "sweep"},  # the readers of a finished study
-    "tools": {"config", "store", "task", "learner", "sweep", "gym", "gymnax", "tools"},  # the adapters: SB3 and rejax runs
+    "sweep": {"config", "stats", "store", "task", "learner"},
+    "analysis": {"config", "stats", "store", "task", "learner", "sweep"},  # the readers of a finished study
+    "tools": {"config", "stats", "store", "task", "learner", "sweep", "gym", "gymnax", "tools"},  # the adapters: SB3 and rejax runs
     "hardware": {"config", "store", "task", "learner"},
     "identify": {"config", "store", "task", "learner", "hardware"},
     "export": {"config", "store", "task", "learner"},  # a sweep's policies to ONNX, C, npz
-    "tune": {"config", "store", "task", "learner", "sweep"},  # the hyperparameter search over sweeps
+    "tune": {"config", "stats", "store", "task", "learner", "sweep"},  # the hyperparameter search over sweeps
 }
 
 
@@ -61,6 +61,7 @@ def test_each_layer_imports_only_what_sits_below_it(layer):
 # on the task only.
 MODULE_ALLOWED = {
     "config": set(),
+    "stats": set(),  # intervals and tests over seeds: numpy and scipy only
     "env": {"task"},
     "gym": {"config", "task"},
     "gymnax": {"config", "task"},

@@ -60,23 +60,33 @@ def test_table_rows_statistics_by_hand():
     header = text.splitlines()[0].split(",")
     assert header[: len(report.TABLE_COLUMNS)] == report.TABLE_COLUMNS
     md = report.to_markdown(rows)
-    assert "n/a ± n/a (0%)" in md and "40000 ± 0 (50%)" in md and "-4.00 ↑" in md
+    assert "never (0/2)" in md and "40000 ± 0 (1/2)" in md and "-4.00 ↑" in md
+    assert "z steps" in md and "z deviation" in md and "z voltage" in md and "↑ better (z < −1)" in md
+    # The uncertainty by hand: Wilson of 1 of 2 is [0.0945, 0.9055]; deviations [3, 3] against
+    # [6, 8] by permutation (2 runs a side): of the C(4, 2) = 6 splits, the observed and its
+    # mirror reach |difference| 4 -> p = 2/6; Fisher 1 of 2 against 0 of 2: p = 1.
+    assert (r["success_ci_low"], r["success_ci_high"]) == (pytest.approx(0.0945, abs=1e-4), pytest.approx(0.9055, abs=1e-4))
+    assert r["p_deviation"] == pytest.approx(1 / 3) and r["p_deviation_test"] == "permutation"
+    assert r["p_success"] == pytest.approx(1.0) and r["p_better_deviation"] == 1.0
+    assert r["deviation_ci_low"] == r["deviation_ci_high"] == 3.0 and r["steps_to_4_ci_low"] is None
+    assert "| B+N | 1/2 [9, 91 %] | 1.00 F | 40000 (one run) |" in md and "0.33 perm" in md
 
 
-def test_steps_z_needs_two_successes_each_side():
-    # The dead-band Baseline: one success (930k) has zero spread; z against it would be
-    # (23000 - 930000) / sqrt(4899^2 + 0) = -185, a number without meaning: n/a.
+def test_steps_z_follows_the_papers_rule_and_the_strict_one_on_request():
+    # The dead-band Baseline: one success (930k) has zero spread. The paper computes z from a
+    # single success ("940000 +- 0"): (25000 - 930000) / sqrt(4082.48^2 + 0) = -221.68, up; the
+    # strict rule (two successes a side) leaves it undefined.
     one = report.ArmStats("baseline", "Baseline", None, 3, steps=np.array([930000, -1, -1]),
                           deviation=np.array([7.0, 8.0, 9.0]), voltage=np.array([2.5, 2.6, 2.7]))
     arm = report.ArmStats("b+n", "B+N", "baseline", 3, steps=np.array([20000, 25000, 30000]),
                           deviation=np.array([3.0, 3.5, 4.0]), voltage=np.array([10.0, 12.0, 14.0]))
-    assert math.isnan(report.steps_z(arm, one))
+    assert report.steps_z(arm, one) == pytest.approx((25000 - 930000) / np.std([20000, 25000, 30000]))
+    assert math.isnan(report.steps_z(arm, one, min_successes=report.STRICT_MIN_SUCCESSES))
     r = report.table_rows([one, arm])[1]
-    assert r["z_steps"] is None and r["_steps_arrow"] == "neutral"  # both reached 4 deg
-    two = report.ArmStats("baseline", "Baseline", None, 3, steps=np.array([900000, 960000, -1]),
-                          deviation=np.array([7.0, 8.0, 9.0]), voltage=np.array([2.5, 2.6, 2.7]))
-    # (25000 - 930000) / sqrt(4082.48^2 + 30000^2) = -29.9
-    assert report.steps_z(arm, two) == pytest.approx(-905000 / math.sqrt(np.std([20000, 25000, 30000]) ** 2 + 30000 ** 2))
+    assert r["z_steps"] == pytest.approx(-221.68, abs=0.01) and r["_steps_arrow"] == "up"
+    single = report.ArmStats("x", "X", "baseline", 3, steps=np.array([20000, -1, -1]),
+                             deviation=np.array([3.0, 3.5, 4.0]), voltage=np.array([10.0, 12.0, 14.0]))
+    assert math.isnan(report.steps_z(single, one))  # one success each side: both spreads 0, no z
 
 
 # --------------------------------------------------------------------------------------

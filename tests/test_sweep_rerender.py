@@ -88,11 +88,11 @@ def test_hand_made_metrics_give_hand_computed_cells(tmp_path):
     a, b = (dict(zip(header, line.split(","))) for line in lines[1:])
     assert (a["steps_to_4_mean"], a["steps_to_4_std"], a["success_rate"]) == ("4096", "0", "0.5")
     assert (b["steps_to_4_mean"], b["steps_to_4_std"], b["success_rate"]) == ("2048", "0", "1")
-    assert b["z_steps"] == ""  # one successful run of the reference: no spread, no z
+    assert b["z_steps"] == ""  # one run at 4096 against two at 2048: both spreads 0, no z
     assert math.isclose(float(b["z_deviation"]), (1.5 - 4) / math.sqrt(1.25), rel_tol=1e-5)
     assert math.isclose(float(b["z_voltage"]), 4 / math.sqrt(2), rel_tol=1e-5)
     assert (b["deviation_mean"], b["deviation_std"], b["generalization_mean"]) == ("1.5", "0.5", "1")
-    assert "| B | 2048 ± 0 (100%) | n/a ∼ | 1.50 ± 0.50 | -2.24 ↑ |" in (out / "table.md").read_text()
+    assert "| B | 2048 ± 0 (2/2) | n/a ∼ | 1.50 ± 0.50 | -2.24 ↑ |" in (out / "table.md").read_text()
 
 
 @pytest.mark.parametrize("damage, needle", [

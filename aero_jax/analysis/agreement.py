@@ -14,8 +14,15 @@ paper). Ours is computed from the study's ``table.csv`` means, stds and success 
 report's own rules (:func:`aero_jax.sweep.report.z_score`, ``steps_z``, ``arrow``,
 ``steps_arrow``), against the paper's reference of the row, not from the table's own z columns
 (which the report wrote from the same rules: a difference between the two is noted below the
-table). The steps' z needs two successful runs on each side; without it the arrow says who
+table). Two rules for the steps' z (``--rule``; both counts are printed): ``paper`` (the
+default) computes it from a single successful run too, as the paper's Table 2 does with its
+"940000 +- 0"; ``strict`` needs two successful runs on each side. Without a z the arrow says who
 reached 4 deg (the paper's "n/a" up arrow where the reference never did), else neutral.
+
+The count is a statistic of ten seeds, so it moves with them: where the study's per-seed
+results are at hand (a sweep directory with ``metrics.npz`` and ``manifest.json``), the seeds of
+every arm are drawn with replacement ``--resamples`` times and the count recomputed, reported
+as "23 of 27 (90 % of resamples 20-23)".
 
 A table argument is a ``table.csv`` or a sweep directory holding one. Exit status 0; 2 for bad
 input (a missing or unreadable file, a table without the nine rows and their references or
@@ -38,8 +45,9 @@ from pathlib import Path
 
 import numpy as np
 
+from aero_jax import stats as st
 from aero_jax.config import ConfigError
-from aero_jax.sweep.report import ArmStats, arrow, steps_arrow, steps_z, z_score
+from aero_jax.sweep.report import MIN_SUCCESSES_FOR_Z, STRICT_MIN_SUCCESSES, ArmStats, arrow, steps_arrow, steps_z, z_score
 from aero_jax.task.paper import TABLE2, TABLE2_ARROWS
 
 ROWS = [
@@ -67,6 +75,15 @@ Z_COLUMNS = {"steps": "z_steps", "deviation": "z_deviation", "voltage": "z_volta
 """The table's own z columns (optional): only for the consistency note."""
 
 _WORDS = {"up": "↑ better", "down": "↓ worse", "neutral": "∼ neither"}
+
+RULES = {"paper": MIN_SUCCESSES_FOR_Z, "strict": STRICT_MIN_SUCCESSES}
+"""The steps' z rules by name: the fewest successful runs each side needs."""
+RULE_WORDS = {"paper": "the paper's rule (a steps z from one successful run too)",
+              "strict": "the strict rule (a steps z needs two successful runs a side)"}
+RESAMPLES = 2000
+"""Default resamples of the seeds for the count's distribution."""
+RESAMPLE_RANGE = (0.05, 0.95)
+"""The quantiles of the resampled counts reported (a 90 % range)."""
 
 
 @dataclass(frozen=True)
@@ -183,13 +200,13 @@ def read_table(path) -> dict[str, Arm]:
     return {a: _parse_arm(path, by_arm[a], has_z) for a in ARMS}
 
 
-def pattern(table: dict[str, Arm]) -> dict[tuple[str, str], tuple[str, float]]:
+def pattern(table: dict[str, Arm], rule: str = "paper") -> dict[tuple[str, str], tuple[str, float]]:
     """``{(arm, metric): (arrow, z)}`` of the nine rows against their references, from the means,
-    stds and success rates (z NaN where undefined)."""
+    stds and success rates (z NaN where undefined), the steps' z by ``rule`` (:data:`RULES`)."""
     out = {}
     for arm, ref in ROWS:
         a, r = table[arm], table[ref]
-        z = steps_z(a.stats(), r.stats())
+        z = steps_z(a.stats(), r.stats(), min_successes=RULES[rule])
         out[arm, "steps"] = (steps_arrow(z, a.success_rate, r.success_rate), z)
         for metric in ("deviation", "voltage"):
             z = z_score(*getattr(a, metric), *getattr(r, metric))
@@ -218,23 +235,90 @@ def table_z_pattern(table: dict[str, Arm]) -> dict[tuple[str, str], str | None]:
 class Agreement:
     path: Path
     table: dict
-    cells: list  # [(arm, metric, paper arrow, our arrow, our z)]
+    cells: list  # [(arm, metric, paper arrow, our arrow, our z)] under ``rule``
     mismatched_z_columns: list  # [(arm, metric)] where the table's own z columns give another arrow
+    rule: str = "paper"
+    counts: dict | None = None  # {rule: count} under every rule of RULES
+    resampled: np.ndarray | None = None  # [resamples] counts over seeds drawn with replacement; None: no per-seed data
 
     @property
     def count(self) -> int:
         return sum(p == o for _, _, p, o, _ in self.cells)
 
+    def resample_range(self) -> tuple[int, int] | None:
+        """The 90 % range (:data:`RESAMPLE_RANGE`) of the resampled counts; None without them."""
+        if self.resampled is None or not len(self.resampled):
+            return None
+        lo, hi = np.quantile(self.resampled, RESAMPLE_RANGE, method="nearest")
+        return int(lo), int(hi)
 
-def agreement(path) -> Agreement:
-    """The 27 cells of the table at ``path`` beside the paper's."""
+    def headline(self) -> str:
+        """``"23 of 27 (90 % of resamples 20-23)"`` (the range only where there are resamples)."""
+        rng = self.resample_range()
+        tail = "" if rng is None else f" (90 % of resamples {rng[0]}-{rng[1]})"
+        return f"{self.count} of {CELLS}{tail}"
+
+
+def _count(table: dict[str, Arm], rule: str) -> int:
+    ours = pattern(table, rule)
+    return sum(TABLE2_ARROWS[arm][m] == ours[arm, m][0] for arm, _ in ROWS for m, _ in METRICS)
+
+
+def agreement(path, rule: str = "paper", resamples: int = RESAMPLES, seed: int = 0) -> Agreement:
+    """The 27 cells of the table at ``path`` beside the paper's, under ``rule``; the count under
+    every rule; and, where the study's per-seed results sit beside the table, the count's
+    distribution over ``resamples`` draws of the seeds with replacement."""
+    if rule not in RULES:
+        raise ConfigError(f"--rule {rule!r}: valid rules: {', '.join(RULES)}")
     table = read_table(path)
-    ours = pattern(table)
+    ours = pattern(table, rule)
     cells = [(arm, m, TABLE2_ARROWS[arm][m], *ours[arm, m]) for arm, _ in ROWS for m, _ in METRICS]
     own = table_z_pattern(table)
+    report_rule = pattern(table, "paper")  # the rule the tables' z columns are written with
     mismatched = [(arm, m) for arm, _ in ROWS for m, _ in METRICS
-                  if own[arm, m] is not None and own[arm, m] != ours[arm, m][0]]
-    return Agreement(table_path(path), table, cells, mismatched)
+                  if own[arm, m] is not None and own[arm, m] != report_rule[arm, m][0]]
+    counts = {r: _count(table, r) for r in RULES}
+    per_seed = _per_seed(table_path(path))
+    resampled = None if per_seed is None or resamples <= 0 else resample_counts(per_seed, rule, resamples, seed)
+    return Agreement(table_path(path), table, cells, mismatched, rule, counts, resampled)
+
+
+def _per_seed(path: Path) -> dict[str, ArmStats] | None:
+    """The per-seed statistics of the study whose ``table.csv`` is ``path``, when its directory
+    holds ``metrics.npz`` and ``manifest.json`` (None otherwise: a bare or hand-made table)."""
+    study = path.parent
+    if not ((study / "metrics.npz").is_file() and (study / "manifest.json").is_file()):
+        return None
+    from aero_jax.analysis.rerender import arm_stats_from_files
+
+    stats, _ = arm_stats_from_files(study)
+    by_arm = {s.arm: s for s in stats}
+    return by_arm if all(a in by_arm for a in ARMS) else None
+
+
+def _arm_from_runs(name: str, steps, deviation, voltage) -> Arm:
+    """An :class:`Arm` row (population stds, as ``table.csv``) from one draw of runs."""
+    ok = steps[steps >= 0].astype(float)
+    st = (float(ok.mean()), float(ok.std())) if ok.size else (None, None)
+    return Arm(name, len(steps), int(ok.size), st, (float(np.mean(deviation)), float(np.std(deviation))),
+               (float(np.mean(voltage)), float(np.std(voltage))), {})
+
+
+def resample_counts(per_seed: dict[str, ArmStats], rule: str = "paper", resamples: int = RESAMPLES,
+                    seed: int = 0) -> np.ndarray:
+    """``[resamples]`` agreement counts, each from every arm's seeds drawn with replacement
+    (independently per arm, as many as it has), under ``rule``."""
+    rng = np.random.default_rng(seed)
+    draws = {a: rng.integers(0, len(per_seed[a].steps), size=(resamples, len(per_seed[a].steps))) for a in ARMS}
+    counts = np.empty(resamples, dtype=int)
+    for b in range(resamples):
+        table = {}
+        for a in ARMS:
+            s, idx = per_seed[a], draws[a][b]
+            table[a] = _arm_from_runs(a, np.asarray(s.steps)[idx], np.asarray(s.deviation)[idx],
+                                      np.asarray(s.voltage)[idx])
+        counts[b] = _count(table, rule)
+    return counts
 
 
 def _z_text(arm, metric, z, table) -> str:
@@ -247,7 +331,7 @@ def _z_text(arm, metric, z, table) -> str:
 
 
 def to_markdown(result: Agreement) -> str:
-    """The cells as a markdown table, then the count."""
+    """The cells as a markdown table, then the count (under both rules, with its resampling range)."""
     lines = [f"Agreement with the paper's Table 2: `{result.path}`", "",
              "| arm | metric | paper | ours | our z | agree |", "|---|---|---|---|---|---|"]
     for arm, metric, paper, ours, z in result.cells:
@@ -255,7 +339,16 @@ def to_markdown(result: Agreement) -> str:
                      f"{_z_text(arm, metric, z, result.table)} | {'yes' if paper == ours else 'no'} |")
     per = ", ".join(f"{title} {sum(p == o for _, m, p, o, _ in result.cells if m == key)} of {len(ROWS)}"
                     for key, title in METRICS)
-    lines += ["", f"agree in {result.count} of {CELLS} cells ({per})."]
+    lines += ["", f"agree in {result.count} of {CELLS} cells ({per}), under {RULE_WORDS[result.rule]}."]
+    others = [f"{result.counts[r]} of {CELLS} under {RULE_WORDS[r]}" for r in RULES if r != result.rule]
+    if result.counts and others:
+        lines.append("The same table: " + "; ".join(others) + ".")
+    rng = result.resample_range()
+    if rng is not None:
+        lines.append(f"Resampling the seeds (each arm's runs drawn with replacement, {len(result.resampled)} times): "
+                     f"**{result.headline()}**; the count is a statistic of the seeds, not a fixed property.")
+    else:
+        lines.append("No per-seed results beside this table (metrics.npz and manifest.json): no resampling.")
     if result.mismatched_z_columns:
         lines.append("Note: the table's own z columns give another arrow in "
                      + ", ".join(f"{a} {m}" for a, m in result.mismatched_z_columns) + ".")
@@ -268,7 +361,7 @@ def to_markdown(result: Agreement) -> str:
 
 SERIES_PANELS = [
     ("agreement", "cells agreeing with Table 2", None),
-    ("baseline_success", "Baseline: runs reaching 4°", "baseline"),
+    ("baseline_success", "Baseline: runs reaching 4° (k of n)", "baseline"),
     ("baseline_deviation", "Baseline: final deviation [°]", "baseline"),
     ("no_norm_steps", "New setting − normalization:\nsteps to 4°", "new_setting-norm"),
     ("penalty_voltage", "New setting + action penalty:\nvoltage [V]", "new_setting+action_penalty"),
@@ -294,19 +387,22 @@ def parse_series(items) -> list[tuple[float, Path]]:
     return sorted(out, key=lambda t: t[0])
 
 
-def series_points(series) -> list[dict]:
-    """Per ``(dead band, path)``: the dead band, the path, the agreement and the plotted values."""
+def series_points(series, rule: str = "paper", resamples: int = RESAMPLES) -> list[dict]:
+    """Per ``(dead band, path)``: the dead band, the path, the agreement (under ``rule``, under
+    every rule, and its resampling range) and the plotted values."""
     points = []
     for band, path in series:
-        result = agreement(path)
+        result = agreement(path, rule, resamples)
         t = result.table
         per_metric = {m: sum(p == o for _, mm, p, o, _ in result.cells if mm == m) for m, _ in METRICS}
         points.append({"band": band, "path": result.path, "agreement": result.count, "per_metric": per_metric,
+                       "counts": result.counts, "range": result.resample_range(), "rule": rule,
                        "baseline_success": t["baseline"].success_rate,
                        "baseline_deviation": t["baseline"].deviation,
                        "no_norm_steps": t["new_setting-norm"].steps,
                        "no_norm_success": t["new_setting-norm"].success_rate,
-                       "penalty_voltage": t["new_setting+action_penalty"].voltage})
+                       "penalty_voltage": t["new_setting+action_penalty"].voltage,
+                       "seeds": {a: t[a].seeds for a in ("baseline", "new_setting-norm")}})
     return points
 
 
@@ -320,19 +416,34 @@ def _ms(ms, digits=2, steps=False) -> str:
 def series_markdown(points) -> str:
     """The series as a markdown table, one row per dead band and the paper's row."""
     p = TABLE2
+    rule = points[0]["rule"] if points else "paper"
+    other = [r for r in RULES if r != rule]
     lines = ["Table 2 against the motors' dead band: per study, the cells agreeing with the paper's "
-             f"significance pattern (of {CELLS}) and four of its numbers (mean ± std over the seeds).", "",
-             "| dead band [V] | study | agree (of 27) | Baseline reaching 4° | Baseline deviation [°] "
+             f"significance pattern (of {CELLS}; under {RULE_WORDS[rule]}, with the 90 % range over resamples "
+             f"of the seeds and the count under {', '.join(RULE_WORDS[r] for r in other)}) and four of its "
+             "numbers (mean ± std over the seeds; Baseline reaching 4°: k of n).", "",
+             "| dead band [V] | study | agree (of 27) [90 % of resamples] | " + " | ".join(f"{r} rule" for r in other)
+             + " | Baseline reaching 4° | Baseline deviation [°] "
              "| New setting − normalization: steps to 4° | + action penalty: voltage [V] |",
-             "|---|---|---|---|---|---|---|"]
+             "|---|---|---|" + "---|" * len(other) + "---|---|---|---|"]
     for q in points:
-        lines.append(f"| {q['band']:g} | `{q['path']}` | {q['agreement']} | {q['baseline_success']:.0%} | "
+        rng = "" if q["range"] is None else f" [{q['range'][0]}-{q['range'][1]}]"
+        alt = " | ".join(str(q["counts"][r]) for r in other)
+        lines.append(f"| {q['band']:g} | `{q['path']}` | {q['agreement']}{rng} | {alt} | {_reached(q, 'baseline')} | "
                      f"{_ms(q['baseline_deviation'])} | {_ms(q['no_norm_steps'], steps=True)} "
-                     f"({q['no_norm_success']:.0%}) | {_ms(q['penalty_voltage'])} |")
+                     f"({_reached(q, 'new_setting-norm')}) | {_ms(q['penalty_voltage'])} |")
     ns = p["new_setting-norm"]["steps"]
-    lines.append(f"| paper | Table 2 | {CELLS} | {p['baseline']['steps'][2]:.0%} | {_ms(p['baseline']['deviation'])} | "
-                 f"{_ms(ns[:2], steps=True)} ({ns[2]:.0%}) | {_ms(p['new_setting+action_penalty']['voltage'])} |")
+    lines.append(f"| paper | Table 2 | {CELLS} | " + " | ".join(str(CELLS) for _ in other)
+                 + f" | {round(10 * p['baseline']['steps'][2])} of 10 | {_ms(p['baseline']['deviation'])} | "
+                 f"{_ms(ns[:2], steps=True)} ({round(10 * ns[2])} of 10) | {_ms(p['new_setting+action_penalty']['voltage'])} |")
     return "\n".join(lines) + "\n"
+
+
+def _reached(q, arm) -> str:
+    """``k of n`` of an arm of a series point (its success rate as the count it is)."""
+    key = "baseline_success" if arm == "baseline" else "no_norm_success"
+    n = q["seeds"][arm]
+    return f"{round(q[key] * n)} of {n}"
 
 
 def _study_name(path: Path) -> str:
@@ -377,16 +488,24 @@ def plot_series(points, path) -> None:
                         ax.text(xi, b + hi / 2, f"{hi:.0f}", ha="center", va="center", fontsize=8.5,
                                 color="white" if shade != "#9ecae1" else "black")
                 bottom += h
-            for xi, total in zip(x, bottom):
-                ax.text(xi, total + 0.6, f"{total:.0f} of {CELLS}", ha="center", va="bottom", fontsize=10,
+            for xi, total, q in zip(x, bottom, points):
+                top = total
+                if q["range"] is not None:  # the count's 90 % range over resamples of the seeds
+                    ax.errorbar([xi], [total], yerr=[[total - q["range"][0]], [q["range"][1] - total]], color="k",
+                                capsize=4, lw=1.2)
+                    top = max(total, q["range"][1])
+                ax.text(xi, top + 0.6, f"{total:.0f} of {CELLS}", ha="center", va="bottom", fontsize=10,
                         color=blue, fontweight="bold")
             paper(ax, CELLS, text=f"the paper: {CELLS}")
             ax.set_ylim(0, CELLS + 9)
             ax.set_ylabel("cells agreeing")
         elif key == "baseline_success":
-            rates = [100 * q["baseline_success"] for q in points]
-            ax.plot(x, rates, label="ours", **line)
-            label_points(ax, rates, [f"{r:.0f}%" for r in rates])
+            rates = np.array([100 * q["baseline_success"] for q in points])
+            ks = [round(q["baseline_success"] * q["seeds"]["baseline"]) for q in points]
+            ci = np.array([st.wilson(k, q["seeds"]["baseline"]) for k, q in zip(ks, points)]) * 100
+            ax.errorbar(x, rates, yerr=[rates - ci[:, 0], ci[:, 1] - rates], capsize=5, label="ours (Wilson 95 %)",
+                        **line)
+            label_points(ax, rates, [f"{k}/{q['seeds']['baseline']}" for k, q in zip(ks, points)])
             paper(ax, 100 * TABLE2[arm]["steps"][2], text=f"paper: {TABLE2[arm]['steps'][2]:.0%}")
             ax.set_ylim(-5, 115)
             ax.set_ylabel("% of seeds")
@@ -429,11 +548,12 @@ def plot_series(points, path) -> None:
         "Red dashed: the paper's Table 2, its ± std",
         "shaded.",
         "",
-        f"Agreement: of Table 2's {CELLS} significance",
-        "arrows (9 one-factor rows x steps, deviation,",
-        "voltage; better / worse / neither by |z| > 1",
-        "against the row's reference), how many",
-        "ours reproduce.",
+        f"Agreement: of Table 2's {CELLS} arrows (9 one-",
+        "factor rows x steps, deviation, voltage;",
+        "better / worse / neither by the paper's |z| > 1,",
+        "an effect size, against the row's reference),",
+        "how many ours reproduce (the paper's rule);",
+        "black bars: 90 % of resamples of the seeds.",
         "",
         "Studies:",
         *[f"  {q['band']:g} V: {_study_name(q['path'])}" for q in points],
@@ -443,11 +563,11 @@ def plot_series(points, path) -> None:
     atomic_save_figure(fig, path)
 
 
-def write_series(series, out_dir) -> tuple[Path, Path]:
+def write_series(series, out_dir, rule: str = "paper", resamples: int = RESAMPLES) -> tuple[Path, Path]:
     """``dead_zone_series.png`` and ``.md`` of ``[(dead band, path)]`` in ``out_dir``."""
     from aero_jax.store.files import atomic_write_text
 
-    points = series_points(series)
+    points = series_points(series, rule, resamples)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     png, md = out_dir / "dead_zone_series.png", out_dir / "dead_zone_series.md"
@@ -463,6 +583,11 @@ def main(argv=None) -> int:
     p.add_argument("--out", type=Path, help="also write the markdown here (atomically)")
     p.add_argument("--series", nargs="+", metavar="DEAD_BAND=DIR", help="studies by dead band [V]: the series figure")
     p.add_argument("--out-dir", type=Path, help="where --series writes dead_zone_series.png and .md")
+    p.add_argument("--rule", default="paper", choices=list(RULES),
+                   help="the steps' z: 'paper' (from one successful run too, as Table 2) or 'strict' (two a side); "
+                        "both counts are printed")
+    p.add_argument("--resamples", type=int, default=RESAMPLES,
+                   help="resamples of the seeds for the count's 90 %% range (0: none; needs the study's metrics.npz)")
     args = p.parse_args(argv)
     try:
         if args.series:
@@ -470,7 +595,7 @@ def main(argv=None) -> int:
                 raise ConfigError("--series takes no table arguments and no --out (it writes into --out-dir)")
             if args.out_dir is None:
                 raise ConfigError("--series needs --out-dir")
-            png, md = write_series(parse_series(args.series), args.out_dir)
+            png, md = write_series(parse_series(args.series), args.out_dir, args.rule, args.resamples)
             print(Path(md).read_text(), end="")
             print(f"wrote {png} and {md}")
             return 0
@@ -478,7 +603,9 @@ def main(argv=None) -> int:
             raise ConfigError("give one or more table.csv files or sweep directories (or --series)")
         if args.out_dir is not None:
             raise ConfigError("--out-dir goes with --series")
-        results = [agreement(t) for t in args.tables]
+        if args.resamples < 0:
+            raise ConfigError(f"--resamples {args.resamples}: must be >= 0")
+        results = [agreement(t, args.rule, args.resamples) for t in args.tables]
     except ConfigError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

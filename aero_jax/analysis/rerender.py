@@ -91,8 +91,14 @@ def _reference_rows(manifest_path: Path, manifest: dict) -> list[dict]:
 
 def rerender(out, check: bool = False) -> list[str]:
     """Rewrite (unless ``check``) the tables of the finished sweep in ``out`` that differ from
-    what this code writes; the names of those that differ(ed)."""
-    return outputs.write_tables(Path(out), *arm_stats_from_files(out), check=check)
+    what this code writes, and its interval figure (``intervals.png``, which ``check`` does not
+    compare: a figure's bytes depend on matplotlib's version); the names of the tables that
+    differ(ed)."""
+    stats, extra = arm_stats_from_files(out)
+    changed = outputs.write_tables(Path(out), stats, extra, check=check)
+    if not check:
+        outputs.write_interval_figure(Path(out), stats)
+    return changed
 
 
 def main(argv=None) -> int:

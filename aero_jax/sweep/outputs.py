@@ -1,7 +1,8 @@
 """A finished sweep's files, each written atomically, ``manifest.json`` last.
 
 ``policies/`` and ``policies.json`` (every run's final policy), ``metrics.npz`` (training
-curves, evaluations, final metrics), ``table.csv|md|tex`` (Table 2's layout), ``curves.png``
+curves, evaluations, final metrics), ``table.csv|md|tex`` (Table 2's layout and its
+uncertainty), ``intervals.png`` (the 95 % intervals), ``curves.png``
 (Fig. 2), ``eval_trace.png`` (Fig. 3), ``manifest.json`` (what was run, where, how long).
 :func:`write_tables` is shared with :mod:`aero_jax.analysis.rerender`, which rewrites the tables
 of a finished study from its files.
@@ -23,6 +24,8 @@ from aero_jax.task import figures
 
 MANIFEST = "manifest.json"
 """Written last: its presence marks a complete output set."""
+INTERVALS = "intervals.png"
+"""The interval figure of a study's table (written by the sweep and by ``rerender``)."""
 TRACE_ARM = "new_setting+action_penalty"
 """The arm whose seed-0 policy ``eval_trace.png`` shows (the last arm when the sweep has none)."""
 
@@ -44,7 +47,9 @@ def write_outputs(result, out: Path, extra_rows: list[dict] | None = None) -> No
     if not writer:
         return
     write_metrics(result, out)
-    write_tables(out, report.arm_stats(result), extra_rows or [])
+    stats = report.arm_stats(result)
+    write_tables(out, stats, extra_rows or [])
+    write_interval_figure(out, stats)
     write_figures(result, out)
     write_manifest(result, out, extra_rows or [])
 
@@ -84,6 +89,11 @@ def write_tables(out: Path, stats: list[report.ArmStats], extra_rows: list[dict]
             if not check:
                 files.atomic_write_text(path, text)
     return changed
+
+
+def write_interval_figure(out: Path, stats: list[report.ArmStats]) -> None:
+    """``intervals.png``: every arm's 95 % intervals (:func:`report.plot_intervals`)."""
+    report.plot_intervals(report.table_rows(stats), Path(out) / INTERVALS)
 
 
 def write_figures(result, out: Path) -> None:
