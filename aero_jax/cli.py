@@ -18,6 +18,7 @@ COMMANDS = {
     "peek": ("aero_jax.analysis.peek", "the curves and evaluations so far of a running study"),
     "compare": ("aero_jax.analysis.compare", "two runs of the same arms with the paper's z"),
     "agreement": ("aero_jax.analysis.agreement", "a study's Table 2 pattern against the paper's, cell by cell"),
+    "seed-stability": ("aero_jax.analysis.seed_stability", "how often k-seed subsets of a study give each arrow"),
     "rerender": ("aero_jax.analysis.rerender", "a finished study's tables again, from its files"),
     "upgrade": ("aero_jax.analysis.upgrade", "outputs of an older aero_jax in today's format"),
     "paper": ("aero_jax.analysis.paper", "the paper's Table 2 beside ours"),

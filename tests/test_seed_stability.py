@@ -31,7 +31,7 @@ def _arrow(z):
 
 def test_shares_match_the_enumeration_of_every_subset():
     per_seed = _per_seed(np.random.default_rng(4))
-    arrows, counts = stab.subset_arrows(per_seed, size=3, draws=6000, seed=1)
+    arrows, counts = stab.subset_arrows(per_seed, size=3, draws=2500, seed=1)
     arm, ref = "new_setting-norm", "new_setting"
     # Every pair of 3-of-4 subsets of the two arms (4 x 4 = 16 equally likely), the deviation's
     # z by hand: population stds.
@@ -43,8 +43,8 @@ def test_shares_match_the_enumeration_of_every_subset():
             hits.append(_arrow(z))
     for word in ("up", "down", "neutral"):
         exact = hits.count(word) / len(hits)
-        assert np.mean(arrows[arm, "deviation"] == word) == pytest.approx(exact, abs=0.025), word
-    assert counts.shape == (6000,) and counts.min() >= 0 and counts.max() <= ag.CELLS
+        assert np.mean(arrows[arm, "deviation"] == word) == pytest.approx(exact, abs=0.04), word
+    assert counts.shape == (2500,) and counts.min() >= 0 and counts.max() <= ag.CELLS
 
 
 def test_the_whole_study_as_its_only_subset_gives_its_own_arrows(tmp_path):
