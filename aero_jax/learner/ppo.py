@@ -92,7 +92,7 @@ class PPOConfig:
     def from_defaults(cls, where: str = "PPOConfig", **overrides) -> "PPOConfig":
         """SB3's defaults with overrides, each checked against its declared range; unknown
         names and inconsistent combinations raise ``ConfigError``."""
-        values = {}
+        values: dict[str, Any] = {}
         for name, value in overrides.items():
             if name not in FIELDS:
                 raise ConfigError(f"{where}: unknown PPO field {name!r}; valid fields: {', '.join(sorted(FIELDS))}")

@@ -262,10 +262,11 @@ class Checkpointer:
             raise CheckpointError(f"{path}: holds a JSON {type(pointer).__name__}, not an object; "
                                   f"the pointer is corrupted")
         name = pointer.get("path")
-        if not isinstance(name, str) or not _STEP_RE.match(name):
+        step_name = _STEP_RE.match(name) if isinstance(name, str) else None
+        if step_name is None or not isinstance(name, str):
             what = "has no 'path'" if "path" not in pointer else f"has 'path' {name!r}, not step_NNNNNN"
             raise CheckpointError(f"{path}: {what}; the pointer is corrupted")
-        if not isinstance(pointer.get("step"), int) or int(_STEP_RE.match(name).group(1)) != pointer["step"]:
+        if not isinstance(pointer.get("step"), int) or int(step_name.group(1)) != pointer["step"]:
             raise CheckpointError(f"{path}: 'step' {pointer.get('step')!r} does not match 'path' {name!r}")
         if _SELF_KEY in pointer:
             recorded = pointer[_SELF_KEY]
@@ -427,6 +428,8 @@ class Checkpointer:
             if not self._pointer.exists():
                 raise CheckpointError(f"{self._pointer}: missing beside committed steps; the pointer was deleted")
             pointer = self._read_pointer()
+            if pointer is None:  # exists() above, gone now: a concurrent delete
+                raise CheckpointError(f"{self._pointer}: vanished while being read")
             below = pointer["step"]
             return self._restore_step(self.directory / pointer["path"], like,
                                       pointer.get(MANIFEST_KEY), pointer)

@@ -13,7 +13,7 @@ PACKAGES = ["jax", "jaxlib", "flax", "optax", "chex", "distrax", "numpy", "orbax
 
 def package_versions(extra: tuple[str, ...] = ()) -> dict:
     """``{"python": ..., package: version or None}`` for :data:`PACKAGES` and ``extra``."""
-    out = {"python": platform.python_version()}
+    out: dict[str, str | None] = {"python": platform.python_version()}
     for name in [*PACKAGES, *extra]:
         try:
             out[name] = metadata.version(name)

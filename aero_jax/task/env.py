@@ -156,7 +156,7 @@ def make_params(preset: str = "baseline", where: str = "make_params", plant_file
     f_kw, p_kw = {}, {}
     for source, table in ((f"configs/presets.toml [{preset}]", presets[preset]),
                           (str(plant_file), plant_over), (where, overrides)):
-        given = {}
+        given: dict[str, Any] = {}
         for key, value in table.items():
             name = key
             if key.endswith("_deg") and key[:-4] in ANGLE_FIELDS:
@@ -176,7 +176,7 @@ def make_params(preset: str = "baseline", where: str = "make_params", plant_file
     params = EnvParams(formulation=Formulation(**f_kw), plant=Aero2Params(**p_kw))
     _check_consistency(params, where)
     if randomize:
-        params = params.replace(randomization=rnd.resolve(randomize, params.plant, f"{where}: randomize"))
+        params = dataclasses.replace(params, randomization=rnd.resolve(randomize, params.plant, f"{where}: randomize"))
     return params
 
 

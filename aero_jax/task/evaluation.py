@@ -16,6 +16,7 @@ reached; the rule matters for the no-end-stop sensitivity arms.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Callable
 
 import jax
@@ -62,11 +63,9 @@ class EvalMetrics:
 def eval_params(params: EnvParams) -> EnvParams:
     """The evaluation environment of a run: the Baseline's task, the run's own scaling, on the
     run's nominal plant (a randomised run is evaluated on the plant its ranges are around)."""
-    f = params.formulation.replace(
-        random_targets=False, random_initial_pitch=False, episode_steps=EVAL_STEPS,
-        action_penalty=0.0,
-    )
-    return params.replace(formulation=f, randomization=None)
+    f = dataclasses.replace(params.formulation, random_targets=False, random_initial_pitch=False,
+                            episode_steps=EVAL_STEPS, action_penalty=0.0)
+    return dataclasses.replace(params, formulation=f, randomization=None)
 
 
 def rollout(policy: Callable[[jax.Array], jax.Array], params: EnvParams) -> EvalTrace:

@@ -45,6 +45,7 @@ fixed-step RK4 with ``substeps`` sub-steps.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import jax
@@ -188,7 +189,7 @@ def apply_end_stop(p: Aero2Params, x: PlantState) -> PlantState:
     outward = (over & (x.theta_dot > 0)) | (under & (x.theta_dot < 0))
     theta = jnp.clip(x.theta, -p.end_stop, p.end_stop)
     theta_dot = jnp.where(outward, -p.restitution * x.theta_dot, x.theta_dot)
-    return x.replace(theta=theta, theta_dot=theta_dot)
+    return dataclasses.replace(x, theta=theta, theta_dot=theta_dot)
 
 
 def apply_pitch_friction(p: Aero2Params, before: PlantState, x: PlantState, h) -> PlantState:
@@ -204,7 +205,7 @@ def apply_pitch_friction(p: Aero2Params, before: PlantState, x: PlantState, h) -
     on = p.pitch_friction > 0.0
     theta = jnp.where(on & stuck, before.theta, x.theta)
     theta_dot = jnp.where(on, jnp.sign(x.theta_dot) * speed, x.theta_dot)
-    return x.replace(theta=theta, theta_dot=theta_dot)
+    return dataclasses.replace(x, theta=theta, theta_dot=theta_dot)
 
 
 def step(p: Aero2Params, x: PlantState, voltage) -> PlantState:

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -75,9 +76,9 @@ def draw(ranges: PlantRanges, nominal: Aero2Params, u: jax.Array) -> Aero2Params
     lo = jnp.log(jnp.where(ranges.log, ranges.low, 1.0))
     hi = jnp.log(jnp.where(ranges.log, ranges.high, 1.0))
     value = jnp.where(ranges.log, jnp.exp(lo + u * (hi - lo)), lin)
-    drawn = {name: jnp.where(ranges.on[i], value[i], jnp.asarray(getattr(nominal, name), jnp.float32))
+    drawn: dict[str, Any] = {name: jnp.where(ranges.on[i], value[i], jnp.asarray(getattr(nominal, name), jnp.float32))
              for i, name in enumerate(RANDOMIZABLE)}
-    return nominal.replace(**drawn)
+    return dataclasses.replace(nominal, **drawn)
 
 
 def resolve(table, nominal: Aero2Params, where: str) -> PlantRanges:
