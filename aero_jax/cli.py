@@ -44,6 +44,11 @@ def main(argv=None) -> int:
     if not args or args[0] in ("-h", "--help", "help"):
         print(usage(), end="")
         return 0
+    if args[0] == "--version":
+        from aero_jax import __version__
+
+        print(f"aero-jax {__version__}")
+        return 0
     name, rest = args[0], args[1:]
     if name not in COMMANDS:
         print(f"error: unknown command {name!r}; valid commands: {', '.join(COMMANDS)}", file=sys.stderr)

@@ -1,10 +1,14 @@
 """The repository cites its own documents: no file points outside the checkout for a source,
-and every ``docs/<name>.md`` that a file names exists (``docs/README.md`` is the index)."""
+and every ``docs/<name>.md`` that a file names exists (``docs/README.md`` is the index). The
+release files (LICENSE, CITATION.cff, CHANGELOG.md) and the version agree with ``pyproject.toml``."""
 
 from __future__ import annotations
 
 import os
 import re
+import subprocess
+import sys
+import tomllib
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -73,3 +77,44 @@ def test_the_documents_links_resolve():
             if "://" not in target and not (doc.parent / target).resolve().is_file():
                 bad.append(f"{doc.name} -> {target}")
     assert not bad, bad
+
+
+PYPROJECT = tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))
+
+
+def test_the_version_is_pyprojects_and_the_console_script_prints_it():
+    import aero_jax
+    from aero_jax import cli
+
+    assert re.fullmatch(r"\d+\.\d+\.\d+\S*", aero_jax.__version__)
+    assert aero_jax.__version__ == PYPROJECT["project"]["version"]
+    done = subprocess.run([sys.executable, "-m", "aero_jax.cli", "--version"], cwd=ROOT, capture_output=True,
+                          text=True, timeout=120, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert done.returncode == 0 and done.stdout == f"aero-jax {aero_jax.__version__}\n", done
+    assert cli.main(["--help"]) == 0
+
+
+def test_the_version_falls_back_to_pyproject_in_a_source_checkout(monkeypatch):
+    import aero_jax
+
+    def _not_installed(name):
+        raise aero_jax._metadata.PackageNotFoundError(name)
+
+    monkeypatch.setattr(aero_jax._metadata, "version", _not_installed)
+    assert aero_jax._version() == PYPROJECT["project"]["version"]
+
+
+def test_license_citation_and_changelog_agree_with_pyproject():
+    version = PYPROJECT["project"]["version"]
+    assert PYPROJECT["project"]["license"] == {"text": "MIT"}
+    license_text = (ROOT / "LICENSE").read_text(encoding="utf-8")
+    assert license_text.startswith("MIT License") and "the aero_jax authors" in license_text
+    cff = (ROOT / "CITATION.cff").read_text(encoding="utf-8")
+    assert re.search(r"^cff-version: 1\.2\.0$", cff, re.M) and re.search(rf"^version: {re.escape(version)}$", cff, re.M)
+    assert "preferred-citation:" in cff and "The Crucial Role of Problem Formulation" in cff
+    for family in ("Schäfer", "Krau", "Rehrl", "Huber", "Hirlaender"):  # the paper's authors, in its order
+        assert f"family-names: {family}" in cff
+    changelog = (ROOT / "CHANGELOG.md").read_text(encoding="utf-8")
+    assert "## [Unreleased]" in changelog and f"## [{version}]" in changelog
+    for module in ("agreement", "compare", "paper", "peek", "rerender", "upgrade", "robustness_map", "robustness_render"):
+        assert module in changelog and (ROOT / "aero_jax" / "analysis" / f"{module}.py").is_file()
