@@ -1,15 +1,19 @@
 """The repository cites its own documents: no file points outside the checkout for a source,
 and every ``docs/<name>.md`` that a file names exists (``docs/README.md`` is the index). The
-release files (LICENSE, CITATION.cff, CHANGELOG.md) and the version agree with ``pyproject.toml``."""
+guide's site (``mkdocs.yml``) lists every page and builds under ``--strict``; the release files
+(LICENSE, CITATION.cff, CHANGELOG.md) and the version agree with ``pyproject.toml``."""
 
 from __future__ import annotations
 
 import os
 import re
+import shutil
 import subprocess
 import sys
 import tomllib
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 DOCS = ROOT / "docs"
@@ -69,14 +73,58 @@ def test_every_cited_document_exists():
     assert {"plant.md", "ppo-semantics.md"} <= set(cited)  # the docstrings cite them
 
 
+LINK = re.compile(r"\]\(([^)#\s]+)(?:#[^)]*)?\)")
+FENCE = re.compile(r"^```.*?^```", flags=re.S | re.M)
+
+
 def test_the_documents_links_resolve():
+    """Every relative link of a page, into the site or into the checkout (``results/reference/``,
+    which mkdocs reports only as info), names a file that exists."""
     assert (DOCS / "README.md").is_file()
     bad = []
-    for doc in sorted(DOCS.glob("*.md")):
-        for target in MD_LINK.findall(doc.read_text(encoding="utf-8")):
-            if "://" not in target and not (doc.parent / target).resolve().is_file():
-                bad.append(f"{doc.name} -> {target}")
+    for doc in sorted(DOCS.rglob("*.md")):
+        for target in LINK.findall(FENCE.sub("", doc.read_text(encoding="utf-8"))):
+            if "://" not in target and not target.startswith("mailto:") and not (doc.parent / target).resolve().exists():
+                bad.append(f"{doc.relative_to(DOCS)} -> {target}")
     assert not bad, bad
+
+
+def _mkdocs_config() -> dict:
+    """mkdocs.yml's keys that a test reads, without a YAML parser (the site's own dependency)."""
+    text = (ROOT / "mkdocs.yml").read_text(encoding="utf-8")
+    nav = text[text.index("\nnav:\n"):]
+    nav = nav[:re.search(r"\n\S", nav[1:]).start() + 1]
+    return {"nav": re.findall(r"^\s*-\s*(?:[^:\n]+:\s*)?(\S+\.md)\s*$", nav, flags=re.M), "text": text}
+
+
+def test_the_site_lists_every_page_and_only_pages_that_exist():
+    nav = _mkdocs_config()["nav"]
+    pages = {p.relative_to(DOCS).as_posix() for p in DOCS.rglob("*.md")}
+    assert nav and len(nav) == len(set(nav)), nav
+    assert sorted(set(nav) - pages) == [], "mkdocs.yml names pages that do not exist"
+    assert sorted(pages - set(nav)) == [], "pages the site's navigation leaves out"
+    assert {"README.md", "plant.md", "ppo-semantics.md", "architecture.md", "export.md", "hardware.md"} <= set(nav)
+
+
+def test_the_api_pages_render_modules_that_exist():
+    import importlib
+
+    modules = [m for page in (DOCS / "api").glob("*.md") for m in re.findall(r"^::: (\S+)", page.read_text(), re.M)]
+    assert "aero_jax.env" in modules and "aero_jax.learner.ppo" in modules
+    for name in modules:
+        importlib.import_module(name)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(shutil.which("mkdocs") is None and not (Path(sys.executable).parent / "mkdocs").exists(),
+                    reason='mkdocs is not installed (pip install -e ".[docs]")')
+def test_the_site_builds_strict(tmp_path):
+    mkdocs = shutil.which("mkdocs") or str(Path(sys.executable).parent / "mkdocs")
+    done = subprocess.run([mkdocs, "build", "--strict", "--site-dir", str(tmp_path / "site")], cwd=ROOT,
+                          capture_output=True, text=True, timeout=600, env={**os.environ, "NO_MKDOCS_2_WARNING": "1"})
+    assert done.returncode == 0, done.stderr[-4000:]
+    assert (tmp_path / "site" / "api" / "learner" / "index.html").is_file()
+    assert 'id="aero_jax.learner.ppo.train"' in (tmp_path / "site" / "api" / "learner" / "index.html").read_text()
 
 
 PYPROJECT = tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))

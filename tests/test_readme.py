@@ -1,9 +1,15 @@
-"""The README's examples run as written: its python code blocks execute, and each command it
-shows names what exists. A ``python -m aero_jax.X ARGS`` command's module runs (in-process, as
-``python -m`` runs it) with ``ARGS --help``, which parses the values shown and exits before any
-work starts, and lists every flag shown; a flag shown in prose is one of those commands'; pip's
-extras are pyproject's, pytest's markers declared, and CI runs the README's test command. No
-sentence's wording is checked."""
+"""The README's and the user guide's examples run as written: their python code blocks execute,
+and each command they show names what exists. A ``python -m aero_jax.X ARGS`` command's module
+runs (in-process, as ``python -m`` runs it) with ``ARGS --help``, which parses the values shown
+and exits before any work starts, and lists every flag shown; a flag shown in prose is one of
+those commands'; an ``aero-jax`` command names a command of the console script; pip's extras are
+pyproject's, pytest's markers declared, and CI runs the README's test command. No sentence's
+wording is checked.
+
+The pages are ``README.md`` and every ``docs/**/*.md``. A python block right after a line
+``<!-- test: slow (REASON) -->`` runs only in the full tier, one after ``<!-- test: skip
+(REASON) -->`` never (a fragment, a device, a long run); the reason is shown. A block shown on
+several pages runs once."""
 
 from __future__ import annotations
 
@@ -22,13 +28,47 @@ import pytest
 
 REPO = Path(__file__).resolve().parent.parent
 README = REPO / "README.md"
+GUIDE = sorted((REPO / "docs").rglob("*.md"))
+PAGES = [README, *GUIDE]
 PYPROJECT = tomllib.loads((REPO / "pyproject.toml").read_text())
 FENCE = re.compile(r"^```(\w*)\n(.*?)^```", flags=re.S | re.M)
 FLAG = re.compile(r"(?<![\w-])--[A-Za-z][\w-]*")
+MARK = re.compile(r"<!--\s*test:\s*(slow|skip)\s*\((.+?)\)\s*-->\s*\Z", flags=re.S)
+"""A test marker: the last thing before a fence, its kind and its reason."""
+
+
+def _name(page: Path) -> str:
+    return page.relative_to(REPO).as_posix()
+
+
+def _all_text() -> str:
+    return "\n".join(page.read_text(encoding="utf-8") for page in PAGES)
 
 
 def python_blocks(text: str) -> list[str]:
     return [body for lang, body in FENCE.findall(text) if lang == "python"]
+
+
+def marked_python_blocks(text: str) -> list[tuple[str, str | None, str]]:
+    """(body, "slow" | "skip" | None, reason) of each python block, with the marker before it."""
+    found = []
+    for m in FENCE.finditer(text):
+        if m.group(1) == "python":
+            mark = MARK.search(text[max(0, m.start() - 300):m.start()])
+            found.append((m.group(2), *(mark.groups() if mark else (None, ""))))
+    return found
+
+
+def _block_params():
+    seen, params = set(), []
+    for page in PAGES:
+        for i, (body, kind, reason) in enumerate(marked_python_blocks(page.read_text(encoding="utf-8"))):
+            if body in seen:
+                continue  # the same example on another page ran already
+            seen.add(body)
+            marks = {"slow": [pytest.mark.slow], "skip": [pytest.mark.skip(reason=reason)]}.get(kind, [])
+            params.append(pytest.param(_name(page), body, id=f"{_name(page)}[{i}]", marks=marks))
+    return params
 
 
 def shell_lines(text: str) -> list[str]:
@@ -61,8 +101,13 @@ def aero_jax_commands(text: str) -> list[tuple[str, tuple[str, ...]]]:
     return list(dict.fromkeys(found))
 
 
+PLACEHOLDER_WORD = re.compile(r"[A-Z][A-Z0-9_]*(?:[:=.][A-Za-z0-9_.]*)*")
+"""An argument that stands for a value: DIR, N, HOST:PORT, FIELD=VALUE, DIR..."""
+
+
 def _is_placeholder(arg: str) -> bool:
-    return any(c in arg for c in "[]|")  # a usage line: NAME|PATH [--arms a,b] [--resume | --force]
+    # a usage line: NAME|PATH [--arms a,b] [--resume | --force]; or a value's name: --seed S
+    return any(c in arg for c in "[]|") or bool(PLACEHOLDER_WORD.fullmatch(arg))
 
 
 def help_of(module: str, args: tuple[str, ...], monkeypatch) -> str:
@@ -85,27 +130,55 @@ def help_of(module: str, args: tuple[str, ...], monkeypatch) -> str:
     return out.getvalue()
 
 
-def test_readme_python_blocks_run():
-    blocks = python_blocks(README.read_text())
-    assert blocks, "the README has no python example"
-    for block in blocks:
-        exec(compile(block, str(README), "exec"), {})  # noqa: S102 - our own README
+def test_the_pages_have_python_examples():
+    assert python_blocks(README.read_text(encoding="utf-8")), "the README has no python example"
+    assert len(_block_params()) >= 3, "the guide's python examples were not found"
 
 
-def test_readme_commands_name_modules_and_flags_that_exist(monkeypatch):
-    text = README.read_text()
-    commands = aero_jax_commands(text)
-    assert commands, "the README shows no python -m aero_jax command"
-    known = set()
-    for module, args in commands:
-        flags = set(FLAG.findall(help_of(module, args, monkeypatch)))
-        missing = sorted(set(FLAG.findall(" ".join(args))) - flags)
-        assert not missing, f"python -m {module} {' '.join(args)}: --help lists no {missing}"
-        known |= flags
-    # Flags in prose (`--set FIELD=VALUE`, a usage line's continuation) are those of a command shown.
-    prose = {f for line in shell_lines(text) for s in segments(line)
-             if not re.search(r"\bpip\b|\bpytest\b|\btensorboard\b", s) for f in FLAG.findall(s)}
-    assert not sorted(prose - known), f"flags of no README command: {sorted(prose - known)}"
+@pytest.mark.parametrize(("page", "block"), _block_params())
+def test_python_blocks_run(page, block):
+    exec(compile(block, page, "exec"), {})  # noqa: S102 - our own documentation
+
+
+def test_a_marker_marks_the_next_block_only():
+    text = "a\n<!-- test: skip (a fragment) -->\n```python\nx\n```\n\n```python\ny\n```\n"
+    assert marked_python_blocks(text) == [("x\n", "skip", "a fragment"), ("y\n", None, "")]
+
+
+def test_commands_name_modules_and_flags_that_exist(monkeypatch):
+    known, shown_prose = set(), {}
+    helps: dict[tuple[str, tuple[str, ...]], set[str]] = {}
+    for page in PAGES:
+        text = page.read_text(encoding="utf-8")
+        for module, args in aero_jax_commands(text):
+            if (module, args) not in helps:
+                helps[(module, args)] = set(FLAG.findall(help_of(module, args, monkeypatch)))
+            missing = sorted(set(FLAG.findall(" ".join(args))) - helps[(module, args)])
+            assert not missing, f"{_name(page)}: python -m {module} {' '.join(args)}: --help lists no {missing}"
+            known |= helps[(module, args)]
+        # Flags in prose (`--set FIELD=VALUE`, a usage line's continuation) are those of a command shown.
+        for line in shell_lines(text):
+            for s in segments(line):
+                if not re.search(r"\bpip\b|\bpytest\b|\btensorboard\b|\bmkdocs\b|^aero-jax\b", s):
+                    for flag in FLAG.findall(s):
+                        shown_prose.setdefault(flag, _name(page))
+    assert aero_jax_commands(README.read_text(encoding="utf-8")), "the README shows no python -m aero_jax command"
+    unknown = {flag: page for flag, page in shown_prose.items() if flag not in known}
+    assert not unknown, f"flags of no command shown (first seen on): {unknown}"
+
+
+def test_console_script_commands_exist(capsys):
+    """``aero-jax NAME ...`` names a command of :mod:`aero_jax.cli`; ``aero-jax --FLAG`` runs and exits 0."""
+    from aero_jax import cli
+
+    shown = [shlex.split(s) for line in shell_lines(_all_text()) for s in segments(line) if s.startswith("aero-jax ")]
+    assert ["aero-jax", "--version"] in shown
+    for words in shown:
+        if words[1].startswith("-"):
+            assert cli.main(words[1:2]) == 0, words
+        elif words[1] != "COMMAND":
+            assert words[1] in cli.COMMANDS, f"{' '.join(words)}: no command {words[1]!r}"
+    capsys.readouterr()
 
 
 def test_the_study_command_needs_no_force():
@@ -115,17 +188,16 @@ def test_the_study_command_needs_no_force():
 
     committed = {p.parent.resolve() for p in (REPO / "results" / "reference").rglob("manifest.json")}
     assert committed
-    names = [args[0] for module, args in aero_jax_commands(README.read_text())
+    names = [args[0] for module, args in aero_jax_commands(_all_text())
              if module == "aero_jax.sweep" and args and not args[0].startswith("-") and not _is_placeholder(args[0])
              and not {"--out", "--force", "--resume"} & set(args)]
-    assert names, "the README shows no study command"
+    assert "ablations" in names, "the README shows no study command"
     for name in names:
         assert (REPO / cli.DEFAULT_RESULTS / name).resolve() not in committed, name
 
 
 def test_install_and_test_commands_name_what_exists_and_ci_runs_them():
-    text = README.read_text()
-    commands = [s for line in shell_lines(text) for s in segments(line)]
+    commands = [s for line in shell_lines(_all_text()) for s in segments(line)]
     extras = set(PYPROJECT["project"]["optional-dependencies"])
     installs = [s for s in commands if s.startswith("pip install")]
     assert installs
@@ -139,8 +211,9 @@ def test_install_and_test_commands_name_what_exists_and_ci_runs_them():
             if word == "-m" and words[i + 1] != "pytest":
                 named = set(re.findall(r"\w+", words[i + 1])) - {"and", "or", "not"}
                 assert named <= markers, f"{s}: no marker {sorted(named - markers)} declared"
-    # CI runs the README's line that installs and tests.
+    # CI runs the README's line that installs and tests, and builds the site as the guide shows.
     ci = (REPO / ".ci" / "run").read_text()
+    text = README.read_text(encoding="utf-8")
     test_lines = [line for line in shell_lines(text) if any(s.startswith("python -m pytest") for s in segments(line))
                   and any(s.startswith("pip install") for s in segments(line))]
     assert test_lines, "the README shows no install-and-test line"
@@ -148,11 +221,14 @@ def test_install_and_test_commands_name_what_exists_and_ci_runs_them():
         for s in segments(line):
             if s.startswith(("pip install", "python -m pytest")):
                 assert s in ci, f"CI (.ci/run) does not run {s!r}"
+    assert 'pip install -e ".[docs]"' in ci and "mkdocs build --strict" in ci
 
 
-def test_readme_links_point_at_files_that_exist():
-    text = README.read_text()
-    targets = {t.split("#")[0] for t in re.findall(r"\]\(([^)\s]+)\)", text) if "://" not in t}
-    assert targets, "the README links to no files"
-    missing = sorted(t for t in targets if t and not (README.parent / t).exists())
-    assert not missing, f"README links to missing files: {missing}"
+def test_links_point_at_files_that_exist():
+    missing = []
+    for page in PAGES:
+        text = FENCE.sub("", page.read_text(encoding="utf-8"))
+        targets = {t.split("#")[0] for t in re.findall(r"\]\(([^)\s]+)\)", text) if "://" not in t}
+        missing += [f"{_name(page)} -> {t}" for t in sorted(targets) if t and not (page.parent / t).exists()]
+    assert re.findall(r"\]\(([^)\s]+)\)", README.read_text(encoding="utf-8")), "the README links to no files"
+    assert not missing, f"links to missing files: {missing}"
