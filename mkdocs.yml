@@ -4,6 +4,9 @@ site_description: The problem-formulation study of Schaefer et al. on the Quanse
 docs_dir: docs
 site_dir: site
 strict: true
+# The griffe extension the API reference loads is code, not a page of the site.
+exclude_docs: |
+  _griffe/
 
 theme:
   name: material
@@ -67,6 +70,8 @@ plugins:
         python:
           paths: [.]
           options:
+            extensions:
+              - docs/_griffe/rst_roles.py:RstRoles  # :func:`x` and the like as code spans
             # The docstrings are RST-ish prose (``code``, :mod:/:func: roles, "Args:" rarely):
             # no section parsing, so nothing is misread as a malformed section.
             docstring_style: null

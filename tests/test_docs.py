@@ -166,3 +166,15 @@ def test_license_citation_and_changelog_agree_with_pyproject():
     assert "## [Unreleased]" in changelog and f"## [{version}]" in changelog
     for module in ("agreement", "compare", "paper", "peek", "rerender", "upgrade", "robustness_map", "robustness_render"):
         assert module in changelog and (ROOT / "aero_jax" / "analysis" / f"{module}.py").is_file()
+
+
+def test_the_api_reference_shows_roles_as_code_spans():
+    pytest.importorskip("griffe", reason='griffe comes with the docs extra (pip install -e ".[docs]")')
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("_rst_roles", DOCS / "_griffe" / "rst_roles.py")
+    roles = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(roles)
+    assert roles.roles_as_code("Used by :func:`collect_rollout` and ``x``.") == "Used by `collect_rollout` and ``x``."
+    assert roles.roles_as_code(":class:`~aero_jax.env.EnvParams`, :py:mod:`.ppo`") == "`EnvParams`, `.ppo`"
+    assert roles.roles_as_code("a :math:`x` stays") == "a :math:`x` stays"  # only cross-reference roles
