@@ -19,14 +19,19 @@ nav:
   - User guide:
       - Getting started: getting-started.md
       - The environment API: environment.md
+      # On merge of the branches that write them (the files do not exist on this one yet):
+      # - Python API: python-api.md
+      # - gymnasium: gymnasium.md
       - The study: study.md
       - Several hosts: hosts.md
       - Modelling choices: choices.md
       - Randomization: randomization.md
+      # - Tuning: tuning.md
       - Use and export a policy: policies.md
       - The device: device.md
       - Identification: identification.md
       - Findings: findings.md
+      # - Performance: performance.md
       - Development: development.md
   - Beside the code:
       - The plant: plant.md
