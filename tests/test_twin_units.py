@@ -64,7 +64,8 @@ def test_an_eval_in_process_gives_the_eval_commands_own_numbers(tmp_path, random
     assert cli.main(twin_units.eval_argv(random_policy_sweep, "baseline", 0, unit.split(), tmp_path / "cmd")) == 0
     m = json.loads((tmp_path / "cmd" / "eval_metrics.json").read_text())
     assert (lean["deviation_deg"], lean["voltage"]) == (m["deviation_deg"], m["voltage"])
-    assert (tmp_path / "cmd" / "eval_trace.png").exists() and not (out / "evals" / "baseline_u_seed0" / "eval_trace.png").exists()
+    assert (tmp_path / "cmd" / "eval_trace.png").exists()
+    assert not (out / "evals" / "baseline_u_seed0" / "eval_trace.png").exists()
 
 
 @pytest.mark.slow

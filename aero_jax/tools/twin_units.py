@@ -176,15 +176,16 @@ def markdown(rows: list[dict]) -> str:
     for r in rows:
         p = next(v for key, v in r.items() if key.startswith("p deviation vs "))
         test = f"{stats.format_p(p)} ({r['test']}, n = {r['seeds']} + {r['seeds']})" if r["test"] else "reference"
-        lines.append(f"| {r['arm']} | {r['unit']} | {r['median deviation (deg)']:.2f} | {r['mean deviation (deg)']:.2f} "
+        wlo, whi = 100 * r["share < 4 deg Wilson 95% low"], 100 * r["share < 4 deg Wilson 95% high"]
+        lines.append(f"| {r['arm']} | {r['unit']} | {r['median deviation (deg)']:.2f} | "
+                     f"{r['mean deviation (deg)']:.2f} "
                      f"[{r['mean deviation 95% low (deg)']:.2f}, {r['mean deviation 95% high (deg)']:.2f}] | "
-                     f"{r['worst deviation (deg)']:.2f} | {r['seeds < 4 deg']}/{r['seeds']} "
-                     f"[{100 * r['share < 4 deg Wilson 95% low']:.0f}-{100 * r['share < 4 deg Wilson 95% high']:.0f} %] | "
+                     f"{r['worst deviation (deg)']:.2f} | {r['seeds < 4 deg']}/{r['seeds']} [{wlo:.0f}-{whi:.0f} %] | "
                      f"{r['median voltage (V)']:.2f} | {test} |")
-    lines += ["", "Each row: the final policy of every seed (n = the seeds column) on the twin unit, the 80 s profile once "
-              "per seed. Mean 95 % CI: percentile bootstrap over the seeds (10^4 resamples); seeds < 4°: the count, "
-              "with its Wilson 95 % interval; p: two-sided test of the mean deviation against the first arm on the "
-              "same unit (Welch's t with 5 or more seeds a side, else an exact permutation test)."]
+    lines += ["", "Each row: the final policy of every seed (n = the seeds column) on the twin unit, the 80 s "
+              "profile once per seed. Mean 95 % CI: percentile bootstrap over the seeds (10^4 resamples); seeds "
+              "< 4°: the count, with its Wilson 95 % interval; p: two-sided test of the mean deviation against the "
+              "first arm on the same unit (Welch's t with 5 or more seeds a side, else an exact permutation test)."]
     return "\n".join(lines) + "\n"
 
 
