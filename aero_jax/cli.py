@@ -6,11 +6,17 @@
 
 Each command is its module's ``main`` with the rest of the command line; ``python -m`` works as
 before. The modules are imported when their command runs (``aero-jax --help`` starts no JAX).
+Reached through ``aero-jax``, a command's help and errors name it ``aero-jax NAME`` (not the
+``python -m aero_jax...`` its parser was built with) and show its docstring's RST literals
+(double backticks) as plain text.
 """
 
 from __future__ import annotations
 
+import argparse
+import contextlib
 import importlib
+import re
 import sys
 
 COMMANDS = {
@@ -49,8 +55,45 @@ def main(argv=None) -> int:
         return 2
     module = importlib.import_module(COMMANDS[name][0])
     sys.argv = [f"aero-jax {name}", *rest]  # what the command's argparse names itself after
-    code = module.main(rest)
+    with _parsers_named(f"aero-jax {name}"):
+        code = module.main(rest)
     return code if isinstance(code, int) else 0
+
+
+_PYTHON_M = re.compile(r"python -m aero_jax(\.[A-Za-z_][\w.]*)?")
+
+
+def plain_help(text: str, prog: str | None = None) -> str:
+    """``text`` with RST literals (double backticks) as plain text and, given ``prog``, every
+    ``python -m aero_jax...`` named ``prog`` (the command line a user typed)."""
+    text = text.replace("``", "")
+    return _PYTHON_M.sub(prog, text) if prog else text
+
+
+@contextlib.contextmanager
+def _parsers_named(prog: str):
+    """While a command runs: every argparse parser it builds with a ``python -m aero_jax...``
+    prog names itself ``prog`` (its subcommands follow, argparse builds their prog from it), and
+    its help and usage text goes through :func:`plain_help`. The parsers are built inside the
+    commands' modules, which ``python -m`` runs unchanged; one command runs per process, so the
+    patch is undone when it returns."""
+    init, fmt_help, fmt_usage = (argparse.ArgumentParser.__init__, argparse.ArgumentParser.format_help,
+                                 argparse.ArgumentParser.format_usage)
+
+    def __init__(self, *args, **kwargs):
+        init(self, *args, **kwargs)
+        if self.prog and _PYTHON_M.match(self.prog):
+            self.prog = _PYTHON_M.sub(prog, self.prog, count=1)
+
+    argparse.ArgumentParser.__init__ = __init__
+    argparse.ArgumentParser.format_help = lambda self: plain_help(fmt_help(self), prog)
+    argparse.ArgumentParser.format_usage = lambda self: plain_help(fmt_usage(self), prog)
+    try:
+        yield
+    finally:
+        argparse.ArgumentParser.__init__ = init
+        argparse.ArgumentParser.format_help = fmt_help
+        argparse.ArgumentParser.format_usage = fmt_usage
 
 
 if __name__ == "__main__":

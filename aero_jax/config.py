@@ -17,6 +17,7 @@ import functools
 import math
 import numbers
 import os
+import sys
 import tomllib
 from importlib import resources
 from pathlib import Path
@@ -36,7 +37,24 @@ def _data_dir(kind: str, env_var: str):
     override = os.environ.get(env_var)
     if override:
         return Path(override)
+    _refuse_namespace_package()
     return resources.files("aero_jax") / "_data" / kind
+
+
+def _refuse_namespace_package(package=None) -> None:
+    """Raise a ``ConfigError`` that says what happened when ``aero_jax`` was imported as a
+    namespace package: a directory named ``aero_jax`` without ``__init__.py`` earlier on
+    ``sys.path`` (the clone's root, when a command runs from the clone's parent directory) shadows
+    the installed package, and its ``_data/`` does not exist (the package's data would be reported
+    as "no such file")."""
+    package = sys.modules.get("aero_jax") if package is None else package
+    if package is None or getattr(package, "__file__", None) is not None:
+        return
+    where = ", ".join(str(p) for p in getattr(package, "__path__", [])) or "?"
+    raise ConfigError(f"aero_jax was imported as a namespace package from {where} (a directory named aero_jax "
+                      f"without __init__.py, found before the installed package; usually the clone's root, when "
+                      f"a command runs from the directory above the clone); run it from inside the clone or "
+                      f"from any other directory")
 
 
 def config_dir():
@@ -166,3 +184,15 @@ def check_value(cls, name: str, value: Any, where: str) -> Any:
     if not rng.contains(value):
         raise ConfigError(f"{where}: {name} = {value!r} is outside its valid range {rng}")
     return value
+
+
+# --------------------------------------------------------------------------------------
+# Wording (of the messages every layer prints)
+# --------------------------------------------------------------------------------------
+
+
+def count(n: int, noun: str, plural: str | None = None) -> str:
+    """``n`` and ``noun`` in the number ``n`` asks for (``plural`` for irregular ones, default
+    ``noun + "s"``), with thousands separators: ``count(1, "seed")`` is ``"1 seed"``,
+    ``count(6144, "step")`` is ``"6,144 steps"``."""
+    return f"{n:,} {noun if n == 1 else (plural or noun + 's')}"

@@ -88,7 +88,7 @@ def test_two_processes_stop_resume_and_match_one_process(tmp_path, sweep_toml):
     assert codes == [0, 0], _logs(tmp_path, "resume", 2)
     logs = _logs(tmp_path, "resume", 2)
     resumed, other = (tmp_path / "resume.0.log").read_text(), (tmp_path / "resume.1.log").read_text()
-    assert "resuming at group 1/1, iteration 1/2" in resumed and "2 process(es)" in resumed, logs
+    assert "resuming at group 1/1, iteration 1/2" in resumed and "2 processes" in resumed, logs
     assert "| Method |" in resumed and "| Method |" not in other, logs  # only process 0 prints the table
     assert "[tiny]" not in other, logs  # nor progress lines
     assert (out / "checkpoint" / "latest.json").is_file() and (out / "manifest.json").is_file(), logs  # the final state kept

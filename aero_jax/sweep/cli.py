@@ -32,6 +32,7 @@ import os
 import sys
 from pathlib import Path
 
+from aero_jax.config import count
 from aero_jax.sweep import parallel
 # Everything that imports JAX is imported inside the functions below: XLA's host device count must be
 # in XLA_FLAGS before JAX starts (parallel imports JAX lazily for the same reason).
@@ -99,7 +100,8 @@ def list_sweeps() -> str:
     for name in sweep_config.available_sweeps():
         try:
             s = sweep_config.build(name).spec  # resolved: every value checked
-            lines.append(f"{name}: {len(s.arms)} arms x {s.seeds} seeds x {s.total_timesteps:,} steps"
+            lines.append(f"{name}: {count(len(s.arms), 'arm')} x {count(s.seeds, 'seed')} x "
+                         f"{count(s.total_timesteps, 'step')}"
                          f" -- {s.description}")
             lines += [f"    {a.name}" + (f"  (vs {a.reference})" if a.reference else "") for a in s.arms]
         except ValueError as err:
@@ -275,13 +277,14 @@ def _train(args, session: _Session) -> int:
                       file=sys.stderr)
             return 0
         if main_process:
-            print(f"[{sweep.name}] {len(sweep.arms)} arms x {sweep.seeds} seeds x "
-                  f"{sweep.config.steps_per_run:,} steps on {runner.describe_devices()} -> {out}", file=sys.stderr)
+            print(f"[{sweep.name}] {count(len(sweep.arms), 'arm')} x {count(sweep.seeds, 'seed')} x "
+                  f"{count(sweep.config.steps_per_run, 'step')} on {runner.describe_devices()} -> {out}",
+                  file=sys.stderr)
         result = runner.run_sweep(sweep, out, resume=args.resume, max_parallel=args.max_parallel,
                                   stop_after_chunks=args.stop_after, fallback=args.fallback)
         if result is None:
             if main_process:
-                print(f"[{sweep.name}] stopped after {args.stop_after} chunk(s) ({STOP_ENV}); the checkpoint in "
+                print(f"[{sweep.name}] stopped after {count(args.stop_after, 'chunk')} ({STOP_ENV}); the checkpoint in "
                       f"{out}/{runner.CHECKPOINT_DIR} is intact: continue with --resume", file=sys.stderr)
             return EXIT_STOPPED
         outputs.write_outputs(result, out, [dict(r) for r in sweep.spec.reference_rows])

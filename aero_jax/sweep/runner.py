@@ -43,6 +43,7 @@ from aero_jax.config import ConfigError
 from aero_jax.task.formulation import EVAL_PROFILE_DEG
 from aero_jax.sweep.live_log import LiveLog
 from aero_jax.sweep.spec import ResolvedSweep
+from aero_jax.config import count
 
 CHECKPOINT_DIR = "checkpoint"
 LOCK_FILE = ".lock"  # aero_jax.sweep.lock.OutputLock's file
@@ -190,7 +191,7 @@ class Progress:
         self.start = (time.time(), done)
 
     def compiled(self, seconds: float, runs_at_once: int) -> None:
-        print(f"[{self.spec.name}] compiled the training program in {seconds:.0f} s ({runs_at_once} runs at once); "
+        print(f"[{self.spec.name}] compiled the training program in {seconds:.0f} s ({count(runs_at_once, 'run')} at once); "
               f"first ETA after the first chunk", file=self.stream or sys.stderr, flush=True)
 
     def update(self, done: int, latest_dev: np.ndarray | None) -> None:
@@ -329,7 +330,7 @@ def _describe_difference(old: dict | None, new: dict) -> str:
 def describe_devices() -> str:
     devs = jax.devices()
     kinds = "/".join(sorted({d.device_kind for d in devs}))
-    return f"{len(devs)} x {kinds} ({jax.default_backend()}), {jax.process_count()} process(es)"
+    return f"{len(devs)} x {kinds} ({jax.default_backend()}), {count(jax.process_count(), 'process', 'processes')}"
 
 
 def save_checkpoint(ckpt: Checkpointer, step: int, tree, meta: dict) -> None:
