@@ -47,8 +47,12 @@ def evaluations(out) -> tuple[list[str], int, np.ndarray, np.ndarray, np.ndarray
 
 
 def table_markdown(arms, seeds, steps, dev, volt) -> str:
-    """Each arm at the latest evaluation all its seeds have reached."""
-    lines = ["| arm | step | deviation ° (mean ± std) | median ° | voltage V | seeds < 4° |", "|---|---|---|---|---|---|"]
+    """Each arm at the latest evaluation all its seeds have reached (an in-training evaluation:
+    the policy at that step, not the final policy), over the seeds."""
+    lines = [f"In-training evaluations logged so far: each arm at the latest one all its {seeds} seeds have reached "
+             f"(the policy at that step, not the final policy); mean ± std and median over the seeds.", "",
+             "| arm | step | deviation ° (mean ± std) | median ° | mean voltage V | seeds < 4° |",
+             "|---|---|---|---|---|---|"]
     for i, arm in enumerate(arms):
         complete = np.where(np.isfinite(dev[i]).all(axis=0))[0]
         if not complete.size:
@@ -79,7 +83,7 @@ def main(argv=None) -> int:
     text = table_markdown(arms, seeds, steps, dev, volt)
     files.atomic_write_text(out / "table.md", text)
     if steps.size:
-        report.plot_deviation_curves(steps, dev, arms, arms, seeds, out / "curves.png", title_note=", so far")
+        report.plot_deviation_curves(steps, dev, arms, arms, seeds, out / "curves.png", title_note=", logged so far")
     print(text, end="")
     print(f"wrote {out}/table.md" + (", curves.png" if steps.size else " (no evaluation yet: no curves)"),
           file=sys.stderr)

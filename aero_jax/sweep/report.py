@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from aero_jax.config import count
 from aero_jax.learner import ppo
 from aero_jax.store.files import atomic_save_figure, pyplot
 from aero_jax.task.evaluation import THRESHOLD_DEG
@@ -290,7 +291,9 @@ def plot_deviation_curves(steps, dev, names: list[str], labels: list[str], seeds
                           title_note: str = "") -> None:
     """Mean +- std over seeds of the evaluation deviation [deg] ``dev [arms, seeds, evaluations]``
     against the training steps ``[evaluations]``: the Baseline's arms and the New setting's side by
-    side, a labelled log axis, the legends below the curves (they never cover one)."""
+    side, a labelled log axis, the legends below the curves (they never cover one). The titles
+    say what is drawn: the in-training evaluations (EvalCallback's, of the policy at each step;
+    the final policy is ``eval_trace.png``'s), mean and std over ``seeds`` (NaN ignored)."""
     plt = pyplot()
     from matplotlib.ticker import FixedLocator, FormatStrFormatter, NullFormatter
 
@@ -313,7 +316,8 @@ def plot_deviation_curves(steps, dev, names: list[str], labels: list[str], seeds
             ax.fill_between(steps, np.maximum(mu - sd, lo), mu + sd, color=c, alpha=0.15)
         ax.axhline(THRESHOLD_DEG, color="k", ls="--", lw=1, label="4° threshold")
         ax.set_xlabel("training steps")
-        ax.set_title(f"{title} arms ({seeds} seeds, mean ± std){title_note}", fontsize=10)
+        ax.set_title(f"{title} arms: in-training evaluations, mean ± std over {count(seeds, 'seed')}{title_note}",
+                     fontsize=10)
         ax.set_yscale("log")
         ax.set_ylim(lo, hi)
         ax.yaxis.set_major_locator(FixedLocator([t for t in LOG_TICKS_DEG if lo <= t <= hi]))
@@ -321,6 +325,6 @@ def plot_deviation_curves(steps, dev, names: list[str], labels: list[str], seeds
         ax.yaxis.set_minor_formatter(NullFormatter())
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2, frameon=False)
-    axes[0][0].set_ylabel("mean |θ − r| on the evaluation profile [°]")
+    axes[0][0].set_ylabel("mean |θ − r| on the 80 s evaluation profile [°]")
     fig.tight_layout()
     atomic_save_figure(fig, path)
