@@ -29,6 +29,7 @@ COMMANDS = {
     "paper": ("aero_jax.analysis.paper", "the paper's Table 2 beside ours"),
     "robustness-map": ("aero_jax.analysis.robustness_map", "a study's final policies on a grid of plants"),
     "export": ("aero_jax.export.cli", "a trained policy as ONNX, C99 or npz"),
+    "video": ("aero_jax.tools.video", "a GIF of a trained policy on the 80 s profile"),
     "tune": ("aero_jax.tune.cli", "a hyperparameter search, each batch of trials x seeds one program"),
     "hardware": ("aero_jax.hardware.cli", "check, evaluate, train or excite the Aero 2 (or its twin)"),
     "identify": ("aero_jax.identify.cli", "a unit's plant constants from excitation logs"),

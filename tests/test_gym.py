@@ -26,7 +26,9 @@ from aero_jax.task import env as env_lib  # noqa: E402
 ])
 def test_make_and_spaces(preset, overrides, bound):
     env = gymnasium.make(aero_gym.ENV_ID, preset=preset, **overrides)
-    assert env.spec.max_episode_steps is None  # the formulation truncates, not a TimeLimit
+    # The formulation truncates itself (no TimeLimit wrapper); the spec says where.
+    assert env.spec.max_episode_steps == {"baseline": 800}.get(preset, 1_000_000)
+    assert "TimeLimit" not in str(env)
     assert env.action_space.shape == (1,) and env.action_space.dtype == np.float32
     np.testing.assert_array_equal(env.action_space.high, [bound])
     np.testing.assert_array_equal(env.action_space.low, [-bound])
