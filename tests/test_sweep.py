@@ -248,3 +248,110 @@ def test_a_finished_sweep_is_named_as_such(tmp_path):
         runner.prepare_out_dir(out, resume=False, force=False)
     runner.prepare_out_dir(out, resume=False, force=True)
     assert out.is_dir() and not any(out.iterdir())
+
+
+# --------------------------------------------------------------------------------------
+# The runner's callback seam, the early first iteration, SIGTERM (#35 item 2)
+# --------------------------------------------------------------------------------------
+
+
+def test_a_chunk_run_as_its_first_iteration_then_the_rest_gives_the_whole_chunks_numbers():
+    """The session's first chunk runs as [first, first + 1) and then the rest, by the same
+    program (make_chunk_fn's [first, stop]): state and metrics equal one call over the chunk."""
+    import jax
+    import jax.numpy as jnp
+
+    from aero_jax.learner import ppo
+    from aero_jax.sweep import runner
+    from aero_jax.task import env
+
+    config = ppo.PPOConfig.from_defaults(n_steps=64, batch_size=32, n_epochs=2, hidden=(8, 8), total_timesteps=192,
+                                         eval_freq=64)
+    params = env.stack([env.make_params("baseline"), env.make_params("new_setting")])
+    keys = jnp.stack([jax.random.PRNGKey(i) for i in (0, 1)])
+    init = jax.jit(jax.vmap(lambda e, k: ppo.init_train_state(config, e, k)))
+    chunk = runner.make_chunk_fn(config, 3)
+    whole_state, whole = chunk(params, init(params, keys), runner._span(0, 3), {})
+    state, first = chunk(params, init(params, keys), runner._span(0, 1), {})
+    state, rest = chunk(params, state, runner._span(1, 3), {})
+    for a, b in zip(jax.tree.leaves(whole_state), jax.tree.leaves(state)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    for name in ("eval_deviation", "policy_loss", "value_loss", "rollout_reward", "eval_step"):
+        w, f, r = (np.asarray(getattr(m, name)) for m in (whole, first, rest))
+        np.testing.assert_array_equal(w[:, :1], f[:, :1], err_msg=name)
+        np.testing.assert_array_equal(w[:, 1:], r[:, :2], err_msg=name)
+    # Past stop, iterations are skipped as those past the last one are: no evaluation, zero losses.
+    assert (np.asarray(first.eval_step)[:, 1:] == -1).all() and (np.asarray(first.policy_loss)[:, 1:] == 0).all()
+
+
+def test_callbacks_see_every_chunk_and_a_first_iteration_before_the_first_checkpoint(tmp_path, sweep_toml, capsys):
+    from aero_jax.sweep import runner
+
+    path = sweep_toml.write(tmp_path, seeds=1, total_timesteps=3 * 2048, chunk_iterations=2)
+    spec = sweep_config.build(str(path))
+    out = tmp_path / "out"
+    runner.prepare_out_dir(out, resume=False, force=False)
+    seen = []
+
+    def callback(event):
+        rows = (out / "progress.csv").read_text().count("\n") - 1  # the header is written at the start
+        seen.append((event.chunk, event.lo, event.hi, event.done, event.checkpointed,
+                     (out / "checkpoint" / "latest.json").is_file(), rows))
+        assert np.isfinite(np.asarray(event.metrics.policy_loss)[event.runs.start, event.lo:event.hi]).all()
+        assert event.params["log_std"].shape[0] == 1 * 2  # the group's rows: 2 arms x 1 seed
+
+    result = runner.run_sweep(spec, out, callbacks=[callback])
+    assert result is not None
+    # The first iteration alone (no checkpoint, no logs yet), then the rest of chunk 0, then chunk 1.
+    # (2 runs: 2 arms x 1 seed; a row per run and iteration in progress.csv)
+    assert seen == [(0, 0, 1, 1, False, False, 0), (0, 0, 2, 2, True, True, 4), (1, 2, 3, 3, True, True, 6)]
+    err = capsys.readouterr().err
+    assert "a first line after one iteration; the checkpoint, progress.csv and tb/ after the first chunk (2 iterations)" \
+        in err
+    lines = [x for x in err.splitlines() if "] iteration " in x]
+    assert lines[0].startswith(f"[{spec.name}] iteration 1/3 ") and "from the first iteration" in lines[0]
+    assert lines[1].startswith(f"[{spec.name}] iteration 2/3 ") and len(lines) == 3
+    # A callback that returns True stops after that chunk, the checkpoint holding it.
+    out2 = tmp_path / "stopped"
+    runner.prepare_out_dir(out2, resume=False, force=False)
+    assert runner.run_sweep(spec, out2, callbacks=[lambda e: e.checkpointed]) is None
+    assert json.loads((out2 / "checkpoint" / "latest.json").read_text())["step"] == 1
+
+
+def test_sigterm_is_handled_as_ctrl_c(tmp_path, capsys, monkeypatch, tiny_sweep_run):
+    """A SIGTERM after the first checkpoint: one line, the lock released, exit 143, and a
+    --resume from the checkpoint ends with the uninterrupted run's numbers, array by array."""
+    import os
+    import shutil
+    import signal
+
+    from aero_jax.sweep import runner
+
+    real = runner.live_log_callback
+
+    def terminated_after_the_first_chunk(log):
+        inner = real(log)
+
+        def on_chunk(event):
+            inner(event)
+            if event.checkpointed:
+                os.kill(os.getpid(), signal.SIGTERM)  # a real signal, delivered to this process
+        return on_chunk
+
+    monkeypatch.setattr(runner, "live_log_callback", terminated_after_the_first_chunk)
+    out = tmp_path / "out"
+    before = signal.getsignal(signal.SIGTERM)
+    assert sweep.main([str(tiny_sweep_run.toml), "--out", str(out)]) == 143
+    assert signal.getsignal(signal.SIGTERM) is before  # the handler is the sweep's only while it runs
+    err = capsys.readouterr().err
+    lines = [x for x in err.splitlines() if "SIGTERM" in x]
+    assert len(lines) == 1 and "terminated (SIGTERM); the last checkpoint in" in lines[0] and "intact" in lines[0]
+    assert "Traceback" not in err and not (out / "manifest.json").exists()
+    assert json.loads((out / "checkpoint" / "latest.json").read_text())["step"] == 1
+    monkeypatch.setattr(runner, "live_log_callback", real)
+    assert sweep.main([str(tiny_sweep_run.toml), "--out", str(out), "--resume"]) == 0  # the lock was released
+    a, b = np.load(tiny_sweep_run.out / "metrics.npz"), np.load(out / "metrics.npz")
+    assert sorted(a) == sorted(b)
+    for key in a:
+        np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+    shutil.rmtree(out)

@@ -19,8 +19,12 @@ asks JAX to detect the cluster, ``AERO_JAX_DISTRIBUTED=0`` runs one process what
 Outputs (in ``--out``, default ``results/NAME/``): ``metrics.npz``, ``table.csv``, ``table.md``,
 ``table.tex``, ``curves.png``, ``eval_trace.png``, ``manifest.json``, ``policies/`` with
 ``policies.json`` (``aero_jax.learner.policy_files.load_policy``), written atomically after training;
-``progress.csv`` and ``tb/`` (TensorBoard) after every chunk; ``checkpoint/`` the resumable state (a finished
+``progress.csv`` and ``tb/`` (TensorBoard) after every chunk (so they appear after the first one; a first
+progress line with an ETA comes after the first iteration); ``checkpoint/`` the resumable state (a finished
 sweep keeps its final step, so that ``--resume`` rewrites a lost output; delete it to save space).
+
+Ctrl-C and SIGTERM (a scheduler's stop) print a line and leave the last checkpoint intact (``--resume``
+continues from it); exit status 130 and 143.
 """
 
 from __future__ import annotations
@@ -29,7 +33,9 @@ import argparse
 import contextlib
 import errno
 import os
+import signal
 import sys
+import threading
 from pathlib import Path
 
 from aero_jax.config import count
@@ -300,7 +306,7 @@ def _train(args, session: _Session) -> int:
 
 def _failure(err: BaseException, args, session: _Session) -> int:
     """The one place a failure becomes one line and an exit status: 2 for input (nothing is left
-    behind), 1 for a file or a lost process, 130 for Ctrl-C. With several processes a process
+    behind), 1 for a file or a lost process, 130 for Ctrl-C, 143 for SIGTERM. With several processes a process
     that still owes the agreement reports its failure to the others, and a lost peer or a
     failed file operation exits at once (:func:`_exit_now`): Python's exit would wait for the
     others in ``jax.distributed``'s shutdown barrier."""
@@ -322,8 +328,9 @@ def _failure(err: BaseException, args, session: _Session) -> int:
         where = (f"; the last checkpoint in {ckpt_dir} is intact: continue with --resume" if session.has_checkpoint()
                  else ("; it stopped before the first checkpoint: rerun (--force to clear the directory)"
                        if out is not None else ""))
-        print(f"\n{who}interrupted{where}", file=sys.stderr)
-        return 130
+        terminated = isinstance(err, _Terminated)
+        print(f"\n{who}{'terminated (SIGTERM)' if terminated else 'interrupted'}{where}", file=sys.stderr)
+        return EXIT_TERMINATED if terminated else 130
     # A collective between processes failed: JAX raises JaxRuntimeError (a RuntimeError) when a
     # device collective loses its peer, orbax a TimeoutError when its barrier does (at the
     # heartbeat timeout), and parallel's own collectives raise PeerLost (a RuntimeError; gloo's
@@ -369,10 +376,37 @@ def main(argv=None) -> int:
     if code is not None:
         return code
     session = _Session()
+    with _sigterm_as_ctrl_c():
+        try:
+            return _train(args, session)
+        except (Exception, KeyboardInterrupt) as err:
+            return _failure(err, args, session)
+
+
+EXIT_TERMINATED = 128 + signal.SIGTERM  # 143, a shell's status for a process that SIGTERM ended
+
+
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM (a scheduler's or ``kill``'s stop), raised where Ctrl-C's ``KeyboardInterrupt``
+    would be and handled as it is (the checkpoint is committed atomically, so the last one is
+    intact), with its own line and exit status :data:`EXIT_TERMINATED`."""
+
+
+@contextlib.contextmanager
+def _sigterm_as_ctrl_c():
+    """While the sweep runs, SIGTERM raises :class:`_Terminated` (Python's default is to die at
+    once, without the line, the lock released or the exit status a scheduler expects)."""
+    def raise_terminated(signum, frame):
+        raise _Terminated()
+
+    if threading.current_thread() is not threading.main_thread():  # signals reach the main thread only
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, raise_terminated)
     try:
-        return _train(args, session)
-    except (Exception, KeyboardInterrupt) as err:
-        return _failure(err, args, session)
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

@@ -114,7 +114,11 @@ def make_chunk_fn(config: ppo.PPOConfig, n_chunk: int, mesh=None, per_device: bo
     [R, n_chunk])``; ``ppo_runs`` is ``{traced PPO field: [R]}`` (:attr:`ResolvedSweep.per_run_ppo`,
     often empty): each run trains with ``config`` and its own values of those fields.
 
-    ``first_iteration`` is not batched, so both the evaluation ``cond`` inside an iteration and
+    ``first_iteration`` is an int32 scalar, or ``[first, stop]`` (int32 ``[2]``, the runner's
+    form): iterations from ``stop`` on are skipped as those past the last one are, so one
+    compiled program also runs a chunk's first iteration alone (:func:`_train_group`'s first
+    progress line) and then the rest of that chunk, with the numbers of the whole chunk.
+    It is not batched, so both the evaluation ``cond`` inside an iteration and
     the skip ``cond`` past the last iteration stay real branches. With a ``mesh``, inputs and
     outputs are pinned to the run sharding, so the state a chunk returns is the state the next
     chunk was compiled for (otherwise the second chunk recompiles for the output's layout).
@@ -125,18 +129,22 @@ def make_chunk_fn(config: ppo.PPOConfig, n_chunk: int, mesh=None, per_device: bo
 
     def one_run(env_params, state, first_iteration, ppo_run):
         config_run = config.replace(**ppo_run)
+        if first_iteration.ndim == 0:
+            first, stop = first_iteration, n_total
+        else:
+            first, stop = first_iteration[0], jnp.minimum(first_iteration[1], n_total)
         metrics_shape = jax.eval_shape(
-            lambda s: ppo.ppo_iteration(config_run, env_params, s, first_iteration)[1], state)
+            lambda s: ppo.ppo_iteration(config_run, env_params, s, first)[1], state)
 
         def skip(state):
             return state, jax.tree.map(lambda s: jnp.full(s.shape, -1 if s.dtype == jnp.int32 else 0, s.dtype),
                                        metrics_shape)
 
         def body(state, iteration):
-            return jax.lax.cond(iteration < n_total,
+            return jax.lax.cond(iteration < stop,
                                 lambda s: ppo.ppo_iteration(config_run, env_params, s, iteration), skip, state)
 
-        return jax.lax.scan(body, state, first_iteration + jnp.arange(n_chunk, dtype=jnp.int32))
+        return jax.lax.scan(body, state, first + jnp.arange(n_chunk, dtype=jnp.int32))
 
     fn = jax.vmap(one_run, in_axes=(0, 0, None, 0))
     if mesh is None:
@@ -190,11 +198,15 @@ class Progress:
         """Training (not compilation) begins now, ``done`` iterations in."""
         self.start = (time.time(), done)
 
-    def compiled(self, seconds: float, runs_at_once: int) -> None:
-        print(f"[{self.spec.name}] compiled the training program in {seconds:.0f} s ({count(runs_at_once, 'run')} at once); "
-              f"first ETA after the first chunk", file=self.stream or sys.stderr, flush=True)
+    def compiled(self, seconds: float, runs_at_once: int, chunk: int = 1) -> None:
+        then = (f"a first line after one iteration; the checkpoint, progress.csv and tb/ after the first chunk "
+                f"({count(chunk, 'iteration')})" if chunk > 1 else "the checkpoint and the logs after each iteration")
+        print(f"[{self.spec.name}] compiled the training program in {seconds:.0f} s ({count(runs_at_once, 'run')} "
+              f"at once); {then}", file=self.stream or sys.stderr, flush=True)
 
-    def update(self, done: int, latest_dev: np.ndarray | None) -> None:
+    def update(self, done: int, latest_dev: np.ndarray | None, first_iteration: bool = False) -> None:
+        """A progress line at ``done`` iterations (of all groups); ``first_iteration``: the early
+        line after the session's first iteration, before its chunk's checkpoint."""
         now = time.time()
         if self.start is None:
             self.start = (self.t0, 0)
@@ -203,6 +215,8 @@ class Progress:
         line = (f"[{self.spec.name}] iteration {done}/{self.total} "
                 f"({100.0 * done / self.total:.0f}%, {done * self.config.n_steps:,} steps per run) | "
                 f"elapsed {_hms(now - self.t0)} | ETA {eta}")
+        if first_iteration:
+            line += " (from the first iteration; the logs follow the first chunk)"
         if latest_dev is not None and np.isfinite(latest_dev).any():
             med = [np.nanmedian(d) if np.isfinite(d).any() else np.nan for d in latest_dev]
             line += "\n    median deviation [deg]: " + ", ".join(
@@ -497,12 +511,71 @@ def _restore_or_init(sweep: ResolvedSweep, p: Plan, inputs: _Inputs, ckpt: Check
     return _Progress(meta["group"], meta["chunk"], tree["metrics"], tree["final_params"], state, chunk_s)
 
 
+@dataclasses.dataclass(frozen=True)
+class ChunkDone:
+    """What the runner's callbacks see after each chunk (brax's ``progress_fn``, rejax's
+    ``eval_callback``, on the host between compiled chunks; nothing of it enters the program).
+
+    ``metrics`` are the host buffers of every row ``[n_rows, n_iterations]``, filled for the rows
+    ``runs`` (the group's real runs, padding left out) up to iteration ``hi``; iterations ``[lo,
+    hi)`` of those runs were just trained, in ``chunk_s`` seconds. ``done`` counts the iterations of
+    all groups so far, out of ``total``. ``checkpointed``: the chunk's checkpoint is committed
+    (False only for the first iteration of a session's first chunk, run alone for a first progress
+    line within seconds of the compile; the rest of that chunk follows, then its checkpoint).
+    ``params`` are the group's policy parameters after the chunk (host, rows ``[group, ...]``).
+    """
+
+    sweep: ResolvedSweep
+    group: int
+    chunk: int
+    runs: range
+    lo: int
+    hi: int
+    metrics: ppo.IterationMetrics
+    chunk_s: float
+    done: int
+    total: int
+    checkpointed: bool
+    params: dict
+
+
+def progress_callback(progress: Progress, n_runs: int):
+    """The progress lines as a callback: one after every chunk (and the early one)."""
+    def on_chunk(event: ChunkDone) -> None:
+        if parallel.is_main_process():
+            progress.update(event.done, _latest_eval(event.metrics, n_runs, len(event.sweep.arms), event.hi),
+                            first_iteration=not event.checkpointed)
+    return on_chunk
+
+
+def live_log_callback(log: LiveLog):
+    """The live logs as a callback: the rows of every checkpointed chunk (the logs are derived
+    from the checkpoint, so the early first iteration is not logged)."""
+    def on_chunk(event: ChunkDone) -> None:
+        if event.checkpointed:
+            log.append(event.metrics, event.runs, event.lo, event.hi, event.chunk_s)
+    return on_chunk
+
+
+def stop_after(n_chunks: int):
+    """A callback that stops training after ``n_chunks`` checkpointed chunks (the tests' hook,
+    ``AERO_JAX_STOP_AFTER_CHUNKS``)."""
+    left = [n_chunks]
+
+    def on_chunk(event: ChunkDone) -> bool:
+        if event.checkpointed:
+            left[0] -= 1
+        return left[0] <= 0
+    return on_chunk
+
+
 def _train_group(sweep: ResolvedSweep, p: Plan, inputs: _Inputs, mesh, g: int, done: _Progress, ckpt: Checkpointer,
-                 progress: Progress, log: LiveLog | None, stop_after_chunks: int | None) -> int | None:
+                 progress: Progress, callbacks) -> bool:
     """Train group ``g`` from ``done``'s chunk to its end, writing into ``done``'s host buffers
     and checkpointing after every chunk (the last one too: if anything fails after training, a
-    full disk or a plot, ``--resume`` rewrites every output from it without training again).
-    Returns the chunks left of ``stop_after_chunks`` (0: stop now)."""
+    full disk or a plot, ``--resume`` rewrites every output from it without training again),
+    then calling each of ``callbacks`` with a :class:`ChunkDone`. Returns True when a callback
+    asked to stop."""
     rows = slice(g * p.group, (g + 1) * p.group)
     env_g = parallel.shard_runs(inputs.rows(p, g, inputs.env), mesh)
     ppo_g = parallel.shard_runs(inputs.rows(p, g, inputs.ppo_runs), mesh)
@@ -511,21 +584,42 @@ def _train_group(sweep: ResolvedSweep, p: Plan, inputs: _Inputs, mesh, g: int, d
     else:
         state, first_chunk = inputs.init_fn(env_g, parallel.shard_runs(inputs.keys[rows], mesh), ppo_g), 0
     config_hash = sweep.config_hash(p.layout)
-    if inputs.compiled is None:  # timed apart from training, so the first chunk gives the ETA
+    first_of_session = inputs.compiled is None
+    if first_of_session:  # timed apart from training, so the first chunk gives the ETA
         t0 = time.time()
-        inputs.compiled = inputs.chunk_fn.lower(env_g, state, jnp.int32(0), ppo_g).compile()
+        inputs.compiled = inputs.chunk_fn.lower(env_g, state, _span(0, p.n_iterations), ppo_g).compile()
         if parallel.is_main_process():
-            progress.compiled(time.time() - t0, p.group)
+            progress.compiled(time.time() - t0, p.group, p.n_chunk)
         progress.started(g * p.n_iterations + first_chunk * p.n_chunk)
     runs = range(g * p.group, min((g + 1) * p.group, p.n_runs))
-    for c in range(first_chunk, p.n_chunks):
+
+    def event(c, lo, hi, seconds, checkpointed, host_state):
+        return ChunkDone(sweep=sweep, group=g, chunk=c, runs=runs, lo=lo, hi=hi, metrics=done.metrics,
+                         chunk_s=seconds, done=g * p.n_iterations + hi, total=p.n_iterations * p.n_groups,
+                         checkpointed=checkpointed, params=host_state.params)
+
+    def train(state, lo, hi):
+        """Iterations ``[lo, hi)`` into the host buffers: ``(state, seconds)``."""
         t0 = time.time()
-        state, m = inputs.compiled(env_g, state, jnp.int32(c * p.n_chunk), ppo_g)
+        state, m = inputs.compiled(env_g, state, _span(lo, hi), ppo_g)
         m = parallel.to_host(m)
-        done.chunk_s.append(round(time.time() - t0, 3))
-        lo, hi = c * p.n_chunk, min((c + 1) * p.n_chunk, p.n_iterations)
         for dst, src in zip(jax.tree.leaves(done.metrics), jax.tree.leaves(m)):
             dst[rows, lo:hi] = src[:, : hi - lo]
+        return state, time.time() - t0
+
+    for c in range(first_chunk, p.n_chunks):
+        lo, hi = c * p.n_chunk, min((c + 1) * p.n_chunk, p.n_iterations)
+        seconds, start = 0.0, lo
+        if first_of_session and c == first_chunk and hi - lo > 1:
+            # The session's first chunk: its first iteration alone (the same program, the rest
+            # skipped), so a progress line and an ETA come within seconds of the compile.
+            state, seconds = train(state, lo, lo + 1)
+            start = lo + 1
+            early = event(c, lo, lo + 1, seconds, False, parallel.to_host(state))
+            for cb in callbacks:  # what they return is not a stop here: that takes effect at a checkpoint
+                cb(early)
+        state, more = train(state, start, hi)
+        done.chunk_s.append(round(seconds + more, 3))
         group_done = c + 1 == p.n_chunks
         host_state = parallel.to_host(state)
         if group_done:
@@ -536,16 +630,16 @@ def _train_group(sweep: ResolvedSweep, p: Plan, inputs: _Inputs, mesh, g: int, d
                         {"state": host_state, "metrics": done.metrics, "final_params": done.final_params},
                         {"group": nxt[0], "chunk": nxt[1], "config_hash": config_hash, "sweep": sweep.name,
                          "hash_parts": sweep.hash_parts_with(p.layout), "chunk_wall_s": done.chunk_s})
-        if log is not None:
-            log.append(done.metrics, runs, lo, hi, done.chunk_s[-1])
-        if parallel.is_main_process():
-            progress.update(g * p.n_iterations + hi, _latest_eval(done.metrics, p.n_runs, len(sweep.arms), hi))
-        if stop_after_chunks is not None:
-            stop_after_chunks -= 1
-            if stop_after_chunks == 0:
-                return 0
+        finished = event(c, lo, hi, done.chunk_s[-1], True, host_state)
+        if any([cb(finished) for cb in callbacks]):  # a list: every callback sees every chunk
+            return True
     done.state = None
-    return stop_after_chunks
+    return False
+
+
+def _span(first: int, stop: int) -> jax.Array:
+    """The chunk program's ``[first, stop]`` (:func:`make_chunk_fn`)."""
+    return jnp.array([first, stop], jnp.int32)
 
 
 def _final_results(sweep: ResolvedSweep, p: Plan, inputs: _Inputs, done: _Progress, compile_s: float,
@@ -565,7 +659,7 @@ def _final_results(sweep: ResolvedSweep, p: Plan, inputs: _Inputs, done: _Progre
 
 def run_sweep(sweep: ResolvedSweep, out, resume: bool = False, max_parallel: int | None = None,
               stop_after_chunks: int | None = None, progress: Progress | None = None, log_dir: bool = True,
-              fallback: bool = False):
+              fallback: bool = False, callbacks=()):
     """Train every run of ``sweep``, checkpointing into ``out/checkpoint`` after every chunk:
     restore or initialise, train each group, evaluate the final policies.
 
@@ -577,7 +671,11 @@ def run_sweep(sweep: ResolvedSweep, out, resume: bool = False, max_parallel: int
     gets the same result; only process 0 prints progress and writes files. With ``log_dir``
     process 0 keeps ``out/progress.csv`` and ``out/tb/`` (:mod:`aero_jax.sweep.live_log`) current.
     ``fallback`` resumes from the newest intact checkpoint when the latest is damaged or its
-    pointer deleted (``--fallback``).
+    pointer deleted (``--fallback``). ``callbacks``: functions of a :class:`ChunkDone`, called
+    on process 0 and every other alike after each chunk (after the live log and the progress
+    line); one that returns True stops the training there (None is returned, the checkpoint
+    holds the chunk). The live log, the progress lines and ``stop_after_chunks`` are callbacks
+    of this seam too.
     """
     out = Path(out)
     mesh = parallel.run_mesh()
@@ -590,11 +688,12 @@ def run_sweep(sweep: ResolvedSweep, out, resume: bool = False, max_parallel: int
     progress = progress or Progress(sweep, sweep.config, p.n_groups)
     done = _restore_or_init(sweep, p, inputs, ckpt, out, resume, fallback)
     log = _open_log(sweep, p, done, out) if parallel.is_main_process() and log_dir else None
+    seam = [*([live_log_callback(log)] if log is not None else []), progress_callback(progress, p.n_runs),
+            *callbacks, *([stop_after(stop_after_chunks)] if stop_after_chunks is not None else [])]
     t_start = time.time()
     try:
         for g in range(done.group, p.n_groups):
-            stop_after_chunks = _train_group(sweep, p, inputs, mesh, g, done, ckpt, progress, log, stop_after_chunks)
-            if stop_after_chunks == 0:
+            if _train_group(sweep, p, inputs, mesh, g, done, ckpt, progress, seam):
                 return None
     finally:
         if log is not None:
