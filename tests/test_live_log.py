@@ -57,7 +57,9 @@ def test_rows_and_events_hold_sb3_scalars_of_every_run(tmp_path):
     assert [s for s, _ in events["train/value_loss"]] == [2048, 4096, 6144]
     np.testing.assert_allclose([v for _, v in events["train/value_loss"]], m.value_loss[3], rtol=1e-6)
     assert events["eval/mean_deviation_deg"] == [(4096, pytest.approx(float(m.eval_deviation[3, 1])))]
-    assert set(events) == set(live_log.SCALARS) | {"time/fps"}
+    assert set(events) == set(live_log.SCALARS) | {"time/fps"} | set(live_log.SB3_DERIVED)
+    # SB3's time/fps: steps since the start over seconds since the start (iteration 2: 6144 steps in 2.5 s).
+    assert [v for _, v in events["time/fps"]] == [2048, 2048, int(6144 / 2.5)]
 
 
 def test_a_rebuild_after_a_torn_append_equals_the_uninterrupted_logs(tmp_path):

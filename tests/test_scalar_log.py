@@ -93,3 +93,64 @@ def test_sb3_values_follow_sb3s_conventions():
     v = scalar_log.sb3_values({**fields, "value_loss": None}, evaluated=False)
     assert math.isnan(v["eval/mean_deviation_deg"]) and math.isnan(v["eval/mean_abs_voltage"])
     assert math.isnan(v["train/value_loss"])  # a non-finite loss, recorded as None
+
+
+def test_a_studys_tensorboard_speaks_sb3(tiny_sweep_run):
+    """SB3's tags in a study's events, each value against an independent computation: the
+    evaluation's return and length by running the policy it scored (the initial one, PRNGKey(seed))
+    through the gymnasium adapter step by step; time/fps from the chunk times of the manifest."""
+    import json
+
+    import numpy as np
+
+    from aero_jax import api
+    from aero_jax.learner import ppo
+    from aero_jax.learner.policy_files import LoadedPolicy
+    from aero_jax.sweep import spec as sweep_spec
+    from aero_jax.task import evaluation
+
+    out = tiny_sweep_run.out
+    sweep = sweep_spec.build(str(tiny_sweep_run.toml))
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["layout"]["runs_at_once"] >= sweep.n_runs  # one group: the chunks are its
+    chunk_s = np.cumsum(manifest["chunk_wall_s"])
+    for r, (arm, seed) in enumerate([(a, s) for a in sweep.arm_names for s in range(sweep.seeds)]):
+        events = _scalars(out / "tb" / arm / f"seed_{seed}")
+        assert {"time/total_timesteps", "time/fps", "train/learning_rate", "eval/mean_reward",
+                "eval/mean_ep_length", "train/value_loss", "eval/mean_deviation_deg"} <= set(events)
+        assert events["time/total_timesteps"] == [(2048, 2048.0), (4096, 4096.0)]
+        assert [v for _, v in events["train/learning_rate"]] == [pytest.approx(3e-4)] * 2
+        assert events["time/fps"] == [(2048 * (k + 1), float(int(2048 * (k + 1) / chunk_s[k]))) for k in range(2)]
+        # The first evaluation (step 2048, EvalCallback's step) scored the initial policy.
+        env_params = sweep.arms[r // sweep.seeds].env_params()
+        initial = ppo.init_train_state(sweep.config, env_params, _key(seed)).params
+        policy = LoadedPolicy(params=_numpy_tree(initial), env_params=evaluation.eval_params(env_params), arm=arm,
+                              seed=seed, hidden=sweep.config.hidden)
+        episode = api.evaluate(policy)
+        (step, reward), = events["eval/mean_reward"][:1]
+        assert step == 2048 and reward == pytest.approx(float(episode.episode_rewards[0]), rel=1e-4)
+        assert events["eval/mean_ep_length"][0] == (2048, float(episode.episode_lengths[0])) == (2048, 800.0)
+
+
+def _key(seed: int):
+    import jax
+
+    return jax.random.PRNGKey(seed)
+
+
+def _numpy_tree(tree):
+    import jax
+    import numpy as np
+
+    return jax.tree.map(np.asarray, tree)
+
+
+def test_a_log_written_before_the_sb3_columns_reads_with_them_as_nan(tmp_path):
+    """A study still running under an older aero_jax (no SB3-derived columns): peek reads it."""
+    from aero_jax.sweep import live_log
+
+    (tmp_path / "progress.csv").write_text("arm,seed,iteration,env_steps,train/value_loss,eval/mean_deviation_deg\n"
+                                           "a,0,0,2048,0.5,\na,0,1,4096,0.25,7.5\n")
+    runs = live_log.read_progress(tmp_path)
+    assert runs[("a", 0)]["eval/mean_deviation_deg"][1] == 7.5
+    assert all(math.isnan(v) for v in runs[("a", 0)]["eval/mean_reward"])

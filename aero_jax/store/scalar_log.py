@@ -13,6 +13,14 @@ step); :meth:`ScalarLog.append` adds the rows of what was trained since.
 :data:`SCALARS` is the naming both the study (:mod:`aero_jax.sweep.live_log`) and the device
 (:mod:`aero_jax.hardware.train`) use: SB3's logger tags for the fields of
 :class:`aero_jax.learner.ppo.IterationMetrics` (:func:`sb3_values` applies SB3's conventions).
+The study adds SB3's ``time/total_timesteps``, ``train/learning_rate``, ``eval/mean_reward`` and
+``eval/mean_ep_length`` with SB3's meaning (:func:`sb3_derived`) and SB3's ``time/fps``
+(:func:`sb3_fps`), so that an SB3 run and a study's run overlay in one TensorBoard. The
+Aero-specific tags (``eval/mean_deviation_deg``, ``rollout/reward_per_step``, ...) stay beside them.
+SB3 tags the study does not write (they need values its compiled loop does not record):
+``rollout/ep_rew_mean``, ``rollout/ep_len_mean``, ``train/loss``, ``train/explained_variance``,
+``train/std``. One difference of timing: SB3 dumps an update's ``train/*`` with the next
+rollout's step (its learn loop logs before it trains); here they carry their own iteration's step.
 """
 
 from __future__ import annotations
@@ -47,6 +55,40 @@ SCALARS = {
 appear only at the iterations that evaluated; ``time/fps`` (:data:`FPS`, env steps per second of
 one run) follows them in a row."""
 FPS = "time/fps"
+TOTAL_TIMESTEPS = "time/total_timesteps"
+LEARNING_RATE = "train/learning_rate"
+EVAL_REWARD = "eval/mean_reward"
+EVAL_LENGTH = "eval/mean_ep_length"
+SB3_DERIVED = (TOTAL_TIMESTEPS, LEARNING_RATE, EVAL_REWARD, EVAL_LENGTH)
+"""SB3's tags that the study derives from its record (:func:`sb3_derived`), beside :data:`SCALARS`
+and :data:`FPS`."""
+
+
+def sb3_fps(steps: int, seconds: float) -> float:
+    """SB3's ``time/fps``: ``int(env steps since the start / seconds since the start)`` (one run's
+    steps; ``OnPolicyAlgorithm.dump_logs``); NaN before any time has passed."""
+    return float(int(steps / seconds)) if seconds > 0 else math.nan
+
+
+def sb3_derived(steps: int, learning_rate: float, eval_deviation_deg: float, evaluated: bool, crashed: bool,
+                eval_steps: int) -> dict[str, float]:
+    """SB3's tags of one iteration of one run, from the study's record:
+
+    * ``time/total_timesteps``: the run's env steps after the iteration's rollout (``steps``).
+    * ``train/learning_rate``: the run's (constant) learning rate.
+    * ``eval/mean_reward``, ``eval/mean_ep_length`` (EvalCallback's ``evaluate_policy`` on the
+      evaluation environment, deterministic; its episodes are all alike): the evaluation runs the
+      Baseline's task without action penalty for ``eval_steps`` steps, whose reward is ``-|theta -
+      r|`` [rad] per step, so the episode's return is ``-eval_steps x`` the mean deviation [rad] and
+      its length ``eval_steps``. A crashed evaluation (the pitch limit reached: SB3's episode ends
+      there, with the termination's scaled reward) is NaN, as an iteration without evaluation.
+    """
+    values = {TOTAL_TIMESTEPS: float(steps), LEARNING_RATE: float(learning_rate), EVAL_REWARD: math.nan,
+              EVAL_LENGTH: math.nan}
+    if evaluated and not crashed:
+        values[EVAL_REWARD] = -eval_steps * math.radians(float(eval_deviation_deg))
+        values[EVAL_LENGTH] = float(eval_steps)
+    return values
 
 
 def sb3_values(fields: Mapping[str, float], evaluated: bool) -> dict[str, float]:
@@ -69,12 +111,14 @@ def sb3_values(fields: Mapping[str, float], evaluated: bool) -> dict[str, float]
 class Row:
     """One step of one run: ``keys`` (the CSV's key columns, in order), ``run`` (the run's
     TensorBoard directory under ``tb/``, ``()`` for ``tb/`` itself), ``step`` (the TensorBoard
-    step) and ``values`` (``{tag: float}``, NaN: none)."""
+    step), ``values`` (``{tag: float}``, NaN: none) and ``tag_steps`` (``{tag: step}`` for tags
+    whose TensorBoard step is another: SB3's EvalCallback logs at the evaluation's step)."""
 
     keys: tuple
     run: tuple[str, ...]
     step: int
     values: Mapping[str, float]
+    tag_steps: Mapping[str, int] = dataclasses.field(default_factory=dict)
 
 
 class ScalarLog:
@@ -128,7 +172,7 @@ class ScalarLog:
             for tag in self.tags:
                 v = row.values.get(tag, math.nan)
                 if not math.isnan(v):
-                    writer.add_scalar(tag, v, row.step)
+                    writer.add_scalar(tag, v, row.tag_steps.get(tag, row.step))
         for writer in self._writers.values():
             writer.flush()
 
@@ -161,12 +205,14 @@ def safe_dir_name(name: str) -> str:
 
 def read_rows(out, key_columns: list[str], columns: list[str]) -> dict:
     """``DIR/progress.csv`` as ``{(key values as str...): {column: [floats]}}`` of ``columns``
-    (rows in the order written; empty cells are NaN)."""
+    (rows in the order written; empty cells are NaN, and so are the columns of a log written
+    before they existed: an older aero_jax's study stays readable)."""
     runs: dict = {}
     with open(Path(out) / PROGRESS, newline="") as fh:
         for row in csv.DictReader(fh):
             key = tuple(row[k] for k in key_columns)
             run = runs.setdefault(key, {c: [] for c in columns})
             for c in columns:
-                run[c].append(float(row[c]) if row[c] != "" else math.nan)
+                v = row.get(c)
+                run[c].append(float(v) if v not in (None, "") else math.nan)
     return runs

@@ -21,22 +21,35 @@ import math
 import numpy as np
 
 from aero_jax.store import scalar_log
-from aero_jax.store.scalar_log import FPS, PROGRESS, SCALARS, TB_DIR, Row, ScalarLog  # noqa: F401 - re-exported
+from aero_jax.store.scalar_log import (EVAL_LENGTH, EVAL_REWARD, FPS, PROGRESS, SB3_DERIVED, SCALARS,  # noqa: F401
+                                       TB_DIR, Row, ScalarLog)  # re-exported
+from aero_jax.task.evaluation import EVAL_STEPS
 
 KEYS = ["arm", "seed", "iteration", "env_steps"]
-COLUMNS = [*KEYS, *SCALARS, FPS]
+TAGS = [*SCALARS, FPS, *SB3_DERIVED]
+COLUMNS = [*KEYS, *TAGS]
 
 
 class LiveLog:
     """The logs of one sweep output directory ``out`` (process 0 writes them).
 
     ``arms``/``seeds`` name the runs of the arm-major run axis, ``n_steps`` is the env steps per
-    iteration of one run. ``tensorboard=False`` writes the CSV only.
+    iteration of one run, ``learning_rates`` each run's learning rate (``[R]``, default SB3's
+    3e-4 for every run). ``tensorboard=False`` writes the CSV only.
+
+    ``time/fps`` is SB3's: a run's env steps since its group started training over the seconds
+    since then (the chunks' wall times, an iteration's share of its chunk's; every session's).
     """
 
-    def __init__(self, out, arms: list[str], seeds: int, n_steps: int, tensorboard: bool = True):
+    def __init__(self, out, arms: list[str], seeds: int, n_steps: int, tensorboard: bool = True,
+                 learning_rates=None, chunk_iterations: int | None = None):
         self.arms, self.seeds, self.n_steps = list(arms), seeds, n_steps
-        self._log = ScalarLog(out, KEYS, [*SCALARS, FPS], tensorboard=tensorboard)
+        n_runs = len(self.arms) * seeds
+        self.learning_rates = np.broadcast_to(np.asarray(3e-4 if learning_rates is None else learning_rates,
+                                                         np.float64), (n_runs,))
+        self.chunk_iterations = chunk_iterations
+        self._elapsed: dict[int, float] = {}  # seconds trained so far by the group whose first run is the key
+        self._log = ScalarLog(out, KEYS, TAGS, tensorboard=tensorboard)
 
     @property
     def out(self):
@@ -46,31 +59,54 @@ class LiveLog:
     def tensorboard(self) -> bool:
         return self._log.tensorboard
 
-    def _rows(self, metrics, runs: range, lo: int, hi: int, fps: float):
+    def _rows(self, metrics, runs: range, lo: int, hi: int, elapsed_before: float, chunk_s: float):
         """The rows of runs ``runs`` and iterations ``[lo, hi)``, iteration by iteration (so that
-        a rebuild writes the rows in the order the chunks did)."""
+        a rebuild writes the rows in the order the chunks did); the group had trained
+        ``elapsed_before`` seconds before these iterations, which took ``chunk_s``."""
         fields = {name: np.asarray(getattr(metrics, name)) for name in SCALARS.values()}
-        evaluated = np.asarray(metrics.eval_step) >= 0
+        eval_step = np.asarray(metrics.eval_step)
+        evaluated = eval_step >= 0
+        crashed = np.asarray(getattr(metrics, "eval_crashed", np.zeros(eval_step.shape, bool)), bool)
         for it in range(lo, hi):
+            step = (it + 1) * self.n_steps
+            fps = scalar_log.sb3_fps(step, elapsed_before + (it + 1 - lo) / (hi - lo) * chunk_s)
             for r in runs:
                 arm, seed = self.arms[r // self.seeds], r % self.seeds
                 values = scalar_log.sb3_values({k: x[r, it] for k, x in fields.items()}, bool(evaluated[r, it]))
                 values[FPS] = fps
-                step = (it + 1) * self.n_steps
-                yield Row(keys=(arm, seed, it, step), run=(arm, f"seed_{seed}"), step=step, values=values)
+                values.update(scalar_log.sb3_derived(step, self.learning_rates[r], fields["eval_deviation"][r, it],
+                                                     bool(evaluated[r, it]), bool(crashed[r, it]), EVAL_STEPS))
+                # SB3's EvalCallback dumps its tags at the evaluation's step, not the rollout's end.
+                at_eval = {EVAL_REWARD: int(eval_step[r, it]), EVAL_LENGTH: int(eval_step[r, it])}
+                yield Row(keys=(arm, seed, it, step), run=(arm, f"seed_{seed}"), step=step, values=values,
+                          tag_steps=at_eval if evaluated[r, it] else {})
 
     def append(self, metrics, runs: range, lo: int, hi: int, chunk_s: float) -> None:
         """Log iterations ``[lo, hi)`` of runs ``runs`` (host metrics ``[R, iterations]``, the run
         axis padded or not), trained in ``chunk_s`` seconds."""
-        fps = (hi - lo) * self.n_steps / chunk_s if chunk_s > 0 else math.nan
-        self._log.append(self._rows(metrics, runs, lo, hi, fps))
+        before = self._elapsed.get(runs.start, 0.0) if lo > 0 else 0.0
+        self._elapsed[runs.start] = before + chunk_s
+        self._log.append(self._rows(metrics, runs, lo, hi, before, chunk_s))
 
     def rebuild(self, metrics, done: list[tuple[range, int]], chunk_s: list[float]) -> None:
         """Rewrite both logs from restored metrics: ``done`` lists ``(runs, iterations done)`` per
-        group; ``chunk_s`` the wall times recorded with the checkpoint (the fps of those rows is
-        their group's mean, as the per-chunk split of an earlier session is not kept)."""
-        fps = self.n_steps / float(np.mean(chunk_s)) if chunk_s else math.nan
-        self._log.rebuild([row for runs, it in done for row in self._rows(metrics, runs, 0, it, fps)])
+        group; ``chunk_s`` the wall times of every chunk recorded with the checkpoint, group after
+        group (with ``chunk_iterations`` known, each row's fps is that of its chunk; without, the
+        mean chunk's)."""
+        rows, k = [], 0
+        for runs, it in done:
+            n = self.chunk_iterations or 1
+            elapsed = 0.0
+            for lo in range(0, it, n):
+                hi = min(lo + n, it)
+                if self.chunk_iterations and k < len(chunk_s):
+                    seconds = chunk_s[k]
+                else:
+                    seconds = (hi - lo) * float(np.mean(chunk_s)) if chunk_s else math.nan
+                rows += self._rows(metrics, runs, lo, hi, elapsed, seconds)
+                elapsed, k = elapsed + seconds, k + 1
+            self._elapsed[runs.start] = elapsed
+        self._log.rebuild(rows)
 
     def close(self) -> None:
         self._log.close()

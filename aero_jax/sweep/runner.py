@@ -704,7 +704,9 @@ def run_sweep(sweep: ResolvedSweep, out, resume: bool = False, max_parallel: int
 
 def _open_log(sweep: ResolvedSweep, p: Plan, done: _Progress, out: Path) -> LiveLog:
     """The live logs, rebuilt from what the checkpoint holds (nothing on a fresh start)."""
-    log = LiveLog(out, sweep.arm_names, sweep.seeds, sweep.config.n_steps)
+    rates = np.asarray(sweep.per_run_ppo.get("learning_rate", np.full(sweep.n_runs, sweep.config.learning_rate)))
+    log = LiveLog(out, sweep.arm_names, sweep.seeds, sweep.config.n_steps, learning_rates=rates[:sweep.n_runs],
+                  chunk_iterations=p.n_chunk)
     trained = [(range(g * p.group, min((g + 1) * p.group, p.n_runs)),
                 p.n_iterations if g < done.group else min(done.chunk * p.n_chunk, p.n_iterations))
                for g in range(min(done.group + 1, p.n_groups))]
