@@ -563,9 +563,10 @@ def stop_after(n_chunks: int):
     left = [n_chunks]
 
     def on_chunk(event: ChunkDone) -> bool:
-        if event.checkpointed:
-            left[0] -= 1
-        return left[0] <= 0
+        if not event.checkpointed:
+            return False
+        left[0] -= 1
+        return left[0] == 0  # as before the seam: a count of 0 never stops (tune passes what is left)
     return on_chunk
 
 
