@@ -26,8 +26,12 @@ from aero_jax.store.scalar_log import (EVAL_LENGTH, EVAL_REWARD, FPS, PROGRESS, 
 from aero_jax.task.evaluation import EVAL_STEPS
 
 KEYS = ["arm", "seed", "iteration", "env_steps"]
+COLUMNS = [*KEYS, *SCALARS, FPS]
+"""The columns the study's and the device's logs share, first in both (``python -m aero_jax.hardware
+train`` writes its own after them)."""
 TAGS = [*SCALARS, FPS, *SB3_DERIVED]
-COLUMNS = [*KEYS, *TAGS]
+"""The study's tags: the shared ones, then SB3's derived ones."""
+STUDY_COLUMNS = [*KEYS, *TAGS]
 
 
 class LiveLog:
@@ -115,5 +119,5 @@ class LiveLog:
 def read_progress(out) -> dict:
     """``progress.csv`` of a running or interrupted study as ``{(arm, seed): {column: [values]}}``
     (rows in the order written; empty cells are NaN)."""
-    rows = scalar_log.read_rows(out, ["arm", "seed"], COLUMNS[2:])
+    rows = scalar_log.read_rows(out, ["arm", "seed"], STUDY_COLUMNS[2:])
     return {(arm, int(seed)): run for (arm, seed), run in rows.items()}
