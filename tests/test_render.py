@@ -150,3 +150,14 @@ def test_the_gif_command_draws_a_policy_on_the_80_s_profile(random_policy_sweep,
     assert "exists; pass --force" in capsys.readouterr().err
     assert video.main([str(random_policy_sweep), "--seed", "5", "--out", str(tmp_path / "q.gif")]) == 2
     assert "valid seeds: 0..1" in capsys.readouterr().err and not (tmp_path / "q.gif").exists()
+
+
+def test_docs_gymnasium_first_example_runs_as_written():
+    import re
+    from pathlib import Path
+
+    pytest.importorskip("gymnasium")
+    doc = (Path(__file__).resolve().parent.parent / "docs" / "gymnasium.md").read_text()
+    namespace = {}
+    exec(re.findall(r"```python\n(.*?)```", doc, re.S)[0], namespace)
+    assert namespace["frame"].shape == (320, 320, 3) and namespace["env"].spec.max_episode_steps == 1_000_000
