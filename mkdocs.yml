@@ -19,9 +19,8 @@ nav:
   - User guide:
       - Getting started: getting-started.md
       - The environment API: environment.md
-      # On merge of the branches that write them (the files do not exist on this one yet):
-      # - Python API: python-api.md
-      # - gymnasium: gymnasium.md
+      - Python API: python-api.md
+      - gymnasium: gymnasium.md
       - The study: study.md
       - Several hosts: hosts.md
       - Modelling choices: choices.md
