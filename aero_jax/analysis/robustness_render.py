@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from aero_jax.analysis.robustness_grid import Axis, MapResult
-from aero_jax.store import files
+from aero_jax.store import file_names, files
 from aero_jax.task.evaluation import THRESHOLD_DEG
 
 _COLUMNS = ("arm", "nominal deviation (deg)", "nominal random profiles (deg)", "nominal voltage (V)",
@@ -156,7 +156,7 @@ def write_views(result, out: Path) -> None:
     files.atomic_write_text(out / "table.csv", table_csv(result))
     plot_map(result, out / "map.png")
     for i, arm in enumerate(result.arms):
-        plot_map(result, out / f"{_file_name(arm)}.png", arms=[i])
+        plot_map(result, out / f"{file_names.file_name(arm)}.png", arms=[i])
 
 
 def load(out: Path):
@@ -189,7 +189,3 @@ def write(result, out: Path, study: Path, argv: list[str], record: dict) -> None
         "training_ranges": result.ranges, "wall_s": round(result.wall_s, 1),
         "plants": math.prod(len(a.values) for a in result.axes), **record})
 
-
-def _file_name(arm: str) -> str:
-    """An arm's name as a file name (arms may hold ``+`` and spaces)."""
-    return "".join(c if c.isalnum() or c in "-_." else "_" for c in arm)

@@ -27,7 +27,7 @@ from typing import Iterable, Mapping
 
 import numpy as np
 
-from aero_jax.store import files
+from aero_jax.store import file_names, files
 
 PROGRESS = "progress.csv"
 TB_DIR = "tb"
@@ -155,8 +155,9 @@ def cell(v: float) -> str:
 
 
 def safe_dir_name(name: str) -> str:
-    """A run's name as a directory name (``|`` and ``,`` are fine on POSIX; ``/`` is not)."""
-    return name.replace("/", "_").replace("\\", "_")
+    """A run's name as a directory name: :func:`aero_jax.store.file_names.file_name`, the one rule
+    (injective: arms ``x/y`` and ``x_y`` get ``x%2Fy`` and ``x_y``; ``..`` is ``%2E.``)."""
+    return file_names.file_name(name)
 
 
 def read_rows(out, key_columns: list[str], columns: list[str]) -> dict:

@@ -240,7 +240,7 @@ def _train(args, session: _Session) -> int:
     Raises what :func:`_failure` turns into an exit status."""
     from aero_jax.learner import policy_files
     from aero_jax.config import ConfigError
-    from aero_jax.store import files, provenance
+    from aero_jax.store import file_names, files, provenance
     from aero_jax.store.checkpointer import Checkpointer
     from aero_jax.sweep import outputs, runner
     from aero_jax.sweep import spec as sweep_config
@@ -250,6 +250,10 @@ def _train(args, session: _Session) -> int:
     sweep = sweep_config.build(args.sweep, arms=args.arms.split(",") if args.arms is not None else None, seeds=args.seeds,
                                steps=args.steps, sets=args.set, plant_file=args.plant,
                                randomize_from=args.randomize_from, randomize_k=args.randomize_k)
+    try:  # an arm's name becomes tb/ARM/ and the tables' rows: refused before anything compiles
+        file_names.check_names(sweep.spec.arm_names)
+    except ValueError as err:
+        raise ConfigError(f"{sweep.spec.path}: {err}") from None
     runner.check_host_memory(sweep, sweep.n_runs, sweep.config.n_iterations)  # before --out is touched
     out = session.out = args.out or DEFAULT_RESULTS / sweep.name
     if out.exists() and not out.is_dir():

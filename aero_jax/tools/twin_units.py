@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from aero_jax.learner.policy_files import read_policies_index
-from aero_jax.store import files
+from aero_jax.store import file_names, files
 from aero_jax.task.evaluation import THRESHOLD_DEG
 
 IDENTIFIED_TWIN = "--mismatch thrust_scale=0.8 Dp=1.5 Dm=1.3"
@@ -126,7 +126,7 @@ def main(argv=None) -> int:
 
 
 def _safe(arm: str) -> str:
-    return "".join(c if c.isalnum() or c in "-_." else "_" for c in arm)
+    return file_names.file_name(arm)  # the one rule an arm becomes a path by
 
 
 if __name__ == "__main__":
