@@ -92,6 +92,49 @@ def test_force_never_deletes_what_a_sweep_did_not_write(tmp_path, sweep_toml, ca
     assert (out / "thesis.tex").read_text() == "years of work" and (out / "sub").is_dir()
 
 
+@pytest.mark.parametrize("planted", ["checkpoint/model.pt", "tb/events.out", "live/notes.md", "tb/a/seed_0/notes.md",
+                                     "policies/extra.bin", "robustness_map/sub/x.png"])
+def test_force_never_deletes_a_file_below_the_top_level_that_a_sweep_did_not_write(tmp_path, sweep_toml, capsys,
+                                                                                    planted):
+    """#37 item 5: ``u2/{checkpoint,tb,live}`` holding a user's files was "an interrupted sweep" and
+    ``--force`` deleted them; each file is now checked against the writers' names and manifests."""
+    out = tmp_path / "u2"
+    (out / planted).parent.mkdir(parents=True)
+    (out / planted).write_text("mine")
+    if planted.startswith("policies/"):
+        (out / "policies" / "checksums.json").write_text('{"format": "aero_jax-checksums-1", "files": {}}')
+    path = sweep_toml.write(tmp_path)
+    for flags in (["--force"], ["--resume"], []):
+        assert cli.main([str(path), "--out", str(out), *flags]) == 2
+        err = capsys.readouterr().err
+        assert "did not write" in err and planted in err and len(err.strip().splitlines()) == 1
+    assert (out / planted).read_text() == "mine"
+
+
+def test_a_finished_study_with_its_readers_outputs_is_all_a_sweeps(tmp_path, tiny_sweep_run, capsys):
+    """#37 item 9: the study's own robustness_map/ and live/ did make ``--resume`` refuse it."""
+    from aero_jax.sweep import out_dir
+
+    out = _copy(tiny_sweep_run, tmp_path)
+    assert out_dir.foreign(out) == []
+    for name in ("robustness_map/manifest.json", "robustness_map/baseline+norm.png", "live/table.md"):
+        (out / name).parent.mkdir(exist_ok=True)
+        (out / name).write_text("{}")
+    assert out_dir.foreign(out) == []
+    assert cli.main([str(tiny_sweep_run.toml), "--out", str(out), "--resume"]) == 0
+    assert "complete already" in capsys.readouterr().err
+    step = next((out / "checkpoint").glob("step_*"))
+    (step / "notes.md").write_text("not orbax's")  # a file its checksum manifest does not list
+    assert out_dir.foreign(out) == [f"checkpoint/{step.name}/notes.md"]
+
+
+def test_a_dangling_symlink_out_is_one_line(tmp_path, sweep_toml, capsys):
+    (tmp_path / "link").symlink_to(tmp_path / "gone")
+    assert cli.main([str(sweep_toml.write(tmp_path)), "--out", str(tmp_path / "link")]) == 2
+    err = capsys.readouterr().err
+    assert "symbolic link" in err and "does not exist" in err and len(err.strip().splitlines()) == 1
+
+
 def test_resume_on_a_finished_output_of_other_settings_is_refused(tmp_path, tiny_sweep_run, capsys):
     out = _copy(tiny_sweep_run, tmp_path)
     toml = str(tiny_sweep_run.toml)

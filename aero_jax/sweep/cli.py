@@ -242,7 +242,7 @@ def _train(args, session: _Session) -> int:
     from aero_jax.config import ConfigError
     from aero_jax.store import file_names, files, provenance
     from aero_jax.store.checkpointer import Checkpointer
-    from aero_jax.sweep import outputs, runner
+    from aero_jax.sweep import out_dir, outputs, runner
     from aero_jax.sweep import spec as sweep_config
     from aero_jax.sweep.lock import OutputLock, describe
 
@@ -258,6 +258,11 @@ def _train(args, session: _Session) -> int:
     out = session.out = args.out or DEFAULT_RESULTS / sweep.name
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out {out}: exists and is not a directory")
+    if out.is_symlink() and not out.exists():
+        raise ConfigError(f"--out {out}: a symbolic link to {os.readlink(out)}, which does not exist; create that "
+                          f"directory or give --out another one")
+    if main_process and out_dir.foreign(out):  # before anything below --out is removed, stale temps included
+        raise ConfigError(out_dir.describe_foreign(out, out_dir.foreign(out)))
     if main_process:
         session.created = not out.exists()
         out.mkdir(parents=True, exist_ok=True)

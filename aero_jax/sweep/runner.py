@@ -36,7 +36,7 @@ import numpy as np
 
 from aero_jax.task import env as env_lib
 from aero_jax.task import evaluation
-from aero_jax.sweep import parallel
+from aero_jax.sweep import out_dir, parallel
 from aero_jax.learner import ppo
 from aero_jax.store.checkpointer import Checkpointer
 from aero_jax.config import ConfigError
@@ -233,12 +233,9 @@ def prepare_out_dir(out: Path, resume: bool, force: bool) -> str:
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out {out}: exists and is not a directory")
     entries = [p for p in out.iterdir() if p.name != LOCK_FILE] if out.exists() else []
-    foreign = sorted(p.name + ("/" if p.is_dir() else "") for p in entries
-                     if p.name not in WRITTEN and not _TEMP_NAME.match(p.name))
+    foreign = out_dir.foreign(out)  # file by file, below the top level too (#37 item 5)
     if foreign:
-        raise ConfigError(f"--out {out}: holds files a sweep did not write ({', '.join(foreign[:5])}"
-                          f"{', ...' if len(foreign) > 5 else ''}); nothing was changed: give --out a new or empty "
-                          f"directory")
+        raise ConfigError(out_dir.describe_foreign(out, foreign))
     complete = (out / "manifest.json").is_file()
     if entries and force:
         for p in entries:
