@@ -470,7 +470,10 @@ def main(argv=None) -> int:
                 raise ConfigError("--series takes no table arguments and no --out (it writes into --out-dir)")
             if args.out_dir is None:
                 raise ConfigError("--series needs --out-dir")
-            png, md = write_series(parse_series(args.series), args.out_dir)
+            try:
+                png, md = write_series(parse_series(args.series), args.out_dir)
+            except OSError as err:  # #37 item 7: one line, not a traceback
+                raise ConfigError(f"--out-dir {args.out_dir}: cannot write there ({err.strerror or err})") from None
             print(Path(md).read_text(), end="")
             print(f"wrote {png} and {md}")
             return 0
@@ -486,7 +489,11 @@ def main(argv=None) -> int:
     if args.out:
         from aero_jax.store.files import atomic_write_text
 
-        atomic_write_text(args.out, text)
+        try:
+            atomic_write_text(args.out, text)
+        except OSError as err:  # #37 item 7: one line, not a traceback
+            print(f"error: --out {args.out}: cannot write there ({err.strerror or err})", file=sys.stderr)
+            return 2
     print(text, end="")
     return 0
 
