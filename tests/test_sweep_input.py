@@ -294,3 +294,13 @@ def test_an_eval_freq_error_names_the_sweep_table(tmp_path, sweep_toml):
     with pytest.raises(ConfigError, match=r"\[sweep\]") as err:
         sweep_spec.build(str(path))
     assert "eval_freq" in str(err.value)
+
+
+@pytest.mark.parametrize("argv, needle", [(["smoke", "--seeds", "x"], "argument --seeds: invalid int value: 'x'"),
+                                          (["smoke", "--nope"], "unrecognized arguments: --nope")])
+def test_argparse_errors_are_one_line(argv, needle, capsys):
+    """#37 item 10: the whole usage block was printed before the error."""
+    with pytest.raises(SystemExit) as stop:
+        cli.main(argv)
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and needle in err and len(err.strip().splitlines()) == 1, err

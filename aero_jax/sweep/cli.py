@@ -47,8 +47,16 @@ MAX_HOST_DEVICES_PER_CORE = 8
 """``--host-devices`` above this many per core only pads runs (the default is three)."""
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """argparse whose errors are one line, ``PROG: error: MESSAGE (--help lists the options)``,
+    exit status 2, instead of the whole usage block (the analysis commands use it too)."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (--help lists the options)\n")
+
+
 def parse_args(argv=None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="python -m aero_jax.sweep", description=__doc__.split("\n")[0],
+    p = OneLineParser(prog="python -m aero_jax.sweep", description=__doc__.split("\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("sweep", nargs="?", help="a sweep name from sweeps/ or a path to a .toml file")
     p.add_argument("--list", action="store_true", help="list the sweeps and their arms")
