@@ -3,9 +3,23 @@
 
 from __future__ import annotations
 
+import inspect
+import re
 from dataclasses import dataclass
+from functools import cache
 
 import numpy as np
+
+
+@cache
+def field_units() -> dict[str, str]:
+    """``{plant field: unit}`` read from :class:`~aero_jax.task.plant.Aero2Params`'s field
+    docstrings (each states its unit in brackets: "Motor dead band [V]: ..."), so that
+    the map's axes carry the plant's own units; ``-`` for a dimensionless field."""
+    from aero_jax.task.plant import Aero2Params
+
+    source = inspect.getsource(Aero2Params)
+    return dict(re.findall(r'^    (\w+): [^\n]*\n    """[^\[\n]*\[([^\]]+)\]', source, re.M))
 
 
 @dataclass(frozen=True)
@@ -18,7 +32,11 @@ class Axis:
 
     @property
     def label(self) -> str:
-        return f"{self.field} (x nominal)" if self.factor else self.field
+        """The axis title: ``dead_zone (V)``, ``thrust_scale (-)``, ``Dp (x nominal)``."""
+        if self.factor:
+            return f"{self.field} (x nominal)"
+        unit = field_units().get(self.field)
+        return f"{self.field} ({unit})" if unit else self.field
 
 
 @dataclass

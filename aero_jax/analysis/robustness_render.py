@@ -20,13 +20,14 @@ from aero_jax.analysis.robustness_grid import Axis, MapResult
 from aero_jax.store import file_names, files
 from aero_jax.task.evaluation import THRESHOLD_DEG
 
-_COLUMNS = ("arm", "nominal deviation (deg)", "nominal random profiles (deg)", "nominal voltage (V)",
+_COLUMNS = ("arm", "seeds (n)", "nominal deviation (deg)", "nominal random profiles (deg)", "nominal voltage (V)",
             "grid median deviation (deg)", "worst plant deviation (deg)", "worst plant",
             "plants with half the seeds < 4 deg", "grid median voltage (V)")
 
 
 def arm_rows(result) -> list[dict]:
-    """One row per arm (floats; the worst plant as ``field=value`` text)."""
+    """One row per arm (floats; the worst plant as ``field=value`` text): every deviation and
+    voltage a median over the arm's ``n`` seeds' final policies (``seeds (n)``)."""
     rows = []
     for i, arm in enumerate(result.arms):
         med = np.median(result.deviation[i], axis=0)  # [N_1, (N_2)]
@@ -34,7 +35,7 @@ def arm_rows(result) -> list[dict]:
         worst = np.unravel_index(int(np.argmax(med)), med.shape)
         where = ", ".join(f"{a.field}{'x' if a.factor else '='}{a.values[j]:.3g}" for a, j in zip(result.axes, worst))
         rows.append({
-            "arm": arm,
+            "arm": arm, "seeds (n)": int(result.seeds),
             "nominal deviation (deg)": float(np.median(result.nominal_deviation[i])),
             "nominal random profiles (deg)": float(np.median(result.nominal_random_deviation[i])),
             "nominal voltage (V)": float(np.median(result.nominal_voltage[i])),
@@ -48,16 +49,18 @@ def arm_rows(result) -> list[dict]:
 
 
 def table_markdown(result) -> str:
-    head = ("| arm | nominal ° | nominal, random profiles ° | nominal V | grid median ° | worst plant ° "
+    head = ("| arm | n | nominal ° | nominal, random profiles ° | nominal V | grid median ° | worst plant ° "
             "| worst plant | plants ≤ 4° (half the seeds) | grid median V |")
-    lines = [head, "|---|---|---|---|---|---|---|---|---|"]
+    lines = [head, "|---|---|---|---|---|---|---|---|---|---|"]
     for r in arm_rows(result):
-        lines.append(f"| {r['arm']} | {r['nominal deviation (deg)']:.2f} | {r['nominal random profiles (deg)']:.2f} | "
+        lines.append(f"| {r['arm']} | {r['seeds (n)']} | {r['nominal deviation (deg)']:.2f} | {r['nominal random profiles (deg)']:.2f} | "
                      f"{r['nominal voltage (V)']:.2f} | {r['grid median deviation (deg)']:.2f} | "
                      f"{r['worst plant deviation (deg)']:.2f} | {r['worst plant']} | "
                      f"{100 * r['plants with half the seeds < 4 deg']:.0f}% | {r['grid median voltage (V)']:.2f} |")
     grid = " x ".join(f"{a.label} {a.values[0]:g}-{a.values[-1]:g} ({len(a.values)})" for a in result.axes)
-    return (f"Medians over {result.seeds} seeds per plant; grid {grid}; the 80 s profile unless said.\n\n"
+    return (f"Every number is of the final policies of n = {result.seeds} seeds per arm: per plant their median "
+            f"(the share: of plants where at least half of them stay under {THRESHOLD_DEG:g}°); over the grid, the "
+            f"median and the worst of those per-plant medians. Grid {grid}; the 80 s profile unless said.\n\n"
             + "\n".join(lines) + "\n")
 
 
@@ -85,58 +88,87 @@ def arrays(result) -> dict:
 
 
 def _panels(result, i: int):
-    """The three per-plant statistics of arm ``i``: (title, array, kind)."""
-    return (("median deviation over seeds, 80 s profile (°)", np.median(result.deviation[i], axis=0), "deg"),
-            ("the same on the random profiles (°)", np.median(result.random_deviation[i], axis=0), "deg"),
-            (f"fraction of seeds < {THRESHOLD_DEG:g}°", np.mean(result.deviation[i] < THRESHOLD_DEG, axis=0), "frac"))
+    """The three per-plant statistics of arm ``i``: (title, array, kind), each named for what it
+    is: a median (or a fraction) over the arm's ``n`` seeds' final policies."""
+    n = result.seeds
+    return ((f"median over n = {n} seeds' final policies:\ndeviation on the 80 s profile (°)",
+             np.median(result.deviation[i], axis=0), "deg"),
+            (f"median over n = {n} seeds' final policies:\nmean deviation on the random profiles (°)",
+             np.median(result.random_deviation[i], axis=0), "deg"),
+            (f"fraction of the n = {n} seeds' final policies\nunder {THRESHOLD_DEG:g}° on the 80 s profile",
+             np.mean(result.deviation[i] < THRESHOLD_DEG, axis=0), "frac"))
 
 
 def plot_map(result, path, arms: list[int] | None = None) -> None:
-    """Heatmaps (two axes) or curves (one axis) of the arms ``arms`` (all by default), a row each."""
+    """Heatmaps (two axes) or curves (one axis) of the arms ``arms`` (all by default), a row each,
+    the arm's name on the row; the title names only the marks the panels carry."""
     plt = files.pyplot()
     from matplotlib.patches import Rectangle
 
     arms = list(range(len(result.arms))) if arms is None else arms
     two = len(result.axes) == 2
-    fig, axs = plt.subplots(len(arms), 3, figsize=(14, 3.6 * len(arms)), squeeze=False)
+    fig, axs = plt.subplots(len(arms), 3, figsize=(14, 3.8 * len(arms)), squeeze=False)
+    marks = {"nominal": False, "range": False, "contour": False}
+    x = result.axes[-1]
     for row, i in enumerate(arms):
+        box = result.ranges.get(result.arms[i], {})
         for col, (title, data, kind) in enumerate(_panels(result, i)):
             ax = axs[row, col]
-            x = result.axes[-1]
+            deg = kind == "deg"
             if two:
                 y = result.axes[0]
-                extent = _extent(x.values) + _extent(y.values)
                 # Deviations on a linear 0-2x threshold scale (darker is worse, beyond saturates),
                 # with the 4 deg contour: the question is which plants a policy still holds.
-                deg = kind == "deg"
-                im = ax.imshow(data, origin="lower", aspect="auto", extent=extent,
-                               cmap="magma_r" if deg else "RdYlGn", vmin=0.0,
-                               vmax=2 * THRESHOLD_DEG if deg else 1.0)
+                im = ax.imshow(data, origin="lower", aspect="auto", extent=_extent(x.values) + _extent(y.values),
+                               cmap="magma_r" if deg else "RdYlGn", vmin=0.0, vmax=2 * THRESHOLD_DEG if deg else 1.0)
                 fig.colorbar(im, ax=ax, extend="max" if deg else "neither")
                 if deg and np.nanmin(data) < THRESHOLD_DEG < np.nanmax(data) and min(data.shape) > 1:
                     ax.contour(x.values, y.values, data, levels=[THRESHOLD_DEG], colors="white", linewidths=1.2)
-                ax.set_ylabel(f"{result.arms[i]}\n{y.label}" if col == 0 else y.label, fontsize=8 if col == 0 else None)
+                    marks["contour"] = True
                 ax.plot(*result.nominal_point[i][::-1], marker="+", color="red", markersize=12, mew=2)
-                box = result.ranges.get(result.arms[i], {})
+                marks["nominal"] = True
                 if y.field in box or x.field in box:
-                    (x0, x1), (y0, y1) = (_span(box, a, result.nominal_point[i][k])
-                                          for k, a in ((1, x), (0, y)))
+                    (x0, x1), (y0, y1) = (_span(box, a, result.nominal_point[i][k]) for k, a in ((1, x), (0, y)))
                     ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, ec="red", ls="--", lw=1.5))
+                    marks["range"] = True
+                _limit(ax.set_ylim, y.values)  # the grid's own span, not half a cell beyond it
+                ax.set_ylabel(y.label)
             else:
                 ax.plot(x.values, data, marker="o")
-                if kind == "deg":
-                    ax.set_yscale("log")
+                if deg:  # linear from 0: a log scale of a narrow span gave ticks like 4x10^0
+                    top = np.nanmax(data) if np.isfinite(data).any() else THRESHOLD_DEG
+                    ax.set_ylim(0.0, 1.1 * max(float(top), THRESHOLD_DEG))
                     ax.axhline(THRESHOLD_DEG, color="grey", ls=":")
+                    ax.set_ylabel("°")
+                else:
+                    ax.set_ylim(-0.05, 1.05)  # a fraction, also when it is 0 everywhere
+                    ax.set_ylabel("fraction of seeds")
                 ax.axvline(result.nominal_point[i][0], color="red", ls="-", lw=1)
-                if x.field in result.ranges.get(result.arms[i], {}):
-                    ax.axvspan(*result.ranges[result.arms[i]][x.field], color="red", alpha=0.1)
+                marks["nominal"] = True
+                if x.field in box:
+                    ax.axvspan(*box[x.field], color="red", alpha=0.1)
+                    marks["range"] = True
+            _limit(ax.set_xlim, x.values)
             ax.set_xlabel(x.label)
             ax.set_title(title, fontsize=9)
-    fig.suptitle("Final policies on plants they were not trained on (+: nominal plant; red dashes: training "
-                 f"ranges; white: {THRESHOLD_DEG:g}° contour)", fontsize=10)
+        axs[row, 0].annotate(result.arms[i], xy=(0, 0.5), xycoords="axes fraction", xytext=(-58, 0),
+                             textcoords="offset points", rotation=90, ha="right", va="center", fontsize=10,
+                             fontweight="bold")
+    if two:
+        legend = ["+: nominal plant"] + (["red dashes: training ranges"] if marks["range"] else []) + \
+            ([f"white: {THRESHOLD_DEG:g}° contour"] if marks["contour"] else [])
+    else:
+        legend = ["red line: nominal plant"] + (["red band: training range"] if marks["range"] else []) + \
+            [f"dotted: {THRESHOLD_DEG:g}°"]
+    fig.suptitle(f"Final policies on plants they were not trained on ({'; '.join(legend)})", fontsize=10)
     fig.tight_layout()
     files.atomic_save_figure(fig, path)
     plt.close(fig)
+
+
+def _limit(set_lim, values: np.ndarray) -> None:
+    if len(values) > 1:
+        set_lim(float(values[0]), float(values[-1]))
 
 
 def _extent(values: np.ndarray) -> list[float]:
