@@ -205,6 +205,62 @@ def test_npz_and_its_description(sweep, arm, tmp_path):
                              "overrides": ARMS[arm][1]}
 
 
+# #37 item 11: a non-finite observation gives 0 V in every format (act gave NaN V for a NaN and
+# +-24 V for +-inf, as ONNX and npz did; only C gave 0 V).
+_NON_FINITE = np.array([[np.nan, 0.0, 0.1], [0.1, np.inf, 0.0], [0.1, 0.0, -np.inf], [np.inf, -np.inf, np.nan],
+                        [1e30, 0.0, -1e30], [0.2, 0.0, 0.0]], np.float32)  # the last two rows are finite
+
+
+def _non_finite_want(policy):
+    finite = policy.deployed.mean(_NON_FINITE[4:])  # the finite rows: the map as usual
+    volts = np.clip(finite[:, 0], -policy.deployed.action_bound, policy.deployed.action_bound)
+    return np.concatenate([np.zeros(4, np.float32), volts * policy.deployed.action_gain])
+
+
+@pytest.mark.parametrize("arm", ["baseline", "act_norm"])
+def test_a_non_finite_observation_gives_0_volts_in_act_and_predict(sweep, arm):
+    policy = load_policy(sweep, arm, 1)
+    want = _non_finite_want(policy)
+    assert abs(want[4]) == policy.env_params.formulation.max_voltage  # +-1e30 saturates: finite, not 0
+    np.testing.assert_array_equal(policy.act(_NON_FINITE), want)
+    assert [float(policy.act(o)) for o in _NON_FINITE[:4]] == [0.0] * 4
+    action, _ = policy.predict(_NON_FINITE)
+    assert action.shape == (6, 1) and action[:4, 0].tolist() == [0.0] * 4
+    np.testing.assert_array_equal(action[4:, 0] * policy.deployed.action_gain, want[4:])
+
+
+def test_a_non_finite_observation_gives_0_volts_in_onnx(sweep, tmp_path):
+    pytest.importorskip("onnx")
+    ort = pytest.importorskip("onnxruntime")
+    policy = load_policy(sweep, "baseline", 1)
+    path, = _export(sweep, "baseline", "onnx", tmp_path / "policy")
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    volts = sess.run(["volts"], {"obs": _NON_FINITE})[0][:, 0]
+    np.testing.assert_allclose(volts, _non_finite_want(policy), atol=TOL_V, rtol=0)
+    assert volts[:4].tolist() == [0.0] * 4
+
+
+def test_a_non_finite_observation_gives_0_volts_in_npz(sweep, tmp_path):
+    policy = load_policy(sweep, "new_setting", 1)
+    npz_path, json_path = _export(sweep, "new_setting", "npz", tmp_path / "policy")
+    np.testing.assert_array_equal(formats.npz_volts(npz_path, _NON_FINITE), _non_finite_want(policy))
+    assert json.loads(json_path.read_text())["non_finite_volts"] == 0.0
+
+
+def test_a_non_finite_observation_gives_0_volts_in_c(sweep, tmp_path):
+    policy = load_policy(sweep, "baseline", 1)
+    _, c_path = _export(sweep, "baseline", "c", tmp_path / "policy")
+    fn = ctypes.CDLL(str(_compile(c_path, tmp_path))).aero_jax_policy
+    fn.argtypes = [ctypes.POINTER(ctypes.c_float), ctypes.POINTER(ctypes.c_float)]
+    out, got, codes = ctypes.c_float(), [], []
+    for o in _NON_FINITE:
+        out.value = 5.0
+        codes.append(fn((ctypes.c_float * 3)(*o), ctypes.byref(out)))
+        got.append(out.value)
+    assert codes == [-1, -1, -1, -1, 0, 0]
+    np.testing.assert_allclose(got, _non_finite_want(policy), atol=TOL_V, rtol=0)
+
+
 def test_the_module_runs_and_force_overwrites(sweep, tmp_path):
     out = tmp_path / "sub" / "p"
     cmd = [sys.executable, "-m", "aero_jax.export", str(sweep), "--arm", "baseline", "--format", "npz",

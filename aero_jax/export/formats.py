@@ -6,6 +6,7 @@ to clipped volts::
     h     = tanh(... tanh(x @ W_0 + b_0) ... @ W_{n-1} + b_{n-1})
     mean  = h @ W_n + b_n                                     # the actor's mean, action units
     volts = clip(mean, -action_bound, action_bound) * action_gain
+    volts = 0 where obs has a NaN or infinite entry           # NON_FINITE_VOLTS, in every format
 
 with ``obs = (theta [rad], theta - theta_prev [rad per sample], r [rad])`` at the plant's
 sample time (0.1 s) and ``volts`` in +-``max_voltage`` (24 V). float32 throughout, as trained.
@@ -19,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from aero_jax.learner.policy_files import OBS_LAYOUT, DeployedMap, LoadedPolicy
+from aero_jax.learner.policy_files import NON_FINITE_VOLTS, OBS_LAYOUT, DeployedMap, LoadedPolicy, finite_rows
 from aero_jax.store.files import atomic_savez, atomic_write_bytes, atomic_write_text
 
 FORMATS = ("onnx", "c", "npz")
@@ -69,6 +70,9 @@ def description(policy: LoadedPolicy, source: dict | None = None) -> dict:
         "output": {"name": "volts", "shape": [1], "units": "V",
                    "range": [-m.max_voltage, m.max_voltage]},
         "max_voltage": m.max_voltage,
+        "non_finite_volts": NON_FINITE_VOLTS,
+        "non_finite_note": "an observation with a NaN or infinite entry gives non_finite_volts (0 V) in every "
+                           "format: act, ONNX, npz and C (whose function also returns -1)",
         "log_std": [float(v) for v in np.asarray(policy.params["log_std"]).ravel()],
         "log_std_note": "the training Gaussian's log std in action units (not part of the deployed, "
                         "deterministic map)",
@@ -83,7 +87,8 @@ def description(policy: LoadedPolicy, source: dict | None = None) -> dict:
 
 def onnx_model(m: DeployedMap, doc: dict | None = None):
     """The map as an ``onnx.ModelProto``: input ``obs [N, 3]``, output ``volts [N, 1]``
-    (float32); Div, Gemm, Tanh, Clip, Mul of opset 13."""
+    (float32); Div, Gemm, Tanh, Clip, Mul of opset 13, and IsNaN, IsInf, Or, ReduceMax, Where for
+    the 0 V of a row with a non-finite entry."""
     import onnx
     from onnx import TensorProto, helper, numpy_helper
 
@@ -103,8 +108,17 @@ def onnx_model(m: DeployedMap, doc: dict | None = None):
             nodes.append(helper.make_node("Tanh", [z], [x], name=f"tanh{i}"))
     inits += [const("action_low", -m.action_bound), const("action_high", m.action_bound),
               const("action_gain", m.action_gain)]
+    inits.append(const("non_finite_volts", NON_FINITE_VOLTS))
     nodes += [helper.make_node("Clip", ["mean", "action_low", "action_high"], ["action"], name="action_clip"),
-              helper.make_node("Mul", ["action", "action_gain"], ["volts"], name="action_to_volts")]
+              helper.make_node("Mul", ["action", "action_gain"], ["mapped"], name="action_to_volts"),
+              # A row with a NaN or infinite entry gives NON_FINITE_VOLTS (0 V), as act, npz and C do.
+              helper.make_node("IsNaN", ["obs"], ["obs_nan"], name="obs_is_nan"),
+              helper.make_node("IsInf", ["obs"], ["obs_inf"], name="obs_is_inf"),
+              helper.make_node("Or", ["obs_nan", "obs_inf"], ["obs_bad"], name="obs_non_finite"),
+              helper.make_node("Cast", ["obs_bad"], ["obs_bad_f"], to=TensorProto.FLOAT, name="obs_bad_to_float"),
+              helper.make_node("ReduceMax", ["obs_bad_f"], ["row_bad_f"], axes=[1], keepdims=1, name="row_non_finite"),
+              helper.make_node("Cast", ["row_bad_f"], ["row_bad"], to=TensorProto.BOOL, name="row_bad_to_bool"),
+              helper.make_node("Where", ["row_bad", "non_finite_volts", "mapped"], ["volts"], name="non_finite_to_0V")]
     graph = helper.make_graph(
         nodes, "aero_jax_policy",
         [helper.make_tensor_value_info("obs", TensorProto.FLOAT, ["N", 3])],
@@ -206,7 +220,8 @@ int {name}(const float obs[3], float *volts);
             "    if (volts == 0 || obs == 0) {\n        return -1;\n    }\n",
             "    for (i = 0; i < 3; ++i) {\n",
             "        if (!(obs[i] - obs[i] == 0.0f)) { /* NaN or infinite */\n",
-            "            *volts = 0.0f;\n            return -1;\n        }\n",
+            f"            *volts = {_c_float(NON_FINITE_VOLTS)}; /* NON_FINITE_VOLTS, as every format gives */\n"
+            "            return -1;\n        }\n",
             "        a[i] = obs[i] / OBS_SCALE[i];\n    }\n"]
     src_buf, dst_buf = "a", "b"
     for i, (kernel, _) in enumerate(m.layers):
@@ -255,14 +270,16 @@ def write_npz(policy: LoadedPolicy, out, source: dict | None = None) -> list[Pat
 
 def npz_volts(path, obs) -> np.ndarray:
     """The map of an exported ``F.npz`` applied to raw ``obs [N, 3]`` (how a reader uses it)."""
-    with np.load(path) as z:
+    obs = np.asarray(obs, np.float32)
+    with np.load(path) as z, np.errstate(invalid="ignore", over="ignore"):  # non-finite rows: replaced below
         doc = json.loads(str(z["description"]))
-        x = np.asarray(obs, np.float32) / z["obs_scale"]
+        x = obs / z["obs_scale"]
         for layer in doc["layers"]:
             x = x @ z[layer["kernel"]] + z[layer["bias"]]
             if layer["activation"] == "tanh":
                 x = np.tanh(x)
-        return (np.clip(x, -z["action_bound"], z["action_bound"]) * z["action_gain"])[:, 0]
+        volts = (np.clip(x, -z["action_bound"], z["action_bound"]) * z["action_gain"])[:, 0]
+        return np.where(finite_rows(obs), volts, np.float32(doc.get("non_finite_volts", NON_FINITE_VOLTS)))
 
 
 def write(policy: LoadedPolicy, fmt: str, out, source: dict | None = None, name: str = DEFAULT_NAME) -> list[Path]:

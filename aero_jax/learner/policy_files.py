@@ -122,6 +122,18 @@ def _as_obs(obs) -> tuple[np.ndarray, bool]:
     return x.reshape(-1, 3), x.ndim == 1
 
 
+NON_FINITE_VOLTS = 0.0
+"""What every deployed form of a policy (``act``, ``predict``, the ONNX, npz and C exports) gives
+for an observation with a NaN or infinite entry: 0 V, the safe output for a device loop (a
+broken encoder reading must not drive the rotors; the tanh network would give NaN volts for a
+NaN and up to +-24 V for an infinity)."""
+
+
+def finite_rows(obs) -> np.ndarray:
+    """``[N]`` (or ``()``): whether every entry of each observation row of ``obs [..., 3]`` is finite."""
+    return np.isfinite(np.asarray(obs, np.float32)).all(axis=-1)
+
+
 @dataclass(frozen=True, eq=False)
 class DeployedMap:
     """The deployed policy, raw observation -> volts, as the environment computes it (float32)::
@@ -196,8 +208,12 @@ class DeployedMap:
         return self.clip(action) * self.action_gain
 
     def __call__(self, obs) -> np.ndarray:
-        """Volts ``[N]`` for raw observations ``[N, 3]``."""
-        return self.to_volts(self.mean(obs))[..., 0]
+        """Volts ``[N]`` for raw observations ``[N, 3]``; 0 V for an observation with a NaN or
+        infinite entry (:data:`NON_FINITE_VOLTS`, the same in every export format)."""
+        obs = np.asarray(obs, np.float32)
+        with np.errstate(invalid="ignore", over="ignore"):  # those rows are replaced below
+            volts = self.to_volts(self.mean(obs))[..., 0]
+        return np.where(finite_rows(obs), volts, np.float32(NON_FINITE_VOLTS))
 
 
 @dataclass(frozen=True)
@@ -233,7 +249,8 @@ class LoadedPolicy:
 
         The actor's mean (SB3's ``deterministic=True``), unscaled to volts when the arm
         normalizes actions and clipped to +-``max_voltage``, exactly as the evaluation applies
-        it; float32 numpy, no JAX.
+        it; float32 numpy, no JAX. An observation with a NaN or infinite entry gives 0 V
+        (:data:`NON_FINITE_VOLTS`), as every export format does.
         """
         x, single = _as_obs(obs)
         volts = self.deployed(x)
@@ -251,13 +268,14 @@ class LoadedPolicy:
         given and ``episode_start`` is ignored: the policy has no memory (as SB3's MLP policy).
         """
         x, single = _as_obs(observation)
-        mean = self.deployed.mean(x)
+        with np.errstate(invalid="ignore", over="ignore"):  # non-finite rows are replaced below
+            mean = self.deployed.mean(x)
         if deterministic:
             action = mean
         else:
             std = np.exp(np.asarray(self.params["log_std"], np.float32))
             action = mean + std * self._rng.standard_normal(mean.shape, dtype=np.float32)
-        action = self.deployed.clip(action)
+        action = np.where(finite_rows(x)[:, None], self.deployed.clip(action), np.float32(NON_FINITE_VOLTS))
         return (action[0] if single else action), state
 
     def set_random_seed(self, seed: int) -> None:
