@@ -305,6 +305,10 @@ def test_bad_directories_are_one_line_exit_2(sweep, tmp_path, capsys):
         ([str(sweep), "--arm", "baseline", "--format", "onnx", "--out", str(tmp_path / "taken")],
          "taken.onnx exists; pass --force to overwrite"),
         ([str(sweep), "--arm", "baseline", "--format", "c", "--out", str(tmp_path / "adir")], "adir.h is a directory"),
+        # #37 item 7: tracebacks once
+        ([str(sweep), "--arm", "baseline", "--format", "onnx", "--out", "/proc/x"], "--out /proc/x: cannot write in"),
+        ([str(sweep), "--arm", "baseline", "--format", "npz", "--out", str(tmp_path / "taken.onnx" / "sub")],
+         "taken.onnx is a file, not a folder"),
     ]
     for argv, match in cases:
         assert cli.main(argv) == 2, argv
@@ -341,3 +345,15 @@ def test_a_trained_reference_policy(tmp_path):
     for name, volts in found.items():
         assert np.max(np.abs(volts - jv)) <= TOL_V and np.max(np.abs(volts - act)) <= TOL_V, name
 
+
+
+def test_a_full_disk_during_the_write_is_one_line_exit_1(sweep, tmp_path, capsys, monkeypatch):
+    import errno
+
+    def full(*a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device", str(tmp_path / "p.onnx"))
+
+    monkeypatch.setattr(formats, "write", full)
+    assert cli.main([str(sweep), "--arm", "baseline", "--format", "onnx", "--out", str(tmp_path / "p")]) == 1
+    err = capsys.readouterr().err
+    assert "the write failed (No space left on device" in err and len(err.strip().splitlines()) == 1

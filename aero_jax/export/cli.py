@@ -12,7 +12,8 @@ the whole deployed map from the raw observation (theta [rad], theta - theta_prev
 refused unless --force. See docs/export.md for using each format (Python, MATLAB/Simulink,
 QUARC, a microcontroller).
 
-Exit codes: 0 written; 2 bad input (one line naming the argument or file and the problem).
+Exit codes: 0 written; 2 bad input (one line naming the argument or file and the problem: an
+``--out`` that cannot be written included); 1 a write that failed (a full disk), one line.
 """
 
 from __future__ import annotations
@@ -87,6 +88,25 @@ def _load(path: Path, arm: str | None, seed: int):
     return policy, source
 
 
+def _check_writable(out, targets: list[Path]) -> None:
+    """``--out``'s folder exists or can be made, and a file can be written there (``/proc/x``,
+    ``existing.onnx/sub`` are refused in one line, not a traceback after the load)."""
+    import tempfile
+
+    folder = targets[0].parent
+    ancestor = folder
+    while not ancestor.exists() and ancestor != ancestor.parent:
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise UsageError(f"--out {out}: {ancestor} is a file, not a folder")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=folder, prefix=".probe."):
+            pass
+    except OSError as err:
+        raise UsageError(f"--out {out}: cannot write in {folder} ({err.strerror or err})") from None
+
+
 def main(argv=None) -> int:
     try:
         args = build_parser().parse_args(argv)
@@ -108,12 +128,18 @@ def main(argv=None) -> int:
                 raise UsageError(f"--name {args.name!r}: not a C identifier (letters, digits and _, "
                                  f"not starting with a digit)")
         policy, source = _load(Path(args.dir), args.arm, args.seed)
+        _check_writable(args.out, targets)
     except UsageError as err:
         print(f"{PROG}: error: {_one_line(err)}", file=sys.stderr)
         return 2
     from aero_jax.export.formats import write
 
-    written = write(policy, args.format, args.out, source, args.name)
+    try:
+        written = write(policy, args.format, args.out, source, args.name)
+    except OSError as err:  # a full disk, a folder gone: one line (the writes are atomic: no half file)
+        print(f"{PROG}: error: --out {args.out}: the write failed ({err.strerror or err}: {err.filename})",
+              file=sys.stderr)
+        return 1
     m = policy.deployed
     shape = "-".join(str(d) for d in [3] + [k.shape[1] for k, _ in m.layers])
     print(f"wrote {', '.join(map(str, written))}: {policy.arm} seed {policy.seed} of {args.dir}, "
