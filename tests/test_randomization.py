@@ -273,6 +273,23 @@ def test_randomize_from_gives_every_arm_the_identifications_ranges(tmp_path, swe
     assert resolved.hash_parts["arms"]["a"]["randomize_from"] == {"file": "ident.toml", "k": 2.5}
 
 
+def test_randomize_from_errors_name_the_identification_file(tmp_path, sweep_toml):
+    """#37 item 10: a range off the field's valid range named the sweep file (where the value
+    did not come from); a directory given as the file was "no such file"."""
+    from aero_jax.sweep import spec
+
+    ident = tmp_path / "ident.toml"
+    ident.write_text("[plant]\ndead_zone = 0.1\n\n[identification.std]\ndead_zone = 0.1\n")
+    sweep = str(sweep_toml.write(tmp_path))
+    with pytest.raises(ConfigError) as err:
+        spec.build(sweep, randomize_from=ident, randomize_k=3)
+    msg = str(err.value)
+    assert msg.startswith(f"{ident}: [plant] dead_zone = 0.1 - 3 x [identification.std] 0.1 (--randomize-k 3)")
+    assert "outside its valid range" in msg and "s.toml" not in msg
+    with pytest.raises(ConfigError, match=r"--randomize-from .*: a directory; give the identification's plant file"):
+        spec.build(sweep, randomize_from=tmp_path, randomize_k=3)
+
+
 def test_the_gymnax_and_gymnasium_adapters_carry_the_ranges():
     """Both adapters draw the episode's plant as the functional environment does."""
     from aero_jax import gym as aero_gym

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -133,7 +134,11 @@ def ranges_from_identification(path, k, where: str = "--randomize-from") -> dict
     that leave a field's valid range are refused by :func:`resolve`, not clipped."""
     if not is_number(k) or not math.isfinite(float(k)) or float(k) <= 0.0:
         raise ConfigError(f"{where}: k = {k!r} must be a finite number > 0 (standard deviations)")
-    raw = read_toml(path)
+    if Path(path).is_dir():  # read_toml would call it "no such file"
+        raise ConfigError(f"--randomize-from {path}: a directory; "
+                          f"give the identification's plant file (python -m aero_jax.identify writes "
+                          f"identified_plant.toml)")
+    raw = read_toml(Path(path))
     plant = raw.get("plant")
     std = raw.get("identification", {}).get("std") if isinstance(raw.get("identification"), dict) else None
     if not isinstance(plant, dict) or not isinstance(std, dict) or not std:
@@ -145,6 +150,14 @@ def ranges_from_identification(path, k, where: str = "--randomize-from") -> dict
             raise ConfigError(f"{path}: [identification.std] {name} has no value in [plant]")
         if not is_number(sd) or not math.isfinite(float(sd)) or float(sd) < 0.0:
             raise ConfigError(f"{path}: [identification.std] {name} = {sd!r} must be a finite number >= 0")
+        if name not in RANDOMIZABLE:
+            raise ConfigError(f"{path}: [identification.std] {name} cannot be randomised; valid fields: "
+                              f"{', '.join(RANDOMIZABLE)}")
         value = float(plant[name])
         table[name] = {"low": value - float(k) * float(sd), "high": value + float(k) * float(sd)}
+        # A range off the field's valid range is this file's (and K's), not the sweep file's: named here.
+        for end, v in (("low", table[name]["low"]), ("high", table[name]["high"])):
+            check_value(Aero2Params, name, v, f"{path}: [plant] {name} = {value:g} "
+                                              f"{'-' if end == 'low' else '+'} {float(k):g} x [identification.std] "
+                                              f"{float(sd):g} (--randomize-k {float(k):g})")
     return table
