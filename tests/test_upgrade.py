@@ -105,6 +105,16 @@ def test_what_is_not_an_aero_jax_output_is_refused_and_another_manifest_left_alo
     assert json.loads((cross / "manifest.json").read_text()) == {"arms": ["a"], "seeds": 5}
 
 
+@pytest.mark.parametrize("text, needle", [('{"x": 1}', "not a manifest of aero_jax"), ("5", "holds a JSON int"),
+                                         ("[1, 2]", "holds a JSON list")])
+def test_a_manifest_that_is_not_aero_jaxs_is_refused_not_current(tmp_path, capsys, text, needle):
+    """#37 item 10: ``upgrade --check`` called a manifest ``{"x": 1}`` current (exit 0)."""
+    (tmp_path / "manifest.json").write_text(text)
+    assert upgrade.main(["--check", str(tmp_path)]) == 2
+    err = capsys.readouterr()
+    assert needle in err.err and "current" not in err.out
+
+
 def test_every_committed_reference_is_in_todays_format():
     dirs = [d for d in sorted((REPO / "results" / "reference").glob("**/"))
             if any((d / f).is_file() for f in ("manifest.json", "policies.json", "checkpoints/latest.json"))]

@@ -62,14 +62,25 @@ def _number(text: str):
     return int(value) if value.is_integer() and "." not in text and "e" not in text.lower() else value
 
 
+def _of_aero_jax(manifest) -> bool:
+    """Whether a ``manifest.json`` is one aero_jax wrote: every command's names its ``arms`` (a
+    sweep's, the SB3 cross-check's, a robustness map's) or carries
+    :func:`aero_jax.store.provenance.record` (``packages``, ``platform``). ``{"x": 1}`` was
+    called "current"."""
+    return isinstance(manifest, dict) and ("arms" in manifest or {"packages", "platform"} <= manifest.keys())
+
+
 def manifest_upgrade(out: Path) -> dict | None:
     """The upgraded ``manifest.json`` of ``out``, or None when it is current (or absent)."""
     path = out / MANIFEST
     if not path.is_file():
         return None
     manifest = files.read_json(path, "the sweep's manifest", error=ConfigError)
+    if not _of_aero_jax(manifest):
+        raise ConfigError(f"{path}: not a manifest of aero_jax (no sweep, arms or provenance record); nothing "
+                          f"to upgrade")
     if "sweep" not in manifest or "arms" not in manifest:
-        return None  # another command's manifest (the SB3 cross-check's): not a sweep's
+        return None  # another command's manifest (the SB3 cross-check's, a map's): not a sweep's
     added = {}
     if "reference_rows" not in manifest:
         added["reference_rows"] = _non_arm_rows(out / "table.csv", manifest.get("arms", {}))
