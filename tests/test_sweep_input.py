@@ -4,6 +4,8 @@ flags), which the configuration hash must cover so that a resume under other one
 
 from __future__ import annotations
 
+import json
+
 import pytest
 
 from aero_jax.config import ConfigError
@@ -45,6 +47,12 @@ def test_the_hash_covers_the_presets_contents_not_only_their_names(tmp_path, swe
     assert before.config_hash() != after.config_hash()
     assert before.hash_parts["env"]["new_setting+action_penalty"]["action_penalty"] != \
         after.hash_parts["env"]["new_setting+action_penalty"]["action_penalty"]
+    # #37 item 10: the refusal names the field (it was one 2.4 kB line of both environments).
+    from aero_jax.sweep import runner
+
+    text = runner._describe_difference(json.loads(json.dumps(before.hash_parts)), after.hash_parts)
+    old_value = before.hash_parts["env"]["new_setting+action_penalty"]["action_penalty"]
+    assert text == f"env.new_setting+action_penalty.action_penalty: {old_value!r} -> '0.5'", text
 
 
 @pytest.mark.parametrize("setting, value", [("jax_threefry_partitionable", False), ("jax_default_prng_impl", "rbg")])

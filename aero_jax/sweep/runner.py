@@ -310,17 +310,19 @@ def _describe_difference(old: dict | None, new: dict) -> str:
     """What differs between a checkpoint's hashed settings and this run's, in words."""
     if not isinstance(old, dict):
         return "the checkpoint does not record its settings"
-    diffs = []
-    for key in sorted(set(old) | set(new)):
-        a, b = old.get(key), json.loads(json.dumps(new.get(key), default=str))
-        if a == b:
-            continue
-        if isinstance(a, dict) and isinstance(b, dict):
-            sub = [f"{k}: {a.get(k)!r} -> {b.get(k)!r}" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
-            diffs.append(f"{key} {'; '.join(sub)}")
-        else:
-            diffs.append(f"{key}: {a!r} -> {b!r}")
-    return "; ".join(diffs) or "the settings hash differs"
+    diffs = _leaf_differences(old, json.loads(json.dumps(new, default=str)), ())
+    text = "; ".join(diffs[:6]) + (f"; and {len(diffs) - 6} more" if len(diffs) > 6 else "")
+    return text or "the settings hash differs"
+
+
+def _leaf_differences(a, b, path: tuple) -> list[str]:
+    """``dotted.path: old -> new`` of every leaf that differs (a changed preset names its field,
+    not both environments: #37 item 10)."""
+    if a == b:
+        return []
+    if isinstance(a, dict) and isinstance(b, dict):
+        return [d for k in sorted(set(a) | set(b), key=str) for d in _leaf_differences(a.get(k), b.get(k), (*path, k))]
+    return [f"{'.'.join(map(str, path))}: {a!r} -> {b!r}"]
 
 
 def describe_devices() -> str:
