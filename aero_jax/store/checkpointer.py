@@ -22,9 +22,12 @@ from __future__ import annotations
 
 import errno
 import hashlib
+import io
 import json
+import logging
 import re
 import shutil
+import sys
 import warnings
 from pathlib import Path
 
@@ -181,21 +184,84 @@ def orbax_save(directory: Path, tree) -> None:
     system, reported in one line by the commands, never a traceback of orbax's threads. Ctrl-C
     while orbax's threads write stops their work before it propagates."""
     ck = orbax_checkpointer()
+    quiet = _OrbaxNoise()
     try:
-        ck.save(Path(directory).resolve(), to_host(tree))
-        ck.wait_until_finished()
+        with quiet:
+            ck.save(Path(directory).resolve(), to_host(tree))
+            ck.wait_until_finished()
     except KeyboardInterrupt:
-        _quiet_close(ck)
+        quiet.keep_quiet(ck)
         raise
     except OSError:
+        quiet.keep_quiet(ck)
         raise
     except Exception as err:  # ValueError(RESOURCE_EXHAUSTED...), RuntimeError(Event loop is closed), ...
+        quiet.keep_quiet(ck)
         text = str(err)
         if isinstance(err, RuntimeError) and not any(s in text for s in (*_DISK_FULL, "Event loop is closed")):
             raise  # a lost peer process (JAX's collectives): the commands report that as such
         cause = (text.strip().splitlines() or [type(err).__name__])[0][:300]
         code = errno.ENOSPC if any(s in text for s in _DISK_FULL) else errno.EIO
         raise OSError(code, f"orbax could not save it ({type(err).__name__}: {cause})", str(directory)) from err
+
+
+class _OrbaxNoise:
+    """While orbax saves: its threads' failures logged through absl (a traceback each) and what
+    tensorstore's callbacks print once asyncio's loop is closed (``Event loop is closed``, through
+    ``sys.excepthook``) are held back, since the failure reaches the caller as one exception (a
+    full disk once printed 273 lines of them around the command's one line). A successful save
+    lets the held records through again (there are none in practice). After a failed save
+    :meth:`keep_quiet` closes orbax and leaves the filters on for the rest of the process (which
+    is ending: orbax's dying threads still log after the caller has reported the failure)."""
+
+    def __init__(self):
+        self.held: list = []
+        self._old_stderr = None
+
+    def filter(self, record) -> bool:  # logging.Filter's protocol, for the absl logger
+        if record.levelno >= logging.ERROR:
+            self.held.append(record)
+            return False
+        return True
+
+    def _excepthook(self, kind, value, tb) -> None:
+        if not (isinstance(value, RuntimeError) and "Event loop is closed" in str(value)):
+            self._old_hook(kind, value, tb)
+
+    def __enter__(self):
+        logging.getLogger("absl").addFilter(self)
+        self._old_hook, sys.excepthook = sys.excepthook, self._excepthook
+        # tensorstore prints its callbacks' failures to sys.stderr itself (PyErr_Display): held too.
+        self._old_stderr, sys.stderr = sys.stderr, io.StringIO()
+        return self
+
+    def __exit__(self, kind, value, tb) -> None:
+        if kind is None:
+            self.release()
+        elif not isinstance(value, (Exception, KeyboardInterrupt)):
+            self._restore_stderr()  # SystemExit and the like: orbax_save's handlers do not see them
+
+    def _restore_stderr(self) -> str:
+        """Put the real stderr back (once); what was held."""
+        if self._old_stderr is None:
+            return ""
+        held, sys.stderr, self._old_stderr = sys.stderr, self._old_stderr, None
+        return held.getvalue() if isinstance(held, io.StringIO) else ""
+
+    def release(self) -> None:
+        logging.getLogger("absl").removeFilter(self)
+        if sys.excepthook == self._excepthook:
+            sys.excepthook = self._old_hook
+        text = self._restore_stderr()  # first: sys.stderr.write(...) would look up the held buffer's write
+        sys.stderr.write(text)
+        for record in self.held:
+            logging.getLogger(record.name).handle(record)
+        self.held = []
+
+    def keep_quiet(self, ck) -> None:
+        _quiet_close(ck)  # its dying threads print into the held buffer, which is dropped
+        self._restore_stderr()
+        self.held = []
 
 
 def _quiet_close(ck) -> None:

@@ -29,6 +29,7 @@ import argparse
 import contextlib
 import errno
 import os
+import signal
 import sys
 from pathlib import Path
 
@@ -43,6 +44,9 @@ STOP_ENV = "AERO_JAX_STOP_AFTER_CHUNKS"
 EXIT_STOPPED = 3
 """Exit status after a stop by :data:`STOP_ENV`."""
 _FAILED = 9  # a process's code when it stopped before the processes agreed to run
+QUIET_AFTER_INTERRUPT = False
+"""Set by ``python -m aero_jax.sweep``: after a Ctrl-C, ignore further ones (in-process callers,
+tests among them, keep their handler)."""
 MAX_HOST_DEVICES_PER_CORE = 8
 """``--host-devices`` above this many per core only pads runs (the default is three)."""
 
@@ -333,6 +337,8 @@ def _failure(err: BaseException, args, session: _Session) -> int:
             parallel.gather_codes(_FAILED)
         return 2
     if isinstance(err, KeyboardInterrupt):
+        if QUIET_AFTER_INTERRUPT:  # the entry point's: a second Ctrl-C now would tear the exit apart
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
         where = (f"; the last checkpoint in {ckpt_dir} is intact: continue with --resume" if session.has_checkpoint()
                  else ("; it stopped before the first checkpoint: rerun (--force to clear the directory)"
                        if out is not None else ""))
