@@ -309,12 +309,19 @@ def test_bad_directories_are_one_line_exit_2(sweep, tmp_path, capsys):
         ([str(sweep), "--arm", "baseline", "--format", "onnx", "--out", "/proc/x"], "--out /proc/x: cannot write in"),
         ([str(sweep), "--arm", "baseline", "--format", "npz", "--out", str(tmp_path / "taken.onnx" / "sub")],
          "taken.onnx is a file, not a folder"),
+        # a folder: Path("dir/") is Path("dir"), and the files went to dir.onnx beside it, exit 0
+        ([str(sweep), "--arm", "baseline", "--format", "onnx", "--out", str(tmp_path / "hw") + "/"],
+         "name the file to write"),
+        ([str(sweep), "--arm", "baseline", "--format", "onnx", "--out", str(tmp_path / "hw")],
+         "name the file to write"),
+        ([str(sweep), "--arm", "baseline", "--format", "onnx", "--out", ""], "name the file to write"),
     ]
     for argv, match in cases:
         assert cli.main(argv) == 2, argv
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and match in err, err
     assert not (tmp_path / "o.h").exists() and (tmp_path / "taken.onnx").read_text() == ""
+    assert not (tmp_path / "hw.onnx").exists()
 
 
 REFERENCE = Path(__file__).resolve().parent.parent / "results" / "reference" / "ablations"

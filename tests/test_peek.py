@@ -68,4 +68,13 @@ def test_agreement_out_it_cannot_write_is_one_line(tmp_path, capsys):
     path = write(tmp_path / "t.csv", paper_rows())
     assert agreement.main([str(path), "--out", "/proc/x/agreement.md"]) == 2
     err = capsys.readouterr().err
-    assert err.startswith("error: --out /proc/x/agreement.md: cannot write there") and len(err.strip().splitlines()) == 1
+    assert err.startswith("error: --out /proc/x/agreement.md: cannot write there")
+    assert len(err.strip().splitlines()) == 1
+
+
+def test_an_arm_with_a_bar_keeps_the_tables_columns(tmp_path, capsys):
+    """Probe: ``baseline+norm|dead_zone=1V`` (the project's own arm names) gave its row a column more."""
+    (tmp_path / live_log.PROGRESS).write_text(_progress(tmp_path, [("b|x", 0, 100, 3.0)]))
+    assert peek.main([str(tmp_path)]) == 0
+    row = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("| b")][0]
+    assert row.startswith("| b\\|x | 100 |") and row.replace("\\|", "").count("|") == 7

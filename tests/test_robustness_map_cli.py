@@ -93,7 +93,8 @@ def test_a_rerun_needs_force_and_progress_slices_give_the_numbers_of_one_program
     monkeypatch.setattr(robustness_map, "PROGRESS_STEPS", 3)
     assert _run(study, *grid, "--out", str(out), "--force") == 0
     lines = [ln for ln in capsys.readouterr().err.splitlines() if "ETA" in ln]
-    assert [ln.split(" |")[0] for ln in lines] == [f"[robustness_map] plants {k}/6 ({100 * k // 6}%)" for k in (2, 4, 6)]
+    want = [f"[robustness_map] plants {k}/6 ({100 * k // 6}%)" for k in (2, 4, 6)]
+    assert [ln.split(" |")[0] for ln in lines] == want
     assert "ETA 0:" in lines[-1]
     with np.load(out / "robustness_map.npz") as z:
         for key in one:
@@ -146,3 +147,12 @@ def test_the_figures_name_their_rows_units_and_only_the_marks_they_have(monkeypa
     heat = [ax for ax in fig2.axes if ax.get_xlabel()]
     assert heat[0].get_xlim() == (0.0, 2.0) and heat[0].get_ylim() == pytest.approx((0.6, 1.4))
     assert heat[0].get_ylabel() == "thrust_scale (-)" and "contour" not in fig2._suptitle.get_text()
+
+
+def test_the_table_escapes_a_bar_in_an_arm_name():
+    from aero_jax.analysis.robustness_grid import Axis
+
+    result = _result([Axis("dead_zone", np.linspace(0.0, 2.0, 3), False)])
+    result.arms = ["a|b", "c"]
+    rows = [ln for ln in robustness_render.table_markdown(result).splitlines() if ln.startswith("| a\\|")]
+    assert rows[0].startswith("| a\\|b | 3 |") and rows[0].replace("\\|", "").count("|") == 11

@@ -128,6 +128,9 @@ def test_a_finished_study_with_its_readers_outputs_is_all_a_sweeps(tmp_path, tin
     for name in ("robustness_map/manifest.json", "robustness_map/baseline+norm.png", "live/table.md"):
         (out / name).parent.mkdir(exist_ok=True)
         (out / name).write_text("{}")
+    (out / "map_damping").mkdir()  # a map given another --out inside the study
+    (out / "map_damping" / "manifest.json").write_text('{"command": "python -m aero_jax.analysis.robustness_map x"}')
+    (out / "map_damping" / "a.png").write_text("")
     assert out_dir.foreign(out) == []
     assert cli.main([str(tiny_sweep_run.toml), "--out", str(out), "--resume"]) == 0
     assert "complete already" in capsys.readouterr().err
@@ -312,3 +315,12 @@ def test_argparse_errors_are_one_line(argv, needle, capsys):
         cli.main(argv)
     err = capsys.readouterr().err
     assert stop.value.code == 2 and needle in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_an_out_that_cannot_be_created_is_input(tmp_path, sweep_toml, capsys):
+    """Probe of #37: ``--out /proc/x`` was exit 1, "nothing was checkpointed"; it is bad input."""
+    (tmp_path / "file").write_text("")
+    for out in ("/proc/x", str(tmp_path / "file" / "sub")):
+        assert cli.main([str(sweep_toml.write(tmp_path)), "--out", out]) == 2
+        err = capsys.readouterr().err
+        assert f"--out {out}: cannot create it" in err and len(err.strip().splitlines()) == 1, err

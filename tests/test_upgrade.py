@@ -105,6 +105,12 @@ def test_what_is_not_an_aero_jax_output_is_refused_and_another_manifest_left_alo
     assert json.loads((cross / "manifest.json").read_text()) == {"arms": ["a"], "seeds": 5}
 
 
+def test_a_file_is_not_a_directory_not_missing(tmp_path, capsys):
+    (tmp_path / "f").write_text("x")
+    assert upgrade.main([str(tmp_path / "f")]) == 2
+    assert "f: not a directory" in capsys.readouterr().err  # was "no such directory"
+
+
 @pytest.mark.parametrize("text, needle", [('{"x": 1}', "not a manifest of aero_jax"), ("5", "holds a JSON int"),
                                          ("[1, 2]", "holds a JSON list")])
 def test_a_manifest_that_is_not_aero_jaxs_is_refused_not_current(tmp_path, capsys, text, needle):

@@ -82,13 +82,18 @@ def table_markdown(arms, seeds, steps, dev, volt) -> str:
     for i, arm in enumerate(arms):
         complete = np.where(np.isfinite(dev[i]).all(axis=0))[0]
         if not complete.size:
-            lines.append(f"| {arm} | - | - | - | - | - |")
+            lines.append(f"| {_md(arm)} | - | - | - | - | - |")
             continue
         e = complete[-1]
         d, v = dev[i, :, e], volt[i, :, e]
-        lines.append(f"| {arm} | {int(steps[e]):,} | {d.mean():.2f} ± {d.std():.2f} | {np.median(d):.2f} | "
+        lines.append(f"| {_md(arm)} | {int(steps[e]):,} | {d.mean():.2f} ± {d.std():.2f} | {np.median(d):.2f} | "
                      f"{v.mean():.2f} | {int((d < THRESHOLD_DEG).sum())}/{seeds} |")
     return "\n".join(lines) + "\n"
+
+
+def _md(text: str) -> str:
+    """A markdown table cell (an arm's ``|`` escaped: ``baseline+norm|dead_zone=1V``)."""
+    return str(text).replace("|", "\\|")
 
 
 def main(argv=None) -> int:

@@ -53,15 +53,22 @@ def table_markdown(result) -> str:
             "| worst plant | plants ≤ 4° (half the seeds) | grid median V |")
     lines = [head, "|---|---|---|---|---|---|---|---|---|---|"]
     for r in arm_rows(result):
-        lines.append(f"| {r['arm']} | {r['seeds (n)']} | {r['nominal deviation (deg)']:.2f} | {r['nominal random profiles (deg)']:.2f} | "
+        lines.append(f"| {_md(r['arm'])} | {r['seeds (n)']} | {r['nominal deviation (deg)']:.2f} | "
+                     f"{r['nominal random profiles (deg)']:.2f} | "
                      f"{r['nominal voltage (V)']:.2f} | {r['grid median deviation (deg)']:.2f} | "
-                     f"{r['worst plant deviation (deg)']:.2f} | {r['worst plant']} | "
+                     f"{r['worst plant deviation (deg)']:.2f} | {_md(r['worst plant'])} | "
                      f"{100 * r['plants with half the seeds < 4 deg']:.0f}% | {r['grid median voltage (V)']:.2f} |")
     grid = " x ".join(f"{a.label} {a.values[0]:g}-{a.values[-1]:g} ({len(a.values)})" for a in result.axes)
     return (f"Every number is of the final policies of n = {result.seeds} seeds per arm: per plant their median "
             f"(the share: of plants where at least half of them stay under {THRESHOLD_DEG:g}°); over the grid, the "
             f"median and the worst of those per-plant medians. Grid {grid}; the 80 s profile unless said.\n\n"
             + "\n".join(lines) + "\n")
+
+
+def _md(text: str) -> str:
+    """A markdown table cell: an arm's ``|`` (``baseline+norm|dead_zone=1V``) escaped, or the row
+    gets a column more."""
+    return str(text).replace("|", "\\|")
 
 
 def table_csv(result) -> str:

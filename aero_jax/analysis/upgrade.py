@@ -99,7 +99,7 @@ def upgrade(out, check: bool = False) -> list[str]:
     """Upgrade (unless ``check``) what ``out`` holds in an older format; what was (would be) changed."""
     out = Path(out)
     if not out.is_dir():
-        raise ConfigError(f"{out}: no such directory")
+        raise ConfigError(f"{out}: {'not a directory' if out.exists() else 'no such directory'}")
     known = [out / MANIFEST, out / policy_files.POLICIES_INDEX, *(out / d / POINTER for d in CHECKPOINT_DIRS)]
     if not any(p.is_file() for p in known):
         raise ConfigError(f"{out}: holds no sweep output, policies or checkpoint of aero_jax")

@@ -19,6 +19,7 @@ Exit codes: 0 written; 2 bad input (one line naming the argument or file and the
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import warnings
 from pathlib import Path
@@ -110,6 +111,9 @@ def _check_writable(out, targets: list[Path]) -> None:
 def main(argv=None) -> int:
     try:
         args = build_parser().parse_args(argv)
+        if not args.out.strip() or args.out.endswith(("/", os.sep)) or Path(args.out).is_dir():
+            # Path("dir/") is Path("dir"): the files once went to dir.onnx beside it, exit 0
+            raise UsageError(f"--out {args.out!r}: name the file to write (e.g. --out DIR/policy), not a folder")
         targets = outputs(args.format, args.out)
         for t in targets:
             if t.is_dir():

@@ -277,7 +277,11 @@ def _train(args, session: _Session) -> int:
         raise ConfigError(out_dir.describe_foreign(out, out_dir.foreign(out)))
     if main_process:
         session.created = not out.exists()
-        out.mkdir(parents=True, exist_ok=True)
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as err:  # /proc/x, a read-only mount: input, before anything ran
+            raise ConfigError(f"--out {out}: cannot create it ({err.strerror or err}); give --out a directory "
+                              f"you can write") from None
     # Only process 0 holds the lock and touches --out; the others only read checkpoints.
     with (OutputLock(out) if main_process else contextlib.nullcontext()) as lock:
         state = None

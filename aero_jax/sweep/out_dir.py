@@ -4,7 +4,8 @@ A sweep writes its tables, figures and ``metrics.npz`` at the top, ``progress.cs
 ``tb/ARM/seed_K/events.out.tfevents.*`` while it trains, ``checkpoint/`` (``latest.json`` and
 ``step_N/`` directories, each with a checksum manifest listing its files) and ``policies/``
 (the same manifest). The study's readers write ``live/`` (:mod:`aero_jax.analysis.peek`) and
-``robustness_map/`` (:mod:`aero_jax.analysis.robustness_map`) inside it. :func:`foreign` names
+``robustness_map/`` (:mod:`aero_jax.analysis.robustness_map`, or another directory whose manifest
+names that command) inside it. :func:`foreign` names
 every path below the directory that none of them writes, checked against the checksum
 manifests and the writers' own names (a ``checkpoint/model.pt``, ``tb/notes.md`` or
 ``live/notes.md`` is foreign); a directory that holds one is refused whatever the flags.
@@ -94,6 +95,16 @@ def _flat(directory: Path, prefix: str, names: frozenset, pngs: bool = False) ->
     return bad
 
 
+def _is_map(directory: Path) -> bool:
+    """Whether ``directory`` holds a robustness map (its manifest names the command)."""
+    try:
+        command = json.loads((directory / "manifest.json").read_text()).get("command", "")
+    except (OSError, ValueError, AttributeError):
+        return False
+    return isinstance(command, str) and command.startswith(("python -m aero_jax.analysis.robustness_map",
+                                                            "python -m aero_jax.sweep.robustness_map"))
+
+
 def foreign(out: Path) -> list[str]:
     """Every path under ``out`` (relative, ``/`` after a directory) that no sweep and none of its
     readers writes; ``[]`` when ``out`` holds only theirs (or does not exist)."""
@@ -116,7 +127,7 @@ def foreign(out: Path) -> list[str]:
             bad += _tb(p)
         elif name == "live":
             bad += _flat(p, name, LIVE_FILES)
-        elif name == "robustness_map":
+        elif name == "robustness_map" or _is_map(p):  # the default --out, or another name given to it
             bad += _flat(p, name, MAP_FILES, pngs=True)
         else:
             bad.append(name + "/")
