@@ -38,6 +38,7 @@ def _run(study, *args):
     (["--grid", "Dp=0:1:2", "--grid", "Dp=0:2:2"], "the same field twice"),
     (["--grid", "Dp=0:1:2", "--grid", "Dm=0:1:2", "--grid", "Jp=0.01:0.02:2"], "one or two axes, got 3"),
     (["--arms", "nope"], "unknown arm(s) nope"),
+    (["--arms", "baseline,baseline"], "names an arm more than once"),  # probe: two rows of one arm, exit 0
     (["--grid", "dead_zone=0:30:2"], "dead_zone = 30.0 is outside its valid range"),
     (["--out", "/proc/x"], "--out /proc/x: cannot write there"),
 ])

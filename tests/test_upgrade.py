@@ -105,6 +105,13 @@ def test_what_is_not_an_aero_jax_output_is_refused_and_another_manifest_left_alo
     assert json.loads((cross / "manifest.json").read_text()) == {"arms": ["a"], "seeds": 5}
 
 
+def test_no_directory_is_one_line(capsys):
+    with pytest.raises(SystemExit) as stop:
+        upgrade.main([])
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and "required: DIR" in err and len(err.strip().splitlines()) == 1
+
+
 def test_a_file_is_not_a_directory_not_missing(tmp_path, capsys):
     (tmp_path / "f").write_text("x")
     assert upgrade.main([str(tmp_path / "f")]) == 2

@@ -166,6 +166,8 @@ def load_study(study: Path, axes: list[Axis], arms: list[str] | None = None) -> 
         unknown = [a for a in arms if a not in names]
         if unknown:
             raise ConfigError(f"--arms: unknown arm(s) {', '.join(unknown)}; valid arms: {', '.join(names)}")
+        if len(set(arms)) != len(arms):  # the same arm twice: two rows of one arm, its figure written twice
+            raise ConfigError(f"--arms {','.join(arms)}: names an arm more than once")
         keep = [names.index(a) for a in arms]
         params = jax.tree.map(lambda x: x[np.asarray(keep)], params)
         names = list(arms)

@@ -24,7 +24,6 @@ is damaged (one line naming the file; the other directories are still done).
 
 from __future__ import annotations
 
-import argparse
 import csv
 import re
 import sys
@@ -127,7 +126,9 @@ def upgrade(out, check: bool = False) -> list[str]:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m aero_jax.analysis.upgrade", description=__doc__.split("\n\n")[0])
+    from aero_jax.sweep.cli import OneLineParser
+
+    p = OneLineParser(prog="python -m aero_jax.analysis.upgrade", description=__doc__.split("\n\n")[0])
     p.add_argument("dirs", nargs="+", type=Path, metavar="DIR", help="a sweep output or hardware run directory")
     p.add_argument("--check", action="store_true", help="write nothing; exit 1 when something would change")
     args = p.parse_args(argv)
