@@ -64,6 +64,9 @@ def test_the_sweep_refuses_such_an_arm_before_it_compiles(arm, needle, tmp_path,
     from aero_jax.sweep import runner
 
     monkeypatch.setattr(runner, "run_sweep", lambda *a, **k: pytest.fail("compiled"))
+    # Not cli._start: it sets XLA's host device count and starts JAX's backend, and this file runs
+    # early in the session, which would then run every later test on that many devices.
+    monkeypatch.setattr(cli, "_start", lambda args: setattr(args, "stop_after", None))
     path = sweep_toml.write(tmp_path, arms=f'\n[arms.{arm}]\npreset = "baseline"\n')
     assert cli.main([str(path), "--out", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err
