@@ -31,9 +31,7 @@ def absl_records(monkeypatch):
     monkeypatch.setattr(sys, "excepthook", sys.excepthook)  # restored after the test
     yield handler.records
     logger.removeHandler(handler)
-    for f in list(logger.filters):  # a failed save leaves its filter on for the (ending) process
-        if isinstance(f, checkpointer._OrbaxNoise):
-            logger.removeFilter(f)
+    assert not any(isinstance(f, checkpointer._OrbaxNoise) for f in logger.filters)  # taken off again
 
 
 def _noisy_orbax(fail: bool):

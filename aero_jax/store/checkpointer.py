@@ -210,9 +210,8 @@ class _OrbaxNoise:
     tensorstore's callbacks print once asyncio's loop is closed (``Event loop is closed``, through
     ``sys.excepthook``) are held back, since the failure reaches the caller as one exception (a
     full disk once printed 273 lines of them around the command's one line). A successful save
-    lets the held records through again (there are none in practice). After a failed save
-    :meth:`keep_quiet` closes orbax and leaves the filters on for the rest of the process (which
-    is ending: orbax's dying threads still log after the caller has reported the failure)."""
+    lets the held records through again (there are none in practice); a failed one drops them
+    once orbax is closed (:meth:`keep_quiet`)."""
 
     def __init__(self):
         self.held: list = []
@@ -259,9 +258,15 @@ class _OrbaxNoise:
         self.held = []
 
     def keep_quiet(self, ck) -> None:
-        _quiet_close(ck)  # its dying threads print into the held buffer, which is dropped
+        """After a failed save: close orbax (its dying threads log and print into what is held),
+        drop what was held, and take the filters off again (a long-lived caller, the tuner, keeps
+        seeing later errors)."""
+        _quiet_close(ck)
         self._restore_stderr()
         self.held = []
+        logging.getLogger("absl").removeFilter(self)
+        if sys.excepthook == self._excepthook:
+            sys.excepthook = self._old_hook
 
 
 def _quiet_close(ck) -> None:
