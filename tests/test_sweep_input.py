@@ -4,6 +4,8 @@ flags), which the configuration hash must cover so that a resume under other one
 
 from __future__ import annotations
 
+import json
+
 import pytest
 
 from aero_jax.config import ConfigError
@@ -45,6 +47,12 @@ def test_the_hash_covers_the_presets_contents_not_only_their_names(tmp_path, swe
     assert before.config_hash() != after.config_hash()
     assert before.hash_parts["env"]["new_setting+action_penalty"]["action_penalty"] != \
         after.hash_parts["env"]["new_setting+action_penalty"]["action_penalty"]
+    # #37 item 10: the refusal names the field (it was one 2.4 kB line of both environments).
+    from aero_jax.sweep import runner
+
+    text = runner._describe_difference(json.loads(json.dumps(before.hash_parts)), after.hash_parts)
+    old_value = before.hash_parts["env"]["new_setting+action_penalty"]["action_penalty"]
+    assert text == f"env.new_setting+action_penalty.action_penalty: {old_value!r} -> '0.5'", text
 
 
 @pytest.mark.parametrize("setting, value", [("jax_threefry_partitionable", False), ("jax_default_prng_impl", "rbg")])
@@ -90,6 +98,52 @@ def test_force_never_deletes_what_a_sweep_did_not_write(tmp_path, sweep_toml, ca
         err = capsys.readouterr().err
         assert "did not write" in err and "thesis.tex" in err and "sub/" in err
     assert (out / "thesis.tex").read_text() == "years of work" and (out / "sub").is_dir()
+
+
+@pytest.mark.parametrize("planted", ["checkpoint/model.pt", "tb/events.out", "live/notes.md", "tb/a/seed_0/notes.md",
+                                     "policies/extra.bin", "robustness_map/sub/x.png"])
+def test_force_never_deletes_a_file_below_the_top_level_that_a_sweep_did_not_write(tmp_path, sweep_toml, capsys,
+                                                                                    planted):
+    """#37 item 5: ``u2/{checkpoint,tb,live}`` holding a user's files was "an interrupted sweep" and
+    ``--force`` deleted them; each file is now checked against the writers' names and manifests."""
+    out = tmp_path / "u2"
+    (out / planted).parent.mkdir(parents=True)
+    (out / planted).write_text("mine")
+    if planted.startswith("policies/"):
+        (out / "policies" / "checksums.json").write_text('{"format": "aero_jax-checksums-1", "files": {}}')
+    path = sweep_toml.write(tmp_path)
+    for flags in (["--force"], ["--resume"], []):
+        assert cli.main([str(path), "--out", str(out), *flags]) == 2
+        err = capsys.readouterr().err
+        assert "did not write" in err and planted in err and len(err.strip().splitlines()) == 1
+    assert (out / planted).read_text() == "mine"
+
+
+def test_a_finished_study_with_its_readers_outputs_is_all_a_sweeps(tmp_path, tiny_sweep_run, capsys):
+    """#37 item 9: the study's own robustness_map/ and live/ did make ``--resume`` refuse it."""
+    from aero_jax.sweep import out_dir
+
+    out = _copy(tiny_sweep_run, tmp_path)
+    assert out_dir.foreign(out) == []
+    for name in ("robustness_map/manifest.json", "robustness_map/baseline+norm.png", "live/table.md"):
+        (out / name).parent.mkdir(exist_ok=True)
+        (out / name).write_text("{}")
+    (out / "map_damping").mkdir()  # a map given another --out inside the study
+    (out / "map_damping" / "manifest.json").write_text('{"command": "python -m aero_jax.analysis.robustness_map x"}')
+    (out / "map_damping" / "a.png").write_text("")
+    assert out_dir.foreign(out) == []
+    assert cli.main([str(tiny_sweep_run.toml), "--out", str(out), "--resume"]) == 0
+    assert "complete already" in capsys.readouterr().err
+    step = next((out / "checkpoint").glob("step_*"))
+    (step / "notes.md").write_text("not orbax's")  # a file its checksum manifest does not list
+    assert out_dir.foreign(out) == [f"checkpoint/{step.name}/notes.md"]
+
+
+def test_a_dangling_symlink_out_is_one_line(tmp_path, sweep_toml, capsys):
+    (tmp_path / "link").symlink_to(tmp_path / "gone")
+    assert cli.main([str(sweep_toml.write(tmp_path)), "--out", str(tmp_path / "link")]) == 2
+    err = capsys.readouterr().err
+    assert "symbolic link" in err and "does not exist" in err and len(err.strip().splitlines()) == 1
 
 
 def test_resume_on_a_finished_output_of_other_settings_is_refused(tmp_path, tiny_sweep_run, capsys):
@@ -251,3 +305,22 @@ def test_an_eval_freq_error_names_the_sweep_table(tmp_path, sweep_toml):
     with pytest.raises(ConfigError, match=r"\[sweep\]") as err:
         sweep_spec.build(str(path))
     assert "eval_freq" in str(err.value)
+
+
+@pytest.mark.parametrize("argv, needle", [(["smoke", "--seeds", "x"], "argument --seeds: invalid int value: 'x'"),
+                                          (["smoke", "--nope"], "unrecognized arguments: --nope")])
+def test_argparse_errors_are_one_line(argv, needle, capsys):
+    """#37 item 10: the whole usage block was printed before the error."""
+    with pytest.raises(SystemExit) as stop:
+        cli.main(argv)
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and needle in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_an_out_that_cannot_be_created_is_input(tmp_path, sweep_toml, capsys):
+    """Probe of #37: ``--out /proc/x`` was exit 1, "nothing was checkpointed"; it is bad input."""
+    (tmp_path / "file").write_text("")
+    for out in ("/proc/x", str(tmp_path / "file" / "sub")):
+        assert cli.main([str(sweep_toml.write(tmp_path)), "--out", out]) == 2
+        err = capsys.readouterr().err
+        assert f"--out {out}: cannot create it" in err and len(err.strip().splitlines()) == 1, err

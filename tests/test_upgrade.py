@@ -105,6 +105,29 @@ def test_what_is_not_an_aero_jax_output_is_refused_and_another_manifest_left_alo
     assert json.loads((cross / "manifest.json").read_text()) == {"arms": ["a"], "seeds": 5}
 
 
+def test_no_directory_is_one_line(capsys):
+    with pytest.raises(SystemExit) as stop:
+        upgrade.main([])
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and "required: DIR" in err and len(err.strip().splitlines()) == 1
+
+
+def test_a_file_is_not_a_directory_not_missing(tmp_path, capsys):
+    (tmp_path / "f").write_text("x")
+    assert upgrade.main([str(tmp_path / "f")]) == 2
+    assert "f: not a directory" in capsys.readouterr().err  # was "no such directory"
+
+
+@pytest.mark.parametrize("text, needle", [('{"x": 1}', "not a manifest of aero_jax"), ("5", "holds a JSON int"),
+                                         ("[1, 2]", "holds a JSON list")])
+def test_a_manifest_that_is_not_aero_jaxs_is_refused_not_current(tmp_path, capsys, text, needle):
+    """#37 item 10: ``upgrade --check`` called a manifest ``{"x": 1}`` current (exit 0)."""
+    (tmp_path / "manifest.json").write_text(text)
+    assert upgrade.main(["--check", str(tmp_path)]) == 2
+    err = capsys.readouterr()
+    assert needle in err.err and "current" not in err.out
+
+
 def test_every_committed_reference_is_in_todays_format():
     dirs = [d for d in sorted((REPO / "results" / "reference").glob("**/"))
             if any((d / f).is_file() for f in ("manifest.json", "policies.json", "checkpoints/latest.json"))]

@@ -24,7 +24,6 @@ is damaged (one line naming the file; the other directories are still done).
 
 from __future__ import annotations
 
-import argparse
 import csv
 import re
 import sys
@@ -62,14 +61,25 @@ def _number(text: str):
     return int(value) if value.is_integer() and "." not in text and "e" not in text.lower() else value
 
 
+def _of_aero_jax(manifest) -> bool:
+    """Whether a ``manifest.json`` is one aero_jax wrote: every command's names its ``arms`` (a
+    sweep's, the SB3 cross-check's, a robustness map's) or carries
+    :func:`aero_jax.store.provenance.record` (``packages``, ``platform``). ``{"x": 1}`` was
+    called "current"."""
+    return isinstance(manifest, dict) and ("arms" in manifest or {"packages", "platform"} <= manifest.keys())
+
+
 def manifest_upgrade(out: Path) -> dict | None:
     """The upgraded ``manifest.json`` of ``out``, or None when it is current (or absent)."""
     path = out / MANIFEST
     if not path.is_file():
         return None
     manifest = files.read_json(path, "the sweep's manifest", error=ConfigError)
+    if not _of_aero_jax(manifest):
+        raise ConfigError(f"{path}: not a manifest of aero_jax (no sweep, arms or provenance record); nothing "
+                          f"to upgrade")
     if "sweep" not in manifest or "arms" not in manifest:
-        return None  # another command's manifest (the SB3 cross-check's): not a sweep's
+        return None  # another command's manifest (the SB3 cross-check's, a map's): not a sweep's
     added = {}
     if "reference_rows" not in manifest:
         added["reference_rows"] = _non_arm_rows(out / "table.csv", manifest.get("arms", {}))
@@ -88,7 +98,7 @@ def upgrade(out, check: bool = False) -> list[str]:
     """Upgrade (unless ``check``) what ``out`` holds in an older format; what was (would be) changed."""
     out = Path(out)
     if not out.is_dir():
-        raise ConfigError(f"{out}: no such directory")
+        raise ConfigError(f"{out}: {'not a directory' if out.exists() else 'no such directory'}")
     known = [out / MANIFEST, out / policy_files.POLICIES_INDEX, *(out / d / POINTER for d in CHECKPOINT_DIRS)]
     if not any(p.is_file() for p in known):
         raise ConfigError(f"{out}: holds no sweep output, policies or checkpoint of aero_jax")
@@ -116,7 +126,9 @@ def upgrade(out, check: bool = False) -> list[str]:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m aero_jax.analysis.upgrade", description=__doc__.split("\n\n")[0])
+    from aero_jax.sweep.cli import OneLineParser
+
+    p = OneLineParser(prog="python -m aero_jax.analysis.upgrade", description=__doc__.split("\n\n")[0])
     p.add_argument("dirs", nargs="+", type=Path, metavar="DIR", help="a sweep output or hardware run directory")
     p.add_argument("--check", action="store_true", help="write nothing; exit 1 when something would change")
     args = p.parse_args(argv)

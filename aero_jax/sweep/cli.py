@@ -50,12 +50,23 @@ STOP_ENV = "AERO_JAX_STOP_AFTER_CHUNKS"
 EXIT_STOPPED = 3
 """Exit status after a stop by :data:`STOP_ENV`."""
 _FAILED = 9  # a process's code when it stopped before the processes agreed to run
+QUIET_AFTER_INTERRUPT = False
+"""Set by ``python -m aero_jax.sweep``: after a Ctrl-C, ignore further ones (in-process callers,
+tests among them, keep their handler)."""
 MAX_HOST_DEVICES_PER_CORE = 8
 """``--host-devices`` above this many per core only pads runs (the default is three)."""
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """argparse whose errors are one line, ``PROG: error: MESSAGE (--help lists the options)``,
+    exit status 2, instead of the whole usage block (the analysis commands use it too)."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (--help lists the options)\n")
+
+
 def parse_args(argv=None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="python -m aero_jax.sweep", description=__doc__.split("\n")[0],
+    p = OneLineParser(prog="python -m aero_jax.sweep", description=__doc__.split("\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("sweep", nargs="?", help="a sweep name from sweeps/ or a path to a .toml file")
     p.add_argument("--list", action="store_true", help="list the sweeps and their arms")
@@ -248,9 +259,9 @@ def _train(args, session: _Session) -> int:
     Raises what :func:`_failure` turns into an exit status."""
     from aero_jax.learner import policy_files
     from aero_jax.config import ConfigError
-    from aero_jax.store import files, provenance
+    from aero_jax.store import file_names, files, provenance
     from aero_jax.store.checkpointer import Checkpointer
-    from aero_jax.sweep import outputs, runner
+    from aero_jax.sweep import out_dir, outputs, runner
     from aero_jax.sweep import spec as sweep_config
     from aero_jax.sweep.lock import OutputLock, describe
 
@@ -258,13 +269,26 @@ def _train(args, session: _Session) -> int:
     sweep = sweep_config.build(args.sweep, arms=args.arms.split(",") if args.arms is not None else None, seeds=args.seeds,
                                steps=args.steps, sets=args.set, plant_file=args.plant,
                                randomize_from=args.randomize_from, randomize_k=args.randomize_k)
+    try:  # an arm's name becomes tb/ARM/ and the tables' rows: refused before anything compiles
+        file_names.check_names(sweep.spec.arm_names)
+    except ValueError as err:
+        raise ConfigError(f"{sweep.spec.path}: {err}") from None
     runner.check_host_memory(sweep, sweep.n_runs, sweep.config.n_iterations)  # before --out is touched
     out = session.out = args.out or DEFAULT_RESULTS / sweep.name
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out {out}: exists and is not a directory")
+    if out.is_symlink() and not out.exists():
+        raise ConfigError(f"--out {out}: a symbolic link to {os.readlink(out)}, which does not exist; create that "
+                          f"directory or give --out another one")
+    if main_process and out_dir.foreign(out):  # before anything below --out is removed, stale temps included
+        raise ConfigError(out_dir.describe_foreign(out, out_dir.foreign(out)))
     if main_process:
         session.created = not out.exists()
-        out.mkdir(parents=True, exist_ok=True)
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as err:  # /proc/x, a read-only mount: input, before anything ran
+            raise ConfigError(f"--out {out}: cannot create it ({err.strerror or err}); give --out a directory "
+                              f"you can write") from None
     # Only process 0 holds the lock and touches --out; the others only read checkpoints.
     with (OutputLock(out) if main_process else contextlib.nullcontext()) as lock:
         state = None
@@ -325,6 +349,8 @@ def _failure(err: BaseException, args, session: _Session) -> int:
             parallel.gather_codes(_FAILED)
         return 2
     if isinstance(err, KeyboardInterrupt):
+        if QUIET_AFTER_INTERRUPT:  # the entry point's: a second Ctrl-C now would tear the exit apart
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
         where = (f"; the last checkpoint in {ckpt_dir} is intact: continue with --resume" if session.has_checkpoint()
                  else ("; it stopped before the first checkpoint: rerun (--force to clear the directory)"
                        if out is not None else ""))

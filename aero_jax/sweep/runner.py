@@ -36,7 +36,7 @@ import numpy as np
 
 from aero_jax.task import env as env_lib
 from aero_jax.task import evaluation
-from aero_jax.sweep import parallel
+from aero_jax.sweep import out_dir, parallel
 from aero_jax.learner import ppo
 from aero_jax.store.checkpointer import Checkpointer
 from aero_jax.config import ConfigError
@@ -248,12 +248,9 @@ def prepare_out_dir(out: Path, resume: bool, force: bool) -> str:
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out {out}: exists and is not a directory")
     entries = [p for p in out.iterdir() if p.name != LOCK_FILE] if out.exists() else []
-    foreign = sorted(p.name + ("/" if p.is_dir() else "") for p in entries
-                     if p.name not in WRITTEN and not _TEMP_NAME.match(p.name))
+    foreign = out_dir.foreign(out)  # file by file, below the top level too (#37 item 5)
     if foreign:
-        raise ConfigError(f"--out {out}: holds files a sweep did not write ({', '.join(foreign[:5])}"
-                          f"{', ...' if len(foreign) > 5 else ''}); nothing was changed: give --out a new or empty "
-                          f"directory")
+        raise ConfigError(out_dir.describe_foreign(out, foreign))
     complete = (out / "manifest.json").is_file()
     if entries and force:
         for p in entries:
@@ -328,17 +325,19 @@ def _describe_difference(old: dict | None, new: dict) -> str:
     """What differs between a checkpoint's hashed settings and this run's, in words."""
     if not isinstance(old, dict):
         return "the checkpoint does not record its settings"
-    diffs = []
-    for key in sorted(set(old) | set(new)):
-        a, b = old.get(key), json.loads(json.dumps(new.get(key), default=str))
-        if a == b:
-            continue
-        if isinstance(a, dict) and isinstance(b, dict):
-            sub = [f"{k}: {a.get(k)!r} -> {b.get(k)!r}" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
-            diffs.append(f"{key} {'; '.join(sub)}")
-        else:
-            diffs.append(f"{key}: {a!r} -> {b!r}")
-    return "; ".join(diffs) or "the settings hash differs"
+    diffs = _leaf_differences(old, json.loads(json.dumps(new, default=str)), ())
+    text = "; ".join(diffs[:6]) + (f"; and {len(diffs) - 6} more" if len(diffs) > 6 else "")
+    return text or "the settings hash differs"
+
+
+def _leaf_differences(a, b, path: tuple) -> list[str]:
+    """``dotted.path: old -> new`` of every leaf that differs (a changed preset names its field,
+    not both environments: #37 item 10)."""
+    if a == b:
+        return []
+    if isinstance(a, dict) and isinstance(b, dict):
+        return [d for k in sorted(set(a) | set(b), key=str) for d in _leaf_differences(a.get(k), b.get(k), (*path, k))]
+    return [f"{'.'.join(map(str, path))}: {a!r} -> {b!r}"]
 
 
 def describe_devices() -> str:
