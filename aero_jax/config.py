@@ -166,3 +166,60 @@ def check_value(cls, name: str, value: Any, where: str) -> Any:
     if not rng.contains(value):
         raise ConfigError(f"{where}: {name} = {value!r} is outside its valid range {rng}")
     return value
+
+
+# --------------------------------------------------------------------------------------
+# Tables: the one key/type check, and the one TOML value writer
+# --------------------------------------------------------------------------------------
+
+
+def check_keys(where: str, table: dict, schema: dict) -> None:
+    """Every key of ``table`` in ``schema`` (``{key: type or tuple of types}``; a bool is never
+    an int) and of its type: the one check of a file's table (sweep, search, randomisation).
+    :class:`ConfigError` naming ``where``, the key and the valid keys or the type."""
+    for key, value in table.items():
+        if key not in schema:
+            raise ConfigError(f"{where}: unknown key {key!r}; valid keys: {', '.join(sorted(schema))}")
+        want = schema[key]
+        if want is object:
+            continue
+        wants = want if isinstance(want, tuple) else (want,)
+        if not isinstance(value, wants) or (isinstance(value, bool) and bool not in wants):
+            kinds = " or ".join(t.__name__ for t in wants)
+            raise ConfigError(f"{where}: key {key!r} must be of type {kinds}, got {type(value).__name__} {value!r}")
+
+
+def toml_key(key: str) -> str:
+    """A TOML key: bare when it may be (``[A-Za-z0-9_-]+``), else a quoted string."""
+    import json
+    import re
+
+    return key if re.fullmatch(r"[A-Za-z0-9_-]+", key) else json.dumps(key)
+
+
+def toml_value(v) -> str:
+    """A value as TOML text that ``tomllib`` reads back to the same value: bools, ints, floats
+    (``repr``: exact; ``nan``, ``inf``, ``-inf`` as TOML spells them), strings, lists and
+    tuples (arrays), dicts (inline tables), numpy scalars and arrays. The one writer of TOML
+    values (sweep files, search files, plant files)."""
+    import json
+
+    if hasattr(v, "tolist") and not isinstance(v, (bool, int, float, str)):  # numpy scalars and arrays
+        return toml_value(v.tolist())
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if math.isnan(v):
+            return "nan"
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)  # JSON's escapes are TOML's basic-string escapes
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{toml_key(str(k))} = {toml_value(x)}" for k, x in v.items()) + " }" if v else "{}"
+    raise TypeError(f"no TOML for {type(v).__name__} {v!r}")

@@ -55,7 +55,7 @@ def test_factor_ranges_multiply_the_nominal():
     ({"thrust_scale": {"low": 1.3, "high": 0.7}}, "t.thrust_scale: low = 1.3 is above high = 0.7"),
     ({"thrust_scale": {"low": 0.7}}, "t.thrust_scale: missing key 'high'"),
     ({"thrust_scale": {"low": 0.7, "high": float("nan")}}, "t.thrust_scale.high = nan must be a finite number"),
-    ({"thrust_scale": {"low": 0.7, "high": 1.3, "spread": 1}}, "unknown key(s) spread"),
+    ({"thrust_scale": {"low": 0.7, "high": 1.3, "spread": 1}}, "unknown key 'spread'"),
     ({"pitch_friction": {"low": 0.0, "high": 0.01, "log": True}}, "a log-uniform range needs low > 0"),
     ({"dead_zone": {"low": 0.5, "high": 2.0, "factor": True}}, "scales the nominal dead_zone = 0 to 0"),
     ({"thrust_scale": 1.0}, "t.thrust_scale: must be a table"),

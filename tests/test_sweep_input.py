@@ -251,3 +251,43 @@ def test_an_eval_freq_error_names_the_sweep_table(tmp_path, sweep_toml):
     with pytest.raises(ConfigError, match=r"\[sweep\]") as err:
         sweep_spec.build(str(path))
     assert "eval_freq" in str(err.value)
+
+
+# --------------------------------------------------------------------------------------
+# The one sweep-file writer: build(to_toml(s)) == s
+# --------------------------------------------------------------------------------------
+
+
+def _same_sweep(a, b) -> bool:
+    """Two resolved sweeps are the same sweep: every declared field but where it was read from,
+    and the same hash parts (every value that decides the numbers)."""
+    keep = ("arms", "seeds", "total_timesteps", "eval_freq", "chunk_iterations", "seed_offset", "description",
+            "reference_rows")
+    return (all(getattr(a.spec, k) == getattr(b.spec, k) for k in keep) and a.hash_parts == b.hash_parts
+            and a.config == b.config and a.arm_configs == b.arm_configs)
+
+
+@pytest.mark.parametrize("name", sweep_spec.available_sweeps())
+def test_to_toml_round_trips_every_packaged_sweep(name, tmp_path):
+    s = sweep_spec.build(name)
+    path = tmp_path / f"{name}.toml"
+    path.write_text(s.to_toml(f"{name}, written again\nby to_toml"))
+    again = sweep_spec.build(str(path))
+    assert _same_sweep(again, s)
+    assert path.read_text().startswith(f"# {name}, written again\n# by to_toml\n")
+
+
+def test_to_toml_round_trips_overrides_arm_settings_odd_names_and_rows(tmp_path, sweep_toml):
+    # --set (environment and PPO), odd arm names, a per-arm PPO value, a reference row with a
+    # non-ASCII source and a float that repr must keep exactly: all written, all read back.
+    path = sweep_toml.write(tmp_path, arms='\n[arms."a b\\"c"]\npreset = "baseline"\nppo = { learning_rate = 1.2345678901234567e-4 }\n'
+                                           '[arms."x.y"]\npreset = "new_setting"\nreference = "a b\\"c"\nlabel = "X · Y"\n'
+                                           'overrides = { end_stop_deg = 50.0, dead_zone = 0.1 }\n'
+                                           '\n[[reference_rows]]\narm = "LQI"\ndeviation_mean = 2.42\nsource = "ü"\n')
+    s = sweep_spec.build(str(path), sets=["dead_zone=0.3", "gamma=0.98", "hidden=[8, 8]"])
+    out = tmp_path / "again.toml"
+    out.write_text(s.to_toml())
+    again = sweep_spec.build(str(out))
+    assert _same_sweep(again, s) and again.arm_names == ['a b"c', "x.y"]
+    assert again.config.gamma == pytest.approx(0.98) and again.config.hidden == (8, 8)
+    assert again.arm_configs[0].learning_rate == s.arm_configs[0].learning_rate

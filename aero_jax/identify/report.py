@@ -8,32 +8,13 @@ identifiable are left out, so the nominal values apply), readable by
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import numpy as np
 
+from aero_jax.config import toml_value
 from aero_jax.identify import fit as F
 from aero_jax.store.files import atomic_save_figure, atomic_write_text, pyplot
-
-
-def _toml_value(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (int, np.integer)):
-        return str(int(v))
-    if isinstance(v, (float, np.floating)):
-        v = float(v)
-        if math.isnan(v):
-            return "nan"
-        if math.isinf(v):
-            return "inf" if v > 0 else "-inf"
-        return repr(v)
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise TypeError(f"cannot write {type(v).__name__} to TOML")
 
 
 def _table(name: str, table: dict, lines: list) -> None:
@@ -43,7 +24,7 @@ def _table(name: str, table: dict, lines: list) -> None:
         if isinstance(v, dict):
             subs[k] = v
         else:
-            lines.append(f"{k} = {_toml_value(v)}")
+            lines.append(f"{k} = {toml_value(v)}")
     lines.append("")
     for k, v in subs.items():
         _table(f"{name}.{k}", v, lines)

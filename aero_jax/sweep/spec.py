@@ -55,7 +55,8 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from aero_jax.config import ConfigError, check_value, read_toml, resolve_named_toml, sweep_dir
+from aero_jax.config import ConfigError, check_keys, check_value, read_toml, resolve_named_toml, sweep_dir, toml_key
+from aero_jax.config import toml_value
 from aero_jax.learner import ppo as ppo_lib
 from aero_jax.learner.ppo import PPOConfig
 from aero_jax.task import env as env_lib
@@ -152,6 +153,42 @@ class SweepSpec:
     def resolve(self) -> "ResolvedSweep":
         """Everything the runner needs, built and validated once (:class:`ResolvedSweep`)."""
         return ResolvedSweep.of(self)
+
+    def tables(self) -> dict:
+        """The sweep as the tables of a sweep file (what :func:`from_table` reads): the command
+        line's overrides folded into the arms, an identification's ranges as the ``randomize``
+        table they became (the file they came from is not needed to read it)."""
+        sweep = {"description": self.description, "seeds": self.seeds, "total_timesteps": self.total_timesteps,
+                 "eval_freq": self.eval_freq, "chunk_iterations": self.chunk_iterations,
+                 "seed_offset": self.seed_offset}
+        arms = {}
+        for a in self.arms:
+            table = {"preset": a.preset, **({"reference": a.reference} if a.reference is not None else {}),
+                     "label": a.label}
+            table.update({k: v for k, v in (("overrides", a.overrides), ("ppo", a.ppo), ("randomize", a.randomize))
+                          if v})
+            arms[a.name] = table
+        raw = {"sweep": sweep, "ppo": {k: list(v) if isinstance(v, tuple) else v
+                                       for k, v in self.ppo_overrides.items()}, "arms": arms}
+        if self.reference_rows:
+            raw["reference_rows"] = [dict(r) for r in self.reference_rows]
+        return raw
+
+    def to_toml(self, comment: str = "") -> str:
+        """The sweep file of this sweep: ``build(path)`` of the text, written to ``path``,
+        resolves to the same sweep (the same :attr:`ResolvedSweep.hash_parts`: the same numbers),
+        ``randomize_from``'s record aside (its ranges are written as ``randomize``). ``comment``:
+        lines written first, as TOML comments."""
+        raw = self.tables()
+        lines = [f"# {line}".rstrip() for line in comment.splitlines()] + ([""] if comment else [])
+        lines += ["[sweep]", *(f"{k} = {toml_value(v)}" for k, v in raw["sweep"].items()), ""]
+        if raw["ppo"]:
+            lines += ["[ppo]", *(f"{k} = {toml_value(v)}" for k, v in raw["ppo"].items()), ""]
+        for name, table in raw["arms"].items():
+            lines += [f"[arms.{toml_key(name)}]", *(f"{k} = {toml_value(v)}" for k, v in table.items()), ""]
+        for row in raw.get("reference_rows", []):
+            lines += ["[[reference_rows]]", *(f"{k} = {toml_value(v)}" for k, v in row.items()), ""]
+        return "\n".join(lines)
 
     def with_overrides(self, sets: list[str] | None = None, plant_file=None) -> "SweepSpec":
         """``--set FIELD=VALUE`` (an environment field for every arm, or a PPO field for the
@@ -259,18 +296,6 @@ def resolve(name_or_path: str) -> Path:
     return resolve_named_toml(name_or_path, sweep_dir(), "sweep")
 
 
-def _check_keys(where: str, table: dict, schema: dict) -> None:
-    for key, value in table.items():
-        if key not in schema:
-            raise ConfigError(f"{where}: unknown key {key!r}; valid keys: {', '.join(sorted(schema))}")
-        want = schema[key]
-        ok = isinstance(value, want) and not isinstance(value, bool)
-        if not ok:
-            kinds = " or ".join(t.__name__ for t in (want if isinstance(want, tuple) else (want,)))
-            raise ConfigError(f"{where}: key {key!r} must be of type {kinds}, "
-                              f"got {type(value).__name__} {value!r}")
-
-
 def planned_runs(name_or_path: str, arms: list[str] | None = None, seeds: int | None = None) -> int | None:
     """The number of runs (arms x seeds) a sweep file plans, from the TOML alone, or None if
     the file does not parse. Needs no JAX backend, so the caller can still choose the XLA
@@ -289,7 +314,7 @@ def _sweep_table(raw: dict, where: str) -> dict:
     sweep = raw.get("sweep", {})
     if not isinstance(sweep, dict):
         raise ConfigError(f"{where}: [sweep] must be a table")
-    _check_keys(f"{where}: [sweep]", sweep, _SWEEP_KEYS)
+    check_keys(f"{where}: [sweep]", sweep, _SWEEP_KEYS)
     for key in ("seeds", "total_timesteps", "eval_freq", "chunk_iterations"):
         if key in sweep and sweep[key] < 1:
             raise ConfigError(f"{where}: [sweep] {key} = {sweep[key]} must be >= 1")
@@ -306,7 +331,7 @@ def _arm(name: str, table, where: str, presets: list[str]) -> ArmSpec:
         raise ConfigError(f"{where}: arms.{name!r}: an arm's name must not be empty")
     if not isinstance(table, dict):
         raise ConfigError(f"{w}: must be a table with keys {', '.join(sorted(_ARM_KEYS))}")
-    _check_keys(w, table, _ARM_KEYS)
+    check_keys(w, table, _ARM_KEYS)
     if "preset" not in table:
         raise ConfigError(f"{w}: missing key 'preset'; valid presets: {', '.join(presets)}")
     if table["preset"] not in presets:
@@ -376,7 +401,7 @@ def _reference_rows(raw: dict, where: str) -> tuple[dict, ...]:
 
 def check_reference_row(where: str, row: dict) -> None:
     """A row that is not an arm: known keys of their types, an ``arm`` name, finite numbers."""
-    _check_keys(where, row, _REFERENCE_ROW_KEYS)
+    check_keys(where, row, _REFERENCE_ROW_KEYS)
     if "arm" not in row:
         raise ConfigError(f"{where}: missing key 'arm' (the row's name)")
     for key, value in row.items():
@@ -391,12 +416,19 @@ def load(name_or_path: str) -> SweepSpec:
     raw = read_toml(path)
     packaged = Path(str(path)).resolve().parent == Path(str(sweep_dir())).resolve()
     where = f"sweeps/{path.name}" if packaged else str(path)
+    return from_table(raw, where, path.name[:-5] if path.name.endswith(".toml") else path.name)
+
+
+def from_table(raw: dict, where: str, name: str) -> SweepSpec:
+    """A sweep from its tables as ``tomllib`` parses them (what a file holds), with the checks of
+    :func:`load`; ``where`` names it in messages and manifests (its path), ``name`` is its name.
+    For callers that build a sweep in memory (``python -m aero_jax.tune``) without text."""
     for key in raw:
         if key not in _TOP_KEYS:
             raise ConfigError(f"{where}: unknown table [{key}]; valid tables: {', '.join(sorted(_TOP_KEYS))}")
     sweep = _sweep_table(raw, where)
     return SweepSpec(
-        name=path.name[:-5] if path.name.endswith(".toml") else path.name, path=where, arms=_arms(raw, where),
+        name=name, path=where, arms=_arms(raw, where),
         seeds=sweep.get("seeds", DEFAULT_SEEDS), total_timesteps=sweep.get("total_timesteps", 1_000_000),
         eval_freq=sweep.get("eval_freq", 10_000), chunk_iterations=sweep.get("chunk_iterations", 10),
         seed_offset=sweep.get("seed_offset", 0), ppo_overrides=_ppo_table(raw, where),
@@ -536,6 +568,11 @@ class ResolvedSweep:
     @property
     def n_runs(self) -> int:
         return len(self.spec.arms) * self.spec.seeds
+
+    def to_toml(self, comment: str = "") -> str:
+        """:meth:`SweepSpec.to_toml` of the declaration: ``build`` of the written file gives back a
+        sweep with these :attr:`hash_parts`."""
+        return self.spec.to_toml(comment)
 
     def run_env_params(self) -> env_lib.EnvParams:
         """Env params ``[R]``, arm-major."""

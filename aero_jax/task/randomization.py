@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from aero_jax.config import ConfigError, check_value, is_number, read_toml
+from aero_jax.config import ConfigError, check_keys, check_value, is_number, read_toml
 from aero_jax.task.plant import Aero2Params
 
 RANDOMIZABLE = tuple(f.name for f in dataclasses.fields(Aero2Params)
@@ -35,7 +35,7 @@ RANDOMIZABLE = tuple(f.name for f in dataclasses.fields(Aero2Params)
 (the controller's, not the unit's). ``substeps`` is static (it sets the loop length)."""
 N_RANDOM = len(RANDOMIZABLE)
 """Uniforms per reset that a randomised environment draws (one per randomisable field)."""
-_RANGE_KEYS = {"low", "high", "log", "factor"}
+_RANGE_KEYS = {"low": object, "high": object, "log": object, "factor": object}  # types checked below
 
 
 @struct.dataclass
@@ -97,9 +97,7 @@ def resolve(table, nominal: Aero2Params, where: str) -> PlantRanges:
             raise ConfigError(f"{where}: {name!r} cannot be randomised; valid fields: {', '.join(RANDOMIZABLE)}")
         if not isinstance(spec, dict):
             raise ConfigError(f"{w}: must be a table {{low = .., high = .. [, log = true] [, factor = true]}}")
-        unknown = sorted(set(spec) - _RANGE_KEYS)
-        if unknown:
-            raise ConfigError(f"{w}: unknown key(s) {', '.join(unknown)}; valid keys: {', '.join(sorted(_RANGE_KEYS))}")
+        check_keys(w, spec, _RANGE_KEYS)
         for key in ("low", "high"):
             if key not in spec:
                 raise ConfigError(f"{w}: missing key {key!r} (a range needs low and high)")
