@@ -209,7 +209,10 @@ def test_a_diverged_trial_is_told_failed_and_an_unrecorded_ask_too(tmp_path):
     assert [(t.number, t.state.name, t.value) for t in study.get_trials()] == [
         (0, "COMPLETE", 4.0), (1, "FAIL", None), (2, "FAIL", None)]
     table = outputs.rows(spec, tmp_path, study)
-    assert [r["state"] for r in table] == ["COMPLETE", "FAIL"] and table[0]["steps_to_4"] == (1024 + 1025) / 2
+    # Steps to 4 deg: the mean over the seeds that got there (seed 1 of trial 0 never did: "never",
+    # not the sentinel steps + 1 that Optuna is told for it).
+    assert [r["state"] for r in table] == ["COMPLETE", "FAIL"] and table[0]["steps_to_4"] == 1024.0
+    assert table[0]["success_rate"] == 0.5
     assert [r["number"] for r in outputs.ranked(table)] == [0]
     assert outputs.trials_csv(table).splitlines()[2].startswith("1,0,p0,FAIL,,")
 

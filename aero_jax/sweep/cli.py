@@ -238,11 +238,9 @@ class _Session:
 def _train(args, session: _Session) -> int:
     """Resolve the sweep, take the output directory's lock, train or resume, write the outputs.
     Raises what :func:`_failure` turns into an exit status."""
-    from aero_jax.learner import policy_files
     from aero_jax.config import ConfigError
-    from aero_jax.store import files, provenance
-    from aero_jax.store.checkpointer import Checkpointer
-    from aero_jax.sweep import outputs, runner
+    from aero_jax.store import provenance
+    from aero_jax.sweep import lifecycle, runner
     from aero_jax.sweep import spec as sweep_config
     from aero_jax.sweep.lock import OutputLock, describe
 
@@ -263,7 +261,7 @@ def _train(args, session: _Session) -> int:
         if main_process:
             if lock.took_over_from:
                 print(f"[{sweep.name}] took over a stale lock of {describe(lock.took_over_from)}", file=sys.stderr)
-            for stale in files.remove_stale_temps(out, temp_dirs=(policy_files.STAGING_DIR,)):
+            for stale in lifecycle.clear_stale(out):
                 print(f"[{sweep.name}] removed {stale}, left by a killed write", file=sys.stderr)
             state = runner.prepare_out_dir(out, resume=args.resume, force=args.force)
         if session.owes_agreement:
@@ -277,18 +275,15 @@ def _train(args, session: _Session) -> int:
         if main_process:
             print(f"[{sweep.name}] {len(sweep.arms)} arms x {sweep.seeds} seeds x "
                   f"{sweep.config.steps_per_run:,} steps on {runner.describe_devices()} -> {out}", file=sys.stderr)
-        result = runner.run_sweep(sweep, out, resume=args.resume, max_parallel=args.max_parallel,
-                                  stop_after_chunks=args.stop_after, fallback=args.fallback)
+        result = lifecycle.train(sweep, out, args.resume, args.max_parallel, args.stop_after, args.fallback,
+                                 [dict(r) for r in sweep.spec.reference_rows])
         if result is None:
             if main_process:
                 print(f"[{sweep.name}] stopped after {args.stop_after} chunk(s) ({STOP_ENV}); the checkpoint in "
                       f"{out}/{runner.CHECKPOINT_DIR} is intact: continue with --resume", file=sys.stderr)
             return EXIT_STOPPED
-        outputs.write_outputs(result, out, [dict(r) for r in sweep.spec.reference_rows])
         if not main_process:
             return 0  # process 0 wrote the outputs
-        # The final checkpoint stays (one step): --resume rewrites a lost output from it.
-        Checkpointer(out / runner.CHECKPOINT_DIR).prune_to_latest()
     print((out / "table.md").read_text())
     print(f"[{sweep.name}] done in {result.wall_s:.0f} s, peak memory {provenance.peak_rss_gib():.2f} GiB; "
           f"results in {out}", file=sys.stderr)

@@ -482,7 +482,7 @@ def numerics_settings() -> dict:
             "cpu_isa": ",".join(isa) or platform.machine()}
 
 
-def _env_record(params: env_lib.EnvParams) -> dict:
+def env_record(params: env_lib.EnvParams) -> dict:
     """Every field of an arm's resolved environment, as hashable text (the preset's and the plant
     file's contents, not only their names)."""
     f, p = params.formulation, params.plant
@@ -542,7 +542,7 @@ class ResolvedSweep:
             "total_timesteps": spec.total_timesteps, "eval_freq": spec.eval_freq,
             "seed_offset": spec.seed_offset, "chunk_iterations": spec.chunk_iterations,
             "ppo": {k: str(v) for k, v in dataclasses.asdict(config).items()},
-            "env": {a.name: _env_record(p) for a, p in zip(spec.arms, env_params)},
+            "env": {a.name: env_record(p) for a, p in zip(spec.arms, env_params)},
             "numerics": numerics_settings(),
         }
         return cls(spec=spec, config=config, arm_configs=arm_configs, arm_env_params=env_params,

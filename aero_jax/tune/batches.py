@@ -52,9 +52,19 @@ def batch_values(spec: TuneSpec, bdir: Path, record: dict) -> dict[int, dict[str
         out = bdir / program["name"]
         if not (out / sweep_outputs.MANIFEST).is_file():
             continue
-        arms, vals = objective.run_values(out)
+        arms, vals = objective.run_values(out, spec.robust_plants)
         for e in record["trials"]:
             if e["program"] == program["name"]:
                 i = arms.index(e["arm"])
                 values[e["number"]] = {k: v[i] for k, v in vals.items()}
     return values
+
+
+def trial_arm(spec: TuneSpec, params: dict, label: str, reference: str | None = None) -> dict:
+    """A trial's arm table: the searched preset, the search's overrides with the trial's
+    formulation and plant values, its traced PPO values."""
+    env = {p.name: params[p.name] for p in spec.env_params_space}
+    ppo = {p.name: params[p.name] for p in spec.ppo_traced_params}
+    table = {"preset": spec.preset, "label": label, **({"reference": reference} if reference else {})}
+    overrides = {**spec.overrides, **env}
+    return {**table, **({"overrides": overrides} if overrides else {}), **({"ppo": ppo} if ppo else {})}

@@ -22,6 +22,7 @@ that does not fill the last batch) is one line and exit status 2, before anythin
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 from pathlib import Path
 
@@ -40,7 +41,18 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--max-parallel", type=int, metavar="N",
                    help="train at most this many runs of a batch at once (as python -m aero_jax.sweep)")
     p.add_argument("--no-plots", action="store_true", help="skip Optuna's plots")
+    p.add_argument("--storage", metavar="URL",
+                   help="the Optuna study's storage: an RDB URL (postgresql://USER@HOST:PORT/DB, sqlite:///FILE.db) "
+                        "or journal:FILE (Optuna's journal file on a shared filesystem); default --out/optuna.db")
+    p.add_argument("--worker", action="store_true",
+                   help="one of several workers of one search in --out: start it or join it, claim a batch at a "
+                        "time (a killed worker's batch is continued by the next claim); no --resume needed")
     p.add_argument("--debug", action="store_true", help="show tracebacks instead of one-line errors")
+    dist = p.add_argument_group("one batch over several processes (hosts), as python -m aero_jax.sweep; SLURM and "
+                                "Open MPI launches are detected without these")
+    dist.add_argument("--coordinator", metavar="HOST:PORT", help="address of process 0 and a free port there")
+    dist.add_argument("--num-processes", type=int, metavar="N", help="how many processes take part")
+    dist.add_argument("--process-id", type=int, metavar="I", help="this process's id, 0 to N-1 (0 writes the files)")
     return p.parse_args(argv)
 
 
@@ -52,7 +64,8 @@ def list_examples() -> str:
         try:
             s = tune_spec.load(name)
             lines.append(f"{name}: {s.preset}, {s.n_trials} trials x {s.seeds} seeds x {s.total_timesteps:,} steps, "
-                         f"{s.trials_per_batch} per batch, objective {s.objective} -- {s.description}")
+                         f"{s.trials_per_batch} per batch, objective{'s' if s.multi else ''} {', '.join(s.objectives)} -- "
+                         f"{s.description}")
         except ValueError as err:
             lines.append(f"{name}: INVALID: {err}")
     return "\n".join(lines)
@@ -69,13 +82,28 @@ def _stop_after_chunks() -> int | None:
         raise ConfigError(str(err)) from None
 
 
-def _configure_devices(spec, max_parallel: int | None) -> None:
-    """The XLA host device count for a batch's runs, set before JAX starts a backend."""
+def _configure_devices(spec, max_parallel: int | None, setup=None) -> None:
+    """The XLA host device count for a batch's runs (each process's share), set before JAX
+    starts a backend; then the processes joined (several processes train one batch)."""
     from aero_jax.sweep import parallel
 
     runs = spec.runs_per_batch
-    at_once = max_parallel or parallel.default_runs_at_once(runs)
-    parallel.configure_host_devices(parallel.default_host_devices(min(runs, at_once)))
+    processes = parallel.expected_process_count(setup)
+    at_once = max_parallel or parallel.default_runs_at_once(runs, processes=processes)
+    parallel.configure_host_devices(parallel.default_host_devices(-(-min(runs, at_once) // processes)))
+    parallel.maybe_initialize_distributed(setup)
+
+
+def _check_budget(spec) -> None:
+    """A batch's budget refused before anything is written, as the sweep refuses it
+    (``total_timesteps = 10**15``: terabytes of metrics)."""
+    from aero_jax.sweep import runner
+    from aero_jax.sweep import spec as sweep_spec
+
+    raw = {"sweep": {"seeds": spec.seeds, "total_timesteps": spec.total_timesteps, "eval_freq": spec.eval_freq},
+           "ppo": {k: v for k, v in spec.ppo.items()}, "arms": {"a": {"preset": spec.preset}}}
+    probe = sweep_spec.from_table(raw, spec.path, spec.name).resolve()
+    runner.check_host_memory(probe, spec.runs_per_batch, probe.config.n_iterations)
 
 
 def main(argv=None) -> int:
@@ -86,6 +114,9 @@ def main(argv=None) -> int:
     if not args.spec:
         print("error: give a search file or the name of an example (see --list)", file=sys.stderr)
         return 2
+    if args.worker and args.resume:
+        print("error: --worker starts or joins the search in --out: drop --resume", file=sys.stderr)
+        return 2
     if args.max_parallel is not None and args.max_parallel < 1:
         print(f"error: --max-parallel {args.max_parallel} must be >= 1", file=sys.stderr)
         return 2
@@ -93,6 +124,7 @@ def main(argv=None) -> int:
     from aero_jax.store.checkpointer import CheckpointError
     from aero_jax.store.files import FileFormatError
     from aero_jax.sweep.lock import LockedError
+    from aero_jax.sweep.parallel import DistributedError
 
     out = None
     created = False
@@ -105,26 +137,35 @@ def main(argv=None) -> int:
         from aero_jax.tune import spec as tune_spec
 
         stop = _stop_after_chunks()
+        from aero_jax.sweep import parallel
+
+        setup = parallel.distributed_setup(args.coordinator, args.num_processes, args.process_id)
         spec = tune_spec.load(args.spec)
-        _configure_devices(spec, args.max_parallel)
+        _configure_devices(spec, args.max_parallel, setup)
         import jax
 
         if jax.config.jax_enable_x64:
             raise ConfigError("JAX_ENABLE_X64 is on: the study computes in float32 (as SB3's torch does); unset it")
         spec.check_formulation()
+        _check_budget(spec)
+        fingerprint = spec.fingerprint()
         from aero_jax.sweep.lock import OutputLock
         from aero_jax.tune import search
 
         out = args.out or DEFAULT_RESULTS / spec.name
         if out.exists() and not out.is_dir():
             raise ConfigError(f"--out {out}: exists and is not a directory")
-        created = not out.exists()
-        out.mkdir(parents=True, exist_ok=True)
-        with OutputLock(out):
+        main_process = parallel.is_main_process()
+        if main_process:
+            created = not out.exists()
+            out.mkdir(parents=True, exist_ok=True)
+        # One process (no --worker) holds the directory for its life; workers take it to claim.
+        with OutputLock(out) if main_process and not args.worker else contextlib.nullcontext():
             finished = search.run_search(spec, out, resume=args.resume, stop_after_chunks=stop,
-                                         max_parallel=args.max_parallel, plots=not args.no_plots)
+                                         max_parallel=args.max_parallel, plots=not args.no_plots,
+                                         storage=args.storage, worker=args.worker, fingerprint=fingerprint)
         return 0 if finished else EXIT_STOPPED
-    except (ConfigError, FileFormatError, CheckpointError, LockedError) as err:
+    except (ConfigError, FileFormatError, CheckpointError, LockedError, DistributedError) as err:
         if args.debug:
             raise
         if created and out is not None and out.is_dir() and not any(out.iterdir()):
@@ -138,8 +179,11 @@ def main(argv=None) -> int:
     except OSError as err:
         if args.debug:
             raise
-        print(f"error: {err.filename or out}: {err.strerror or err}; --resume continues from what was "
-              f"checkpointed (--debug shows the traceback)", file=sys.stderr)
+        trained = out is not None and out.is_dir() and any(out.glob("batch_*/*/checkpoint/latest.json"))
+        then = ("--resume continues from what was checkpointed" if trained else "nothing was checkpointed: fix the "
+                "cause and rerun")
+        print(f"error: {err.filename or out}: {err.strerror or err}; {then} (--debug shows the traceback)",
+              file=sys.stderr)
         return 1
 
 

@@ -1,10 +1,19 @@
-"""A search's files: ``trials.csv`` (every trial), ``best.toml`` (the best configurations as a
-sweep to rerun at more seeds) and Optuna's own matplotlib plots, each written atomically."""
+"""A search's files, each written atomically: ``trials.csv`` (every trial), ``best.toml`` (the
+best configurations, or a Pareto front's members, as a sweep to rerun at more seeds), with
+several objectives ``pareto.csv`` and ``pareto.png`` (the front: deviation against voltage,
+coloured by steps to 4 deg, beside a committed study's formulations), ``importances.json`` (Optuna's
+parameter importances per objective) and Optuna's own matplotlib plots.
+
+``trials.csv`` writes ``never`` where a run (a seed's column) or every run of a trial (the mean
+column) never reached 4 deg: the objective Optuna was told (``objective`` / ``objective_NAME``)
+counts such a run as the steps per run + 1, so that it ranks behind every run that got there.
+"""
 
 from __future__ import annotations
 
 import csv
 import io
+import json
 import math
 from pathlib import Path
 
@@ -12,36 +21,72 @@ import numpy as np
 
 from aero_jax.learner.ppo import PPOConfig
 from aero_jax.store import files
+from aero_jax.sweep import spec as sweep_spec
 from aero_jax.tune import batches
-from aero_jax.tune.spec import OBJECTIVES, TuneSpec, arm_name, toml_key, toml_value
+from aero_jax.tune.spec import OBJECTIVES, TuneSpec, arm_name
 
 TRIALS_CSV = "trials.csv"
 BEST_TOML = "best.toml"
+PARETO_CSV = "pareto.csv"
+PARETO_PNG = "pareto.png"
+IMPORTANCES = "importances.json"
 PLOTS = ("optimization_history.png", "param_importances.png", "parallel_coordinate.png")
-METRICS = ("final_deviation", "steps_to_4", "auc")
+METRICS = ("final_deviation", "voltage", "steps_to_4", "auc")
+NEVER = "never"
+"""trials.csv's cell for steps to 4 deg that were never reached."""
 
 
 def fmt(v) -> str:
     return "failed" if v is None or not np.isfinite(v) else f"{v:.4g}"
 
 
+def fmt_values(spec: TuneSpec, row: dict) -> str:
+    """A trial's told objectives, in words."""
+    if not spec.multi:
+        return fmt(row["objective"])
+    return "(" + ", ".join(f"{k} {fmt(row[f'objective_{k}'])}" for k in spec.objectives) + ")"
+
+
+def _told(spec: TuneSpec, t) -> list | None:
+    if t is None or t.state.name != "COMPLETE":
+        return None
+    return list(t.values) if t.values is not None else None
+
+
 def rows(spec: TuneSpec, out: Path, study) -> list[dict]:
-    """One row per recorded trial: number, batch, program, state, objective (what Optuna was
-    told), the objective per seed, the mean of every objective and the success rate, the params."""
+    """One row per recorded trial: number, batch, program, state, the objectives (what Optuna
+    was told), each objective per seed, the mean of every metric (steps to 4 deg: over the seeds
+    that reached it, :data:`NEVER` when none did) and the success rate, the params; with several
+    objectives whether the trial is on the Pareto front."""
     trials = {t.number: t for t in study.get_trials(deepcopy=False)}
+    front = {t.number for t in study.best_trials} if spec.multi else set()
+    metrics = METRICS + (("robust_deviation",) if spec.robust_plants else ())
     table = []
     for record in batches.batch_records(out):
         bdir = batches.batch_dir(out, record["batch"])
         values = batches.batch_values(spec, bdir, record)
         for e in record["trials"]:
             t, v = trials.get(e["number"]), values.get(e["number"])
+            told = _told(spec, t)
             row = {"number": e["number"], "batch": record["batch"], "program": e["program"],
-                   "state": t.state.name if t is not None else "MISSING",
-                   "objective": t.value if t is not None and t.value is not None else None}
-            for s in range(spec.seeds):
-                row[f"{spec.objective}_seed_{s}"] = None if v is None else float(v[spec.objective][s])
-            for k in METRICS:
-                row[k] = None if v is None else float(np.mean(v[k]))
+                   "state": t.state.name if t is not None else "MISSING"}
+            if spec.multi:
+                row.update({f"objective_{k}": None if told is None else told[i] for i, k in enumerate(spec.objectives)})
+                row["pareto"] = int(e["number"] in front)
+            else:
+                row["objective"] = None if told is None else told[0]
+            for k in spec.objectives:
+                for s in range(spec.seeds):
+                    x = None if v is None else float(v[k][s])
+                    row[f"{k}_seed_{s}"] = NEVER if k == "steps_to_4" and v is not None and not v["success"][s] else x
+            for k in metrics:
+                if v is None:
+                    row[k] = None
+                elif k == "steps_to_4":
+                    reached = v["steps_to_4"][v["success"] > 0]
+                    row[k] = float(np.mean(reached)) if reached.size else NEVER
+                else:
+                    row[k] = float(np.mean(v[k]))
             row["success_rate"] = None if v is None else float(np.mean(v["success"]))
             row.update({f"param_{k}": val for k, val in e["params"].items()})
             row["_params"] = e["params"]
@@ -69,18 +114,40 @@ def trials_csv(table: list[dict]) -> str:
     return buf.getvalue()
 
 
-def ranked(table: list[dict]) -> list[dict]:
-    """The completed trials, best first (ties by trial number)."""
+def _key(spec: TuneSpec, r: dict):
+    return r["objective"] if not spec.multi else r[f"objective_{spec.objectives[0]}"]
+
+
+def ranked(table: list[dict], spec: TuneSpec | None = None) -> list[dict]:
+    """The completed trials, best first (ties by trial number); with several objectives, the
+    Pareto front by its first objective."""
+    if spec is not None and spec.multi:
+        done = [r for r in table if r["state"] == "COMPLETE" and r.get("pareto")]
+        return sorted(done, key=lambda r: (_key(spec, r), r["number"]))
     done = [r for r in table if r["state"] == "COMPLETE" and r["objective"] is not None]
     return sorted(done, key=lambda r: (r["objective"], r["number"]))
 
 
-def best_line(table: list[dict]) -> str:
-    top = ranked(table)
+def best_line(spec: TuneSpec, table: list[dict]) -> str:
+    top = ranked(table, spec)
     if not top:
         return "none yet (no trial completed)"
+    if spec.multi:
+        return f"Pareto front so far: trials {', '.join(str(r['number']) for r in top[:12])}"
     r = top[0]
-    return f"trial {r['number']} {fmt(r['objective'])} ({', '.join(f'{k} {_cell(v)}' for k, v in r['_params'].items())})"
+    return (f"best so far trial {r['number']} {fmt(r['objective'])} "
+            f"({', '.join(f'{k} {_cell(v)}' for k, v in r['_params'].items())})")
+
+
+def front_members(spec: TuneSpec, table: list[dict]) -> list[dict]:
+    """What ``best.toml`` reruns: the :attr:`TuneSpec.best` best trials; with several
+    objectives the front's members, at most ``best`` of them spread evenly along the front
+    (by its first objective, both ends kept)."""
+    top = ranked(table, spec)
+    if not spec.multi or len(top) <= spec.best:
+        return top[:spec.best]
+    idx = np.unique(np.round(np.linspace(0, len(top) - 1, spec.best)).astype(int))
+    return [top[i] for i in idx]
 
 
 def _default_static(spec: TuneSpec, name: str):
@@ -88,70 +155,74 @@ def _default_static(spec: TuneSpec, name: str):
     return list(value) if isinstance(value, tuple) else value
 
 
-def best_tomls(spec: TuneSpec, out: Path, table: list[dict]) -> dict[str, str]:
-    """``{file name: text}``: the :attr:`TuneSpec.best` best trials as sweep files at
-    ``best_seeds`` seeds from ``best_seed_offset`` (seeds the search did not train), each trial
-    an arm against the formulation at the search's fixed PPO settings (untuned). Trials that
-    differ in a static field cannot share a program: ``best.toml`` holds those of the best
-    trial's static values, ``best_2.toml``... the others. With ``compare_with``, that preset
-    untuned is the reference of every other arm (the searched preset untuned among them)."""
-    top = ranked(table)[:spec.best]
+def best_sweeps(spec: TuneSpec, out: Path, table: list[dict]) -> dict[str, tuple[sweep_spec.SweepSpec, str]]:
+    """``{file name: (sweep, comment)}``: :func:`front_members` as sweeps at ``best_seeds`` seeds
+    from ``best_seed_offset`` (seeds the search did not train), each trial an arm against the
+    formulation at the search's fixed PPO settings (untuned). Trials that differ in a static
+    field cannot share a program: ``best.toml`` holds those of the best trial's static values,
+    ``best_2.toml``... the others. With ``compare_with``, that preset untuned is the reference
+    of every other arm (the searched preset untuned among them)."""
+    top = front_members(spec, table)
     static = [p.name for p in spec.static_params]
-    traced = [p.name for p in spec.traced_params]
     groups: dict[str, list[dict]] = {}
     for r in top:
         groups.setdefault(repr([r["_params"][k] for k in static]), []).append(r)
-    texts = {}
+    what = "Pareto front's members" if spec.multi else "best"
+    objectives = "; ".join(f"{k}: {OBJECTIVES[k]}" for k in spec.objectives)
+    sweeps = {}
     for i, members in enumerate(groups.values()):
         name = BEST_TOML if i == 0 else f"best_{i + 1}.toml"
         values = {k: members[0]["_params"][k] for k in static}
         untuned = all(values[k] == _default_static(spec, k) for k in static)
         trained = (f"seed {spec.seed_offset}" if spec.seeds == 1 else
                    f"seeds {spec.seed_offset}-{spec.seed_offset + spec.seeds - 1}")
-        lines = [f"# The best {len(members)} of {len(table)} trials of the search {spec.name} ({spec.path}),",
-                 f"# written by python -m aero_jax.tune. Objective {spec.objective}: {OBJECTIVES[spec.objective]}.",
-                 f"# Each trial reruns at {spec.best_seeds} seeds from seed {spec.best_seed_offset} (the search "
-                 f"trained {trained}):",
-                 f"#   python -m aero_jax.sweep {Path(out) / name} --out {Path(out) / name[:-5]}", ""]
+        comment = [f"The {what} ({len(members)}) of {len(table)} trials of the search {spec.name} ({spec.path}),",
+                   f"written by python -m aero_jax.tune. Objective{'s' if spec.multi else ''} {objectives}.",
+                   f"Each trial reruns at {spec.best_seeds} seeds from seed {spec.best_seed_offset} (the search "
+                   f"trained {trained}):",
+                   f"  python -m aero_jax.sweep {Path(out) / name} --out {Path(out) / name[:-5]}"]
         if not untuned:
-            lines[-1:] = ["# Its static PPO values differ from the search's fixed ones, so the untuned arm",
-                          "# cannot train in this program: compare against a sweep of its own.", ""]
-        lines += ["[sweep]", f"description = {toml_value(f'the best trials of the search {spec.name}')}",
-                  f"seeds = {spec.best_seeds}", f"total_timesteps = {spec.total_timesteps}",
-                  f"eval_freq = {spec.eval_freq}", f"chunk_iterations = {spec.chunk_iterations}",
-                  f"seed_offset = {spec.best_seed_offset}", ""]
-        fixed = {**spec.ppo, **values}
-        if fixed:
-            lines += ["[ppo]", *(f"{k} = {toml_value(v)}" for k, v in fixed.items()), ""]
-        overrides = [f"overrides = {toml_value(spec.overrides)}"] if spec.overrides else []
-        reference = None
+            comment += ["Its static PPO values differ from the search's fixed ones, so the untuned arm",
+                        "cannot train in this program: compare against a sweep of its own."]
+        arms, reference = {}, None
+        overrides = {"overrides": dict(spec.overrides)} if spec.overrides else {}
         if untuned:  # the reference arms: compare_with's preset, the searched one, untuned
             for preset in ([spec.compare_with] if spec.compare_with else []) + [spec.preset]:
-                lines += [f"[arms.{toml_key(preset)}]", f"preset = {toml_value(preset)}",
-                          f"label = {toml_value(preset + ' untuned')}",
-                          *([f"reference = {toml_value(reference)}"] if reference else []), *overrides, ""]
+                arms[preset] = {"preset": preset, "label": preset + " untuned",
+                                **({"reference": reference} if reference else {}), **overrides}
                 reference = reference or preset
             reference = spec.compare_with or spec.preset
         for r in members:
-            label = (f"trial {r['number']} ({spec.objective} {fmt(r['objective'])} at {spec.seeds} "
-                     f"seed{'s' if spec.seeds > 1 else ''})")
-            lines += [f"[arms.{toml_key(arm_name(spec, r['number']))}]",
-                      f"preset = {toml_value(spec.preset)}", f"label = {toml_value(label)}"]
-            if reference:
-                lines.append(f"reference = {toml_value(reference)}")
-            lines += overrides
-            if traced:
-                lines.append(f"ppo = {toml_value({k: r['_params'][k] for k in traced})}")
-            lines.append("")
-        texts[name] = "\n".join(lines)
-    return texts
+            shown = fmt_values(spec, r)
+            label = f"trial {r['number']} ({', '.join(spec.objectives)} {shown} at {spec.seeds} " \
+                    f"seed{'s' if spec.seeds > 1 else ''})"
+            arms[arm_name(spec, r["number"])] = batches.trial_arm(spec, r["_params"], label, reference)
+        raw = {"sweep": {"description": f"the {what} of the search {spec.name}", "seeds": spec.best_seeds,
+                         "total_timesteps": spec.total_timesteps, "eval_freq": spec.eval_freq,
+                         "chunk_iterations": spec.chunk_iterations, "seed_offset": spec.best_seed_offset},
+               "ppo": {**spec.ppo, **values}, "arms": arms}
+        sweeps[name] = (sweep_spec.from_table(raw, str(Path(out) / name), name[:-5]), "\n".join(comment))
+    return sweeps
+
+
+def best_tomls(spec: TuneSpec, out: Path, table: list[dict]) -> dict[str, str]:
+    """``{file name: text}`` of :func:`best_sweeps` (``SweepSpec.to_toml``)."""
+    return {name: sweep.to_toml(comment) for name, (sweep, comment) in best_sweeps(spec, out, table).items()}
+
+
+def pareto_csv(spec: TuneSpec, table: list[dict]) -> str:
+    """The front's members, by the first objective: number, the told objectives, the metrics,
+    the params."""
+    return trials_csv([{k: v for k, v in r.items() if "_seed_" not in k} for r in ranked(table, spec)])
 
 
 def write_tables(spec: TuneSpec, out: Path, study) -> list[dict]:
-    """``trials.csv`` and the ``best*.toml`` files; the rows."""
+    """``trials.csv``, ``pareto.csv`` (several objectives) and the ``best*.toml`` files; the rows."""
     out = Path(out)
     table = rows(spec, out, study)
     files.atomic_write_text(out / TRIALS_CSV, trials_csv(table))
+    if spec.multi:
+        files.atomic_write_text(out / PARETO_CSV, pareto_csv(spec, table))
     texts = best_tomls(spec, out, table)
     for old in out.glob("best*.toml"):
         if old.name not in texts:
@@ -161,29 +232,121 @@ def write_tables(spec: TuneSpec, out: Path, study) -> list[dict]:
     return table
 
 
-def write_plots(study, out: Path, target_name: str = "Objective Value") -> list[str]:
+def _num(v) -> float:
+    return float(v) if isinstance(v, (int, float)) and v is not None else math.nan
+
+
+def reference_points(spec: TuneSpec) -> list[dict]:
+    """The arms of ``pareto_reference`` (a finished study's ``table.csv``): name, deviation,
+    voltage and steps to 4 deg (their means over seeds)."""
+    if not spec.pareto_reference:
+        return []
+    with open(Path(spec.pareto_reference) / "table.csv", newline="") as fh:
+        out = []
+        for r in csv.DictReader(fh):
+            try:
+                out.append({"arm": r["arm"], "deviation": float(r["deviation_mean"]),
+                            "voltage": float(r["voltage_mean"]),
+                            "steps": float(r["steps_to_4_mean"]) if r.get("steps_to_4_mean") else math.nan})
+            except (KeyError, ValueError):
+                continue
+        return out
+
+
+def write_pareto_figure(spec: TuneSpec, out: Path, table: list[dict]) -> None:
+    """``pareto.png``: each completed trial's mean final deviation against its mean voltage
+    (grey), the front's members coloured by steps to 4 deg (the told value), and the
+    ``pareto_reference`` study's arms (stars, labelled) on the same axes and colours."""
+    plt = files.pyplot()
+    done = [r for r in table if r["state"] == "COMPLETE"]
+    front = ranked(table, spec)
+    refs = reference_points(spec)
+    steps = [r["steps_to_4"] if isinstance(r["steps_to_4"], float) else spec.total_timesteps + 1 for r in front]
+    steps += [p["steps"] for p in refs if math.isfinite(p["steps"])]
+    vmin, vmax = (min(steps), max(steps)) if steps else (0, 1)
+    fig, ax = plt.subplots(figsize=(8, 5.5))
+    ax.scatter([_num(r["final_deviation"]) for r in done], [_num(r["voltage"]) for r in done], s=14, color="0.75",
+               label=f"trials ({len(done)})")
+    if front:
+        sc = ax.scatter([_num(r["final_deviation"]) for r in front], [_num(r["voltage"]) for r in front],
+                        c=steps[:len(front)], cmap="viridis", vmin=vmin, vmax=vmax or 1, s=46, edgecolor="k",
+                        label=f"Pareto front ({len(front)})", zorder=3)
+        for r in front:
+            ax.annotate(str(r["number"]), (_num(r["final_deviation"]), _num(r["voltage"])), fontsize=7,
+                        xytext=(3, 3), textcoords="offset points")
+        fig.colorbar(sc, ax=ax, label="steps to 4 deg (mean over the seeds that reached it)")
+    if refs:
+        ax.scatter([p["deviation"] for p in refs], [p["voltage"] for p in refs], marker="*", s=160,
+                   c=[p["steps"] for p in refs], cmap="viridis", vmin=vmin, vmax=vmax or 1, edgecolor="C3",
+                   label=f"{Path(spec.pareto_reference).name} at SB3 defaults", zorder=4)
+        for p in refs:
+            ax.annotate(p["arm"], (p["deviation"], p["voltage"]), fontsize=7, color="C3", xytext=(4, -8),
+                        textcoords="offset points")
+    ax.set_xlabel("final deviation [deg] (last evaluation, mean over seeds)")
+    ax.set_ylabel("mean |voltage| [V] (last evaluation, mean over seeds)")
+    ax.set_title(f"search {spec.name}: objectives {', '.join(spec.objectives)}", fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="best")
+    fig.tight_layout()
+    files.atomic_save_figure(fig, Path(out) / PARETO_PNG)
+
+
+def importances(spec: TuneSpec, study) -> dict:
+    """Optuna's parameter importances for each objective (``{objective: {param: importance}}``;
+    an objective Optuna cannot rank (too few trials) is left out)."""
+    optuna = batches._optuna()
+    found = {}
+    for i, name in enumerate(spec.objectives):
+        try:
+            found[name] = {k: float(v) for k, v in optuna.importance.get_param_importances(
+                study, target=(lambda t, i=i: t.values[i]) if spec.multi else None).items()}
+        except Exception:  # too few completed trials, one distinct value...
+            continue
+    return found
+
+
+def write_figures(spec: TuneSpec, study, out: Path, table: list[dict], plots: bool = True) -> list[str]:
+    """The Pareto figure and ``importances.json`` (several objectives), Optuna's plots
+    (``plots``); a note for each that could not be drawn."""
+    notes = []
+    if spec.multi:
+        write_pareto_figure(spec, out, table)
+    found = importances(spec, study)
+    files.atomic_write_text(Path(out) / IMPORTANCES, json.dumps(found, indent=1, sort_keys=True) + "\n")
+    if plots:
+        notes += write_plots(study, out, spec)
+    return notes
+
+
+def write_plots(study, out: Path, spec: TuneSpec) -> list[str]:
     """Optuna's optimization history, parameter importances and parallel coordinates (its
-    matplotlib versions); a note for each that Optuna could not draw (too few trials)."""
+    matplotlib versions), per objective when there are several (``NAME_OBJECTIVE.png``); a note
+    for each that Optuna could not draw (too few trials)."""
     optuna = batches._optuna()
     plt = files.pyplot()  # the Agg backend, before Optuna imports pyplot
     from optuna.visualization import matplotlib as vis
 
     evaluator = getattr(optuna.importance, "PedAnovaImportanceEvaluator", None)
-    makers = {
-        "optimization_history.png": lambda s: vis.plot_optimization_history(s, target_name=target_name),
-        "param_importances.png": lambda s: vis.plot_param_importances(
-            s, evaluator=evaluator() if evaluator else None, target_name=target_name),
-        "parallel_coordinate.png": lambda s: vis.plot_parallel_coordinate(s, target_name=target_name),
-    }
     notes = []
-    for name, make in makers.items():
-        try:
-            ax = make(study)
-            fig = (ax.flat[0] if isinstance(ax, np.ndarray) else ax).figure
-            fig.set_size_inches(10, 5.5)
-            fig.tight_layout()
-            files.atomic_save_figure(fig, Path(out) / name)
-        except Exception as err:  # Optuna refuses some plots of few trials; the search's numbers stand
-            plt.close("all")
-            notes.append(f"{name} not drawn: {(str(err).splitlines() or [type(err).__name__])[0][:200]}")
+    for i, objective in enumerate(spec.objectives):
+        target = (lambda t, i=i: t.values[i]) if spec.multi else None
+        suffix = f"_{objective}" if spec.multi else ""
+        makers = {
+            f"optimization_history{suffix}.png": lambda s: vis.plot_optimization_history(
+                s, target=target, target_name=objective),
+            f"param_importances{suffix}.png": lambda s: vis.plot_param_importances(
+                s, evaluator=evaluator() if evaluator else None, target=target, target_name=objective),
+            f"parallel_coordinate{suffix}.png": lambda s: vis.plot_parallel_coordinate(
+                s, target=target, target_name=objective),
+        }
+        for name, make in makers.items():
+            try:
+                ax = make(study)
+                fig = (ax.flat[0] if isinstance(ax, np.ndarray) else ax).figure
+                fig.set_size_inches(10, 5.5)
+                fig.tight_layout()
+                files.atomic_save_figure(fig, Path(out) / name)
+            except Exception as err:  # Optuna refuses some plots of few trials; the search's numbers stand
+                plt.close("all")
+                notes.append(f"{name} not drawn: {(str(err).splitlines() or [type(err).__name__])[0][:200]}")
     return notes
