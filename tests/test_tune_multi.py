@@ -1,0 +1,117 @@
+"""Several objectives (issue 33, item 2): the file's checks, and a tiny multi-objective search end
+to end (2 trials x 1 seed x 2,048 steps, NSGA-II), its told values against numbers computed
+here from the batch's own files, the front against a non-dominated sort by hand, the robust
+deviation against a direct evaluation of each final policy on each declared plant."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+optuna = pytest.importorskip("optuna")
+
+from aero_jax.config import ConfigError  # noqa: E402
+from aero_jax.sweep import spec as sweep_spec  # noqa: E402
+from aero_jax.tune import cli, search  # noqa: E402
+from aero_jax.tune import spec as tune_spec  # noqa: E402
+from test_tune import tiny_text, write  # noqa: E402
+
+REFERENCE = Path(__file__).resolve().parent.parent / "results" / "reference" / "ablations"
+OBJECTIVES = '["final_deviation", "voltage", "steps_to_4", "robust_deviation"]'
+PLANTS = "[{ thrust_scale = 0.7 }, { dead_zone = 1.0 }, { thrust_scale = 1.3, dead_zone = 2.0 }]"
+
+
+def multi_text(extra: str = "") -> str:
+    return tiny_text(search=f"objective = DROP\nobjectives = {OBJECTIVES}\nrobust_plants = {PLANTS}\n"
+                            f'sampler = "nsga2"\ntrials_per_batch = 2\ntrials = 2\ntotal_timesteps = 2048\n'
+                            f'pareto_reference = "{REFERENCE}"\nbest = 2\nbest_seeds = 1\n' + extra)
+
+
+BAD = {
+    "objective and objectives": ('objective = "auc"', "give objective = NAME or objectives = [NAMES], not both"),
+    "an unknown objective": ('objectives = ["final_deviation", "reward"]', "objectives 'reward' unknown"),
+    "an objective twice": ('objectives = ["voltage", "voltage"]', "names an objective twice"),
+    "no plants": ("robust_plants = DROP", "robust_deviation needs robust_plants"),
+    "plants without their objective": ('objectives = ["voltage", "final_deviation"]',
+                                       "robust_plants is robust_deviation's"),
+    "a plant field that is not one": ("robust_plants = [{ thrust = 0.7 }]", "robust_plants[0]: unknown plant field 'thrust'"),
+    "a plant value out of range": ("robust_plants = [{ dead_zone = -1.0 }]", "dead_zone = -1.0 is outside its valid range"),
+    "a population without NSGA-II": ('sampler = "tpe"\npopulation = 4', "population is NSGA-II's"),
+    "a reference that is not a study": ('pareto_reference = "/nonexistent"', "not a finished study"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_a_bad_objectives_table_is_one_line_naming_the_file_and_key(tmp_path, case):
+    extra, expected = BAD[case]
+    path = write(tmp_path, multi_text(extra))
+    with pytest.raises(ConfigError) as err:
+        tune_spec.load(str(path))
+    message = str(err.value)
+    assert "\n" not in message and str(path) in message and expected in message, message
+
+
+def _csv(path) -> list[dict]:
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def _front(points: np.ndarray) -> set[int]:
+    """The rows of ``points [N, M]`` that no other row dominates (all <=, one <), by hand."""
+    return {i for i in range(len(points))
+            if not any(np.all(points[j] <= points[i]) and np.any(points[j] < points[i]) for j in range(len(points)))}
+
+
+def test_a_tiny_multi_objective_search_tells_and_draws_its_front(tmp_path, monkeypatch):
+    from aero_jax.learner import policy_files, ppo
+    from aero_jax.task import env as env_lib
+    from aero_jax.task import evaluation
+
+    monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))
+    out = tmp_path / "out"
+    assert cli.main([write(tmp_path, multi_text()).as_posix(), "--out", str(out), "--no-plots"]) == 0
+    rows = _csv(out / "trials.csv")
+    assert [c for c in rows[0] if c.startswith("objective_")] == [
+        "objective_final_deviation", "objective_voltage", "objective_steps_to_4", "objective_robust_deviation"]
+    run = out / "batch_000" / "p0"
+    record = search.read_batch(out / "batch_000")
+    steps_per_run = json.loads((run / "manifest.json").read_text())["steps_per_run"]
+    with np.load(run / "metrics.npz") as z:  # independently of aero_jax.tune.objective
+        arms, dev, volt, at = list(z["arms"]), z["deviation"].astype(np.float64), z["voltage"], z["eval_steps"]
+    params, index = policy_files.load_all_policies(run)
+    plants = [{"thrust_scale": 0.7}, {"dead_zone": 1.0}, {"thrust_scale": 1.3, "dead_zone": 2.0}]
+    told = {}
+    for e in record["trials"]:
+        i = arms.index(e["arm"])
+        reached = np.flatnonzero(dev[i, 0] <= 4.0)
+        steps = float(at[reached[0]]) if reached.size else steps_per_run + 1.0
+        nominal = evaluation.eval_params(env_lib.make_params("new_setting+action_penalty"))
+        policy = ppo.deterministic_policy(jax_tree_index(params, i, 0))
+        robust = np.median([float(evaluation.evaluate(policy, nominal.replace(plant=nominal.plant.replace(**p)))[0]
+                                  .deviation_deg) for p in plants])
+        row = rows[e["number"]]
+        values = [float(row[f"objective_{k}"]) for k in ("final_deviation", "voltage", "steps_to_4", "robust_deviation")]
+        assert values[:3] == [dev[i, 0, -1], float(volt[i, 0, -1]), steps]
+        assert values[3] == pytest.approx(robust, rel=1e-4)
+        assert row["steps_to_4_seed_0"] == ("never" if not reached.size else str(steps))
+        told[e["number"]] = values
+    numbers = sorted(told)
+    front = {numbers[i] for i in _front(np.array([told[n] for n in numbers]))}
+    assert {int(r["number"]) for r in rows if r["pareto"] == "1"} == front
+    assert {int(r["number"]) for r in _csv(out / "pareto.csv")} == front
+    assert {t.number for t in search.load_study(out, study_name=search.STUDY_NAME).best_trials} == front
+    assert (out / "pareto.png").stat().st_size > 5000 and (out / "importances.json").is_file()
+    best = sweep_spec.build(str(out / "best.toml"))
+    assert best.arm_names == ["new_setting+action_penalty"] + [
+        f"new_setting+action_penalty.trial_{n:04d}" for n in sorted(front, key=lambda n: (told[n][0], n))]
+
+
+def jax_tree_index(tree, i: int, s: int):
+    import jax
+
+    return jax.tree.map(lambda x: x[i, s], tree)
