@@ -4,16 +4,22 @@
     python -m aero_jax.tune my_search.toml --out /tmp/search
     python -m aero_jax.tune my_search.toml --out /tmp/search --resume   # after Ctrl-C or a crash
     python -m aero_jax.tune --list
+    python -m aero_jax.tune S.toml --out /shared/s --worker --storage journal:/shared/s.journal   # on each host
+    python -m aero_jax.tune S.toml --out /shared/s --worker --storage postgresql://me@db:5432/optuna
 
 The file names a formulation (a preset with overrides, optionally a plant file), a space over
-PPO's fields, an objective over S seeds per trial and K trials per batch (``aero_jax.tune.spec``).
-Optuna (TPE or random sampling, ``pip install aero_jax[tune]``) asks K trials; their K x S runs
-train as one sweep (``python -m aero_jax.sweep``'s trainer and files, checkpointed by chunk); each
-trial's objective, the mean over its seeds, is told back. The study lives in ``--out/optuna.db``
-(Optuna's SQLite storage) beside the batches; ``--resume`` skips the finished batches and continues
-the running one from its checkpoint. Outputs (``--out``, default ``results/tuning/NAME/``):
-``trials.csv``, ``best.toml`` (the best configurations as a sweep file to rerun at more seeds),
-Optuna's optimization history, parameter importances and parallel coordinates (``*.png``).
+PPO's fields and the formulation's and plant's knobs, one or several objectives over S seeds per
+trial and K trials per batch (``aero_jax.tune.spec``). Optuna (TPE, NSGA-II or random sampling,
+``pip install aero_jax[tune]``) asks K trials; their K x S runs train as one sweep
+(``python -m aero_jax.sweep``'s trainer and files, checkpointed by chunk); each trial's objectives,
+the means over its seeds, are told back. The study lives in ``--out/optuna.db`` (Optuna's SQLite
+storage) beside the batches, or in ``--storage``; ``--resume`` skips the finished batches and
+continues the running one from its checkpoint; ``--worker`` starts or joins a search that several
+processes run, each claiming a batch at a time. Outputs (``--out``, default ``results/tuning/NAME/``):
+``trials.csv``, ``best.toml`` (the best configurations, or the Pareto front's members, as a sweep
+file to rerun at more seeds), with several objectives ``pareto.csv`` and ``pareto.png``,
+``importances.json``, Optuna's optimization history, parameter importances and parallel
+coordinates (``*.png``). docs/tuning.md has the whole story.
 
 A bad file (an unknown field or objective, a range outside a field's valid range, a trial count
 that does not fill the last batch) is one line and exit status 2, before anything compiles.
