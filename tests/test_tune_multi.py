@@ -43,6 +43,7 @@ BAD = {
     "a plant value out of range": ("robust_plants = [{ dead_zone = -1.0 }]", "dead_zone = -1.0 is outside its valid range"),
     "a population without NSGA-II": ('sampler = "tpe"\npopulation = 4', "population is NSGA-II's"),
     "a reference that is not a study": ('pareto_reference = "/nonexistent"', "not a finished study"),
+    "a reference arm that is not one": ('pareto_reference_arms = ["baseline", "nope"]', "'nope' is not an arm of"),
 }
 
 

@@ -112,7 +112,7 @@ def postgres():
     initdb, pg_ctl = _postgres_bin("initdb"), _postgres_bin("pg_ctl")
     if not initdb or not pg_ctl:
         pytest.skip("PostgreSQL is not installed (initdb/pg_ctl not found; apt-get install postgresql)")
-    pytest.importorskip("psycopg2", reason="the PostgreSQL driver is not installed (pip install 'aero_jax[tune]')")
+    pytest.importorskip("psycopg", reason="the PostgreSQL driver is not installed (pip install 'aero_jax[tune]')")
     prefix = []
     if os.geteuid() == 0:  # initdb refuses to run as root: the package's postgres user runs the server
         try:

@@ -244,6 +244,8 @@ def reference_points(spec: TuneSpec) -> list[dict]:
     with open(Path(spec.pareto_reference) / "table.csv", newline="") as fh:
         out = []
         for r in csv.DictReader(fh):
+            if spec.pareto_reference_arms and r.get("arm") not in spec.pareto_reference_arms:
+                continue
             try:
                 out.append({"arm": r["arm"], "deviation": float(r["deviation_mean"]),
                             "voltage": float(r["voltage_mean"]),
@@ -274,7 +276,7 @@ def write_pareto_figure(spec: TuneSpec, out: Path, table: list[dict]) -> None:
         for r in front:
             ax.annotate(str(r["number"]), (_num(r["final_deviation"]), _num(r["voltage"])), fontsize=7,
                         xytext=(3, 3), textcoords="offset points")
-        fig.colorbar(sc, ax=ax, label="steps to 4 deg (mean over the seeds that reached it)")
+        fig.colorbar(sc, ax=ax, label="steps to 4 deg (mean over the seeds that reached it; never: steps + 1)")
     if refs:
         ax.scatter([p["deviation"] for p in refs], [p["voltage"] for p in refs], marker="*", s=160,
                    c=[p["steps"] for p in refs], cmap="viridis", vmin=vmin, vmax=vmax or 1, edgecolor="C3",

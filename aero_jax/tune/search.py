@@ -104,6 +104,9 @@ def open_storage(url: str | None, out: Path):
         from optuna.storages.journal import JournalFileBackend, JournalStorage
 
         return JournalStorage(JournalFileBackend(str(path)))
+    if url.startswith(("postgresql://", "postgres://")):
+        # The driver the tune extra installs (psycopg 3): SQLAlchemy 2.0 defaults to psycopg2.
+        url = "postgresql+psycopg://" + url.split("://", 1)[1]
     try:
         return optuna.storages.RDBStorage(url)
     except Exception as err:  # sqlalchemy's ArgumentError, OperationalError, a missing driver (ImportError)

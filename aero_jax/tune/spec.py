@@ -105,7 +105,7 @@ BUDGET_KEYS = ("total_timesteps", "eval_freq")
 
 _SEARCH_KEYS = {
     "description": str, "preset": str, "overrides": dict, "plant": str, "objective": str, "objectives": list,
-    "robust_plants": list, "pareto_reference": str, "population": int, "seeds": int,
+    "robust_plants": list, "pareto_reference": str, "pareto_reference_arms": list, "population": int, "seeds": int,
     "trials_per_batch": int, "trials": int, "batches": int, "sampler": str, "sampler_seed": int,
     "startup_trials": int, "total_timesteps": int, "eval_freq": int, "chunk_iterations": int,
     "seed_offset": int, "best": int, "best_seeds": int, "best_seed_offset": int, "compare_with": str,
@@ -217,6 +217,8 @@ class TuneSpec:
     """NSGA-II's population (default: trials_per_batch, one batch a generation)."""
     pareto_reference: str | None = None
     """A finished study (its ``table.csv``) whose arms ``pareto.png`` draws beside the trials."""
+    pareto_reference_arms: tuple = ()
+    """Those of its arms to draw (all when empty)."""
 
     @property
     def objective(self) -> str:
@@ -549,6 +551,7 @@ def load(name_or_path: str) -> TuneSpec:
     if reference is not None and not (Path(reference) / "table.csv").is_file():
         raise ConfigError(f"{where}: [search] pareto_reference {reference!r}: not a finished study (no table.csv "
                           f"there; the path is relative to the working directory), e.g. results/reference/ablations")
+    reference_arms = _reference_arms(search, reference, where)
     record = json.loads(json.dumps({**raw, "plant_values": plant_values}, default=str))
     return TuneSpec(
         path=where, name=path.name[:-5] if path.name.endswith(".toml") else path.name, preset=search["preset"],
@@ -559,8 +562,26 @@ def load(name_or_path: str) -> TuneSpec:
         best=search.get("best", 3), best_seeds=search.get("best_seeds", 10), best_seed_offset=best_seed_offset,
         ppo=fixed, space=space, description=search.get("description", ""), plant_file=plant_file,
         compare_with=compare_with, record=record, robust_plants=search["robust_plants"],
-        population=search.get("population", k), pareto_reference=reference,
+        population=search.get("population", k), pareto_reference=reference, pareto_reference_arms=reference_arms,
     )
+
+
+def _reference_arms(search: dict, reference: str | None, where: str) -> tuple[str, ...]:
+    """``pareto_reference_arms``: arms of the ``pareto_reference`` study's ``table.csv``."""
+    import csv
+
+    arms = search.get("pareto_reference_arms")
+    if arms is None:
+        return ()
+    if reference is None:
+        raise ConfigError(f"{where}: [search] pareto_reference_arms needs pareto_reference (the study they are in)")
+    with open(Path(reference) / "table.csv", newline="") as fh:
+        there = [r.get("arm", "") for r in csv.DictReader(fh)]
+    unknown = [a for a in arms if a not in there]
+    if unknown or not arms:
+        raise ConfigError(f"{where}: [search] pareto_reference_arms: {unknown[0] if unknown else '[]'!r} is not an arm "
+                          f"of {reference}; its arms: {', '.join(there)}")
+    return tuple(arms)
 
 
 def arm_name(spec: TuneSpec, number: int) -> str:
