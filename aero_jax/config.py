@@ -204,7 +204,7 @@ def toml_value(v) -> str:
     values (sweep files, search files, plant files)."""
     import json
 
-    if hasattr(v, "tolist") and not isinstance(v, (bool, int, float, str)):  # numpy scalars and arrays
+    if type(v).__module__ == "numpy" and hasattr(v, "tolist"):  # numpy scalars (np.float64 is a float) and arrays
         return toml_value(v.tolist())
     if isinstance(v, bool):
         return "true" if v else "false"

@@ -291,3 +291,25 @@ def test_to_toml_round_trips_overrides_arm_settings_odd_names_and_rows(tmp_path,
     assert _same_sweep(again, s) and again.arm_names == ['a b"c', "x.y"]
     assert again.config.gamma == pytest.approx(0.98) and again.config.hidden == (8, 8)
     assert again.arm_configs[0].learning_rate == s.arm_configs[0].learning_rate
+
+
+def test_the_one_toml_value_writer_reads_back_what_it_wrote():
+    # The writer of sweep files, search files and plant files: numpy scalars (np.float64 is a
+    # float whose repr is not TOML), nan and inf, nested inline tables, quoted keys, escapes.
+    import math
+    import tomllib
+
+    import numpy as np
+
+    from aero_jax.config import toml_value
+
+    values = [np.float64(0.5), np.float32(0.1), np.int64(-3), np.bool_(True), np.array([1.5, 2.0]), math.inf,
+              -math.inf, 1e-300, "a \"b\" \\ \n ü", [1, [2.5, "x"]], {"a b": {"c": np.float64(1e-7)}, "d": []}, (1, 2)]
+    for v in values:
+        text = toml_value(v)
+        back = tomllib.loads(f"v = {text}")["v"]
+        expected = v.tolist() if isinstance(v, np.ndarray) else list(v) if isinstance(v, tuple) else v
+        if isinstance(v, dict):
+            expected = {"a b": {"c": 1e-7}, "d": []}
+        assert back == expected and type(back) is not np.float64, (v, text)
+    assert math.isnan(tomllib.loads(f"v = {toml_value(np.float64('nan'))}")["v"])
