@@ -48,7 +48,7 @@ from aero_jax.tune import objective, robust
 from aero_jax.tune import outputs as tune_outputs
 from aero_jax.tune.batches import (  # noqa: F401 (search's public names)
     DB_FILE, TRIALS_FILE, _optuna, batch_dir, batch_records, batch_values, read_batch, trial_arm)
-from aero_jax.tune.spec import TuneSpec, arm_name, differences
+from aero_jax.tune.spec import EXTENDABLE, TuneSpec, arm_name, differences
 
 STUDY_NAME = "aero_jax.tune"
 RECORD_FILE = "search.json"
@@ -174,7 +174,7 @@ def prepare_out(s: _Search, resume: bool, worker: bool = False, fingerprint: dic
     diff = differences(old.get("spec", {}), spec.record)
     if diff:
         raise ConfigError(f"--out {out}: the search there has other settings ({'; '.join(diff[:3])}); only "
-                          f"{', '.join(('trials', 'batches', 'best', 'best_seeds', 'best_seed_offset'))} may change "
+                          f"{', '.join(EXTENDABLE)} may change "
                           f"on --resume: --out DIR for a new search")
     if "fingerprint" in old:
         diff = differences(old["fingerprint"], fingerprint)

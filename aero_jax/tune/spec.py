@@ -114,7 +114,8 @@ _POSITIVE = ("seeds", "trials_per_batch", "trials", "batches", "total_timesteps"
              "best", "best_seeds", "population")
 _TOP_TABLES = ("search", "ppo", "space")
 _SPACE_KEYS = {"low": object, "high": object, "log": object, "choices": object}  # values checked in _param
-EXTENDABLE = ("trials", "batches", "best", "best_seeds", "best_seed_offset", "compare_with", "description")
+EXTENDABLE = ("trials", "batches", "best", "best_seeds", "best_seed_offset", "compare_with", "description",
+              "pareto_reference", "pareto_reference_arms")
 """``[search]`` keys a resumed search may change (more trials, another rerun); any other change is refused."""
 
 EXAMPLES = "examples"
