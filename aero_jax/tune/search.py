@@ -338,8 +338,12 @@ def train_program(spec: TuneSpec, bdir: Path, record: dict, program: dict, stop:
         if parallel.is_main_process():
             lifecycle.clear_stale(out)
         before = lifecycle.checkpointed_chunks(out)
-        result = lifecycle.train(resolved, out, resume=lifecycle.has_checkpoint(out), max_parallel=max_parallel,
-                                 stop_after_chunks=stop)
+        resume = lifecycle.has_checkpoint(out)
+        # Process 0 holds the program's directory while it trains (as the sweep's command does); the
+        # others find its lock file there, which tells them that they see the same directory.
+        with OutputLock(out) if parallel.is_main_process() else contextlib.nullcontext():
+            parallel.barrier(f"aero_jax.tune {bdir.name}/{program['name']}")
+            result = lifecycle.train(resolved, out, resume=resume, max_parallel=max_parallel, stop_after_chunks=stop)
         if result is None:
             return False, 0
         stop = None if stop is None else stop - (len(result.chunk_s) - before)
