@@ -25,7 +25,7 @@ nav:
       - Several hosts: hosts.md
       - Modelling choices: choices.md
       - Randomization: randomization.md
-      # - Tuning: tuning.md
+      - Tuning: tuning.md
       - Use and export a policy: policies.md
       - The device: device.md
       - Identification: identification.md

@@ -324,3 +324,65 @@ def test_an_out_that_cannot_be_created_is_input(tmp_path, sweep_toml, capsys):
         assert cli.main([str(sweep_toml.write(tmp_path)), "--out", out]) == 2
         err = capsys.readouterr().err
         assert f"--out {out}: cannot create it" in err and len(err.strip().splitlines()) == 1, err
+
+
+# --------------------------------------------------------------------------------------
+# The one sweep-file writer: build(to_toml(s)) == s
+# --------------------------------------------------------------------------------------
+
+
+def _same_sweep(a, b) -> bool:
+    """Two resolved sweeps are the same sweep: every declared field but where it was read from,
+    and the same hash parts (every value that decides the numbers)."""
+    keep = ("arms", "seeds", "total_timesteps", "eval_freq", "chunk_iterations", "seed_offset", "description",
+            "reference_rows")
+    return (all(getattr(a.spec, k) == getattr(b.spec, k) for k in keep) and a.hash_parts == b.hash_parts
+            and a.config == b.config and a.arm_configs == b.arm_configs)
+
+
+@pytest.mark.parametrize("name", sweep_spec.available_sweeps())
+def test_to_toml_round_trips_every_packaged_sweep(name, tmp_path):
+    s = sweep_spec.build(name)
+    path = tmp_path / f"{name}.toml"
+    path.write_text(s.to_toml(f"{name}, written again\nby to_toml"))
+    again = sweep_spec.build(str(path))
+    assert _same_sweep(again, s)
+    assert path.read_text().startswith(f"# {name}, written again\n# by to_toml\n")
+
+
+def test_to_toml_round_trips_overrides_arm_settings_odd_names_and_rows(tmp_path, sweep_toml):
+    # --set (environment and PPO), odd arm names, a per-arm PPO value, a reference row with a
+    # non-ASCII source and a float that repr must keep exactly: all written, all read back.
+    path = sweep_toml.write(tmp_path, arms='\n[arms."a b\\"c"]\npreset = "baseline"\nppo = { learning_rate = 1.2345678901234567e-4 }\n'
+                                           '[arms."x.y"]\npreset = "new_setting"\nreference = "a b\\"c"\nlabel = "X · Y"\n'
+                                           'overrides = { end_stop_deg = 50.0, dead_zone = 0.1 }\n'
+                                           '\n[[reference_rows]]\narm = "LQI"\ndeviation_mean = 2.42\nsource = "ü"\n')
+    s = sweep_spec.build(str(path), sets=["dead_zone=0.3", "gamma=0.98", "hidden=[8, 8]"])
+    out = tmp_path / "again.toml"
+    out.write_text(s.to_toml())
+    again = sweep_spec.build(str(out))
+    assert _same_sweep(again, s) and again.arm_names == ['a b"c', "x.y"]
+    assert again.config.gamma == pytest.approx(0.98) and again.config.hidden == (8, 8)
+    assert again.arm_configs[0].learning_rate == s.arm_configs[0].learning_rate
+
+
+def test_the_one_toml_value_writer_reads_back_what_it_wrote():
+    # The writer of sweep files, search files and plant files: numpy scalars (np.float64 is a
+    # float whose repr is not TOML), nan and inf, nested inline tables, quoted keys, escapes.
+    import math
+    import tomllib
+
+    import numpy as np
+
+    from aero_jax.config import toml_value
+
+    values = [np.float64(0.5), np.float32(0.1), np.int64(-3), np.bool_(True), np.array([1.5, 2.0]), math.inf,
+              -math.inf, 1e-300, "a \"b\" \\ \n ü", [1, [2.5, "x"]], {"a b": {"c": np.float64(1e-7)}, "d": []}, (1, 2)]
+    for v in values:
+        text = toml_value(v)
+        back = tomllib.loads(f"v = {text}")["v"]
+        expected = v.tolist() if isinstance(v, np.ndarray) else list(v) if isinstance(v, tuple) else v
+        if isinstance(v, dict):
+            expected = {"a b": {"c": 1e-7}, "d": []}
+        assert back == expected and type(back) is not np.float64, (v, text)
+    assert math.isnan(tomllib.loads(f"v = {toml_value(np.float64('nan'))}")["v"])
