@@ -21,7 +21,9 @@ ALLOWED = {
     "learner": {"config", "store", "task"},
     "sweep": {"config", "stats", "store", "task", "learner"},
     "analysis": {"config", "stats", "store", "task", "learner", "sweep"},  # the readers of a finished study
-    "tools": {"config", "stats", "store", "task", "learner", "sweep", "gym", "gymnax", "tools"},  # the adapters: SB3 and rejax runs
+    # tools may import everything (the study, the adapters, the device side's eval): nothing imports them.
+    "tools": {"config", "stats", "store", "task", "learner", "sweep", "analysis", "hardware", "identify", "export",
+              "tune", "gym", "gymnax", "tools"},  # the adapters: SB3 and rejax runs
     "hardware": {"config", "store", "task", "learner"},
     "identify": {"config", "store", "task", "learner", "hardware"},
     "export": {"config", "store", "task", "learner"},  # a sweep's policies to ONNX, C, npz
