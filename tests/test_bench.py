@@ -168,21 +168,94 @@ def test_main_runs_every_section_with_fake_workers(tmp_path, monkeypatch, capsys
                     "hidden_layer_grad_bf16_us": 350.0, "gflops forward x W": 55.0}
         return row(n_runs, 0.015 * n_runs * (1.1 if precision == "bf16" else 1.0), precision)
 
+    def fake_rounds(jobs, rounds, log=None):
+        out = {}
+        for job in jobs:
+            calls.append(("rounds", job.name))
+            if job.value == "steps_per_s":  # the peers: 1,000 env-steps/s per process
+                first = {"library": job.name, "steps_per_s": 1000.0 * job.copies, "n_steps": 2048}
+                out[job.name] = {"first": [first], "rounds": [1000.0 * job.copies] * rounds, "batch": 0}
+                continue
+            n = int(job.args[1])
+            prec = "bf16" if "bf16" in job.args else "f32"
+            s = 0.03 * n if job.name.startswith("rejax") else 0.015 * n * (1.1 if prec == "bf16" else 1.0)
+            out[job.name] = {"first": [row(n, s, prec)], "rounds": [s, s * 1.1, s * 0.9][:rounds], "batch": 0}
+        return out
+
     monkeypatch.setattr(bench, "run_worker", fake_worker)
-    monkeypatch.setattr(bench, "run_rejax", lambda n: {"runs": n, "s_per_iteration": 0.03 * n,
-                                                       "steps_per_s": 2048 / 0.03, "compile_s": 3.0})
-    monkeypatch.setattr(bench, "sb3_steps_per_s", lambda: 800.0)
+    monkeypatch.setattr(bench, "run_rounds", fake_rounds)
+    monkeypatch.setattr(bench, "_installed", lambda module: True)
     out = tmp_path / "bench"
-    assert bench.main(["--runs", "1,50,150", "--precision", "f32,bf16", "--vs-rejax", "--vs-sb3", "--levers",
-                       "--grouping", "1", "--out", str(out)]) == 0
+    assert bench.main(["--runs", "1,50,150", "--precision", "f32,bf16", "--vs-rejax", "--vs-sb3", "--vs-sbx",
+                       "--levers", "--grouping", "1", "--out", str(out)]) == 0
     text = (out / "bench.md").read_text()
-    for needle in ["| 150 | bf16 |", "aero_jax / rejax", "| 150 | 2.250 | 4.500 | **2.00x** |",
-                   "Grouping the study's 150 runs", "bf16 hidden-layer matmuls", "| f32 share | bf16 share |",
-                   "| 400 us | 350 us | 1.14x |"]:
+    for needle in ["| 150 | bf16 |", "aero_jax / rejax", "| 150 | 2.250 [2.025, 2.475] | 4.500 [4.050, 4.950] | "
+                   "**2.00x** [2.00, 2.00] |", "Grouping the study's 150 runs", "bf16 hidden-layer matmuls",
+                   "| f32 share | bf16 share |", "| 400 us | 350 us | 1.14x |", "3 interleaved rounds",
+                   "Load (1 / 5 / 15-minute load averages", "| SBX (JAX) | 2 | 2,000 [2,000, 2,000] |",
+                   "The layout chosen by measurement"]:
         assert needle in text, needle
+    # 150 x 489 x 2,048 steps at 1,000 env-steps/s: 41.7 h with one process, 20.9 h with two
+    assert "| SBX (JAX) | 1 | 1,000 [1,000, 1,000] | 41.7 [41.7, 41.7] |" in text
+    assert "| SBX (JAX) | 2 | 2,000 [2,000, 2,000] | 20.9 [20.9, 20.9] |" in text
     # the bf16 lever row is the bf16 scaling row at 150 runs, not a second measurement
-    assert calls.count(("--worker", 150, "bf16")) == 1
+    assert calls.count(("rounds", "aero_jax 150 bf16")) == 1 and ("rounds", "lever three_per_core_bf16") not in calls
     assert {("--parts-worker", 150, "f32"), ("--parts-worker", 150, "bf16")} <= set(calls)
+    saved = json.loads((out / "bench.json").read_text())
+    assert saved["rows"][0]["rounds"] == [0.015, 0.015 * 1.1, 0.015 * 0.9] and saved["load"]["before"]["loadavg"]
+
+
+def test_median_interval_by_hand():
+    from aero_jax.tools import bench_stats
+
+    # 3 rounds: the median of 3 draws is the least value with probability 7/27 > 2.5 %: the range
+    assert bench_stats.median_interval([2.0, 1.0, 3.0]) == (2.0, 1.0, 3.0)
+    assert bench_stats.median_interval([5.0]) == (5.0, 5.0, 5.0)
+    # 9 rounds of 1..9: P(bootstrap median <= 2) = P(at least 5 of 9 draws in {1, 2}) = 0.0424 > 2.5 %,
+    # P(<= 1) = P(at least 5 of 9 draws are 1) = 0.0013: the 2.5 % quantile is 2, the 97.5 % one 8 (symmetric)
+    med, lo, hi = bench_stats.median_interval(range(1, 10))
+    assert (med, lo, hi) == (5.0, 2.0, 8.0)
+
+
+def test_paired_ratio_takes_each_rounds_pair():
+    from aero_jax.tools import bench_stats
+
+    # a drift that slows both rows alike in round 2 leaves the paired ratio exactly 2
+    r = bench_stats.paired_ratio([2.0, 4.0, 2.2], [1.0, 2.0, 1.1])
+    assert (r["median"], r["low"], r["high"]) == (2.0, 2.0, 2.0) and bench_stats.distinguishable(r)
+    same = bench_stats.paired_ratio([1.0, 1.1, 0.95], [1.05, 1.0, 1.0])
+    assert same["low"] < 1 < same["high"] and not bench_stats.distinguishable(same)
+    text = bench_render._ratio_cell(same)
+    assert text.endswith("(cannot be told apart)") and text.startswith("0.95x [0.95, 1.10]")  # 1/1.05, 1.1, 0.95
+
+
+def test_lever_table_says_which_rows_cannot_be_told_apart(tmp_path):
+    def measured(rounds):
+        return {**row(150, sorted(rounds)[1]), "rounds": rounds, "interval": [min(rounds), max(rounds)]}
+
+    levers = {"three_per_core": measured([3.0, 3.3, 2.9]), "two_per_core_partitioner": measured([2.1, 2.4, 2.0]),
+              "four_per_core": measured([3.1, 3.2, 2.8])}
+    text = bench_render.write_report([row(150, 3.0)], levers, None, tmp_path)
+    # 3.0 / 2.1, 3.3 / 2.4, 2.9 / 2.0: 1.43, 1.375, 1.45 -> median 1.43 [1.375, 1.45]
+    assert "| 2.100 [2.000, 2.400] | 1.43x [1.38, 1.45] |" in text
+    # 3.0 / 3.1, 3.3 / 3.2, 2.9 / 2.8: 0.97, 1.03, 1.04
+    assert "| 3.100 [2.800, 3.200] | 1.03x [0.97, 1.04] (cannot be told apart) |" in text
+    assert "Fastest f32 layout here: **two host devices per core, single-threaded Eigen, XLA's partitioner" in text
+    assert "The default (three per core, per-device) takes 1.43x [1.38, 1.45] its time: more than 5 % slower." in text
+
+
+def test_memory_batches_keep_the_order_and_the_budget():
+    jobs = [bench.Job(str(i), (), m) for i, m in enumerate([3, 3, 5, 1, 6, 2])]
+    assert [[j.name for j in b] for b in bench.memory_batches(jobs, 6)] == [["0", "1"], ["2", "3"], ["4"], ["5"]]
+    assert [[j.name for j in b] for b in bench.memory_batches(jobs, None)] == [[j.name for j in jobs]]
+    two = [bench.Job("x2", (), 4, copies=2), bench.Job("y", (), 1)]
+    assert [[j.name for j in b] for b in bench.memory_batches(two, 8)] == [["x2"], ["y"]]
+
+
+def test_a_served_worker_times_a_chunk_per_round():
+    job = bench.Job("tiny", ("--worker", "1", "--devices", "1"), 2**30)
+    out = bench.run_rounds([job], 2, log=lambda m: None)["tiny"]
+    assert out["first"][0]["runs"] == 1 and len(out["rounds"]) == 2 and all(0 < v < 60 for v in out["rounds"])
 
 
 def test_rerender_writes_the_same_report_from_bench_json(tmp_path, monkeypatch, capsys):

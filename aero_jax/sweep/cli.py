@@ -80,6 +80,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--host-devices", type=_positive, default=None,
                    help="CPU only: XLA host devices to split the runs over (default: up to three per "
                         "core, as many as the runs need); with several processes, per process")
+    p.add_argument("--layout", default="auto", type=_layout_option, metavar="auto|auto:bf16|default|fixed:DEVICES[,partitioner][,bf16]",
+                   help="CPU only: how the runs are laid out (aero_jax.sweep.layout). auto (default): a study large "
+                        "enough times the candidate layouts once and caches the fastest (small ones take the "
+                        "default rule); auto:bf16 lets bf16 hidden dots compete (they change the numbers); "
+                        "default: three host devices per core, per-device program; a resume keeps its recorded one")
     dist = p.add_argument_group("several processes (hosts); SLURM and Open MPI launches are detected without these")
     dist.add_argument("--coordinator", metavar="HOST:PORT",
                       help="address of process 0 and a free port there, the same for every process")
@@ -132,6 +137,17 @@ def _at_least(low: int):
 _positive, _natural = _at_least(1), _at_least(0)
 
 
+def _layout_option(text: str) -> str:
+    """argparse type: a ``--layout`` :func:`aero_jax.sweep.layout.parse` accepts (kept as text)."""
+    from aero_jax.sweep import layout
+
+    try:
+        layout.parse(text)
+    except layout.LayoutError as err:
+        raise argparse.ArgumentTypeError(str(err).removeprefix(f"--layout {text!r}: ")) from None
+    return text
+
+
 def stop_after_chunks() -> int | None:
     """:data:`STOP_ENV` as a count of chunks, None when unset; ValueError (one line) otherwise."""
     text = os.environ.get(STOP_ENV, "").strip()
@@ -168,6 +184,20 @@ def _start(args) -> int | None:
               file=sys.stderr)
         return 2
     runs = sweep_config.planned_runs(args.sweep, args.arms.split(",") if args.arms is not None else None, args.seeds)
+    args.layout_choice = args.layout_why = None
+    if devices is None and not set_by_flags and parallel.expected_process_count(setup) == 1:
+        from aero_jax.sweep import layout
+
+        try:
+            args.layout_choice, args.layout_why = layout.choose(args, runs, log=lambda m: print(m, file=sys.stderr))
+        except (layout.LayoutError, RuntimeError) as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
+        devices = args.layout_choice.devices
+    elif args.layout != "auto":
+        print(f"error: --layout {args.layout}: --host-devices, XLA_FLAGS' device count or several processes "
+              f"lay the runs out already: give one", file=sys.stderr)
+        return 2
     if devices is None and runs:
         # Each process's share of the runs (all of them on one process).
         processes = parallel.expected_process_count(setup)
@@ -243,13 +273,16 @@ def _train(args, session: _Session) -> int:
     from aero_jax.store import files, provenance
     from aero_jax.store.checkpointer import Checkpointer
     from aero_jax.sweep import outputs, runner
-    from aero_jax.sweep import spec as sweep_config
     from aero_jax.sweep.lock import OutputLock, describe
 
     main_process = parallel.is_main_process()
-    sweep = sweep_config.build(args.sweep, arms=args.arms.split(",") if args.arms is not None else None, seeds=args.seeds,
-                               steps=args.steps, sets=args.set, plant_file=args.plant,
-                               randomize_from=args.randomize_from, randomize_k=args.randomize_k)
+    lay = args.layout_choice
+    if lay is not None and lay.bf16:
+        args.set = [*args.set, "precision=bf16"]
+    program = lay.program if lay is not None else "per-device"
+    from aero_jax.sweep import layout
+
+    sweep = layout.build_sweep(layout.build_options(args))
     runner.check_host_memory(sweep, sweep.n_runs, sweep.config.n_iterations)  # before --out is touched
     out = session.out = args.out or DEFAULT_RESULTS / sweep.name
     if out.exists() and not out.is_dir():
@@ -269,16 +302,19 @@ def _train(args, session: _Session) -> int:
         if session.owes_agreement:
             state = session.agree(state)
         if state == "complete":
-            runner.check_finished(sweep, out, runner.plan(sweep, parallel.run_mesh(), args.max_parallel).layout)
+            runner.check_finished(sweep, out, runner.plan(sweep, parallel.run_mesh(), args.max_parallel,
+                                                             program).layout)
             if main_process:
                 print(f"[{sweep.name}] {out} is complete already and of these settings; nothing to resume",
                       file=sys.stderr)
             return 0
+        if main_process and lay is not None and args.layout_why != layout.DEFAULT_RULE:
+            print(f"[{sweep.name}] layout {lay.spec()}: {args.layout_why}", file=sys.stderr)
         if main_process:
             print(f"[{sweep.name}] {len(sweep.arms)} arms x {sweep.seeds} seeds x "
                   f"{sweep.config.steps_per_run:,} steps on {runner.describe_devices()} -> {out}", file=sys.stderr)
         result = runner.run_sweep(sweep, out, resume=args.resume, max_parallel=args.max_parallel,
-                                  stop_after_chunks=args.stop_after, fallback=args.fallback)
+                                  stop_after_chunks=args.stop_after, fallback=args.fallback, program=program)
         if result is None:
             if main_process:
                 print(f"[{sweep.name}] stopped after {args.stop_after} chunk(s) ({STOP_ENV}); the checkpoint in "

@@ -417,9 +417,11 @@ def check_host_memory(sweep: ResolvedSweep, n_rows: int, n_iterations: int) -> N
                           f"their metrics alone; this machine has {have / 2**30:.1f} GiB: fewer steps or runs")
 
 
-def plan(sweep: ResolvedSweep, mesh, max_parallel: int | None = None) -> Plan:
+def plan(sweep: ResolvedSweep, mesh, max_parallel: int | None = None, program: str = "per-device") -> Plan:
     """The layout of ``sweep`` on ``mesh``; ``max_parallel`` bounds the runs trained at once
-    (default :func:`aero_jax.sweep.parallel.default_runs_at_once`)."""
+    (default :func:`aero_jax.sweep.parallel.default_runs_at_once`); ``program`` is
+    ``per-device`` or ``partitioner`` (:mod:`aero_jax.sweep.layout`; recorded only when not the
+    default, so that the hash of a study trained before it stays)."""
     n_runs = sweep.n_runs
     if max_parallel is None:
         accelerator = mesh.devices.flat[0].platform != "cpu"
@@ -435,7 +437,8 @@ def plan(sweep: ResolvedSweep, mesh, max_parallel: int | None = None) -> Plan:
     check_host_memory(sweep, math.ceil(n_runs / group) * group, n_total)
     return Plan(n_runs=n_runs, group=group, n_groups=math.ceil(n_runs / group), n_chunk=n_chunk,
                 n_chunks=math.ceil(n_total / n_chunk), n_iterations=n_total,
-                layout={"devices": int(mesh.devices.size), "runs_at_once": int(group)})
+                layout={"devices": int(mesh.devices.size), "runs_at_once": int(group),
+                        **({"program": program} if program != "per-device" else {})})
 
 
 @dataclasses.dataclass
@@ -564,7 +567,7 @@ def _final_results(sweep: ResolvedSweep, p: Plan, inputs: _Inputs, done: _Progre
 
 def run_sweep(sweep: ResolvedSweep, out, resume: bool = False, max_parallel: int | None = None,
               stop_after_chunks: int | None = None, progress: Progress | None = None, log_dir: bool = True,
-              fallback: bool = False):
+              fallback: bool = False, program: str = "per-device"):
     """Train every run of ``sweep``, checkpointing into ``out/checkpoint`` after every chunk:
     restore or initialise, train each group, evaluate the final policies.
 
@@ -576,15 +579,15 @@ def run_sweep(sweep: ResolvedSweep, out, resume: bool = False, max_parallel: int
     gets the same result; only process 0 prints progress and writes files. With ``log_dir``
     process 0 keeps ``out/progress.csv`` and ``out/tb/`` (:mod:`aero_jax.sweep.live_log`) current.
     ``fallback`` resumes from the newest intact checkpoint when the latest is damaged or its
-    pointer deleted (``--fallback``).
+    pointer deleted (``--fallback``). ``program``: :func:`plan`'s.
     """
     out = Path(out)
     mesh = parallel.run_mesh()
-    p = plan(sweep, mesh, max_parallel)
+    p = plan(sweep, mesh, max_parallel, program)
     init_fn = make_init_fn(sweep.config, mesh)
     inputs = _Inputs(env=_pad_runs(sweep.run_env_params(), p.n_rows), keys=_pad_runs(run_keys(sweep), p.n_rows),
                      ppo_runs=_pad_runs(sweep.per_run_ppo, p.n_rows), init_fn=init_fn,
-                     chunk_fn=make_chunk_fn(sweep.config, p.n_chunk, mesh))
+                     chunk_fn=make_chunk_fn(sweep.config, p.n_chunk, mesh, per_device=program == "per-device"))
     ckpt = Checkpointer(out / CHECKPOINT_DIR)
     progress = progress or Progress(sweep, sweep.config, p.n_groups)
     done = _restore_or_init(sweep, p, inputs, ckpt, out, resume, fallback)

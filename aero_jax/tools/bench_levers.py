@@ -55,3 +55,7 @@ LEVERS = {
 
 GROUPINGS = (150, 75, 50, 30, 25)
 """Runs at once compared for the study's 150 runs by ``--grouping`` (each divides 150)."""
+
+LAYOUT_LEVERS = ("device_per_core", "two_per_core_partitioner", "two_per_core", "three_per_core", "four_per_core",
+                 "three_per_core_bf16")
+"""The lever rows that are layouts ``--layout auto`` chooses among (:mod:`aero_jax.sweep.layout`)."""

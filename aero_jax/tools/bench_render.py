@@ -18,7 +18,12 @@ import numpy as np
 from aero_jax.store import provenance
 from aero_jax.store.files import FileFormatError, atomic_save_figure, atomic_write_text, pyplot, read_json
 from aero_jax.sweep import parallel
-from aero_jax.tools.bench_levers import CORES, GROUPINGS, LEVERS, PRECISIONS, STUDY_ITERATIONS, STUDY_RUNS
+from aero_jax.tools import bench_stats
+from aero_jax.tools.bench_levers import (CORES, GROUPINGS, LAYOUT_LEVERS, LEVERS, PRECISIONS, STUDY_ITERATIONS,
+                                         STUDY_RUNS)
+
+STUDY_STEPS_PER_RUN = STUDY_ITERATIONS * 2048
+"""Env steps of one run of the study (489 rollouts of 2,048: SB3's 1,000,000 rounded up)."""
 
 KERNEL_ORDER = ["runs", "permutation_jax_ms", "permutation_aero_jax_ms", "hidden_layer_grad_autodiff_us",
                 "hidden_layer_grad_custom_vjp_us", "hidden_layer_grad_bf16_us",
@@ -51,28 +56,34 @@ def study_projections(rows: list[dict]) -> list[dict]:
 
 def write_report(rows: list[dict], levers: dict, sb3: float | None, out: Path, parts: dict | None = None,
                  kernels: dict | None = None, rejax: dict | None = None, studies: list[dict] | None = None,
-                 grouping: dict | None = None, command: list[str] | None = None) -> str:
+                 grouping: dict | None = None, command: list[str] | None = None, peers: dict | None = None,
+                 load: dict | None = None) -> str:
     """``bench.md``, ``bench.json`` and ``scaling.png`` in ``out``; returns the markdown.
     ``levers`` maps a :data:`~aero_jax.tools.bench_levers.LEVERS` id (or any other name, shown as it is)
     to its row, ``parts`` a precision to :func:`bench_parts.component_times`, ``rejax`` a run
     count to :func:`bench.rejax_worker`'s row; ``studies`` are :func:`bench.measured_study`'s
     dicts, ``grouping`` is :func:`bench.measure_grouping`'s; ``command`` the benchmark's
-    arguments (default: this process's)."""
+    arguments (default: this process's); ``peers`` :func:`bench._row`'s of ``sb3``, ``sbx`` and
+    ``sbx x2``; ``load`` :func:`bench.load`'s before and after. A row measured in interleaved
+    rounds (``rounds``, ``interval``) shows its median and 95 % interval, and each ratio its
+    paired interval (:mod:`aero_jax.tools.bench_stats`)."""
     out.mkdir(parents=True, exist_ok=True)
     rejax = {int(n): r for n, r in (rejax or {}).items()}  # JSON keys are strings
     grouping = {int(g): v for g, v in grouping.items()} if grouping else None
     command = sys.argv[1:] if command is None else command
     projections = study_projections(rows)
-    lines = (_scaling_lines(rows, command) + _peer_lines(rows, rejax, sb3) + _projection_lines(projections)
+    lines = (_scaling_lines(rows, command) + _load_lines(load) + _peer_lines(rows, rejax, sb3)
+             + _one_run_peer_lines(peers or {}, rows) + _projection_lines(projections)
              + _one_against_full_lines(rows) + _study_lines(rows, studies) + _grouping_lines(grouping)
-             + _lever_lines(levers) + _component_lines(parts) + _kernel_lines(kernels))
+             + _lever_lines(levers) + _layout_lines(levers) + _component_lines(parts) + _kernel_lines(kernels))
     text = "\n".join(lines) + "\n"
     atomic_write_text(out / "bench.md", text)
     # Not key-sorted: the order of the levers, groupings and kernels is the report's order.
     atomic_write_text(out / "bench.json", json.dumps(
         {"machine": provenance.machine(), "command": command, "rows": rows, "rejax": rejax,
          "sb3_steps_per_s": sb3, "projections": projections, "studies": studies, "grouping": grouping,
-         "levers": {lever_label(k): v for k, v in levers.items()}, "components": parts, "kernels": kernels},
+         "levers": {lever_label(k): v for k, v in levers.items()}, "components": parts, "kernels": kernels,
+         "peers": peers, "load": load},
         indent=2, default=str) + "\n")
     _plot(rows, rejax, sb3, out / "scaling.png")
     return text
@@ -87,13 +98,21 @@ def _scaling_lines(rows: list[dict], command: list[str]) -> list[str]:
     """The title, machine and command, and the scaling table (one row per worker)."""
     kinds = sorted({r["device_kind"] for r in rows if "device_kind" in r}) or ["unknown"]
     lines = ["# aero_jax benchmark", "", f"Machine: {provenance.machine()}; XLA devices: {', '.join(kinds)}.",
-             f"Command: `python -m aero_jax.bench {' '.join(command)}`; every row is one fresh process, "
-             "all measured in this one run.", "",
+             f"Command: `python -m aero_jax.bench {' '.join(command)}`; every row is one worker process of its "
+             "own, all measured in this one run.", "",
              "| parallel runs | precision | XLA devices | env-steps/s (aggregate, with updates and evaluations) | "
              "s per PPO iteration | compile [s] | peak RSS [GiB] |", "|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['runs']} | {r.get('precision', 'f32')} | {r.get('devices', '?')} | {r['steps_per_s']:,.0f} | "
-                     f"{r['s_per_iteration']:.3f} | {r['compile_s']:.1f} | {r['peak_rss_gib']:.2f} |")
+                     f"{_s(r)} | {r['compile_s']:.1f} | {r['peak_rss_gib']:.2f} |")
+    rounds = {len(r["rounds"]) for r in rows if "rounds" in r}
+    if rounds:
+        lines += ["", f"Every compared row was measured in {', '.join(map(str, sorted(rounds)))} interleaved rounds "
+                      "(each round times every row once, in the same order; one compiled worker per row): a time is "
+                      "the median of the rounds and, in brackets, the 95 % bootstrap interval of that median; a ratio "
+                      "is the median of the rounds' paired ratios with its interval, and two rows whose ratio's "
+                      "interval holds 1 cannot be told apart."
+                  + (" With 3 rounds an interval is the range of the rounds." if rounds == {3} else "")]
     fit = memory_per_run(rows)
     if fit is not None:
         base, per_run = fit
@@ -101,6 +120,44 @@ def _scaling_lines(rows: list[dict], command: list[str]) -> list[str]:
                       f"from {base:.2f} GiB (least squares), about {1 / per_run:,.0f} runs per GiB "
                       "(the sweep's grouping rule: `aero_jax.sweep.parallel.RUN_BYTES`)."]
     return lines
+
+
+def _s(r: dict, key: str = "s_per_iteration", digits: int = 3) -> str:
+    """A row's time: ``median [low, high]`` where it was measured in rounds, else the value."""
+    if "interval" in r:
+        lo, hi = r["interval"]
+        return f"{r[key]:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
+    return f"{r[key]:.{digits}f}"
+
+
+def _ratio(num: dict, den: dict, invert: bool = False) -> dict | None:
+    """The paired ratio ``num / den`` of two rows' rounds (``den / num`` with ``invert``), or
+    None where either was not measured in rounds."""
+    if "rounds" not in num or "rounds" not in den:
+        return None
+    a, b = (den["rounds"], num["rounds"]) if invert else (num["rounds"], den["rounds"])
+    return bench_stats.paired_ratio(a, b)
+
+
+def _ratio_cell(ratio: dict, bold: bool = False) -> str:
+    med = f"{ratio['median']:.2f}x"
+    text = f"{f'**{med}**' if bold else med} [{ratio['low']:.2f}, {ratio['high']:.2f}]"
+    return text + ("" if bench_stats.distinguishable(ratio) else " (cannot be told apart)")
+
+
+def _load_lines(load: dict | None) -> list[str]:
+    """The machine's load when the benchmark started and ended."""
+    if not load:
+        return []
+    parts = []
+    for when in ("before", "after"):
+        lv = (load.get(when) or {}).get("loadavg")
+        if lv:
+            parts.append(f"{when} {lv[0]:.2f} / {lv[1]:.2f} / {lv[2]:.2f}")
+    cores = (load.get("before") or {}).get("cores", CORES)
+    return ["", f"Load (1 / 5 / 15-minute load averages on {cores} cores): {'; '.join(parts)}. The machine is shared "
+                "(other engineers' tests and a background study): every time here is an upper bound of what the "
+                "code costs, and the ranking is only as good as the interleaving."]
 
 
 def memory_per_run(rows: list[dict]) -> tuple[float, float] | None:
@@ -124,9 +181,10 @@ def _peer_lines(rows: list[dict], rejax: dict, sb3: float | None) -> list[str]:
              "aero_jax / one SB3 process (env-steps/s) |", "|---|---|---|---|---|"]
     for n, r in f32.items():
         rj = rejax.get(n)
-        cells = [str(n), f"{r['s_per_iteration']:.3f}",
-                 f"{rj['s_per_iteration']:.3f}" if rj else "-",
-                 f"**{rj['s_per_iteration'] / r['s_per_iteration']:.2f}x**" if rj else "-",
+        paired = _ratio(rj, r) if rj else None
+        cells = [str(n), _s(r), _s(rj) if rj else "-",
+                 (_ratio_cell(paired, bold=True) if paired else f"**{rj['s_per_iteration'] / r['s_per_iteration']:.2f}x**")
+                 if rj else "-",
                  f"{r['steps_per_s'] / sb3:.0f}x" if sb3 else "-"]
         lines.append("| " + " | ".join(cells) + " |")
     if rejax:
@@ -136,6 +194,36 @@ def _peer_lines(rows: list[dict], rejax: dict, sb3: float | None) -> list[str]:
     if sb3:
         lines += ["", f"SB3 PPO at its defaults on the same dynamics (aero_jax.gym, 1 torch thread, one process): "
                       f"{sb3:,.0f} env-steps/s."]
+    return lines
+
+
+def _one_run_peer_lines(peers: dict, rows: list[dict]) -> list[str]:
+    """SB3 and SBX (one run per process) in env-steps/s, and the 150-run study they project to
+    with one process and, for SBX, two side by side."""
+    if not peers:
+        return []
+    full = next((r for r in rows if r["runs"] == STUDY_RUNS and r.get("precision", "f32") == "f32"), None)
+    lines = ["", "## The one-run-per-process peers (SB3's API, PPO at SB3's defaults, `aero_jax.gym`)", "",
+             f"| library | processes | env-steps/s (all processes) | the {STUDY_RUNS}-run study [h] "
+             f"({STUDY_RUNS} x {STUDY_STEPS_PER_RUN:,} steps) |" + (" aero_jax f32 at 150 runs against it |" if full
+                                                                    else ""),
+             "|---|---|---|---|" + ("---|" if full else "")]
+    names = {"sb3": ("SB3 (torch, 1 thread)", 1), "sbx": ("SBX (JAX)", 1), "sbx x2": ("SBX (JAX)", 2)}
+    for key, (label, procs) in names.items():
+        if key not in peers:
+            continue
+        p = peers[key]
+        lo, hi = p.get("interval", [p["steps_per_s"]] * 2)
+        hours = STUDY_RUNS * STUDY_STEPS_PER_RUN / p["steps_per_s"] / 3600
+        cell = f"{p['steps_per_s']:,.0f} [{lo:,.0f}, {hi:,.0f}]" if "interval" in p else f"{p['steps_per_s']:,.0f}"
+        row = f"| {label} | {procs} | {cell} | {hours:.1f} [{STUDY_RUNS * STUDY_STEPS_PER_RUN / hi / 3600:.1f}, " \
+              f"{STUDY_RUNS * STUDY_STEPS_PER_RUN / lo / 3600:.1f}] |"
+        if full:
+            row += f" {full['steps_per_s'] / p['steps_per_s']:.0f}x |"
+        lines.append(row)
+    lines += ["", f"Each round learns {peers[next(iter(peers))].get('n_steps', 2048) * 2:,} steps per process after a "
+                  "warm-up rollout and update (SBX's compilation); two SBX processes start each round together, and "
+                  "their env-steps/s are summed."]
     return lines
 
 
@@ -202,14 +290,44 @@ def _grouping_lines(grouping: dict | None) -> list[str]:
 
 
 def _lever_lines(levers: dict) -> list[str]:
-    """The XLA CPU levers at 150 runs, each against the first."""
+    """The XLA CPU levers at 150 runs, each against the first (paired, where measured in rounds)."""
     if not levers:
         return []
-    base = levers[next(iter(levers))]["s_per_iteration"]
+    first = levers[next(iter(levers))]
+    base = first["s_per_iteration"]
     lines = ["", f"## XLA CPU levers, {STUDY_RUNS} runs, side by side", "",
              "| setting | s per iteration | speed-up vs the first row |", "|---|---|---|"]
     for key, r in levers.items():
-        lines.append(f"| {lever_label(key)} | {r['s_per_iteration']:.3f} | {base / r['s_per_iteration']:.2f}x |")
+        paired = _ratio(r, first, invert=True)
+        cell = _ratio_cell(paired) if paired and r is not first else f"{base / r['s_per_iteration']:.2f}x"
+        lines.append(f"| {lever_label(key)} | {_s(r)} | {cell} |")
+    return lines
+
+
+def _layout_lines(levers: dict) -> list[str]:
+    """The fastest of the layout rows (what ``--layout auto`` would choose here), and the
+    default (three per core, per-device) against it."""
+    rows = {k: levers[k] for k in LAYOUT_LEVERS if k in levers}
+    if len(rows) < 2 or "three_per_core" not in rows:
+        return []
+    f32 = {k: r for k, r in rows.items() if k != "three_per_core_bf16"}
+    best = min(f32, key=lambda k: f32[k]["s_per_iteration"])
+    lines = ["", "## The layout chosen by measurement", "",
+             f"Fastest f32 layout here: **{lever_label(best)}** ({_s(f32[best])} s per iteration)."]
+    default = rows["three_per_core"]
+    paired = _ratio(default, f32[best])
+    if best != "three_per_core":
+        if paired:
+            lines.append(f"The default (three per core, per-device) takes {_ratio_cell(paired)} its time"
+                         + (": within 5 % of it" if paired["high"] <= 1.05 else
+                            ("" if not bench_stats.distinguishable(paired) else ": more than 5 % slower")) + ".")
+    else:
+        lines.append("The default (three per core, per-device program) is the fastest layout.")
+    if "three_per_core_bf16" in rows:
+        pb = _ratio(rows["three_per_core_bf16"], default)
+        if pb:
+            lines.append(f"bf16 hidden dots at three per core take {_ratio_cell(pb)} the f32 time (they change the "
+                         "numbers: `--layout auto:bf16` lets them compete).")
     return lines
 
 
