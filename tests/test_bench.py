@@ -71,7 +71,8 @@ def test_report_puts_the_peers_side_by_side(tmp_path):
 
 
 @pytest.mark.parametrize("argv, needle", [(["--runs", "0"], "positive"), (["--runs", "a"], "run count"),
-                                          (["--precision", "fp8"], "f32, bf16")])
+                                          (["--precision", "fp8"], "f32, bf16"),
+                                          (["--levers", "two_per_core,fastest"], "lever ids from xla_default")])
 def test_bad_lists_are_refused(argv, needle, capsys):
     with pytest.raises(SystemExit) as code:
         bench.main(argv)
@@ -203,6 +204,9 @@ def test_main_runs_every_section_with_fake_workers(tmp_path, monkeypatch, capsys
     assert {("--parts-worker", 150, "f32"), ("--parts-worker", 150, "bf16")} <= set(calls)
     saved = json.loads((out / "bench.json").read_text())
     assert saved["rows"][0]["rounds"] == [0.015, 0.015 * 1.1, 0.015 * 0.9] and saved["load"]["before"]["loadavg"]
+    # the rounds, the peers and the load come back from bench.json alike
+    assert bench.main(["--rerender", str(out / "bench.json"), "--out", str(tmp_path / "again")]) == 0
+    assert (tmp_path / "again" / "bench.md").read_text() == text
 
 
 def test_median_interval_by_hand():
@@ -281,3 +285,19 @@ def test_memory_per_run_is_the_least_squares_line_of_the_f32_rows():
     base, per_run = bench_render.memory_per_run(rows)
     assert base == pytest.approx(0.75) and per_run == pytest.approx(0.003)
     assert bench_render.memory_per_run(rows[:1]) is None
+
+
+def test_plan_jobs_puts_each_run_count_beside_rejax_and_reuses_the_default_lever(monkeypatch):
+    monkeypatch.setattr(bench, "_installed", lambda module: True)
+    args = bench.parse_args(["--runs", "10,150", "--vs-rejax", "--vs-sbx", "--iterations", "2",
+                             "--levers", "three_per_core,two_per_core_partitioner"])
+    jobs, levers = bench.plan_jobs(args)
+    reused = bench.parallel.default_host_devices(150) == 3 * bench.CORES  # the default is the three-per-core lever
+    assert [j.name for j in jobs] == (["aero_jax 10 f32", "rejax 10", "aero_jax 150 f32", "rejax 150"]
+                                      + ([] if reused else ["lever three_per_core"])
+                                      + ["lever two_per_core_partitioner", "sbx", "sbx x2"])
+    if reused:
+        assert levers["three_per_core"] == "aero_jax 150 f32"
+    part = next(j for j in jobs if j.name == "lever two_per_core_partitioner")
+    assert "--partitioner" in part.args and part.args[part.args.index("--iterations") + 1] == "2"
+    assert next(j for j in jobs if j.name == "sbx x2").copies == 2

@@ -403,7 +403,7 @@ def plan_jobs(args: argparse.Namespace) -> tuple[list[Job], dict]:
     if args.levers:
         study_devices = args.devices or parallel.default_host_devices(STUDY_RUNS)
         for key, lv in LEVERS.items():
-            if args.levers == "layout" and key not in LAYOUT_LEVERS:
+            if not _wanted_lever(args.levers, key):
                 continue
             same_setting = (not lv.xla_flags and lv.per_device and lv.minibatch_unroll is None
                             and lv.devices == study_devices and lv.single_threaded_eigen == single)
@@ -540,6 +540,18 @@ def _csv_list(text: str, cast, valid=None, what="value") -> list:
     return values
 
 
+def _lever_choice(text: str) -> str:
+    """``all``, ``layout`` or comma-separated lever ids (:data:`LEVERS`)."""
+    if text in ("all", "layout"):
+        return text
+    _csv_list(text, str, list(LEVERS), "lever id")
+    return text
+
+
+def _wanted_lever(choice: str, key: str) -> bool:
+    return choice == "all" or (key in LAYOUT_LEVERS if choice == "layout" else key in choice.split(","))
+
+
 def parse_args(argv=None) -> argparse.Namespace:
     """The command line (the suppressed options are the worker processes')."""
     p = argparse.ArgumentParser(prog="python -m aero_jax.bench", description=__doc__.split("\n")[0])
@@ -548,9 +560,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                         "the larger batches of a search)")
     p.add_argument("--precision", default=["f32"], type=lambda t: _csv_list(t, str, PRECISIONS, "precision"),
                    help="comma-separated matmul precisions of the scaling series: f32, bf16 (PPOConfig.precision)")
-    p.add_argument("--levers", nargs="?", const="all", choices=["all", "layout"],
+    p.add_argument("--levers", nargs="?", const="all", type=_lever_choice,
                    help="also time the XLA CPU settings side by side at 150 runs, and split an iteration into its "
-                        "parts; --levers layout: only the layouts --layout auto chooses among, no parts")
+                        "parts; --levers layout: only the layouts --layout auto chooses among, no parts; "
+                        f"--levers ID,ID,...: those of {', '.join(LEVERS)}, no parts")
     p.add_argument("--iterations", type=lambda t: _csv_list(t, int, what="iteration count")[0], default=CHUNK,
                    help=f"PPO iterations per timed chunk (default {CHUNK}: iterations 5..9, one evaluation; fewer: "
                         "shorter rounds, without the evaluation)")

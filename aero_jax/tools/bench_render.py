@@ -433,5 +433,6 @@ def rerender(path: Path, out: Path) -> int:
     print(write_report(rows, saved_levers(saved.get("levers")), saved.get("sb3_steps_per_s"), out,
                        _ordered(saved.get("components"), list(PRECISIONS)), _ordered(saved.get("kernels"), KERNEL_ORDER),
                        saved.get("rejax"), saved.get("studies"),
-                       _ordered(saved.get("grouping"), [str(g) for g in GROUPINGS]), saved.get("command") or []))
+                       _ordered(saved.get("grouping"), [str(g) for g in GROUPINGS]), saved.get("command") or [],
+                       saved.get("peers"), saved.get("load")))
     return 0
