@@ -244,8 +244,9 @@ def test_lever_table_says_which_rows_cannot_be_told_apart(tmp_path):
     assert "| 2.100 [2.000, 2.400] | 1.43x [1.38, 1.45] |" in text
     # 3.0 / 3.1, 3.3 / 3.2, 2.9 / 2.8: 0.97, 1.03, 1.04
     assert "| 3.100 [2.800, 3.200] | 1.03x [0.97, 1.04] (cannot be told apart) |" in text
-    assert "Fastest f32 layout here: **two host devices per core, single-threaded Eigen, XLA's partitioner" in text
+    assert "Least median of the f32 layouts here: **two host devices per core, single-threaded Eigen, XLA's" in text
     assert "The default (three per core, per-device) takes 1.43x [1.38, 1.45] its time: more than 5 % slower." in text
+    assert "It beat the default in every round: `--layout auto`" in text
 
 
 def test_memory_batches_keep_the_order_and_the_budget():

@@ -72,8 +72,8 @@ def test_auto_calibrates_once_and_then_reads_the_cache(tmp_path, monkeypatch, sw
     sweep = sweep_toml.write(tmp_path, seeds=75, total_timesteps=489 * 2048)  # 150 runs x 489 iterations
     calls = []
 
-    def fake_calibrate(options, layouts, runs_at_once, n_groups, n_steps, rounds=3, log=None):
-        calls.append((tuple(lay.spec() for lay in layouts), runs_at_once, n_steps))
+    def fake_calibrate(options, layouts, runs_at_once, n_groups, n_steps, rounds=3, log=None, n_iterations=None):
+        calls.append((tuple(lay.spec() for lay in layouts), runs_at_once, n_steps, n_iterations))
         return {"layout": "fixed:4,partitioner", "timings": {"fixed:4,partitioner": [1.0, 1.1, 0.9]},
                 "wall_s": 60.0, "when": "today"}
 
@@ -81,7 +81,7 @@ def test_auto_calibrates_once_and_then_reads_the_cache(tmp_path, monkeypatch, sw
     args = _args(tmp_path, sweep)
     lay, why = layout.choose(args, 150)
     assert lay == Layout(4, "partitioner") and "calibrated now" in why
-    assert calls[0][1:] == (150, 2048) and len(calls) == 1
+    assert calls[0][1:] == (150, 2048, 489) and len(calls) == 1
     entry = json.loads((tmp_path / "cache" / "aero_jax" / "layouts.json").read_text())
     (only,) = entry.values()
     assert only["layout"] == "fixed:4,partitioner" and only["key"]["runs"] == 150
@@ -159,3 +159,40 @@ def test_each_layout_is_deterministic_and_a_resume_keeps_the_recorded_one(tmp_pa
     resumed = dict(np.load(tmp_path / "resumed" / "metrics.npz"))
     for key, value in metrics["fixed:4,partitioner", "a"].items():
         np.testing.assert_array_equal(value, resumed[key], err_msg=key)
+
+
+@pytest.mark.slow
+def test_the_calibration_times_each_candidate_on_the_sweeps_own_program(tmp_path, sweep_toml):
+    import statistics
+
+    options = layout.build_options(_args(tmp_path, sweep_toml.write(tmp_path)))  # 2 arms x 2 seeds
+    got = layout.calibrate(options, [Layout(2), Layout(4, "partitioner")], 4, 1, 2048, rounds=2)
+    assert set(got["timings"]) == {"fixed:2", "fixed:4,partitioner"} == set(got["compile_s"])
+    assert all(len(v) == 2 and all(0 < x < 120 for x in v) for v in got["timings"].values())
+    fastest = min(got["timings"], key=lambda k: statistics.median(got["timings"][k]))
+    beat_every_round = all(d > f for d, f in zip(got["timings"]["fixed:2"], got["timings"][fastest]))
+    assert got["layout"] == (fastest if beat_every_round else "fixed:2")  # the default stays unless beaten
+
+
+@pytest.mark.parametrize("other, chosen", [
+    ([2.0, 2.9, 3.1], "fixed:6"),  # a lower median (2.9 < 3.0), but it lost round 3: the default stays
+    ([2.0, 2.9, 2.95], "fixed:4,partitioner")])  # faster in every round: chosen
+def test_the_default_stays_unless_beaten_in_every_round(monkeypatch, other, chosen):
+    times = {"fixed:6": [3.0, 3.0, 3.0], "fixed:4,partitioner": list(other)}
+
+    class FakeWorker:
+        def __init__(self, options, lay, runs_at_once):
+            self.layout = lay
+
+        def read(self):
+            return {"compile_s": 1.0}
+
+        def time_one(self):
+            return times[self.layout.spec()].pop(0)
+
+        def close(self):
+            pass
+
+    monkeypatch.setattr(layout, "_Worker", FakeWorker)
+    got = layout.calibrate({}, [Layout(6), Layout(4, "partitioner")], 150, 1, 2048)
+    assert got["timings"]["fixed:4,partitioner"] == other and got["layout"] == chosen

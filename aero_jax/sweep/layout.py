@@ -11,7 +11,9 @@ candidates on the study's own chunk program once and remembers the choice:
   worker process of their own (XLA reads the device count once per process); the workers
   alive at once fit in the memory rule (:data:`aero_jax.sweep.parallel.MEMORY_SHARE` of the
   machine); then :data:`ROUNDS` interleaved rounds time one iteration of each (A B C, A B C,
-  ...) and the least median of the seconds per iteration of all the runs wins;
+  ...) and the least median of the seconds per iteration of all the runs wins if it beat the
+  default in every round (else the default stays: rows the rounds cannot tell apart keep the
+  default's numbers);
 * the choice is cached per CPU model, core count, run count, runs at once, jax/jaxlib version
   and program (the sweep file's text and every option that changes the compiled program) in
   ``$XDG_CACHE_HOME/aero_jax/layouts.json`` (``~/.cache/aero_jax``; :func:`cache_path`);
@@ -61,6 +63,8 @@ not."""
 MIN_ITERATIONS_PER_CALIBRATION_ITERATION = 25
 """...and the study's group-iterations must be at least this many times the calibration's
 (at most 4 % of the training, less the compilations)."""
+MAX_SHARE = 0.05
+"""The calibration stops timing further rounds once it has cost this share of the study."""
 CACHE_FILE = "layouts.json"
 DEFAULT_RULE = "the default rule (a study too small to calibrate a layout for)"
 """The reason :func:`choose` gives for the default layout where it measured nothing."""
@@ -320,7 +324,7 @@ def choose(args, runs: int | None, log=None) -> tuple[Layout, str]:
     if log:
         log(f"calibrating the layout: {len(layouts)} candidates x {ROUNDS} rounds of one iteration "
             f"({', '.join(lay.spec() for lay in layouts)})")
-    result = calibrate(build_options(args), layouts, at_once, groups, planned[1], log=log)
+    result = calibrate(build_options(args), layouts, at_once, groups, planned[1], log=log, n_iterations=planned[2])
     store(key, result)
     return (parse(result["layout"]).fixed,
             f"calibrated now in {result['wall_s']:.0f} s, cached in {cache_path()}")
@@ -391,18 +395,25 @@ class _Worker:
 
 
 def calibrate(options: dict, layouts: list[Layout], runs_at_once: int, n_groups: int, n_steps: int,
-              rounds: int = ROUNDS, log=None) -> dict:
+              rounds: int = ROUNDS, log=None, n_iterations: int | None = None) -> dict:
     """Time ``layouts`` on the sweep of ``options`` (:func:`build_options`): ``{"layout":
     the fastest's spec, "timings": {spec: [s per iteration of all runs, per round]}, "compile_s":
-    {spec: s}, "wall_s": the calibration's wall time}``."""
+    {spec: s}, "wall_s": the calibration's wall time}``. With ``n_iterations`` (the study's),
+    rounds after the first stop once the calibration has cost :data:`MAX_SHARE` of the study's
+    time at the fastest median so far (a busy machine compiles slowly)."""
     t_start = time.time()
     timings, compile_s = {}, {}
+    stopped = False
     for batch in _batches(layouts, runs_at_once, n_steps):
         workers = [_Worker(options, lay, runs_at_once) for lay in batch]
         try:
             for w in workers:  # they compile side by side; the timing starts when all are ready
                 compile_s[w.layout.spec()] = float(w.read()["compile_s"])
             for r in range(rounds):
+                if r > 0 and n_iterations and time.time() - t_start > MAX_SHARE * n_iterations * min(
+                        statistics.median(v) for v in timings.values()):
+                    stopped = True
+                    break
                 for w in workers:
                     s = n_groups * w.time_one()
                     timings.setdefault(w.layout.spec(), []).append(s)
@@ -413,8 +424,15 @@ def calibrate(options: dict, layouts: list[Layout], runs_at_once: int, n_groups:
                 w.close()
     medians = {spec: statistics.median(v) for spec, v in timings.items()}
     best = min(medians, key=medians.get)
+    default = layouts[0].spec()
+    if best != default and default in timings:
+        # Keep the default (and its numbers) unless the fastest beat it in every paired round: a
+        # lower median alone may be the machine's drift (with 3 rounds this is the paired ratio's
+        # 95 % bootstrap interval excluding 1, aero_jax.tools.bench_stats).
+        if not all(d > b for d, b in zip(timings[default], timings[best])):
+            best = default
     return {"layout": best, "timings": timings, "compile_s": compile_s, "wall_s": time.time() - t_start,
-            "rounds": rounds, "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+            "rounds": rounds, "stopped_early": stopped, "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
 
 
 def _worker_main(spec_json: str) -> int:

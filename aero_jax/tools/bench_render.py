@@ -312,17 +312,20 @@ def _layout_lines(levers: dict) -> list[str]:
         return []
     f32 = {k: r for k, r in rows.items() if k != "three_per_core_bf16"}
     best = min(f32, key=lambda k: f32[k]["s_per_iteration"])
-    lines = ["", "## The layout chosen by measurement", "",
-             f"Fastest f32 layout here: **{lever_label(best)}** ({_s(f32[best])} s per iteration)."]
     default = rows["three_per_core"]
+    lines = ["", "## The layout chosen by measurement", "",
+             f"Least median of the f32 layouts here: **{lever_label(best)}** ({_s(f32[best])} s per iteration)."]
     paired = _ratio(default, f32[best])
-    if best != "three_per_core":
-        if paired:
-            lines.append(f"The default (three per core, per-device) takes {_ratio_cell(paired)} its time"
-                         + (": within 5 % of it" if paired["high"] <= 1.05 else
-                            ("" if not bench_stats.distinguishable(paired) else ": more than 5 % slower")) + ".")
-    else:
-        lines.append("The default (three per core, per-device program) is the fastest layout.")
+    if best == "three_per_core":
+        lines.append("The default (three per core, per-device program) is the fastest layout; `--layout auto` keeps it.")
+    elif paired:
+        beat = all(d > b for d, b in zip(default["rounds"], f32[best]["rounds"]))
+        lines.append(f"The default (three per core, per-device) takes {_ratio_cell(paired)} its time"
+                     + (": within 5 % of it" if paired["high"] <= 1.05 else
+                        ("" if not bench_stats.distinguishable(paired) else ": more than 5 % slower")) + ". "
+                     + ("It beat the default in every round: `--layout auto` (aero_jax.sweep.layout's rule) would "
+                        "choose it." if beat else "It did not beat the default in every round: `--layout auto` "
+                        "(aero_jax.sweep.layout's rule) keeps the default and its numbers."))
     if "three_per_core_bf16" in rows:
         pb = _ratio(rows["three_per_core_bf16"], default)
         if pb:
