@@ -30,7 +30,7 @@ nav:
       - The device: device.md
       - Identification: identification.md
       - Findings: findings.md
-      # - Performance: performance.md
+      - Performance: performance.md
       - Development: development.md
   - Beside the code:
       - The plant: plant.md

@@ -41,12 +41,13 @@ def checkpointed_chunks(out: Path) -> int:
 
 
 def train(sweep, out: Path, resume: bool, max_parallel: int | None = None, stop_after_chunks: int | None = None,
-          fallback: bool = False, extra_rows: list | None = None):
+          fallback: bool = False, extra_rows: list | None = None, program: str = "per-device"):
     """Train ``sweep`` into ``out`` (continuing from its checkpoint with ``resume``), write the
     outputs and prune the checkpoint to its final step; the :class:`runner.SweepResult`, or None
-    when ``stop_after_chunks`` stopped it (the checkpoint intact)."""
+    when ``stop_after_chunks`` stopped it (the checkpoint intact). ``program``: the layout's
+    (:func:`runner.plan`)."""
     result = runner.run_sweep(sweep, out, resume=resume, max_parallel=max_parallel,
-                              stop_after_chunks=stop_after_chunks, fallback=fallback)
+                              stop_after_chunks=stop_after_chunks, fallback=fallback, program=program)
     if result is None:
         return None
     outputs.write_outputs(result, out, extra_rows or [])
