@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import sys
+import time
 import types
 
 import numpy as np
@@ -325,8 +326,9 @@ def test_check_command_through_the_cli_on_fake_hardware(monkeypatch, capsys):
 
 
 def test_disable_turns_the_amplifier_off_even_when_the_analog_write_fails():
-    """A USB disconnect fails the 0 V write (HILError -1044): the amplifier still goes off and
-    the watchdog is still stopped, and the failure is reported."""
+    """A USB disconnect fails the 0 V write (HILError -1044): the amplifier still goes off, the
+    failure is reported, and the watchdog is left running to expire (issue 38: it used to be
+    stopped, and then nothing cut a drive the stop had not removed)."""
     hil = make_fake_hil(counts=(0,))
     be = QuanserBackend(hil_module=hil)
     be.open()
@@ -339,8 +341,9 @@ def test_disable_turns_the_amplifier_off_even_when_the_analog_write_fails():
     n = names(hil.log)
     assert n[0] == "write_digital" and hil.log[0] == ("write_digital", ([0, 1], [0, 0])), \
         "amplifier off before anything else"
-    assert "write_analog_failed" in n and "watchdog_stop" in n
-    assert n.index("write_digital") < n.index("write_analog_failed") < n.index("watchdog_stop")
+    assert "write_analog_failed" in n and "watchdog_stop" not in n
+    assert n.index("write_digital") < n.index("write_analog_failed")
+    assert be.watchdog_running and be.left_to_expire
 
 
 def test_unplugged_card_mid_run_still_disables_and_closes(twin):
@@ -356,7 +359,7 @@ def test_unplugged_card_mid_run_still_disables_and_closes(twin):
     n = names(hil.log)
     after = n[n.index("write_analog_failed"):]
     assert ("write_digital", ([0, 1], [0, 0])) in hil.log[len(n) - len(after):]
-    assert "watchdog_stop" in after and after[-1] == "close"
+    assert "watchdog_stop" not in after and after[-1] == "close"  # left to expire (issue 38)
     failed = [f["step"] for e, f in events.log if e == "shutdown_failed"]
     ok = [f["step"] for e, f in events.log if e == "shutdown"]
     assert failed == ["0 V written", "amplifier disabled"] and ok == ["device closed"]
@@ -460,3 +463,62 @@ def test_check_on_an_unplugged_or_hung_card_is_one_line_and_exit_4(fault, monkey
     assert 3.0 in driven, "the fault came while the drive was on"
     if fault == "unplug":
         assert "write_analog_failed" in names(hil.log), "a failed drive write (HILError) was a traceback"
+
+
+# --------------------------------------------------------------------------------------
+# Issue 38: a stop that fails part-way leaves the watchdog to expire
+# --------------------------------------------------------------------------------------
+
+
+def _failing_from(hil, analog_from: int, digital_from: int):
+    """``hil`` whose ``write_analog`` fails from call ``analog_from`` on and ``write_digital``
+    from call ``digital_from`` on (1-based; the watchdog calls keep working); it records the
+    seconds from the last watchdog reload to ``close`` as ``hil.close_after_s``."""
+    base = hil.HIL
+    counts = {"write_analog": 0, "write_digital": 0}
+
+    class Failing(base):
+        def write_analog(self, channels, n, buf):
+            counts["write_analog"] += 1
+            if counts["write_analog"] >= analog_from:
+                self._rec("write_analog_failed", channels, buf)
+                raise HILError("-1044: injected")
+            return super().write_analog(channels, n, buf)
+
+        def write_digital(self, channels, n, buf):
+            counts["write_digital"] += 1
+            if counts["write_digital"] >= digital_from:
+                self._rec("write_digital_failed", channels, buf)
+                raise HILError("-1044: injected")
+            return super().write_digital(channels, n, buf)
+
+        def watchdog_reload(self):
+            hil.last_reload_t = time.monotonic()
+            return super().watchdog_reload()
+
+        def close(self):
+            hil.close_after_s = time.monotonic() - getattr(hil, "last_reload_t", time.monotonic())
+            return super().close()
+
+    hil.HIL = Failing
+    return hil
+
+
+def test_a_stop_that_fails_part_way_leaves_the_watchdog_running_to_expire(monkeypatch, capsys):
+    """The issue's probe: ``write_analog`` failing from call 21 and ``write_digital`` from call 3
+    (enable's), ``check --backend quanser --seconds 1``: exit 4 saying only the watchdog cuts the
+    drive, but ``disable()`` had stopped it: +3 V and the enables on, nothing to cut them. Now
+    the watchdog is never stopped after a failed step, and the card is closed only after its
+    timeout has passed without a reload (it has expired by then)."""
+    from aero_jax.hardware.cli import main
+
+    hil = _failing_from(make_fake_hil(counts=tuple(range(0, 400, 2))), analog_from=21, digital_from=3)
+    _fake_sdk(monkeypatch, hil)
+    code = main(["check", "--backend", "quanser", "--seconds", "1", "--watchdog-s", "0.2", "--log-level", "CRITICAL"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 4 and "watchdog" in err[-1], err
+    n = names(hil.log)
+    assert "watchdog_start" in n and "watchdog_stop" not in n, "the watchdog must be left to expire"
+    last_reload = max(t for t, (name, _) in enumerate(hil.log) if name == "watchdog_reload")
+    assert n.index("close") > last_reload
+    assert hil.close_after_s >= 0.2, "closed before the watchdog could expire"

@@ -86,7 +86,7 @@ def check_safe_stop(sim, out, reason_part):
 FAULTS = {
     "dropped read": (Faults(drop_read_at=30), bk.SensorReadError, {}),
     "stale read": (Faults(stale_from=30, stale_count=3), bk.StaleReadError, {}),
-    "stuck sensor": (Faults(stuck_from=20), bk.StuckSensorError, {"stuck_steps": 15}),
+    "stuck sensor": (Faults(stuck_from=20), bk.StuckSensorError, {"stuck_steps": 15, "model_check_steps": 0}),
     "timing overruns": (Faults(overrun_from=20, overrun_count=10, overrun_s=0.25),
                         bk.OverrunLimitExceeded, {"max_overruns": 3}),
     "watchdog expiry": (Faults(overrun_from=25, overrun_count=1, overrun_s=0.8), bk.WatchdogExpired, {}),
@@ -253,7 +253,7 @@ def test_a_stuck_sensor_is_caught_within_a_second_of_a_drive_change(twin):
     voltage's std over 50 periods) needed 5 s of varying drive and missed a steady one; the eval
     probe of issue 27 drove the beam to 34 deg for 30 s before it stopped."""
     sim = twin.sim(sensor_noise_std=0.0, faults=Faults(stuck_from=20))
-    device = Device(sim, sim.clock, SafetyConfig(), None, twin.events())
+    device = Device(sim, sim.clock, SafetyConfig(model_check_steps=0), None, twin.events())  # the fast check alone
     with pytest.raises(bk.StuckSensorError, match="mean drive moved"):
         with device:
             for k in range(200):

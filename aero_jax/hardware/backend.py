@@ -66,6 +66,11 @@ class StuckSensorError(HardwareFault):
     """The pitch reading has not changed for many steps while the drive varied."""
 
 
+class ModelDisagreement(StuckSensorError):
+    """The reading stayed put where the plant model says the beam cannot rest under the applied
+    drive (:mod:`aero_jax.hardware.model_check`): a frozen sensor, or a wrong zero."""
+
+
 class WatchdogExpired(HardwareFault):
     """The device's watchdog expired: the host did not reload it in time."""
 

@@ -27,6 +27,7 @@ The options every subcommand shares, and their checks: :mod:`aero_jax.hardware.o
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import math
@@ -38,7 +39,7 @@ from typing import NamedTuple
 import jax
 
 from aero_jax.config import ConfigError, read_plant_file
-from aero_jax.hardware import excite
+from aero_jax.hardware import excite, locks
 from aero_jax.hardware.backend import HardwareFault
 from aero_jax.hardware.device_eval import run_device_eval
 from aero_jax.hardware.host_env import DEVICES_OPENED, INCOMPLETE_STOPS, Device
@@ -184,26 +185,26 @@ def cmd_eval(args) -> int:
     log_fault = log_fault_from_args(args)
     # validated: everything above wrote nothing
     out = Path(args.out) if args.out is not None else default_eval_out(name, info["name"])
-    out.mkdir(parents=True, exist_ok=True)
-    events = EventLog(out / "events.jsonl", clock, fault=log_fault)
-    transitions = TransitionLog(out / "transitions.csv", fault=log_fault)
-    try:
-        with Device(backend, clock, safety, transitions, events,
-                    period=float(env_params.plant.dt)) as device:
-            ev = run_device_eval(device, env_params, NumpyPolicy(params))
-    finally:
-        close_quietly(transitions, events)
-    model = jax.device_get(ppo.evaluate_policy(jax.tree.map(jax.numpy.asarray, params), env_params))
-    ev.save(out / "eval_trace.npz")
-    metrics = {"policy": source, "spec": spec, "backend": info, **ev.metrics(),
-               "model": {"deviation_deg": float(model.deviation_deg), "voltage": float(model.voltage)},
-               **provenance.record()}
-    atomic_write_json(out / "eval_metrics.json", metrics)
-    plot_trace(out / "eval_trace.png", ev.theta, ev.target, ev.voltage,
-               title=f"{source} on {info['name']}: {ev.deviation_deg:.2f} deg, {ev.voltage_mean:.2f} V")
-    print(json.dumps({k: metrics[k] for k in ("deviation_deg", "voltage", "crashed")} |
-                     {"model_deviation_deg": metrics["model"]["deviation_deg"], "out": str(out)}))
-    return 0
+    with locks.hold(out, info):  # one process per output directory and per device
+        events = EventLog(out / "events.jsonl", clock, fault=log_fault)
+        transitions = TransitionLog(out / "transitions.csv", fault=log_fault)
+        try:
+            with Device(backend, clock, safety, transitions, events,
+                        period=float(env_params.plant.dt), plant=env_params.plant) as device:
+                ev = run_device_eval(device, env_params, NumpyPolicy(params), require_settled=True)
+        finally:
+            close_quietly(transitions, events)
+        model = jax.device_get(ppo.evaluate_policy(jax.tree.map(jax.numpy.asarray, params), env_params))
+        ev.save(out / "eval_trace.npz")
+        metrics = {"policy": source, "spec": spec, "backend": info, **ev.metrics(),
+                   "model": {"deviation_deg": float(model.deviation_deg), "voltage": float(model.voltage)},
+                   **provenance.record()}
+        atomic_write_json(out / "eval_metrics.json", metrics)
+        plot_trace(out / "eval_trace.png", ev.theta, ev.target, ev.voltage,
+                   title=f"{source} on {info['name']}: {ev.deviation_deg:.2f} deg, {ev.voltage_mean:.2f} V")
+        print(json.dumps({k: metrics[k] for k in ("deviation_deg", "voltage", "crashed")} |
+                         {"model_deviation_deg": metrics["model"]["deviation_deg"], "out": str(out)}))
+        return 0
 
 
 def _check_resume_settings(args, ppo_over: dict) -> None:
@@ -265,15 +266,16 @@ def cmd_train(args) -> int:
                        init_params=init_params, init_from=init_from, label="",
                        log_fault=log_fault_from_args(args))
     env_params = _env_params(spec, "hardware train")
-    try:
-        validate_setup(setup)  # an existing checkpoint, --resume with another formulation, ...
-    except (ValueError, FileExistsError) as err:
-        raise UsageError(one_line(err)) from None
-    backend, clock, info = build_device(args, env_params.plant)
+    backend, clock, info = build_device(args, env_params.plant)  # opens nothing
     kind = "hardware twin" if info["name"] == "sim" else "real Aero 2"
     setup.label = args.label or f"{spec['preset']} ({kind})" + (f", from {init_from}" if init_from else "")
     setup.backend_info = info
-    summary = train(backend, clock, setup)
+    try:
+        validate_setup(setup)  # an existing checkpoint, --resume with another formulation or device settings
+    except (ValueError, FileExistsError) as err:
+        raise UsageError(one_line(err)) from None
+    with locks.hold(setup.out, info):  # one process per output directory and per device
+        summary = train(backend, clock, setup)
     print(json.dumps({k: summary.get(k) for k in ("arm", "steps_to_4", "deviation", "voltage", "steps", "wall_s")}))
     return 0
 
@@ -285,8 +287,11 @@ def cmd_check(args) -> int:
     validate_args(args)
     plant = env_lib.make_params("baseline").plant
     backend, clock, _ = build_device(args, plant)
-    safety = safety_from_args(args)
-    with Device(backend, clock, safety, None, EventLog(None, clock), period=float(plant.dt)) as device:
+    # The model check off: `check` is the command that asks whether the beam follows a drive at
+    # all, and "no motion: check the amplifier" is its answer to a beam that does not.
+    safety = dataclasses.replace(safety_from_args(args), model_check_steps=0)
+    with Device(backend, clock, safety, None, EventLog(None, clock), period=float(plant.dt),
+                plant=plant) as device:
         device.hold(10, "hold")
         before = device.theta
         for _ in range(max(1, int(round(args.seconds / float(plant.dt))))):
@@ -311,10 +316,10 @@ def main(argv=None) -> int:
     # warnings (a GPU present but unusable) still show.
     logging.getLogger("jax").setLevel(max(logging.WARNING, logging.getLogger().level))
 
-    def _term(signum, frame):  # SIGTERM takes the same safe-stop path as Ctrl-C
+    def _term(signum, frame):  # SIGTERM, SIGHUP and SIGQUIT take the same safe-stop path as Ctrl-C
         raise SystemExit(128 + signum)
 
-    old_term = signal.signal(signal.SIGTERM, _term)
+    old_handlers = {sig: signal.signal(sig, _term) for sig in ENDING_SIGNALS}
     del INCOMPLETE_STOPS[:], DEVICES_OPENED[:]
     INTERRUPTS.install()  # Ctrl-C recorded as well as raised (python -m installed it before the imports)
     try:
@@ -342,7 +347,7 @@ def main(argv=None) -> int:
     except (HardwareFault, OSError) as err:  # the device is stopped: Device's exit ran the sequence
         if INCOMPLETE_STOPS:
             return _unless_the_stop_failed(1, args)
-        if not DEVICES_OPENED:  # a read-only --out, a full disk before the start: no device, no events.jsonl
+        if not DEVICES_OPENED:  # the open failed (unplugged, wrong id, hung), a full disk before the start
             print(f"error: {type(err).__name__}: {one_line(err)}; no device was opened, nothing was driven",
                   file=sys.stderr)
             return 1
@@ -350,10 +355,15 @@ def main(argv=None) -> int:
               file=sys.stderr)
         return 1
     finally:
-        signal.signal(signal.SIGTERM, old_term)
+        for sig, handler in old_handlers.items():
+            signal.signal(sig, handler)
         INTERRUPTS.uninstall()  # in-process callers get their handler back (python -m keeps ours)
 
 
+ENDING_SIGNALS = tuple(getattr(signal, name) for name in ("SIGTERM", "SIGHUP", "SIGQUIT") if hasattr(signal, name))
+"""The catchable signals besides SIGINT that end the process by default: each runs the safe stop
+and ends the command with 128 + its number (a closed terminal sends SIGHUP, a dropped ssh session
+too; SIGHUP and SIGQUIT used to kill the process with the amplifier on and the last voltage held)."""
 EXIT_STOP_FAILED = 4
 
 

@@ -21,6 +21,7 @@ import numpy as np
 from aero_jax.store.files import atomic_savez
 from aero_jax.task import evaluation
 from aero_jax.task import formulation as fm
+from aero_jax.hardware.backend import RecoveryLimitExceeded
 from aero_jax.hardware.host_env import Device, HostEnv
 from aero_jax.hardware.policy_np import NumpyPolicy
 
@@ -57,9 +58,13 @@ def _floats(x):
 
 
 def run_device_eval(device: Device, env_params, policy: NumpyPolicy, iteration: int | None = None,
-                    seed: int = 0) -> DeviceEval:
+                    seed: int = 0, require_settled: bool = False) -> DeviceEval:
     """Evaluate ``policy`` on the profile with ``env_params``' scaling (module docstring).
 
+    ``require_settled``: a beam that does not come to rest near 0 deg at 0 V before the profile
+    is a :class:`~aero_jax.hardware.backend.RecoveryLimitExceeded` (the ``eval`` command: a beam
+    held still while its encoder was zeroed used to log one settle timeout, then drive 73 periods
+    at the end stop, exit 0); in training the evaluation records ``settled`` and goes on.
     Leaves the device paused (0 V, amplifier disabled)."""
     ep = evaluation.eval_params(env_params)
     env = HostEnv(device, ep, seed=seed)  # the profile draws no randomness; seed for form's sake
@@ -67,6 +72,11 @@ def run_device_eval(device: Device, env_params, policy: NumpyPolicy, iteration: 
         device.resume()
     device.ticker.new_phase()
     settled = device.settle("settle", mode="rest")
+    if require_settled and not settled:
+        raise RecoveryLimitExceeded(
+            f"the beam did not come to rest near 0 deg at 0 V within {device.safety.settle_timeout_steps} periods "
+            f"before the profile (last reading {math.degrees(device.theta):.1f} deg): the zero disagrees with the "
+            f"beam's rest pose (a beam held or moving when it was zeroed?); the profile was not driven")
     obs = env.start_episode(settle=None)
     n = evaluation.EVAL_STEPS
     theta = np.zeros(n, np.float32)

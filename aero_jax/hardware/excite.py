@@ -46,7 +46,7 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
-from aero_jax.hardware import options
+from aero_jax.hardware import locks, options
 from aero_jax.hardware.host_env import Device
 from aero_jax.hardware.logs import EventLog, TransitionLog, close_quietly
 from aero_jax.store.files import atomic_write_json
@@ -96,8 +96,8 @@ class ExciteConfig:
         if not self.segment_s >= self.ramp_s + self.release_s + 4.0:
             raise ValueError(f"--segment-s {self.segment_s}: must be >= ramp + release + 4 s "
                              f"({self.ramp_s + self.release_s + 4.0:g} s)")
-        if not (0.0 <= self.prbs_v <= 12.0):
-            raise ValueError(f"--prbs-v must be in [0, 12] V, got {self.prbs_v}")
+        if not (0.0 <= self.prbs_v <= options.PRBS_MAX_VOLTS):
+            raise ValueError(f"--prbs-v must be in [0, {options.PRBS_MAX_VOLTS:g}] V, got {self.prbs_v}")
         if any(abs(o) > 40.0 for o in self.ops_deg):
             raise ValueError("operating points must lie within +-40 deg (the evaluation profile's range)")
 
@@ -238,7 +238,7 @@ def run_excite(backend, clock, safety, out, cfg: ExciteConfig, plant, backend_in
     transitions = TransitionLog(out / "transitions.csv", fault=log_fault)
     status = {}
     try:
-        with Device(backend, clock, safety, transitions, events, period=float(plant.dt)) as device:
+        with Device(backend, clock, safety, transitions, events, period=float(plant.dt), plant=plant) as device:
             device.settle()  # start from rest: the first ramp begins at a known pose
             for i in todo:
                 status[i] = run_segment(device, cfg, i, plant)
@@ -265,7 +265,8 @@ def cmd_excite(args) -> int:
     plant = env_lib.make_params("baseline").plant  # the nominal model: only the feed-forward uses it
     safety = options.safety_from_args(args)
     backend, clock, info = options.build_device(args, plant)
-    summary = run_excite(backend, clock, safety, args.out, cfg, plant, info, options.log_fault_from_args(args))
+    with locks.hold(args.out, info):  # one process per output directory and per device
+        summary = run_excite(backend, clock, safety, args.out, cfg, plant, info, options.log_fault_from_args(args))
     print(json.dumps(summary))
     return 0
 
@@ -277,4 +278,4 @@ def add_arguments(p) -> None:
                    help="excitation time, settling not counted [s] (whole segments)")
     p.add_argument("--segment-s", type=float, default=ExciteConfig.segment_s, help="segment length [s]")
     p.add_argument("--prbs-v", type=float, default=ExciteConfig.prbs_v, help="random excitation amplitude [V]")
-    p.add_argument("--excite-seed", type=int, default=0, help="seed of the random excitation")
+    p.add_argument("--excite-seed", type=int, default=ExciteConfig.seed, help="seed of the random excitation (>= 0)")

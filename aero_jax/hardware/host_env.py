@@ -44,9 +44,11 @@ import numpy as np
 
 from aero_jax.task import formulation as fm
 from aero_jax.task.env import NOISE_DIM, EnvParams
+from aero_jax.task.plant import Aero2Params
 from aero_jax.hardware.backend import (RecoveryLimitExceeded, SensorReadError, StaleReadError, TimedBackend,
                                        ZeroMismatch)
 from aero_jax.hardware.interrupts import INTERRUPTS
+from aero_jax.hardware.model_check import ModelCheck
 from aero_jax.hardware.realtime import Ticker
 from aero_jax.hardware.safety import (
     QUICK_STOP_STEPS,
@@ -71,9 +73,12 @@ def host_formulation(f: fm.Formulation) -> fm.Formulation:
     """The formulation pytree with numpy leaves, for the ``xp=numpy`` calls.
 
     Leaves take JAX's dtypes (float32, int32, bool) so that the host computes what the JAX
-    environment computes, not a float64 variant of it.
+    environment computes, not a float64 variant of it. In numpy only (``canonicalize_dtype`` is
+    the rule ``jnp.asarray`` applies, without its dispatch): built with the amplifier on (an
+    evaluation inside training), JAX's first-call overhead delayed the next period by up to
+    0.96 s, past the 0.5 s watchdog.
     """
-    return jax.tree.map(lambda x: np.asarray(jax.numpy.asarray(x)), f)
+    return jax.tree.map(lambda x: np.asarray(x, dtype=jax.dtypes.canonicalize_dtype(np.asarray(x).dtype)), f)
 
 
 class Device:
@@ -85,7 +90,8 @@ class Device:
     ``raw_backend`` is the one passed in.
     """
 
-    def __init__(self, backend, clock, safety: SafetyConfig, transitions, events, period: float = 0.1):
+    def __init__(self, backend, clock, safety: SafetyConfig, transitions, events, period: float = 0.1,
+                 plant=None):
         self.raw_backend = backend
         self.backend = TimedBackend(backend, safety.call_timeout_s)
         self.clock = clock
@@ -96,6 +102,9 @@ class Device:
         self.stuck = StuckDetector(safety.stuck_steps, safety.stuck_voltage_std, safety.stuck_fast_steps,
                                    safety.stuck_voltage_shift)
         self.plausible = PlausibilityCheck(safety.max_pitch_rate, safety.max_pitch_reading)
+        # The model the check compares with: the run's (``plant``), else the nominal Aero 2.
+        self.model_check = ModelCheck(plant if plant is not None else Aero2Params(), safety.model_check_steps,
+                                      safety.model_check_factor, safety.model_check_volts, dt=period)
         self.theta = 0.0
         """Latest pitch reading [rad]."""
         self.prev_theta = 0.0
@@ -103,6 +112,9 @@ class Device:
         self.voltage = 0.0
         """Voltage last written [V]."""
         self.enabled = False
+        self.opened = False
+        """``backend.open()`` returned: before that nothing was driven (a failed open is not a stop
+        that could not complete: an unplugged board, a wrong id, a hang in the card's open)."""
         self.closed = False
         self.exit_reason = None
         self._stamp = None
@@ -123,8 +135,9 @@ class Device:
             self.events("startup", backend=self.backend.name, voltage_limit=self.safety.voltage_limit,
                         pitch_limit_deg=round(math.degrees(self.safety.pitch_limit), 3),
                         realtime=getattr(self.clock, "realtime", None))
-            DEVICES_OPENED.append(self.backend.name)  # before open: a failed open still ran the stop
             self.backend.open()
+            self.opened = True
+            DEVICES_OPENED.append(self.backend.name)
             self.events("opened", note="0 V written, pitch encoder zeroed, watchdog configured")
             self.resume(fresh_velocity=False)
             self.check_zero()
@@ -149,7 +162,7 @@ class Device:
         self.exit_reason = reason
         with hold_signals():
             failed = safe_stop(self.backend, self.events, reason)
-            if failed:
+            if failed and self.opened:
                 INCOMPLETE_STOPS.append(failed)
             self.voltage = 0.0
             self.enabled = False
@@ -184,6 +197,7 @@ class Device:
         self.events("enabled", level=logging.DEBUG)
         self.ticker.start()
         self.stuck.reset()
+        self.model_check.reset()  # the rotors stopped while the amplifier was off
         # No plausible.reset() here: the gap in the stamps over the pause widens the allowed
         # jump by what the beam can move meanwhile, and a slip during the pause is still caught.
         self._stamp = None
@@ -320,6 +334,7 @@ class Device:
         # real card's stamps are wall time even under a test's fake clock).
         self.plausible.update(float(reading.pitch), self._t_read)
         self.stuck.update(reading.counts if reading.counts is not None else reading.pitch, self.voltage)
+        self.model_check.update(float(reading.pitch), self.voltage if self.enabled else 0.0)
         return reading
 
     def _log_overrun(self, tick: int, late_s: float) -> None:

@@ -79,6 +79,10 @@ class TransitionLog:
         self.fault = fault
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        if _torn_tail(self.path):
+            # A row cut by a kill (a full disk): appending would glue the next row onto it.
+            data = self.path.read_bytes()
+            set_aside_after(self.path, data.rfind(b"\n") + 1)
         new = not self.path.exists() or self.path.stat().st_size == 0
         self._fh = open(self.path, "a", buffering=1, newline="")  # line-buffered: a row per write
         if new:

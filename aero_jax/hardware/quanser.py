@@ -19,7 +19,9 @@ Channel map and sequences from ``docs/plant.md`` (Quanser's PAL
   :class:`~aero_jax.hardware.backend.HardwareFault` naming the call;
 * shutdown: 0 V, amplifier disabled, watchdog stopped, tasks stopped and deleted, card closed;
   :meth:`QuanserBackend.disable` turns the amplifier off *before* it writes 0 V, each step in
-  its own ``try`` (a USB disconnect that fails the analog write must not keep the amplifier on);
+  its own ``try`` (a USB disconnect that fails the analog write must not keep the amplifier on),
+  and stops the watchdog only when both succeeded (else it is left to expire, and ``close``
+  waits for that);
 * read-back: the amplifier's fault inputs (digital inputs ``AMP_FAULT_INPUTS``, 1 = fault) are
   read after enabling and at every read; a fault, or an input that cannot be read, is an
   :class:`~aero_jax.hardware.backend.AmplifierFault`. The channel numbers are an assumption:
@@ -138,6 +140,8 @@ class QuanserBackend:
         self.amp_enabled = False
         self.require_expiration_states = bool(require_expiration_states)
         self.expiration_states_set = False
+        self.left_to_expire = False
+        """A stop failed in part and left the watchdog running: :meth:`close` waits for it to expire."""
         self.watchdog_expired = False
         """A reload found the watchdog expired: the stop clears it before its writes."""
         """Whether the card took the watchdog's expiration states at :meth:`open`."""
@@ -147,7 +151,7 @@ class QuanserBackend:
     def open(self) -> None:
         hil = self._hil or import_hil()
         self._hil = hil
-        card = hil.HIL()
+        card = self._hil_call("HIL()", hil.HIL)  # a HILError here (no driver) was a traceback
         self._hil_call("open", card.open, self.board_type, self.board_id)
         self.card = card
         # Start-up order (QUARC's, docs/hardware.md): the watchdog cleared before any write (an
@@ -201,9 +205,13 @@ class QuanserBackend:
             self._write(0.0)
 
     def disable(self) -> None:
-        """Amplifier off, then 0 V, then the watchdog stopped, each attempted whatever the one
-        before did (off first: if the card stops answering after it, nothing drives the
-        motors). Raises :class:`HardwareFault` naming the steps that failed."""
+        """Amplifier off, then 0 V, each attempted whatever the one before did (off first: if the
+        card stops answering after it, nothing drives the motors); then, only if both succeeded,
+        the watchdog stopped. A stop that failed in part leaves the watchdog running: no read
+        reloads it any more, so it expires within ``watchdog_timeout`` and the card drives its
+        expiration states (0 V, amplifiers off). Stopping it then (as this did) left +3 V and the
+        enables on with nothing left to cut them. Raises :class:`HardwareFault` naming the steps
+        that failed."""
         card = self._require_card()
         failed = []
         self.amp_enabled = False
@@ -213,21 +221,33 @@ class QuanserBackend:
             failed.append(f"watchdog clear: {err!r}")
         steps = [("amplifier off", lambda: card.write_digital(self._amps, 2, np.array([0, 0], dtype=np.int8))),
                  ("0 V", lambda: self._write(0.0))]
-        if self.watchdog_running:
-            steps.append(("watchdog stop", card.watchdog_stop))
         for name, fn in steps:
             try:
                 fn()
             except Exception as err:  # keep going: every step may still help
                 failed.append(f"{name}: {err!r}")
-        self.watchdog_running = False  # a stop that failed leaves it to expire: it guards 0 V
+        if self.watchdog_running and not failed:
+            try:
+                card.watchdog_stop()
+                self.watchdog_running = False
+            except Exception as err:  # it expires on its own: it guards 0 V and the amplifier off
+                failed.append(f"watchdog stop: {err!r}")
         if failed:
-            raise HardwareFault(f"quanser: disable failed in part ({'; '.join(failed)})")
+            self.left_to_expire = self.watchdog_running
+            note = (f"; the watchdog is left running, to expire within {self.watchdog_timeout:g} s"
+                    if self.watchdog_running else "")
+            raise HardwareFault(f"quanser: disable failed in part ({'; '.join(failed)}){note}")
 
     def close(self) -> None:
         card, self.card = self.card, None
         if card is None:
             return
+        if self.left_to_expire:
+            # A stop that failed in part left the watchdog to cut the drive: let it expire (no
+            # read reloads it) before the card is closed, whatever closing does to it.
+            time.sleep(self.watchdog_timeout * 1.2 + 0.05)
+            self.left_to_expire = False
+            self.watchdog_running = False
         # We create no task (immediate I/O), but a task left by another program would keep the
         # card busy: stop and delete all before closing, as Quanser's shutdown order says.
         for name in ("task_stop_all", "task_delete_all"):

@@ -76,6 +76,16 @@ class SafetyConfig:
     """... the shift of the mean drive [V], which must also end at least this far from 0 (a drive
     that stays inside a motor dead band moves nothing). On the twin 3 V held moves the beam by a
     count within 2-3 periods even behind a 2.5 V dead band, and 3 V holds about 34 deg."""
+    model_check_steps: int = 5
+    """The model check (:mod:`aero_jax.hardware.model_check`): a reading within one count for this
+    many periods where the plant model, under the applied drive, says no plant near it can rest
+    is a frozen sensor or a wrong zero (:class:`~aero_jax.hardware.backend.ModelDisagreement`).
+    It sees a sensor frozen under a *constant* drive, which the stuck checks above cannot. 0: off."""
+    model_check_factor: float = 1.5
+    """... the thrust and the gravity torque of the unit may each differ from the model's by this
+    factor either way (1 < factor)."""
+    model_check_volts: float = 1.0
+    """... and the drive may lose this much to a dead band [V]."""
     zero_tol: float = math.radians(5.0)
     """Start-up check: the beam at rest at 0 V must read within this of the rest pitch it was
     zeroed at (0) [rad]; otherwise the zero is refused (:class:`ZeroMismatch`). 0 disables it."""
@@ -125,7 +135,12 @@ class SafetyConfig:
             raise ValueError(f"safety: stop_cap must be >= 1 step, got {self.stop_cap}")
         if self.max_overruns < 0:
             raise ValueError(f"safety: max_overruns must be >= 0, got {self.max_overruns}")
-        for name in ("stuck_fast_steps", "start_check_steps", "max_settle_timeouts", "max_quick_stops"):
+        if not (math.isfinite(self.model_check_factor) and self.model_check_factor > 1.0):
+            raise ValueError(f"safety: model_check_factor must be a finite number > 1, got {self.model_check_factor}")
+        if not (math.isfinite(self.model_check_volts) and 0.0 <= self.model_check_volts <= ABSOLUTE_MAX_VOLTAGE):
+            raise ValueError(f"safety: model_check_volts must be in [0, {ABSOLUTE_MAX_VOLTAGE:g}] V, got "
+                             f"{self.model_check_volts}")
+        for name in ("stuck_fast_steps", "model_check_steps", "start_check_steps", "max_settle_timeouts", "max_quick_stops"):
             if int(getattr(self, name)) < 0:
                 raise ValueError(f"safety: {name} must be >= 0 (0: off), got {getattr(self, name)}")
         for name in ("stuck_voltage_shift", "zero_tol", "rest_tol"):
@@ -261,8 +276,9 @@ def describe_exit(exc: BaseException | None) -> str:
 SHUTDOWN_STEPS = ("0 V written", "amplifier disabled", "device closed")
 """The safe stop's steps, in order (``amplifier disabled`` is the backend's ``disable``:
 amplifier off, 0 V, watchdog stopped)."""
-_HELD_SIGNALS = tuple(s for s in (getattr(signal, "SIGINT", None), getattr(signal, "SIGTERM", None))
-                      if s is not None)
+_HELD_SIGNALS = tuple(getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGHUP", "SIGQUIT")
+                      if hasattr(signal, name))
+"""Every catchable signal that ends the process by default (a closed terminal's SIGHUP included)."""
 
 
 @contextlib.contextmanager

@@ -198,7 +198,8 @@ FAULT_NAMES = {
     "drop": "a failed read (SensorReadError)",
     "stale": "3 reads return the previous sample (StaleReadError)",
     "stuck": "the encoder freezes (StuckSensorError once the drive varies)",
-    "overrun": "10 reads stall 0.25 s each (OverrunLimitExceeded)",
+    "overrun": "every read from then on stalls 0.25 s, a host too slow for the period (OverrunLimitExceeded "
+               "after --max-overruns)",
     "watchdog": "one 0.8 s stall with the amplifier on (WatchdogExpired)",
     "hang": "every call from then on blocks (BackendTimeout; the shutdown's calls time out too)",
     "slip": "the encoder slips +60 deg for good (ImplausibleReading)",
@@ -208,6 +209,27 @@ FAULT_NAMES = {
 """The faults ``--fault NAME[@READ]`` can inject into the twin, and what each does."""
 DEFAULT_FAULT_READ = 20
 """The read number of ``--fault NAME`` without ``@READ`` (2 s into the run)."""
+
+
+_SHARED_FIELDS = {"overrun": "overrun", "watchdog": "overrun"}
+"""Faults that set the same fields of :class:`Faults` (both are stalls): one of them per run."""
+
+
+def parse_faults(texts) -> Faults:
+    """:class:`Faults` of every ``--fault NAME[@READ]``; ``ValueError`` for an unknown name, a
+    name given twice (the second replaced the first, silently) or two faults that set the same
+    fields (``overrun`` and ``watchdog``)."""
+    faults, seen = Faults(), {}
+    for text in texts:
+        name = str(text).partition("@")[0].strip().lower()
+        key = _SHARED_FIELDS.get(name, name)
+        if key in seen:
+            raise ValueError(f"--fault {text}: {'the same fault' if seen[key] == name else seen[key]} is already "
+                             f"given ({seen[key]!r}); give each fault once (overrun and watchdog are both stalls: "
+                             f"one of them)")
+        seen[key] = name
+        faults = parse_fault(text, faults)
+    return faults
 
 
 def parse_fault(text: str, faults: Faults | None = None) -> Faults:
@@ -230,7 +252,7 @@ def parse_fault(text: str, faults: Faults | None = None) -> Faults:
     else:
         k = DEFAULT_FAULT_READ
     fields = {"drop": dict(drop_read_at=k), "stale": dict(stale_from=k, stale_count=3),
-              "stuck": dict(stuck_from=k), "overrun": dict(overrun_from=k, overrun_count=10, overrun_s=0.25),
+              "stuck": dict(stuck_from=k), "overrun": dict(overrun_from=k, overrun_count=10**9, overrun_s=0.25),
               "watchdog": dict(overrun_from=k, overrun_count=1, overrun_s=0.8),
               "hang": dict(hang_from=k), "slip": dict(slip_at=k), "amp": dict(amp_fault_at=k),
               "logfail": dict(log_fail_at=k)}[name]

@@ -65,9 +65,10 @@ from aero_jax.task import env as env_lib
 from aero_jax.task import evaluation
 from aero_jax.learner import networks, ppo
 from aero_jax.store import provenance, scalar_log
-from aero_jax.store.checkpointer import Checkpointer
+from aero_jax.store.checkpointer import Checkpointer, canonical, json_normal, sha256_bytes
 from aero_jax.store.files import atomic_write_json, atomic_write_text
 from aero_jax.task import figures, paper
+from aero_jax.hardware.backend import RecoveryLimitExceeded
 from aero_jax.hardware.device_eval import run_device_eval
 from aero_jax.hardware.host_env import Device, HostEnv
 from aero_jax.hardware.logs import DiskFull, EventLog, TransitionLog, close_quietly, set_aside_after
@@ -179,17 +180,40 @@ def _template(config: ppo.PPOConfig):
             "key": np.zeros(2, np.uint32)}
 
 
+RUN_CHECKSUM = "sha256"
+"""``run.json``'s own checksum (of the rest of the record, :func:`~aero_jax.store.checkpointer.canonical`):
+an edited ``learning_rate``, ``gamma`` or preset used to resume with the edited values."""
+
+
+def run_record(record: dict) -> dict:
+    """``record`` with its checksum (what ``run.json`` holds)."""
+    body = json_normal({k: v for k, v in record.items() if k != RUN_CHECKSUM})
+    return {**body, RUN_CHECKSUM: sha256_bytes(canonical(body))}
+
+
 def read_run_file(run_file) -> dict:
     """``run.json`` of a hardware run, checked: ``ValueError`` naming the file if it is not
-    JSON or lacks ``spec`` / ``config``."""
+    JSON, lacks ``spec`` / ``config``, or does not match its checksum (a record written before
+    the checksum existed has none and is read as it is)."""
     run_file = Path(run_file)
     try:
         run = json.loads(run_file.read_text())
+        if isinstance(run, dict) and RUN_CHECKSUM in run:
+            body = {k: v for k, v in run.items() if k != RUN_CHECKSUM}
+            if sha256_bytes(canonical(body)) != run[RUN_CHECKSUM]:
+                raise ValueError(f"{run_file}: edited or damaged (its {RUN_CHECKSUM} does not match its contents): "
+                                 f"the run's settings are those it trained with; train a new run into another --out "
+                                 f"to change them")
         config = config_from_json(run["config"])
         spec = run["spec"]
         if not isinstance(spec, dict) or "preset" not in spec:
             raise KeyError("spec.preset")
-    except (OSError, ValueError, KeyError, TypeError) as err:
+    except ValueError as err:
+        if "edited or damaged" in str(err):
+            raise
+        raise ValueError(f"{run_file}: not a readable hardware run record ({type(err).__name__}: "
+                         f"{str(err).splitlines()[0] if str(err) else err!r})") from err
+    except (OSError, KeyError, TypeError) as err:
         raise ValueError(f"{run_file}: not a readable hardware run record ({type(err).__name__}: "
                          f"{str(err).splitlines()[0] if str(err) else err!r})") from err
     return {**run, "config_obj": config}
@@ -245,7 +269,38 @@ def validate_setup(setup: TrainSetup) -> dict | None:
         if run["spec"] != setup.spec:
             raise ValueError(f"{out / 'run.json'}: --resume with another formulation ({setup.spec}) "
                              f"than the run's ({run['spec']})")
+        _check_same_device_settings(out / "run.json", run, setup)
     return meta
+
+
+RESUME_FREE_BACKEND_KEYS = ("faults", "realtime")
+"""What a resume may change of ``run.json``'s ``backend``: the rehearsed faults, the twin's clock."""
+
+
+def _check_same_device_settings(run_file: Path, run: dict, setup: TrainSetup) -> None:
+    """A resume with other safety settings (``--max-voltage``, ``--safety-pitch-deg``, ...) or another
+    twin (``--mismatch``, ``--latency-s``, ...) than ``run.json`` records used them silently while the
+    record kept the old ones: ``ValueError`` naming the first difference."""
+    from aero_jax.hardware.options import BACKEND_FLAGS, SAFETY_FLAGS  # the command line's names
+
+    recorded = run.get("safety")
+    given = json_normal(dataclasses.asdict(setup.safety))
+    for key in sorted(given) if isinstance(recorded, dict) else ():
+        if key in recorded and recorded[key] != given[key]:
+            flag = SAFETY_FLAGS.get(key, f"SafetyConfig.{key}")
+            raise ValueError(f"{run_file}: --resume with {flag} giving {key} = {given[key]!r}, the run trained with "
+                             f"{recorded[key]!r}; drop the option (or give the run's value) to continue it, or "
+                             f"train into another --out")
+    recorded = run.get("backend")
+    if isinstance(recorded, dict) and setup.backend_info:
+        given = json_normal(setup.backend_info)
+        for key in sorted(set(given) | set(recorded)):
+            if key in RESUME_FREE_BACKEND_KEYS or recorded.get(key) == given.get(key):
+                continue
+            flag = BACKEND_FLAGS.get(key, key)
+            raise ValueError(f"{run_file}: --resume with {flag} giving {key} = {given.get(key)!r}, the run trained "
+                             f"on {recorded.get(key)!r}; drop the option (or give the run's value) to continue it, "
+                             f"or train into another --out")
 
 
 def _f(x):
@@ -392,18 +447,18 @@ def _open(setup: TrainSetup, clock) -> _Run:
     wall0 = time.perf_counter()
     rng = np.random.default_rng(setup.seed)
     clock0 = clock.now()
-    # The rows after the last checkpoint belong to an attempt that is abandoned now, unless
-    # that attempt ended cleanly after it (its closing rows are then part of the record).
-    moved = set_aside_after(out / "transitions.csv", _kept_bytes(out, meta))
     events = EventLog(out / "events.jsonl", clock, fault=setup.log_fault)
-    if moved:
-        events("transitions_set_aside", rows=moved, to="transitions.abandoned.csv",
-               after_step=(meta or {}).get("step", 0))
     run = _Run(setup=setup, clock=clock, events=events, ck=ck, config=setup.config, rng=rng,
                wall0=wall0, clock0=clock0)
     if setup.resume and meta is not None:
-        _resume(run)
-    else:
+        meta = _resume(run)  # the checkpoint restored: with --fallback an older one than latest.json's
+    # The rows after that checkpoint belong to an attempt that is abandoned now, unless that
+    # attempt ended cleanly after it (its closing rows are then part of the record).
+    moved = set_aside_after(out / "transitions.csv", _kept_bytes(out, meta))
+    if moved:
+        events("transitions_set_aside", rows=moved, to="transitions.abandoned.csv",
+               after_step=(meta or {}).get("step", 0))
+    if not (setup.resume and meta is not None):
         _start(run)
     recorded = read_run_file(out / "run.json")
     run.run_id = recorded.get("run_id", "")
@@ -417,8 +472,9 @@ def _open(setup: TrainSetup, clock) -> _Run:
     return run
 
 
-def _resume(run: _Run) -> None:
-    """The latest checkpoint's train state, RNG and history into ``run``."""
+def _resume(run: _Run) -> dict:
+    """The latest checkpoint's train state, RNG and history into ``run``; its metadata (the
+    checkpoint a ``--fallback`` fell back to, where it did)."""
     recorded = read_run_file(run.out / "run.json")
     run.config = recorded["config_obj"]
     tree, meta = run.ck.restore(_template(run.config), fallback=run.setup.fallback)
@@ -433,6 +489,7 @@ def _resume(run: _Run) -> None:
     # the two are written in one deferred section) or one missing goes now.
     _write_metrics(run.out, run.history)
     run.events("resume", iteration=run.iteration, steps=meta["step"])
+    return meta
 
 
 def _start(run: _Run) -> None:
@@ -445,11 +502,11 @@ def _start(run: _Run) -> None:
     else:
         run.params = _init_policy(k_init, tuple(config.hidden), log_std_init=config.log_std_init)
     run.opt_state = ppo.make_optimizer(config).init(run.params)
-    atomic_write_json(run.out / "run.json", {
+    atomic_write_json(run.out / "run.json", run_record({
         "spec": setup.spec, "config": config_to_json(config), "seed": setup.seed, "run_id": uuid.uuid4().hex,
         "safety": dataclasses.asdict(setup.safety), "label": setup.label,
         "init_from": setup.init_from, "backend": setup.backend_info,
-    })
+    }))
 
 
 def _evaluate(run: _Run, device: Device, policy: NumpyPolicy, it: int, eval_step: int) -> dict:
@@ -595,14 +652,26 @@ def train(backend, clock, setup: TrainSetup) -> dict:
              f", resuming after rollout {run.iteration}" if run.iteration else "",
              run.out / scalar_log.PROGRESS, run.out / scalar_log.TB_DIR, run.out / scalar_log.TB_DIR)
     transitions = TransitionLog(run.out / "transitions.csv", fault=setup.log_fault)
-    device = Device(backend, clock, setup.safety, transitions, run.events, period=float(run.env_params.plant.dt))
+    device = Device(backend, clock, setup.safety, transitions, run.events, period=float(run.env_params.plant.dt),
+                    plant=run.env_params.plant)
     policy = NumpyPolicy(to_numpy(run.params))
     buf = _Buffers.zeros(run.T)
+    # Everything that may call JAX before the device opens: from the start-up hold on, the
+    # amplifier is on and the next period is due within 0.1 s (the watchdog cuts at 0.5 s).
+    train_env = HostEnv(device, run.env_params, noise=lambda: run.rng.random(env_lib.NOISE_DIM, dtype=np.float32))
+    policy.sample(train_env.observe_now(), np.zeros(1, np.float32))  # numpy's first call, off the clock
     try:
         with device:
-            train_env = HostEnv(device, run.env_params,
-                                noise=lambda: run.rng.random(env_lib.NOISE_DIM, dtype=np.float32))
-            obs = train_env.start_episode(settle=None)  # the beam rests where it was zeroed
+            # The beam must rest where it was zeroed before anything drives it: one held still
+            # while the encoder was zeroed and let go after the start-up check then falls, and a
+            # run from that zero drove the real end stop at up to 24 V (issue 38).
+            if not device.settle(mode="rest"):
+                raise RecoveryLimitExceeded(
+                    f"at start-up the beam did not come to rest near 0 deg at 0 V within "
+                    f"{setup.safety.settle_timeout_steps} periods (last reading {math.degrees(device.theta):.1f} deg): "
+                    f"the zero disagrees with the beam's rest pose (a beam held or moving when it was zeroed?); "
+                    f"nothing was driven")
+            obs = train_env.start_episode(settle=None)
             for it in range(run.iteration, run.n_iter):
                 policy, obs = _iteration(run, device, train_env, transitions, buf, policy, obs, it)
         # A clean end: the rows after the last checkpoint (the safe stop's) are not abandoned.
