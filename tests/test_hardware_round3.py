@@ -276,3 +276,265 @@ def test_a_torn_last_row_is_set_aside_before_the_log_is_appended_to(tmp_path):
     assert lines[0] == header and len(lines) == 3
     assert all(len(ln.split(",")) == len(TRANSITION_COLUMNS) for ln in lines)
     assert (tmp_path / "transitions.abandoned.csv").read_text().splitlines()[1] == "train,0,2,1,0.2,0.0"
+
+
+# --------------------------------------------------------------------------------------
+# Item 5: a resume with other safety or twin settings, an edited run.json
+# --------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("flags", [["--max-voltage", "12"], ["--safety-pitch-deg", "50"],
+                                   ["--safety-stop", "truncate"], ["--stop-cap", "50"],
+                                   ["--mismatch", "Jp=1.1"], ["--latency-s", "0.1"]])
+def test_a_resume_with_other_device_settings_is_refused(flags, tmp_path, capsys):
+    """``train --resume`` used the changed option while ``run.json`` still recorded the old one."""
+    out = tmp_path / "run"
+    assert _tiny_train(out) == 0
+    before = (out / "transitions.csv").read_bytes()
+    capsys.readouterr()
+    assert _tiny_train(out, "--steps", "128", "--resume", *flags) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and flags[0] in err[0] and "run.json" in err[0], err
+    assert (out / "transitions.csv").read_bytes() == before, "nothing written"
+
+
+def test_an_edited_run_json_is_refused(tmp_path, capsys):
+    import json
+
+    out = tmp_path / "run"
+    assert _tiny_train(out) == 0
+    run = json.loads((out / "run.json").read_text())
+    run["config"]["learning_rate"] = 0.1
+    (out / "run.json").write_text(json.dumps(run))
+    capsys.readouterr()
+    assert _tiny_train(out, "--steps", "128", "--resume") == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "run.json" in err[0] and "edited" in err[0], err
+
+
+# --------------------------------------------------------------------------------------
+# Item 6: --fault overrun, a repeated --fault, check --fault logfail
+# --------------------------------------------------------------------------------------
+
+
+def test_the_overrun_fault_exceeds_the_overrun_limit(twin):
+    """10 stalls against a limit of 10 never raised; now every read stalls from READ on."""
+    from aero_jax.hardware.sim import parse_faults
+
+    sim = twin.sim(faults=parse_faults(["overrun@12"]))
+    with pytest.raises(bk.OverrunLimitExceeded):
+        with Device(sim, sim.clock, SafetyConfig(max_overruns=10), None, twin.events()) as device:
+            for _ in range(60):
+                device.period(0.0)
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["eval", "--fault", "drop@5", "--fault", "drop@30"], "--fault drop@30"),
+    (["eval", "--fault", "overrun", "--fault", "watchdog@40"], "--fault watchdog@40"),
+    (["check", "--fault", "logfail@3"], "logfail"),
+])
+def test_faults_that_would_do_nothing_are_refused(argv, needle, tmp_path, capsys):
+    extra = ["--policy", str(REFERENCE), "--arm", ARM, "--out", str(tmp_path / "o")] if argv[0] == "eval" else []
+    assert main([*argv, *SIM, *extra]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and needle in err[0], err
+    assert not (tmp_path / "o").exists()
+
+
+# --------------------------------------------------------------------------------------
+# Item 7: one process per output directory and per board
+# --------------------------------------------------------------------------------------
+
+
+def test_a_second_command_on_a_locked_out_is_refused(tmp_path, capsys):
+    """Two ``train --out D`` 2 s apart both exited 0 and mixed their rows and checkpoints."""
+    from aero_jax.hardware import locks
+
+    out = tmp_path / "run"
+    with locks.hold(out, {"name": "sim"}):
+        assert _tiny_train(out) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "in use by pid" in err[0], err
+        assert not (out / "transitions.csv").exists()
+    assert not (out / ".lock").exists()
+    assert _tiny_train(out) == 0
+
+
+def test_the_board_is_locked_across_output_directories(tmp_path):
+    from aero_jax.hardware import locks
+
+    info = {"name": "quanser", "board_id": f"test{time.time_ns()}"}
+    with locks.hold(tmp_path / "a", info):
+        with pytest.raises(locks.LockedError, match="board"):
+            with locks.hold(tmp_path / "b", info):
+                pass
+    with locks.hold(tmp_path / "b", info):
+        pass
+
+
+# --------------------------------------------------------------------------------------
+# Items 9 and 10: tracebacks and misleading messages
+# --------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["train", "--n-epochs", "1000000000000"], "--n-epochs"),
+    (["train", "--n-steps", "100000000000"], "--n-steps"),
+    (["train", "--train-seed", "-1"], "--train-seed"),
+    (["train", "--sim-seed", "-1"], "--sim-seed"),
+    (["excite", "--excite-seed", "-1"], "--excite-seed"),
+    (["excite", "--prbs-v", "13"], "[0, 12]"),
+    (["train", "--stop-cap", "0.5"], "[1, inf]"),
+])
+def test_bad_numbers_are_refused_before_the_device_opens(argv, needle, tmp_path, capsys):
+    out = tmp_path / "o"
+    tail = ["--steps", "64"] if argv[0] == "train" else []
+    assert main([*argv, *SIM, *tail, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and needle in err[0], err
+    assert not out.exists()
+
+
+def test_zero_means_off_where_the_help_says_so(tmp_path):
+    from aero_jax.hardware.cli import build_parser
+    from aero_jax.hardware.options import validate_args
+
+    args = build_parser().parse_args(["train", *SIM, "--steps", "64", "--out", str(tmp_path / "o"),
+                                      "--call-timeout-s", "0", "--stuck-steps", "0", "--stop-cap", "inf"])
+    validate_args(args)  # accepted
+
+
+def test_a_read_only_or_dangling_out_is_bad_input(tmp_path, capsys):
+    import os
+
+    if os.geteuid() == 0:
+        ro_ok = False  # root writes anywhere: only the dangling link is tested
+    else:
+        ro_ok = True
+        ro = tmp_path / "ro"
+        ro.mkdir()
+        ro.chmod(0o500)
+    link = tmp_path / "dangling"
+    link.symlink_to(tmp_path / "nowhere")
+    for out in ([link] + ([ro] if ro_ok else [])):
+        assert main(["eval", *SIM, "--policy", str(REFERENCE), "--arm", ARM, "--out", str(out)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "--out" in err[0], err
+
+
+def test_a_failed_open_says_nothing_was_driven(monkeypatch, capsys):
+    """An unplugged board (the HIL's ``open`` fails) reported exit 4 "the drive may still be on"."""
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_hardware_quanser import HILError, _fake_sdk, make_fake_hil
+
+    hil = make_fake_hil(counts=(0,))
+
+    def refuse(self, board_type, board_id):
+        raise HILError("-1010: no such board")
+
+    hil.HIL.open = refuse
+    _fake_sdk(monkeypatch, hil)
+    code = main(["check", "--backend", "quanser", "--log-level", "CRITICAL"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 1 and len(err) == 1 and "nothing was driven" in err[0] and "may still be on" not in err[0], err
+
+
+def test_an_error_of_the_hil_constructor_is_one_line(monkeypatch, capsys):
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_hardware_quanser import HILError, _fake_sdk, make_fake_hil
+
+    hil = make_fake_hil(counts=(0,))
+
+    def no_driver(self):
+        raise HILError("-1003: the driver is not installed")
+
+    hil.HIL.__init__ = no_driver
+    _fake_sdk(monkeypatch, hil)
+    code = main(["check", "--backend", "quanser", "--log-level", "CRITICAL"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 1 and len(err) == 1 and "HIL()" in err[0], err
+
+
+# --------------------------------------------------------------------------------------
+# Item 11: a sensor frozen past the safety limit in train; JAX with the amplifier on
+# --------------------------------------------------------------------------------------
+
+
+def test_a_sensor_frozen_past_the_safety_limit_in_train_is_named_at_once(tmp_path, twin):
+    """Frozen at a reading past 55 deg: the run sat 120 s at 0 V and blamed "a wrong zero". At 0 V
+    no plant rests at 56 deg: the model check names the frozen sensor within a second."""
+    from aero_jax.hardware.sim import SimBackend, SimConfig
+    from aero_jax.hardware.train import train
+
+    class FrozenHigh(SimBackend):
+        def read(self):
+            r = super().read()
+            if self.n_reads > 40:
+                return bk.Reading(pitch=math.radians(56.0), stamp=r.stamp, counts=None)
+            return r
+
+    sim = FrozenHigh(twin.plant(), twin.sim().clock, SimConfig(seed=2, quantize=False, sensor_noise_std=0.0))
+    t0 = None
+    with pytest.raises(bk.ModelDisagreement, match="frozen"):
+        train(sim, sim.clock, twin.train_setup(tmp_path / "run", steps=640, safety=SafetyConfig(max_pitch_rate=0.0)))
+    t0 = sim.n_reads
+    assert t0 - 41 <= 12, f"{t0 - 41} periods after the freeze"
+
+
+def test_no_jax_work_runs_with_the_amplifier_on_in_the_first_rollout(tmp_path, twin, monkeypatch):
+    """The first training period came up to 0.96 s after the start-up hold with the amplifier on
+    (the host formulation built with ``jnp.asarray`` in the loop): on a loaded host, past the
+    0.5 s watchdog. Here a JAX array built while the twin's amplifier is on is recorded."""
+    import jax.numpy as jnp
+
+    from aero_jax.hardware.train import train
+
+    sim = twin.sim()
+    seen = []
+    real = jnp.asarray
+
+    def asarray(*a, **k):
+        if sim.amp_enabled:
+            seen.append(sim.n_reads)
+        return real(*a, **k)
+
+    monkeypatch.setattr(jnp, "asarray", asarray)
+    train(sim, sim.clock, twin.train_setup(tmp_path / "run", steps=64))
+    assert seen == [], f"JAX calls at reads {seen[:5]} with the amplifier on"
+
+
+# --------------------------------------------------------------------------------------
+# Issue 35 item 7 (parts): the help, a relative --policy, identify on the committed log
+# --------------------------------------------------------------------------------------
+
+
+def test_the_overview_help_shows_every_subcommands_usage(capsys):
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    out = capsys.readouterr().out
+    for command in ("eval", "train", "check", "excite"):
+        assert f"python -m aero_jax.hardware {command} [-h] --backend {{sim,quanser}}" in out, command
+
+
+def test_a_committed_reference_is_found_from_another_directory(tmp_path, monkeypatch):
+    from aero_jax.hardware.cli import build_parser
+    from aero_jax.hardware.options import UsageError, validate_args
+
+    monkeypatch.chdir(tmp_path)
+    args = build_parser().parse_args(["eval", *SIM, "--policy", "results/reference/ablations", "--arm", ARM])
+    validate_args(args)
+    assert Path(args.policy) == REFERENCE
+    args = build_parser().parse_args(["eval", *SIM, "--policy", "results/reference/nothing"])
+    with pytest.raises(UsageError, match="nor in the aero_jax checkout"):
+        validate_args(args)
+
+
+def test_identify_on_the_committed_excitation_plan_says_how_to_record_its_log(capsys):
+    from aero_jax.identify.cli import main as identify
+
+    committed = REPO / "results" / "reference" / "identification" / "excite_log"
+    if (committed / "transitions.csv").is_file():
+        pytest.skip("a regenerated log is present")
+    assert identify([str(committed), "--out", "/nonexistent/x.toml"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "excite --backend sim --no-realtime" in err[0], err

@@ -2,7 +2,7 @@
 
     python -m aero_jax.hardware eval   --backend sim|quanser --policy PATH  # the 80 s profile
     python -m aero_jax.hardware train  --backend sim|quanser --steps N --out DIR
-    python -m aero_jax.hardware check  --backend quanser                  # the pitch encoder's sign
+    python -m aero_jax.hardware check  --backend sim|quanser              # the pitch encoder's sign
     python -m aero_jax.hardware excite --backend sim|quanser --out DIR    # data for aero_jax.identify
 
 Modules, bottom up:

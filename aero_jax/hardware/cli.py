@@ -4,7 +4,7 @@
                                        # default DIR: ./results/hardware_eval/POLICY[_ARM_seedS]_BACKEND
     python -m aero_jax.hardware train  --backend sim|quanser [--policy PATH] --steps N --out DIR
                                        [--resume] [--no-realtime]
-    python -m aero_jax.hardware check  --backend quanser     # the sign of the pitch encoder
+    python -m aero_jax.hardware check  --backend sim|quanser [--volts V --seconds S]  # the pitch encoder's sign
     python -m aero_jax.hardware excite --backend sim|quanser --out DIR [--seconds N]  # for identify
 
 ``--policy`` is a sweep's output directory (``policies.json``: pick the run with ``--arm`` and
@@ -99,6 +99,10 @@ def build_parser() -> argparse.ArgumentParser:
     x = sub.add_parser("excite", help="the excitation experiment for `python -m aero_jax.identify`")
     add_device_arguments(x)
     excite.add_arguments(x)
+    # Every subcommand's own usage under the overview (it listed `check --backend quanser` only);
+    # `python -m aero_jax.hardware COMMAND --help` explains each option.
+    parser.epilog = "usage of each subcommand (COMMAND --help for its options):\n\n" + "\n".join(
+        p.format_usage().replace("usage: ", "  ") for p in (e, t, c, x))
     return parser
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import logging
 import math
 import os
 from pathlib import Path
@@ -23,6 +24,9 @@ from aero_jax.hardware.realtime import FakeClock, RealClock
 from aero_jax.hardware.safety import ABSOLUTE_MAX_VOLTAGE, QUANSER_RECOMMENDED_VOLTAGE, SafetyConfig
 from aero_jax.hardware.sim import DEFAULT_FAULT_READ, FAULT_NAMES, Faults, SimBackend, SimConfig, parse_faults
 from aero_jax.task.plant import Aero2Params
+
+
+log = logging.getLogger("aero_jax.hardware")
 
 
 class UsageError(Exception):
@@ -255,6 +259,21 @@ def _check_ranges(args) -> None:
                              f"(it multiplies the plant's {field})")
 
 
+CHECKOUT = Path(__file__).resolve().parents[2]
+"""The checkout this package runs from (where ``results/reference/`` is committed)."""
+
+
+def resolve_reference(path) -> Path:
+    """``path``, or, when it is relative, missing under the current directory and present in the
+    package's checkout, the checkout's (``--policy results/reference/ablations`` worked only
+    from the repository root)."""
+    p = Path(path)
+    if p.is_absolute() or p.exists() or not (CHECKOUT / p).exists():
+        return p
+    log.info("--policy %s: not under %s; using the aero_jax checkout's %s", path, Path.cwd(), CHECKOUT / p)
+    return CHECKOUT / p
+
+
 def check_out_dir(out) -> None:
     """``--out`` must be a directory this process can write, or a path it can create one at
     (a read-only or dangling one failed with exit 1 once the device had been built)."""
@@ -293,9 +312,11 @@ def validate_args(args) -> None:
     if out is not None:
         check_out_dir(out)
     policy = getattr(args, "policy", None)
-    if policy is not None and not Path(policy).is_dir():
-        raise UsageError(f"--policy {policy}: no such directory (a sweep output with "
-                         f"policies.json, or a hardware run with run.json)")
+    if policy is not None:
+        args.policy = str(resolve_reference(policy))
+        if not Path(args.policy).is_dir():
+            raise UsageError(f"--policy {policy}: no such directory here ({Path.cwd()}) nor in the aero_jax "
+                             f"checkout ({CHECKOUT}) (a sweep output with policies.json, or a hardware run with run.json)")
     if args.backend == "quanser":
         try:
             import_hil()

@@ -57,6 +57,12 @@ def log_files(arg) -> list[Path]:
     if path.is_dir():
         f = path / "transitions.csv"
         if not f.is_file():
+            if (path / "excite.json").is_file():  # a committed excitation run: its log is git-ignored
+                raise LogError(
+                    f"{path}: holds the excitation plan (excite.json) but not its transitions.csv (the logs of "
+                    f"results/ are not committed): record one, on the twin in about a minute: python -m "
+                    f"aero_jax.hardware excite --backend sim --no-realtime --seconds 60 --mismatch thrust_scale=0.8 "
+                    f"Dm=1.3 --out runs/excite, then identify runs/excite (docs/hardware.md)")
             raise LogError(f"{path}: no transitions.csv in this directory (give a run directory or a log file)")
         return [f]
     if not path.is_file():
