@@ -422,10 +422,14 @@ def test_a_wrong_zero_is_refused_on_the_command_line_before_any_drive(tmp_path, 
     assert not (tmp_path / "ev" / "eval_metrics.json").exists()
 
 
-def test_a_wrong_zero_past_the_start_check_ends_training_after_two_settle_timeouts(tmp_path, capsys):
+def test_a_wrong_zero_past_the_start_check_ends_training_at_its_start(tmp_path, capsys):
     """``--fault slip@0`` with the start check off: the beam never settles where the zero says; the
-    run used to go on for 12.8 device-hours. Now two settle timeouts in a row end it, exit 1."""
+    run used to go on for 12.8 device-hours (then: two settle timeouts in a row ended it). Since
+    issue 38 training starts only from a beam at rest at its zero: the first settle's timeout ends
+    it, exit 1, nothing driven."""
     code = _tiny_train(tmp_path / "run", "--fault", "slip@0", "--zero-tol-deg", "0", "--log-level", "ERROR")
     err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
-    assert code == 1 and len(err) == 1 and "RecoveryLimitExceeded" in err[0] and "settle timeouts" in err[0], err
-    assert sum(e["event"] == "settle_timeout" for e in read_events(tmp_path / "run" / "events.jsonl")) == 2
+    assert code == 1 and len(err) == 1 and "RecoveryLimitExceeded" in err[0] and "at start-up" in err[0], err
+    assert sum(e["event"] == "settle_timeout" for e in read_events(tmp_path / "run" / "events.jsonl")) == 1
+    rows = (tmp_path / "run" / "transitions.csv").read_text().splitlines()[1:]
+    assert rows and not any(r.startswith("train,") for r in rows)

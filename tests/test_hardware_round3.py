@@ -21,7 +21,6 @@ from aero_jax.hardware.cli import main
 from aero_jax.hardware.device_eval import run_device_eval
 from aero_jax.hardware.host_env import Device
 from aero_jax.hardware.logs import read_events
-from aero_jax.hardware.model_check import ModelCheck
 from aero_jax.hardware.policy_np import NumpyPolicy
 from aero_jax.hardware.safety import SafetyConfig
 from aero_jax.hardware.sim import Faults, SimBackend
@@ -97,6 +96,8 @@ def test_a_frozen_reading_near_the_end_stop_is_caught_as_the_drive_holds(twin):
 def _model_check_hand(pitch_deg: float, volts: float, steps: int = 5, periods: int | None = None):
     """The twin-free check: ``periods`` (default ``steps`` + 1) identical readings under ``volts``
     held from rest."""
+    from aero_jax.hardware.model_check import ModelCheck
+
     check = ModelCheck(env_lib.make_params("baseline").plant, steps=steps)
     for _ in range(steps + 1 if periods is None else periods):
         check.update(math.radians(pitch_deg), volts)
@@ -383,7 +384,7 @@ def test_the_board_is_locked_across_output_directories(tmp_path):
     (["train", "--train-seed", "-1"], "--train-seed"),
     (["train", "--sim-seed", "-1"], "--sim-seed"),
     (["excite", "--excite-seed", "-1"], "--excite-seed"),
-    (["excite", "--prbs-v", "13"], "[0, 12]"),
+    (["excite", "--prbs-v", "30"], "[0, 12]"),  # the options said (0, 24], the plan [0, 12]
     (["train", "--stop-cap", "0.5"], "[1, inf]"),
 ])
 def test_bad_numbers_are_refused_before_the_device_opens(argv, needle, tmp_path, capsys):

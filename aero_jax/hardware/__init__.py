@@ -15,6 +15,9 @@ Modules, bottom up:
 * :mod:`~aero_jax.hardware.realtime`: clocks and the 0.1 s deadline loop with overrun counting;
 * :mod:`~aero_jax.hardware.safety`: limits, stuck-sensor and plausibility checks, the safe-stop
   sequence that always completes, the deferred-interrupt section;
+* :mod:`~aero_jax.hardware.model_check`: a reading that stays put where the plant model says the
+  beam cannot rest under the applied drive (a sensor frozen under a constant drive, a wrong zero);
+* :mod:`~aero_jax.hardware.locks`: one process per output directory and per board;
 * :mod:`~aero_jax.hardware.logs`: the crash-proof transition and event logs (the one
   ``EVENT key=value`` line format of every command);
 * :mod:`~aero_jax.hardware.policy_np`: the policy's forward pass in numpy;
