@@ -87,9 +87,10 @@ FAULTS = {
     "dropped read": (Faults(drop_read_at=30), bk.SensorReadError, {}),
     "stale read": (Faults(stale_from=30, stale_count=3), bk.StaleReadError, {}),
     "stuck sensor": (Faults(stuck_from=20), bk.StuckSensorError, {"stuck_steps": 15, "model_check_steps": 0}),
-    "timing overruns": (Faults(overrun_from=20, overrun_count=10, overrun_s=0.25),
+    # (from read 17 on the run drives: the start-up check, the hold and the start-up settle come first)
+    "timing overruns": (Faults(overrun_from=35, overrun_count=10, overrun_s=0.25),
                         bk.OverrunLimitExceeded, {"max_overruns": 3}),
-    "watchdog expiry": (Faults(overrun_from=25, overrun_count=1, overrun_s=0.8), bk.WatchdogExpired, {}),
+    "watchdog expiry": (Faults(overrun_from=35, overrun_count=1, overrun_s=0.8), bk.WatchdogExpired, {}),
 }
 
 
