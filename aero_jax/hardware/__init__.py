@@ -2,7 +2,7 @@
 
     python -m aero_jax.hardware eval   --backend sim|quanser --policy PATH  # the 80 s profile
     python -m aero_jax.hardware train  --backend sim|quanser --steps N --out DIR
-    python -m aero_jax.hardware check  --backend quanser                  # the pitch encoder's sign
+    python -m aero_jax.hardware check  --backend sim|quanser              # the pitch encoder's sign
     python -m aero_jax.hardware excite --backend sim|quanser --out DIR    # data for aero_jax.identify
 
 Modules, bottom up:
@@ -15,6 +15,9 @@ Modules, bottom up:
 * :mod:`~aero_jax.hardware.realtime`: clocks and the 0.1 s deadline loop with overrun counting;
 * :mod:`~aero_jax.hardware.safety`: limits, stuck-sensor and plausibility checks, the safe-stop
   sequence that always completes, the deferred-interrupt section;
+* :mod:`~aero_jax.hardware.model_check`: a reading that stays put where the plant model says the
+  beam cannot rest under the applied drive (a sensor frozen under a constant drive, a wrong zero);
+* :mod:`~aero_jax.hardware.locks`: one process per output directory and per board;
 * :mod:`~aero_jax.hardware.logs`: the crash-proof transition and event logs (the one
   ``EVENT key=value`` line format of every command);
 * :mod:`~aero_jax.hardware.policy_np`: the policy's forward pass in numpy;
