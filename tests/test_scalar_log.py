@@ -45,7 +45,7 @@ def test_rows_reach_the_csv_and_each_runs_event_directory(tmp_path):
     a = _scalars(tmp_path / "tb" / "a" / "seed_0")
     assert a["train/value_loss"] == [(10, 0.0), (20, 1.0), (30, 2.0)]
     assert a["eval/mean_deviation_deg"] == [(20, 6.0)]  # NaN: no event
-    b = _scalars(tmp_path / "tb" / "b_c" / "seed_1")  # "/" in a name is not a directory
+    b = _scalars(tmp_path / "tb" / "b%2Fc" / "seed_1")  # "/" in a name is not a directory (store.file_names)
     assert b["train/value_loss"] == [(10, 0.25), (20, 1.25), (30, 2.25)]
     back = scalar_log.read_rows(tmp_path, ["run"], ["env_steps", *TAGS])
     assert back[("a",)]["env_steps"] == [10.0, 20.0, 30.0] and math.isnan(back[("a",)][TAGS[1]][0])
@@ -80,7 +80,7 @@ def test_a_rebuild_after_a_torn_append_equals_the_uninterrupted_logs(tmp_path):
     c.rebuild(rows)
     c.close()
     assert (torn / scalar_log.PROGRESS).read_text() == (whole / scalar_log.PROGRESS).read_text()
-    for run in (("a", "seed_0"), ("b_c", "seed_1")):
+    for run in (("a", "seed_0"), ("b%2Fc", "seed_1")):
         assert _scalars(torn.joinpath("tb", *run)) == _scalars(whole.joinpath("tb", *run))
 
 

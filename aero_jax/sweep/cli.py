@@ -293,7 +293,7 @@ def _train(args, session: _Session) -> int:
     from aero_jax.sweep.lock import OutputLock, describe
 
     main_process = parallel.is_main_process()
-    lay = args.layout_choice
+    lay = getattr(args, "layout_choice", None)  # None: the default rule (a caller that built its own args)
     if lay is not None and lay.bf16:
         args.set = [*args.set, "precision=bf16"]
     program = lay.program if lay is not None else "per-device"

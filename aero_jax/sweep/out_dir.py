@@ -21,7 +21,7 @@ from aero_jax.store import files
 from aero_jax.store.checkpointer import CHECKSUMS, POINTER
 
 TOP_FILES = frozenset({"metrics.npz", "table.csv", "table.md", "table.tex", "curves.png", "eval_trace.png",
-                       "policies.json", "manifest.json", "progress.csv", ".lock"})
+                       "intervals.png", "policies.json", "manifest.json", "progress.csv", ".lock"})
 """The plain files a sweep writes at the top of its output directory."""
 LIVE_FILES = frozenset({"table.md", "curves.png"})  # aero_jax.analysis.peek's
 MAP_FILES = frozenset({"robustness_map.npz", "manifest.json", "table.md", "table.csv", "map.png"})
