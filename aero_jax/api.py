@@ -92,8 +92,14 @@ class Trained:
         import jax
 
         params = jax.tree.map(lambda x: np.asarray(x[seed]), tree)
-        return LoadedPolicy(params=params, env_params=evaluation.eval_params(self.env_params), arm=self.preset,
-                            seed=seed, hidden=self.hidden, train_env_params=self.env_params)
+        return LoadedPolicy(
+            params=params,
+            env_params=evaluation.eval_params(self.env_params),
+            arm=self.preset,
+            seed=seed,
+            hidden=self.hidden,
+            train_env_params=self.env_params,
+        )
 
 
 def _split_overrides(overrides: dict) -> tuple[dict, dict]:
@@ -108,8 +114,10 @@ def _split_overrides(overrides: dict) -> tuple[dict, dict]:
         elif name in env_lib.field_names():
             env_over[name] = value
         else:
-            raise ConfigError(f"aero_jax.train: unknown field {name!r}; environment fields: "
-                              f"{', '.join(env_lib.field_names())}; PPO fields: {', '.join(sorted(ppo.FIELDS))}")
+            raise ConfigError(
+                f"aero_jax.train: unknown field {name!r}; environment fields: "
+                f"{', '.join(env_lib.field_names())}; PPO fields: {', '.join(sorted(ppo.FIELDS))}"
+            )
     for key in ("total_timesteps", "eval_freq"):
         if key in ppo_over:
             raise ConfigError(f"aero_jax.train: {key} is an argument ({'steps' if key == 'total_timesteps' else key}=)")
@@ -130,14 +138,23 @@ def _resolved(preset: str, seeds: int, steps: int, eval_freq: int, seed: int, ov
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
             raise ConfigError(f"aero_jax.train: {name} = {value!r}; give an integer >= {low}")
     arm = sweep_spec.ArmSpec(name=preset, preset=preset, overrides=env_over, reference=None, label=preset)
-    spec = _PythonSweep(name=preset, path=f"aero_jax.train({preset!r})", arms=(arm,), seeds=int(seeds),
-                        total_timesteps=int(steps), eval_freq=int(eval_freq), chunk_iterations=1,
-                        seed_offset=int(seed), ppo_overrides=ppo_over)
+    spec = _PythonSweep(
+        name=preset,
+        path=f"aero_jax.train({preset!r})",
+        arms=(arm,),
+        seeds=int(seeds),
+        total_timesteps=int(steps),
+        eval_freq=int(eval_freq),
+        chunk_iterations=1,
+        seed_offset=int(seed),
+        ppo_overrides=ppo_over,
+    )
     from aero_jax.task import env as env_lib
 
     if preset not in env_lib.preset_names():
-        raise ConfigError(f"aero_jax.train: unknown preset {preset!r}; valid presets: "
-                          f"{', '.join(env_lib.preset_names())}")
+        raise ConfigError(
+            f"aero_jax.train: unknown preset {preset!r}; valid presets: {', '.join(env_lib.preset_names())}"
+        )
     return spec.resolve()
 
 
@@ -187,8 +204,17 @@ class _BestByEvaluation:
     previous_group = None
 
 
-def train(preset: str = "new_setting+action_penalty", *, seeds: int = 1, steps: int = 1_000_000,
-          eval_freq: int = 10_000, seed: int = 0, out=None, progress: bool = True, **overrides) -> Trained:
+def train(
+    preset: str = "new_setting+action_penalty",
+    *,
+    seeds: int = 1,
+    steps: int = 1_000_000,
+    eval_freq: int = 10_000,
+    seed: int = 0,
+    out=None,
+    progress: bool = True,
+    **overrides,
+) -> Trained:
     """Train ``seeds`` runs of ``preset`` for ``steps`` env steps each (rounded up to whole
     rollouts, as SB3 does), evaluating every ``eval_freq`` steps on the 80 s profile.
 
@@ -209,8 +235,13 @@ def train(preset: str = "new_setting+action_penalty", *, seeds: int = 1, steps: 
         runner.prepare_out_dir(where, resume=False, force=False)
         quiet = None if progress else io.StringIO()
         best = _BestByEvaluation(sweep)
-        result = runner.run_sweep(sweep, where, progress=runner.Progress(sweep, sweep.config, stream=quiet),
-                                  log_dir=not temporary, callbacks=[best])
+        result = runner.run_sweep(
+            sweep,
+            where,
+            progress=runner.Progress(sweep, sweep.config, stream=quiet),
+            log_dir=not temporary,
+            callbacks=[best],
+        )
         if not temporary:
             outputs.write_outputs(result, where, [])
             Checkpointer(where / runner.CHECKPOINT_DIR).prune_to_latest()
@@ -230,15 +261,24 @@ def _trained(sweep, result, best: _BestByEvaluation) -> Trained:
     has = np.asarray(m.eval_step)[0] >= 0
     arm = sweep.arms[0]
     return Trained(
-        preset=arm.preset, overrides=dict(arm.overrides), ppo=dict(sweep.spec.ppo_overrides), seeds=sweep.seeds,
-        seed=sweep.spec.seed_offset, params=jax.tree.map(np.asarray, result.final_params),
-        best_params=best.params, best_step=best.step, best_deviation_deg=np.where(np.isfinite(best.dev), best.dev,
-                                                                                  np.nan),
+        preset=arm.preset,
+        overrides=dict(arm.overrides),
+        ppo=dict(sweep.spec.ppo_overrides),
+        seeds=sweep.seeds,
+        seed=sweep.spec.seed_offset,
+        params=jax.tree.map(np.asarray, result.final_params),
+        best_params=best.params,
+        best_step=best.step,
+        best_deviation_deg=np.where(np.isfinite(best.dev), best.dev, np.nan),
         final_deviation_deg=np.asarray(result.final_eval.deviation_deg),
-        final_voltage=np.asarray(result.final_eval.voltage), eval_steps=np.asarray(m.eval_step)[0, has],
-        eval_deviation_deg=np.asarray(m.eval_deviation)[:, has], metrics=m,
+        final_voltage=np.asarray(result.final_eval.voltage),
+        eval_steps=np.asarray(m.eval_step)[0, has],
+        eval_deviation_deg=np.asarray(m.eval_deviation)[:, has],
+        metrics=m,
         env_params=arm.env_params(),
-        hidden=tuple(result.config.hidden), steps_per_run=result.config.steps_per_run)
+        hidden=tuple(result.config.hidden),
+        steps_per_run=result.config.steps_per_run,
+    )
 
 
 def _save_params(trained: Trained, path: Path, params: dict) -> None:
@@ -248,8 +288,14 @@ def _save_params(trained: Trained, path: Path, params: dict) -> None:
     from aero_jax.learner import policy_files
 
     spec = {"preset": trained.preset, "overrides": trained.overrides}
-    policy_files.save_policies(path, jax.tree.map(lambda x: np.asarray(x)[None], params), [trained.preset],
-                               {trained.preset: spec}, trained.seeds, trained.hidden)
+    policy_files.save_policies(
+        path,
+        jax.tree.map(lambda x: np.asarray(x)[None], params),
+        [trained.preset],
+        {trained.preset: spec},
+        trained.seeds,
+        trained.hidden,
+    )
 
 
 def save(trained: Trained, path) -> Path:
@@ -259,8 +305,9 @@ def save(trained: Trained, path) -> Path:
     to ``path/best/`` (the same layout). Refuses (``ConfigError``) a ``path`` that holds anything
     but an earlier save's files."""
     path = Path(path)
-    if path.exists() and (not path.is_dir() or any(p.name not in ("policies", "policies.json", BEST_DIR)
-                                                   for p in path.iterdir())):
+    if path.exists() and (
+        not path.is_dir() or any(p.name not in ("policies", "policies.json", BEST_DIR) for p in path.iterdir())
+    ):
         raise ConfigError(f"{path}: exists and holds other files than a saved policy; give a new directory")
     _save_params(trained, path, trained.params)
     _save_params(trained, path / BEST_DIR, trained.best_params)
@@ -277,8 +324,10 @@ def load(path, seed: int = 0, best: bool = False):
     path = Path(path) / BEST_DIR if best else Path(path)
     index = policy_files.read_policies_index(path)
     if len(index["arms"]) != 1:
-        raise ValueError(f"{path}: holds {len(index['arms'])} arms ({', '.join(index['arms'])}); use "
-                         f"aero_jax.learner.policy_files.load_policy(path, arm, seed)")
+        raise ValueError(
+            f"{path}: holds {len(index['arms'])} arms ({', '.join(index['arms'])}); use "
+            f"aero_jax.learner.policy_files.load_policy(path, arm, seed)"
+        )
     return policy_files.load_policy(path, index["arms"][0], seed)
 
 
@@ -298,8 +347,10 @@ class Evaluation:
 
     def __str__(self) -> str:
         n = len(self.episode_rewards)
-        return (f"{n} episode{'s' if n != 1 else ''}: mean reward {self.mean_reward:.2f} +- {self.std_reward:.2f}, "
-                f"mean deviation {self.mean_deviation_deg:.2f} deg, mean |V| {self.mean_abs_voltage:.2f} V")
+        return (
+            f"{n} episode{'s' if n != 1 else ''}: mean reward {self.mean_reward:.2f} +- {self.std_reward:.2f}, "
+            f"mean deviation {self.mean_deviation_deg:.2f} deg, mean |V| {self.mean_abs_voltage:.2f} V"
+        )
 
 
 def evaluate(policy, env_params=None, episodes: int = 1, seed: int = 0, deterministic: bool = True) -> Evaluation:
@@ -345,6 +396,12 @@ def evaluate(policy, env_params=None, episodes: int = 1, seed: int = 0, determin
         devs.append(math.degrees(dev / t))
         volts.append(volt / t)
     r = np.asarray(rewards)
-    return Evaluation(mean_reward=float(r.mean()), std_reward=float(r.std()), mean_deviation_deg=float(np.mean(devs)),
-                      mean_abs_voltage=float(np.mean(volts)), episode_rewards=r, episode_lengths=np.asarray(lengths),
-                      episode_deviation_deg=np.asarray(devs))
+    return Evaluation(
+        mean_reward=float(r.mean()),
+        std_reward=float(r.std()),
+        mean_deviation_deg=float(np.mean(devs)),
+        mean_abs_voltage=float(np.mean(volts)),
+        episode_rewards=r,
+        episode_lengths=np.asarray(lengths),
+        episode_deviation_deg=np.asarray(devs),
+    )

@@ -84,8 +84,11 @@ def _parsers_named(prog: str):
     its help and usage text goes through :func:`plain_help`. The parsers are built inside the
     commands' modules, which ``python -m`` runs unchanged; one command runs per process, so the
     patch is undone when it returns."""
-    init, fmt_help, fmt_usage = (argparse.ArgumentParser.__init__, argparse.ArgumentParser.format_help,
-                                 argparse.ArgumentParser.format_usage)
+    init, fmt_help, fmt_usage = (
+        argparse.ArgumentParser.__init__,
+        argparse.ArgumentParser.format_help,
+        argparse.ArgumentParser.format_usage,
+    )
 
     def __init__(self, *args, **kwargs):
         init(self, *args, **kwargs)

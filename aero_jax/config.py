@@ -51,10 +51,12 @@ def _refuse_namespace_package(package=None) -> None:
     if package is None or getattr(package, "__file__", None) is not None:
         return
     where = ", ".join(str(p) for p in getattr(package, "__path__", [])) or "?"
-    raise ConfigError(f"aero_jax was imported as a namespace package from {where} (a directory named aero_jax "
-                      f"without __init__.py, found before the installed package; usually the clone's root, when "
-                      f"a command runs from the directory above the clone); run it from inside the clone or "
-                      f"from any other directory")
+    raise ConfigError(
+        f"aero_jax was imported as a namespace package from {where} (a directory named aero_jax "
+        f"without __init__.py, found before the installed package; usually the clone's root, when "
+        f"a command runs from the directory above the clone); run it from inside the clone or "
+        f"from any other directory"
+    )
 
 
 def config_dir():
@@ -99,8 +101,9 @@ def resolve_named_toml(name_or_path: str, directory, kind: str) -> Path:
     candidate = Path(str(directory)) / f"{name_or_path}.toml"
     if not candidate.is_file():
         names = sorted(q.name[:-5] for q in Path(str(directory)).iterdir() if q.name.endswith(".toml"))
-        raise ConfigError(f"unknown {kind} {name_or_path!r}; valid {kind}s: {', '.join(names)} "
-                          f"(or a path to a .toml file)")
+        raise ConfigError(
+            f"unknown {kind} {name_or_path!r}; valid {kind}s: {', '.join(names)} (or a path to a .toml file)"
+        )
     return candidate
 
 
@@ -143,8 +146,7 @@ class Range:
         return above and below
 
 
-def knob(default, lo=-math.inf, hi=math.inf, *, lo_closed=True, hi_closed=True, integer=False,
-         static=False, **kwargs):
+def knob(default, lo=-math.inf, hi=math.inf, *, lo_closed=True, hi_closed=True, integer=False, static=False, **kwargs):
     """A dataclass field (flax ``struct`` compatible) whose valid range is declared with it.
 
     ``static=True`` makes it a pytree aux field (a shape or loop length: changing it recompiles).

@@ -101,12 +101,24 @@ def observation_bounds(params: EnvParams) -> np.ndarray:
 
 FRAME_SIZE = 320
 """Height and width of a rendered frame [px] (a multiple of 16, as video encoders want)."""
-_BEAM, _TARGET, _LIMIT, _PLUS, _MINUS, _FRAME = ((40, 40, 48), (0, 150, 60), (170, 170, 170), (215, 40, 40),
-                                                 (40, 90, 215), (120, 120, 120))
+_BEAM, _TARGET, _LIMIT, _PLUS, _MINUS, _FRAME = (
+    (40, 40, 48),
+    (0, 150, 60),
+    (170, 170, 170),
+    (215, 40, 40),
+    (40, 90, 215),
+    (120, 120, 120),
+)
 
 
-def draw_frame(theta: float, target: float, voltage: float, max_voltage: float, pitch_limit: float = np.pi / 2,
-               size: int = FRAME_SIZE) -> np.ndarray:
+def draw_frame(
+    theta: float,
+    target: float,
+    voltage: float,
+    max_voltage: float,
+    pitch_limit: float = np.pi / 2,
+    size: int = FRAME_SIZE,
+) -> np.ndarray:
     """One frame ``[size, size, 3]`` uint8 of the Aero 2 seen from the side.
 
     ``theta`` (pitch [rad], positive nose up: counter-clockwise), ``target`` [rad] (the green
@@ -132,15 +144,16 @@ def draw_frame(theta: float, target: float, voltage: float, max_voltage: float, 
     u, v = along(theta)
     img[(np.abs(v) < 4) & (np.abs(u) < arm)] = _BEAM
     for end in (1, -1):  # the rotors
-        img[(u - end * arm) ** 2 + v ** 2 < (size * 0.035) ** 2] = _BEAM
+        img[(u - end * arm) ** 2 + v**2 < (size * 0.035) ** 2] = _BEAM
     img[(x - cx) ** 2 + (y - cy) ** 2 < 36] = _FRAME  # the pivot
     # The voltage bar: a frame of the full +-max_voltage range, the bar from the middle.
     top, bottom, half = int(size * 0.86), int(size * 0.92), size * 0.42
     fill = float(np.clip(voltage / max_voltage, -1, 1)) * half if max_voltage > 0 else 0.0
     bar = (y >= top) & (y < bottom) & (x >= cx + min(fill, 0.0)) & (x < cx + max(fill, 0.0))
     img[bar] = _PLUS if fill > 0 else _MINUS
-    edge = (((np.abs(y - top) < 1) | (np.abs(y - bottom) < 1)) & (np.abs(x - cx) <= half)) | \
-           (((np.abs(x - cx + half) < 1) | (np.abs(x - cx - half) < 1) | (np.abs(x - cx) < 1)) & (y >= top) & (y < bottom))
+    edge = (((np.abs(y - top) < 1) | (np.abs(y - bottom) < 1)) & (np.abs(x - cx) <= half)) | (
+        ((np.abs(x - cx + half) < 1) | (np.abs(x - cx - half) < 1) | (np.abs(x - cx) < 1)) & (y >= top) & (y < bottom)
+    )
     img[edge] = _FRAME
     return img
 
@@ -164,11 +177,18 @@ class Aero2PitchEnv(gymnasium.Env):
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 10}  # 10 fps: one frame per 0.1 s step
 
-    def __init__(self, preset: str = "baseline", params: EnvParams | None = None,
-                 render_mode: str | None = None, **overrides: Any):
+    def __init__(
+        self,
+        preset: str = "baseline",
+        params: EnvParams | None = None,
+        render_mode: str | None = None,
+        **overrides: Any,
+    ):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"{ENV_ID}: render_mode {render_mode!r}; valid choices: None, "
-                             f"{', '.join(repr(m) for m in self.metadata['render_modes'])}")
+            raise ValueError(
+                f"{ENV_ID}: render_mode {render_mode!r}; valid choices: None, "
+                f"{', '.join(repr(m) for m in self.metadata['render_modes'])}"
+            )
         self.render_mode = render_mode
         self._voltage = 0.0  # the last applied voltage [V], drawn by render()
         self._window = None  # "human": (figure, image) of matplotlib
@@ -240,15 +260,21 @@ class Aero2PitchEnv(gymnasium.Env):
         if self.state is None:
             raise RuntimeError(f"{ENV_ID}: call reset() before render()")
         f = self.params.formulation
-        return draw_frame(float(self.state.plant.theta), float(self.state.target), self._voltage,
-                          float(f.max_voltage), float(f.pitch_limit))
+        return draw_frame(
+            float(self.state.plant.theta),
+            float(self.state.target),
+            self._voltage,
+            float(f.max_voltage),
+            float(f.pitch_limit),
+        )
 
     def render(self):
         """``"rgb_array"``: the frame ``[320, 320, 3]`` uint8; ``"human"``: the frame shown in a
         matplotlib window (None); no render mode: None, with gymnasium's warning."""
         if self.render_mode is None:
-            gymnasium.logger.warn(f"{ENV_ID}: render() without a render_mode; make the env with "
-                                  f"render_mode='rgb_array' or 'human'")
+            gymnasium.logger.warn(
+                f"{ENV_ID}: render() without a render_mode; make the env with render_mode='rgb_array' or 'human'"
+            )
             return None
         img = self.frame()
         if self.render_mode == "rgb_array":
@@ -280,8 +306,9 @@ def _register() -> None:
     if ENV_ID not in gymnasium.registry:
         # max_episode_steps=None: the formulation truncates itself, and the env's spec says where
         # (Aero2PitchEnv.spec; module docstring).
-        gymnasium.register(id=ENV_ID, entry_point="aero_jax.gym:Aero2PitchEnv",
-                           max_episode_steps=None, disable_env_checker=False)
+        gymnasium.register(
+            id=ENV_ID, entry_point="aero_jax.gym:Aero2PitchEnv", max_episode_steps=None, disable_env_checker=False
+        )
 
 
 _register()

@@ -81,7 +81,6 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-
 from flax import struct
 
 from aero_jax.task import env as env_lib
@@ -113,8 +112,18 @@ except ImportError:  # the optional extra is not installed
         def contains(self, x: jax.Array) -> jax.Array:
             return jnp.logical_and(jnp.all(x >= self.low), jnp.all(x <= self.high))
 
-__all__ = ["Aero2Pitch", "Aero2PitchParams", "make", "observation_high", "rejax_eval_callback", "Box",
-           "HAVE_GYMNAX", "STEP_RETURNS_TRUNCATED", "ENV_NAME"]
+
+__all__ = [
+    "Aero2Pitch",
+    "Aero2PitchParams",
+    "make",
+    "observation_high",
+    "rejax_eval_callback",
+    "Box",
+    "HAVE_GYMNAX",
+    "STEP_RETURNS_TRUNCATED",
+    "ENV_NAME",
+]
 
 ENV_NAME = "Aero2Pitch-v0"
 
@@ -194,7 +203,8 @@ class Aero2Pitch(_Base):
         super().__init__()
         self.preset = preset
         self._default_params = Aero2PitchParams.of(
-            env_lib.make_params(preset, where=f"aero_jax.gymnax.{ENV_NAME}", **overrides))
+            env_lib.make_params(preset, where=f"aero_jax.gymnax.{ENV_NAME}", **overrides)
+        )
 
     # ---- gymnax's properties -------------------------------------------------------------
 
@@ -235,7 +245,8 @@ class Aero2Pitch(_Base):
         params = self.default_params if params is None else params
         noise = env_lib.draw_noise(key, params)
         obs, state, reward, terminated, truncated, info = env_lib.step_with_noise(
-            noise, state, _scalar_action(action), params)
+            noise, state, _scalar_action(action), params
+        )
         info = {**info, "terminated": terminated, "truncated": truncated}
         if STEP_RETURNS_TRUNCATED:
             return obs, state, reward, terminated, truncated, info
@@ -257,7 +268,8 @@ class Aero2Pitch(_Base):
         """
         noise = env_lib.draw_noise(key, params)
         obs, state, reward, terminated, truncated, info = env_lib.step_no_reset(
-            noise, state, _scalar_action(action), params)
+            noise, state, _scalar_action(action), params
+        )
         info = {**info, "terminated": terminated, "truncated": truncated}
         return obs, state, reward, (terminated if STEP_RETURNS_TRUNCATED else terminated | truncated), info
 

@@ -85,9 +85,16 @@ class SweepToml:
     """The tiny sweep files: ``text(**shape)`` is the TOML, ``write(dir, text=None, name, **shape)`` a file."""
 
     @staticmethod
-    def text(*, seeds: int = 2, total_timesteps: int = 4096, eval_freq: int = 2048,
-             chunk_iterations: int | None = 1, hidden: tuple[int, ...] | None = (8, 8), arms: str = "ab",
-             extra: str = "") -> str:
+    def text(
+        *,
+        seeds: int = 2,
+        total_timesteps: int = 4096,
+        eval_freq: int = 2048,
+        chunk_iterations: int | None = 1,
+        hidden: tuple[int, ...] | None = (8, 8),
+        arms: str = "ab",
+        extra: str = "",
+    ) -> str:
         """``[sweep]`` (``chunk_iterations=None``: left out), ``[ppo] hidden`` (``None``: no ``[ppo]``
         table, SB3's 64 x 64), the arms (``"ab"``: a baseline, b new_setting+action_penalty against a;
         ``"norm"``: baseline, baseline+norm; ``"penalty"``: baseline, new_setting+action_penalty; or
@@ -197,8 +204,18 @@ class HardwareTwin:
         from aero_jax.learner import ppo
 
         config = ppo.PPOConfig(n_steps=64, batch_size=16, n_epochs=2, eval_freq=eval_freq)
-        return TrainSetup(**{"out": out, "steps": steps, "spec": self.SPEC, "config": config,
-                             "safety": self.safety(), "seed": 1, "resume": resume, **fields})
+        return TrainSetup(
+            **{
+                "out": out,
+                "steps": steps,
+                "spec": self.SPEC,
+                "config": config,
+                "safety": self.safety(),
+                "seed": 1,
+                "resume": resume,
+                **fields,
+            }
+        )
 
     def excite(self, out, cfg=None, sim_config=None, plant=None, safety=None, model=None, info=None):
         """``run_excite`` of ``cfg`` (default ``ExciteConfig()``) on the twin ``sim_config``
@@ -245,7 +262,10 @@ def random_policy_sweep(tmp_path_factory) -> pathlib.Path:
     rng = np.random.default_rng(0)
     stacked = jax.tree.map(lambda s: rng.normal(0, 0.1, (1, 2, *s.shape)).astype(np.float32), shapes)
     out = tmp_path_factory.mktemp("sweep") / "sweep"
-    policy_files.save_policies(out, stacked, ["baseline"], {"baseline": {"preset": "baseline"}},
-                               n_seeds=2, hidden=(64, 64))
+    policy_files.save_policies(
+        out, stacked, ["baseline"], {"baseline": {"preset": "baseline"}}, n_seeds=2, hidden=(64, 64)
+    )
     return out
+
+
 # ---- end of hardware twin fixtures -----------------------------------------------------------

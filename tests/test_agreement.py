@@ -35,10 +35,18 @@ def paper_rows() -> dict[str, dict]:
     rows = {}
     for arm, p in TABLE2.items():
         sm, ss, rate = p["steps"]
-        rows[arm] = {"arm": arm, "reference": REFERENCE.get(arm, ""), "seeds": 10,
-                     "steps_to_4_mean": "" if sm is None else sm, "steps_to_4_std": "" if ss is None else ss,
-                     "success_rate": rate, "deviation_mean": p["deviation"][0], "deviation_std": p["deviation"][1],
-                     "voltage_mean": p["voltage"][0], "voltage_std": p["voltage"][1]}
+        rows[arm] = {
+            "arm": arm,
+            "reference": REFERENCE.get(arm, ""),
+            "seeds": 10,
+            "steps_to_4_mean": "" if sm is None else sm,
+            "steps_to_4_std": "" if ss is None else ss,
+            "success_rate": rate,
+            "deviation_mean": p["deviation"][0],
+            "deviation_std": p["deviation"][1],
+            "voltage_mean": p["voltage"][0],
+            "voltage_std": p["voltage"][1],
+        }
     return rows
 
 
@@ -46,7 +54,7 @@ def write(path, rows, columns=TABLE_COLUMNS + EXTRA_COLUMNS) -> Path:
     with open(path, "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=columns, extrasaction="ignore", lineterminator="\n")
         w.writeheader()
-        for r in (rows.values() if isinstance(rows, dict) else rows):
+        for r in rows.values() if isinstance(rows, dict) else rows:
             w.writerow(r)
     return path
 
@@ -79,7 +87,9 @@ def test_the_papers_own_means_agree_in_all_27_cells(tmp_path, capsys):
     assert all(cells(path)[arm, "steps"] == ("up", "up") for arm, ref in agreement.ROWS if ref == "baseline")
     assert agreement.main([str(path)]) == 0
     out = capsys.readouterr().out
-    assert "agree in 27 of 27 cells (steps to 4° 9 of 9, deviation 9 of 9, voltage 9 of 9), under the paper's rule" in out
+    assert (
+        "agree in 27 of 27 cells (steps to 4° 9 of 9, deviation 9 of 9, voltage 9 of 9), under the paper's rule" in out
+    )
     assert "The same table: 27 of 27 under the strict rule" in out and "no resampling" in out
     assert out.count("| yes |") == 27 and "| no |" not in out
     assert "| baseline+norm | steps to 4° | ↑ better | ↑ better | n/a (100% vs 0% reached 4°) | yes |" in out
@@ -100,7 +110,9 @@ def test_a_flipped_cell_is_counted_and_named(tmp_path, capsys):
     assert agreement.main([str(tmp_path), "--out", str(out_md)]) == 2  # tmp_path has no table.csv
     assert agreement.main([str(path), "--out", str(out_md)]) == 0
     out = capsys.readouterr().out
-    assert "agree in 25 of 27 cells (steps to 4° 9 of 9, deviation 8 of 9, voltage 8 of 9), under the paper's rule" in out
+    assert (
+        "agree in 25 of 27 cells (steps to 4° 9 of 9, deviation 8 of 9, voltage 8 of 9), under the paper's rule" in out
+    )
     assert "| new_setting-random_initial_pitch | deviation | ∼ neither | ↓ worse | +1.14 | no |" in out
     assert "| baseline+norm | voltage | ↓ worse | ∼ neither | +0.00 | no |" in out
     assert out_md.read_text() in out
@@ -248,15 +260,18 @@ def _bad(tmp_path, what):
     return write(tmp_path / "bad.csv", rows, columns)
 
 
-@pytest.mark.parametrize("what, needle", [
-    ("missing arm", "no row for arm new_setting+action_penalty"),
-    ("missing column", "no column voltage_std"),
-    ("text", "arm baseline+norm: column deviation_mean: 'abc' is not a number"),
-    ("nan", "arm new_setting: column voltage_std: 'nan' is not a finite number"),
-    ("empty", "arm baseline: column deviation_mean is empty"),
-    ("steps without success", "arm baseline: steps to 4 deg given with a success rate of 0"),
-    ("other reference", "arm new_setting-norm has reference baseline"),
-])
+@pytest.mark.parametrize(
+    "what, needle",
+    [
+        ("missing arm", "no row for arm new_setting+action_penalty"),
+        ("missing column", "no column voltage_std"),
+        ("text", "arm baseline+norm: column deviation_mean: 'abc' is not a number"),
+        ("nan", "arm new_setting: column voltage_std: 'nan' is not a finite number"),
+        ("empty", "arm baseline: column deviation_mean is empty"),
+        ("steps without success", "arm baseline: steps to 4 deg given with a success rate of 0"),
+        ("other reference", "arm new_setting-norm has reference baseline"),
+    ],
+)
 def test_bad_tables_are_one_line_naming_the_file(tmp_path, capsys, what, needle):
     path = _bad(tmp_path, what)
     good = write(tmp_path / "good.csv", paper_rows())
@@ -279,14 +294,20 @@ def _md_row(band, study):
     f = lambda r, k: f"{float(r[k + '_mean']):.2f} ± {float(r[k + '_std']):.2f}"
     k = lambda r: f"{round(float(r['success_rate']) * int(r['seeds']))} of {r['seeds']}"
     steps = f"{float(nn['steps_to_4_mean']):,.0f} ± {float(nn['steps_to_4_std']):,.0f}"
-    return (f"| {band} | `{study / 'table.csv'}` | {{n}} | {{strict}} | {k(b)} | {f(b, 'deviation')} | "
-            f"{steps} ({k(nn)}) | {f(ap, 'voltage')} |")
+    return (
+        f"| {band} | `{study / 'table.csv'}` | {{n}} | {{strict}} | {k(b)} | {f(b, 'deviation')} | "
+        f"{steps} ({k(nn)}) | {f(ap, 'voltage')} |"
+    )
 
 
 def test_the_dead_band_series(tmp_path, capsys):
     out_dir = tmp_path / "series"
-    assert agreement.main(["--series", f"1.0={DEAD_BAND_1V}", f"0={NOMINAL}", "--out-dir", str(out_dir),
-                           "--resamples", "0"]) == 0
+    assert (
+        agreement.main(
+            ["--series", f"1.0={DEAD_BAND_1V}", f"0={NOMINAL}", "--out-dir", str(out_dir), "--resamples", "0"]
+        )
+        == 0
+    )
     png, md = out_dir / "dead_zone_series.png", out_dir / "dead_zone_series.md"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
     lines = md.read_text().splitlines()
@@ -312,8 +333,9 @@ def test_resampled_counts_by_hand(tmp_path):
         k = round(10 * rate)
         ok = rng.normal(sm, max(ss, 1.0), k) if sm is not None else np.zeros(0)
         steps = np.concatenate([np.maximum(ok, 0), -np.ones(10 - k)])
-        per_seed[arm] = agreement.ArmStats(arm, arm, None, 10, steps, rng.normal(*p["deviation"], 10),
-                                           rng.normal(*p["voltage"], 10))
+        per_seed[arm] = agreement.ArmStats(
+            arm, arm, None, 10, steps, rng.normal(*p["deviation"], 10), rng.normal(*p["voltage"], 10)
+        )
     counts = agreement.resample_counts(per_seed, resamples=6, seed=3)
     draw = np.random.default_rng(3)
     idx = {a: draw.integers(0, 10, size=(6, 10)) for a in agreement.ARMS}
@@ -323,21 +345,32 @@ def test_resampled_counts_by_hand(tmp_path):
             s, i = per_seed[a], idx[a][b]
             st, dv, vo = s.steps[i], s.deviation[i], s.voltage[i]
             ok = st[st >= 0]
-            rows[a] = {"arm": a, "reference": REFERENCE.get(a, ""), "seeds": 10, "success_rate": ok.size / 10,
-                       "steps_to_4_mean": ok.mean() if ok.size else "", "steps_to_4_std": ok.std() if ok.size else "",
-                       "deviation_mean": dv.mean(), "deviation_std": dv.std(), "voltage_mean": vo.mean(),
-                       "voltage_std": vo.std()}
+            rows[a] = {
+                "arm": a,
+                "reference": REFERENCE.get(a, ""),
+                "seeds": 10,
+                "success_rate": ok.size / 10,
+                "steps_to_4_mean": ok.mean() if ok.size else "",
+                "steps_to_4_std": ok.std() if ok.size else "",
+                "deviation_mean": dv.mean(),
+                "deviation_std": dv.std(),
+                "voltage_mean": vo.mean(),
+                "voltage_std": vo.std(),
+            }
         assert agreement.agreement(write(tmp_path / f"r{b}.csv", rows)).count == counts[b], b
     assert len(set(counts.tolist())) > 1  # the seeds move the count
 
 
-@pytest.mark.parametrize("args, needle", [
-    (["--series", "1.0"], "expected DEAD_BAND=DIR"),
-    (["--series", "x=a"], "expected DEAD_BAND=DIR"),
-    (["--series", f"1={NOMINAL}", f"1.0={DEAD_BAND_1V}"], "a dead band given twice"),
-    (["--series", f"0={NOMINAL}"], "--series needs --out-dir"),
-    (["--series", "0=/nonexistent/study"], "/nonexistent/study: cannot read"),
-])
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["--series", "1.0"], "expected DEAD_BAND=DIR"),
+        (["--series", "x=a"], "expected DEAD_BAND=DIR"),
+        (["--series", f"1={NOMINAL}", f"1.0={DEAD_BAND_1V}"], "a dead band given twice"),
+        (["--series", f"0={NOMINAL}"], "--series needs --out-dir"),
+        (["--series", "0=/nonexistent/study"], "/nonexistent/study: cannot read"),
+    ],
+)
 def test_series_bad_input(tmp_path, capsys, args, needle):
     if "--out-dir" not in args and needle != "--series needs --out-dir":
         args = args + ["--out-dir", str(tmp_path)]

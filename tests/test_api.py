@@ -80,8 +80,9 @@ def test_save_and_load_are_what_load_policy_and_export_read(example, tmp_path):
     for seed in (0, 1):
         for best, tree in ((False, trained.params), (True, trained.best_params)):
             loaded = aero_jax.load(mine, seed=seed, best=best)
-            np.testing.assert_array_equal(loaded.params["actor"]["Dense_0"]["kernel"],
-                                          tree["actor"]["Dense_0"]["kernel"][seed])
+            np.testing.assert_array_equal(
+                loaded.params["actor"]["Dense_0"]["kernel"], tree["actor"]["Dense_0"]["kernel"][seed]
+            )
     via = load_policy(mine, "new_setting+action_penalty", 1)
     np.testing.assert_array_equal(via.params["log_std"], trained.params["log_std"][1])
     assert export_cli.main([str(mine), "--seed", "1", "--format", "npz", "--out", str(tmp_path / "p")]) == 0
@@ -93,13 +94,16 @@ def test_save_and_load_are_what_load_policy_and_export_read(example, tmp_path):
         aero_jax.save(trained, tmp_path / "other")
 
 
-@pytest.mark.parametrize("kwargs, needle", [
-    ({"preset": "nope"}, "valid presets"),
-    ({"no_such_field": 1}, "unknown field 'no_such_field'"),
-    ({"seeds": 0}, "seeds = 0"),
-    ({"total_timesteps": 5}, "total_timesteps is an argument (steps=)"),
-    ({"learning_rate": -1.0}, "learning_rate"),
-])
+@pytest.mark.parametrize(
+    "kwargs, needle",
+    [
+        ({"preset": "nope"}, "valid presets"),
+        ({"no_such_field": 1}, "unknown field 'no_such_field'"),
+        ({"seeds": 0}, "seeds = 0"),
+        ({"total_timesteps": 5}, "total_timesteps is an argument (steps=)"),
+        ({"learning_rate": -1.0}, "learning_rate"),
+    ],
+)
 def test_bad_arguments_are_refused_before_anything_compiles(kwargs, needle):
     import aero_jax
     from aero_jax.config import ConfigError
@@ -112,6 +116,8 @@ def test_import_aero_jax_loads_no_api_until_used():
     import subprocess
     import sys
 
-    code = "import sys, aero_jax; assert 'aero_jax.api' not in sys.modules and 'jax' not in sys.modules; " \
-           "aero_jax.train; assert 'aero_jax.api' in sys.modules"
+    code = (
+        "import sys, aero_jax; assert 'aero_jax.api' not in sys.modules and 'jax' not in sys.modules; "
+        "aero_jax.train; assert 'aero_jax.api' in sys.modules"
+    )
     assert subprocess.run([sys.executable, "-c", code], capture_output=True).returncode == 0

@@ -10,12 +10,22 @@ from aero_jax.store.scalar_log import Row, ScalarLog
 from aero_jax.sweep import cli
 
 
-@pytest.mark.parametrize("name, want", [
-    ("baseline+norm|dead_zone=1V", "baseline+norm|dead_zone=1V"),  # the project's names: unchanged
-    ("new_setting+action_penalty|no_stop,cap1", "new_setting+action_penalty|no_stop,cap1"),
-    ("x/y", "x%2Fy"), ("x_y", "x_y"), ("a\\b", "a%5Cb"), ("50%", "50%25"),
-    ("..", "%2E."), (".", "%2E"), (".hidden", "%2Ehidden"), ("a b", "a b"), ("tab\there", "tab%09here"),
-])
+@pytest.mark.parametrize(
+    "name, want",
+    [
+        ("baseline+norm|dead_zone=1V", "baseline+norm|dead_zone=1V"),  # the project's names: unchanged
+        ("new_setting+action_penalty|no_stop,cap1", "new_setting+action_penalty|no_stop,cap1"),
+        ("x/y", "x%2Fy"),
+        ("x_y", "x_y"),
+        ("a\\b", "a%5Cb"),
+        ("50%", "50%25"),
+        ("..", "%2E."),
+        (".", "%2E"),
+        (".hidden", "%2Ehidden"),
+        ("a b", "a b"),
+        ("tab\there", "tab%09here"),
+    ],
+)
 def test_file_name_by_hand(name, want):
     assert file_names.file_name(name) == want
 
@@ -48,12 +58,15 @@ def test_the_scalar_log_keeps_two_arms_that_once_shared_a_directory(tmp_path, mo
     assert sorted(p.name for p in tmp_path.iterdir()) == ["progress.csv", "tb"]
 
 
-@pytest.mark.parametrize("names, needle", [
-    (["a\nb"], "control character"),
-    (["x" * 300], "more than 200"),
-    (["Arm", "arm"], "differ only in case"),
-    ([""], "must not be empty"),
-])
+@pytest.mark.parametrize(
+    "names, needle",
+    [
+        (["a\nb"], "control character"),
+        (["x" * 300], "more than 200"),
+        (["Arm", "arm"], "differ only in case"),
+        ([""], "must not be empty"),
+    ],
+)
 def test_check_names_refuses(names, needle):
     with pytest.raises(ValueError, match=needle):
         file_names.check_names(names)

@@ -14,9 +14,16 @@ from aero_jax.tools import bench, bench_parts, bench_render
 
 
 def row(runs, s_per_iteration, precision="f32", compile_s=10.0):
-    return {"runs": runs, "precision": precision, "devices": 5, "device_kind": "cpu",
-            "steps_per_s": runs * 2048 / s_per_iteration, "s_per_iteration": s_per_iteration,
-            "compile_s": compile_s, "peak_rss_gib": 1.0}
+    return {
+        "runs": runs,
+        "precision": precision,
+        "devices": 5,
+        "device_kind": "cpu",
+        "steps_per_s": runs * 2048 / s_per_iteration,
+        "s_per_iteration": s_per_iteration,
+        "compile_s": compile_s,
+        "peak_rss_gib": 1.0,
+    }
 
 
 def test_projection_by_hand():
@@ -29,10 +36,19 @@ def test_projection_by_hand():
 
 
 def test_measured_study_reads_the_manifest(tmp_path):
-    manifest = {"sweep": "ablations", "arms": {"a": {}, "b": {}}, "seeds": 10, "wall_s": 600.0,
-                "compile_and_first_chunk_s": 20.0, "chunk_wall_s": [20.0, 7.0, 8.0, 7.5, 9.0],
-                "chunk_iterations": 10, "layout": {"runs_at_once": 20, "devices": 2},
-                "overrides_for_every_arm": {"precision": "bf16"}, "ppo": {"precision": "f32"}, "iterations": 489}
+    manifest = {
+        "sweep": "ablations",
+        "arms": {"a": {}, "b": {}},
+        "seeds": 10,
+        "wall_s": 600.0,
+        "compile_and_first_chunk_s": 20.0,
+        "chunk_wall_s": [20.0, 7.0, 8.0, 7.5, 9.0],
+        "chunk_iterations": 10,
+        "layout": {"runs_at_once": 20, "devices": 2},
+        "overrides_for_every_arm": {"precision": "bf16"},
+        "ppo": {"precision": "f32"},
+        "iterations": 489,
+    }
     (tmp_path / "manifest.json").write_text(json.dumps(manifest))
     m = bench.measured_study(tmp_path)
     assert m["runs"] == 20 and m["precision"] == "bf16" and m["runs_at_once"] == 20
@@ -42,8 +58,9 @@ def test_measured_study_reads_the_manifest(tmp_path):
     assert f"projects {(12 + 489 * 0.75) / 60:.1f} min (1 x 489 x 0.750 s" in text
 
 
-@pytest.mark.parametrize("content, needle", [(None, "cannot read"), ("{", "cannot read"),
-                                             ('{"wall_s": 1}', "no chunk_wall_s")])
+@pytest.mark.parametrize(
+    "content, needle", [(None, "cannot read"), ("{", "cannot read"), ('{"wall_s": 1}', "no chunk_wall_s")]
+)
 def test_measured_study_refuses_what_it_cannot_use(tmp_path, content, needle):
     if content is not None:
         (tmp_path / "manifest.json").write_text(content)
@@ -54,8 +71,10 @@ def test_measured_study_refuses_what_it_cannot_use(tmp_path, content, needle):
 
 def test_report_puts_the_peers_side_by_side(tmp_path):
     rows = [row(1, 0.08), row(50, 0.75), row(150, 2.4), row(1, 0.09, "bf16"), row(50, 0.8, "bf16")]
-    rejax = {1: {"runs": 1, "s_per_iteration": 0.2, "steps_per_s": 2048 / 0.2, "compile_s": 5.0},
-             50: {"runs": 50, "s_per_iteration": 1.5, "steps_per_s": 50 * 2048 / 1.5, "compile_s": 5.0}}
+    rejax = {
+        1: {"runs": 1, "s_per_iteration": 0.2, "steps_per_s": 2048 / 0.2, "compile_s": 5.0},
+        50: {"runs": 50, "s_per_iteration": 1.5, "steps_per_s": 50 * 2048 / 1.5, "compile_s": 5.0},
+    }
     text = bench_render.write_report(rows, {}, 1000.0, tmp_path, rejax=rejax)
     assert "| 50 | 0.750 | 1.500 | **2.00x** |" in text  # rejax 1.5 s against 0.75 s
     assert "| 1 | 0.080 | 0.200 | **2.50x** | 26x |" in text  # 2048 / 0.08 / 1000 = 25.6
@@ -63,16 +82,24 @@ def test_report_puts_the_peers_side_by_side(tmp_path):
     group = bench.parallel.default_runs_at_once(150)
     if group in (50, 150):  # the default grouping's projection is marked (150 at once on 2 cores)
         s_iter = {50: 0.75, 150: 2.4}[group]
-        assert (f"| f32 | {group} x {150 // group} (the sweep's default here) | "
-                f"**{(10 + 150 // group * 489 * s_iter) / 60:.1f}** |") in text
+        assert (
+            f"| f32 | {group} x {150 // group} (the sweep's default here) | "
+            f"**{(10 + 150 // group * 489 * s_iter) / 60:.1f}** |"
+        ) in text
     saved = json.loads((tmp_path / "bench.json").read_text())
     assert saved["rejax"]["50"]["s_per_iteration"] == 1.5 and saved["sb3_steps_per_s"] == 1000.0
     assert (tmp_path / "scaling.png").read_bytes()[:4] == b"\x89PNG"
 
 
-@pytest.mark.parametrize("argv, needle", [(["--runs", "0"], "positive"), (["--runs", "a"], "run count"),
-                                          (["--precision", "fp8"], "f32, bf16"),
-                                          (["--levers", "two_per_core,fastest"], "lever ids from xla_default")])
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["--runs", "0"], "positive"),
+        (["--runs", "a"], "run count"),
+        (["--precision", "fp8"], "f32, bf16"),
+        (["--levers", "two_per_core,fastest"], "lever ids from xla_default"),
+    ],
+)
 def test_bad_lists_are_refused(argv, needle, capsys):
     with pytest.raises(SystemExit) as code:
         bench.main(argv)
@@ -102,23 +129,47 @@ def test_the_rejax_worker_trains_five_iterations():
 
 def test_dot_floor_by_hand():
     # 150 runs x 489 iterations x 320 minibatches x 6 dots x 2 * 64^3 flop = 7.39e13 flop
-    flop = 150 * 489 * 320 * 6 * 2 * 64 ** 3
+    flop = 150 * 489 * 320 * 6 * 2 * 64**3
     assert flop == pytest.approx(7.385e13, rel=1e-3)
     assert bench_parts.dot_floor_minutes(50.0, 2) == pytest.approx(flop / 100e9 / 60)
 
 
 def test_report_numbers(tmp_path):
-    rows = [{"runs": 1, "devices": 4, "device_kind": "cpu", "steps_per_s": 20_000.0, "s_per_iteration": 0.1,
-             "compile_s": 9.0, "peak_rss_gib": 0.8},
-            {"runs": 150, "devices": 4, "steps_per_s": 120_000.0, "s_per_iteration": 2.0, "compile_s": 12.0,
-             "peak_rss_gib": 1.1}]
+    rows = [
+        {
+            "runs": 1,
+            "devices": 4,
+            "device_kind": "cpu",
+            "steps_per_s": 20_000.0,
+            "s_per_iteration": 0.1,
+            "compile_s": 9.0,
+            "peak_rss_gib": 0.8,
+        },
+        {
+            "runs": 150,
+            "devices": 4,
+            "steps_per_s": 120_000.0,
+            "s_per_iteration": 2.0,
+            "compile_s": 12.0,
+            "peak_rss_gib": 1.1,
+        },
+    ]
     levers = {"a": {"s_per_iteration": 4.0}, "b": {"s_per_iteration": 2.0}}
-    parts = {"f32": {"runs": 150, "rollout_s": 0.25, "update_s": 1.70, "evaluation_s_per_iteration": 0.05},
-             "bf16": {"runs": 150, "rollout_s": 0.25, "update_s": 1.20, "evaluation_s_per_iteration": 0.05}}
-    kernels = {"runs": 75, "permutation_jax_ms": 35.0, "permutation_aero_jax_ms": 7.0,
-               "hidden_layer_grad_autodiff_us": 1200.0, "hidden_layer_grad_custom_vjp_us": 1000.0,
-               "hidden_layer_grad_bf16_us": 800.0, "gflops forward x W": 50.0,
-               "gflops weight gradient x^T g": 40.0, "gflops forward x W, bf16 operands": 90.0}
+    parts = {
+        "f32": {"runs": 150, "rollout_s": 0.25, "update_s": 1.70, "evaluation_s_per_iteration": 0.05},
+        "bf16": {"runs": 150, "rollout_s": 0.25, "update_s": 1.20, "evaluation_s_per_iteration": 0.05},
+    }
+    kernels = {
+        "runs": 75,
+        "permutation_jax_ms": 35.0,
+        "permutation_aero_jax_ms": 7.0,
+        "hidden_layer_grad_autodiff_us": 1200.0,
+        "hidden_layer_grad_custom_vjp_us": 1000.0,
+        "hidden_layer_grad_bf16_us": 800.0,
+        "gflops forward x W": 50.0,
+        "gflops weight gradient x^T g": 40.0,
+        "gflops forward x W, bf16 operands": 90.0,
+    }
     text = bench_render.write_report(rows, levers, 600.0, tmp_path, parts, kernels)
     assert "XLA devices: cpu." in text
     assert "| f32 | 150 x 1" in text  # (12 + 489 * 2) / 60:
@@ -142,8 +193,13 @@ def test_kernel_times_tiny():
     assert k["runs"] == 2
     assert all(v > 0 for v in k.values())
     assert not any("actor_critic" in name for name in k)
-    assert {"gflops forward x W", "gflops input gradient g W^T", "gflops weight gradient x^T g",
-            "gflops forward x W, bf16 operands", "hidden_layer_grad_bf16_us"} <= set(k)
+    assert {
+        "gflops forward x W",
+        "gflops input gradient g W^T",
+        "gflops weight gradient x^T g",
+        "gflops forward x W, bf16 operands",
+        "hidden_layer_grad_bf16_us",
+    } <= set(k)
 
 
 def test_grouping_table_by_hand(tmp_path):
@@ -157,16 +213,35 @@ def test_grouping_table_by_hand(tmp_path):
 def test_main_runs_every_section_with_fake_workers(tmp_path, monkeypatch, capsys):
     calls = []
 
-    def fake_worker(n_runs, devices, single_threaded_eigen, xla_flags="", kind="--worker", per_device=True,
-                    minibatch_unroll=None, precision="f32"):
+    def fake_worker(
+        n_runs,
+        devices,
+        single_threaded_eigen,
+        xla_flags="",
+        kind="--worker",
+        per_device=True,
+        minibatch_unroll=None,
+        precision="f32",
+    ):
         calls.append((kind, n_runs, precision))
         if kind == "--parts-worker":
-            return {"runs": n_runs, "precision": precision, "rollout_s": 0.2, "update_s": 1.8,
-                    "evaluation_s_per_iteration": 0.01}
+            return {
+                "runs": n_runs,
+                "precision": precision,
+                "rollout_s": 0.2,
+                "update_s": 1.8,
+                "evaluation_s_per_iteration": 0.01,
+            }
         if kind == "--kernels-worker":
-            return {"runs": n_runs, "permutation_jax_ms": 30.0, "permutation_aero_jax_ms": 6.0,
-                    "hidden_layer_grad_autodiff_us": 600.0, "hidden_layer_grad_custom_vjp_us": 400.0,
-                    "hidden_layer_grad_bf16_us": 350.0, "gflops forward x W": 55.0}
+            return {
+                "runs": n_runs,
+                "permutation_jax_ms": 30.0,
+                "permutation_aero_jax_ms": 6.0,
+                "hidden_layer_grad_autodiff_us": 600.0,
+                "hidden_layer_grad_custom_vjp_us": 400.0,
+                "hidden_layer_grad_bf16_us": 350.0,
+                "gflops forward x W": 55.0,
+            }
         return row(n_runs, 0.015 * n_runs * (1.1 if precision == "bf16" else 1.0), precision)
 
     def fake_rounds(jobs, rounds, log=None):
@@ -187,14 +262,39 @@ def test_main_runs_every_section_with_fake_workers(tmp_path, monkeypatch, capsys
     monkeypatch.setattr(bench, "run_rounds", fake_rounds)
     monkeypatch.setattr(bench, "_installed", lambda module: True)
     out = tmp_path / "bench"
-    assert bench.main(["--runs", "1,50,150", "--precision", "f32,bf16", "--vs-rejax", "--vs-sb3", "--vs-sbx",
-                       "--levers", "--grouping", "1", "--out", str(out)]) == 0
+    assert (
+        bench.main(
+            [
+                "--runs",
+                "1,50,150",
+                "--precision",
+                "f32,bf16",
+                "--vs-rejax",
+                "--vs-sb3",
+                "--vs-sbx",
+                "--levers",
+                "--grouping",
+                "1",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     text = (out / "bench.md").read_text()
-    for needle in ["| 150 | bf16 |", "aero_jax / rejax", "| 150 | 2.250 [2.025, 2.475] | 4.500 [4.050, 4.950] | "
-                   "**2.00x** [2.00, 2.00] |", "Grouping the study's 150 runs", "bf16 hidden-layer matmuls",
-                   "| f32 share | bf16 share |", "| 400 us | 350 us | 1.14x |", "3 interleaved rounds",
-                   "Load (1 / 5 / 15-minute load averages", "| SBX (JAX) | 2 | 2,000 [2,000, 2,000] |",
-                   "The layout chosen by measurement"]:
+    for needle in [
+        "| 150 | bf16 |",
+        "aero_jax / rejax",
+        "| 150 | 2.250 [2.025, 2.475] | 4.500 [4.050, 4.950] | **2.00x** [2.00, 2.00] |",
+        "Grouping the study's 150 runs",
+        "bf16 hidden-layer matmuls",
+        "| f32 share | bf16 share |",
+        "| 400 us | 350 us | 1.14x |",
+        "3 interleaved rounds",
+        "Load (1 / 5 / 15-minute load averages",
+        "| SBX (JAX) | 2 | 2,000 [2,000, 2,000] |",
+        "The layout chosen by measurement",
+    ]:
         assert needle in text, needle
     # 150 x 489 x 2,048 steps at 1,000 env-steps/s: 41.7 h with one process, 20.9 h with two
     assert "| SBX (JAX) | 1 | 1,000 [1,000, 1,000] | 41.7 [41.7, 41.7] |" in text
@@ -237,8 +337,11 @@ def test_lever_table_says_which_rows_cannot_be_told_apart(tmp_path):
     def measured(rounds):
         return {**row(150, sorted(rounds)[1]), "rounds": rounds, "interval": [min(rounds), max(rounds)]}
 
-    levers = {"three_per_core": measured([3.0, 3.3, 2.9]), "two_per_core_partitioner": measured([2.1, 2.4, 2.0]),
-              "four_per_core": measured([3.1, 3.2, 2.8])}
+    levers = {
+        "three_per_core": measured([3.0, 3.3, 2.9]),
+        "two_per_core_partitioner": measured([2.1, 2.4, 2.0]),
+        "four_per_core": measured([3.1, 3.2, 2.8]),
+    }
     text = bench_render.write_report([row(150, 3.0)], levers, None, tmp_path)
     # 3.0 / 2.1, 3.3 / 2.4, 2.9 / 2.0: 1.43, 1.375, 1.45 -> median 1.43 [1.375, 1.45]
     assert "| 2.100 [2.000, 2.400] | 1.43x [1.38, 1.45] |" in text
@@ -290,13 +393,25 @@ def test_memory_per_run_is_the_least_squares_line_of_the_f32_rows():
 
 def test_plan_jobs_puts_each_run_count_beside_rejax_and_reuses_the_default_lever(monkeypatch):
     monkeypatch.setattr(bench, "_installed", lambda module: True)
-    args = bench.parse_args(["--runs", "10,150", "--vs-rejax", "--vs-sbx", "--iterations", "2",
-                             "--levers", "three_per_core,two_per_core_partitioner"])
+    args = bench.parse_args(
+        [
+            "--runs",
+            "10,150",
+            "--vs-rejax",
+            "--vs-sbx",
+            "--iterations",
+            "2",
+            "--levers",
+            "three_per_core,two_per_core_partitioner",
+        ]
+    )
     jobs, levers = bench.plan_jobs(args)
     reused = bench.parallel.default_host_devices(150) == 3 * bench.CORES  # the default is the three-per-core lever
-    assert [j.name for j in jobs] == (["aero_jax 10 f32", "rejax 10", "aero_jax 150 f32", "rejax 150"]
-                                      + ([] if reused else ["lever three_per_core"])
-                                      + ["lever two_per_core_partitioner", "sbx", "sbx x2"])
+    assert [j.name for j in jobs] == (
+        ["aero_jax 10 f32", "rejax 10", "aero_jax 150 f32", "rejax 150"]
+        + ([] if reused else ["lever three_per_core"])
+        + ["lever two_per_core_partitioner", "sbx", "sbx x2"]
+    )
     if reused:
         assert levers["three_per_core"] == "aero_jax 150 f32"
     part = next(j for j in jobs if j.name == "lever two_per_core_partitioner")

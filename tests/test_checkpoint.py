@@ -16,7 +16,7 @@ from aero_jax.learner import policy_files
 from aero_jax.learner.policy_files import load_policy, read_policies_index, save_policies
 from aero_jax.store import checkpointer as checkpoint
 from aero_jax.store import files
-from aero_jax.store.checkpointer import CheckpointError, CheckpointWarning, Checkpointer
+from aero_jax.store.checkpointer import Checkpointer, CheckpointError, CheckpointWarning
 from aero_jax.store.files import atomic_savez, atomic_write_json, atomic_write_text
 
 REPO = Path(__file__).resolve().parent.parent
@@ -24,13 +24,18 @@ REPO = Path(__file__).resolve().parent.parent
 
 def _tree(k: int) -> dict:
     """A small pytree whose every array depends on ``k`` (so steps differ everywhere)."""
-    return {"big": np.arange(20_000, dtype=np.float64) * (k + 1),
-            "nest": {"w": np.full((3, 4), k, np.float32), "i": np.array([k, -k], np.int32)}}
+    return {
+        "big": np.arange(20_000, dtype=np.float64) * (k + 1),
+        "nest": {"w": np.full((3, 4), k, np.float32), "i": np.array([k, -k], np.int32)},
+    }
 
 
 def _same(a, b) -> bool:
-    return all(np.array_equal(a[k], b[k]) for k in ("big",)) and \
-        np.array_equal(a["nest"]["w"], b["nest"]["w"]) and np.array_equal(a["nest"]["i"], b["nest"]["i"])
+    return (
+        all(np.array_equal(a[k], b[k]) for k in ("big",))
+        and np.array_equal(a["nest"]["w"], b["nest"]["w"])
+        and np.array_equal(a["nest"]["i"], b["nest"]["i"])
+    )
 
 
 @pytest.fixture
@@ -49,8 +54,10 @@ def _largest_file(step_dir: Path) -> Path:
 
 def _no_orbax(monkeypatch):
     """Make any orbax access fail the test: verification must come first."""
+
     def boom():
         raise AssertionError("orbax was asked to read a checkpoint that fails its checksums")
+
     monkeypatch.setattr(checkpoint, "orbax_checkpointer", boom)
 
 
@@ -77,7 +84,7 @@ def test_flipped_data_is_refused_before_orbax_reads(ck, monkeypatch, n_bytes):
     if n_bytes == 0:
         data[len(data) // 2] ^= 0x01
     else:
-        data[100:100 + n_bytes] = bytes(b ^ 0xFF for b in data[100:100 + n_bytes])
+        data[100 : 100 + n_bytes] = bytes(b ^ 0xFF for b in data[100 : 100 + n_bytes])
     victim.write_bytes(bytes(data))
     _no_orbax(monkeypatch)
     with pytest.raises(CheckpointError, match="sha256 differs") as err:
@@ -156,14 +163,17 @@ def test_recomputed_pointer_hash_still_disagrees_with_the_step(ck, monkeypatch):
         ck.restore(_tree(0))
 
 
-@pytest.mark.parametrize("content, match", [
-    (b"", "empty"),
-    (b"\xff\xfe{\"path\": 1}", "not UTF-8"),
-    (b"{\"path\": ", "not valid JSON"),
-    (b"[1, 2]", "JSON list, not an object"),
-    (b"{\"step\": 2}", "has no 'path'"),
-    (b"{\"step\": 2, \"path\": \"../../etc\"}", "not step_NNNNNN"),
-])
+@pytest.mark.parametrize(
+    "content, match",
+    [
+        (b"", "empty"),
+        (b'\xff\xfe{"path": 1}', "not UTF-8"),
+        (b'{"path": ', "not valid JSON"),
+        (b"[1, 2]", "JSON list, not an object"),
+        (b'{"step": 2}', "has no 'path'"),
+        (b'{"step": 2, "path": "../../etc"}', "not step_NNNNNN"),
+    ],
+)
 def test_malformed_latest_json(ck, content, match):
     (ck.directory / "latest.json").write_bytes(content)
     with pytest.raises(CheckpointError, match=match):
@@ -205,6 +215,7 @@ def test_orbax_event_loop_error_carries_its_cause(ck, monkeypatch):
     class Broken:
         def restore(self, *args):
             raise RuntimeError("Event loop is closed")
+
     monkeypatch.setattr(checkpoint, "orbax_checkpointer", Broken)
     with pytest.raises(CheckpointError, match="RuntimeError: Event loop is closed"):
         ck.restore(_tree(0))
@@ -246,10 +257,11 @@ def test_a_non_writer_leaves_the_policies_to_process_0(tmp_path):
 
 @pytest.fixture
 def policies(tmp_path):
-    params = {"actor": {"Dense_0": {"kernel": np.arange(2 * 3 * 5, dtype=np.float32).reshape(2, 3, 5)}},
-              "log_std": np.arange(2 * 3, dtype=np.float32).reshape(2, 3)}
-    specs = {"baseline": {"preset": "baseline", "overrides": {}},
-             "other": {"preset": "baseline", "overrides": {}}}
+    params = {
+        "actor": {"Dense_0": {"kernel": np.arange(2 * 3 * 5, dtype=np.float32).reshape(2, 3, 5)}},
+        "log_std": np.arange(2 * 3, dtype=np.float32).reshape(2, 3),
+    }
+    specs = {"baseline": {"preset": "baseline", "overrides": {}}, "other": {"preset": "baseline", "overrides": {}}}
     save_policies(tmp_path, params, ["baseline", "other"], specs, 3, (64, 64))
     return tmp_path
 
@@ -272,12 +284,15 @@ def test_policies_flipped_byte_is_refused(policies, monkeypatch):
         load_policy(policies, "baseline", 0)
 
 
-@pytest.mark.parametrize("content, match", [
-    (b"{ not json", "policies.json: not valid JSON"),
-    (b"", "policies.json: empty"),
-    (b"\x80\x81", "policies.json: not UTF-8"),
-    (b"[]", "policies.json: holds a JSON list"),
-])
+@pytest.mark.parametrize(
+    "content, match",
+    [
+        (b"{ not json", "policies.json: not valid JSON"),
+        (b"", "policies.json: empty"),
+        (b"\x80\x81", "policies.json: not UTF-8"),
+        (b"[]", "policies.json: holds a JSON list"),
+    ],
+)
 def test_corrupt_policies_json(policies, content, match):
     (policies / "policies.json").write_bytes(content)
     with pytest.raises(CheckpointError, match=match):
@@ -326,8 +341,13 @@ def test_checkpoint_pointer_and_manifest_modes_match_open(ck):
 def test_remove_stale_temps(tmp_path):
     stale = [tmp_path / ".table.csv.ab_cd12z.tmp", tmp_path / "checkpoint" / ".latest.json.x1y2z3w4.tmp"]
     dirs = [tmp_path / "policies.tmp", tmp_path / "checkpoint" / "step_000003.orbax-checkpoint-tmp-17"]
-    keep = [tmp_path / "table.csv", tmp_path / ".hidden", tmp_path / "notes.tmp",
-            tmp_path / ".table.csv.short.tmp", tmp_path / "checkpoint" / "latest.json"]
+    keep = [
+        tmp_path / "table.csv",
+        tmp_path / ".hidden",
+        tmp_path / "notes.tmp",
+        tmp_path / ".table.csv.short.tmp",
+        tmp_path / "checkpoint" / "latest.json",
+    ]
     for p in stale + keep:
         p.parent.mkdir(parents=True, exist_ok=True)
         p.write_text("")
@@ -337,28 +357,40 @@ def test_remove_stale_temps(tmp_path):
     removed = files.remove_stale_temps(tmp_path, temp_dirs=(policy_files.STAGING_DIR,))
     assert removed == sorted(stale + dirs)
     assert all(p.exists() for p in keep) and not any(p.exists() for p in stale + dirs)
-    assert files.remove_stale_temps(tmp_path, temp_dirs=(policy_files.STAGING_DIR,)) == [] and files.remove_stale_temps(tmp_path / "nope", temp_dirs=(policy_files.STAGING_DIR,)) == []
+    assert (
+        files.remove_stale_temps(tmp_path, temp_dirs=(policy_files.STAGING_DIR,)) == []
+        and files.remove_stale_temps(tmp_path / "nope", temp_dirs=(policy_files.STAGING_DIR,)) == []
+    )
 
 
 def test_sigkill_during_an_atomic_write_leaves_a_temp_that_is_removed(tmp_path):
     """Kill a real writer between the write and the rename; the temp is found and removed."""
-    code = ("import os, signal, sys\n"
-            "from aero_jax.store import files\n"
-            "os.replace = lambda *a: os.kill(os.getpid(), signal.SIGKILL)\n"
-            "files.atomic_write_text(sys.argv[1], 'half a table')\n")
+    code = (
+        "import os, signal, sys\n"
+        "from aero_jax.store import files\n"
+        "os.replace = lambda *a: os.kill(os.getpid(), signal.SIGKILL)\n"
+        "files.atomic_write_text(sys.argv[1], 'half a table')\n"
+    )
     target = tmp_path / "table.csv"
-    proc = subprocess.run([sys.executable, "-c", code, str(target)], cwd=REPO, timeout=60,
-                          env={**os.environ, "PYTHONPATH": str(REPO), "JAX_PLATFORMS": "cpu"})
+    proc = subprocess.run(
+        [sys.executable, "-c", code, str(target)],
+        cwd=REPO,
+        timeout=60,
+        env={**os.environ, "PYTHONPATH": str(REPO), "JAX_PLATFORMS": "cpu"},
+    )
     assert proc.returncode == -9
     left = list(tmp_path.glob(".table.csv.*.tmp"))
     assert len(left) == 1 and not target.exists()
     assert files.remove_stale_temps(tmp_path, temp_dirs=(policy_files.STAGING_DIR,)) == left and not left[0].exists()
 
 
-@pytest.mark.parametrize("error, code", [
-    (ValueError("RESOURCE_EXHAUSTED: Error writing local file: No space left on device [OS error: 28]"), 28),
-    (RuntimeError("Event loop is closed"), 5),
-])
+@pytest.mark.parametrize(
+    "error, code",
+    [
+        (ValueError("RESOURCE_EXHAUSTED: Error writing local file: No space left on device [OS error: 28]"), 28),
+        (RuntimeError("Event loop is closed"), 5),
+    ],
+)
 def test_a_failed_orbax_save_is_an_os_error_in_one_line(tmp_path, monkeypatch, error, code):
     class Failing:
         def save(self, *args, **kwargs):
@@ -373,5 +405,6 @@ def test_a_failed_orbax_save_is_an_os_error_in_one_line(tmp_path, monkeypatch, e
     assert err.value.errno == code and "orbax could not save" in str(err.value) and "\n" not in str(err.value)
     assert not (tmp_path / "ck" / "latest.json").exists()
     with pytest.raises(OSError):
-        save_policies(tmp_path / "pol", {"log_std": np.zeros((1, 2), np.float32)}, ["a"],
-                      {"a": {"preset": "baseline"}}, 2, (8,))
+        save_policies(
+            tmp_path / "pol", {"log_std": np.zeros((1, 2), np.float32)}, ["a"], {"a": {"preset": "baseline"}}, 2, (8,)
+        )

@@ -9,8 +9,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from aero_jax.task import env as env_lib
+from aero_jax.task import evaluation, plant
 from aero_jax.tools import classical
-from aero_jax.task import env as env_lib, evaluation, plant
 
 
 @pytest.fixture(scope="module")
@@ -110,8 +111,7 @@ def test_observer_reconstructs_rate_and_rotor(design):
         return (obs, state, cs), (truth.theta, truth.theta_dot, truth.rotor, cs.theta_dot, cs.rotor)
 
     obs, state = env_lib.reset_with_noise(noise, ep)
-    _, out = jax.jit(lambda: jax.lax.scan(
-        one, (obs, state, classical.ControllerState.initial()), None, length=800))()
+    _, out = jax.jit(lambda: jax.lax.scan(one, (obs, state, classical.ControllerState.initial()), None, length=800))()
     theta, rate, rotor, rate_hat, rotor_hat = map(np.asarray, out)
     near_stop = np.abs(np.rad2deg(theta)) > 55.0
     near_stop[1:] |= near_stop[:-1]  # the estimate at k uses samples k and k-1
@@ -123,8 +123,14 @@ def test_observer_reconstructs_rate_and_rotor(design):
 def test_reference_rows_and_cli(tmp_path, evaluated):
     rows = classical.reference_rows()
     assert [r["arm"] for r in rows] == ["LQI (model-based)"]
-    assert set(rows[0]) == {"arm", "deviation", "voltage", "rise_time_mean", "overshoot_mean",
-                            "steady_state_error_mean"}
+    assert set(rows[0]) == {
+        "arm",
+        "deviation",
+        "voltage",
+        "rise_time_mean",
+        "overshoot_mean",
+        "steady_state_error_mean",
+    }
     assert rows[0]["deviation"] == pytest.approx(float(evaluated[0].deviation_deg), rel=1e-6)
     classical.main(["--out", str(tmp_path)])
     doc = json.loads((tmp_path / "rows.json").read_text())

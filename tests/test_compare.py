@@ -4,11 +4,13 @@ import math
 
 import pytest
 
-from aero_jax.config import ConfigError
 from aero_jax.analysis import compare
+from aero_jax.config import ConfigError
 
-HEADER = ("arm,reference,seeds,steps_to_4_mean,steps_to_4_std,success_rate,deviation_mean,deviation_std,"
-          "voltage_mean,voltage_std,z_steps,z_deviation,z_voltage,generalization_mean,generalization_std\n")
+HEADER = (
+    "arm,reference,seeds,steps_to_4_mean,steps_to_4_std,success_rate,deviation_mean,deviation_std,"
+    "voltage_mean,voltage_std,z_steps,z_deviation,z_voltage,generalization_mean,generalization_std\n"
+)
 
 
 def table(path, rows):
@@ -18,16 +20,22 @@ def table(path, rows):
 
 @pytest.fixture
 def tables(tmp_path):
-    ref = table(tmp_path / "ref.csv", [
-        "a,,10,30000,4000,1,3.0,0.3,4.0,0.4,,,,2.5,0.5\n",
-        "b,a,10,900000,0,0.1,6.0,2.0,3.0,0.5,,,,5.0,1.0\n",
-        "lqi,,,,,,2.1,,,,,,,,\n",  # a reference row (no success rate) is not an arm
-    ])
-    cand = table(tmp_path / "cand.csv", [
-        "b,a,10,800000,100000,0.3,5.0,2.0,3.5,0.5,,,,4.0,1.0\n",
-        "a,,10,33000,3000,1,3.3,0.4,4.1,0.3,,,,2.5,0.5\n",
-        "c,,10,1,1,1,1,1,1,1,,,,1,1\n",  # only in the candidate: left out
-    ])
+    ref = table(
+        tmp_path / "ref.csv",
+        [
+            "a,,10,30000,4000,1,3.0,0.3,4.0,0.4,,,,2.5,0.5\n",
+            "b,a,10,900000,0,0.1,6.0,2.0,3.0,0.5,,,,5.0,1.0\n",
+            "lqi,,,,,,2.1,,,,,,,,\n",  # a reference row (no success rate) is not an arm
+        ],
+    )
+    cand = table(
+        tmp_path / "cand.csv",
+        [
+            "b,a,10,800000,100000,0.3,5.0,2.0,3.5,0.5,,,,4.0,1.0\n",
+            "a,,10,33000,3000,1,3.3,0.4,4.1,0.3,,,,2.5,0.5\n",
+            "c,,10,1,1,1,1,1,1,1,,,,1,1\n",  # only in the candidate: left out
+        ],
+    )
     return ref, cand
 
 
@@ -49,8 +57,9 @@ def test_verdict_and_exit_status(tables, tmp_path, capsys):
     # The candidate's extra arm c fails the verdict unless only the common arms are compared.
     assert compare.main([str(tables[0]), str(tables[1]), "--labels", "f32,bf16"]) == 1
     assert "- in the candidate only: c" in capsys.readouterr().out
-    assert compare.main([str(tables[0]), str(tables[1]), "--labels", "f32,bf16", "--out", str(out),
-                         "--common-only"]) == 0
+    assert (
+        compare.main([str(tables[0]), str(tables[1]), "--labels", "f32,bf16", "--out", str(out), "--common-only"]) == 0
+    )
     text = out.read_text()
     assert "steps to 4° (f32)" in text and "n/a" in text
     assert "every |z| < 1 (largest 0.71, b: voltage)" in text  # (3.5 - 3.0) / sqrt(0.5) = 0.707
@@ -88,8 +97,10 @@ def test_different_runs_are_not_called_the_same(tmp_path, capsys):
     assert "The same within" not in out
     assert compare.main([str(one), str(one)]) == 0  # identical constants are the same
     capsys.readouterr()
-    ok = table(tmp_path / "ok.csv", ["a,,10,20000,1000,1,3.0,0.3,3.0,0.3,,,,3.0,0.3\n",
-                                     "b,,10,20000,1000,1,3.0,0.3,3.0,0.3,,,,3.0,0.3\n"])
+    ok = table(
+        tmp_path / "ok.csv",
+        ["a,,10,20000,1000,1,3.0,0.3,3.0,0.3,,,,3.0,0.3\n", "b,,10,20000,1000,1,3.0,0.3,3.0,0.3,,,,3.0,0.3\n"],
+    )
     fail = table(tmp_path / "fail.csv", ["a,,10,,,0,3.0,0.3,3.0,0.3,,,,3.0,0.3\n"])
     assert compare.main([str(ok), str(fail)]) == 1
     out = capsys.readouterr().out
@@ -108,13 +119,16 @@ def test_a_byte_order_mark_is_read_and_a_negative_std_refused(tmp_path, capsys):
     assert "deviation_std = '-0.3': must be >= 0" in err and err.count("\n") == 1
 
 
-@pytest.mark.parametrize("args, needle", [
-    (["missing.csv", "{cand}"], "missing.csv: cannot read"),
-    (["{bad}", "{cand}"], "not a sweep table.csv"),
-    (["{ref}", "{cand}", "--labels", "one"], "expected two labels"),
-    (["{ref}", "{cand}", "--max-z", "0"], "positive number"),
-    (["{ref}", "{other}"], "no arm in common"),
-])
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["missing.csv", "{cand}"], "missing.csv: cannot read"),
+        (["{bad}", "{cand}"], "not a sweep table.csv"),
+        (["{ref}", "{cand}", "--labels", "one"], "expected two labels"),
+        (["{ref}", "{cand}", "--max-z", "0"], "positive number"),
+        (["{ref}", "{other}"], "no arm in common"),
+    ],
+)
 def test_bad_input_is_one_line_and_exit_2(tables, tmp_path, capsys, args, needle):
     bad = tmp_path / "bad.csv"
     bad.write_text("x,y\n1,2\n")
@@ -137,17 +151,30 @@ def test_read_table_names_the_file(tmp_path):
 
 
 def _table_text(**cells) -> str:
-    row = {"arm": "a", "seeds": "10", "success_rate": "1.0", "steps_to_4_mean": "20000", "steps_to_4_std": "1000",
-           "deviation_mean": "3.0", "deviation_std": "0.2", "voltage_mean": "4.0", "voltage_std": "0.3", **cells}
+    row = {
+        "arm": "a",
+        "seeds": "10",
+        "success_rate": "1.0",
+        "steps_to_4_mean": "20000",
+        "steps_to_4_std": "1000",
+        "deviation_mean": "3.0",
+        "deviation_std": "0.2",
+        "voltage_mean": "4.0",
+        "voltage_std": "0.3",
+        **cells,
+    }
     return ",".join(row) + "\n" + ",".join(row.values()) + "\n"
 
 
-@pytest.mark.parametrize("cells, needle", [
-    ({"deviation_mean": "nan"}, "not a finite number"),
-    ({"deviation_std": "inf"}, "not a finite number"),
-    ({"voltage_mean": "abc"}, "not a number"),
-    ({"deviation_mean": ""}, "not a number"),
-])
+@pytest.mark.parametrize(
+    "cells, needle",
+    [
+        ({"deviation_mean": "nan"}, "not a finite number"),
+        ({"deviation_std": "inf"}, "not a finite number"),
+        ({"voltage_mean": "abc"}, "not a number"),
+        ({"deviation_mean": ""}, "not a number"),
+    ],
+)
 def test_a_bad_candidate_cell_is_refused_naming_line_and_column(tmp_path, capsys, cells, needle):
     ref, cand = tmp_path / "ref.csv", tmp_path / "cand.csv"
     ref.write_text(_table_text())

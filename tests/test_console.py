@@ -38,7 +38,9 @@ def test_an_error_names_the_aero_jax_command_and_the_parsers_are_restored(capsys
 
 
 def test_plain_help():
-    assert cli.plain_help("``python -m aero_jax.sweep NAME``: a study", "aero-jax sweep") == "aero-jax sweep NAME: a study"
+    assert (
+        cli.plain_help("``python -m aero_jax.sweep NAME``: a study", "aero-jax sweep") == "aero-jax sweep NAME: a study"
+    )
 
 
 def test_a_namespace_package_import_is_named(tmp_path):
@@ -50,12 +52,14 @@ def test_a_namespace_package_import_is_named(tmp_path):
 
     repo = Path(__file__).resolve().parent.parent
     (tmp_path / "aero_jax").symlink_to(repo)
-    code = ("import importlib.util, sys, aero_jax\n"
-            "assert getattr(aero_jax, '__file__', None) is None, aero_jax\n"  # the namespace package
-            f"spec = importlib.util.spec_from_file_location('aero_jax.config', {str(repo / 'aero_jax/config.py')!r})\n"
-            "config = importlib.util.module_from_spec(spec); sys.modules['aero_jax.config'] = config\n"
-            "spec.loader.exec_module(config)\n"
-            "try:\n    config.load_presets()\nexcept config.ConfigError as err:\n    print(err)\n")
+    code = (
+        "import importlib.util, sys, aero_jax\n"
+        "assert getattr(aero_jax, '__file__', None) is None, aero_jax\n"  # the namespace package
+        f"spec = importlib.util.spec_from_file_location('aero_jax.config', {str(repo / 'aero_jax/config.py')!r})\n"
+        "config = importlib.util.module_from_spec(spec); sys.modules['aero_jax.config'] = config\n"
+        "spec.loader.exec_module(config)\n"
+        "try:\n    config.load_presets()\nexcept config.ConfigError as err:\n    print(err)\n"
+    )
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}  # the regular package must not be found first
     out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
@@ -82,7 +86,8 @@ def test_counts_are_worded_in_the_number_they_ask_for(tmp_path, monkeypatch):
 
     assert (count(1, "seed"), count(2, "seed"), count(0, "arm")) == ("1 seed", "2 seeds", "0 arms")
     assert count(1, "process", "processes") == "1 process" and count(6144, "step") == "6,144 steps"
-    (tmp_path / "one.toml").write_text('[sweep]\nseeds = 1\ntotal_timesteps = 2048\neval_freq = 2048\n\n'
-                                       '[arms.baseline]\npreset = "baseline"\n')
+    (tmp_path / "one.toml").write_text(
+        '[sweep]\nseeds = 1\ntotal_timesteps = 2048\neval_freq = 2048\n\n[arms.baseline]\npreset = "baseline"\n'
+    )
     monkeypatch.setenv("AERO_JAX_SWEEPS", str(tmp_path))
     assert sweep_cli.list_sweeps().startswith("one: 1 arm x 1 seed x 2,048 steps")

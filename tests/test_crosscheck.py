@@ -10,10 +10,11 @@ import pytest
 
 pytest.importorskip("gymnasium")
 
-from aero_jax.sweep import report  # noqa: E402
-from aero_jax.tools import crosscheck
-from aero_jax.task import env as env_lib, evaluation, formulation  # noqa: E402
 from aero_jax.gym import Aero2PitchEnv  # noqa: E402
+from aero_jax.sweep import report  # noqa: E402
+from aero_jax.task import env as env_lib  # noqa: E402
+from aero_jax.task import evaluation, formulation
+from aero_jax.tools import crosscheck
 
 
 def test_statistics_reproduce_the_papers_table_conventions():
@@ -23,8 +24,9 @@ def test_statistics_reproduce_the_papers_table_conventions():
     dev = np.full((10, 100), 5.0)
     for run, hit in enumerate([850_000, 900_000, 910_000]):
         dev[run, step >= hit] = 3.0
-    c = crosscheck.Curves(step=step, deviation=dev, voltage=np.ones_like(dev), crashed=np.zeros(dev.shape, bool),
-                          seconds=1.0)
+    c = crosscheck.Curves(
+        step=step, deviation=dev, voltage=np.ones_like(dev), crashed=np.zeros(dev.shape, bool), seconds=1.0
+    )
     s = crosscheck.summarize(c)
     assert s["steps_to_4_mean"] == pytest.approx(886_667, abs=1)
     assert s["steps_to_4_std"] == pytest.approx(26_247, abs=1)
@@ -38,16 +40,21 @@ def test_statistics_reproduce_the_papers_table_conventions():
 
 
 def test_no_success_is_nan():
-    c = crosscheck.Curves(step=np.array([10, 20]), deviation=np.full((2, 2), 5.0), voltage=np.ones((2, 2)),
-                          crashed=np.zeros((2, 2), bool), seconds=1.0)
+    c = crosscheck.Curves(
+        step=np.array([10, 20]),
+        deviation=np.full((2, 2), 5.0),
+        voltage=np.ones((2, 2)),
+        crashed=np.zeros((2, 2), bool),
+        seconds=1.0,
+    )
     s = crosscheck.summarize(c)
     assert np.isnan(s["steps_to_4_mean"]) and np.isnan(s["steps_to_4_std"]) and s["success_rate"] == 0.0
 
 
 def test_arms_are_those_of_the_ablations_sweep():
-    from aero_jax.sweep import spec
-
     import jax
+
+    from aero_jax.sweep import spec
 
     def same(a, b):
         la, ta = jax.tree.flatten(a)
@@ -104,8 +111,22 @@ def test_sb3_side_tiny_run(tmp_path):
     pytest.importorskip("stable_baselines3")
     # eval_freq >= n_steps: the aero_jax side records at most one evaluation per rollout, and
     # the config is validated for both trainers alike.
-    crosscheck.main(["--steps", "4096", "--seeds", "1", "--arms", "baseline", "--trainers", "sb3",
-                     "--eval-freq", "2048", "--out", str(tmp_path)])
+    crosscheck.main(
+        [
+            "--steps",
+            "4096",
+            "--seeds",
+            "1",
+            "--arms",
+            "baseline",
+            "--trainers",
+            "sb3",
+            "--eval-freq",
+            "2048",
+            "--out",
+            str(tmp_path),
+        ]
+    )
     rows = _read(tmp_path / "curves.csv")
     assert [int(r["step"]) for r in rows] == [2048, 4096]  # EvalCallback's timing
     # The first evaluation runs the untrained policy (mean ~ 0 V): about the profile's mean |r|.
@@ -121,8 +142,9 @@ def evaluation_profile_deg():
 def test_end_to_end_tiny(tmp_path):
     """Both trainers, 4096 steps, 1 seed (most of the time is the compilation of ppo.train)."""
     pytest.importorskip("stable_baselines3")
-    crosscheck.main(["--steps", "4096", "--seeds", "1", "--arms", "baseline", "--eval-freq", "2048",
-                     "--out", str(tmp_path)])
+    crosscheck.main(
+        ["--steps", "4096", "--seeds", "1", "--arms", "baseline", "--eval-freq", "2048", "--out", str(tmp_path)]
+    )
     table = _read(tmp_path / "table.csv")
     assert list(table[0]) == crosscheck.TABLE_COLUMNS
     assert {r["trainer"] for r in table} == {"sb3", "aero_jax"}
@@ -144,12 +166,28 @@ def test_stored_runs_are_reused(tmp_path, monkeypatch):
     """A second call with the same budget trains nothing: an interrupted cross-check resumes.
     With another budget the stored runs do not match and are trained again."""
     pytest.importorskip("stable_baselines3")
-    args = ["--steps", "2048", "--seeds", "2", "--arms", "baseline", "--trainers", "sb3",
-            "--eval-freq", "2048", "--jobs", "2", "--out", str(tmp_path)]
+    args = [
+        "--steps",
+        "2048",
+        "--seeds",
+        "2",
+        "--arms",
+        "baseline",
+        "--trainers",
+        "sb3",
+        "--eval-freq",
+        "2048",
+        "--jobs",
+        "2",
+        "--out",
+        str(tmp_path),
+    ]
     crosscheck.main(args)
     first = _read(tmp_path / "curves.csv")
-    assert sorted(p.name for p in (tmp_path / "runs").iterdir()) == ["baseline__sb3__seed0.json",
-                                                                      "baseline__sb3__seed1.json"]
+    assert sorted(p.name for p in (tmp_path / "runs").iterdir()) == [
+        "baseline__sb3__seed0.json",
+        "baseline__sb3__seed1.json",
+    ]
 
     def no_training(*a, **k):
         raise AssertionError("a stored run was trained again")
@@ -157,8 +195,20 @@ def test_stored_runs_are_reused(tmp_path, monkeypatch):
     monkeypatch.setattr(crosscheck, "run_sb3", no_training)
     crosscheck.main(args)
     assert _read(tmp_path / "curves.csv") == first
-    other_budget = ["--steps", "4096", "--seeds", "1", "--arms", "baseline", "--trainers", "sb3",
-                    "--eval-freq", "2048", "--out", str(tmp_path)]  # in-process (--jobs 1): patched
+    other_budget = [
+        "--steps",
+        "4096",
+        "--seeds",
+        "1",
+        "--arms",
+        "baseline",
+        "--trainers",
+        "sb3",
+        "--eval-freq",
+        "2048",
+        "--out",
+        str(tmp_path),
+    ]  # in-process (--jobs 1): patched
     with pytest.raises(AssertionError, match="trained again"):
         crosscheck.main(other_budget)
 
@@ -172,8 +222,13 @@ def test_main_from_stored_runs_writes_every_output(tmp_path, monkeypatch):
     args = ["--steps", "4096", "--seeds", "2", "--arms", "baseline", "--eval-freq", "2048", "--out", str(tmp_path)]
     config = crosscheck.ppo_config(crosscheck.parse_args(args))
     key = {"steps": config.steps_per_run, "eval_freq": config.eval_freq}
-    run = lambda dev: {"step": [2048, 4096], "deviation": dev, "voltage": [2.0, 1.0],  # noqa: E731
-                       "crashed": [False, False], "seconds": 10.0}
+    run = lambda dev: {
+        "step": [2048, 4096],
+        "deviation": dev,
+        "voltage": [2.0, 1.0],  # noqa: E731
+        "crashed": [False, False],
+        "seconds": 10.0,
+    }
     runs = tmp_path / "runs"
     runs.mkdir()
     (runs / "baseline__aero_jax.json").write_text(json.dumps({"key": key, "seeds": [run([9.0, 3.0]), run([9.0, 5.0])]}))

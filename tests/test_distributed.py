@@ -31,8 +31,7 @@ def _free_port() -> int:
 
 
 def _env(devices: int) -> dict:
-    env = {k: v for k, v in os.environ.items()
-           if not k.startswith(("SLURM_", "OMPI_", "JAX_COORDINATOR", "AERO_JAX_"))}
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("SLURM_", "OMPI_", "JAX_COORDINATOR", "AERO_JAX_"))}
     env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices} --xla_cpu_multi_thread_eigen=false"
     env["JAX_PLATFORMS"] = "cpu"
     return env
@@ -44,12 +43,18 @@ def _launch(args: list[str], processes: int, tmp: Path, tag: str, extra_env: dic
     procs, logs = [], []
     for i in range(processes):
         env = {**_env(4 // processes), **(extra_env or {})}
-        flags = [] if processes == 1 else ["--coordinator", f"127.0.0.1:{port}",
-                                           "--num-processes", str(processes), "--process-id", str(i)]
+        flags = (
+            []
+            if processes == 1
+            else ["--coordinator", f"127.0.0.1:{port}", "--num-processes", str(processes), "--process-id", str(i)]
+        )
         log = open(tmp / f"{tag}.{i}.log", "w")
         logs.append(log)
-        procs.append(subprocess.Popen([sys.executable, "-m", "aero_jax.sweep", *args, *flags],
-                                      env=env, stdout=log, stderr=subprocess.STDOUT))
+        procs.append(
+            subprocess.Popen(
+                [sys.executable, "-m", "aero_jax.sweep", *args, *flags], env=env, stdout=log, stderr=subprocess.STDOUT
+            )
+        )
     codes = []
     try:
         for p in procs:
@@ -91,7 +96,9 @@ def test_two_processes_stop_resume_and_match_one_process(tmp_path, sweep_toml):
     assert "resuming at group 1/1, iteration 1/2" in resumed and "2 processes" in resumed, logs
     assert "| Method |" in resumed and "| Method |" not in other, logs  # only process 0 prints the table
     assert "[tiny]" not in other, logs  # nor progress lines
-    assert (out / "checkpoint" / "latest.json").is_file() and (out / "manifest.json").is_file(), logs  # the final state kept
+    assert (out / "checkpoint" / "latest.json").is_file() and (out / "manifest.json").is_file(), (
+        logs
+    )  # the final state kept
 
     # One process with the same 4 devices, uninterrupted.
     one = tmp_path / "one"
@@ -116,11 +123,29 @@ def _kill_process_1(tmp: Path, sweep: Path, out: Path, when, heartbeat_s: int) -
     procs, logs = [], []
     for i in range(2):
         logs.append(open(tmp / f"kill.{i}.log", "w"))
-        procs.append(subprocess.Popen(
-            [sys.executable, "-m", "aero_jax.sweep", str(sweep), "--out", str(out), "--coordinator",
-             f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(i),
-             "--heartbeat-timeout", str(heartbeat_s)],
-            env=_env(2), stdout=logs[i], stderr=subprocess.STDOUT))
+        procs.append(
+            subprocess.Popen(
+                [
+                    sys.executable,
+                    "-m",
+                    "aero_jax.sweep",
+                    str(sweep),
+                    "--out",
+                    str(out),
+                    "--coordinator",
+                    f"127.0.0.1:{port}",
+                    "--num-processes",
+                    "2",
+                    "--process-id",
+                    str(i),
+                    "--heartbeat-timeout",
+                    str(heartbeat_s),
+                ],
+                env=_env(2),
+                stdout=logs[i],
+                stderr=subprocess.STDOUT,
+            )
+        )
     try:
         deadline = time.time() + TIMEOUT_S
         while not ((out / "checkpoint").is_dir() and when(out / "checkpoint")):
@@ -203,14 +228,18 @@ def test_a_process_killed_during_a_save_ends_the_others_at_the_heartbeat_and_res
     _resume_to_the_end(tmp_path, sweep, out)
 
 
-@pytest.mark.parametrize("raised, processes, needle", [
-    (TimeoutError("Timed out while waiting for async_commit_complete barrier."), 2, "lost each other"),
-    (RuntimeError("INTERNAL: Gloo: Connection closed by peer [127.0.0.1]:4711"), 2, "lost each other"),
-    (OSError(errno.ENOSPC, "No space left on device", "metrics.npz"), 2, "(the disk is full)"),
-    (TimeoutError("Timed out while waiting for async_commit_complete barrier."), 1, "Timed out while"),
-])
+@pytest.mark.parametrize(
+    "raised, processes, needle",
+    [
+        (TimeoutError("Timed out while waiting for async_commit_complete barrier."), 2, "lost each other"),
+        (RuntimeError("INTERNAL: Gloo: Connection closed by peer [127.0.0.1]:4711"), 2, "lost each other"),
+        (OSError(errno.ENOSPC, "No space left on device", "metrics.npz"), 2, "(the disk is full)"),
+        (TimeoutError("Timed out while waiting for async_commit_complete barrier."), 1, "Timed out while"),
+    ],
+)
 def test_a_failure_in_training_is_one_line_and_with_several_processes_ends_this_one_at_once(
-        tmp_path, capsys, monkeypatch, raised, processes, needle):
+    tmp_path, capsys, monkeypatch, raised, processes, needle
+):
     # Several processes are faked (no second process): a failure must not return through Python's
     # exit, whose jax.distributed shutdown barrier waits for peers that are dead or waiting for
     # this process in a collective (with a dead peer: ~100 s, then a fatal abort). orbax's
@@ -223,6 +252,7 @@ def test_a_failure_in_training_is_one_line_and_with_several_processes_ends_this_
 
     def exit_now(code):
         raise SystemExit(("exited at once", code))
+
     monkeypatch.setattr(cli, "_exit_now", exit_now)
     out = tmp_path / "out"
     if processes > 1:
@@ -236,15 +266,18 @@ def test_a_failure_in_training_is_one_line_and_with_several_processes_ends_this_
     assert not (out / ".lock").exists()
 
 
-@pytest.mark.parametrize("argv, env, needle", [
-    (["--num-processes", "2"], {}, "without --coordinator, --process-id"),
-    (["--coordinator", "h:1", "--num-processes", "2", "--process-id", "2"], {}, "out of range"),
-    (["--coordinator", "nohost", "--num-processes", "2", "--process-id", "0"], {}, "HOST:PORT"),
-    (["--coordinator", "h:0", "--num-processes", "2", "--process-id", "0"], {}, "HOST:PORT"),
-    (["--num-processes", "2"], {"AERO_JAX_DISTRIBUTED": "0"}, "AERO_JAX_DISTRIBUTED=0"),
-    ([], {"AERO_JAX_DISTRIBUTED": "yes"}, "AERO_JAX_DISTRIBUTED='yes'"),
-    ([], {cli.STOP_ENV: "0"}, cli.STOP_ENV),
-])
+@pytest.mark.parametrize(
+    "argv, env, needle",
+    [
+        (["--num-processes", "2"], {}, "without --coordinator, --process-id"),
+        (["--coordinator", "h:1", "--num-processes", "2", "--process-id", "2"], {}, "out of range"),
+        (["--coordinator", "nohost", "--num-processes", "2", "--process-id", "0"], {}, "HOST:PORT"),
+        (["--coordinator", "h:0", "--num-processes", "2", "--process-id", "0"], {}, "HOST:PORT"),
+        (["--num-processes", "2"], {"AERO_JAX_DISTRIBUTED": "0"}, "AERO_JAX_DISTRIBUTED=0"),
+        ([], {"AERO_JAX_DISTRIBUTED": "yes"}, "AERO_JAX_DISTRIBUTED='yes'"),
+        ([], {cli.STOP_ENV: "0"}, cli.STOP_ENV),
+    ],
+)
 def test_bad_distributed_settings_are_one_line_errors(tmp_path, capsys, monkeypatch, argv, env, needle):
     for k in ("AERO_JAX_DISTRIBUTED", cli.STOP_ENV, "SLURM_JOB_ID", "OMPI_MCA_orte_hnp_uri"):
         monkeypatch.delenv(k, raising=False)
@@ -258,13 +291,21 @@ def test_bad_distributed_settings_are_one_line_errors(tmp_path, capsys, monkeypa
 
 
 def test_cluster_detection_and_precedence():
-    slurm = {"SLURM_JOB_ID": "7", "SLURM_STEP_NODELIST": "n[01-02]", "SLURM_NTASKS": "2",
-             "SLURM_PROCID": "1", "SLURM_LOCALID": "0"}
+    slurm = {
+        "SLURM_JOB_ID": "7",
+        "SLURM_STEP_NODELIST": "n[01-02]",
+        "SLURM_NTASKS": "2",
+        "SLURM_PROCID": "1",
+        "SLURM_LOCALID": "0",
+    }
     assert parallel.detected_cluster(slurm) == ("SLURM", 2)
     assert parallel.detected_cluster({**slurm, "SLURM_NTASKS": "1"}) is None  # one task: no coordinator
-    assert parallel.detected_cluster({k: v for k, v in slurm.items() if k != "SLURM_STEP_NODELIST"}) is None  # sbatch, not srun
-    assert parallel.detected_cluster({"OMPI_MCA_orte_hnp_uri": "1.0;tcp://10.0.0.1:1", "OMPI_COMM_WORLD_SIZE": "4"}) \
-        == ("Open MPI", 4)
+    assert (
+        parallel.detected_cluster({k: v for k, v in slurm.items() if k != "SLURM_STEP_NODELIST"}) is None
+    )  # sbatch, not srun
+    assert parallel.detected_cluster(
+        {"OMPI_MCA_orte_hnp_uri": "1.0;tcp://10.0.0.1:1", "OMPI_COMM_WORLD_SIZE": "4"}
+    ) == ("Open MPI", 4)
     # SLURM: everything left to JAX's detection; a flag overrides what it would detect.
     s = parallel.distributed_setup(env=slurm)
     assert s.initialize_kwargs() == {} and "SLURM" in s.how and parallel.expected_process_count(s, slurm) == 2
@@ -295,8 +336,10 @@ def test_a_gloo_allgather_failure_from_to_host_is_the_one_line_and_releases_the_
         calls.append(x)
         if len(calls) == 1:  # the start-up agreement: both processes say "fresh"
             return np.zeros(2, np.int32)
-        raise ValueError("UNKNOWN: Gloo AllGather failed: [../third_party/gloo/gloo/transport/tcp/pair.cc:534] "
-                         "Read error [127.0.0.1]:4711: Connection reset by peer")
+        raise ValueError(
+            "UNKNOWN: Gloo AllGather failed: [../third_party/gloo/gloo/transport/tcp/pair.cc:534] "
+            "Read error [127.0.0.1]:4711: Connection reset by peer"
+        )
 
     monkeypatch.setattr(jax, "process_count", lambda: 2)
     monkeypatch.setattr(multihost_utils, "process_allgather", allgather)
@@ -304,6 +347,7 @@ def test_a_gloo_allgather_failure_from_to_host_is_the_one_line_and_releases_the_
 
     def exit_now(code):
         raise SystemExit(("exited at once", code))
+
     monkeypatch.setattr(cli, "_exit_now", exit_now)
     out = tmp_path / "out"
     with pytest.raises(SystemExit) as stopped:
@@ -320,6 +364,7 @@ def test_every_collective_failure_is_peer_lost(monkeypatch):
 
     def fail(*a, **k):
         raise ValueError("UNKNOWN: Gloo AllGather failed: Connection reset by peer")
+
     monkeypatch.setattr(jax, "process_count", lambda: 2)
     monkeypatch.setattr(multihost_utils, "process_allgather", fail)
     monkeypatch.setattr(multihost_utils, "sync_global_devices", fail)

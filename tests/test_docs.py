@@ -56,10 +56,12 @@ def test_the_scan_sees_the_package_and_the_tests():
 
 
 def test_no_file_cites_notes_outside_the_repository():
-    bad = [f"{path.relative_to(ROOT)}:{n}: {line.strip()}"
-           for path, text in _texts()
-           for n, line in enumerate(text.splitlines(), 1)
-           if any(s in line for s in OUTSIDE)]
+    bad = [
+        f"{path.relative_to(ROOT)}:{n}: {line.strip()}"
+        for path, text in _texts()
+        for n, line in enumerate(text.splitlines(), 1)
+        if any(s in line for s in OUTSIDE)
+    ]
     assert not bad, "cite docs/ instead of notes outside the repository:\n" + "\n".join(bad)
 
 
@@ -84,7 +86,11 @@ def test_the_documents_links_resolve():
     bad = []
     for doc in sorted(DOCS.rglob("*.md")):
         for target in LINK.findall(FENCE.sub("", doc.read_text(encoding="utf-8"))):
-            if "://" not in target and not target.startswith("mailto:") and not (doc.parent / target).resolve().exists():
+            if (
+                "://" not in target
+                and not target.startswith("mailto:")
+                and not (doc.parent / target).resolve().exists()
+            ):
                 bad.append(f"{doc.relative_to(DOCS)} -> {target}")
     assert not bad, bad
 
@@ -92,8 +98,8 @@ def test_the_documents_links_resolve():
 def _mkdocs_config() -> dict:
     """mkdocs.yml's keys that a test reads, without a YAML parser (the site's own dependency)."""
     text = (ROOT / "mkdocs.yml").read_text(encoding="utf-8")
-    nav = text[text.index("\nnav:\n"):]
-    nav = nav[:re.search(r"\n\S", nav[1:]).start() + 1]
+    nav = text[text.index("\nnav:\n") :]
+    nav = nav[: re.search(r"\n\S", nav[1:]).start() + 1]
     return {"nav": re.findall(r"^\s*-\s*(?:[^:\n]+:\s*)?(\S+\.md)\s*$", nav, flags=re.M), "text": text}
 
 
@@ -116,12 +122,20 @@ def test_the_api_pages_render_modules_that_exist():
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(shutil.which("mkdocs") is None and not (Path(sys.executable).parent / "mkdocs").exists(),
-                    reason='mkdocs is not installed (pip install -e ".[docs]")')
+@pytest.mark.skipif(
+    shutil.which("mkdocs") is None and not (Path(sys.executable).parent / "mkdocs").exists(),
+    reason='mkdocs is not installed (pip install -e ".[docs]")',
+)
 def test_the_site_builds_strict(tmp_path):
     mkdocs = shutil.which("mkdocs") or str(Path(sys.executable).parent / "mkdocs")
-    done = subprocess.run([mkdocs, "build", "--strict", "--site-dir", str(tmp_path / "site")], cwd=ROOT,
-                          capture_output=True, text=True, timeout=600, env={**os.environ, "NO_MKDOCS_2_WARNING": "1"})
+    done = subprocess.run(
+        [mkdocs, "build", "--strict", "--site-dir", str(tmp_path / "site")],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env={**os.environ, "NO_MKDOCS_2_WARNING": "1"},
+    )
     assert done.returncode == 0, done.stderr[-4000:]
     assert (tmp_path / "site" / "api" / "learner" / "index.html").is_file()
     assert 'id="aero_jax.learner.ppo.train"' in (tmp_path / "site" / "api" / "learner" / "index.html").read_text()
@@ -136,8 +150,14 @@ def test_the_version_is_pyprojects_and_the_console_script_prints_it():
 
     assert re.fullmatch(r"\d+\.\d+\.\d+\S*", aero_jax.__version__)
     assert aero_jax.__version__ == PYPROJECT["project"]["version"]
-    done = subprocess.run([sys.executable, "-m", "aero_jax.cli", "--version"], cwd=ROOT, capture_output=True,
-                          text=True, timeout=120, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    done = subprocess.run(
+        [sys.executable, "-m", "aero_jax.cli", "--version"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+    )
     assert done.returncode == 0 and done.stdout == f"aero-jax {aero_jax.__version__}\n", done
     assert cli.main(["--help"]) == 0
 
@@ -164,7 +184,16 @@ def test_license_citation_and_changelog_agree_with_pyproject():
         assert f"family-names: {family}" in cff
     changelog = (ROOT / "CHANGELOG.md").read_text(encoding="utf-8")
     assert "## [Unreleased]" in changelog and f"## [{version}]" in changelog
-    for module in ("agreement", "compare", "paper", "peek", "rerender", "upgrade", "robustness_map", "robustness_render"):
+    for module in (
+        "agreement",
+        "compare",
+        "paper",
+        "peek",
+        "rerender",
+        "upgrade",
+        "robustness_map",
+        "robustness_render",
+    ):
         assert module in changelog and (ROOT / "aero_jax" / "analysis" / f"{module}.py").is_file()
 
 

@@ -19,10 +19,12 @@ DEG40 = math.radians(40.0)
 @jax.jit
 def run(params, state, actions, keys):
     """Step through `actions [T]` with `keys [T]`; returns per-step (pre-step state, outputs)."""
+
     def body(state, xs):
         a, k = xs
         obs, new, rew, term, trunc, info = env.step(k, state, a, params)
         return new, (state, obs, new, rew, term, trunc, info)
+
     return jax.lax.scan(body, state, (actions, keys))[1]
 
 
@@ -172,7 +174,7 @@ def test_initial_pitch_distribution():
 def numpy_penalty(u, window=10, pad_zeros=False):
     out = []
     for t in range(len(u)):
-        w = list(u[max(0, t - window + 1): t + 1])
+        w = list(u[max(0, t - window + 1) : t + 1])
         if pad_zeros:
             w = [0.0] * (window - len(w)) + w
         out.append(np.std(np.array(w, np.float64)))  # ddof = 0
@@ -190,7 +192,7 @@ def test_action_penalty_against_numpy(pad):
     pre, obs, new, rew, term, trunc, info = run_short(p, s, volts)
     u = np.clip(volts, -24, 24) / 24.0
     # the window restarts with each episode (auto-reset after steps 14, 29, 44, 59)
-    expected = np.concatenate([numpy_penalty(u[i:i + horizon], 10, pad) for i in range(0, SHORT, horizon)])
+    expected = np.concatenate([numpy_penalty(u[i : i + horizon], 10, pad) for i in range(0, SHORT, horizon)])
     np.testing.assert_allclose(np.asarray(info["penalty"]), expected, atol=2e-6)
     theta, shown = np.asarray(info["theta"], np.float64), np.asarray(pre.target, np.float64)
     np.testing.assert_allclose(np.asarray(rew), -np.abs(theta - shown) - 0.25 * expected, rtol=1e-5, atol=1e-6)
@@ -200,8 +202,9 @@ def test_action_penalty_against_numpy(pad):
 @pytest.mark.parametrize("cap", [math.inf, 7.0])
 @pytest.mark.parametrize("preset", ["baseline", "new_setting"])
 def test_termination_reward(cap, preset):
-    p = env.make_params(preset, end_stop=math.inf, termination_remaining_cap=cap,
-                        random_initial_pitch=False, random_targets=False)
+    p = env.make_params(
+        preset, end_stop=math.inf, termination_remaining_cap=cap, random_initial_pitch=False, random_targets=False
+    )
     full = 1.0 if preset == "new_setting" else 24.0
     _, s = start(p)
     pre, obs, new, rew, term, trunc, info = run_short(p, s, np.full(SHORT, full))
@@ -219,7 +222,9 @@ def test_termination_reward(cap, preset):
     # the environment reset itself: time 0, at rest at the initial pitch (0 here)
     assert int(new.time[k]) == 0 and float(new.plant.theta[k]) == 0.0
     np.testing.assert_array_equal(np.asarray(obs[k]), [0.0, 0.0, 0.0])
-    assert float(info["final_observation"][k][0]) * (1.0 if preset == "baseline" else math.pi / 2) == pytest.approx(theta[k], rel=1e-5)
+    assert float(info["final_observation"][k][0]) * (1.0 if preset == "baseline" else math.pi / 2) == pytest.approx(
+        theta[k], rel=1e-5
+    )
 
 
 def test_no_termination_with_default_end_stop():
@@ -318,8 +323,9 @@ def test_study_arms_vmapped_equal_per_arm():
             o, s, r, te, tr, info = step_1(k_steps[i, t], s, acts[i, t], a)
             got = (o, r, te, tr, info["voltage"], info["penalty"], info["final_observation"])
             for x, y in zip(got, outs_v[t]):
-                np.testing.assert_allclose(np.asarray(x), np.asarray(y[i]), rtol=1e-5, atol=1e-6,
-                                           err_msg=f"arm {i} step {t}")
+                np.testing.assert_allclose(
+                    np.asarray(x), np.asarray(y[i]), rtol=1e-5, atol=1e-6, err_msg=f"arm {i} step {t}"
+                )
     # the arms really differ: the normalised arms see other observations than the raw ones
     assert not np.allclose(np.asarray(outs_v[-1][0][0]), np.asarray(outs_v[-1][0][1]))
 
@@ -356,14 +362,17 @@ def test_unknown_field_lists_valid_names():
     assert "episode_step" in msg and "episode_steps" in msg and "action_penalty" in msg and "Jp" in msg
 
 
-@pytest.mark.parametrize("field, value, fragments", [
-    ("episode_steps", -5, ["episode_steps", "[1,"]),
-    ("episode_steps", 0, ["episode_steps", "[1,"]),
-    ("target_redraw_prob", 1.5, ["target_redraw_prob", "[0, 1]"]),
-    ("target_redraw_prob", -0.1, ["target_redraw_prob", "[0, 1]"]),
-    ("max_voltage", 30.0, ["max_voltage", "24"]),
-    ("restitution", 2.0, ["restitution", "[0, 1]"]),
-])
+@pytest.mark.parametrize(
+    "field, value, fragments",
+    [
+        ("episode_steps", -5, ["episode_steps", "[1,"]),
+        ("episode_steps", 0, ["episode_steps", "[1,"]),
+        ("target_redraw_prob", 1.5, ["target_redraw_prob", "[0, 1]"]),
+        ("target_redraw_prob", -0.1, ["target_redraw_prob", "[0, 1]"]),
+        ("max_voltage", 30.0, ["max_voltage", "24"]),
+        ("restitution", 2.0, ["restitution", "[0, 1]"]),
+    ],
+)
 def test_out_of_range_names_field_and_range(field, value, fragments):
     with pytest.raises(ValueError) as e:
         env.make_params("baseline", **{field: value})
@@ -379,8 +388,9 @@ def test_initial_pitch_range_beyond_end_stop():
         env.make_params("baseline", end_stop_deg=30.0)  # the 40 deg targets lie beyond
     assert "end_stop" in str(e.value)
     # inside the travel: fine
-    assert env.make_params("new_setting", initial_pitch_range_deg=50.0).formulation.initial_pitch_range == \
-        pytest.approx(math.radians(50))
+    assert env.make_params(
+        "new_setting", initial_pitch_range_deg=50.0
+    ).formulation.initial_pitch_range == pytest.approx(math.radians(50))
 
 
 @pytest.mark.parametrize("field", ["Jp", "Dp", "kt_p", "velocity_scale", "action_penalty"])

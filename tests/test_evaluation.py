@@ -57,7 +57,9 @@ def test_crash_rule():
     dev = np.concatenate([np.abs(theta[:k] - target[:k]), np.full(800 - k, math.radians(130.0))])
     assert float(m.deviation_deg) == pytest.approx(np.degrees(dev.mean()), rel=1e-5)
     # and the full 24 V
-    assert float(m.voltage) == pytest.approx((np.sum(np.abs(np.asarray(tr.voltage[:k]))) + 24.0 * (800 - k)) / 800, rel=1e-5)
+    assert float(m.voltage) == pytest.approx(
+        (np.sum(np.abs(np.asarray(tr.voltage[:k]))) + 24.0 * (800 - k)) / 800, rel=1e-5
+    )
     # No trajectory that stays inside +-90 deg can score worse: |theta - r| < 90 + 40 at every step.
     assert float(m.deviation_deg) > 100.0
     for action in (0.0, 24.0, -24.0):  # staying in range: on the 60 deg end stop or at rest
@@ -85,8 +87,12 @@ def synthetic_trace(reach=None):
             th[80:] = r + math.radians(0.1)
         theta.append(th)
     theta = np.concatenate(theta)
-    return EvalTrace(theta=jnp.asarray(theta, jnp.float32), target=jnp.asarray(np.repeat(target, 100), jnp.float32),
-                     voltage=jnp.zeros(800), crashed=jnp.zeros(800, bool))
+    return EvalTrace(
+        theta=jnp.asarray(theta, jnp.float32),
+        target=jnp.asarray(np.repeat(target, 100), jnp.float32),
+        voltage=jnp.zeros(800),
+        crashed=jnp.zeros(800, bool),
+    )
 
 
 def test_segment_metrics_on_synthetic_trace():

@@ -74,12 +74,41 @@ def test_safety_limit_aborts_the_segment_at_zero_volts(tmp_path, twin):
 
 def test_cli_excite_runs_and_rejects_bad_input(tmp_path, capsys):
     out = tmp_path / "run"
-    assert main(["excite", "--backend", "sim", "--no-realtime", "--out", str(out), "--seconds", "20",
-                 "--log-level", "WARNING"]) == 0
+    assert (
+        main(
+            [
+                "excite",
+                "--backend",
+                "sim",
+                "--no-realtime",
+                "--out",
+                str(out),
+                "--seconds",
+                "20",
+                "--log-level",
+                "WARNING",
+            ]
+        )
+        == 0
+    )
     assert (out / "transitions.csv").is_file() and (out / "excite.json").is_file()
-    assert main(["excite", "--backend", "sim", "--no-realtime", "--out", str(out), "--seconds", "40",
-                 "--log-level", "WARNING"]) == 2
+    assert (
+        main(
+            [
+                "excite",
+                "--backend",
+                "sim",
+                "--no-realtime",
+                "--out",
+                str(out),
+                "--seconds",
+                "40",
+                "--log-level",
+                "WARNING",
+            ]
+        )
+        == 2
+    )
     assert "another plan" in capsys.readouterr().err
-    assert main(["excite", "--backend", "sim", "--no-realtime", "--out", str(tmp_path / "x"),
-                 "--seconds", "-1"]) == 2
+    assert main(["excite", "--backend", "sim", "--no-realtime", "--out", str(tmp_path / "x"), "--seconds", "-1"]) == 2
     assert "--seconds" in capsys.readouterr().err

@@ -122,7 +122,7 @@ def test_onnx_equals_jax_and_act(sweep, arm, tmp_path):
     onnx = pytest.importorskip("onnx")
     ort = pytest.importorskip("onnxruntime")
     policy, obs, jv, act = _references(sweep, arm)
-    path, = _export(sweep, arm, "onnx", tmp_path / "policy")
+    (path,) = _export(sweep, arm, "onnx", tmp_path / "policy")
     assert path == tmp_path / "policy.onnx"
     model = onnx.load(str(path))
     onnx.checker.check_model(model, full_check=True)
@@ -150,8 +150,9 @@ def _compile(c_path: Path, tmp_path: Path) -> Path:
         undefined = subprocess.run(["nm", "-u", str(obj)], check=True, capture_output=True, text=True).stdout.split()
         assert [u for u in undefined if u != "U"] == ["tanhf"]
     lib = tmp_path / "libpolicy.so"
-    subprocess.run([cc, *flags, "-fPIC", "-shared", str(c_path), "-o", str(lib), "-lm"], check=True,
-                   capture_output=True)
+    subprocess.run(
+        [cc, *flags, "-fPIC", "-shared", str(c_path), "-o", str(lib), "-lm"], check=True, capture_output=True
+    )
     return lib
 
 
@@ -201,14 +202,28 @@ def test_npz_and_its_description(sweep, arm, tmp_path):
     assert doc["output"]["range"] == [-f.max_voltage, f.max_voltage]
     bound = 1.0 if f.normalize_action else f.max_voltage
     assert doc["clip"] == [-bound, bound] and doc["action_gain"] == f.max_voltage / bound
-    assert doc["source"] == {"arm": arm, "seed": 1, "dir": str(sweep), "preset": ARMS[arm][0],
-                             "overrides": ARMS[arm][1]}
+    assert doc["source"] == {
+        "arm": arm,
+        "seed": 1,
+        "dir": str(sweep),
+        "preset": ARMS[arm][0],
+        "overrides": ARMS[arm][1],
+    }
 
 
 # #37 item 11: a non-finite observation gives 0 V in every format (act gave NaN V for a NaN and
 # +-24 V for +-inf, as ONNX and npz did; only C gave 0 V).
-_NON_FINITE = np.array([[np.nan, 0.0, 0.1], [0.1, np.inf, 0.0], [0.1, 0.0, -np.inf], [np.inf, -np.inf, np.nan],
-                        [1e30, 0.0, -1e30], [0.2, 0.0, 0.0]], np.float32)  # the last two rows are finite
+_NON_FINITE = np.array(
+    [
+        [np.nan, 0.0, 0.1],
+        [0.1, np.inf, 0.0],
+        [0.1, 0.0, -np.inf],
+        [np.inf, -np.inf, np.nan],
+        [1e30, 0.0, -1e30],
+        [0.2, 0.0, 0.0],
+    ],
+    np.float32,
+)  # the last two rows are finite
 
 
 def _non_finite_want(policy):
@@ -233,7 +248,7 @@ def test_a_non_finite_observation_gives_0_volts_in_onnx(sweep, tmp_path):
     pytest.importorskip("onnx")
     ort = pytest.importorskip("onnxruntime")
     policy = load_policy(sweep, "baseline", 1)
-    path, = _export(sweep, "baseline", "onnx", tmp_path / "policy")
+    (path,) = _export(sweep, "baseline", "onnx", tmp_path / "policy")
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     volts = sess.run(["volts"], {"obs": _NON_FINITE})[0][:, 0]
     np.testing.assert_allclose(volts, _non_finite_want(policy), atol=TOL_V, rtol=0)
@@ -263,8 +278,18 @@ def test_a_non_finite_observation_gives_0_volts_in_c(sweep, tmp_path):
 
 def test_the_module_runs_and_force_overwrites(sweep, tmp_path):
     out = tmp_path / "sub" / "p"
-    cmd = [sys.executable, "-m", "aero_jax.export", str(sweep), "--arm", "baseline", "--format", "npz",
-           "--out", str(out)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "aero_jax.export",
+        str(sweep),
+        "--arm",
+        "baseline",
+        "--format",
+        "npz",
+        "--out",
+        str(out),
+    ]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     assert done.stdout.startswith(f"wrote {out}.npz, {out}.json: baseline seed 0 of ")
@@ -273,14 +298,17 @@ def test_the_module_runs_and_force_overwrites(sweep, tmp_path):
     assert cli.main([str(sweep), "--arm", "baseline", "--format", "npz", "--out", str(out), "--force"]) == 0
 
 
-@pytest.mark.parametrize("args, match", [
-    (["--arm", "nope", "--format", "c"], "unknown arm 'nope'; valid arms: baseline, new_setting"),
-    (["--arm", "baseline", "--seed", "2", "--format", "c"], r"seed 2 out of range; valid seeds: 0\.\.1"),
-    (["--format", "c"], r"pick the run with --arm \(one of: baseline"),
-    (["--arm", "baseline", "--format", "pdf"], "argument --format: invalid choice: 'pdf'"),
-    (["--arm", "baseline", "--format", "c", "--name", "2x"], "--name '2x': not a C identifier"),
-    (["--arm", "baseline"], "the following arguments are required: --format"),
-])
+@pytest.mark.parametrize(
+    "args, match",
+    [
+        (["--arm", "nope", "--format", "c"], "unknown arm 'nope'; valid arms: baseline, new_setting"),
+        (["--arm", "baseline", "--seed", "2", "--format", "c"], r"seed 2 out of range; valid seeds: 0\.\.1"),
+        (["--format", "c"], r"pick the run with --arm \(one of: baseline"),
+        (["--arm", "baseline", "--format", "pdf"], "argument --format: invalid choice: 'pdf'"),
+        (["--arm", "baseline", "--format", "c", "--name", "2x"], "--name '2x': not a C identifier"),
+        (["--arm", "baseline"], "the following arguments are required: --format"),
+    ],
+)
 def test_bad_input_is_one_line_exit_2(sweep, tmp_path, capsys, args, match):
     import re
 
@@ -302,18 +330,26 @@ def test_bad_directories_are_one_line_exit_2(sweep, tmp_path, capsys):
         ([str(tmp_path / "missing"), "--format", "c", "--out", str(tmp_path / "o")], "missing: no such directory"),
         ([str(tmp_path / "hw"), "--format", "c", "--out", str(tmp_path / "o")], "a hardware run; export reads a sweep"),
         ([str(tmp_path / "empty"), "--format", "c", "--out", str(tmp_path / "o")], "no policies.json"),
-        ([str(sweep), "--arm", "baseline", "--format", "onnx", "--out", str(tmp_path / "taken")],
-         "taken.onnx exists; pass --force to overwrite"),
+        (
+            [str(sweep), "--arm", "baseline", "--format", "onnx", "--out", str(tmp_path / "taken")],
+            "taken.onnx exists; pass --force to overwrite",
+        ),
         ([str(sweep), "--arm", "baseline", "--format", "c", "--out", str(tmp_path / "adir")], "adir.h is a directory"),
         # #37 item 7: tracebacks once
         ([str(sweep), "--arm", "baseline", "--format", "onnx", "--out", "/proc/x"], "--out /proc/x: cannot write in"),
-        ([str(sweep), "--arm", "baseline", "--format", "npz", "--out", str(tmp_path / "taken.onnx" / "sub")],
-         "taken.onnx is a file, not a folder"),
+        (
+            [str(sweep), "--arm", "baseline", "--format", "npz", "--out", str(tmp_path / "taken.onnx" / "sub")],
+            "taken.onnx is a file, not a folder",
+        ),
         # a folder: Path("dir/") is Path("dir"), and the files went to dir.onnx beside it, exit 0
-        ([str(sweep), "--arm", "baseline", "--format", "onnx", "--out", str(tmp_path / "hw") + "/"],
-         "name the file to write"),
-        ([str(sweep), "--arm", "baseline", "--format", "onnx", "--out", str(tmp_path / "hw")],
-         "name the file to write"),
+        (
+            [str(sweep), "--arm", "baseline", "--format", "onnx", "--out", str(tmp_path / "hw") + "/"],
+            "name the file to write",
+        ),
+        (
+            [str(sweep), "--arm", "baseline", "--format", "onnx", "--out", str(tmp_path / "hw")],
+            "name the file to write",
+        ),
         ([str(sweep), "--arm", "baseline", "--format", "onnx", "--out", ""], "name the file to write"),
     ]
     for argv, match in cases:
@@ -342,16 +378,18 @@ def test_a_trained_reference_policy(tmp_path):
         _, c_path = formats.write_c(policy, tmp_path / "ref")
         fn = ctypes.CDLL(str(_compile(c_path, tmp_path))).aero_jax_policy
         out = ctypes.c_float()
-        found["c"] = np.array([(fn((ctypes.c_float * 3)(*o), ctypes.byref(out)), out.value)[1] for o in obs], np.float32)
+        found["c"] = np.array(
+            [(fn((ctypes.c_float * 3)(*o), ctypes.byref(out)), out.value)[1] for o in obs], np.float32
+        )
     if importlib.util.find_spec("onnx") and importlib.util.find_spec("onnxruntime"):
         import onnxruntime as ort
 
-        path, = formats.write_onnx(policy, tmp_path / "ref")
+        (path,) = formats.write_onnx(policy, tmp_path / "ref")
         found["onnx"] = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(
-            ["volts"], {"obs": obs})[0][:, 0]
+            ["volts"], {"obs": obs}
+        )[0][:, 0]
     for name, volts in found.items():
         assert np.max(np.abs(volts - jv)) <= TOL_V and np.max(np.abs(volts - act)) <= TOL_V, name
-
 
 
 def test_a_full_disk_during_the_write_is_one_line_exit_1(sweep, tmp_path, capsys, monkeypatch):

@@ -33,12 +33,14 @@ def test_action_scaling(xp):
     raw = Formulation(normalize_action=False)
     a = np.array([-2.0, -1.0, -0.5, 0.0, 0.25, 1.0, 3.0], np.float32)
     # normalised Box [-1, 1] times 24 V, clipped first
-    np.testing.assert_allclose(np.asarray(fm.action_to_voltage(norm, xp.asarray(a), xp)),
-                               [-24, -24, -12, 0, 6, 24, 24], rtol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(fm.action_to_voltage(norm, xp.asarray(a), xp)), [-24, -24, -12, 0, 6, 24, 24], rtol=1e-6
+    )
     v = np.array([-30.0, -24.0, -10.0, 0.0, 5.0, 24.0, 100.0], np.float32)
     # raw Box of +-24 V, clipped
-    np.testing.assert_allclose(np.asarray(fm.action_to_voltage(raw, xp.asarray(v), xp)),
-                               [-24, -24, -10, 0, 5, 24, 24], rtol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(fm.action_to_voltage(raw, xp.asarray(v), xp)), [-24, -24, -10, 0, 5, 24, 24], rtol=1e-6
+    )
     assert float(fm.action_bound(norm, xp)) == 1.0
     assert float(fm.action_bound(raw, xp)) == 24.0
 
@@ -46,8 +48,9 @@ def test_action_scaling(xp):
 @pytest.mark.parametrize("xp", [jnp, np])
 def test_observation_scaling(xp):
     theta, prev, target = 0.5, 0.4, -0.3
-    obs = np.asarray(fm.observe(Formulation(normalize_observation=True), xp.asarray(theta),
-                                xp.asarray(prev), xp.asarray(target), xp))
+    obs = np.asarray(
+        fm.observe(Formulation(normalize_observation=True), xp.asarray(theta), xp.asarray(prev), xp.asarray(target), xp)
+    )
     # (0.5 / 1.5708, 0.1 / 0.2441, -0.3 / 1.5708) = (0.318310, 0.409668, -0.190986)
     np.testing.assert_allclose(obs, [0.318310, 0.409668, -0.190986], rtol=1e-5)
     obs = np.asarray(fm.observe(Formulation(), xp.asarray(theta), xp.asarray(prev), xp.asarray(target), xp))
@@ -89,7 +92,7 @@ def numpy_penalty(u, window, pad_zeros):
     """std (ddof=0) of u over the last `window` steps including the current one."""
     out = []
     for t in range(len(u)):
-        w = list(u[max(0, t - window + 1): t + 1])
+        w = list(u[max(0, t - window + 1) : t + 1])
         if pad_zeros:
             w = [0.0] * (window - len(w)) + w
         out.append(np.std(np.array(w, np.float64)))

@@ -18,12 +18,15 @@ import aero_jax.gym as aero_gym  # noqa: E402
 from aero_jax.task import env as env_lib  # noqa: E402
 
 
-@pytest.mark.parametrize("preset, overrides, bound", [
-    ("baseline", {}, 24.0),
-    ("new_setting", {}, 1.0),
-    ("new_setting", {"normalize_action": False}, 24.0),
-    ("new_setting+action_penalty", {}, 1.0),
-])
+@pytest.mark.parametrize(
+    "preset, overrides, bound",
+    [
+        ("baseline", {}, 24.0),
+        ("new_setting", {}, 1.0),
+        ("new_setting", {"normalize_action": False}, 24.0),
+        ("new_setting+action_penalty", {}, 1.0),
+    ],
+)
 def test_make_and_spaces(preset, overrides, bound):
     env = gymnasium.make(aero_gym.ENV_ID, preset=preset, **overrides)
     # The formulation truncates itself (no TimeLimit wrapper); the spec says where.
@@ -55,8 +58,7 @@ def test_check_env_passes(preset):
 
 def test_matches_functional_env_step_for_step():
     """Same uniforms in, same trajectory out, through a truncation: the gym env is env.py."""
-    params = env_lib.make_params("baseline", episode_steps=60, random_targets=True,
-                                 random_initial_pitch=True)
+    params = env_lib.make_params("baseline", episode_steps=60, random_targets=True, random_initial_pitch=True)
     genv = aero_gym.Aero2PitchEnv(params=params)
     rng, _ = np_random(7)  # the generator gymnasium builds for reset(seed=7)
     obs, _ = genv.reset(seed=7)
@@ -67,7 +69,8 @@ def test_matches_functional_env_step_for_step():
         action = np.array([12.0 * math.sin(0.3 * t) + 2.0], np.float32)
         obs, reward, terminated, truncated, info = genv.step(action)
         j_obs, j_state, j_rew, j_term, j_trunc, j_info = j_step(
-            rng.random(env_lib.NOISE_DIM, dtype=np.float32), j_state, jnp.float32(action[0]), params)
+            rng.random(env_lib.NOISE_DIM, dtype=np.float32), j_state, jnp.float32(action[0]), params
+        )
         np.testing.assert_allclose(obs, np.asarray(j_info["final_observation"]), rtol=0, atol=1e-6)
         assert reward == pytest.approx(float(j_rew), abs=1e-6)
         assert (terminated, truncated) == (bool(j_term), bool(j_trunc))
@@ -85,7 +88,7 @@ def test_termination_returns_the_pre_reset_observation():
     """Without the end stop a full +24 V drives the beam through pi/2: terminated, scaled reward."""
     env = aero_gym.Aero2PitchEnv("baseline", end_stop=math.inf)
     env.reset(seed=0)
-    for t in range(200):
+    for t in range(200):  # noqa: B007 (t is read after the loop)
         obs, reward, terminated, truncated, info = env.step(np.array([24.0], np.float32))
         if terminated:
             break

@@ -54,8 +54,9 @@ def test_is_a_gymnax_environment_and_make_mirrors_gymnax_make():
 
 def test_steps_match_functional_env_on_the_same_key():
     """Same key in, same trajectory out, through two truncations: the gymnax env is env.py."""
-    params = env_lib.make_params("baseline", episode_steps=4, random_targets=True,
-                                 random_initial_pitch=True, target_redraw_prob=0.5)
+    params = env_lib.make_params(
+        "baseline", episode_steps=4, random_targets=True, random_initial_pitch=True, target_redraw_prob=0.5
+    )
     env = aero_gymnax.Aero2Pitch("baseline", episode_steps=4)  # default params differ on purpose
     _step_env = jax.jit(env.step_env)
     key = jax.random.key(3)
@@ -73,8 +74,7 @@ def test_steps_match_functional_env_on_the_same_key():
         out = env.step(k, state, jnp.array([volts]), params)
         g_obs, g_state, g_rew, g_term, g_trunc, g_done, info = _unpack(out)
         r_obs, r_state, r_rew, r_term, r_trunc, r_info = _ref_step(k, ref_state, jnp.float32(volts), params)
-        _assert_trees_equal((g_obs, g_state, g_rew, g_term, g_trunc),
-                            (r_obs, r_state, r_rew, r_term, r_trunc))
+        _assert_trees_equal((g_obs, g_state, g_rew, g_term, g_trunc), (r_obs, r_state, r_rew, r_term, r_trunc))
         assert bool(g_done) == bool(r_term | r_trunc)
         np.testing.assert_array_equal(info["final_observation"], r_info["final_observation"])
         assert bool(info["terminated"]) == bool(r_term) and bool(info["truncated"]) == bool(r_trunc)
@@ -96,8 +96,9 @@ def test_steps_match_functional_env_on_the_same_key():
 
 def test_termination_is_done_and_step_env_is_step_no_reset():
     # A 3 deg pitch limit at full voltage ends the episode within a few steps.
-    params = env_lib.make_params("baseline", pitch_limit_deg=3.0, target_range_deg=1.0, profile=[0.0],
-                                 initial_pitch_range_deg=1.0)
+    params = env_lib.make_params(
+        "baseline", pitch_limit_deg=3.0, target_range_deg=1.0, profile=[0.0], initial_pitch_range_deg=1.0
+    )
     env = aero_gymnax.Aero2Pitch()
     step_env, step_no_reset = jax.jit(env.step_env), jax.jit(env_lib.step_no_reset)
     _, state = env.reset(jax.random.key(0), params)
@@ -118,13 +119,16 @@ def test_termination_is_done_and_step_env_is_step_no_reset():
     assert int(next_state.time) == 0  # auto-reset
 
 
-@pytest.mark.parametrize("preset, overrides, bound", [
-    ("baseline", {}, 24.0),
-    ("new_setting", {}, 1.0),
-    ("new_setting", {"normalize_action": False}, 24.0),
-    ("baseline", {"normalize_action": True, "max_voltage": 12.0}, 1.0),
-    ("baseline", {"max_voltage": 12.0}, 12.0),
-])
+@pytest.mark.parametrize(
+    "preset, overrides, bound",
+    [
+        ("baseline", {}, 24.0),
+        ("new_setting", {}, 1.0),
+        ("new_setting", {"normalize_action": False}, 24.0),
+        ("baseline", {"normalize_action": True, "max_voltage": 12.0}, 1.0),
+        ("baseline", {"max_voltage": 12.0}, 12.0),
+    ],
+)
 def test_spaces(preset, overrides, bound):
     env, params = aero_gymnax.make(preset, **overrides)
     space = env.action_space(params)
@@ -171,9 +175,16 @@ def test_rejax_ppo_trains_a_few_iterations():
     env, params = aero_gymnax.make("baseline", episode_steps=16, random_targets=True)
     num_envs, num_steps = 2, 8
     algo = rejax.PPO.create(
-        env=env, env_params=params, num_envs=num_envs, num_steps=num_steps, num_epochs=2,
-        num_minibatches=2, total_timesteps=2 * num_envs * num_steps, eval_freq=2 * num_envs * num_steps,
-        skip_initial_evaluation=True, agent_kwargs={"activation": "tanh", "hidden_layer_sizes": (8, 8)},
+        env=env,
+        env_params=params,
+        num_envs=num_envs,
+        num_steps=num_steps,
+        num_epochs=2,
+        num_minibatches=2,
+        total_timesteps=2 * num_envs * num_steps,
+        eval_freq=2 * num_envs * num_steps,
+        skip_initial_evaluation=True,
+        agent_kwargs={"activation": "tanh", "hidden_layer_sizes": (8, 8)},
     )
     # The callback for another number or length of evaluation episodes (default: rejax's own).
     algo = algo.replace(eval_callback=aero_gymnax.rejax_eval_callback(num_seeds=4))
@@ -195,8 +206,11 @@ def test_params_carry_gymnax_max_steps_in_episode():
     from aero_jax.task.evaluation import EVAL_STEPS
 
     assert EVAL_STEPS == 800
-    for preset, overrides, expected in [("new_setting", {}, 800), ("baseline", {}, 800),
-                                        ("baseline", {"episode_steps": 16}, 16)]:
+    for preset, overrides, expected in [
+        ("new_setting", {}, 800),
+        ("baseline", {}, 800),
+        ("baseline", {"episode_steps": 16}, 16),
+    ]:
         env, params = aero_gymnax.make(preset, **overrides)
         assert isinstance(params, aero_gymnax.Aero2PitchParams) and isinstance(params, env_lib.EnvParams)
         assert params.max_steps_in_episode == expected and type(params.max_steps_in_episode) is int
@@ -221,11 +235,20 @@ def test_rejax_as_its_documentation_shows():
     # --- the README's lines (only the budgets differ) ---
     import jax
     from rejax import PPO
+
     from aero_jax import gymnax as aero_gymnax
 
     env, params = aero_gymnax.make("new_setting")
-    algo = PPO.create(env=env, env_params=params, total_timesteps=128, num_envs=2, num_steps=32,
-                      num_epochs=2, num_minibatches=2, eval_freq=64)
+    algo = PPO.create(
+        env=env,
+        env_params=params,
+        total_timesteps=128,
+        num_envs=2,
+        num_steps=32,
+        num_epochs=2,
+        num_minibatches=2,
+        eval_freq=64,
+    )
     train_state, (lengths, returns) = jax.jit(algo.train)(jax.random.PRNGKey(0))
     # --- end ---
     assert int(train_state.global_step) == 128

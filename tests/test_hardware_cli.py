@@ -15,12 +15,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from aero_jax.learner import ppo
 from aero_jax.hardware import cli
 from aero_jax.hardware import train as train_mod
 from aero_jax.hardware.cli import main
 from aero_jax.hardware.logs import read_events
-from aero_jax.learner import policy_files
+from aero_jax.learner import policy_files, ppo
 from aero_jax.store import checkpointer, files
 
 SIM = ["--backend", "sim", "--no-realtime", "--log-level", "ERROR"]
@@ -42,9 +41,15 @@ def hardware_run(tmp_path):
     """A hardware run's folder (run.json and one checkpoint), written without training."""
     run = tmp_path / "hwrun"
     config = ppo.PPOConfig.from_defaults(where="test", n_steps=64, batch_size=16, n_epochs=2)
-    files.atomic_write_json(run / "run.json", {
-        "spec": {"preset": "baseline", "overrides": {}}, "config": train_mod.config_to_json(config),
-        "seed": 0, "label": "test"})
+    files.atomic_write_json(
+        run / "run.json",
+        {
+            "spec": {"preset": "baseline", "overrides": {}},
+            "config": train_mod.config_to_json(config),
+            "seed": 0,
+            "label": "test",
+        },
+    )
     tree = train_mod._template(config)
     tree["params"]["log_std"] = np.full_like(tree["params"]["log_std"], -0.5)
     checkpointer.Checkpointer(run / "checkpoints").save(64, tree, {"iteration": 1, "history": []})
@@ -83,17 +88,29 @@ def test_corrupt_policies_json(capsys, tmp_path):
 
 def test_unknown_arm_and_seed(capsys, tmp_path, random_policy_sweep):
     out = tmp_path / "ev"
-    _usage_error(capsys, ["eval", *SIM, "--policy", str(random_policy_sweep), "--arm", "nope", "--out", str(out)],
-                 "'nope'", "baseline")
-    _usage_error(capsys, ["eval", *SIM, "--policy", str(random_policy_sweep), "--arm", "baseline", "--seed", "5",
-                          "--out", str(out)], "seed", "0..1")
+    _usage_error(
+        capsys,
+        ["eval", *SIM, "--policy", str(random_policy_sweep), "--arm", "nope", "--out", str(out)],
+        "'nope'",
+        "baseline",
+    )
+    _usage_error(
+        capsys,
+        ["eval", *SIM, "--policy", str(random_policy_sweep), "--arm", "baseline", "--seed", "5", "--out", str(out)],
+        "seed",
+        "0..1",
+    )
     assert not out.exists()
 
 
 def test_arm_with_a_hardware_run(capsys, tmp_path, hardware_run):
     out = tmp_path / "ev"
-    _usage_error(capsys, ["eval", *SIM, "--policy", str(hardware_run), "--arm", "baseline", "--out", str(out)],
-                 "--arm", "hardware run")
+    _usage_error(
+        capsys,
+        ["eval", *SIM, "--policy", str(hardware_run), "--arm", "baseline", "--out", str(out)],
+        "--arm",
+        "hardware run",
+    )
     assert not out.exists()
 
 
@@ -101,8 +118,12 @@ def test_quanser_without_the_sdk(capsys, tmp_path, monkeypatch, hardware_run):
     monkeypatch.setitem(sys.modules, "quanser", None)  # "import quanser" fails
     monkeypatch.delitem(sys.modules, "quanser.hardware", raising=False)
     out = tmp_path / "ev"
-    _usage_error(capsys, ["eval", "--backend", "quanser", "--policy", str(hardware_run), "--out", str(out)],
-                 "--backend quanser", "Quanser SDK")
+    _usage_error(
+        capsys,
+        ["eval", "--backend", "quanser", "--policy", str(hardware_run), "--out", str(out)],
+        "--backend quanser",
+        "Quanser SDK",
+    )
     assert not out.exists()
     out = tmp_path / "tr"
     _usage_error(capsys, ["train", "--backend", "quanser", "--steps", "64", "--out", str(out)], "Quanser SDK")
@@ -111,11 +132,21 @@ def test_quanser_without_the_sdk(capsys, tmp_path, monkeypatch, hardware_run):
 
 def test_bad_fault_names(capsys, tmp_path):
     out = tmp_path / "out"
-    _usage_error(capsys, ["train", *SIM, "--steps", "64", "--out", str(out), "--fault", "melt"],
-                 "--fault", "'melt'", "slip", "hang", "logfail")
+    _usage_error(
+        capsys,
+        ["train", *SIM, "--steps", "64", "--out", str(out), "--fault", "melt"],
+        "--fault",
+        "'melt'",
+        "slip",
+        "hang",
+        "logfail",
+    )
     _usage_error(capsys, ["train", *SIM, "--steps", "64", "--out", str(out), "--fault", "slip@x"], "READ")
-    _usage_error(capsys, ["train", "--backend", "quanser", "--steps", "64", "--out", str(out),
-                          "--fault", "slip"], "sim backend only")
+    _usage_error(
+        capsys,
+        ["train", "--backend", "quanser", "--steps", "64", "--out", str(out), "--fault", "slip"],
+        "sim backend only",
+    )
     assert not out.exists()
 
 
@@ -125,14 +156,22 @@ def test_existing_checkpoint_without_resume_writes_nothing(capsys, hardware_run)
     assert sorted(p.name for p in hardware_run.iterdir()) == before
 
 
-@pytest.mark.parametrize("fault, error", [("slip@25", "ImplausibleReading"), ("amp@25", "AmplifierFault"),
-                                          ("drop@25", "SensorReadError"), ("logfail@25", "OSError")])
+@pytest.mark.parametrize(
+    "fault, error",
+    [
+        ("slip@25", "ImplausibleReading"),
+        ("amp@25", "AmplifierFault"),
+        ("drop@25", "SensorReadError"),
+        ("logfail@25", "OSError"),
+    ],
+)
 def test_fault_rehearsal_on_the_twin(capsys, tmp_path, random_policy_sweep, fault, error):
     """``eval --fault`` on the twin: the run stops safely in the settling phase (exit 1, one
     line), and the event log (where it could be written) says why."""
     out = tmp_path / "ev"
-    rc = main(["eval", *SIM, "--policy", str(random_policy_sweep), "--arm", "baseline", "--out", str(out),
-               "--fault", fault])
+    rc = main(
+        ["eval", *SIM, "--policy", str(random_policy_sweep), "--arm", "baseline", "--out", str(out), "--fault", fault]
+    )
     assert rc == 1
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and error in err and "stopped safely" in err
@@ -142,12 +181,16 @@ def test_fault_rehearsal_on_the_twin(capsys, tmp_path, random_policy_sweep, faul
     stop = [e for e in events if e["event"] == "safe_stop"]
     assert len(stop) == 1 and error in stop[0]["reason"]
     assert [e["step"] for e in events if e["event"] == "shutdown"] == [
-        "0 V written", "amplifier disabled", "device closed"]
+        "0 V written",
+        "amplifier disabled",
+        "device closed",
+    ]
 
 
 def _flip_a_byte(step_dir: Path) -> Path:
-    files = [p for p in step_dir.rglob("*") if p.is_file() and p.name not in ("checksums.json",)
-             and "metadata" not in p.name]
+    files = [
+        p for p in step_dir.rglob("*") if p.is_file() and p.name not in ("checksums.json",) and "metadata" not in p.name
+    ]
     target = max(files, key=lambda p: p.stat().st_size)
     data = bytearray(target.read_bytes())
     data[len(data) // 2] ^= 0xFF
@@ -171,8 +214,24 @@ def test_train_with_a_plant_file_records_it_and_uses_it(tmp_path):
     plant = tmp_path / "unit.toml"
     plant.write_text("[plant]\nthrust_scale = 0.8\n\n[identification]\nfield = 'ignored'\n")
     out = tmp_path / "run"
-    rc = main(["train", "--backend", "sim", "--no-realtime", "--steps", "1024", "--n-steps", "1024",
-               "--eval-freq", "1024", "--out", str(out), "--plant", str(plant)])
+    rc = main(
+        [
+            "train",
+            "--backend",
+            "sim",
+            "--no-realtime",
+            "--steps",
+            "1024",
+            "--n-steps",
+            "1024",
+            "--eval-freq",
+            "1024",
+            "--out",
+            str(out),
+            "--plant",
+            str(plant),
+        ]
+    )
     assert rc == 0
     run = json.loads((out / "run.json").read_text())
     assert run["spec"]["overrides"] == {"thrust_scale": 0.8}
@@ -188,15 +247,25 @@ def test_check_and_eval_log_their_shutdown_in_one_format(caplog, tmp_path, rando
     assert main(["check", *SIM]) == 0
     check = [r for r in caplog.records if r.name == "aero_jax.hardware"]
     caplog.clear()
-    assert main(["eval", *SIM, "--policy", str(random_policy_sweep), "--arm", "baseline",
-                 "--out", str(tmp_path / "ev")]) == 0
+    assert (
+        main(["eval", *SIM, "--policy", str(random_policy_sweep), "--arm", "baseline", "--out", str(tmp_path / "ev")])
+        == 0
+    )
     ev = [r for r in caplog.records if r.name == "aero_jax.hardware"]
 
     def shutdown(records):
         return [r.getMessage() for r in records if r.getMessage().split(" ")[0] in ("safe_stop", "shutdown")]
 
-    assert shutdown(check) == shutdown(ev) == ['safe_stop reason="normal end"', 'shutdown step="0 V written"',
-                                               'shutdown step="amplifier disabled"', 'shutdown step="device closed"']
+    assert (
+        shutdown(check)
+        == shutdown(ev)
+        == [
+            'safe_stop reason="normal end"',
+            'shutdown step="0 V written"',
+            'shutdown step="amplifier disabled"',
+            'shutdown step="device closed"',
+        ]
+    )
     assert not [r.getMessage() for r in check if "{" in r.getMessage()]  # no dicts: key=value, as eval has it
     assert not [r.getMessage() for r in check if r.levelno >= logging.WARNING]  # check's own 0 V is no warning
     assert logging.getLogger("jax").level >= logging.WARNING  # at --log-level INFO: no "Unable to initialize backend"
@@ -209,7 +278,9 @@ def test_eval_writes_under_results_by_default(tmp_path, monkeypatch, random_poli
     assert json.loads((out / "eval_metrics.json").read_text())["deviation_deg"] > 0
     assert [p.name for p in tmp_path.iterdir()] == ["results"]  # no ./hardware_eval
     # one evaluation a folder: the next default is a new one
-    assert cli.default_eval_out("sweep_baseline_seed1", "sim") == Path("results/hardware_eval/sweep_baseline_seed1_sim_2")
+    assert cli.default_eval_out("sweep_baseline_seed1", "sim") == Path(
+        "results/hardware_eval/sweep_baseline_seed1_sim_2"
+    )
     assert cli.default_eval_out("a/b|c", "sim", root=tmp_path) == tmp_path / "a_b_c_sim"
 
 
@@ -217,25 +288,28 @@ def test_eval_writes_under_results_by_default(tmp_path, monkeypatch, random_poli
 # (each passed, crashed or printed argparse's 25 lines of usage before)
 
 
-@pytest.mark.parametrize("argv, needle", [
-    (["eval", "--mismatch", "Jp=0"], "finite number > 0"),
-    (["eval", "--mismatch", "Jp=NaN"], "finite number > 0"),
-    (["eval", "--mismatch", "Jp=-1"], "finite number > 0"),
-    (["eval", "--mismatch", "Jp=abc"], "--mismatch Jp"),
-    (["eval", "--mismatch", "Jp"], "KEY=VALUE"),
-    (["eval", "--mismatch", "Jq=2"], "unknown plant field"),
-    (["check", "--watchdog-s", "-1"], "--watchdog-s"),
-    (["check", "--watchdog-s", "nan"], "--watchdog-s"),
-    (["check", "--latency-s", "-1"], "--latency-s"),
-    (["check", "--sensor-noise-deg", "nan"], "--sensor-noise-deg"),
-    (["check", "--volts", "nan"], "--volts"),
-    (["check", "--volts", "0"], "at least"),
-    (["check", "--seconds", "-1"], "--seconds"),
-    (["check", "--seconds", "0.1"], "--seconds"),
-    (["check", "--seconds", "nan"], "--seconds"),
-    (["train", "--steps", "nan"], "--steps"),
-    (["train", "--steps", "1000000000000"], "--steps"),
-])
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["eval", "--mismatch", "Jp=0"], "finite number > 0"),
+        (["eval", "--mismatch", "Jp=NaN"], "finite number > 0"),
+        (["eval", "--mismatch", "Jp=-1"], "finite number > 0"),
+        (["eval", "--mismatch", "Jp=abc"], "--mismatch Jp"),
+        (["eval", "--mismatch", "Jp"], "KEY=VALUE"),
+        (["eval", "--mismatch", "Jq=2"], "unknown plant field"),
+        (["check", "--watchdog-s", "-1"], "--watchdog-s"),
+        (["check", "--watchdog-s", "nan"], "--watchdog-s"),
+        (["check", "--latency-s", "-1"], "--latency-s"),
+        (["check", "--sensor-noise-deg", "nan"], "--sensor-noise-deg"),
+        (["check", "--volts", "nan"], "--volts"),
+        (["check", "--volts", "0"], "at least"),
+        (["check", "--seconds", "-1"], "--seconds"),
+        (["check", "--seconds", "0.1"], "--seconds"),
+        (["check", "--seconds", "nan"], "--seconds"),
+        (["train", "--steps", "nan"], "--steps"),
+        (["train", "--steps", "1000000000000"], "--steps"),
+    ],
+)
 def test_bad_numbers_are_one_line_before_anything_runs(argv, needle, tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
     reference = Path(__file__).resolve().parent.parent / "results" / "reference" / "ablations"
@@ -254,8 +328,26 @@ def test_a_hung_device_whose_stop_cannot_complete_says_so_and_exits_4(tmp_path, 
     said "stopped safely after a fault" (exit 1). Only the HIL watchdog can cut the drive now."""
     monkeypatch.chdir(tmp_path)
     reference = Path(__file__).resolve().parent.parent / "results" / "reference" / "ablations"
-    code = cli.main(["eval", "--backend", "sim", "--no-realtime", "--policy", str(reference), "--arm", "new_setting",
-                     "--seed", "0", "--fault", "hang", "--call-timeout-s", "0.5", "--out", str(tmp_path / "ev")])
+    code = cli.main(
+        [
+            "eval",
+            "--backend",
+            "sim",
+            "--no-realtime",
+            "--policy",
+            str(reference),
+            "--arm",
+            "new_setting",
+            "--seed",
+            "0",
+            "--fault",
+            "hang",
+            "--call-timeout-s",
+            "0.5",
+            "--out",
+            str(tmp_path / "ev"),
+        ]
+    )
     err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("error")]
     assert code == cli.EXIT_STOP_FAILED and len(err) == 1
     assert "could not complete" in err[0] and "0 V written" in err[0] and "watchdog" in err[0]
@@ -263,8 +355,27 @@ def test_a_hung_device_whose_stop_cannot_complete_says_so_and_exits_4(tmp_path, 
 
 
 def _tiny_train(out, *extra):
-    return main(["train", "--backend", "sim", "--no-realtime", "--steps", "64", "--n-steps", "64", "--batch-size", "32",
-                 "--n-epochs", "1", "--eval-freq", "100000", "--out", str(out), *extra])
+    return main(
+        [
+            "train",
+            "--backend",
+            "sim",
+            "--no-realtime",
+            "--steps",
+            "64",
+            "--n-steps",
+            "64",
+            "--batch-size",
+            "32",
+            "--n-epochs",
+            "1",
+            "--eval-freq",
+            "100000",
+            "--out",
+            str(out),
+            *extra,
+        ]
+    )
 
 
 def test_resume_with_other_ppo_settings_or_seed_is_refused(tmp_path, capsys):
@@ -272,8 +383,20 @@ def test_resume_with_other_ppo_settings_or_seed_is_refused(tmp_path, capsys):
     assert _tiny_train(out) == 0
     capsys.readouterr()
     for flags in (["--n-steps", "128", "--batch-size", "32", "--n-epochs", "1"], ["--train-seed", "3"]):
-        args = ["train", "--backend", "sim", "--no-realtime", "--steps", "128", "--eval-freq", "100000",
-                "--out", str(out), "--resume", *flags]
+        args = [
+            "train",
+            "--backend",
+            "sim",
+            "--no-realtime",
+            "--steps",
+            "128",
+            "--eval-freq",
+            "100000",
+            "--out",
+            str(out),
+            "--resume",
+            *flags,
+        ]
         assert main(args) == 2
         err = capsys.readouterr().err
         assert "--resume" in err and "trained with" in err and len(err.strip().splitlines()) == 1
@@ -287,8 +410,21 @@ def test_a_checkpoint_copied_from_another_run_is_refused(tmp_path, capsys):
     shutil.rmtree(b / "checkpoints")
     shutil.copytree(a / "checkpoints", b / "checkpoints")
     capsys.readouterr()
-    code = main(["train", "--backend", "sim", "--no-realtime", "--steps", "128", "--eval-freq", "100000",
-                 "--out", str(b), "--resume"])
+    code = main(
+        [
+            "train",
+            "--backend",
+            "sim",
+            "--no-realtime",
+            "--steps",
+            "128",
+            "--eval-freq",
+            "100000",
+            "--out",
+            str(b),
+            "--resume",
+        ]
+    )
     err = capsys.readouterr().err
     assert code in (1, 2) and "another run" in err and "Traceback" not in err
 
@@ -297,13 +433,26 @@ def test_fallback_resumes_a_run_whose_newest_checkpoint_is_damaged(tmp_path, cap
     out = tmp_path / "run"
     assert _tiny_train(out, "--steps", "128") == 0
     newest = sorted((out / "checkpoints").glob("step_*"))[-1]
-    victim = max((p for p in newest.rglob("*") if p.is_file() and p.name != "checksums.json"), key=lambda p: p.stat().st_size)
+    victim = max(
+        (p for p in newest.rglob("*") if p.is_file() and p.name != "checksums.json"), key=lambda p: p.stat().st_size
+    )
     raw = bytearray(victim.read_bytes())
     raw[len(raw) // 2] ^= 0x01
     victim.write_bytes(bytes(raw))
     capsys.readouterr()
-    resume = ["train", "--backend", "sim", "--no-realtime", "--steps", "192", "--eval-freq", "100000",
-              "--out", str(out), "--resume"]
+    resume = [
+        "train",
+        "--backend",
+        "sim",
+        "--no-realtime",
+        "--steps",
+        "192",
+        "--eval-freq",
+        "100000",
+        "--out",
+        str(out),
+        "--resume",
+    ]
     assert main(resume) == 2
     err = capsys.readouterr().err
     assert "--fallback" in err and len(err.strip().splitlines()) == 1
@@ -339,8 +488,24 @@ def test_a_file_fault_before_any_device_opened_says_nothing_was_driven(tmp_path,
 
 REPO = Path(__file__).resolve().parent.parent
 REFERENCE = REPO / "results" / "reference" / "ablations"
-TRAIN_ARGV = ["train", "--backend", "sim", "--no-realtime", "--n-steps", "64", "--batch-size", "32", "--n-epochs", "1",
-              "--eval-freq", "100000", "--steps", "64", "--log-level", "WARNING"]
+TRAIN_ARGV = [
+    "train",
+    "--backend",
+    "sim",
+    "--no-realtime",
+    "--n-steps",
+    "64",
+    "--batch-size",
+    "32",
+    "--n-epochs",
+    "1",
+    "--eval-freq",
+    "100000",
+    "--steps",
+    "64",
+    "--log-level",
+    "WARNING",
+]
 
 
 def _launch(argv, out):
@@ -348,8 +513,14 @@ def _launch(argv, out):
     import subprocess
 
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    return subprocess.Popen([sys.executable, "-m", "aero_jax.hardware", *argv, "--out", str(out)], cwd=REPO, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        [sys.executable, "-m", "aero_jax.hardware", *argv, "--out", str(out)],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
 
 
 def _events(out):
@@ -397,9 +568,23 @@ def test_ctrl_c_repeated_while_the_device_runs_exits_130_in_one_line(command, tm
     import time
 
     out = tmp_path / "run"
-    argv = (["eval", "--backend", "sim", "--policy", str(REFERENCE), "--arm", "new_setting", "--seed", "0",
-             "--log-level", "WARNING"] if command == "eval" else [*TRAIN_ARGV[:-6], "--steps", "100000",
-                                                                  "--eval-freq", "100000", "--log-level", "WARNING"])
+    argv = (
+        [
+            "eval",
+            "--backend",
+            "sim",
+            "--policy",
+            str(REFERENCE),
+            "--arm",
+            "new_setting",
+            "--seed",
+            "0",
+            "--log-level",
+            "WARNING",
+        ]
+        if command == "eval"
+        else [*TRAIN_ARGV[:-6], "--steps", "100000", "--eval-freq", "100000", "--log-level", "WARNING"]
+    )
     proc = _launch(argv, out)
     deadline = time.monotonic() + 60
     while "opened" not in _events(out) and proc.poll() is None and time.monotonic() < deadline:
@@ -415,8 +600,20 @@ def test_ctrl_c_repeated_while_the_device_runs_exits_130_in_one_line(command, tm
 
 
 def test_a_wrong_zero_is_refused_on_the_command_line_before_any_drive(tmp_path, capsys):
-    code = main(["eval", *SIM, "--policy", str(REFERENCE), "--arm", "new_setting", "--fault", "slip@0",
-                 "--out", str(tmp_path / "ev")])
+    code = main(
+        [
+            "eval",
+            *SIM,
+            "--policy",
+            str(REFERENCE),
+            "--arm",
+            "new_setting",
+            "--fault",
+            "slip@0",
+            "--out",
+            str(tmp_path / "ev"),
+        ]
+    )
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 1 and len(err) == 1 and "ZeroMismatch" in err[0] and "zero disagrees" in err[0], err
     assert not (tmp_path / "ev" / "eval_metrics.json").exists()

@@ -17,15 +17,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from aero_jax.task import env as env_lib
-from aero_jax.learner import networks
-from aero_jax.task import plant
 from aero_jax.hardware.backend import Reading
 from aero_jax.hardware.host_env import Device, HostEnv
 from aero_jax.hardware.policy_np import NumpyPolicy, to_numpy
 from aero_jax.hardware.realtime import FakeClock
 from aero_jax.hardware.safety import SafetyConfig
 from aero_jax.hardware.sim import NumpyPlant, SimBackend, SimConfig
+from aero_jax.learner import networks
+from aero_jax.task import env as env_lib
+from aero_jax.task import plant
 
 
 class _NullEvents:
@@ -67,13 +67,20 @@ def _states(n, seed=0):
 def test_numpy_plant_equals_jax_plant_step():
     p = env_lib.make_params("baseline").plant
     theta, theta_dot, rotor, voltage = _states(400)
-    x = plant.PlantState(theta=jnp.asarray(theta, jnp.float32), theta_dot=jnp.asarray(theta_dot, jnp.float32),
-                         rotor=jnp.asarray(rotor, jnp.float32))
+    x = plant.PlantState(
+        theta=jnp.asarray(theta, jnp.float32),
+        theta_dot=jnp.asarray(theta_dot, jnp.float32),
+        rotor=jnp.asarray(rotor, jnp.float32),
+    )
     ref = jax.jit(jax.vmap(plant.step, (None, 0, 0)))(p, x, jnp.asarray(voltage, jnp.float32))
     nplant = NumpyPlant(p)
     # Start the numpy plant from the float32-rounded state, so only the step itself differs.
-    got = np.array([nplant.step((float(np.float32(a)), float(np.float32(b)), float(np.float32(c))),
-                                float(np.float32(v))) for a, b, c, v in zip(theta, theta_dot, rotor, voltage)])
+    got = np.array(
+        [
+            nplant.step((float(np.float32(a)), float(np.float32(b)), float(np.float32(c))), float(np.float32(v)))
+            for a, b, c, v in zip(theta, theta_dot, rotor, voltage)
+        ]
+    )
     np.testing.assert_allclose(got[:, 0], ref.theta, rtol=1e-5, atol=2e-6)
     np.testing.assert_allclose(got[:, 1], ref.theta_dot, rtol=1e-5, atol=2e-5)
     np.testing.assert_allclose(got[:, 2], ref.rotor, rtol=1e-5, atol=2e-4)
@@ -83,12 +90,19 @@ def test_numpy_plant_equals_jax_plant_step():
 def test_numpy_plant_with_other_params_and_no_end_stop():
     p = env_lib.make_params("baseline", end_stop=math.inf, reverse_thrust_ratio=0.6, Jp=0.03).plant
     theta, theta_dot, rotor, voltage = _states(64, seed=3)
-    x = plant.PlantState(theta=jnp.asarray(theta, jnp.float32), theta_dot=jnp.asarray(theta_dot, jnp.float32),
-                         rotor=jnp.asarray(rotor, jnp.float32))
+    x = plant.PlantState(
+        theta=jnp.asarray(theta, jnp.float32),
+        theta_dot=jnp.asarray(theta_dot, jnp.float32),
+        rotor=jnp.asarray(rotor, jnp.float32),
+    )
     ref = jax.vmap(plant.step, (None, 0, 0))(p, x, jnp.asarray(voltage, jnp.float32))
     nplant = NumpyPlant(p)
-    got = np.array([nplant.step((float(np.float32(a)), float(np.float32(b)), float(np.float32(c))),
-                                float(np.float32(v))) for a, b, c, v in zip(theta, theta_dot, rotor, voltage)])
+    got = np.array(
+        [
+            nplant.step((float(np.float32(a)), float(np.float32(b)), float(np.float32(c))), float(np.float32(v)))
+            for a, b, c, v in zip(theta, theta_dot, rotor, voltage)
+        ]
+    )
     np.testing.assert_allclose(got[:, 0], ref.theta, rtol=1e-5, atol=2e-6)
 
 
@@ -158,8 +172,16 @@ class JaxPlantBackend:
 def _jax_trajectory(ep, actions, noises):
     step = jax.jit(env_lib.step_with_noise)
     obs, state = env_lib.reset_with_noise(jnp.asarray(noises[0]), ep)
-    out = {"obs0": np.asarray(obs), "obs": [], "reward": [], "terminated": [], "truncated": [],
-           "voltage": [], "penalty": [], "final": []}
+    out = {
+        "obs0": np.asarray(obs),
+        "obs": [],
+        "reward": [],
+        "terminated": [],
+        "truncated": [],
+        "voltage": [],
+        "penalty": [],
+        "final": [],
+    }
     for a, n in zip(actions, noises[1:]):
         obs, state, r, term, trunc, info = step(jnp.asarray(n), state, jnp.float32(a), ep)
         out["obs"].append(np.asarray(obs))

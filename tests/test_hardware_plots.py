@@ -17,7 +17,11 @@ def _history(steps: int, n_steps: int = 2048, eval_freq: int = 10_000) -> list[d
         eval_step = (after // eval_freq) * eval_freq
         h = {"iteration": it, "steps": after, "eval_step": -1}
         if eval_step > it * n_steps:
-            h.update(eval_step=eval_step, eval_deviation=10.0 / (1 + after / 20_000), model_deviation=9.0 / (1 + after / 20_000))
+            h.update(
+                eval_step=eval_step,
+                eval_deviation=10.0 / (1 + after / 20_000),
+                model_deviation=9.0 / (1 + after / 20_000),
+            )
         history.append(h)
     return history
 

@@ -21,8 +21,17 @@ class HILError(Exception):
     pass
 
 
-def make_fake_hil(counts=(0,), reload_ok=True, fail_read_at=None, amp_fault_at=None, expired=False,
-                  unplug_at_read=None, hang_at_read=None, refuse_expiration_states=False, unplug_at_drive_write=None):
+def make_fake_hil(
+    counts=(0,),
+    reload_ok=True,
+    fail_read_at=None,
+    amp_fault_at=None,
+    expired=False,
+    unplug_at_read=None,
+    hang_at_read=None,
+    refuse_expiration_states=False,
+    unplug_at_drive_write=None,
+):
     """A stand-in for ``quanser.hardware``: ``module.log`` lists ``(name, args)`` of each call.
 
     ``module.unplug()`` makes every later analog write fail as a USB disconnect does
@@ -219,7 +228,7 @@ def _session(events, hil, n_periods, error=None):
     device = Device(be, FakeClock(), SafetyConfig(max_voltage=18.0, stuck_steps=0, zero_tol=0), None, events)
     with pytest.raises(error) if error else _nullcontext():
         with device:
-            for k in range(n_periods):
+            for _ in range(n_periods):
                 device.period(30.0)  # asks for more than the limit
             if error is KeyboardInterrupt:
                 raise KeyboardInterrupt
@@ -243,8 +252,15 @@ def _check_shutdown(log):
     assert log[last_analog] == ("write_analog", ([0, 1], [0.0, -0.0])), "0 V is the last voltage"
     assert log[last_digital] == ("write_digital", ([0, 1], [0, 0])), "amplifier disabled"
     assert log[last_digital - 1] == ("write_analog", ([0, 1], [0.0, -0.0])), "0 V before disable too"
-    assert last_digital < last_analog < n.index("watchdog_stop") < n.index("task_stop_all") \
-        < n.index("task_delete_all") < n.index("close") == len(n) - 1
+    assert (
+        last_digital
+        < last_analog
+        < n.index("watchdog_stop")
+        < n.index("task_stop_all")
+        < n.index("task_delete_all")
+        < n.index("close")
+        == len(n) - 1
+    )
 
 
 @pytest.mark.parametrize("how", ["normal", "ctrl-c"])
@@ -339,8 +355,9 @@ def test_disable_turns_the_amplifier_off_even_when_the_analog_write_fails():
     with pytest.raises(HardwareFault, match="0 V"):
         be.disable()
     n = names(hil.log)
-    assert n[0] == "write_digital" and hil.log[0] == ("write_digital", ([0, 1], [0, 0])), \
+    assert n[0] == "write_digital" and hil.log[0] == ("write_digital", ([0, 1], [0, 0])), (
         "amplifier off before anything else"
+    )
     assert "write_analog_failed" in n and "watchdog_stop" not in n
     assert n.index("write_digital") < n.index("write_analog_failed")
     assert be.watchdog_running and be.left_to_expire
@@ -357,8 +374,8 @@ def test_unplugged_card_mid_run_still_disables_and_closes(twin):
             hil.unplug()
             raise KeyboardInterrupt
     n = names(hil.log)
-    after = n[n.index("write_analog_failed"):]
-    assert ("write_digital", ([0, 1], [0, 0])) in hil.log[len(n) - len(after):]
+    after = n[n.index("write_analog_failed") :]
+    assert ("write_digital", ([0, 1], [0, 0])) in hil.log[len(n) - len(after) :]
     assert "watchdog_stop" not in after and after[-1] == "close"  # left to expire (issue 38)
     failed = [f["step"] for e, f in events.log if e == "shutdown_failed"]
     ok = [f["step"] for e, f in events.log if e == "shutdown"]
@@ -453,8 +470,9 @@ def test_check_on_an_unplugged_or_hung_card_is_one_line_and_exit_4(fault, monkey
     hil = make_fake_hil(counts=(0,), **({"unplug_at_drive_write": 3} if fault == "unplug" else {"hang_at_read": 19}))
     _fake_sdk(monkeypatch, hil)
     try:
-        code = main(["check", "--backend", "quanser", "--seconds", "0.5", "--call-timeout-s", "0.2",
-                     "--log-level", "CRITICAL"])
+        code = main(
+            ["check", "--backend", "quanser", "--seconds", "0.5", "--call-timeout-s", "0.2", "--log-level", "CRITICAL"]
+        )
     finally:
         hil.release()
     err = capsys.readouterr().err.strip().splitlines()

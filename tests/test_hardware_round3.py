@@ -128,8 +128,7 @@ def test_the_model_check_raises_no_false_alarm_on_a_unit_unlike_the_model(twin):
     not)."""
     policy, ep = _reference_policy()
     for mismatch, dead in [({"thrust_scale": 0.8, "Dp": 1.5, "Dm": 1.3, "Jprop": 1.3}, 0.0), ({}, 1.0)]:
-        sim = SimBackend(ep.plant.replace(dead_zone=dead), twin.sim().clock,
-                         twin.sim(mismatch=mismatch).config)
+        sim = SimBackend(ep.plant.replace(dead_zone=dead), twin.sim().clock, twin.sim(mismatch=mismatch).config)
         with Device(sim, sim.clock, SafetyConfig(), None, twin.events(), plant=ep.plant) as device:
             ev = run_device_eval(device, ep, policy)
         assert not ev.crashed_any and ev.deviation_deg < 6.0, (mismatch, dead, ev.deviation_deg)
@@ -194,9 +193,29 @@ def test_a_hang_up_runs_the_safe_stop(signame, tmp_path):
 
     out = tmp_path / "ev"
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    proc = subprocess.Popen([sys.executable, "-m", "aero_jax.hardware", "eval", "--backend", "sim", "--policy",
-                             str(REFERENCE), "--arm", ARM, "--out", str(out), "--log-level", "WARNING"],
-                            cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "aero_jax.hardware",
+            "eval",
+            "--backend",
+            "sim",
+            "--policy",
+            str(REFERENCE),
+            "--arm",
+            ARM,
+            "--out",
+            str(out),
+            "--log-level",
+            "WARNING",
+        ],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     deadline = time.monotonic() + 90
     while proc.poll() is None and time.monotonic() < deadline:
         if (out / "events.jsonl").is_file() and any(e["event"] == "opened" for e in read_events(out / "events.jsonl")):
@@ -211,8 +230,11 @@ def test_a_hang_up_runs_the_safe_stop(signame, tmp_path):
     events = read_events(out / "events.jsonl")
     names = [e["event"] for e in events]
     assert "safe_stop" in names and names[-1] == "stopped", names[-6:]
-    assert [e["step"] for e in events if e["event"] == "shutdown"] == ["0 V written", "amplifier disabled",
-                                                                        "device closed"]
+    assert [e["step"] for e in events if e["event"] == "shutdown"] == [
+        "0 V written",
+        "amplifier disabled",
+        "device closed",
+    ]
     assert "Traceback" not in stderr, stderr[-2000:]
 
 
@@ -239,8 +261,25 @@ def _train_steps(out) -> list[int]:
 
 
 def _tiny_train(out, *extra):
-    return main(["train", *SIM, "--steps", "64", "--n-steps", "64", "--batch-size", "32", "--n-epochs", "1",
-                 "--eval-freq", "100000", "--out", str(out), *extra])
+    return main(
+        [
+            "train",
+            *SIM,
+            "--steps",
+            "64",
+            "--n-steps",
+            "64",
+            "--batch-size",
+            "32",
+            "--n-epochs",
+            "1",
+            "--eval-freq",
+            "100000",
+            "--out",
+            str(out),
+            *extra,
+        ]
+    )
 
 
 def test_a_fallback_resume_sets_aside_the_rows_of_the_abandoned_rollout(tmp_path):
@@ -251,8 +290,9 @@ def test_a_fallback_resume_sets_aside_the_rows_of_the_abandoned_rollout(tmp_path
     assert _tiny_train(out, "--steps", "128") == 0
     assert _train_steps(out) == list(range(1, 129))
     newest = sorted((out / "checkpoints").glob("step_*"))[-1]
-    victim = max((p for p in newest.rglob("*") if p.is_file() and p.name != "checksums.json"),
-                 key=lambda p: p.stat().st_size)
+    victim = max(
+        (p for p in newest.rglob("*") if p.is_file() and p.name != "checksums.json"), key=lambda p: p.stat().st_size
+    )
     raw = bytearray(victim.read_bytes())
     raw[len(raw) // 2] ^= 0x01
     victim.write_bytes(bytes(raw))
@@ -284,9 +324,17 @@ def test_a_torn_last_row_is_set_aside_before_the_log_is_appended_to(tmp_path):
 # --------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("flags", [["--max-voltage", "12"], ["--safety-pitch-deg", "50"],
-                                   ["--safety-stop", "truncate"], ["--stop-cap", "50"],
-                                   ["--mismatch", "Jp=1.1"], ["--latency-s", "0.1"]])
+@pytest.mark.parametrize(
+    "flags",
+    [
+        ["--max-voltage", "12"],
+        ["--safety-pitch-deg", "50"],
+        ["--safety-stop", "truncate"],
+        ["--stop-cap", "50"],
+        ["--mismatch", "Jp=1.1"],
+        ["--latency-s", "0.1"],
+    ],
+)
 def test_a_resume_with_other_device_settings_is_refused(flags, tmp_path, capsys):
     """``train --resume`` used the changed option while ``run.json`` still recorded the old one."""
     out = tmp_path / "run"
@@ -329,11 +377,14 @@ def test_the_overrun_fault_exceeds_the_overrun_limit(twin):
                 device.period(0.0)
 
 
-@pytest.mark.parametrize("argv, needle", [
-    (["eval", "--fault", "drop@5", "--fault", "drop@30"], "--fault drop@30"),
-    (["eval", "--fault", "overrun", "--fault", "watchdog@40"], "--fault watchdog@40"),
-    (["check", "--fault", "logfail@3"], "logfail"),
-])
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["eval", "--fault", "drop@5", "--fault", "drop@30"], "--fault drop@30"),
+        (["eval", "--fault", "overrun", "--fault", "watchdog@40"], "--fault watchdog@40"),
+        (["check", "--fault", "logfail@3"], "logfail"),
+    ],
+)
 def test_faults_that_would_do_nothing_are_refused(argv, needle, tmp_path, capsys):
     extra = ["--policy", str(REFERENCE), "--arm", ARM, "--out", str(tmp_path / "o")] if argv[0] == "eval" else []
     assert main([*argv, *SIM, *extra]) == 2
@@ -378,15 +429,18 @@ def test_the_board_is_locked_across_output_directories(tmp_path):
 # --------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("argv, needle", [
-    (["train", "--n-epochs", "1000000000000"], "--n-epochs"),
-    (["train", "--n-steps", "100000000000"], "--n-steps"),
-    (["train", "--train-seed", "-1"], "--train-seed"),
-    (["train", "--sim-seed", "-1"], "--sim-seed"),
-    (["excite", "--excite-seed", "-1"], "--excite-seed"),
-    (["excite", "--prbs-v", "30"], "[0, 12]"),  # the options said (0, 24], the plan [0, 12]
-    (["train", "--stop-cap", "0.5"], "[1, inf]"),
-])
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["train", "--n-epochs", "1000000000000"], "--n-epochs"),
+        (["train", "--n-steps", "100000000000"], "--n-steps"),
+        (["train", "--train-seed", "-1"], "--train-seed"),
+        (["train", "--sim-seed", "-1"], "--sim-seed"),
+        (["excite", "--excite-seed", "-1"], "--excite-seed"),
+        (["excite", "--prbs-v", "30"], "[0, 12]"),  # the options said (0, 24], the plan [0, 12]
+        (["train", "--stop-cap", "0.5"], "[1, inf]"),
+    ],
+)
 def test_bad_numbers_are_refused_before_the_device_opens(argv, needle, tmp_path, capsys):
     out = tmp_path / "o"
     tail = ["--steps", "64"] if argv[0] == "train" else []
@@ -400,8 +454,22 @@ def test_zero_means_off_where_the_help_says_so(tmp_path):
     from aero_jax.hardware.cli import build_parser
     from aero_jax.hardware.options import validate_args
 
-    args = build_parser().parse_args(["train", *SIM, "--steps", "64", "--out", str(tmp_path / "o"),
-                                      "--call-timeout-s", "0", "--stuck-steps", "0", "--stop-cap", "inf"])
+    args = build_parser().parse_args(
+        [
+            "train",
+            *SIM,
+            "--steps",
+            "64",
+            "--out",
+            str(tmp_path / "o"),
+            "--call-timeout-s",
+            "0",
+            "--stuck-steps",
+            "0",
+            "--stop-cap",
+            "inf",
+        ]
+    )
     validate_args(args)  # accepted
 
 
@@ -417,7 +485,7 @@ def test_a_read_only_or_dangling_out_is_bad_input(tmp_path, capsys):
         ro.chmod(0o500)
     link = tmp_path / "dangling"
     link.symlink_to(tmp_path / "nowhere")
-    for out in ([link] + ([ro] if ro_ok else [])):
+    for out in [link] + ([ro] if ro_ok else []):
         assert main(["eval", *SIM, "--policy", str(REFERENCE), "--arm", ARM, "--out", str(out)]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and "--out" in err[0], err

@@ -15,8 +15,6 @@ import math
 import numpy as np
 import pytest
 
-from aero_jax.task import env as env_lib
-from aero_jax.learner import ppo
 from aero_jax.hardware import backend as bk
 from aero_jax.hardware.host_env import Device, HostEnv
 from aero_jax.hardware.logs import TRANSITION_COLUMNS, read_events
@@ -24,6 +22,8 @@ from aero_jax.hardware.realtime import FakeClock
 from aero_jax.hardware.safety import SafetyConfig
 from aero_jax.hardware.sim import Faults, SimBackend, SimConfig
 from aero_jax.hardware.train import TrainSetup, train
+from aero_jax.learner import ppo
+from aero_jax.task import env as env_lib
 
 SPEC = {"preset": "new_setting+action_penalty", "overrides": {}}
 TINY = ppo.PPOConfig(n_steps=64, batch_size=16, n_epochs=2, eval_freq=100_000)
@@ -53,8 +53,9 @@ def run_with(tmp_path, faults=None, safety=None, cls=SimBackend, **kw):
     clock = FakeClock()
     ep = env_lib.make_params(SPEC["preset"])
     sim = cls(ep.plant, clock, SimConfig(faults=faults or Faults(), seed=3), **kw)
-    setup = TrainSetup(out=tmp_path, steps=128, spec=SPEC, config=TINY,
-                       safety=safety or SafetyConfig(), seed=0, label="fault test")
+    setup = TrainSetup(
+        out=tmp_path, steps=128, spec=SPEC, config=TINY, safety=safety or SafetyConfig(), seed=0, label="fault test"
+    )
     return sim, setup, clock
 
 
@@ -88,8 +89,11 @@ FAULTS = {
     "stale read": (Faults(stale_from=30, stale_count=3), bk.StaleReadError, {}),
     "stuck sensor": (Faults(stuck_from=20), bk.StuckSensorError, {"stuck_steps": 15, "model_check_steps": 0}),
     # (from read 17 on the run drives: the start-up check, the hold and the start-up settle come first)
-    "timing overruns": (Faults(overrun_from=35, overrun_count=10, overrun_s=0.25),
-                        bk.OverrunLimitExceeded, {"max_overruns": 3}),
+    "timing overruns": (
+        Faults(overrun_from=35, overrun_count=10, overrun_s=0.25),
+        bk.OverrunLimitExceeded,
+        {"max_overruns": 3},
+    ),
     "watchdog expiry": (Faults(overrun_from=35, overrun_count=1, overrun_s=0.8), bk.WatchdogExpired, {}),
 }
 
@@ -152,7 +156,7 @@ def test_pitch_limit_stops_motors_at_once_and_ends_the_episode(mode, twin):
     sim, device, env, events = _env(twin, SafetyConfig(pitch_limit=math.radians(45.0), stop_mode=mode))
     with device:
         env.start_episode(settle=None)
-        for t in range(200):
+        for _ in range(200):
             target = float(env.target)
             res = env.step(np.float32(1.0))  # full voltage: up to the limit
             if res.done:
@@ -262,17 +266,29 @@ def test_a_stuck_sensor_is_caught_within_a_second_of_a_drive_change(twin):
     assert k - 30 <= 10, f"caught {k - 30} periods after the step"
 
 
-@pytest.mark.parametrize("drive", ["square 4 V at 5 Hz", "square 24 V at 5 Hz", "random 24 V", "steps of 3 V",
-                                   "inside a 2 V dead band", "a steady hold", "a PD controller"])
+@pytest.mark.parametrize(
+    "drive",
+    [
+        "square 4 V at 5 Hz",
+        "square 24 V at 5 Hz",
+        "random 24 V",
+        "steps of 3 V",
+        "inside a 2 V dead band",
+        "a steady hold",
+        "a PD controller",
+    ],
+)
 def test_the_fast_stuck_check_raises_no_false_alarm_on_a_working_sensor(drive, twin):
     rng = np.random.default_rng(0)
-    fn = {"square 4 V at 5 Hz": lambda k, d: 4.0 if k % 2 else -4.0,
-          "square 24 V at 5 Hz": lambda k, d: 24.0 if k % 2 else -24.0,
-          "random 24 V": lambda k, d: rng.uniform(-24, 24),
-          "steps of 3 V": lambda k, d: [0.0, 3.0, 0.0, -3.0][(k // 20) % 4],
-          "inside a 2 V dead band": lambda k, d: [1.5, -1.5][(k // 20) % 2],
-          "a steady hold": lambda k, d: 2.0,
-          "a PD controller": lambda k, d: 20 * (0.3 - d.theta) - 100 * (d.theta - d.prev_theta)}[drive]
+    fn = {
+        "square 4 V at 5 Hz": lambda k, d: 4.0 if k % 2 else -4.0,
+        "square 24 V at 5 Hz": lambda k, d: 24.0 if k % 2 else -24.0,
+        "random 24 V": lambda k, d: rng.uniform(-24, 24),
+        "steps of 3 V": lambda k, d: [0.0, 3.0, 0.0, -3.0][(k // 20) % 4],
+        "inside a 2 V dead band": lambda k, d: [1.5, -1.5][(k // 20) % 2],
+        "a steady hold": lambda k, d: 2.0,
+        "a PD controller": lambda k, d: 20 * (0.3 - d.theta) - 100 * (d.theta - d.prev_theta),
+    }[drive]
     plant = twin.plant().replace(dead_zone=2.0) if "dead band" in drive else None
     sim = twin.sim(plant=plant, sensor_noise_std=0.0)
     device = Device(sim, sim.clock, SafetyConfig(stuck_steps=0), None, twin.events())  # the fast check alone

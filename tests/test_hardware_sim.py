@@ -8,10 +8,10 @@ import time
 import numpy as np
 import pytest
 
-from aero_jax.task import env as env_lib
 from aero_jax.hardware.backend import OverrunLimitExceeded, WatchdogExpired
 from aero_jax.hardware.realtime import FakeClock, RealClock, Ticker
 from aero_jax.hardware.sim import RAD_PER_COUNT, Faults, SimBackend, SimConfig
+from aero_jax.task import env as env_lib
 
 PLANT = env_lib.make_params("baseline").plant
 

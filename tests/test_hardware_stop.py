@@ -21,8 +21,6 @@ import time
 
 import pytest
 
-from aero_jax.task import env as env_lib
-from aero_jax.learner import ppo
 from aero_jax.hardware import backend as bk
 from aero_jax.hardware import train as train_mod
 from aero_jax.hardware.host_env import Device
@@ -30,7 +28,9 @@ from aero_jax.hardware.logs import DiskFull, read_events
 from aero_jax.hardware.realtime import FakeClock
 from aero_jax.hardware.safety import PlausibilityCheck, SafetyConfig, safe_stop
 from aero_jax.hardware.sim import Faults, SimBackend, SimConfig, parse_fault
+from aero_jax.learner import ppo
 from aero_jax.store import checkpointer
+from aero_jax.task import env as env_lib
 
 TINY = ppo.PPOConfig(n_steps=64, batch_size=16, n_epochs=2, eval_freq=100_000)
 PLANT = env_lib.make_params("new_setting+action_penalty").plant
@@ -160,8 +160,7 @@ def test_ctrl_c_twice_while_every_call_hangs(twin):
     sim = twin.sim(seed=1, faults=Faults(hang_from=9, hang_s=30))  # after the start's 7 reads
     events = twin.events()
     pid = os.getpid()
-    timers = [threading.Timer(0.1, os.kill, (pid, signal.SIGINT)),
-              threading.Timer(0.4, os.kill, (pid, signal.SIGINT))]
+    timers = [threading.Timer(0.1, os.kill, (pid, signal.SIGINT)), threading.Timer(0.4, os.kill, (pid, signal.SIGINT))]
     try:
         with pytest.raises(KeyboardInterrupt):
             with _device(sim, events, call_timeout_s=0.3) as device:

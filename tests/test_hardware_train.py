@@ -9,11 +9,11 @@ import logging
 import numpy as np
 import pytest
 
-from aero_jax.store import checkpointer, scalar_log
 from aero_jax.hardware import train as train_mod
 from aero_jax.hardware.cli import main
 from aero_jax.hardware.logs import read_events
 from aero_jax.hardware.realtime import FakeClock
+from aero_jax.store import checkpointer, scalar_log
 
 TINY = ["--n-steps", "64", "--batch-size", "16", "--n-epochs", "2"]
 SPEC = {"preset": "new_setting+action_penalty", "overrides": {}}
@@ -60,8 +60,20 @@ def test_short_training_run(trained_run, twin):
 
 
 def test_eval_command_on_a_hardware_run(trained_run, tmp_path):
-    rc = main(["eval", "--backend", "sim", "--no-realtime", "--policy", str(trained_run),
-               "--out", str(tmp_path), "--log-level", "WARNING"])
+    rc = main(
+        [
+            "eval",
+            "--backend",
+            "sim",
+            "--no-realtime",
+            "--policy",
+            str(trained_run),
+            "--out",
+            str(tmp_path),
+            "--log-level",
+            "WARNING",
+        ]
+    )
     assert rc == 0
     m = json.loads((tmp_path / "eval_metrics.json").read_text())
     assert m["deviation_deg"] > 0 and "model" in m and len(m["segments"]["rise_time_s"]) == 8
@@ -70,13 +82,32 @@ def test_eval_command_on_a_hardware_run(trained_run, tmp_path):
     assert tr["theta"].shape == (800,)
     events = read_events(tmp_path / "events.jsonl")
     assert [e["step"] for e in events if e["event"] == "shutdown"] == [
-        "0 V written", "amplifier disabled", "device closed"]
+        "0 V written",
+        "amplifier disabled",
+        "device closed",
+    ]
 
 
 def test_eval_command_on_a_sweep_output(tmp_path, random_policy_sweep):
     """``--policy`` on a sweep directory (``policy_files.save_policies``) with ``--arm/--seed``."""
-    rc = main(["eval", "--backend", "sim", "--no-realtime", "--policy", str(random_policy_sweep),
-               "--arm", "baseline", "--seed", "1", "--out", str(tmp_path / "ev"), "--log-level", "WARNING"])
+    rc = main(
+        [
+            "eval",
+            "--backend",
+            "sim",
+            "--no-realtime",
+            "--policy",
+            str(random_policy_sweep),
+            "--arm",
+            "baseline",
+            "--seed",
+            "1",
+            "--out",
+            str(tmp_path / "ev"),
+            "--log-level",
+            "WARNING",
+        ]
+    )
     assert rc == 0
     m = json.loads((tmp_path / "ev" / "eval_metrics.json").read_text())
     assert m["spec"] == {"preset": "baseline"} and "seed=1" in m["policy"]
@@ -167,7 +198,7 @@ def test_training_writes_the_sweeps_live_logs(trained_run):
 
     out, history = trained_run, _history(trained_run)
     rows = _progress(out, drop=())
-    assert list(rows[0])[:len(live_log.COLUMNS)] == live_log.COLUMNS  # the sweep's columns first
+    assert list(rows[0])[: len(live_log.COLUMNS)] == live_log.COLUMNS  # the sweep's columns first
     assert [int(r["env_steps"]) for r in rows] == [64, 128, 192, 256]
     assert {r["arm"] for r in rows} == {"new_setting+action_penalty (hardware twin)"} and rows[0]["seed"] == "0"
     assert [r["eval/mean_deviation_deg"] != "" for r in rows] == [False, True, False, True]
@@ -183,8 +214,9 @@ def test_training_writes_the_sweeps_live_logs(trained_run):
 
 
 @pytest.mark.parametrize("kill_in", [2, 4], ids=["second update", "last update"])
-def test_a_run_killed_between_checkpoint_and_live_log_resumes_to_whole_logs(trained_run, tmp_path, monkeypatch,
-                                                                            kill_in):
+def test_a_run_killed_between_checkpoint_and_live_log_resumes_to_whole_logs(
+    trained_run, tmp_path, monkeypatch, kill_in
+):
     """A kill after update ``kill_in``'s checkpoint, halfway through its log row: the resume
     rewrites the logs from the checkpoint's history, so every step is there once. Killed after the
     last update, the logs equal the uninterrupted run's; killed earlier, the steps up to the
@@ -214,15 +246,17 @@ def test_a_run_killed_between_checkpoint_and_live_log_resumes_to_whole_logs(trai
         assert got == want
         assert _progress(out) == _progress(trained_run)
         return
-    assert {tag: [e for e in v if e[0] <= 128] for tag, v in got.items()} == \
-           {tag: [e for e in v if e[0] <= 128] for tag, v in want.items()}
+    assert {tag: [e for e in v if e[0] <= 128] for tag, v in got.items()} == {
+        tag: [e for e in v if e[0] <= 128] for tag, v in want.items()
+    }
     assert _progress(out)[:2] == _progress(trained_run)[:2]
     history = _history(out)
     assert [h["iteration"] for h in history] == [0, 1, 2, 3]
     rows = [train_mod.live_row(h, "x", 0, 64) for h in history]  # what the record says, step by step
     for tag, events in got.items():
-        assert events == [(r.step, pytest.approx(r.values[tag], rel=1e-6)) for r in rows
-                          if not np.isnan(r.values[tag])], tag
+        assert events == [
+            (r.step, pytest.approx(r.values[tag], rel=1e-6)) for r in rows if not np.isnan(r.values[tag])
+        ], tag
 
 
 def test_progress_lines_give_an_eta_and_count_the_safety_stops(tmp_path, twin, caplog):
@@ -236,8 +270,11 @@ def test_progress_lines_give_an_eta_and_count_the_safety_stops(tmp_path, twin, c
     assert [line.split(":")[0] for line in lines] == [f"iteration {k}/4" for k in (1, 2, 3, 4)]
     assert all("elapsed" in line and "ETA" in line and "steps/s" in line for line in lines)
     assert lines[-1].startswith("iteration 4/4: 256/256 steps (100%)") and "ETA 0:00:00" in lines[-1]
-    stops = [e for e in read_events(tmp_path / "events.jsonl")
-             if e["event"] == "motors_stopped" and e["why"] == "safety pitch limit"]
+    stops = [
+        e
+        for e in read_events(tmp_path / "events.jsonl")
+        if e["event"] == "motors_stopped" and e["why"] == "safety pitch limit"
+    ]
     assert len(stops) == summary["safety_stops"] > 0
     assert sum(int(line.split(" safety stops")[0].rsplit(" ", 1)[1]) for line in lines) == summary["safety_stops"]
     assert not [r.getMessage() for r in records if r.levelno >= logging.WARNING]

@@ -134,7 +134,7 @@ def test_read_log_splits_at_stops_and_clock_gaps(noisy_log, twin):
     n = sum(r["phase"] != "stop" for r in rows)
     assert sum(len(s.pitch) for s in data.stretches) == n
     with pytest.raises(LogError, match="too short"):
-        read_log(noisy_log / "transitions.csv", min_periods=10 ** 6)
+        read_log(noisy_log / "transitions.csv", min_periods=10**6)
 
 
 # --- identifiability (slow: two more compiles) ---------------------------------------
@@ -155,10 +155,12 @@ def test_a_null_direction_is_reported_not_identifiable(noisy_log):
 def test_dead_zone_and_latency_recovered_when_asked(tmp_path, twin):
     plant = NOMINAL.replace(dead_zone=0.6)
     cfg = SimConfig(mismatch={"thrust_scale": 0.8}, latency_s=0.03, seed=2)
-    twin.excite(tmp_path, ExciteConfig(seconds=60.0), cfg, plant=plant, model=NOMINAL,
-                info={"name": "quanser"})  # no latency recorded
-    report = identify([tmp_path], fields=("thrust_scale", "dead_zone"),
-                      options=dataclasses.replace(FAST, adam_steps=150))
+    twin.excite(
+        tmp_path, ExciteConfig(seconds=60.0), cfg, plant=plant, model=NOMINAL, info={"name": "quanser"}
+    )  # no latency recorded
+    report = identify(
+        [tmp_path], fields=("thrust_scale", "dead_zone"), options=dataclasses.replace(FAST, adam_steps=150)
+    )
     ident = report["identification"]
     assert ident["latency_source"].startswith("fitted")
     assert report["plant"]["dead_zone"] == pytest.approx(0.6, abs=0.06)

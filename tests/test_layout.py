@@ -22,8 +22,22 @@ ALLOWED = {
     "sweep": {"config", "stats", "store", "task", "learner"},
     "analysis": {"config", "stats", "store", "task", "learner", "sweep"},  # the readers of a finished study
     # tools may import everything (the study, the adapters, the device side's eval): nothing imports them.
-    "tools": {"config", "stats", "store", "task", "learner", "sweep", "analysis", "hardware", "identify", "export",
-              "tune", "gym", "gymnax", "tools"},  # the adapters: SB3 and rejax runs
+    "tools": {
+        "config",
+        "stats",
+        "store",
+        "task",
+        "learner",
+        "sweep",
+        "analysis",
+        "hardware",
+        "identify",
+        "export",
+        "tune",
+        "gym",
+        "gymnax",
+        "tools",
+    },  # the adapters: SB3 and rejax runs
     "hardware": {"config", "store", "task", "learner"},
     "identify": {"config", "store", "task", "learner", "hardware"},
     "export": {"config", "store", "task", "learner"},  # a sweep's policies to ONNX, C, npz
@@ -172,9 +186,11 @@ def test_every_subpackage_has_a_layer():
 
 
 def test_importing_the_environment_loads_neither_orbax_nor_matplotlib():
-    code = ("import sys; from aero_jax import env; env.make_params('baseline'); "
-            "heavy = sorted(m for m in sys.modules if m.split('.')[0] in ('orbax', 'matplotlib', 'gymnasium')); "
-            "print(','.join(heavy))")
+    code = (
+        "import sys; from aero_jax import env; env.make_params('baseline'); "
+        "heavy = sorted(m for m in sys.modules if m.split('.')[0] in ('orbax', 'matplotlib', 'gymnasium')); "
+        "print(','.join(heavy))"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
     assert out.stdout.strip() == ""
 
@@ -185,8 +201,11 @@ def test_packaged_data_is_what_the_top_level_holds():
 
     top = PACKAGE.parent
     for kind in ("configs", "sweeps"):
-        shipped = {p.name: p.read_bytes() for p in (config.config_dir() if kind == "configs" else config.sweep_dir()).iterdir()
-                   if p.name.endswith(".toml")}
+        shipped = {
+            p.name: p.read_bytes()
+            for p in (config.config_dir() if kind == "configs" else config.sweep_dir()).iterdir()
+            if p.name.endswith(".toml")
+        }
         source = {p.name: p.read_bytes() for p in (top / kind).glob("*.toml")}
         assert shipped == source and shipped
 
@@ -207,7 +226,11 @@ def test_the_readers_old_paths_still_import(name):
 
 
 def test_python_m_on_an_old_path_runs_the_new_command():
-    runs = [subprocess.run([sys.executable, "-m", f"aero_jax.{pkg}.paper", "--help"], capture_output=True,
-                           text=True, timeout=120) for pkg in ("sweep", "analysis")]
+    runs = [
+        subprocess.run(
+            [sys.executable, "-m", f"aero_jax.{pkg}.paper", "--help"], capture_output=True, text=True, timeout=120
+        )
+        for pkg in ("sweep", "analysis")
+    ]
     assert [r.returncode for r in runs] == [0, 0] and runs[0].stdout == runs[1].stdout
     assert "LABEL=TABLE.csv" in runs[1].stdout

@@ -15,16 +15,23 @@ from aero_jax.sweep import layout
 from aero_jax.sweep.layout import Layout
 
 
-@pytest.mark.parametrize("text, want", [
-    ("fixed:6", Layout(6)), ("fixed:4,partitioner", Layout(4, "partitioner")),
-    ("fixed:6,bf16", Layout(6, bf16=True)), (" fixed:3,bf16,partitioner ", Layout(3, "partitioner", True))])
+@pytest.mark.parametrize(
+    "text, want",
+    [
+        ("fixed:6", Layout(6)),
+        ("fixed:4,partitioner", Layout(4, "partitioner")),
+        ("fixed:6,bf16", Layout(6, bf16=True)),
+        (" fixed:3,bf16,partitioner ", Layout(3, "partitioner", True)),
+    ],
+)
 def test_fixed_layouts_parse_and_print_back(text, want):
     got = layout.parse(text, cores=2).fixed
     assert got == want and layout.parse(got.spec(), cores=2).fixed == want
 
 
-@pytest.mark.parametrize("text", ["fixed:0", "fixed:17", "fixed:6,fast", "fixed:6,bf16,bf16", "fixed:", "auto:fp8",
-                                  "fastest"])
+@pytest.mark.parametrize(
+    "text", ["fixed:0", "fixed:17", "fixed:6,fast", "fixed:6,bf16,bf16", "fixed:", "auto:fp8", "fastest"]
+)
 def test_bad_layouts_are_refused_in_one_line(text):
     with pytest.raises(layout.LayoutError) as err:
         layout.parse(text, cores=2)
@@ -42,7 +49,12 @@ def test_modes():
 def test_candidates_by_hand():
     # 150 runs on 2 cores: the default (3 per core) first, 1/2/4 per core, the partitioner at 2 per core
     assert [c.spec() for c in layout.candidates(150, cores=2)] == [
-        "fixed:6", "fixed:2", "fixed:4", "fixed:8", "fixed:4,partitioner"]
+        "fixed:6",
+        "fixed:2",
+        "fixed:4",
+        "fixed:8",
+        "fixed:4,partitioner",
+    ]
     assert layout.candidates(150, cores=2, bf16=True)[-1] == Layout(6, bf16=True)
     # 3 runs: no more devices than runs (the default rule gives 3 devices of 1 run)
     assert [c.spec() for c in layout.candidates(3, cores=2)] == ["fixed:3", "fixed:2"]
@@ -62,8 +74,20 @@ def test_native_bf16_reads_the_cpu_flags():
 
 
 def _args(tmp_path, sweep, **kw):
-    base = dict(sweep=str(sweep), layout="auto", resume=False, out=tmp_path / "out", max_parallel=None, arms=None,
-                seeds=None, steps=None, set=[], plant=None, randomize_from=None, randomize_k=None)
+    base = dict(
+        sweep=str(sweep),
+        layout="auto",
+        resume=False,
+        out=tmp_path / "out",
+        max_parallel=None,
+        arms=None,
+        seeds=None,
+        steps=None,
+        set=[],
+        plant=None,
+        randomize_from=None,
+        randomize_k=None,
+    )
     return Namespace(**{**base, **kw})
 
 
@@ -74,8 +98,12 @@ def test_auto_calibrates_once_and_then_reads_the_cache(tmp_path, monkeypatch, sw
 
     def fake_calibrate(options, layouts, runs_at_once, n_groups, n_steps, rounds=3, log=None, n_iterations=None):
         calls.append((tuple(lay.spec() for lay in layouts), runs_at_once, n_steps, n_iterations))
-        return {"layout": "fixed:4,partitioner", "timings": {"fixed:4,partitioner": [1.0, 1.1, 0.9]},
-                "wall_s": 60.0, "when": "today"}
+        return {
+            "layout": "fixed:4,partitioner",
+            "timings": {"fixed:4,partitioner": [1.0, 1.1, 0.9]},
+            "wall_s": 60.0,
+            "when": "today",
+        }
 
     monkeypatch.setattr(layout, "calibrate", fake_calibrate)
     args = _args(tmp_path, sweep)
@@ -93,9 +121,9 @@ def test_auto_calibrates_once_and_then_reads_the_cache(tmp_path, monkeypatch, sw
     assert len(calls) == 3
     # pinned, default and a small study never measure
     assert layout.choose(_args(tmp_path, sweep, layout="fixed:2"), 150)[0] == Layout(2)
-    assert layout.choose(_args(tmp_path, sweep, layout="default"), 150)[0] == Layout(6 if os.cpu_count() == 2
-                                                                                         else layout.default_layout(
-                                                                                             150).devices)
+    assert layout.choose(_args(tmp_path, sweep, layout="default"), 150)[0] == Layout(
+        6 if os.cpu_count() == 2 else layout.default_layout(150).devices
+    )
     small = sweep_toml.write(tmp_path, name="small.toml")
     lay3, why3 = layout.choose(_args(tmp_path, small), 4)
     assert "too small" in why3 and lay3 == layout.default_layout(4) and len(calls) == 3
@@ -117,8 +145,12 @@ def test_a_damaged_cache_is_only_a_miss(tmp_path):
 def test_bad_layout_option_exits_2_before_anything_is_written(tmp_path, sweep_toml):
     sweep = sweep_toml.write(tmp_path)
     out = tmp_path / "out"
-    done = subprocess.run([sys.executable, "-m", "aero_jax.sweep", str(sweep), "--out", str(out), "--layout", "fast"],
-                          capture_output=True, text=True, env={k: v for k, v in os.environ.items() if k != "XLA_FLAGS"})
+    done = subprocess.run(
+        [sys.executable, "-m", "aero_jax.sweep", str(sweep), "--out", str(out), "--layout", "fast"],
+        capture_output=True,
+        text=True,
+        env={k: v for k, v in os.environ.items() if k != "XLA_FLAGS"},
+    )
     assert done.returncode == 2 and "--layout: valid: auto" in done.stderr and not out.exists()
 
 
@@ -174,9 +206,13 @@ def test_the_calibration_times_each_candidate_on_the_sweeps_own_program(tmp_path
     assert got["layout"] == (fastest if beat_every_round else "fixed:2")  # the default stays unless beaten
 
 
-@pytest.mark.parametrize("other, chosen", [
-    ([2.0, 2.9, 3.1], "fixed:6"),  # a lower median (2.9 < 3.0), but it lost round 3: the default stays
-    ([2.0, 2.9, 2.95], "fixed:4,partitioner")])  # faster in every round: chosen
+@pytest.mark.parametrize(
+    "other, chosen",
+    [
+        ([2.0, 2.9, 3.1], "fixed:6"),  # a lower median (2.9 < 3.0), but it lost round 3: the default stays
+        ([2.0, 2.9, 2.95], "fixed:4,partitioner"),
+    ],
+)  # faster in every round: chosen
 def test_the_default_stays_unless_beaten_in_every_round(monkeypatch, other, chosen):
     times = {"fixed:6": [3.0, 3.0, 3.0], "fixed:4,partitioner": list(other)}
 

@@ -9,8 +9,8 @@ import jax
 import numpy as np
 import pytest
 
-from aero_jax.task import env
 from aero_jax.learner import ppo
+from aero_jax.task import env
 
 
 @pytest.mark.slow

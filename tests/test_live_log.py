@@ -25,9 +25,19 @@ def _metrics(n_runs=4, n_it=3, seed=0):
     step = np.full((n_runs, n_it), -1, np.int32)
     step[:, 1::2] = 7
     dev = np.where(step >= 0, np.abs(f()) + 1, np.nan).astype(np.float32)
-    return SimpleNamespace(eval_step=step, eval_deviation=dev, eval_voltage=np.abs(f()), policy_loss=f(),
-                           value_loss=np.abs(f()), entropy=f(), approx_kl=np.abs(f()), clip_fraction=np.abs(f()),
-                           rollout_reward=f(), rollout_voltage=np.abs(f()), episodes=np.ones((n_runs, n_it), np.int32))
+    return SimpleNamespace(
+        eval_step=step,
+        eval_deviation=dev,
+        eval_voltage=np.abs(f()),
+        policy_loss=f(),
+        value_loss=np.abs(f()),
+        entropy=f(),
+        approx_kl=np.abs(f()),
+        clip_fraction=np.abs(f()),
+        rollout_reward=f(),
+        rollout_voltage=np.abs(f()),
+        episodes=np.ones((n_runs, n_it), np.int32),
+    )
 
 
 def _scalars(run_dir) -> dict:
@@ -134,8 +144,10 @@ def test_peek_draws_the_evaluations_so_far_from_the_log(tmp_path, capsys):
     assert peek.main([str(tmp_path)]) == 0
     table = (tmp_path / "live" / "table.md").read_text()
     d = m.eval_deviation[2:4, 3]  # arm b, both seeds, the latest evaluation (iteration 3: 400 steps)
-    want = f"| b | 400 | {d.mean():.2f} ± {d.std():.2f} | {np.median(d):.2f} | {m.eval_voltage[2:4, 3].mean():.2f} | " \
-           f"{int((d < 4).sum())}/2 |"
+    want = (
+        f"| b | 400 | {d.mean():.2f} ± {d.std():.2f} | {np.median(d):.2f} | {m.eval_voltage[2:4, 3].mean():.2f} | "
+        f"{int((d < 4).sum())}/2 |"
+    )
     assert want in table
     assert (tmp_path / "live" / "curves.png").stat().st_size > 10_000
     assert peek.main([str(tmp_path / "nothing")]) == 2 and "progress.csv: missing" in capsys.readouterr().err

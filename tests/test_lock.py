@@ -15,20 +15,27 @@ import pytest
 from aero_jax.sweep.lock import LOCK_NAME, LockedError, OutputLock, read_holder
 
 REPO = Path(__file__).resolve().parent.parent
-HOLDER = ("import sys\n"
-          "from aero_jax.sweep.lock import OutputLock\n"
-          "lock = OutputLock(sys.argv[1]).acquire()\n"
-          "print('locked', flush=True)\n"
-          "sys.stdin.read()\n"  # hold until the test closes stdin (or kills us)
-          "lock.release()\n")
+HOLDER = (
+    "import sys\n"
+    "from aero_jax.sweep.lock import OutputLock\n"
+    "lock = OutputLock(sys.argv[1]).acquire()\n"
+    "print('locked', flush=True)\n"
+    "sys.stdin.read()\n"  # hold until the test closes stdin (or kills us)
+    "lock.release()\n"
+)
 
 
 @pytest.fixture
 def holder(tmp_path):
     """A second process holding the lock on ``tmp_path/out``; yields the Popen."""
-    proc = subprocess.Popen([sys.executable, "-c", HOLDER, str(tmp_path / "out")], cwd=REPO,
-                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
-                            env={**os.environ, "PYTHONPATH": str(REPO)})
+    proc = subprocess.Popen(
+        [sys.executable, "-c", HOLDER, str(tmp_path / "out")],
+        cwd=REPO,
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+    )
     try:
         assert proc.stdout.readline().strip() == "locked"
         yield proc
@@ -112,8 +119,14 @@ def test_a_holder_aborted_as_jax_does_leaves_a_stale_lock_taken_over_with_a_line
     says so (the CLI prints "took over a stale lock of pid ..."; test_a_killed_holder_... for kill -9)."""
     out = tmp_path / "out"
     script = HOLDER.replace("sys.stdin.read()\n", "import os; os.abort()\n")
-    proc = subprocess.run([sys.executable, "-c", script, str(out)], cwd=REPO, capture_output=True, text=True,
-                          env={**os.environ, "PYTHONPATH": str(REPO)}, timeout=60)
+    proc = subprocess.run(
+        [sys.executable, "-c", script, str(out)],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+        timeout=60,
+    )
     assert proc.returncode == -signal.SIGABRT and (out / LOCK_NAME).exists()
     dead = read_holder(out)
     with OutputLock(out) as lock:

@@ -40,8 +40,9 @@ def _noisy_orbax(fail: bool):
             try:
                 raise ValueError("RESOURCE_EXHAUSTED: Error writing local file: No space left on device")
             except ValueError:
-                logging.getLogger("absl").error("[thread=np_type_handler] _SignalingThread.run() raised an "
-                                                "exception", exc_info=True)
+                logging.getLogger("absl").error(
+                    "[thread=np_type_handler] _SignalingThread.run() raised an exception", exc_info=True
+                )
             sys.stderr.write("Traceback (most recent call last):\n  ...\nRuntimeError: Event loop is closed\n")
             if fail:
                 raise ValueError("RESOURCE_EXHAUSTED: No space left on device [OS error: 28]")
@@ -98,8 +99,13 @@ def test_a_second_ctrl_c_during_the_exit_is_ignored(tmp_path):
     import os
     import subprocess
 
-    done = subprocess.run([sys.executable, "-c", _DOUBLE_CTRL_C, str(tmp_path / "out")], capture_output=True,
-                          text=True, timeout=300, env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    done = subprocess.run(
+        [sys.executable, "-c", _DOUBLE_CTRL_C, str(tmp_path / "out")],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "JAX_PLATFORMS": "cpu"},
+    )
     assert done.returncode == 130, done.stderr
     assert "interrupted" in done.stderr and "Exception ignored" not in done.stderr, done.stderr
     assert "Traceback" not in done.stderr, done.stderr

@@ -43,8 +43,7 @@ def results(tmp_path_factory, sweep_toml):
 @pytest.mark.slow
 def test_same_results_on_one_device_and_on_several(results, other):
     a, b = results["1 device"], results[other]
-    for key in ("deviation", "voltage", "train_policy_loss", "train_value_loss", "final_deviation",
-                "generalization"):
+    for key in ("deviation", "voltage", "train_policy_loss", "train_value_loss", "final_deviation", "generalization"):
         np.testing.assert_allclose(a[key], b[key], rtol=1e-5, atol=1e-6, err_msg=key)
 
 
@@ -57,33 +56,38 @@ def test_the_same_share_per_device_gives_the_same_bits(results):
         np.testing.assert_array_equal(a[key], b[key], err_msg=key)
 
 
-@pytest.mark.parametrize("n_runs, cores, want", [
-    (None, 2, 6),   # three per core
-    (150, 2, 6),    # 25 runs each; 2, 3 and 5 devices also pad nothing, 6 has the smallest shares
-    (300, 2, 6),
-    (10, 2, 5),     # 2 each; 6 devices would pad to 12
-    (7, 2, 4),      # 2 each, 1 padding run; 6 devices: 2 each but 5 padding runs
-    (1, 2, 1),      # one device, not 6 devices of which 5 train copies
-    (3, 2, 3),
-    (150, 4, 10),   # 15 each: 150 run-slots, as 5 and 6 devices, but smaller shares
-])
+@pytest.mark.parametrize(
+    "n_runs, cores, want",
+    [
+        (None, 2, 6),  # three per core
+        (150, 2, 6),  # 25 runs each; 2, 3 and 5 devices also pad nothing, 6 has the smallest shares
+        (300, 2, 6),
+        (10, 2, 5),  # 2 each; 6 devices would pad to 12
+        (7, 2, 4),  # 2 each, 1 padding run; 6 devices: 2 each but 5 padding runs
+        (1, 2, 1),  # one device, not 6 devices of which 5 train copies
+        (3, 2, 3),
+        (150, 4, 10),  # 15 each: 150 run-slots, as 5 and 6 devices, but smaller shares
+    ],
+)
 def test_default_host_devices_by_hand(n_runs, cores, want):
     from aero_jax.sweep import parallel
 
     assert parallel.default_host_devices(n_runs, cores=cores) == want
 
 
-
-@pytest.mark.parametrize("n_runs, cores, processes, accelerator, want", [
-    (150, 2, 1, False, 150),  # cap 25 x 3 x 2 = 150: the study trains at once (6 devices of 25)
-    (300, 2, 1, False, 150),  # two groups
-    (151, 2, 1, False, 76),   # two groups, 76 and 75 (one padding run)
-    (10, 2, 1, False, 10),
-    (400, 4, 1, False, 200),  # cap 300: 2 groups
-    (400, 2, 2, False, 200),  # two processes double the devices
-    (1000, 2, 1, True, 1000),  # an accelerator takes them all
-    (1, 2, 1, False, 1),
-])
+@pytest.mark.parametrize(
+    "n_runs, cores, processes, accelerator, want",
+    [
+        (150, 2, 1, False, 150),  # cap 25 x 3 x 2 = 150: the study trains at once (6 devices of 25)
+        (300, 2, 1, False, 150),  # two groups
+        (151, 2, 1, False, 76),  # two groups, 76 and 75 (one padding run)
+        (10, 2, 1, False, 10),
+        (400, 4, 1, False, 200),  # cap 300: 2 groups
+        (400, 2, 2, False, 200),  # two processes double the devices
+        (1000, 2, 1, True, 1000),  # an accelerator takes them all
+        (1, 2, 1, False, 1),
+    ],
+)
 def test_default_runs_at_once_by_hand(n_runs, cores, processes, accelerator, want):
     from aero_jax.sweep import parallel
 
@@ -93,15 +97,18 @@ def test_default_runs_at_once_by_hand(n_runs, cores, processes, accelerator, wan
 GIB = 2**30
 
 
-@pytest.mark.parametrize("memory, n_steps, accelerator, devices, want_cap", [
-    (24 * GIB, 2048, False, 6, (12 - 1) * 1024 // 3),   # this machine: (12 GiB - 1 GiB) / 3 MiB = 3754
-    (4 * GIB, 2048, False, 6, (2 - 1) * 1024 // 3),     # a 4 GiB host: 341 runs
-    (4 * GIB, 4096, False, 6, (2 - 1) * 1024 // 6),     # rollouts twice as long: half as many
-    (GIB, 2048, False, 1, 1),                           # not even the process fits: one at a time
-    (80 * GIB, 2048, True, 1, 40 * 1024 // 3),          # one 80 GiB accelerator: half of it, no host base
-    (16 * GIB, 2048, True, 4, 4 * (8 * 1024 // 3)),     # four 16 GiB accelerators
-    (None, 2048, False, 6, None),                       # unknown memory: no cap
-])
+@pytest.mark.parametrize(
+    "memory, n_steps, accelerator, devices, want_cap",
+    [
+        (24 * GIB, 2048, False, 6, (12 - 1) * 1024 // 3),  # this machine: (12 GiB - 1 GiB) / 3 MiB = 3754
+        (4 * GIB, 2048, False, 6, (2 - 1) * 1024 // 3),  # a 4 GiB host: 341 runs
+        (4 * GIB, 4096, False, 6, (2 - 1) * 1024 // 6),  # rollouts twice as long: half as many
+        (GIB, 2048, False, 1, 1),  # not even the process fits: one at a time
+        (80 * GIB, 2048, True, 1, 40 * 1024 // 3),  # one 80 GiB accelerator: half of it, no host base
+        (16 * GIB, 2048, True, 4, 4 * (8 * 1024 // 3)),  # four 16 GiB accelerators
+        (None, 2048, False, 6, None),  # unknown memory: no cap
+    ],
+)
 def test_memory_cap_by_hand(memory, n_steps, accelerator, devices, want_cap):
     from aero_jax.sweep import parallel
 
@@ -109,13 +116,16 @@ def test_memory_cap_by_hand(memory, n_steps, accelerator, devices, want_cap):
     assert cap == want_cap
 
 
-@pytest.mark.parametrize("n_runs, cores, accelerator, memory_cap, want", [
-    (600, 2, True, 341, 300),    # an accelerator that holds 341: two equal groups of 300
-    (600, 8, False, 341, 300),   # an 8-core host (core cap 600) with 4 GiB: two groups of 300
-    (600, 2, False, 341, 150),   # a 2-core host with 4 GiB: the core cap (150) binds first
-    (150, 2, False, 3754, 150),  # this machine: memory does not bind
-    (10, 2, True, 1, 1),
-])
+@pytest.mark.parametrize(
+    "n_runs, cores, accelerator, memory_cap, want",
+    [
+        (600, 2, True, 341, 300),  # an accelerator that holds 341: two equal groups of 300
+        (600, 8, False, 341, 300),  # an 8-core host (core cap 600) with 4 GiB: two groups of 300
+        (600, 2, False, 341, 150),  # a 2-core host with 4 GiB: the core cap (150) binds first
+        (150, 2, False, 3754, 150),  # this machine: memory does not bind
+        (10, 2, True, 1, 1),
+    ],
+)
 def test_runs_that_do_not_fit_in_memory_train_in_equal_groups(n_runs, cores, accelerator, memory_cap, want):
     from aero_jax.sweep import parallel
 
@@ -129,12 +139,16 @@ def test_a_small_machine_plans_its_sweep_in_groups(monkeypatch, tmp_path, sweep_
     from aero_jax.sweep import parallel, runner
     from aero_jax.sweep import spec as sweep_config
 
-    monkeypatch.setattr(parallel, "machine_memory_bytes",
-                        lambda accelerator=False: int((parallel.BASE_BYTES + 2.5 * parallel.RUN_BYTES) / parallel.MEMORY_SHARE))
+    monkeypatch.setattr(
+        parallel,
+        "machine_memory_bytes",
+        lambda accelerator=False: int((parallel.BASE_BYTES + 2.5 * parallel.RUN_BYTES) / parallel.MEMORY_SHARE),
+    )
     spec = sweep_config.build(str(sweep_toml.write(tmp_path)))
     mesh = jax.sharding.Mesh(np.asarray(jax.devices()[:1]), ("runs",))
     p = runner.plan(spec, mesh)
     assert (p.group, p.n_groups, p.layout["runs_at_once"]) == (2, 2, 2)
+
 
 def test_planned_runs_from_the_toml_alone(tmp_path):
     from aero_jax.sweep import spec as sweep_config

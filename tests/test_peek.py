@@ -62,8 +62,9 @@ def test_an_out_it_cannot_write_is_one_line(tmp_path, capsys, out):
 
 def test_agreement_out_it_cannot_write_is_one_line(tmp_path, capsys):
     """#37 item 7 for ``agreement --out`` (the table is read, then the write fails)."""
-    from aero_jax.analysis import agreement
     from test_agreement import paper_rows, write
+
+    from aero_jax.analysis import agreement
 
     path = write(tmp_path / "t.csv", paper_rows())
     assert agreement.main([str(path), "--out", "/proc/x/agreement.md"]) == 2

@@ -49,8 +49,9 @@ def test_round_count_follows_jax_criterion():
 
 def test_uniform_over_all_permutations_of_four():
     n, draws = 4, 4800
-    perms = np.asarray(jax.jit(jax.vmap(lambda k: pm.permutation(k, n)))(
-        jax.random.split(jax.random.PRNGKey(0), draws)))
+    perms = np.asarray(
+        jax.jit(jax.vmap(lambda k: pm.permutation(k, n)))(jax.random.split(jax.random.PRNGKey(0), draws))
+    )
     index = {p: i for i, p in enumerate(itertools.permutations(range(n)))}
     counts = np.bincount([index[tuple(p)] for p in perms], minlength=24)
     expected = draws / 24  # 200 each, binomial std about 14

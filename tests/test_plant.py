@@ -20,8 +20,19 @@ from aero_jax.task.plant import Aero2Params, PlantState
 
 # --- reference constants (docs/plant.md) -----------------------------------------------
 REF = dict(
-    Jp=0.0231, Dp=0.008, Mb=1.07, Dm=2.7e-3, Dt=0.16743, kt_p=0.0006, g=9.81, Rm=8.4,
-    kt=0.042, km=0.042, kd=8e-5, Jr=4e-6, Jprop=4e-5,
+    Jp=0.0231,
+    Dp=0.008,
+    Mb=1.07,
+    Dm=2.7e-3,
+    Dt=0.16743,
+    kt_p=0.0006,
+    g=9.81,
+    Rm=8.4,
+    kt=0.042,
+    km=0.042,
+    kd=8e-5,
+    Jr=4e-6,
+    Jprop=4e-5,
 )
 JHUB = 0.5 * 0.003 * 0.0045**2  # 3 g disc, radius 4.5 mm: m r^2 / 2 = 3.0375e-8 kg m^2
 JEQ = REF["Jr"] + REF["Jprop"] + JHUB  # 4.4030375e-5 kg m^2
@@ -66,11 +77,13 @@ def ref_rk4(x, V, T, n, rho=1.0):
 def linear_AB():
     """Linearisation at theta = 0 of the reference model: x' = A x + B V."""
     r = REF
-    A = np.array([
-        [0.0, 1.0, 0.0],
-        [-GRAVITY_TORQUE / r["Jp"], -r["Dp"] / r["Jp"], r["Dt"] * 2 * r["kt_p"] / r["Jp"]],
-        [0.0, 0.0, -(r["kt"] * r["km"] / r["Rm"] + r["kd"]) / JEQ],
-    ])
+    A = np.array(
+        [
+            [0.0, 1.0, 0.0],
+            [-GRAVITY_TORQUE / r["Jp"], -r["Dp"] / r["Jp"], r["Dt"] * 2 * r["kt_p"] / r["Jp"]],
+            [0.0, 0.0, -(r["kt"] * r["km"] / r["Rm"] + r["kd"]) / JEQ],
+        ]
+    )
     B = np.array([0.0, 0.0, (r["kt"] / r["Rm"]) / JEQ])
     return A, B
 
@@ -92,9 +105,11 @@ def linear_step_response(V, times):
 @jax.jit
 def simulate(p, x0, voltages):
     """States after each of len(voltages) plant steps."""
+
     def body(x, v):
         x = plant.step(p, x, v)
         return x, x
+
     return jax.lax.scan(body, x0, voltages)[1]
 
 
@@ -275,7 +290,12 @@ def test_vmap_over_params_and_states():
     xs = jax.tree.map(lambda *x: jnp.stack(x), state(0.1, 0.0, 0.0), state(0.0, 1.0, 5.0), state(-0.3, 0.0, 0.0))
     vs = jnp.array([1.0, -2.0, 3.0])
     out = jax.vmap(plant.step)(ps, xs, vs)
-    for i, (p, x0) in enumerate([(Aero2Params(), (0.1, 0.0, 0.0)), (Aero2Params(Dp=0.02), (0.0, 1.0, 5.0)),
-                                 (Aero2Params(Mb=2.0), (-0.3, 0.0, 0.0))]):
+    for i, (p, x0) in enumerate(
+        [
+            (Aero2Params(), (0.1, 0.0, 0.0)),
+            (Aero2Params(Dp=0.02), (0.0, 1.0, 5.0)),
+            (Aero2Params(Mb=2.0), (-0.3, 0.0, 0.0)),
+        ]
+    ):
         one = plant.step(p, state(*x0), vs[i])
         np.testing.assert_allclose(float(out.theta[i]), float(one.theta), rtol=1e-6, atol=1e-7)

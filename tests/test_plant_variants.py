@@ -24,8 +24,11 @@ GRAVITY = 1.07 * 9.81 * 2.7e-3  # 2.834e-2 N m
 
 def settle(p: Aero2Params, voltage: float, seconds: float = 60.0, theta0: float = 0.0) -> PlantState:
     """The state after ``seconds`` at a constant voltage, from rest."""
-    run = jax.jit(lambda p, x: jax.lax.fori_loop(
-        0, int(round(seconds / 0.1)), lambda _, x: plant.step(p, x, jnp.float32(voltage)), x))
+    run = jax.jit(
+        lambda p, x: jax.lax.fori_loop(
+            0, int(round(seconds / 0.1)), lambda _, x: plant.step(p, x, jnp.float32(voltage)), x
+        )
+    )
     return run(p, PlantState.at_rest(theta0))
 
 
@@ -73,7 +76,9 @@ def test_break_away_voltage_with_pitch_friction():
 def test_friction_decelerates_a_free_swing_faster():
     free = settle(Aero2Params(), 0.0, seconds=3.0, theta0=math.radians(30))
     rubbed = settle(Aero2Params(pitch_friction=0.005), 0.0, seconds=3.0, theta0=math.radians(30))
-    assert abs(float(rubbed.theta)) < abs(float(free.theta)) or abs(float(rubbed.theta_dot)) < abs(float(free.theta_dot))
+    assert abs(float(rubbed.theta)) < abs(float(free.theta)) or abs(float(rubbed.theta_dot)) < abs(
+        float(free.theta_dot)
+    )
 
 
 def test_default_properties_leave_the_plant_unchanged_bit_for_bit():
@@ -86,6 +91,7 @@ def test_default_properties_leave_the_plant_unchanged_bit_for_bit():
     def reference(p, x, v):  # plant.step as it was before these properties existed
         def substep(x, _):
             return plant.apply_end_stop(p, plant.rk4_step(p, x, v, h)), None
+
         return jax.lax.scan(substep, x, None, length=p.substeps, unroll=True)[0]
 
     got, want = jax.jit(plant.step)(p, x, v), jax.jit(reference)(p, x, v)
@@ -93,8 +99,15 @@ def test_default_properties_leave_the_plant_unchanged_bit_for_bit():
         assert np.asarray(a).tobytes() == np.asarray(b).tobytes()
 
 
-@pytest.mark.parametrize("fields", [dict(dead_zone=1.5), dict(thrust_scale=0.8), dict(pitch_friction=0.004),
-                                    dict(dead_zone=0.7, pitch_friction=0.002, thrust_scale=1.2)])
+@pytest.mark.parametrize(
+    "fields",
+    [
+        dict(dead_zone=1.5),
+        dict(thrust_scale=0.8),
+        dict(pitch_friction=0.004),
+        dict(dead_zone=0.7, pitch_friction=0.002, thrust_scale=1.2),
+    ],
+)
 def test_numpy_twin_follows_the_jax_plant(fields):
     p = Aero2Params(**fields)
     twin = NumpyPlant(p)

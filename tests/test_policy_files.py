@@ -33,16 +33,27 @@ ARMS = {  # name -> (preset, overrides): every combination of the two scalings
 
 
 def _hand_params():
-    return {"actor": {"Dense_0": {"kernel": np.array(W0, np.float32), "bias": np.array(B0, np.float32)},
-                      "Dense_1": {"kernel": np.array(W1, np.float32)[:, None], "bias": np.array([B1], np.float32)}},
-            "critic": {}, "log_std": np.array([math.log(0.5)], np.float32)}
+    return {
+        "actor": {
+            "Dense_0": {"kernel": np.array(W0, np.float32), "bias": np.array(B0, np.float32)},
+            "Dense_1": {"kernel": np.array(W1, np.float32)[:, None], "bias": np.array([B1], np.float32)},
+        },
+        "critic": {},
+        "log_std": np.array([math.log(0.5)], np.float32),
+    }
 
 
 def _hand_policy(arm):
     preset, overrides = ARMS[arm]
     train = env_lib.make_params(preset, **overrides)
-    return LoadedPolicy(params=_hand_params(), env_params=evaluation.eval_params(train), arm=arm, seed=0,
-                        hidden=(2,), train_env_params=train)
+    return LoadedPolicy(
+        params=_hand_params(),
+        env_params=evaluation.eval_params(train),
+        arm=arm,
+        seed=0,
+        hidden=(2,),
+        train_env_params=train,
+    )
 
 
 def _by_hand(obs, preset, overrides):
@@ -62,8 +73,9 @@ def _by_hand(obs, preset, overrides):
 
 def _random_obs(n, seed=0):
     rng = np.random.default_rng(seed)
-    return np.stack([rng.uniform(-1.1, 1.1, n), rng.uniform(-0.3, 0.3, n), rng.uniform(-0.8, 0.8, n)],
-                    axis=-1).astype(np.float32)
+    return np.stack([rng.uniform(-1.1, 1.1, n), rng.uniform(-0.3, 0.3, n), rng.uniform(-0.8, 0.8, n)], axis=-1).astype(
+        np.float32
+    )
 
 
 @pytest.mark.parametrize("arm", sorted(ARMS))

@@ -14,10 +14,10 @@ import numpy as np
 import optax
 import pytest
 
-from aero_jax.task import env
 from aero_jax.learner import networks, ppo
 from aero_jax.learner.networks import MLP
 from aero_jax.learner.ppo import Batch, PPOConfig
+from aero_jax.task import env
 
 GAMMA, LAM = 0.99, 0.95
 LOG_2PI = math.log(2 * math.pi)
@@ -73,8 +73,9 @@ def test_gae_by_hand():
     # r = [1, 1], V = [0.5, 0.5], V_last = 0.5, no dones:
     # delta_1 = 1 + 0.99*0.5 - 0.5 = 0.995 = A_1; delta_0 = 0.995,
     # A_0 = 0.995 + 0.99*0.95*0.995 = 1.9307975; returns = A + V
-    adv, ret = ppo.compute_gae(jnp.array([1.0, 1.0]), jnp.array([0.5, 0.5]), jnp.array([False, False]),
-                               jnp.array(0.5), GAMMA, LAM)
+    adv, ret = ppo.compute_gae(
+        jnp.array([1.0, 1.0]), jnp.array([0.5, 0.5]), jnp.array([False, False]), jnp.array(0.5), GAMMA, LAM
+    )
     np.testing.assert_allclose(np.asarray(adv), [1.9307975, 0.995], rtol=1e-6)
     np.testing.assert_allclose(np.asarray(ret), [2.4307975, 1.495], rtol=1e-6)
 
@@ -94,16 +95,28 @@ def test_gae_against_sb3_loop(last_done):
     last_value = 1.7
     episode_starts = np.concatenate([[1.0], dones[:-1]]).astype(float)  # SB3's buffer layout
     adv_ref, ret_ref = sb3_gae(rewards, values, episode_starts, last_value, float(dones[-1]), GAMMA, LAM)
-    adv, ret = ppo.compute_gae(jnp.asarray(rewards, jnp.float32), jnp.asarray(values, jnp.float32),
-                               jnp.asarray(dones), jnp.asarray(last_value, jnp.float32), GAMMA, LAM)
+    adv, ret = ppo.compute_gae(
+        jnp.asarray(rewards, jnp.float32),
+        jnp.asarray(values, jnp.float32),
+        jnp.asarray(dones),
+        jnp.asarray(last_value, jnp.float32),
+        GAMMA,
+        LAM,
+    )
     np.testing.assert_allclose(np.asarray(adv), adv_ref, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(np.asarray(ret), ret_ref, rtol=1e-5, atol=1e-5)
     # at a done step the advantage is the one-step r - V: nothing flows across episodes
     for t in (3, 7):
         assert float(adv[t]) == pytest.approx(rewards[t] - values[t], rel=1e-5, abs=1e-5)
     if last_done:  # the value after the rollout is then irrelevant
-        adv2, _ = ppo.compute_gae(jnp.asarray(rewards, jnp.float32), jnp.asarray(values, jnp.float32),
-                                  jnp.asarray(dones), jnp.float32(-100.0), GAMMA, LAM)
+        adv2, _ = ppo.compute_gae(
+            jnp.asarray(rewards, jnp.float32),
+            jnp.asarray(values, jnp.float32),
+            jnp.asarray(dones),
+            jnp.float32(-100.0),
+            GAMMA,
+            LAM,
+        )
         np.testing.assert_allclose(np.asarray(adv2), np.asarray(adv))
 
 
@@ -137,9 +150,13 @@ def hand_batch():
     # log pi = -z^2/2 - log 0.5 - log(2 pi)/2 = -z^2/2 - 0.2257913
     logp = -0.5 * np.array([0.0, 1.0, 0.0, 4.0]) - math.log(0.5) - 0.5 * LOG_2PI
     ratios = np.array([1.0, 1.5, 0.7, 1.1])
-    batch = Batch(obs=jnp.asarray(obs, jnp.float32), actions=jnp.asarray(actions, jnp.float32),
-                  old_log_probs=jnp.asarray(logp - np.log(ratios), jnp.float32),
-                  advantages=jnp.array([1.0, 2.0, -1.0, -2.0]), returns=jnp.array([1.0, 1.0, 0.5, 0.5]))
+    batch = Batch(
+        obs=jnp.asarray(obs, jnp.float32),
+        actions=jnp.asarray(actions, jnp.float32),
+        old_log_probs=jnp.asarray(logp - np.log(ratios), jnp.float32),
+        advantages=jnp.array([1.0, 2.0, -1.0, -2.0]),
+        returns=jnp.array([1.0, 1.0, 0.5, 0.5]),
+    )
     return params, batch
 
 
@@ -184,9 +201,13 @@ def test_ppo_loss_against_numpy_on_random_batch():
     actions = mean + std * rng.normal(size=n) * 1.5
     old = -0.5 * ((actions - mean) / std) ** 2 - math.log(std) - 0.5 * LOG_2PI + rng.normal(size=n) * 0.3
     adv, ret = rng.normal(size=n) * 3 + 1, rng.normal(size=n)
-    batch = Batch(obs=jnp.asarray(obs, jnp.float32), actions=jnp.asarray(actions[:, None], jnp.float32),
-                  old_log_probs=jnp.asarray(old, jnp.float32), advantages=jnp.asarray(adv, jnp.float32),
-                  returns=jnp.asarray(ret, jnp.float32))
+    batch = Batch(
+        obs=jnp.asarray(obs, jnp.float32),
+        actions=jnp.asarray(actions[:, None], jnp.float32),
+        old_log_probs=jnp.asarray(old, jnp.float32),
+        advantages=jnp.asarray(adv, jnp.float32),
+        returns=jnp.asarray(ret, jnp.float32),
+    )
     config = PPOConfig(ent_coef=0.02, vf_coef=0.7, clip_range=0.1)
     loss, aux = ppo.ppo_loss(params, batch, config)
     # numpy, float64
@@ -338,6 +359,7 @@ def replay(env_params, state, actions):
     def body(s, a):
         obs, s2, r, te, tr, info = env.step_with_noise(noise, s, a, env_params)
         return s2, (obs, r, te, tr, info["final_observation"])
+
     return jax.lax.scan(body, state, actions)[1]
 
 
@@ -418,8 +440,17 @@ def test_terminations_not_bootstrapped():
 
 TRAIN_CFG = PPOConfig(n_steps=64, batch_size=16, n_epochs=2, total_timesteps=512, eval_freq=100, hidden=(8, 8))
 N_IT = TRAIN_CFG.n_iterations  # 8
-TRACED = ["learning_rate", "gamma", "gae_lambda", "clip_range", "ent_coef", "vf_coef", "max_grad_norm",
-          "adam_eps", "log_std_init"]
+TRACED = [
+    "learning_rate",
+    "gamma",
+    "gae_lambda",
+    "clip_range",
+    "ent_coef",
+    "vf_coef",
+    "max_grad_norm",
+    "adam_eps",
+    "log_std_init",
+]
 
 
 @pytest.fixture(scope="module")
@@ -490,11 +521,23 @@ def test_finish_rollout_is_collect_rollouts_post_processing():
     obs0, s0, ro, last_obs, last_value = rollout_from(p, params)
     _, r, te, tr, final_obs = replay(p, s0, ro.actions[:, 0])
     voltage = ro.voltage
-    got, got_last = ppo.finish_rollout(ROLL_CFG, params, ro.obs, ro.actions, networks.action_mean(params, ro.obs),
-                                       r, te, tr, final_obs, voltage, last_obs)
+    got, got_last = ppo.finish_rollout(
+        ROLL_CFG,
+        params,
+        ro.obs,
+        ro.actions,
+        networks.action_mean(params, ro.obs),
+        r,
+        te,
+        tr,
+        final_obs,
+        voltage,
+        last_obs,
+    )
     for name in ("obs", "actions", "log_probs", "values", "rewards", "dones", "voltage"):
-        np.testing.assert_allclose(np.asarray(getattr(got, name)), np.asarray(getattr(ro, name)),
-                                   rtol=1e-5, atol=1e-5, err_msg=name)
+        np.testing.assert_allclose(
+            np.asarray(getattr(got, name)), np.asarray(getattr(ro, name)), rtol=1e-5, atol=1e-5, err_msg=name
+        )
     np.testing.assert_allclose(float(got_last), float(last_value), rtol=1e-6)
 
 

@@ -18,8 +18,7 @@ def _bf16(x):
 
 def test_bf16_dense_is_the_f32_dense_of_rounded_operands():
     k = jax.random.split(jax.random.PRNGKey(0), 3)
-    x, w, b = (jax.random.normal(k[0], (5, 64)), jax.random.normal(k[1], (64, 64)) / 8,
-               jax.random.normal(k[2], (64,)))
+    x, w, b = (jax.random.normal(k[0], (5, 64)), jax.random.normal(k[1], (64, 64)) / 8, jax.random.normal(k[2], (64,)))
     # numpy reference: operands rounded to bf16, products summed in float64
     want = _bf16(x) @ _bf16(w) + np.asarray(b, np.float64)
     got = np.asarray(networks.dense_bf16(x, w, b), np.float64)
@@ -29,9 +28,8 @@ def test_bf16_dense_is_the_f32_dense_of_rounded_operands():
 
 def test_bf16_gradients_are_f32_and_close_to_f32_ones():
     k = jax.random.split(jax.random.PRNGKey(1), 3)
-    x, w, b = (jax.random.normal(k[0], (7, 64)), jax.random.normal(k[1], (64, 64)) / 8,
-               jax.random.normal(k[2], (64,)))
-    loss = lambda f: (lambda x, w, b: jnp.sum(jnp.tanh(f(x, w, b)) ** 2))
+    x, w, b = (jax.random.normal(k[0], (7, 64)), jax.random.normal(k[1], (64, 64)) / 8, jax.random.normal(k[2], (64,)))
+    loss = lambda f: lambda x, w, b: jnp.sum(jnp.tanh(f(x, w, b)) ** 2)
     g16 = jax.grad(loss(networks.dense_bf16), argnums=(0, 1, 2))(x, w, b)
     g32 = jax.grad(loss(networks.dense), argnums=(0, 1, 2))(x, w, b)
     for a, c in zip(g16, g32):
@@ -46,8 +44,9 @@ def test_precision_is_validated_and_f32_by_default():
 
 
 def test_a_bf16_iteration_trains_and_keeps_f32_state():
-    config = ppo.PPOConfig.from_defaults(n_steps=64, batch_size=32, n_epochs=2, hidden=(16, 16),
-                                         total_timesteps=128, eval_freq=64, precision="bf16")
+    config = ppo.PPOConfig.from_defaults(
+        n_steps=64, batch_size=32, n_epochs=2, hidden=(16, 16), total_timesteps=128, eval_freq=64, precision="bf16"
+    )
     from aero_jax.task import env
 
     p = env.make_params("new_setting+action_penalty")

@@ -16,8 +16,11 @@ from aero_jax.task import env, evaluation
 from aero_jax.task import randomization as rnd
 from aero_jax.task.plant import Aero2Params
 
-RANGES = {"thrust_scale": {"low": 0.7, "high": 1.3}, "dead_zone": {"low": 0.0, "high": 1.5},
-          "Dp": {"low": 0.7, "high": 1.5, "factor": True}}
+RANGES = {
+    "thrust_scale": {"low": 0.7, "high": 1.3},
+    "dead_zone": {"low": 0.0, "high": 1.5},
+    "Dp": {"low": 0.7, "high": 1.5, "factor": True},
+}
 
 
 def _u(**values):
@@ -30,8 +33,9 @@ def _u(**values):
 
 def test_draw_is_uniform_and_log_uniform_by_hand_and_keeps_other_fields():
     nominal = Aero2Params()
-    ranges = rnd.resolve({"thrust_scale": {"low": 0.7, "high": 1.3},
-                          "kt_p": {"low": 1e-4, "high": 1e-2, "log": True}}, nominal, "t")
+    ranges = rnd.resolve(
+        {"thrust_scale": {"low": 0.7, "high": 1.3}, "kt_p": {"low": 1e-4, "high": 1e-2, "log": True}}, nominal, "t"
+    )
     p = rnd.draw(ranges, nominal, _u(thrust_scale=0.25, kt_p=0.5))
     assert float(p.thrust_scale) == pytest.approx(0.85, rel=1e-6)
     assert float(p.kt_p) == pytest.approx(1e-3, rel=1e-5)  # sqrt(1e-4 * 1e-2)
@@ -47,19 +51,25 @@ def test_factor_ranges_multiply_the_nominal():
     assert table["Dp"]["high"] == pytest.approx(0.015, rel=1e-6)
 
 
-@pytest.mark.parametrize("table, message", [
-    ({"dt": {"low": 0.05, "high": 0.2}}, "'dt' cannot be randomised; valid fields: Jp"),
-    ({"substeps": {"low": 5, "high": 20}}, "'substeps' cannot be randomised"),
-    ({"thrust": {"low": 0.7, "high": 1.3}}, "valid fields:"),
-    ({"dead_zone": {"low": -0.5, "high": 1.0}}, "t.dead_zone.low: dead_zone = -0.5 is outside its valid range [0, 24)"),
-    ({"thrust_scale": {"low": 1.3, "high": 0.7}}, "t.thrust_scale: low = 1.3 is above high = 0.7"),
-    ({"thrust_scale": {"low": 0.7}}, "t.thrust_scale: missing key 'high'"),
-    ({"thrust_scale": {"low": 0.7, "high": float("nan")}}, "t.thrust_scale.high = nan must be a finite number"),
-    ({"thrust_scale": {"low": 0.7, "high": 1.3, "spread": 1}}, "unknown key 'spread'"),
-    ({"pitch_friction": {"low": 0.0, "high": 0.01, "log": True}}, "a log-uniform range needs low > 0"),
-    ({"dead_zone": {"low": 0.5, "high": 2.0, "factor": True}}, "scales the nominal dead_zone = 0 to 0"),
-    ({"thrust_scale": 1.0}, "t.thrust_scale: must be a table"),
-])
+@pytest.mark.parametrize(
+    "table, message",
+    [
+        ({"dt": {"low": 0.05, "high": 0.2}}, "'dt' cannot be randomised; valid fields: Jp"),
+        ({"substeps": {"low": 5, "high": 20}}, "'substeps' cannot be randomised"),
+        ({"thrust": {"low": 0.7, "high": 1.3}}, "valid fields:"),
+        (
+            {"dead_zone": {"low": -0.5, "high": 1.0}},
+            "t.dead_zone.low: dead_zone = -0.5 is outside its valid range [0, 24)",
+        ),
+        ({"thrust_scale": {"low": 1.3, "high": 0.7}}, "t.thrust_scale: low = 1.3 is above high = 0.7"),
+        ({"thrust_scale": {"low": 0.7}}, "t.thrust_scale: missing key 'high'"),
+        ({"thrust_scale": {"low": 0.7, "high": float("nan")}}, "t.thrust_scale.high = nan must be a finite number"),
+        ({"thrust_scale": {"low": 0.7, "high": 1.3, "spread": 1}}, "unknown key 'spread'"),
+        ({"pitch_friction": {"low": 0.0, "high": 0.01, "log": True}}, "a log-uniform range needs low > 0"),
+        ({"dead_zone": {"low": 0.5, "high": 2.0, "factor": True}}, "scales the nominal dead_zone = 0 to 0"),
+        ({"thrust_scale": 1.0}, "t.thrust_scale: must be a table"),
+    ],
+)
 def test_bad_ranges_are_refused_with_the_field_and_the_valid_choices(table, message):
     with pytest.raises(ConfigError) as err:
         rnd.resolve(table, Aero2Params(), "t")
@@ -84,8 +94,13 @@ def test_each_episode_runs_on_its_drawn_plant():
     drawn = state.plant_params
     assert 0.7 <= float(drawn.thrust_scale) < 1.3 and 0.0 <= float(drawn.dead_zone) < 1.5
     assert 0.0056 <= float(drawn.Dp) < 0.012
-    fixed = env.make_params("new_setting", episode_steps=1000, thrust_scale=float(drawn.thrust_scale),
-                            dead_zone=float(drawn.dead_zone), Dp=float(drawn.Dp))
+    fixed = env.make_params(
+        "new_setting",
+        episode_steps=1000,
+        thrust_scale=float(drawn.thrust_scale),
+        dead_zone=float(drawn.dead_zone),
+        Dp=float(drawn.Dp),
+    )
     fixed_state = state.replace(plant_params=None)
     actions = jnp.asarray(np.sin(np.arange(30) / 3.0), jnp.float32)
     thetas, plants = [], []
@@ -93,7 +108,7 @@ def test_each_episode_runs_on_its_drawn_plant():
     for t, a in enumerate(actions):
         noise = jax.random.uniform(jax.random.PRNGKey(100 + t), (env.noise_dim(p),))
         _, state, _, _, _, info = step(noise, state, a, p)
-        _, fixed_state, _, _, _, finfo = step(noise[:env.NOISE_DIM], fixed_state, a, fixed)
+        _, fixed_state, _, _, _, finfo = step(noise[: env.NOISE_DIM], fixed_state, a, fixed)
         thetas.append((float(info["theta"]), float(finfo["theta"])))
         plants.append(float(info["plant"].thrust_scale))
     got, want = np.asarray(thetas).T
@@ -118,8 +133,7 @@ def test_a_new_episode_draws_a_new_plant_and_the_draws_fill_the_range():
 
 def test_ranges_from_an_identification_are_value_plus_minus_k_std(tmp_path):
     f = tmp_path / "ident.toml"
-    f.write_text("[plant]\nthrust_scale = 0.8\nDp = 0.012\n\n[identification.std]\nthrust_scale = 0.01\n"
-                 "Dp = 0.001\n")
+    f.write_text("[plant]\nthrust_scale = 0.8\nDp = 0.012\n\n[identification.std]\nthrust_scale = 0.01\nDp = 0.001\n")
     table = rnd.ranges_from_identification(f, 3)
     assert table["thrust_scale"] == pytest.approx({"low": 0.77, "high": 0.83})
     assert table["Dp"] == pytest.approx({"low": 0.009, "high": 0.015})
@@ -191,11 +205,12 @@ def test_fixed_arms_compute_as_without_randomised_neighbours(mixed_sweep, tiny_s
 
 
 def test_robustness_map_matches_the_sweeps_own_evaluation_and_a_direct_one(mixed_sweep):
-    from aero_jax.learner.policy_files import load_policy
     from aero_jax.analysis import robustness_map
+    from aero_jax.learner.policy_files import load_policy
 
-    rc = robustness_map.main([str(mixed_sweep), "--grid", "thrust_scale=0.6:1.0:2", "--grid", "Dp*=1:2:2",
-                              "--random-profiles", "2"])
+    rc = robustness_map.main(
+        [str(mixed_sweep), "--grid", "thrust_scale=0.6:1.0:2", "--grid", "Dp*=1:2:2", "--random-profiles", "2"]
+    )
     assert rc == 0
     out = mixed_sweep / "robustness_map"
     with np.load(out / "robustness_map.npz") as m, np.load(mixed_sweep / "metrics.npz") as metrics:
@@ -226,13 +241,16 @@ def _mean(params, obs):
     return ppo.deterministic_policy(params)(obs)
 
 
-@pytest.mark.parametrize("grid, message", [
-    ("thrust=0.6:1.4:9", "unknown plant field 'thrust'"),
-    ("thrust_scale=0.6:1.4", "expected FIELD=LO:HI:N"),
-    ("thrust_scale=1.4:0.6:9", "LO <= HI"),
-    ("thrust_scale=0.6:1.4:2.5", "must be an integer from 1 to 101"),
-    ("dead_zone=-1:2:4", "--grid dead_zone (arm a): dead_zone = -1.0 is outside its valid range"),
-])
+@pytest.mark.parametrize(
+    "grid, message",
+    [
+        ("thrust=0.6:1.4:9", "unknown plant field 'thrust'"),
+        ("thrust_scale=0.6:1.4", "expected FIELD=LO:HI:N"),
+        ("thrust_scale=1.4:0.6:9", "LO <= HI"),
+        ("thrust_scale=0.6:1.4:2.5", "must be an integer from 1 to 101"),
+        ("dead_zone=-1:2:4", "--grid dead_zone (arm a): dead_zone = -1.0 is outside its valid range"),
+    ],
+)
 def test_robustness_map_refuses_a_bad_grid_in_one_line(mixed_sweep, capsys, grid, message):
     from aero_jax.analysis import robustness_map
 
@@ -268,7 +286,8 @@ def test_randomize_from_gives_every_arm_the_identifications_ranges(tmp_path, swe
     resolved = spec.build(str(sweep_toml.write(tmp_path)), randomize_from=ident, randomize_k=2.5)
     for p in resolved.arm_env_params:
         assert p.randomization.table()["thrust_scale"] == pytest.approx(
-            {"low": 0.75, "high": 0.85, "log": False}, rel=1e-6)
+            {"low": 0.75, "high": 0.85, "log": False}, rel=1e-6
+        )
         assert float(p.plant.thrust_scale) == 1.0  # the ranges, not the nominal: evaluated as declared
     assert resolved.hash_parts["arms"]["a"]["randomize_from"] == {"file": "ident.toml", "k": 2.5}
 

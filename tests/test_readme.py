@@ -54,7 +54,7 @@ def marked_python_blocks(text: str) -> list[tuple[str, str | None, str]]:
     found = []
     for m in FENCE.finditer(text):
         if m.group(1) == "python":
-            mark = MARK.search(text[max(0, m.start() - 300):m.start()])
+            mark = MARK.search(text[max(0, m.start() - 300) : m.start()])
             found.append((m.group(2), *(mark.groups() if mark else (None, ""))))
     return found
 
@@ -114,7 +114,7 @@ def help_of(module: str, args: tuple[str, ...], monkeypatch) -> str:
     """``python -m MODULE ARGS --help``'s output, run in this process; it must exit 0. A usage
     line's arguments are not values: only the words before its first placeholder or flag go."""
     if any(map(_is_placeholder, args)):
-        args = tuple(a for a in args[:next(i for i, a in enumerate(args) if _is_placeholder(a) or a.startswith("-"))])
+        args = tuple(a for a in args[: next(i for i, a in enumerate(args) if _is_placeholder(a) or a.startswith("-"))])
     out, err, environ = io.StringIO(), io.StringIO(), dict(os.environ)
     monkeypatch.setattr(sys, "argv", [f"python -m {module}", *args, "--help"])
     try:
@@ -136,7 +136,12 @@ def test_the_pages_have_python_examples():
 
 
 @pytest.mark.parametrize(("page", "block"), _block_params())
-def test_python_blocks_run(page, block):
+def test_python_blocks_run(page, block, tmp_path, monkeypatch):
+    # In a directory of its own, so that what an example writes (aero_jax.save(..., "runs/mine"))
+    # lands there and not in the checkout; results/ is linked in for the examples that read the
+    # committed references by their relative path.
+    (tmp_path / "results").symlink_to(REPO / "results")
+    monkeypatch.chdir(tmp_path)
     exec(compile(block, page, "exec"), {})  # noqa: S102 - our own documentation
 
 
@@ -188,9 +193,15 @@ def test_the_study_command_needs_no_force():
 
     committed = {p.parent.resolve() for p in (REPO / "results" / "reference").rglob("manifest.json")}
     assert committed
-    names = [args[0] for module, args in aero_jax_commands(_all_text())
-             if module == "aero_jax.sweep" and args and not args[0].startswith("-") and not _is_placeholder(args[0])
-             and not {"--out", "--force", "--resume"} & set(args)]
+    names = [
+        args[0]
+        for module, args in aero_jax_commands(_all_text())
+        if module == "aero_jax.sweep"
+        and args
+        and not args[0].startswith("-")
+        and not _is_placeholder(args[0])
+        and not {"--out", "--force", "--resume"} & set(args)
+    ]
     assert "ablations" in names, "the README shows no study command"
     for name in names:
         assert (REPO / cli.DEFAULT_RESULTS / name).resolve() not in committed, name
@@ -214,8 +225,12 @@ def test_install_and_test_commands_name_what_exists_and_ci_runs_them():
     # CI runs the README's line that installs and tests, and builds the site as the guide shows.
     ci = (REPO / ".ci" / "run").read_text()
     text = README.read_text(encoding="utf-8")
-    test_lines = [line for line in shell_lines(text) if any(s.startswith("python -m pytest") for s in segments(line))
-                  and any(s.startswith("pip install") for s in segments(line))]
+    test_lines = [
+        line
+        for line in shell_lines(text)
+        if any(s.startswith("python -m pytest") for s in segments(line))
+        and any(s.startswith("pip install") for s in segments(line))
+    ]
     assert test_lines, "the README shows no install-and-test line"
     for line in test_lines:
         for s in segments(line):

@@ -37,6 +37,7 @@ def test_peek_says_its_table_holds_in_training_evaluations():
 
 # ---- the gymnasium adapter's spec and rendering (#35 item 6) ----------------------------------
 
+
 def test_spec_max_episode_steps_is_where_the_env_truncates():
     gymnasium = pytest.importorskip("gymnasium")
     import aero_jax.gym as aero_gym
@@ -92,8 +93,13 @@ def test_render_modes():
     _, _, _, _, info = env.step(np.array([-6.0], np.float32))
     frame = env.render()
     u = env.unwrapped
-    want = aero_gym.draw_frame(float(u.state.plant.theta), float(u.state.target), info["voltage"], 24.0,
-                               float(u.params.formulation.pitch_limit))
+    want = aero_gym.draw_frame(
+        float(u.state.plant.theta),
+        float(u.state.target),
+        info["voltage"],
+        24.0,
+        float(u.params.formulation.pitch_limit),
+    )
     np.testing.assert_array_equal(frame, want)
     assert info["voltage"] == -6.0
     with pytest.raises(ValueError, match="valid choices: None, 'human', 'rgb_array'"):
@@ -111,8 +117,9 @@ def test_render_modes():
 def test_record_video_records_an_episode(tmp_path):
     gymnasium = pytest.importorskip("gymnasium")
     pytest.importorskip("moviepy")
-    import aero_jax.gym as aero_gym
     from gymnasium.wrappers import RecordVideo
+
+    import aero_jax.gym as aero_gym
 
     env = gymnasium.make(aero_gym.ENV_ID, preset="baseline", render_mode="rgb_array", episode_steps=12)
     env = RecordVideo(env, str(tmp_path), episode_trigger=lambda episode: True, disable_logger=True)

@@ -33,15 +33,18 @@ def _run(study, *args):
     return robustness_map.main([str(study), "--random-profiles", "1", *args])
 
 
-@pytest.mark.parametrize("args, needle", [
-    (["--grid", "dead_zone*=0:2:3"], "nominal dead_zone is 0, so every multiple"),  # item 3
-    (["--grid", "Dp=0:1:2", "--grid", "Dp=0:2:2"], "the same field twice"),
-    (["--grid", "Dp=0:1:2", "--grid", "Dm=0:1:2", "--grid", "Jp=0.01:0.02:2"], "one or two axes, got 3"),
-    (["--arms", "nope"], "unknown arm(s) nope"),
-    (["--arms", "baseline,baseline"], "names an arm more than once"),  # probe: two rows of one arm, exit 0
-    (["--grid", "dead_zone=0:30:2"], "dead_zone = 30.0 is outside its valid range"),
-    (["--out", "/proc/x"], "--out /proc/x: cannot write there"),
-])
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["--grid", "dead_zone*=0:2:3"], "nominal dead_zone is 0, so every multiple"),  # item 3
+        (["--grid", "Dp=0:1:2", "--grid", "Dp=0:2:2"], "the same field twice"),
+        (["--grid", "Dp=0:1:2", "--grid", "Dm=0:1:2", "--grid", "Jp=0.01:0.02:2"], "one or two axes, got 3"),
+        (["--arms", "nope"], "unknown arm(s) nope"),
+        (["--arms", "baseline,baseline"], "names an arm more than once"),  # probe: two rows of one arm, exit 0
+        (["--grid", "dead_zone=0:30:2"], "dead_zone = 30.0 is outside its valid range"),
+        (["--out", "/proc/x"], "--out /proc/x: cannot write there"),
+    ],
+)
 def test_refused_in_one_line_before_it_compiles(study, tmp_path, capsys, args, needle):
     """The map once printed "compiling ..." first, and wrote a table of three identical plants
     for a factor axis on a zero nominal (exit 0); ``--out /proc/x`` was a traceback after the
@@ -56,8 +59,11 @@ def test_refused_in_one_line_before_it_compiles(study, tmp_path, capsys, args, n
 def test_an_out_that_is_a_file_or_a_dangling_link_or_the_study_is_refused(study, tmp_path, capsys):
     (tmp_path / "file").write_text("x")
     (tmp_path / "link").symlink_to(tmp_path / "gone")
-    for out, needle in ((tmp_path / "file", "not a directory"), (tmp_path / "link", "does not exist"),
-                        (study, "files a robustness map does not write")):
+    for out, needle in (
+        (tmp_path / "file", "not a directory"),
+        (tmp_path / "link", "does not exist"),
+        (study, "files a robustness map does not write"),
+    ):
         assert _run(study, "--out", str(out)) == 2
         err = capsys.readouterr().err
         assert needle in err and "compiling" not in err and len(err.strip().splitlines()) == 1, err
@@ -65,17 +71,20 @@ def test_an_out_that_is_a_file_or_a_dangling_link_or_the_study_is_refused(study,
 
 
 @pytest.mark.parametrize("fake", [True, pytest.param(False, marks=pytest.mark.slow)])
-def test_a_rerun_needs_force_and_progress_slices_give_the_numbers_of_one_program(study, tmp_path, capsys,
-                                                                                monkeypatch, fake):
+def test_a_rerun_needs_force_and_progress_slices_give_the_numbers_of_one_program(
+    study, tmp_path, capsys, monkeypatch, fake
+):
     """Item 12: a large grid prints a progress line with an ETA per slice; slicing the plants
     changes no number (each plant's evaluation is the same program). #35 item 4: a rerun into a
     map's directory is refused without --force; --force leaves none of the old map's files."""
     out, grid = tmp_path / "m", ["--grid", "thrust_scale=0.8:1.2:5", "--arms", "baseline"]
     if fake:  # each plant's numbers its own coordinate: the slices' order and padding show
+
         def make_map_fn(axes, n_profiles):
             def fn(env_params, params, points):
                 x = np.broadcast_to(np.nan_to_num(np.asarray(points)[:, :1, None], nan=-1.0), (len(points), 1, SEEDS))
                 return x, 2 * x, x > 1.0, np.repeat(x[..., None], n_profiles, axis=-1)
+
             return fn
 
         monkeypatch.setattr(robustness_map, "make_map_fn", make_map_fn)
@@ -103,8 +112,14 @@ def test_a_rerun_needs_force_and_progress_slices_give_the_numbers_of_one_program
         if fake:
             np.testing.assert_allclose(z["deviation"][0, 0], np.linspace(0.8, 1.2, 5), rtol=1e-6)
             assert z["nominal_deviation"].tolist() == [[-1.0, -1.0]]
-    assert sorted(p.name for p in out.iterdir()) == ["baseline.png", "manifest.json", "map.png", "robustness_map.npz",
-                                                       "table.csv", "table.md"]
+    assert sorted(p.name for p in out.iterdir()) == [
+        "baseline.png",
+        "manifest.json",
+        "map.png",
+        "robustness_map.npz",
+        "table.csv",
+        "table.md",
+    ]
 
 
 def _figure(result, monkeypatch):
@@ -121,10 +136,21 @@ def _result(axes):
 
     shape = tuple(len(a.values) for a in axes)
     dev = np.full((2, 3, *shape), 9.0)  # every seed above 4 deg: the fraction is 0 everywhere
-    return MapResult(arms=["a+b", "c"], seeds=3, axes=axes, deviation=dev, voltage=dev, crashed=dev > 0,
-                     random_deviation=dev, nominal_deviation=np.ones((2, 3)), nominal_voltage=np.ones((2, 3)),
-                     nominal_random_deviation=np.ones((2, 3)), ranges={},
-                     nominal_point=np.asarray([[0.0] * len(axes)] * 2), wall_s=1.0)
+    return MapResult(
+        arms=["a+b", "c"],
+        seeds=3,
+        axes=axes,
+        deviation=dev,
+        voltage=dev,
+        crashed=dev > 0,
+        random_deviation=dev,
+        nominal_deviation=np.ones((2, 3)),
+        nominal_voltage=np.ones((2, 3)),
+        nominal_random_deviation=np.ones((2, 3)),
+        ranges={},
+        nominal_point=np.asarray([[0.0] * len(axes)] * 2),
+        wall_s=1.0,
+    )
 
 
 def test_the_figures_name_their_rows_units_and_only_the_marks_they_have(monkeypatch):
@@ -143,8 +169,12 @@ def test_the_figures_name_their_rows_units_and_only_the_marks_they_have(monkeypa
     assert "median over n = 3 seeds' final policies" in axes[0].get_title()
     names = [t.get_text() for ax in axes for t in ax.texts]
     assert names == ["a+b", "c"]
-    fig2 = _figure(_result([Axis("thrust_scale", np.linspace(0.6, 1.4, 3), False),
-                            Axis("dead_zone", np.linspace(0.0, 2.0, 3), False)]), monkeypatch)
+    fig2 = _figure(
+        _result(
+            [Axis("thrust_scale", np.linspace(0.6, 1.4, 3), False), Axis("dead_zone", np.linspace(0.0, 2.0, 3), False)]
+        ),
+        monkeypatch,
+    )
     heat = [ax for ax in fig2.axes if ax.get_xlabel()]
     assert heat[0].get_xlim() == (0.0, 2.0) and heat[0].get_ylim() == pytest.approx((0.6, 1.4))
     assert heat[0].get_ylabel() == "thrust_scale (-)" and "contour" not in fig2._suptitle.get_text()

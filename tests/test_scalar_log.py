@@ -28,9 +28,12 @@ def _rows(n: int, runs=(("a", "seed_0"), ("b/c", "seed_1"))):
     """Iteration by iteration, every run: a value loss, an evaluation at odd iterations."""
     for it in range(n):
         for k, run in enumerate(runs):
-            yield Row(keys=(run[0], it, 10 * (it + 1)), run=run, step=10 * (it + 1),
-                      values={"train/value_loss": it + 0.25 * k,
-                              "eval/mean_deviation_deg": 5.0 + it if it % 2 else math.nan})
+            yield Row(
+                keys=(run[0], it, 10 * (it + 1)),
+                run=run,
+                step=10 * (it + 1),
+                values={"train/value_loss": it + 0.25 * k, "eval/mean_deviation_deg": 5.0 + it if it % 2 else math.nan},
+            )
 
 
 def test_rows_reach_the_csv_and_each_runs_event_directory(tmp_path):
@@ -67,12 +70,12 @@ def test_a_rebuild_after_a_torn_append_equals_the_uninterrupted_logs(tmp_path):
     a.rebuild([])
     rows = list(_rows(4))
     for i in range(0, 8, 2):
-        a.append(rows[i:i + 2])
+        a.append(rows[i : i + 2])
     a.close()
     b = ScalarLog(torn, keys, TAGS)
     b.rebuild([])
     for i in range(0, 6, 2):
-        b.append(rows[i:i + 2])
+        b.append(rows[i : i + 2])
     b.close()
     with open(torn / scalar_log.PROGRESS, "a") as fh:
         fh.write("a,3,40,3.")  # a kill in the middle of the fourth append
@@ -85,8 +88,18 @@ def test_a_rebuild_after_a_torn_append_equals_the_uninterrupted_logs(tmp_path):
 
 
 def test_sb3_values_follow_sb3s_conventions():
-    fields = {"eval_deviation": 3.0, "eval_voltage": 2.0, "policy_loss": 0.1, "value_loss": 4.0, "entropy": 1.4,
-              "approx_kl": 0.01, "clip_fraction": 0.2, "rollout_reward": -1.0, "rollout_voltage": 3.0, "episodes": 2}
+    fields = {
+        "eval_deviation": 3.0,
+        "eval_voltage": 2.0,
+        "policy_loss": 0.1,
+        "value_loss": 4.0,
+        "entropy": 1.4,
+        "approx_kl": 0.01,
+        "clip_fraction": 0.2,
+        "rollout_reward": -1.0,
+        "rollout_voltage": 3.0,
+        "episodes": 2,
+    }
     v = scalar_log.sb3_values(fields, evaluated=True)
     assert set(v) == set(scalar_log.SCALARS)
     assert v["train/entropy_loss"] == -1.4 and v["eval/mean_deviation_deg"] == 3.0 and v["rollout/episodes"] == 2.0
@@ -116,18 +129,30 @@ def test_a_studys_tensorboard_speaks_sb3(tiny_sweep_run):
     chunk_s = np.cumsum(manifest["chunk_wall_s"])
     for r, (arm, seed) in enumerate([(a, s) for a in sweep.arm_names for s in range(sweep.seeds)]):
         events = _scalars(out / "tb" / arm / f"seed_{seed}")
-        assert {"time/total_timesteps", "time/fps", "train/learning_rate", "eval/mean_reward",
-                "eval/mean_ep_length", "train/value_loss", "eval/mean_deviation_deg"} <= set(events)
+        assert {
+            "time/total_timesteps",
+            "time/fps",
+            "train/learning_rate",
+            "eval/mean_reward",
+            "eval/mean_ep_length",
+            "train/value_loss",
+            "eval/mean_deviation_deg",
+        } <= set(events)
         assert events["time/total_timesteps"] == [(2048, 2048.0), (4096, 4096.0)]
         assert [v for _, v in events["train/learning_rate"]] == [pytest.approx(3e-4)] * 2
         assert events["time/fps"] == [(2048 * (k + 1), float(int(2048 * (k + 1) / chunk_s[k]))) for k in range(2)]
         # The first evaluation (step 2048, EvalCallback's step) scored the initial policy.
         env_params = sweep.arms[r // sweep.seeds].env_params()
         initial = ppo.init_train_state(sweep.config, env_params, _key(seed)).params
-        policy = LoadedPolicy(params=_numpy_tree(initial), env_params=evaluation.eval_params(env_params), arm=arm,
-                              seed=seed, hidden=sweep.config.hidden)
+        policy = LoadedPolicy(
+            params=_numpy_tree(initial),
+            env_params=evaluation.eval_params(env_params),
+            arm=arm,
+            seed=seed,
+            hidden=sweep.config.hidden,
+        )
         episode = api.evaluate(policy)
-        (step, reward), = events["eval/mean_reward"][:1]
+        ((step, reward),) = events["eval/mean_reward"][:1]
         assert step == 2048 and reward == pytest.approx(float(episode.episode_rewards[0]), rel=1e-4)
         assert events["eval/mean_ep_length"][0] == (2048, float(episode.episode_lengths[0])) == (2048, 800.0)
 
@@ -149,8 +174,9 @@ def test_a_log_written_before_the_sb3_columns_reads_with_them_as_nan(tmp_path):
     """A study still running under an older aero_jax (no SB3-derived columns): peek reads it."""
     from aero_jax.sweep import live_log
 
-    (tmp_path / "progress.csv").write_text("arm,seed,iteration,env_steps,train/value_loss,eval/mean_deviation_deg\n"
-                                           "a,0,0,2048,0.5,\na,0,1,4096,0.25,7.5\n")
+    (tmp_path / "progress.csv").write_text(
+        "arm,seed,iteration,env_steps,train/value_loss,eval/mean_deviation_deg\na,0,0,2048,0.5,\na,0,1,4096,0.25,7.5\n"
+    )
     runs = live_log.read_progress(tmp_path)
     assert runs[("a", 0)]["eval/mean_deviation_deg"][1] == 7.5
     assert all(math.isnan(v) for v in runs[("a", 0)]["eval/mean_reward"])

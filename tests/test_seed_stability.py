@@ -57,7 +57,9 @@ def test_the_whole_study_as_its_only_subset_gives_its_own_arrows(tmp_path):
 
 def test_cli_writes_its_files_and_refuses_bad_input(tmp_path, capsys):
     out = tmp_path / "stab"
-    assert stab.main([str(REPO / "results/reference/ablations"), "--size", "5", "--draws", "20", "--out", str(out)]) == 0
+    assert (
+        stab.main([str(REPO / "results/reference/ablations"), "--size", "5", "--draws", "20", "--out", str(out)]) == 0
+    )
     text = (out / "seed_stability.md").read_text()
     assert "20 studies of 5 seeds per arm" in text and text in capsys.readouterr().out
     assert (out / "seed_stability.png").read_bytes()[:4] == b"\x89PNG"

@@ -26,7 +26,7 @@ def test_welch_matches_the_formula_by_hand():
     a, b = np.array([2.1, 3.4, 2.9, 4.0, 3.3]), np.array([4.2, 5.0, 3.9, 4.8, 5.5, 4.1])
     va, vb = a.var(ddof=1) / a.size, b.var(ddof=1) / b.size
     t = (a.mean() - b.mean()) / math.sqrt(va + vb)
-    df = (va + vb) ** 2 / (va ** 2 / (a.size - 1) + vb ** 2 / (b.size - 1))
+    df = (va + vb) ** 2 / (va**2 / (a.size - 1) + vb**2 / (b.size - 1))
     assert stats.welch_p(a, b) == pytest.approx(2 * sps.t.sf(abs(t), df), rel=1e-12)
     assert math.isnan(stats.welch_p([1.0], b)) and math.isnan(stats.welch_p([1.0, 1.0], [2.0, 2.0]))
 
@@ -38,17 +38,27 @@ def test_permutation_p_is_exact_on_small_samples():
     # 1 against 3 (a single success on one side): 4 splits, the observed one extreme -> 2/4.
     assert stats.permutation_p([10.0], [1.0, 2.0, 3.0]) == pytest.approx(0.25)
     a, b = [0.3, 1.9, 2.2, 0.8], [1.1, 3.5, 2.9, 4.4, 3.0]
-    ref = sps.permutation_test((a, b), lambda x, y: abs(np.mean(x) - np.mean(y)), permutation_type="independent",
-                               alternative="greater", n_resamples=math.inf)
+    ref = sps.permutation_test(
+        (a, b),
+        lambda x, y: abs(np.mean(x) - np.mean(y)),
+        permutation_type="independent",
+        alternative="greater",
+        n_resamples=math.inf,
+    )
     assert stats.permutation_p(a, b) == pytest.approx(ref.pvalue, rel=1e-12)
 
 
 def test_permutation_p_by_monte_carlo_when_the_splits_are_many():
     rng = np.random.default_rng(3)
     a, b = rng.normal(0, 1, 20), rng.normal(0.8, 1, 20)  # C(40, 20) splits: Monte Carlo
-    exact_enough = sps.permutation_test((a, b), lambda x, y: abs(np.mean(x) - np.mean(y)),
-                                        permutation_type="independent", alternative="greater",
-                                        n_resamples=50_000, random_state=1).pvalue
+    exact_enough = sps.permutation_test(
+        (a, b),
+        lambda x, y: abs(np.mean(x) - np.mean(y)),
+        permutation_type="independent",
+        alternative="greater",
+        n_resamples=50_000,
+        random_state=1,
+    ).pvalue
     p = stats.permutation_p(a, b)
     assert p == pytest.approx(exact_enough, abs=0.01) and p >= 1 / (stats.REPS + 1)
     assert stats.permutation_p(a, b) == p  # seeded: the same p every time
@@ -74,7 +84,9 @@ def test_bootstrap_interval_agrees_with_scipy_and_the_normal_approximation():
     ref = sps.bootstrap((small,), np.mean, method="percentile", n_resamples=100_000, random_state=2)
     lo, hi = stats.bootstrap_ci(small)
     width = ref.confidence_interval.high - ref.confidence_interval.low
-    assert abs(lo - ref.confidence_interval.low) < 0.05 * width and abs(hi - ref.confidence_interval.high) < 0.05 * width
+    assert (
+        abs(lo - ref.confidence_interval.low) < 0.05 * width and abs(hi - ref.confidence_interval.high) < 0.05 * width
+    )
     assert stats.bootstrap_ci([2.5]) == (2.5, 2.5) and stats.bootstrap_ci(small) == (lo, hi)
     assert all(math.isnan(v) for v in stats.bootstrap_ci([]))
 
@@ -87,9 +99,11 @@ def test_against_rliable():
     assert stats.iqm(x) == pytest.approx(metrics.aggregate_iqm(x), rel=1e-12)
     # rliable's P(X > Y) for higher-is-better scores: ours with lower_is_better=False.
     assert stats.probability_of_improvement(x, y, lower_is_better=False) == pytest.approx(
-        metrics.probability_of_improvement(x, y), rel=1e-12)
-    _, intervals = library.get_interval_estimates({"x": x}, lambda s: np.array([metrics.aggregate_iqm(s)]),
-                                                  reps=20_000, random_state=np.random.RandomState(0))
+        metrics.probability_of_improvement(x, y), rel=1e-12
+    )
+    _, intervals = library.get_interval_estimates(
+        {"x": x}, lambda s: np.array([metrics.aggregate_iqm(s)]), reps=20_000, random_state=np.random.RandomState(0)
+    )
     lo, hi = stats.bootstrap_ci(x, statistic=stats.iqm)
     (r_lo,), (r_hi,) = intervals["x"]
     assert abs(lo - r_lo) < 0.05 * (r_hi - r_lo) and abs(hi - r_hi) < 0.05 * (r_hi - r_lo)
@@ -111,4 +125,9 @@ def test_difference_p_chooses_the_test_by_the_number_of_runs():
 
 def test_format_p():
     assert [stats.format_p(p) for p in (0.026, 0.0004, 0.2, 0.0061, math.nan)] == [
-        "p = 0.026", "p < 0.001", "p = 0.20", "p = 0.0061", "n/a"]
+        "p = 0.026",
+        "p < 0.001",
+        "p = 0.20",
+        "p = 0.0061",
+        "n/a",
+    ]

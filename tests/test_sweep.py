@@ -9,9 +9,11 @@ import math
 import numpy as np
 import pytest
 
-from aero_jax.sweep import report, cli as sweep, spec as sweep_config
-from aero_jax.learner.policy_files import load_policy
 from aero_jax.config import ConfigError
+from aero_jax.learner.policy_files import load_policy
+from aero_jax.sweep import cli as sweep
+from aero_jax.sweep import report
+from aero_jax.sweep import spec as sweep_config
 
 # The smoke sweep: conftest's tiny sweep (sweep_toml) with SB3's network, the arms baseline and
 # baseline+norm, 3 rollouts.
@@ -43,10 +45,24 @@ def test_z_score_matches_the_papers_table():
 
 
 def test_table_rows_statistics_by_hand():
-    base = report.ArmStats("baseline", "Baseline", None, 2, steps=np.array([-1, -1]),
-                           deviation=np.array([6.0, 8.0]), voltage=np.array([2.0, 3.0]))
-    arm = report.ArmStats("b+n", "B+N", "baseline", 2, steps=np.array([40000, -1]),
-                          deviation=np.array([3.0, 3.0]), voltage=np.array([10.0, 12.0]))
+    base = report.ArmStats(
+        "baseline",
+        "Baseline",
+        None,
+        2,
+        steps=np.array([-1, -1]),
+        deviation=np.array([6.0, 8.0]),
+        voltage=np.array([2.0, 3.0]),
+    )
+    arm = report.ArmStats(
+        "b+n",
+        "B+N",
+        "baseline",
+        2,
+        steps=np.array([40000, -1]),
+        deviation=np.array([3.0, 3.0]),
+        voltage=np.array([10.0, 12.0]),
+    )
     rows = report.table_rows([base, arm])
     r = rows[1]
     assert r["success_rate"] == 0.5
@@ -65,7 +81,10 @@ def test_table_rows_statistics_by_hand():
     # The uncertainty by hand: Wilson of 1 of 2 is [0.0945, 0.9055]; deviations [3, 3] against
     # [6, 8] by permutation (2 runs a side): of the C(4, 2) = 6 splits, the observed and its
     # mirror reach |difference| 4 -> p = 2/6; Fisher 1 of 2 against 0 of 2: p = 1.
-    assert (r["success_ci_low"], r["success_ci_high"]) == (pytest.approx(0.0945, abs=1e-4), pytest.approx(0.9055, abs=1e-4))
+    assert (r["success_ci_low"], r["success_ci_high"]) == (
+        pytest.approx(0.0945, abs=1e-4),
+        pytest.approx(0.9055, abs=1e-4),
+    )
     assert r["p_deviation"] == pytest.approx(1 / 3) and r["p_deviation_test"] == "permutation"
     assert r["p_success"] == pytest.approx(1.0) and r["p_better_deviation"] == 1.0
     assert r["deviation_ci_low"] == r["deviation_ci_high"] == 3.0 and r["steps_to_4_ci_low"] is None
@@ -76,16 +95,37 @@ def test_steps_z_follows_the_papers_rule_and_the_strict_one_on_request():
     # The dead-band Baseline: one success (930k) has zero spread. The paper computes z from a
     # single success ("940000 +- 0"): (25000 - 930000) / sqrt(4082.48^2 + 0) = -221.68, up; the
     # strict rule (two successes a side) leaves it undefined.
-    one = report.ArmStats("baseline", "Baseline", None, 3, steps=np.array([930000, -1, -1]),
-                          deviation=np.array([7.0, 8.0, 9.0]), voltage=np.array([2.5, 2.6, 2.7]))
-    arm = report.ArmStats("b+n", "B+N", "baseline", 3, steps=np.array([20000, 25000, 30000]),
-                          deviation=np.array([3.0, 3.5, 4.0]), voltage=np.array([10.0, 12.0, 14.0]))
+    one = report.ArmStats(
+        "baseline",
+        "Baseline",
+        None,
+        3,
+        steps=np.array([930000, -1, -1]),
+        deviation=np.array([7.0, 8.0, 9.0]),
+        voltage=np.array([2.5, 2.6, 2.7]),
+    )
+    arm = report.ArmStats(
+        "b+n",
+        "B+N",
+        "baseline",
+        3,
+        steps=np.array([20000, 25000, 30000]),
+        deviation=np.array([3.0, 3.5, 4.0]),
+        voltage=np.array([10.0, 12.0, 14.0]),
+    )
     assert report.steps_z(arm, one) == pytest.approx((25000 - 930000) / np.std([20000, 25000, 30000]))
     assert math.isnan(report.steps_z(arm, one, min_successes=report.STRICT_MIN_SUCCESSES))
     r = report.table_rows([one, arm])[1]
     assert r["z_steps"] == pytest.approx(-221.68, abs=0.01) and r["_steps_arrow"] == "up"
-    single = report.ArmStats("x", "X", "baseline", 3, steps=np.array([20000, -1, -1]),
-                             deviation=np.array([3.0, 3.5, 4.0]), voltage=np.array([10.0, 12.0, 14.0]))
+    single = report.ArmStats(
+        "x",
+        "X",
+        "baseline",
+        3,
+        steps=np.array([20000, -1, -1]),
+        deviation=np.array([3.0, 3.5, 4.0]),
+        voltage=np.array([10.0, 12.0, 14.0]),
+    )
     assert math.isnan(report.steps_z(single, one))  # one success each side: both spreads 0, no z
 
 
@@ -94,20 +134,28 @@ def test_steps_z_follows_the_papers_rule_and_the_strict_one_on_request():
 # --------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("edit, needles", [
-    (lambda t: t.replace('preset = "baseline"\nreference', 'preset = "basline"\nreference'),
-     ["arms.baseline+norm", "basline", "valid presets", "new_setting"]),
-    (lambda t: t.replace("seeds = 2", "sedes = 2"), ["[sweep]", "sedes", "valid keys", "seeds"]),
-    (lambda t: t.replace("seeds = 2", 'seeds = "two"'), ["seeds", "int", "two"]),
-    (lambda t: t.replace('reference = "baseline"', 'reference = "baseline_x"'),
-     ["reference", "baseline_x", "valid arms", "baseline"]),
-    (lambda t: t.replace("normalize_action = true", "normalise_action = true"),
-     ["arms.baseline+norm.overrides", "normalise_action", "valid fields", "normalize_action"]),
-    (lambda t: t.replace("normalize_action = true", "normalize_action = 1"),
-     ["normalize_action", "true or false"]),
-    (lambda t: t + "\n[ppo]\nlerning_rate = 1e-3\n", ["[ppo]", "lerning_rate", "valid fields", "learning_rate"]),
-    (lambda t: t + "\n[extra]\nx = 1\n", ["[extra]", "valid tables"]),
-])
+@pytest.mark.parametrize(
+    "edit, needles",
+    [
+        (
+            lambda t: t.replace('preset = "baseline"\nreference', 'preset = "basline"\nreference'),
+            ["arms.baseline+norm", "basline", "valid presets", "new_setting"],
+        ),
+        (lambda t: t.replace("seeds = 2", "sedes = 2"), ["[sweep]", "sedes", "valid keys", "seeds"]),
+        (lambda t: t.replace("seeds = 2", 'seeds = "two"'), ["seeds", "int", "two"]),
+        (
+            lambda t: t.replace('reference = "baseline"', 'reference = "baseline_x"'),
+            ["reference", "baseline_x", "valid arms", "baseline"],
+        ),
+        (
+            lambda t: t.replace("normalize_action = true", "normalise_action = true"),
+            ["arms.baseline+norm.overrides", "normalise_action", "valid fields", "normalize_action"],
+        ),
+        (lambda t: t.replace("normalize_action = true", "normalize_action = 1"), ["normalize_action", "true or false"]),
+        (lambda t: t + "\n[ppo]\nlerning_rate = 1e-3\n", ["[ppo]", "lerning_rate", "valid fields", "learning_rate"]),
+        (lambda t: t + "\n[extra]\nx = 1\n", ["[extra]", "valid tables"]),
+    ],
+)
 def test_config_errors_name_file_key_and_choices(tmp_path, sweep_toml, edit, needles):
     path = sweep_toml.write(tmp_path, edit(sweep_toml.text(**SMOKE)))
     with pytest.raises(ConfigError) as err:
@@ -134,15 +182,29 @@ def test_cli_errors_leave_nothing_behind(tmp_path, capsys, sweep_toml):
 def test_shipped_sweeps_are_valid():
     spec = sweep_config.load("ablations")
     assert spec.arm_names == [
-        "baseline", "baseline+norm", "baseline+norm_obs", "baseline+norm_action",
-        "baseline+random_targets", "baseline+long_episodes", "baseline+random_initial_pitch",
-        "new_setting", "new_setting-norm", "new_setting-norm_obs", "new_setting-norm_action",
-        "new_setting-random_targets", "new_setting-long_episodes", "new_setting-random_initial_pitch",
-        "new_setting+action_penalty"]
+        "baseline",
+        "baseline+norm",
+        "baseline+norm_obs",
+        "baseline+norm_action",
+        "baseline+random_targets",
+        "baseline+long_episodes",
+        "baseline+random_initial_pitch",
+        "new_setting",
+        "new_setting-norm",
+        "new_setting-norm_obs",
+        "new_setting-norm_action",
+        "new_setting-random_targets",
+        "new_setting-long_episodes",
+        "new_setting-random_initial_pitch",
+        "new_setting+action_penalty",
+    ]
     assert spec.seeds == 10 and spec.resolve().config.n_iterations == 489
     for a in spec.arms:
-        assert a.reference == (None if a.name in ("baseline", "new_setting") else
-                               ("baseline" if a.name.startswith("baseline") else "new_setting"))
+        assert a.reference == (
+            None
+            if a.name in ("baseline", "new_setting")
+            else ("baseline" if a.name.startswith("baseline") else "new_setting")
+        )
     assert sweep_config.load("smoke").seeds == 2
     # --steps rounds up to whole rollouts, as SB3 does.
     assert spec.select(steps=20000).resolve().config.steps_per_run == 10 * 2048
@@ -164,10 +226,20 @@ def smoke_run(tmp_path_factory, sweep_toml):
 
 def test_smoke_sweep_outputs(smoke_run):
     _, out = smoke_run
-    for name in ("metrics.npz", "table.csv", "table.md", "table.tex", "curves.png", "eval_trace.png",
-                 "manifest.json", "policies.json"):
+    for name in (
+        "metrics.npz",
+        "table.csv",
+        "table.md",
+        "table.tex",
+        "curves.png",
+        "eval_trace.png",
+        "manifest.json",
+        "policies.json",
+    ):
         assert (out / name).is_file(), name
-    assert [p.name for p in (out / "checkpoint").iterdir() if p.name.startswith("step_")] == ["step_000003"]  # the final one
+    assert [p.name for p in (out / "checkpoint").iterdir() if p.name.startswith("step_")] == [
+        "step_000003"
+    ]  # the final one
     with open(out / "table.csv") as fh:
         rows = list(csv.DictReader(fh))
     arms = [r for r in rows if r["arm"] in ("baseline", "baseline+norm")]
@@ -207,8 +279,8 @@ def test_resume_gives_the_same_numbers(smoke_run, tmp_path):
 
 
 def test_runs_at_once_default_comes_from_parallel(tmp_path, monkeypatch, sweep_toml):
-    from aero_jax.sweep import parallel, runner
     from aero_jax.store.checkpointer import Checkpointer
+    from aero_jax.sweep import parallel, runner
 
     seen = {}
 
@@ -241,15 +313,16 @@ def test_a_resume_at_a_group_boundary_starts_the_next_group_fresh(tmp_path, swee
     full = runner.run_sweep(spec, tmp_path / "full", max_parallel=2)
     assert runner.run_sweep(spec, tmp_path / "stopped", max_parallel=2, stop_after_chunks=3) is None
     resumed = runner.run_sweep(spec, tmp_path / "stopped", max_parallel=2, resume=True)
-    for a, b in zip(jax.tree.leaves((full.metrics, full.final_params)),
-                    jax.tree.leaves((resumed.metrics, resumed.final_params))):
+    for a, b in zip(
+        jax.tree.leaves((full.metrics, full.final_params)), jax.tree.leaves((resumed.metrics, resumed.final_params))
+    ):
         np.testing.assert_array_equal(a, b)
 
 
 def test_a_finished_sweep_is_named_as_such(tmp_path):
     """The committed results/ablations/ is a finished sweep: the refusal says so and how on."""
-    from aero_jax.sweep import runner
     from aero_jax.config import ConfigError
+    from aero_jax.sweep import runner
 
     out = tmp_path / "ablations"
     out.mkdir()
@@ -275,8 +348,9 @@ def test_a_chunk_run_as_its_first_iteration_then_the_rest_gives_the_whole_chunks
     from aero_jax.sweep import runner
     from aero_jax.task import env
 
-    config = ppo.PPOConfig.from_defaults(n_steps=64, batch_size=32, n_epochs=2, hidden=(8, 8), total_timesteps=192,
-                                         eval_freq=64)
+    config = ppo.PPOConfig.from_defaults(
+        n_steps=64, batch_size=32, n_epochs=2, hidden=(8, 8), total_timesteps=192, eval_freq=64
+    )
     params = env.stack([env.make_params("baseline"), env.make_params("new_setting")])
     keys = jnp.stack([jax.random.PRNGKey(i) for i in (0, 1)])
     init = jax.jit(jax.vmap(lambda e, k: ppo.init_train_state(config, e, k)))
@@ -305,9 +379,18 @@ def test_callbacks_see_every_chunk_and_a_first_iteration_before_the_first_checkp
 
     def callback(event):
         rows = (out / "progress.csv").read_text().count("\n") - 1  # the header is written at the start
-        seen.append((event.chunk, event.lo, event.hi, event.done, event.checkpointed,
-                     (out / "checkpoint" / "latest.json").is_file(), rows))
-        assert np.isfinite(np.asarray(event.metrics.policy_loss)[event.runs.start, event.lo:event.hi]).all()
+        seen.append(
+            (
+                event.chunk,
+                event.lo,
+                event.hi,
+                event.done,
+                event.checkpointed,
+                (out / "checkpoint" / "latest.json").is_file(),
+                rows,
+            )
+        )
+        assert np.isfinite(np.asarray(event.metrics.policy_loss)[event.runs.start, event.lo : event.hi]).all()
         assert event.params["log_std"].shape[0] == 1 * 2  # the group's rows: 2 arms x 1 seed
 
     result = runner.run_sweep(spec, out, callbacks=[callback])
@@ -316,8 +399,10 @@ def test_callbacks_see_every_chunk_and_a_first_iteration_before_the_first_checkp
     # (2 runs: 2 arms x 1 seed; a row per run and iteration in progress.csv)
     assert seen == [(0, 0, 1, 1, False, False, 0), (0, 0, 2, 2, True, True, 4), (1, 2, 3, 3, True, True, 6)]
     err = capsys.readouterr().err
-    assert "a first line after one iteration; the checkpoint, progress.csv and tb/ after the first chunk (2 iterations)" \
+    assert (
+        "a first line after one iteration; the checkpoint, progress.csv and tb/ after the first chunk (2 iterations)"
         in err
+    )
     lines = [x for x in err.splitlines() if "] iteration " in x]
     assert lines[0].startswith(f"[{spec.name}] iteration 1/3 ") and "from the first iteration" in lines[0]
     assert lines[1].startswith(f"[{spec.name}] iteration 2/3 ") and len(lines) == 3
@@ -346,6 +431,7 @@ def test_sigterm_is_handled_as_ctrl_c(tmp_path, capsys, monkeypatch, tiny_sweep_
             inner(event)
             if event.checkpointed:
                 os.kill(os.getpid(), signal.SIGTERM)  # a real signal, delivered to this process
+
         return on_chunk
 
     monkeypatch.setattr(runner, "live_log_callback", terminated_after_the_first_chunk)

@@ -12,7 +12,8 @@ import pytest
 
 from aero_jax.config import ConfigError
 from aero_jax.learner import ppo
-from aero_jax.sweep import runner, spec as sweep_spec
+from aero_jax.sweep import runner
+from aero_jax.sweep import spec as sweep_spec
 from aero_jax.task import env
 
 TINY = dict(n_steps=64, batch_size=32, n_epochs=2, hidden=(8, 8), total_timesteps=128, eval_freq=64)
@@ -31,8 +32,10 @@ def _train(config, ppo_runs, presets, seeds):
 @pytest.mark.slow
 def test_per_arm_settings_in_one_program_equal_separate_runs():
     config = ppo.PPOConfig.from_defaults(**TINY)
-    per_run = {"learning_rate": jnp.asarray([3e-4, 1e-3], jnp.float32),
-               "log_std_init": jnp.asarray([0.0, math.log(24.0)], jnp.float32)}
+    per_run = {
+        "learning_rate": jnp.asarray([3e-4, 1e-3], jnp.float32),
+        "log_std_init": jnp.asarray([0.0, math.log(24.0)], jnp.float32),
+    }
     together, _ = _train(config, per_run, ["baseline", "baseline"], [0, 1])
     for i, (lr, ls) in enumerate([(3e-4, 0.0), (1e-3, math.log(24.0))]):
         alone, _ = _train(config.replace(learning_rate=lr, log_std_init=ls), {}, ["baseline"], [i])
@@ -69,12 +72,15 @@ def test_a_sweep_without_arm_settings_has_no_per_run_inputs(tmp_path):
     assert sweep_spec.build("smoke").per_run_ppo == {}
 
 
-@pytest.mark.parametrize("arm_ppo, needles", [
-    ("{ n_steps = 1024 }", ["arms.b.ppo", "n_steps", "static"]),
-    ("{ hidden = [32] }", ["arms.b.ppo", "hidden", "static"]),
-    ("{ learnin_rate = 1e-3 }", ["arms.b.ppo", "learnin_rate", "learning_rate"]),
-    ("{ learning_rate = -1e-3 }", ["arms.b.ppo", "learning_rate", "(0, inf)"]),
-])
+@pytest.mark.parametrize(
+    "arm_ppo, needles",
+    [
+        ("{ n_steps = 1024 }", ["arms.b.ppo", "n_steps", "static"]),
+        ("{ hidden = [32] }", ["arms.b.ppo", "hidden", "static"]),
+        ("{ learnin_rate = 1e-3 }", ["arms.b.ppo", "learnin_rate", "learning_rate"]),
+        ("{ learning_rate = -1e-3 }", ["arms.b.ppo", "learning_rate", "(0, inf)"]),
+    ],
+)
 def test_arm_ppo_errors_name_the_arm_and_the_field(tmp_path, sweep_toml, arm_ppo, needles):
     path = sweep_toml.write(tmp_path, arms=ARMS.replace("{ learning_rate = 1e-3 }", arm_ppo), **SHAPE)
     with pytest.raises(ConfigError) as err:
@@ -99,15 +105,18 @@ def test_set_takes_a_bare_word_as_a_string():
     assert sweep_spec.build("smoke", sets=['precision="bf16"']).config.precision == "bf16"
 
 
-@pytest.mark.parametrize("item, needles", [
-    ("dead_zon=1", ["dead_zon", "valid fields", "dead_zone"]),
-    ("dead_zone", ["FIELD=VALUE"]),
-    ("dead_zone=1 V", ["not a TOML value"]),
-    ("dead_zone=abc", ["dead_zone", "abc"]),
-    ("precision=fp8", ["precision", "f32", "bf16"]),
-    ("dead_zone=-1", ["dead_zone", "[0, 24)"]),
-    ("n_steps=100", ["multiple of batch_size"]),
-])
+@pytest.mark.parametrize(
+    "item, needles",
+    [
+        ("dead_zon=1", ["dead_zon", "valid fields", "dead_zone"]),
+        ("dead_zone", ["FIELD=VALUE"]),
+        ("dead_zone=1 V", ["not a TOML value"]),
+        ("dead_zone=abc", ["dead_zone", "abc"]),
+        ("precision=fp8", ["precision", "f32", "bf16"]),
+        ("dead_zone=-1", ["dead_zone", "[0, 24)"]),
+        ("n_steps=100", ["multiple of batch_size"]),
+    ],
+)
 def test_set_errors(item, needles):
     with pytest.raises(ConfigError) as err:
         sweep_spec.build("smoke", sets=[item])

@@ -13,18 +13,28 @@ import pytest
 from aero_jax import env
 from aero_jax.config import ConfigError
 from aero_jax.learner.ppo import PPOConfig
-from aero_jax.sweep import cli, report, runner, spec as sweep_spec
+from aero_jax.sweep import cli, report, runner
+from aero_jax.sweep import spec as sweep_spec
 from aero_jax.sweep.lock import OutputLock
 
 # The sweep file of these tests is conftest's tiny sweep (sweep_toml: hidden [8, 8], arms a and b);
 # its session run (tiny_sweep_run) is the clean run the slow test compares with.
 
 
-@pytest.mark.parametrize("field, value, needle", [
-    ("learning_rate", -1e-3, "(0, inf)"), ("clip_range", -0.2, "(0, inf)"), ("adam_eps", -1e-5, "(0, inf)"),
-    ("max_grad_norm", 0.0, "(0, inf)"), ("hidden", [], "non-empty list"), ("hidden", 64, "non-empty list"),
-    ("hidden", ["a"], "non-empty list"), ("hidden", [0, 64], "non-empty list"), ("gamma", 1.5, "[0, 1]"),
-])
+@pytest.mark.parametrize(
+    "field, value, needle",
+    [
+        ("learning_rate", -1e-3, "(0, inf)"),
+        ("clip_range", -0.2, "(0, inf)"),
+        ("adam_eps", -1e-5, "(0, inf)"),
+        ("max_grad_norm", 0.0, "(0, inf)"),
+        ("hidden", [], "non-empty list"),
+        ("hidden", 64, "non-empty list"),
+        ("hidden", ["a"], "non-empty list"),
+        ("hidden", [0, 64], "non-empty list"),
+        ("gamma", 1.5, "[0, 1]"),
+    ],
+)
 def test_ppo_values_are_checked_against_their_declared_ranges(field, value, needle):
     with pytest.raises(ConfigError) as err:
         PPOConfig.from_defaults(where="s.toml: [ppo]", **{field: value})
@@ -36,12 +46,20 @@ def test_eval_freq_beyond_the_budget_is_refused():
         PPOConfig.from_defaults(total_timesteps=4096, eval_freq=20000)
 
 
-@pytest.mark.parametrize("overrides, needle", [
-    (dict(kt=-5.0), "kt = -5.0"), (dict(g=-9.81), "g = -9.81"), (dict(Mb=0.0), "Mb = 0.0"),
-    (dict(profile=[10.0]), "beyond the pitch travel"), (dict(end_stop=1.0, end_stop_deg=60.0), "same field"),
-    (dict(episode_steps=float("inf")), "episode_steps = inf"), (dict(episode_steps=float("nan")), "episode_steps"),
-    (dict(profile="abc"), "profile"), (dict(dead_zone=30.0), "dead_zone"),
-])
+@pytest.mark.parametrize(
+    "overrides, needle",
+    [
+        (dict(kt=-5.0), "kt = -5.0"),
+        (dict(g=-9.81), "g = -9.81"),
+        (dict(Mb=0.0), "Mb = 0.0"),
+        (dict(profile=[10.0]), "beyond the pitch travel"),
+        (dict(end_stop=1.0, end_stop_deg=60.0), "same field"),
+        (dict(episode_steps=float("inf")), "episode_steps = inf"),
+        (dict(episode_steps=float("nan")), "episode_steps"),
+        (dict(profile="abc"), "profile"),
+        (dict(dead_zone=30.0), "dead_zone"),
+    ],
+)
 def test_plant_and_formulation_values_are_refused_with_the_field(overrides, needle):
     with pytest.raises(ConfigError) as err:
         env.make_params("baseline", where="arms.x.overrides", **overrides)
@@ -53,15 +71,20 @@ def test_numpy_scalars_are_numbers():
     assert p.formulation.action_penalty == 0.25 and p.formulation.episode_steps == 900
 
 
-@pytest.mark.parametrize("edit, needle", [
-    (lambda t: t.replace("chunk_iterations = 1", "chunk_iterations = 1\nseed_offset = 4294967296"), "seed_offset"),
-    (lambda t: t.replace("chunk_iterations = 1", "chunk_iterations = 1\nseed_offset = -1"), "seed_offset"),
-    (lambda t: t.replace("[ppo]", "[ppo]\ntotal_timesteps = 100"), "[sweep]"),
-    (lambda t: t.replace("[ppo]", "[ppo]\neval_freq = 2048"), "[sweep]"),
-    (lambda t: t.replace("hidden = [8, 8]", "hidden = 64"), "hidden"),
-    (lambda t: t.replace('preset = "baseline"', 'preset = "baseline"\noverrides = { episode_steps = nan }'),
-     "episode_steps"),
-])
+@pytest.mark.parametrize(
+    "edit, needle",
+    [
+        (lambda t: t.replace("chunk_iterations = 1", "chunk_iterations = 1\nseed_offset = 4294967296"), "seed_offset"),
+        (lambda t: t.replace("chunk_iterations = 1", "chunk_iterations = 1\nseed_offset = -1"), "seed_offset"),
+        (lambda t: t.replace("[ppo]", "[ppo]\ntotal_timesteps = 100"), "[sweep]"),
+        (lambda t: t.replace("[ppo]", "[ppo]\neval_freq = 2048"), "[sweep]"),
+        (lambda t: t.replace("hidden = [8, 8]", "hidden = 64"), "hidden"),
+        (
+            lambda t: t.replace('preset = "baseline"', 'preset = "baseline"\noverrides = { episode_steps = nan }'),
+            "episode_steps",
+        ),
+    ],
+)
 def test_sweep_file_errors(tmp_path, sweep_toml, edit, needle):
     path = sweep_toml.write(tmp_path, edit(sweep_toml.text()))
     with pytest.raises(ConfigError) as err:
@@ -77,10 +100,15 @@ def test_a_non_utf8_sweep_file_is_named(tmp_path, capsys, sweep_toml):
     assert str(path) in err and "UTF-8" in err and not (tmp_path / "o").exists()
 
 
-@pytest.mark.parametrize("args, needle", [
-    (["--max-parallel", "-1"], "--max-parallel"), (["--max-parallel", "0"], "--max-parallel"),
-    (["--host-devices", "0"], "--host-devices"), (["--host-devices", "-1"], "--host-devices"),
-])
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["--max-parallel", "-1"], "--max-parallel"),
+        (["--max-parallel", "0"], "--max-parallel"),
+        (["--host-devices", "0"], "--host-devices"),
+        (["--host-devices", "-1"], "--host-devices"),
+    ],
+)
 def test_nonsense_counts_are_refused(tmp_path, args, needle, capsys, sweep_toml):
     with pytest.raises(SystemExit) as ex:
         cli.main([str(sweep_toml.write(tmp_path)), "--out", str(tmp_path / "o"), *args])
@@ -111,17 +139,22 @@ def test_resume_with_other_chunking_or_layout_is_refused_naming_it(tmp_path, swe
     layout = {"devices": 2, "runs_at_once": 4}
     assert spec.config_hash(layout) != other.config_hash(layout)
     assert spec.config_hash(layout) != spec.config_hash({"devices": 4, "runs_at_once": 4})
-    text = runner._describe_difference(json.loads(json.dumps(spec.hash_parts_with(layout))), other.hash_parts_with(layout))
+    text = runner._describe_difference(
+        json.loads(json.dumps(spec.hash_parts_with(layout))), other.hash_parts_with(layout)
+    )
     assert "chunk_iterations: 1 -> 2" in text
-    text = runner._describe_difference(json.loads(json.dumps(spec.hash_parts_with(layout))),
-                                       spec.hash_parts_with({"devices": 4, "runs_at_once": 4}))
+    text = runner._describe_difference(
+        json.loads(json.dumps(spec.hash_parts_with(layout))), spec.hash_parts_with({"devices": 4, "runs_at_once": 4})
+    )
     assert "devices: 2 -> 4" in text
 
 
 def test_reference_rows_only_where_the_sweep_asks(tmp_path):
     assert sweep_spec.load("smoke").reference_rows == ()
     assert [r["arm"] for r in sweep_spec.load("ablations").reference_rows] == [
-        "LQI (model-based)", "new_setting+action_penalty (hardware twin)"]
+        "LQI (model-based)",
+        "new_setting+action_penalty (hardware twin)",
+    ]
 
 
 def test_arms_subset_without_its_reference_reports_without_z(tmp_path):

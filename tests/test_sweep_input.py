@@ -45,8 +45,10 @@ def test_the_hash_covers_the_presets_contents_not_only_their_names(tmp_path, swe
     monkeypatch.setattr(env_lib, "load_presets", lambda: presets)  # as AERO_JAX_CONFIGS or an edited file would
     after = sweep_spec.build(str(path))
     assert before.config_hash() != after.config_hash()
-    assert before.hash_parts["env"]["new_setting+action_penalty"]["action_penalty"] != \
-        after.hash_parts["env"]["new_setting+action_penalty"]["action_penalty"]
+    assert (
+        before.hash_parts["env"]["new_setting+action_penalty"]["action_penalty"]
+        != after.hash_parts["env"]["new_setting+action_penalty"]["action_penalty"]
+    )
     # #37 item 10: the refusal names the field (it was one 2.4 kB line of both environments).
     from aero_jax.sweep import runner
 
@@ -100,10 +102,20 @@ def test_force_never_deletes_what_a_sweep_did_not_write(tmp_path, sweep_toml, ca
     assert (out / "thesis.tex").read_text() == "years of work" and (out / "sub").is_dir()
 
 
-@pytest.mark.parametrize("planted", ["checkpoint/model.pt", "tb/events.out", "live/notes.md", "tb/a/seed_0/notes.md",
-                                     "policies/extra.bin", "robustness_map/sub/x.png"])
-def test_force_never_deletes_a_file_below_the_top_level_that_a_sweep_did_not_write(tmp_path, sweep_toml, capsys,
-                                                                                    planted):
+@pytest.mark.parametrize(
+    "planted",
+    [
+        "checkpoint/model.pt",
+        "tb/events.out",
+        "live/notes.md",
+        "tb/a/seed_0/notes.md",
+        "policies/extra.bin",
+        "robustness_map/sub/x.png",
+    ],
+)
+def test_force_never_deletes_a_file_below_the_top_level_that_a_sweep_did_not_write(
+    tmp_path, sweep_toml, capsys, planted
+):
     """#37 item 5: ``u2/{checkpoint,tb,live}`` holding a user's files was "an interrupted sweep" and
     ``--force`` deleted them; each file is now checked against the writers' names and manifests."""
     out = tmp_path / "u2"
@@ -185,12 +197,14 @@ def _run_cli(args, env=None, cwd=None):
     import sys
 
     e = {**os.environ, **(env or {})}
-    return subprocess.run([sys.executable, "-m", "aero_jax.sweep", *args], capture_output=True, text=True,
-                          env=e, cwd=cwd, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "aero_jax.sweep", *args], capture_output=True, text=True, env=e, cwd=cwd, timeout=300
+    )
 
 
-@pytest.mark.parametrize("env, needle", [({"JAX_ENABLE_X64": "1"}, "JAX_ENABLE_X64"),
-                                         ({"JAX_PLATFORMS": "cuda"}, "JAX_PLATFORMS")])
+@pytest.mark.parametrize(
+    "env, needle", [({"JAX_ENABLE_X64": "1"}, "JAX_ENABLE_X64"), ({"JAX_PLATFORMS": "cuda"}, "JAX_PLATFORMS")]
+)
 def test_jax_settings_the_study_cannot_run_under_are_one_line(tmp_path, sweep_toml, env, needle):
     out = _run_cli([str(sweep_toml.write(tmp_path)), "--out", str(tmp_path / "out")], env)
     assert out.returncode == 2, out.stderr[-2000:]
@@ -216,7 +230,7 @@ def test_fallback_needs_resume(capsys):
 def test_a_deleted_pointer_beside_committed_steps_is_refused_and_fallback_resumes(tmp_path):
     import numpy as np
 
-    from aero_jax.store.checkpointer import CheckpointError, Checkpointer
+    from aero_jax.store.checkpointer import Checkpointer, CheckpointError
 
     ck = Checkpointer(tmp_path / "ck")
     for k in (1, 2):
@@ -307,8 +321,13 @@ def test_an_eval_freq_error_names_the_sweep_table(tmp_path, sweep_toml):
     assert "eval_freq" in str(err.value)
 
 
-@pytest.mark.parametrize("argv, needle", [(["smoke", "--seeds", "x"], "argument --seeds: invalid int value: 'x'"),
-                                          (["smoke", "--nope"], "unrecognized arguments: --nope")])
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["smoke", "--seeds", "x"], "argument --seeds: invalid int value: 'x'"),
+        (["smoke", "--nope"], "unrecognized arguments: --nope"),
+    ],
+)
 def test_argparse_errors_are_one_line(argv, needle, capsys):
     """#37 item 10: the whole usage block was printed before the error."""
     with pytest.raises(SystemExit) as stop:
@@ -334,10 +353,22 @@ def test_an_out_that_cannot_be_created_is_input(tmp_path, sweep_toml, capsys):
 def _same_sweep(a, b) -> bool:
     """Two resolved sweeps are the same sweep: every declared field but where it was read from,
     and the same hash parts (every value that decides the numbers)."""
-    keep = ("arms", "seeds", "total_timesteps", "eval_freq", "chunk_iterations", "seed_offset", "description",
-            "reference_rows")
-    return (all(getattr(a.spec, k) == getattr(b.spec, k) for k in keep) and a.hash_parts == b.hash_parts
-            and a.config == b.config and a.arm_configs == b.arm_configs)
+    keep = (
+        "arms",
+        "seeds",
+        "total_timesteps",
+        "eval_freq",
+        "chunk_iterations",
+        "seed_offset",
+        "description",
+        "reference_rows",
+    )
+    return (
+        all(getattr(a.spec, k) == getattr(b.spec, k) for k in keep)
+        and a.hash_parts == b.hash_parts
+        and a.config == b.config
+        and a.arm_configs == b.arm_configs
+    )
 
 
 @pytest.mark.parametrize("name", sweep_spec.available_sweeps())
@@ -353,10 +384,13 @@ def test_to_toml_round_trips_every_packaged_sweep(name, tmp_path):
 def test_to_toml_round_trips_overrides_arm_settings_odd_names_and_rows(tmp_path, sweep_toml):
     # --set (environment and PPO), odd arm names, a per-arm PPO value, a reference row with a
     # non-ASCII source and a float that repr must keep exactly: all written, all read back.
-    path = sweep_toml.write(tmp_path, arms='\n[arms."a b\\"c"]\npreset = "baseline"\nppo = { learning_rate = 1.2345678901234567e-4 }\n'
-                                           '[arms."x.y"]\npreset = "new_setting"\nreference = "a b\\"c"\nlabel = "X · Y"\n'
-                                           'overrides = { end_stop_deg = 50.0, dead_zone = 0.1 }\n'
-                                           '\n[[reference_rows]]\narm = "LQI"\ndeviation_mean = 2.42\nsource = "ü"\n')
+    path = sweep_toml.write(
+        tmp_path,
+        arms='\n[arms."a b\\"c"]\npreset = "baseline"\nppo = { learning_rate = 1.2345678901234567e-4 }\n'
+        '[arms."x.y"]\npreset = "new_setting"\nreference = "a b\\"c"\nlabel = "X · Y"\n'
+        "overrides = { end_stop_deg = 50.0, dead_zone = 0.1 }\n"
+        '\n[[reference_rows]]\narm = "LQI"\ndeviation_mean = 2.42\nsource = "ü"\n',
+    )
     s = sweep_spec.build(str(path), sets=["dead_zone=0.3", "gamma=0.98", "hidden=[8, 8]"])
     out = tmp_path / "again.toml"
     out.write_text(s.to_toml())
@@ -376,8 +410,20 @@ def test_the_one_toml_value_writer_reads_back_what_it_wrote():
 
     from aero_jax.config import toml_value
 
-    values = [np.float64(0.5), np.float32(0.1), np.int64(-3), np.bool_(True), np.array([1.5, 2.0]), math.inf,
-              -math.inf, 1e-300, "a \"b\" \\ \n ü", [1, [2.5, "x"]], {"a b": {"c": np.float64(1e-7)}, "d": []}, (1, 2)]
+    values = [
+        np.float64(0.5),
+        np.float32(0.1),
+        np.int64(-3),
+        np.bool_(True),
+        np.array([1.5, 2.0]),
+        math.inf,
+        -math.inf,
+        1e-300,
+        'a "b" \\ \n ü',
+        [1, [2.5, "x"]],
+        {"a b": {"c": np.float64(1e-7)}, "d": []},
+        (1, 2),
+    ]
     for v in values:
         text = toml_value(v)
         back = tomllib.loads(f"v = {text}")["v"]

@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from aero_jax.config import ConfigError
 from aero_jax.analysis import rerender
+from aero_jax.config import ConfigError
 
 TABLES = ("table.csv", "table.md", "table.tex")
 REPO = Path(__file__).resolve().parents[1]
@@ -69,9 +69,15 @@ def _hand_made(tmp_path: Path, deviation, steps=(2048, 4096)) -> Path:
     """Two arms x 2 seeds x 2 evaluations; voltages 1..8 V, random profiles 1 deg."""
     out = tmp_path / "hand"
     out.mkdir()
-    np.savez(out / "metrics.npz", arms=np.array(["a", "b"]), seeds=np.arange(2), eval_steps=np.array(steps),
-             deviation=np.array(deviation, np.float32),
-             voltage=np.arange(1, 9, dtype=np.float32).reshape(2, 2, 2), generalization=np.ones((2, 2, 3), np.float32))
+    np.savez(
+        out / "metrics.npz",
+        arms=np.array(["a", "b"]),
+        seeds=np.arange(2),
+        eval_steps=np.array(steps),
+        deviation=np.array(deviation, np.float32),
+        voltage=np.arange(1, 9, dtype=np.float32).reshape(2, 2, 2),
+        generalization=np.ones((2, 2, 3), np.float32),
+    )
     arms = {"a": {"label": "A", "reference": None}, "b": {"label": "B", "reference": "a"}}
     (out / "manifest.json").write_text(json.dumps({"arms": arms, "reference_rows": []}))
     return out
@@ -95,13 +101,16 @@ def test_hand_made_metrics_give_hand_computed_cells(tmp_path):
     assert "| B | 2048 ± 0 (2/2) | n/a ∼ | 1.50 ± 0.50 | -2.24 ↑ |" in (out / "table.md").read_text()
 
 
-@pytest.mark.parametrize("damage, needle", [
-    (lambda out: (out / "manifest.json").unlink(), "manifest.json: missing"),
-    (lambda out: (out / "manifest.json").write_text("{"), "manifest.json: unreadable"),
-    (lambda out: (out / "metrics.npz").write_bytes(b"PK\x03\x04 not a zip"), "metrics.npz: unreadable"),
-    (lambda out: (out / "manifest.json").write_text(json.dumps({"arms": {"a": {}}})), "are not metrics.npz's"),
-    (lambda out: (out / "manifest.json").write_text(json.dumps({"arms": {"a": {}, "b": {}}})), "without its label"),
-])
+@pytest.mark.parametrize(
+    "damage, needle",
+    [
+        (lambda out: (out / "manifest.json").unlink(), "manifest.json: missing"),
+        (lambda out: (out / "manifest.json").write_text("{"), "manifest.json: unreadable"),
+        (lambda out: (out / "metrics.npz").write_bytes(b"PK\x03\x04 not a zip"), "metrics.npz: unreadable"),
+        (lambda out: (out / "manifest.json").write_text(json.dumps({"arms": {"a": {}}})), "are not metrics.npz's"),
+        (lambda out: (out / "manifest.json").write_text(json.dumps({"arms": {"a": {}, "b": {}}})), "without its label"),
+    ],
+)
 def test_a_directory_that_is_not_a_finished_sweep_is_one_line_and_the_others_are_done(tmp_path, capsys, damage, needle):
     bad = _hand_made(tmp_path, np.full((2, 2, 2), 5.0))
     good = tmp_path / "good"
@@ -128,9 +137,11 @@ def test_damaged_or_edited_inputs_are_one_line_each(tmp_path, capsys):
     out = _hand_made(tmp_path, np.ones((2, 2, 2)))
     manifest = json.loads((out / "manifest.json").read_text())
     cases = []
-    for edit in ({"reference_rows": [{"arm": "LQI", "deviation_mean": "abc"}]},
-                 {"reference_rows": [{"arm": "LQI", "voltage_mean": float("nan")}]},
-                 {"reference_rows": [{"arm": "LQI", "colour": 1}]}):
+    for edit in (
+        {"reference_rows": [{"arm": "LQI", "deviation_mean": "abc"}]},
+        {"reference_rows": [{"arm": "LQI", "voltage_mean": float("nan")}]},
+        {"reference_rows": [{"arm": "LQI", "colour": 1}]},
+    ):
         (out / "manifest.json").write_text(json.dumps({**manifest, **edit}))
         cases.append(rerender.main([str(out)]))
     (out / "manifest.json").write_text(json.dumps(manifest))

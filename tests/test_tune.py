@@ -35,9 +35,20 @@ choices = [-1.0, 0.0]
 def tiny_text(search: str = "", ppo: str = TINY_PPO, space: str = TINY_SPACE) -> str:
     """A search of 2 batches x 2 trials x 1 seed x 2 rollouts of 512 steps, random sampling;
     ``search`` lines are appended to ``[search]`` (a key given again there replaces this one's)."""
-    base = {"preset": '"new_setting+action_penalty"', "objective": '"final_deviation"', "seeds": "1",
-            "trials_per_batch": "2", "trials": "4", "sampler": '"random"', "sampler_seed": "7",
-            "total_timesteps": "1024", "eval_freq": "512", "chunk_iterations": "1", "best": "2", "best_seeds": "2"}
+    base = {
+        "preset": '"new_setting+action_penalty"',
+        "objective": '"final_deviation"',
+        "seeds": "1",
+        "trials_per_batch": "2",
+        "trials": "4",
+        "sampler": '"random"',
+        "sampler_seed": "7",
+        "total_timesteps": "1024",
+        "eval_freq": "512",
+        "chunk_iterations": "1",
+        "best": "2",
+        "best_seeds": "2",
+    }
     for line in filter(None, (s.strip() for s in search.splitlines())):
         key, _, value = line.partition("=")
         base.pop("trials" if key.strip() == "batches" else "", None)
@@ -73,20 +84,27 @@ BAD = {
     "compare with itself": (dict(search='compare_with = "new_setting+action_penalty"'), "compare_with"),
     "unknown field": (dict(space="[space.lerning_rate]\nlow = 0.1\nhigh = 0.2\n"), "[space.lerning_rate]"),
     "budget in the space": (dict(space="[space.total_timesteps]\nchoices = [1024, 2048]\n"), "not searchable"),
-    "outside the declared range": (dict(space="[space.learning_rate]\nlow = 0.0\nhigh = 0.1\n"),
-                                   "learning_rate = 0.0 is outside its valid range (0, inf)"),
-    "above the declared range": (dict(space="[space.gamma]\nlow = 0.9\nhigh = 1.5\n"),
-                                 "gamma = 1.5 is outside its valid range [0, 1]"),
+    "outside the declared range": (
+        dict(space="[space.learning_rate]\nlow = 0.0\nhigh = 0.1\n"),
+        "learning_rate = 0.0 is outside its valid range (0, inf)",
+    ),
+    "above the declared range": (
+        dict(space="[space.gamma]\nlow = 0.9\nhigh = 1.5\n"),
+        "gamma = 1.5 is outside its valid range [0, 1]",
+    ),
     "log from zero": (dict(space="[space.ent_coef]\nlow = 0.0\nhigh = 0.01\nlog = true\n"), "log = true needs low > 0"),
     "empty range": (dict(space="[space.clip_range]\nlow = 0.3\nhigh = 0.3\n"), "must be below high"),
     "missing high": (dict(space="[space.clip_range]\nlow = 0.3\n"), "missing key 'high'"),
     "range and choices": (dict(space="[space.clip_range]\nlow = 0.1\nhigh = 0.3\nchoices = [0.2]\n"), "not both"),
-    "a choice out of range": (dict(space="[space.clip_range]\nchoices = [0.1, -1.0]\n"),
-                              "clip_range = -1.0 is outside its valid range"),
+    "a choice out of range": (
+        dict(space="[space.clip_range]\nchoices = [0.1, -1.0]\n"),
+        "clip_range = -1.0 is outside its valid range",
+    ),
     "a static range": (dict(space="[space.n_epochs]\nlow = 2\nhigh = 8\n"), "give choices"),
-    "a static combination": (dict(ppo=TINY_PPO.replace("batch_size = 128\n", ""),
-                                  space="[space.batch_size]\nchoices = [128, 100]\n"),
-                             "n_steps (512) must be a multiple of batch_size (100)"),
+    "a static combination": (
+        dict(ppo=TINY_PPO.replace("batch_size = 128\n", ""), space="[space.batch_size]\nchoices = [128, 100]\n"),
+        "n_steps (512) must be a multiple of batch_size (100)",
+    ),
     "fixed and searched": (dict(space="[space.hidden]\nchoices = [[8, 8], [16]]\n"), "[ppo] hidden is also in"),
     "no space": (dict(space=""), "needs at least one [space.FIELD]"),
     "unknown table": (dict(space=TINY_SPACE + "\n[spaces.gamma]\nlow = 0.9\n"), "unknown table [spaces]"),
@@ -142,8 +160,18 @@ def _study(tmp_path, spec, name="db"):
 
 def test_trials_that_differ_in_a_static_field_train_in_separate_programs(tmp_path):
     space = TINY_SPACE + "\n[space.hidden]\nchoices = [[64, 64], [4]]\n"
-    spec = tune_spec.load(str(write(tmp_path, tiny_text(search="trials_per_batch = 6\ntrials = 6\nsampler_seed = 1", ppo=TINY_PPO.replace(
-        "hidden = [8, 8]\n", ""), space=space))))
+    spec = tune_spec.load(
+        str(
+            write(
+                tmp_path,
+                tiny_text(
+                    search="trials_per_batch = 6\ntrials = 6\nsampler_seed = 1",
+                    ppo=TINY_PPO.replace("hidden = [8, 8]\n", ""),
+                    space=space,
+                ),
+            )
+        )
+    )
     store = _study(tmp_path, spec)
     study = search.load_study(tmp_path, search.sampler_for(spec, 0), store)
     record = search.ask_batch(spec, study, 0)
@@ -200,14 +228,21 @@ def test_a_diverged_trial_is_told_failed_and_an_unrecorded_ask_too(tmp_path):
     run = bdir / "p0"
     run.mkdir()
     dev = np.array([[[9.0, 3.0], [9.0, 5.0]], [[9.0, np.nan], [9.0, 2.0]]], np.float32)  # trial 1 diverged
-    np.savez(run / "metrics.npz", arms=np.array([e["arm"] for e in record["trials"]]),
-             eval_steps=np.array([512, 1024]), deviation=dev)
+    np.savez(
+        run / "metrics.npz",
+        arms=np.array([e["arm"] for e in record["trials"]]),
+        eval_steps=np.array([512, 1024]),
+        deviation=dev,
+    )
     (run / "manifest.json").write_text(json.dumps({"steps_per_run": 1024}))
     study.ask()  # asked, never recorded in a batch (a kill before trials.json)
     search.tell_batch(spec, study, bdir, record)
     search.fail_orphans(study, {0, 1}, print)
     assert [(t.number, t.state.name, t.value) for t in study.get_trials()] == [
-        (0, "COMPLETE", 4.0), (1, "FAIL", None), (2, "FAIL", None)]
+        (0, "COMPLETE", 4.0),
+        (1, "FAIL", None),
+        (2, "FAIL", None),
+    ]
     table = outputs.rows(spec, tmp_path, study)
     # Steps to 4 deg: the mean over the seeds that got there (seed 1 of trial 0 never did: "never",
     # not the sentinel steps + 1 that Optuna is told for it).
@@ -223,16 +258,36 @@ def test_best_toml_reruns_the_best_beside_compare_with(tmp_path):
     from aero_jax.tune import outputs
 
     space = TINY_SPACE + "\n[space.hidden]\nchoices = [[64, 64], [4]]\n"
-    spec = tune_spec.load(str(write(tmp_path, tiny_text(
-        search='preset = "baseline"\ncompare_with = "new_setting"\nbest = 3\nseeds = 3\nbest_seeds = 10\n'
-               'overrides = { dead_zone = 1.0 }', ppo=TINY_PPO.replace("hidden = [8, 8]\n", ""), space=space))))
+    spec = tune_spec.load(
+        str(
+            write(
+                tmp_path,
+                tiny_text(
+                    search='preset = "baseline"\ncompare_with = "new_setting"\nbest = 3\nseeds = 3\nbest_seeds = 10\n'
+                    "overrides = { dead_zone = 1.0 }",
+                    ppo=TINY_PPO.replace("hidden = [8, 8]\n", ""),
+                    space=space,
+                ),
+            )
+        )
+    )
 
     def row(n, value, hidden, state="COMPLETE"):
-        return {"number": n, "batch": 0, "state": state, "objective": value,
-                "_params": {"hidden": hidden, "learning_rate": 1e-3 + n * 1e-4, "log_std_init": -1.0}}
+        return {
+            "number": n,
+            "batch": 0,
+            "state": state,
+            "objective": value,
+            "_params": {"hidden": hidden, "learning_rate": 1e-3 + n * 1e-4, "log_std_init": -1.0},
+        }
 
-    table = [row(0, 5.0, [64, 64]), row(1, 2.0, [4]), row(2, 1.0, [64, 64]), row(3, 0.5, [64, 64], "FAIL"),
-             row(4, 9.0, [64, 64])]
+    table = [
+        row(0, 5.0, [64, 64]),
+        row(1, 2.0, [4]),
+        row(2, 1.0, [64, 64]),
+        row(3, 0.5, [64, 64], "FAIL"),
+        row(4, 9.0, [64, 64]),
+    ]
     texts = outputs.best_tomls(spec, tmp_path, table)
     assert sorted(texts) == ["best.toml", "best_2.toml"]
     for name, text in texts.items():
@@ -260,8 +315,11 @@ def _csv(path) -> list[dict]:
 
 def _tree(directory: Path) -> dict:
     """Every file under ``directory``: its modification time and bytes."""
-    return {str(p.relative_to(directory)): (p.stat().st_mtime_ns, p.read_bytes())
-            for p in sorted(directory.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(directory)): (p.stat().st_mtime_ns, p.read_bytes())
+        for p in sorted(directory.rglob("*"))
+        if p.is_file()
+    }
 
 
 @pytest.fixture(scope="module")
@@ -301,7 +359,9 @@ def test_a_tiny_search_tells_optuna_the_reports_numbers(finished_search):
             assert study.trials[e["number"]].params == e["optuna_params"]
     best = sweep_spec.build(str(out / "best.toml"))
     ranked = sorted(told, key=lambda n: (told[n], n))[:2]
-    assert best.arm_names == ["new_setting+action_penalty"] + [f"new_setting+action_penalty.trial_{n:04d}" for n in ranked]
+    assert best.arm_names == ["new_setting+action_penalty"] + [
+        f"new_setting+action_penalty.trial_{n:04d}" for n in ranked
+    ]
     assert best.seeds == 2 and best.spec.seed_offset == 1  # seeds the search did not train
     assert all(a.reference == "new_setting+action_penalty" for a in best.arms[1:])
     for plot in ("optimization_history.png", "param_importances.png", "parallel_coordinate.png"):
@@ -309,8 +369,9 @@ def test_a_tiny_search_tells_optuna_the_reports_numbers(finished_search):
 
 
 @pytest.mark.slow
-def test_an_interrupted_search_resumes_without_retraining(finished_search, tmp_path, monkeypatch, capsys,
-                                                          keep_xla_flags):
+def test_an_interrupted_search_resumes_without_retraining(
+    finished_search, tmp_path, monkeypatch, capsys, keep_xla_flags
+):
     path, reference = finished_search
     out = tmp_path / "out"
     # Batch 1 is 2 chunks (2 iterations of 1): the third chunk is batch 2's first.
@@ -332,8 +393,9 @@ def test_an_interrupted_search_resumes_without_retraining(finished_search, tmp_p
     assert "batch 1/2" not in err and "resuming at group 1/1, iteration 1/2" in err
     assert _tree(out / "batch_000") == first  # batch 1: not retrained, not rewritten
     assert (out / "trials.csv").read_bytes() == (reference / "trials.csv").read_bytes()  # same trials, same numbers
-    assert (out / "best.toml").read_text().replace(str(out), "OUT") == \
-        (reference / "best.toml").read_text().replace(str(reference), "OUT")
+    assert (out / "best.toml").read_text().replace(str(out), "OUT") == (reference / "best.toml").read_text().replace(
+        str(reference), "OUT"
+    )
     states = {t.state.name for t in search.load_study(out).get_trials()}
     assert states == {"COMPLETE"}
     done = _tree(out / "batch_001")

@@ -15,11 +15,12 @@ import pytest
 
 optuna = pytest.importorskip("optuna")
 
+from test_tune import tiny_text, write  # noqa: E402
+
 from aero_jax.config import ConfigError  # noqa: E402
 from aero_jax.sweep import spec as sweep_spec  # noqa: E402
 from aero_jax.tune import cli, search  # noqa: E402
 from aero_jax.tune import spec as tune_spec  # noqa: E402
-from test_tune import tiny_text, write  # noqa: E402
 
 REFERENCE = Path(__file__).resolve().parent.parent / "results" / "reference" / "ablations"
 OBJECTIVES = '["final_deviation", "voltage", "steps_to_4", "robust_deviation"]'
@@ -27,9 +28,11 @@ PLANTS = "[{ thrust_scale = 0.7 }, { dead_zone = 1.0 }, { thrust_scale = 1.3, de
 
 
 def multi_text(extra: str = "") -> str:
-    return tiny_text(search=f"objective = DROP\nobjectives = {OBJECTIVES}\nrobust_plants = {PLANTS}\n"
-                            f'sampler = "nsga2"\ntrials_per_batch = 2\ntrials = 2\ntotal_timesteps = 2048\n'
-                            f'pareto_reference = "{REFERENCE}"\nbest = 2\nbest_seeds = 1\n' + extra)
+    return tiny_text(
+        search=f"objective = DROP\nobjectives = {OBJECTIVES}\nrobust_plants = {PLANTS}\n"
+        f'sampler = "nsga2"\ntrials_per_batch = 2\ntrials = 2\ntotal_timesteps = 2048\n'
+        f'pareto_reference = "{REFERENCE}"\nbest = 2\nbest_seeds = 1\n' + extra
+    )
 
 
 BAD = {
@@ -37,10 +40,18 @@ BAD = {
     "an unknown objective": ('objectives = ["final_deviation", "reward"]', "objectives 'reward' unknown"),
     "an objective twice": ('objectives = ["voltage", "voltage"]', "names an objective twice"),
     "no plants": ("robust_plants = DROP", "robust_deviation needs robust_plants"),
-    "plants without their objective": ('objectives = ["voltage", "final_deviation"]',
-                                       "robust_plants is robust_deviation's"),
-    "a plant field that is not one": ("robust_plants = [{ thrust = 0.7 }]", "robust_plants[0]: unknown plant field 'thrust'"),
-    "a plant value out of range": ("robust_plants = [{ dead_zone = -1.0 }]", "dead_zone = -1.0 is outside its valid range"),
+    "plants without their objective": (
+        'objectives = ["voltage", "final_deviation"]',
+        "robust_plants is robust_deviation's",
+    ),
+    "a plant field that is not one": (
+        "robust_plants = [{ thrust = 0.7 }]",
+        "robust_plants[0]: unknown plant field 'thrust'",
+    ),
+    "a plant value out of range": (
+        "robust_plants = [{ dead_zone = -1.0 }]",
+        "dead_zone = -1.0 is outside its valid range",
+    ),
     "a population without NSGA-II": ('sampler = "tpe"\npopulation = 4', "population is NSGA-II's"),
     "a reference that is not a study": ('pareto_reference = "/nonexistent"', "not a finished study"),
     "a reference arm that is not one": ('pareto_reference_arms = ["baseline", "nope"]', "'nope' is not an arm of"),
@@ -64,8 +75,11 @@ def _csv(path) -> list[dict]:
 
 def _front(points: np.ndarray) -> set[int]:
     """The rows of ``points [N, M]`` that no other row dominates (all <=, one <), by hand."""
-    return {i for i in range(len(points))
-            if not any(np.all(points[j] <= points[i]) and np.any(points[j] < points[i]) for j in range(len(points)))}
+    return {
+        i
+        for i in range(len(points))
+        if not any(np.all(points[j] <= points[i]) and np.any(points[j] < points[i]) for j in range(len(points)))
+    }
 
 
 def test_a_tiny_multi_objective_search_tells_and_draws_its_front(tmp_path, monkeypatch):
@@ -78,7 +92,11 @@ def test_a_tiny_multi_objective_search_tells_and_draws_its_front(tmp_path, monke
     assert cli.main([write(tmp_path, multi_text()).as_posix(), "--out", str(out), "--no-plots"]) == 0
     rows = _csv(out / "trials.csv")
     assert [c for c in rows[0] if c.startswith("objective_")] == [
-        "objective_final_deviation", "objective_voltage", "objective_steps_to_4", "objective_robust_deviation"]
+        "objective_final_deviation",
+        "objective_voltage",
+        "objective_steps_to_4",
+        "objective_robust_deviation",
+    ]
     run = out / "batch_000" / "p0"
     record = search.read_batch(out / "batch_000")
     steps_per_run = json.loads((run / "manifest.json").read_text())["steps_per_run"]
@@ -93,10 +111,16 @@ def test_a_tiny_multi_objective_search_tells_and_draws_its_front(tmp_path, monke
         steps = float(at[reached[0]]) if reached.size else steps_per_run + 1.0
         nominal = evaluation.eval_params(env_lib.make_params("new_setting+action_penalty"))
         policy = ppo.deterministic_policy(jax_tree_index(params, i, 0))
-        robust = np.median([float(evaluation.evaluate(policy, nominal.replace(plant=nominal.plant.replace(**p)))[0]
-                                  .deviation_deg) for p in plants])
+        robust = np.median(
+            [
+                float(evaluation.evaluate(policy, nominal.replace(plant=nominal.plant.replace(**p)))[0].deviation_deg)
+                for p in plants
+            ]
+        )
         row = rows[e["number"]]
-        values = [float(row[f"objective_{k}"]) for k in ("final_deviation", "voltage", "steps_to_4", "robust_deviation")]
+        values = [
+            float(row[f"objective_{k}"]) for k in ("final_deviation", "voltage", "steps_to_4", "robust_deviation")
+        ]
         assert values[:3] == [dev[i, 0, -1], float(volt[i, 0, -1]), steps]
         assert values[3] == pytest.approx(robust, rel=1e-4)
         assert row["steps_to_4_seed_0"] == ("never" if not reached.size else str(steps))
@@ -109,7 +133,8 @@ def test_a_tiny_multi_objective_search_tells_and_draws_its_front(tmp_path, monke
     assert (out / "pareto.png").stat().st_size > 5000 and (out / "importances.json").is_file()
     best = sweep_spec.build(str(out / "best.toml"))
     assert best.arm_names == ["new_setting+action_penalty"] + [
-        f"new_setting+action_penalty.trial_{n:04d}" for n in sorted(front, key=lambda n: (told[n][0], n))]
+        f"new_setting+action_penalty.trial_{n:04d}" for n in sorted(front, key=lambda n: (told[n][0], n))
+    ]
 
 
 def jax_tree_index(tree, i: int, s: int):

@@ -13,9 +13,10 @@ import pytest
 
 optuna = pytest.importorskip("optuna")
 
+from test_tune import tiny_text, write  # noqa: E402
+
 from aero_jax.tune import cli, search  # noqa: E402
 from aero_jax.tune import spec as tune_spec  # noqa: E402
-from test_tune import tiny_text, write  # noqa: E402
 
 
 @pytest.fixture

@@ -4,24 +4,26 @@ of a batch still one arm of one program."""
 
 from __future__ import annotations
 
-import os
 import math
+import os
 
 import pytest
 
 optuna = pytest.importorskip("optuna")
 
+from test_tune import tiny_text, write  # noqa: E402
+
 from aero_jax.config import ConfigError  # noqa: E402
 from aero_jax.sweep import spec as sweep_spec  # noqa: E402
 from aero_jax.tune import cli, search  # noqa: E402
 from aero_jax.tune import spec as tune_spec  # noqa: E402
-from test_tune import tiny_text, write  # noqa: E402
 
 
 @pytest.fixture
 def keep_xla_flags(monkeypatch):
     """cli.main sets XLA's host device count in os.environ: restored after the test."""
     monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))
+
 
 ENV_SPACE = """
 [space.learning_rate]
@@ -51,10 +53,21 @@ high = 1.2
 
 
 def test_formulation_and_plant_fields_train_as_arms_of_one_program(tmp_path):
-    spec = tune_spec.load(str(write(tmp_path, tiny_text(search="trials_per_batch = 4\ntrials = 4\noverrides = { dead_zone = 0.5 }",
-                                                         space=ENV_SPACE))))
-    assert [p.name for p in spec.env_params_space] == ["action_penalty", "normalize_observation", "target_range_deg",
-                                                       "episode_steps", "thrust_scale"]
+    spec = tune_spec.load(
+        str(
+            write(
+                tmp_path,
+                tiny_text(search="trials_per_batch = 4\ntrials = 4\noverrides = { dead_zone = 0.5 }", space=ENV_SPACE),
+            )
+        )
+    )
+    assert [p.name for p in spec.env_params_space] == [
+        "action_penalty",
+        "normalize_observation",
+        "target_range_deg",
+        "episode_steps",
+        "thrust_scale",
+    ]
     dists = spec.distributions()
     assert isinstance(dists["episode_steps"], optuna.distributions.IntDistribution)  # an int field: an int range
     assert dists["normalize_observation"].choices == (True, False)
@@ -82,19 +95,24 @@ def test_formulation_and_plant_fields_train_as_arms_of_one_program(tmp_path):
 
 
 BAD = {
-    "below the field's range": ("[space.action_penalty]\nlow = -1.0\nhigh = 0.5\n",
-                                "[space.action_penalty] low: action_penalty = -1.0 is outside its valid range [0, inf)"),
-    "an angle beyond its range": ("[space.target_range_deg]\nlow = 10.0\nhigh = 95.0\n",
-                                  "target_range = 1.658"),
+    "below the field's range": (
+        "[space.action_penalty]\nlow = -1.0\nhigh = 0.5\n",
+        "[space.action_penalty] low: action_penalty = -1.0 is outside its valid range [0, inf)",
+    ),
+    "an angle beyond its range": ("[space.target_range_deg]\nlow = 10.0\nhigh = 95.0\n", "target_range = 1.658"),
     "a bool as a range": ("[space.normalize_action]\nlow = 0\nhigh = 1\n", "give choices = [true, false]"),
     "a bool choice that is not one": ("[space.random_targets]\nchoices = [true, 2]\n", "must be true or false"),
     "an int field with a fraction": ("[space.penalty_window]\nlow = 2\nhigh = 12.5\n", "must be an integer in [1, 32]"),
-    "an int beyond its range": ("[space.penalty_window]\nlow = 2\nhigh = 40\n",
-                                "penalty_window = 40 is outside its valid range [1, 32]"),
+    "an int beyond its range": (
+        "[space.penalty_window]\nlow = 2\nhigh = 40\n",
+        "penalty_window = 40 is outside its valid range [1, 32]",
+    ),
     "the profile": ("[space.profile]\nchoices = [0.0]\n", "profile is not searchable (the evaluation profile"),
     "a static plant field": ("[space.substeps]\nchoices = [5, 10]\n", "substeps is not searchable (static"),
-    "one field twice": ("[space.end_stop]\nlow = 0.5\nhigh = 1.0\n[space.end_stop_deg]\nlow = 30.0\nhigh = 60.0\n",
-                        "end_stop is searched twice"),
+    "one field twice": (
+        "[space.end_stop]\nlow = 0.5\nhigh = 1.0\n[space.end_stop_deg]\nlow = 30.0\nhigh = 60.0\n",
+        "end_stop is searched twice",
+    ),
 }
 
 

@@ -36,8 +36,14 @@ pytestmark = pytest.mark.slow
 def _tune(spec: Path, out: Path, *flags: str, cwd: Path) -> subprocess.Popen:
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     env.pop("XLA_FLAGS", None)
-    return subprocess.Popen([sys.executable, "-m", "aero_jax.tune", str(spec), "--out", str(out), "--no-plots",
-                             *flags], cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        [sys.executable, "-m", "aero_jax.tune", str(spec), "--out", str(out), "--no-plots", *flags],
+        cwd=cwd,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
 
 
 def _finish(proc: subprocess.Popen, timeout: float = 900) -> tuple[int, str]:
@@ -66,8 +72,9 @@ def _wait_for(paths, procs, timeout: float = 600) -> None:
 
 def _same_results(out: Path, ref: Path) -> None:
     assert (out / "trials.csv").read_bytes() == (ref / "trials.csv").read_bytes()
-    assert (out / "best.toml").read_text().replace(str(out), "OUT") == \
-        (ref / "best.toml").read_text().replace(str(ref), "OUT")
+    assert (out / "best.toml").read_text().replace(str(out), "OUT") == (ref / "best.toml").read_text().replace(
+        str(ref), "OUT"
+    )
 
 
 def _holder_pid(bdir: Path) -> int:
@@ -129,10 +136,25 @@ def postgres():
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
     data = work / "data"
-    subprocess.run([*prefix, initdb, "-D", str(data), "-U", "aero", "--auth=trust", "-E", "UTF8"], check=True,
-                   capture_output=True)
-    subprocess.run([*prefix, pg_ctl, "-D", str(data), "-o", f"-k {work} -p {port} -h 127.0.0.1", "-l",
-                    str(work / "log"), "-w", "start"], check=True, capture_output=True)
+    subprocess.run(
+        [*prefix, initdb, "-D", str(data), "-U", "aero", "--auth=trust", "-E", "UTF8"], check=True, capture_output=True
+    )
+    subprocess.run(
+        [
+            *prefix,
+            pg_ctl,
+            "-D",
+            str(data),
+            "-o",
+            f"-k {work} -p {port} -h 127.0.0.1",
+            "-l",
+            str(work / "log"),
+            "-w",
+            "start",
+        ],
+        check=True,
+        capture_output=True,
+    )
     try:
         yield f"postgresql://aero@127.0.0.1:{port}/postgres"
     finally:

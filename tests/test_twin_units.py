@@ -20,8 +20,24 @@ EXACT = "exact=--sensor-noise-deg 0 --no-quantize --latency-s 0"
 
 def test_noise_free_twin_equals_the_jax_model_and_the_table_is_the_evals(tmp_path, random_policy_sweep, capsys):
     out = tmp_path / "units"
-    assert twin_units.main([str(random_policy_sweep), "--seeds", "1", "--jobs", "1", "--unit", EXACT,
-                            "--unit", "weak=--mismatch thrust_scale=0.5", "--out", str(out)]) == 0
+    assert (
+        twin_units.main(
+            [
+                str(random_policy_sweep),
+                "--seeds",
+                "1",
+                "--jobs",
+                "1",
+                "--unit",
+                EXACT,
+                "--unit",
+                "weak=--mismatch thrust_scale=0.5",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     runs = json.loads((out / "runs.json").read_text())
     assert runs["units"]["weak"] == "--mismatch thrust_scale=0.5"
     exact = json.loads((out / "evals" / "baseline_exact_seed0" / "eval_metrics.json").read_text())
@@ -33,8 +49,19 @@ def test_noise_free_twin_equals_the_jax_model_and_the_table_is_the_evals(tmp_pat
 
 
 def test_a_failing_eval_ends_the_command_in_one_line(tmp_path, random_policy_sweep, capsys):
-    rc = twin_units.main([str(random_policy_sweep), "--seeds", "1", "--jobs", "1", "--unit", "bad=--mismatch Jp=0",
-                          "--out", str(tmp_path / "u")])
+    rc = twin_units.main(
+        [
+            str(random_policy_sweep),
+            "--seeds",
+            "1",
+            "--jobs",
+            "1",
+            "--unit",
+            "bad=--mismatch Jp=0",
+            "--out",
+            str(tmp_path / "u"),
+        ]
+    )
     assert rc == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("error:") and "exit 2" in err[-1]
@@ -57,8 +84,12 @@ def test_an_eval_in_process_gives_the_eval_commands_own_numbers(tmp_path, random
 
     unit = "--mismatch thrust_scale=0.8 Dp=1.5"
     out = tmp_path / "lean"
-    assert twin_units.main([str(random_policy_sweep), "--seeds", "1", "--jobs", "1", "--unit", f"u={unit}",
-                            "--out", str(out)]) == 0
+    assert (
+        twin_units.main(
+            [str(random_policy_sweep), "--seeds", "1", "--jobs", "1", "--unit", f"u={unit}", "--out", str(out)]
+        )
+        == 0
+    )
     lean = json.loads((out / "runs.json").read_text())["runs"]["baseline"]["u"][0]
     assert cli.plot_trace is not None and cli.ppo.__name__ == "aero_jax.learner.ppo"  # restored after the eval
     assert cli.main(twin_units.eval_argv(random_policy_sweep, "baseline", 0, unit.split(), tmp_path / "cmd")) == 0
@@ -78,9 +109,30 @@ def test_seeds_in_worker_processes_give_the_eval_commands_own_numbers(tmp_path, 
     runs = json.loads((out / "runs.json").read_text())["runs"]["baseline"]["u"]
     assert [r["seed"] for r in runs] == [0, 1]
     alone = tmp_path / "alone"
-    subprocess.run([sys.executable, "-m", "aero_jax.hardware", "eval", "--backend", "sim", "--no-realtime",
-                    "--policy", str(random_policy_sweep), "--arm", "baseline", "--seed", "1", "--out", str(alone),
-                    "--log-level", "WARNING", *unit.split()], check=True, capture_output=True)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "aero_jax.hardware",
+            "eval",
+            "--backend",
+            "sim",
+            "--no-realtime",
+            "--policy",
+            str(random_policy_sweep),
+            "--arm",
+            "baseline",
+            "--seed",
+            "1",
+            "--out",
+            str(alone),
+            "--log-level",
+            "WARNING",
+            *unit.split(),
+        ],
+        check=True,
+        capture_output=True,
+    )
     m = json.loads((alone / "eval_metrics.json").read_text())
     assert (runs[1]["deviation_deg"], runs[1]["voltage"]) == (m["deviation_deg"], m["voltage"])
     assert runs[0]["deviation_deg"] != runs[1]["deviation_deg"]  # the seeds are different policies
@@ -91,8 +143,10 @@ def test_the_table_s_intervals_and_test_are_scipy_s_and_wilson_s():
     rng = np.random.default_rng(3)
     a = np.r_[rng.uniform(2.5, 3.9, 7), [4.5, 5.0, 6.0]]
     b = rng.uniform(3.0, 6.0, 10)
-    rows = {arm: {"u": [{"seed": i, "deviation_deg": float(v), "voltage": 3.0 + i} for i, v in enumerate(x)]}
-            for arm, x in (("a", a), ("b", b))}
+    rows = {
+        arm: {"u": [{"seed": i, "deviation_deg": float(v), "voltage": 3.0 + i} for i, v in enumerate(x)]}
+        for arm, x in (("a", a), ("b", b))
+    }
     ref, other = twin_units.table(rows, ["a", "b"], ["u"])
     assert ref["seeds < 4 deg"] == 7 and ref["test"] == ""
     # Wilson 7 of 10 by hand: centre (7 + z^2/2)/(10 + z^2), half z sqrt(7*3/10 + z^2/4)/(10 + z^2)

@@ -10,11 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from aero_jax.analysis import rerender, upgrade
 from aero_jax.config import ConfigError
 from aero_jax.learner import policy_files
-from aero_jax.store.checkpointer import CHECKSUMS, CheckpointError, Checkpointer
+from aero_jax.store.checkpointer import CHECKSUMS, Checkpointer, CheckpointError
 from aero_jax.store.files import atomic_write_json
-from aero_jax.analysis import rerender, upgrade
 
 REPO = Path(__file__).resolve().parent.parent
 COMMAND = "python -m aero_jax.analysis.upgrade"
@@ -22,10 +22,18 @@ COMMAND = "python -m aero_jax.analysis.upgrade"
 
 def _old_policies(tmp_path) -> dict:
     """A sweep's policies as an older aero_jax wrote them: no checksum manifest, no index hashes."""
-    params = {"actor": {"Dense_0": {"kernel": np.arange(2 * 3 * 4, dtype=np.float32).reshape(2, 3, 4)}},
-              "log_std": np.arange(2 * 3, dtype=np.float32).reshape(2, 3)}
-    policy_files.save_policies(tmp_path, params, ["baseline", "new_setting"],
-                               {"baseline": {"preset": "baseline"}, "new_setting": {"preset": "new_setting"}}, 3, (4,))
+    params = {
+        "actor": {"Dense_0": {"kernel": np.arange(2 * 3 * 4, dtype=np.float32).reshape(2, 3, 4)}},
+        "log_std": np.arange(2 * 3, dtype=np.float32).reshape(2, 3),
+    }
+    policy_files.save_policies(
+        tmp_path,
+        params,
+        ["baseline", "new_setting"],
+        {"baseline": {"preset": "baseline"}, "new_setting": {"preset": "new_setting"}},
+        3,
+        (4,),
+    )
     (tmp_path / policy_files.POLICIES_DIR / CHECKSUMS).unlink()
     index = json.loads((tmp_path / policy_files.POLICIES_INDEX).read_text())
     for key in ("index_sha256", "checksums_sha256"):
@@ -44,15 +52,20 @@ def test_old_policies_are_refused_naming_the_command_then_upgraded_unchanged(tmp
     assert upgrade.main([str(tmp_path)]) == 0
     loaded = policy_files.load_policy(tmp_path, "new_setting", 2)
     np.testing.assert_array_equal(loaded.params["log_std"], params["log_std"][1, 2])
-    np.testing.assert_array_equal(loaded.params["actor"]["Dense_0"]["kernel"], params["actor"]["Dense_0"]["kernel"][1, 2])
+    np.testing.assert_array_equal(
+        loaded.params["actor"]["Dense_0"]["kernel"], params["actor"]["Dense_0"]["kernel"][1, 2]
+    )
     assert upgrade.main(["--check", str(tmp_path)]) == 0
 
 
 def test_an_upgraded_policy_file_is_verified_like_a_new_one(tmp_path):
     _old_policies(tmp_path)
     upgrade.upgrade(tmp_path)
-    data = next(p for p in (tmp_path / policy_files.POLICIES_DIR).rglob("*") if p.is_file() and p.name != CHECKSUMS
-                and p.stat().st_size > 16)
+    data = next(
+        p
+        for p in (tmp_path / policy_files.POLICIES_DIR).rglob("*")
+        if p.is_file() and p.name != CHECKSUMS and p.stat().st_size > 16
+    )
     raw = bytearray(data.read_bytes())
     raw[len(raw) // 2] ^= 0x01
     data.write_bytes(bytes(raw))
@@ -86,8 +99,10 @@ def test_a_manifest_without_reference_rows_is_refused_then_given_the_tables_rows
         rerender.arm_stats_from_files(tmp_path)
     assert upgrade.upgrade(tmp_path) == ["manifest.json"]
     new = json.loads((tmp_path / "manifest.json").read_text())
-    assert new["reference_rows"] == rows and [r["arm"] for r in rows] == ["LQI (model-based)",
-                                                                          "new_setting+action_penalty (hardware twin)"]
+    assert new["reference_rows"] == rows and [r["arm"] for r in rows] == [
+        "LQI (model-based)",
+        "new_setting+action_penalty (hardware twin)",
+    ]
     assert new["layout"] == {"devices": 6, "runs_at_once": None} and new["chunk_wall_s"] is None
     assert sorted(new["upgraded"]["added"]) == ["chunk_wall_s", "layout", "reference_rows"]
     assert rerender.rerender(tmp_path, check=True) == []  # the tables read back as they were
@@ -118,8 +133,10 @@ def test_a_file_is_not_a_directory_not_missing(tmp_path, capsys):
     assert "f: not a directory" in capsys.readouterr().err  # was "no such directory"
 
 
-@pytest.mark.parametrize("text, needle", [('{"x": 1}', "not a manifest of aero_jax"), ("5", "holds a JSON int"),
-                                         ("[1, 2]", "holds a JSON list")])
+@pytest.mark.parametrize(
+    "text, needle",
+    [('{"x": 1}', "not a manifest of aero_jax"), ("5", "holds a JSON int"), ("[1, 2]", "holds a JSON list")],
+)
 def test_a_manifest_that_is_not_aero_jaxs_is_refused_not_current(tmp_path, capsys, text, needle):
     """#37 item 10: ``upgrade --check`` called a manifest ``{"x": 1}`` current (exit 0)."""
     (tmp_path / "manifest.json").write_text(text)
@@ -129,7 +146,10 @@ def test_a_manifest_that_is_not_aero_jaxs_is_refused_not_current(tmp_path, capsy
 
 
 def test_every_committed_reference_is_in_todays_format():
-    dirs = [d for d in sorted((REPO / "results" / "reference").glob("**/"))
-            if any((d / f).is_file() for f in ("manifest.json", "policies.json", "checkpoints/latest.json"))]
+    dirs = [
+        d
+        for d in sorted((REPO / "results" / "reference").glob("**/"))
+        if any((d / f).is_file() for f in ("manifest.json", "policies.json", "checkpoints/latest.json"))
+    ]
     assert len(dirs) >= 8
     assert upgrade.main(["--check", *map(str, dirs)]) == 0

@@ -47,7 +47,15 @@ import numpy as np
 
 from aero_jax import stats as st
 from aero_jax.config import ConfigError
-from aero_jax.sweep.report import MIN_SUCCESSES_FOR_Z, STRICT_MIN_SUCCESSES, ArmStats, arrow, steps_arrow, steps_z, z_score
+from aero_jax.sweep.report import (
+    MIN_SUCCESSES_FOR_Z,
+    STRICT_MIN_SUCCESSES,
+    ArmStats,
+    arrow,
+    steps_arrow,
+    steps_z,
+    z_score,
+)
 from aero_jax.task.paper import TABLE2, TABLE2_ARROWS
 
 ROWS = [
@@ -68,8 +76,17 @@ CELLS = len(ROWS) * len(METRICS)
 ARMS = list(dict.fromkeys([a for row in ROWS for a in row[::-1]]))
 """The arms a table must hold: the nine rows and their two references."""
 
-COLUMNS = ["arm", "seeds", "steps_to_4_mean", "steps_to_4_std", "success_rate", "deviation_mean",
-           "deviation_std", "voltage_mean", "voltage_std"]
+COLUMNS = [
+    "arm",
+    "seeds",
+    "steps_to_4_mean",
+    "steps_to_4_std",
+    "success_rate",
+    "deviation_mean",
+    "deviation_std",
+    "voltage_mean",
+    "voltage_std",
+]
 """The ``table.csv`` columns the pattern is computed from."""
 Z_COLUMNS = {"steps": "z_steps", "deviation": "z_deviation", "voltage": "z_voltage"}
 """The table's own z columns (optional): only for the consistency note."""
@@ -78,8 +95,10 @@ _WORDS = {"up": "↑ better", "down": "↓ worse", "neutral": "∼ neither"}
 
 RULES = {"paper": MIN_SUCCESSES_FOR_Z, "strict": STRICT_MIN_SUCCESSES}
 """The steps' z rules by name: the fewest successful runs each side needs."""
-RULE_WORDS = {"paper": "the paper's rule (a steps z from one successful run too)",
-              "strict": "the strict rule (a steps z needs two successful runs a side)"}
+RULE_WORDS = {
+    "paper": "the paper's rule (a steps z from one successful run too)",
+    "strict": "the strict rule (a steps z needs two successful runs a side)",
+}
 RESAMPLES = 2000
 """Default resamples of the seeds for the count's distribution."""
 RESAMPLE_RANGE = (0.05, 0.95)
@@ -155,8 +174,10 @@ def _parse_arm(path, r: dict, has_z: set) -> Arm:
     if k == 0 and (sm is not None or ss is not None):
         raise ConfigError(f"{path}: arm {arm}: steps to 4 deg given with a success rate of 0")
     if k > 0 and (sm < 0 or ss < 0 or (k == 1 and ss != 0) or ss > sm * math.sqrt(k - 1) * (1 + 1e-5)):
-        raise ConfigError(f"{path}: arm {arm}: steps to 4 deg {r['steps_to_4_mean']} +- {r['steps_to_4_std']} "
-                          f"cannot come from {k} non-negative runs")
+        raise ConfigError(
+            f"{path}: arm {arm}: steps to 4 deg {r['steps_to_4_mean']} +- {r['steps_to_4_std']} "
+            f"cannot come from {k} non-negative runs"
+        )
     dev = tuple(_number(path, arm, f"deviation_{x}", r[f"deviation_{x}"]) for x in ("mean", "std"))
     volt = tuple(_number(path, arm, f"voltage_{x}", r[f"voltage_{x}"]) for x in ("mean", "std"))
     for col, v in (("deviation_std", dev[1]), ("voltage_std", volt[1])):
@@ -190,7 +211,9 @@ def read_table(path) -> dict[str, Arm]:
             by_arm[r["arm"]] = r
     absent = [a for a in ARMS if a not in by_arm]
     if absent:
-        raise ConfigError(f"{path}: no row for arm {', '.join(absent)} (Table 2's pattern needs all of {', '.join(ARMS)})")
+        raise ConfigError(
+            f"{path}: no row for arm {', '.join(absent)} (Table 2's pattern needs all of {', '.join(ARMS)})"
+        )
     if "reference" in header:
         for arm, ref in ROWS:
             given = (by_arm[arm].get("reference") or "").strip()
@@ -275,8 +298,12 @@ def agreement(path, rule: str = "paper", resamples: int = RESAMPLES, seed: int =
     cells = [(arm, m, TABLE2_ARROWS[arm][m], *ours[arm, m]) for arm, _ in ROWS for m, _ in METRICS]
     own = table_z_pattern(table)
     report_rule = pattern(table, "paper")  # the rule the tables' z columns are written with
-    mismatched = [(arm, m) for arm, _ in ROWS for m, _ in METRICS
-                  if own[arm, m] is not None and own[arm, m] != report_rule[arm, m][0]]
+    mismatched = [
+        (arm, m)
+        for arm, _ in ROWS
+        for m, _ in METRICS
+        if own[arm, m] is not None and own[arm, m] != report_rule[arm, m][0]
+    ]
     counts = {r: _count(table, r) for r in RULES}
     per_seed = _per_seed(table_path(path))
     resampled = None if per_seed is None or resamples <= 0 else resample_counts(per_seed, rule, resamples, seed)
@@ -300,12 +327,20 @@ def _arm_from_runs(name: str, steps, deviation, voltage) -> Arm:
     """An :class:`Arm` row (population stds, as ``table.csv``) from one draw of runs."""
     ok = steps[steps >= 0].astype(float)
     st = (float(ok.mean()), float(ok.std())) if ok.size else (None, None)
-    return Arm(name, len(steps), int(ok.size), st, (float(np.mean(deviation)), float(np.std(deviation))),
-               (float(np.mean(voltage)), float(np.std(voltage))), {})
+    return Arm(
+        name,
+        len(steps),
+        int(ok.size),
+        st,
+        (float(np.mean(deviation)), float(np.std(deviation))),
+        (float(np.mean(voltage)), float(np.std(voltage))),
+        {},
+    )
 
 
-def resample_counts(per_seed: dict[str, ArmStats], rule: str = "paper", resamples: int = RESAMPLES,
-                    seed: int = 0) -> np.ndarray:
+def resample_counts(
+    per_seed: dict[str, ArmStats], rule: str = "paper", resamples: int = RESAMPLES, seed: int = 0
+) -> np.ndarray:
     """``[resamples]`` agreement counts, each from every arm's seeds drawn with replacement
     (independently per arm, as many as it has), under ``rule``."""
     rng = np.random.default_rng(seed)
@@ -315,8 +350,9 @@ def resample_counts(per_seed: dict[str, ArmStats], rule: str = "paper", resample
         table = {}
         for a in ARMS:
             s, idx = per_seed[a], draws[a][b]
-            table[a] = _arm_from_runs(a, np.asarray(s.steps)[idx], np.asarray(s.deviation)[idx],
-                                      np.asarray(s.voltage)[idx])
+            table[a] = _arm_from_runs(
+                a, np.asarray(s.steps)[idx], np.asarray(s.deviation)[idx], np.asarray(s.voltage)[idx]
+            )
         counts[b] = _count(table, rule)
     return counts
 
@@ -332,26 +368,38 @@ def _z_text(arm, metric, z, table) -> str:
 
 def to_markdown(result: Agreement) -> str:
     """The cells as a markdown table, then the count (under both rules, with its resampling range)."""
-    lines = [f"Agreement with the paper's Table 2: `{result.path}`", "",
-             "| arm | metric | paper | ours | our z | agree |", "|---|---|---|---|---|---|"]
+    lines = [
+        f"Agreement with the paper's Table 2: `{result.path}`",
+        "",
+        "| arm | metric | paper | ours | our z | agree |",
+        "|---|---|---|---|---|---|",
+    ]
     for arm, metric, paper, ours, z in result.cells:
-        lines.append(f"| {arm} | {dict(METRICS)[metric]} | {_WORDS[paper]} | {_WORDS[ours]} | "
-                     f"{_z_text(arm, metric, z, result.table)} | {'yes' if paper == ours else 'no'} |")
-    per = ", ".join(f"{title} {sum(p == o for _, m, p, o, _ in result.cells if m == key)} of {len(ROWS)}"
-                    for key, title in METRICS)
+        lines.append(
+            f"| {arm} | {dict(METRICS)[metric]} | {_WORDS[paper]} | {_WORDS[ours]} | "
+            f"{_z_text(arm, metric, z, result.table)} | {'yes' if paper == ours else 'no'} |"
+        )
+    per = ", ".join(
+        f"{title} {sum(p == o for _, m, p, o, _ in result.cells if m == key)} of {len(ROWS)}" for key, title in METRICS
+    )
     lines += ["", f"agree in {result.count} of {CELLS} cells ({per}), under {RULE_WORDS[result.rule]}."]
     others = [f"{result.counts[r]} of {CELLS} under {RULE_WORDS[r]}" for r in RULES if r != result.rule]
     if result.counts and others:
         lines.append("The same table: " + "; ".join(others) + ".")
     rng = result.resample_range()
     if rng is not None:
-        lines.append(f"Resampling the seeds (each arm's runs drawn with replacement, {len(result.resampled)} times): "
-                     f"**{result.headline()}**; the count is a statistic of the seeds, not a fixed property.")
+        lines.append(
+            f"Resampling the seeds (each arm's runs drawn with replacement, {len(result.resampled)} times): "
+            f"**{result.headline()}**; the count is a statistic of the seeds, not a fixed property."
+        )
     else:
         lines.append("No per-seed results beside this table (metrics.npz and manifest.json): no resampling.")
     if result.mismatched_z_columns:
-        lines.append("Note: the table's own z columns give another arrow in "
-                     + ", ".join(f"{a} {m}" for a, m in result.mismatched_z_columns) + ".")
+        lines.append(
+            "Note: the table's own z columns give another arrow in "
+            + ", ".join(f"{a} {m}" for a, m in result.mismatched_z_columns)
+            + "."
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -395,14 +443,23 @@ def series_points(series, rule: str = "paper", resamples: int = RESAMPLES) -> li
         result = agreement(path, rule, resamples)
         t = result.table
         per_metric = {m: sum(p == o for _, mm, p, o, _ in result.cells if mm == m) for m, _ in METRICS}
-        points.append({"band": band, "path": result.path, "agreement": result.count, "per_metric": per_metric,
-                       "counts": result.counts, "range": result.resample_range(), "rule": rule,
-                       "baseline_success": t["baseline"].success_rate,
-                       "baseline_deviation": t["baseline"].deviation,
-                       "no_norm_steps": t["new_setting-norm"].steps,
-                       "no_norm_success": t["new_setting-norm"].success_rate,
-                       "penalty_voltage": t["new_setting+action_penalty"].voltage,
-                       "seeds": {a: t[a].seeds for a in ("baseline", "new_setting-norm")}})
+        points.append(
+            {
+                "band": band,
+                "path": result.path,
+                "agreement": result.count,
+                "per_metric": per_metric,
+                "counts": result.counts,
+                "range": result.resample_range(),
+                "rule": rule,
+                "baseline_success": t["baseline"].success_rate,
+                "baseline_deviation": t["baseline"].deviation,
+                "no_norm_steps": t["new_setting-norm"].steps,
+                "no_norm_success": t["new_setting-norm"].success_rate,
+                "penalty_voltage": t["new_setting+action_penalty"].voltage,
+                "seeds": {a: t[a].seeds for a in ("baseline", "new_setting-norm")},
+            }
+        )
     return points
 
 
@@ -418,24 +475,33 @@ def series_markdown(points) -> str:
     p = TABLE2
     rule = points[0]["rule"] if points else "paper"
     other = [r for r in RULES if r != rule]
-    lines = ["Table 2 against the motors' dead band: per study, the cells agreeing with the paper's "
-             f"significance pattern (of {CELLS}; under {RULE_WORDS[rule]}, with the 90 % range over resamples "
-             f"of the seeds and the count under {', '.join(RULE_WORDS[r] for r in other)}) and four of its "
-             "numbers (mean ± std over the seeds; Baseline reaching 4°: k of n).", "",
-             "| dead band [V] | study | agree (of 27) [90 % of resamples] | " + " | ".join(f"{r} rule" for r in other)
-             + " | Baseline reaching 4° | Baseline deviation [°] "
-             "| New setting − normalization: steps to 4° | + action penalty: voltage [V] |",
-             "|---|---|---|" + "---|" * len(other) + "---|---|---|---|"]
+    lines = [
+        "Table 2 against the motors' dead band: per study, the cells agreeing with the paper's "
+        f"significance pattern (of {CELLS}; under {RULE_WORDS[rule]}, with the 90 % range over resamples "
+        f"of the seeds and the count under {', '.join(RULE_WORDS[r] for r in other)}) and four of its "
+        "numbers (mean ± std over the seeds; Baseline reaching 4°: k of n).",
+        "",
+        "| dead band [V] | study | agree (of 27) [90 % of resamples] | "
+        + " | ".join(f"{r} rule" for r in other)
+        + " | Baseline reaching 4° | Baseline deviation [°] "
+        "| New setting − normalization: steps to 4° | + action penalty: voltage [V] |",
+        "|---|---|---|" + "---|" * len(other) + "---|---|---|---|",
+    ]
     for q in points:
         rng = "" if q["range"] is None else f" [{q['range'][0]}-{q['range'][1]}]"
         alt = " | ".join(str(q["counts"][r]) for r in other)
-        lines.append(f"| {q['band']:g} | `{q['path']}` | {q['agreement']}{rng} | {alt} | {_reached(q, 'baseline')} | "
-                     f"{_ms(q['baseline_deviation'])} | {_ms(q['no_norm_steps'], steps=True)} "
-                     f"({_reached(q, 'new_setting-norm')}) | {_ms(q['penalty_voltage'])} |")
+        lines.append(
+            f"| {q['band']:g} | `{q['path']}` | {q['agreement']}{rng} | {alt} | {_reached(q, 'baseline')} | "
+            f"{_ms(q['baseline_deviation'])} | {_ms(q['no_norm_steps'], steps=True)} "
+            f"({_reached(q, 'new_setting-norm')}) | {_ms(q['penalty_voltage'])} |"
+        )
     ns = p["new_setting-norm"]["steps"]
-    lines.append(f"| paper | Table 2 | {CELLS} | " + " | ".join(str(CELLS) for _ in other)
-                 + f" | {round(10 * p['baseline']['steps'][2])} of 10 | {_ms(p['baseline']['deviation'])} | "
-                 f"{_ms(ns[:2], steps=True)} ({round(10 * ns[2])} of 10) | {_ms(p['new_setting+action_penalty']['voltage'])} |")
+    lines.append(
+        f"| paper | Table 2 | {CELLS} | "
+        + " | ".join(str(CELLS) for _ in other)
+        + f" | {round(10 * p['baseline']['steps'][2])} of 10 | {_ms(p['baseline']['deviation'])} | "
+        f"{_ms(ns[:2], steps=True)} ({round(10 * ns[2])} of 10) | {_ms(p['new_setting+action_penalty']['voltage'])} |"
+    )
     return "\n".join(lines) + "\n"
 
 
@@ -473,8 +539,16 @@ def plot_series(points, path) -> None:
 
     def label_points(ax, ys, texts, dy=10):
         for xi, yi, t in zip(x, ys, texts):
-            ax.annotate(t, (xi, yi), textcoords="offset points", xytext=(0, dy), ha="center", fontsize=9,
-                        color=blue, bbox=dict(boxstyle="round,pad=0.15", fc="white", ec="none", alpha=0.8))
+            ax.annotate(
+                t,
+                (xi, yi),
+                textcoords="offset points",
+                xytext=(0, dy),
+                ha="center",
+                fontsize=9,
+                color=blue,
+                bbox=dict(boxstyle="round,pad=0.15", fc="white", ec="none", alpha=0.8),
+            )
 
     for ax, (key, title, arm) in zip(axes, SERIES_PANELS):
         if key == "agreement":
@@ -485,17 +559,38 @@ def plot_series(points, path) -> None:
                 ax.bar(x, h, width, bottom=bottom, color=shade, edgecolor="white", label=f"{name} (of {len(ROWS)})")
                 for xi, b, hi in zip(x, bottom, h):
                     if hi:
-                        ax.text(xi, b + hi / 2, f"{hi:.0f}", ha="center", va="center", fontsize=8.5,
-                                color="white" if shade != "#9ecae1" else "black")
+                        ax.text(
+                            xi,
+                            b + hi / 2,
+                            f"{hi:.0f}",
+                            ha="center",
+                            va="center",
+                            fontsize=8.5,
+                            color="white" if shade != "#9ecae1" else "black",
+                        )
                 bottom += h
             for xi, total, q in zip(x, bottom, points):
                 top = total
                 if q["range"] is not None:  # the count's 90 % range over resamples of the seeds
-                    ax.errorbar([xi], [total], yerr=[[total - q["range"][0]], [q["range"][1] - total]], color="k",
-                                capsize=4, lw=1.2)
+                    ax.errorbar(
+                        [xi],
+                        [total],
+                        yerr=[[total - q["range"][0]], [q["range"][1] - total]],
+                        color="k",
+                        capsize=4,
+                        lw=1.2,
+                    )
                     top = max(total, q["range"][1])
-                ax.text(xi, top + 0.6, f"{total:.0f} of {CELLS}", ha="center", va="bottom", fontsize=10,
-                        color=blue, fontweight="bold")
+                ax.text(
+                    xi,
+                    top + 0.6,
+                    f"{total:.0f} of {CELLS}",
+                    ha="center",
+                    va="bottom",
+                    fontsize=10,
+                    color=blue,
+                    fontweight="bold",
+                )
             paper(ax, CELLS, text=f"the paper: {CELLS}")
             ax.set_ylim(0, CELLS + 9)
             ax.set_ylabel("cells agreeing")
@@ -503,8 +598,9 @@ def plot_series(points, path) -> None:
             rates = np.array([100 * q["baseline_success"] for q in points])
             ks = [round(q["baseline_success"] * q["seeds"]["baseline"]) for q in points]
             ci = np.array([st.wilson(k, q["seeds"]["baseline"]) for k, q in zip(ks, points)]) * 100
-            ax.errorbar(x, rates, yerr=[rates - ci[:, 0], ci[:, 1] - rates], capsize=5, label="ours (Wilson 95 %)",
-                        **line)
+            ax.errorbar(
+                x, rates, yerr=[rates - ci[:, 0], ci[:, 1] - rates], capsize=5, label="ours (Wilson 95 %)", **line
+            )
             label_points(ax, rates, [f"{k}/{q['seeds']['baseline']}" for k, q in zip(ks, points)])
             paper(ax, 100 * TABLE2[arm]["steps"][2], text=f"paper: {TABLE2[arm]['steps'][2]:.0%}")
             ax.set_ylim(-5, 115)
@@ -514,9 +610,17 @@ def plot_series(points, path) -> None:
             s = np.array([np.nan if q[key][1] is None else q[key][1] for q in points]) / 1e3
             ax.errorbar(x, m, yerr=s, **bars)
             for xi, mi, q in zip(x, np.nan_to_num(m), points):
-                ax.annotate(f"{q['no_norm_success']:.0%}\nreach 4°", (xi, mi), textcoords="offset points",
-                            xytext=(9, -14), ha="left", va="center", fontsize=8.5, color=blue,
-                            bbox=dict(boxstyle="round,pad=0.15", fc="white", ec="none", alpha=0.8))
+                ax.annotate(
+                    f"{q['no_norm_success']:.0%}\nreach 4°",
+                    (xi, mi),
+                    textcoords="offset points",
+                    xytext=(9, -14),
+                    ha="left",
+                    va="center",
+                    fontsize=8.5,
+                    color=blue,
+                    bbox=dict(boxstyle="round,pad=0.15", fc="white", ec="none", alpha=0.8),
+                )
             pm, ps, prate = TABLE2[arm]["steps"]
             paper(ax, pm / 1e3, ps / 1e3, f"paper: {pm / 1e3:.0f}k ± {ps / 1e3:.0f}k ({prate:.0%} reach 4°)")
             ax.set_ylabel("env steps [thousands]")
@@ -540,24 +644,34 @@ def plot_series(points, path) -> None:
         ax.legend(fontsize=8.5, loc="upper left" if key == "agreement" else "best", ncol=2 if key == "agreement" else 1)
     notes = axes[len(SERIES_PANELS)]
     notes.axis("off")
-    notes.text(0.0, 1.0, "\n".join([
-        "Blue: ours, mean ± std over the seeds",
-        "(final deviation and voltage: the last",
-        "evaluation after 1M steps; steps to 4°:",
-        "over the runs that reached 4°).",
-        "Red dashed: the paper's Table 2, its ± std",
-        "shaded.",
-        "",
-        f"Agreement: of Table 2's {CELLS} arrows (9 one-",
-        "factor rows x steps, deviation, voltage;",
-        "better / worse / neither by the paper's |z| > 1,",
-        "an effect size, against the row's reference),",
-        "how many ours reproduce (the paper's rule);",
-        "black bars: 90 % of resamples of the seeds.",
-        "",
-        "Studies:",
-        *[f"  {q['band']:g} V: {_study_name(q['path'])}" for q in points],
-    ]), va="top", ha="left", fontsize=10, transform=notes.transAxes)
+    notes.text(
+        0.0,
+        1.0,
+        "\n".join(
+            [
+                "Blue: ours, mean ± std over the seeds",
+                "(final deviation and voltage: the last",
+                "evaluation after 1M steps; steps to 4°:",
+                "over the runs that reached 4°).",
+                "Red dashed: the paper's Table 2, its ± std",
+                "shaded.",
+                "",
+                f"Agreement: of Table 2's {CELLS} arrows (9 one-",
+                "factor rows x steps, deviation, voltage;",
+                "better / worse / neither by the paper's |z| > 1,",
+                "an effect size, against the row's reference),",
+                "how many ours reproduce (the paper's rule);",
+                "black bars: 90 % of resamples of the seeds.",
+                "",
+                "Studies:",
+                *[f"  {q['band']:g} V: {_study_name(q['path'])}" for q in points],
+            ]
+        ),
+        va="top",
+        ha="left",
+        fontsize=10,
+        transform=notes.transAxes,
+    )
     fig.suptitle("Table 2 against the motors' dead band", fontsize=13)
     fig.tight_layout()
     atomic_save_figure(fig, path)
@@ -577,17 +691,28 @@ def write_series(series, out_dir, rule: str = "paper", resamples: int = RESAMPLE
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m aero_jax.analysis.agreement", description=__doc__.split("\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="python -m aero_jax.analysis.agreement",
+        description=__doc__.split("\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("tables", nargs="*", type=Path, help="table.csv files or sweep directories")
     p.add_argument("--out", type=Path, help="also write the markdown here (atomically)")
     p.add_argument("--series", nargs="+", metavar="DEAD_BAND=DIR", help="studies by dead band [V]: the series figure")
     p.add_argument("--out-dir", type=Path, help="where --series writes dead_zone_series.png and .md")
-    p.add_argument("--rule", default="paper", choices=list(RULES),
-                   help="the steps' z: 'paper' (from one successful run too, as Table 2) or 'strict' (two a side); "
-                        "both counts are printed")
-    p.add_argument("--resamples", type=int, default=RESAMPLES,
-                   help="resamples of the seeds for the count's 90 %% range (0: none; needs the study's metrics.npz)")
+    p.add_argument(
+        "--rule",
+        default="paper",
+        choices=list(RULES),
+        help="the steps' z: 'paper' (from one successful run too, as Table 2) or 'strict' (two a side); "
+        "both counts are printed",
+    )
+    p.add_argument(
+        "--resamples",
+        type=int,
+        default=RESAMPLES,
+        help="resamples of the seeds for the count's 90 %% range (0: none; needs the study's metrics.npz)",
+    )
     args = p.parse_args(argv)
     try:
         if args.series:

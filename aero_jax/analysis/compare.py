@@ -34,8 +34,12 @@ from aero_jax.config import ConfigError
 from aero_jax.store.files import atomic_write_text
 from aero_jax.sweep.report import STRICT_MIN_SUCCESSES, z_score
 
-METRICS = [("steps", "steps to 4°", "steps_to_4"), ("deviation", "deviation °", "deviation"),
-           ("voltage", "voltage V", "voltage"), ("generalization", "random profiles °", "generalization")]
+METRICS = [
+    ("steps", "steps to 4°", "steps_to_4"),
+    ("deviation", "deviation °", "deviation"),
+    ("voltage", "voltage V", "voltage"),
+    ("generalization", "random profiles °", "generalization"),
+]
 """(key, column title, table.csv column prefix) of the compared metrics."""
 
 
@@ -77,8 +81,10 @@ def read_table(path) -> dict[str, dict]:
                 raise ConfigError(f"{path}: line {i}, {col} = {v!r}: must be >= 0")
         n = float(r["seeds"])
         if n < 1 or n != int(n) or not 0 <= float(r["success_rate"]) <= 1:
-            raise ConfigError(f"{path}: line {i}: seeds {r['seeds']!r} and success_rate {r['success_rate']!r}: "
-                              f"expected a positive whole number of seeds and a rate in [0, 1]")
+            raise ConfigError(
+                f"{path}: line {i}: seeds {r['seeds']!r} and success_rate {r['success_rate']!r}: "
+                f"expected a positive whole number of seeds and a rate in [0, 1]"
+            )
         out[r["arm"]] = r
     return out
 
@@ -95,8 +101,11 @@ def _welch_from_stats(rm, rs, nr, cm, cs, nc) -> float:
         return math.nan
     from scipy.stats import ttest_ind_from_stats
 
-    return float(ttest_ind_from_stats(cm, cs * math.sqrt(nc / (nc - 1)), nc, rm, rs * math.sqrt(nr / (nr - 1)), nr,
-                                      equal_var=False).pvalue)
+    return float(
+        ttest_ind_from_stats(
+            cm, cs * math.sqrt(nc / (nc - 1)), nc, rm, rs * math.sqrt(nr / (nr - 1)), nr, equal_var=False
+        ).pvalue
+    )
 
 
 def compare(reference: dict[str, dict], candidate: dict[str, dict]) -> list[dict]:
@@ -111,15 +120,20 @@ def compare(reference: dict[str, dict], candidate: dict[str, dict]) -> list[dict
         seeds = (int(float(r["seeds"])), int(float(c["seeds"])))
         success = (float(r["success_rate"]), float(c["success_rate"]))
         k = tuple(round(s * n) for s, n in zip(success, seeds))
-        row = {"arm": arm, "seeds": seeds, "success": success, "successes": k,
-               "p_success": stats.fisher_p(k[1], seeds[1], k[0], seeds[0])}
+        row = {
+            "arm": arm,
+            "seeds": seeds,
+            "success": success,
+            "successes": k,
+            "p_success": stats.fisher_p(k[1], seeds[1], k[0], seeds[0]),
+        }
         for key, _, col in METRICS:
             rm, rs = _num(r.get(f"{col}_mean")), _num(r.get(f"{col}_std"))
             cm, cs = _num(c.get(f"{col}_mean")), _num(c.get(f"{col}_std"))
             if rm is None and cm is None:
                 continue
             z = z_score(cm, cs, rm, rs)
-            n_r, n_c = (k if key == "steps" else seeds)
+            n_r, n_c = k if key == "steps" else seeds
             if key == "steps" and min(k) < STRICT_MIN_SUCCESSES:
                 z = math.nan
             row[key] = (rm, rs, cm, cs, z, _welch_from_stats(rm, rs, n_r, cm, cs, n_c))
@@ -145,8 +159,9 @@ def worst_z(rows: list[dict]) -> tuple[float, str]:
     return best
 
 
-def reasons(rows: list[dict], max_z: float = 1.0, alpha: float = 0.05,
-            missing: tuple[list[str], list[str]] = ([], [])) -> list[str]:
+def reasons(
+    rows: list[dict], max_z: float = 1.0, alpha: float = 0.05, missing: tuple[list[str], list[str]] = ([], [])
+) -> list[str]:
     """Why the two runs are not the same (empty: they are): a |z| at or above ``max_z``; a
     metric whose means differ where no z exists (zero spreads, or one side without a value);
     a success rate that differs at ``p < alpha`` (Fisher); an arm in one table only."""
@@ -164,11 +179,12 @@ def reasons(rows: list[dict], max_z: float = 1.0, alpha: float = 0.05,
             elif rm is None or cm is None:
                 out.append(f"{row['arm']}: {key} given on one side only")
             elif rm != cm or (rs or 0) != (cs or 0):
-                out.append(f"{row['arm']}: {key} {rm:g} against {cm:g} with no spread to compare them by "
-                           f"(z undefined)")
+                out.append(f"{row['arm']}: {key} {rm:g} against {cm:g} with no spread to compare them by (z undefined)")
         if math.isfinite(row["p_success"]) and row["p_success"] < alpha:
-            out.append(f"{row['arm']}: reached 4° in {row['successes'][0]} of {row['seeds'][0]} against "
-                       f"{row['successes'][1]} of {row['seeds'][1]} (Fisher p = {row['p_success']:.2g} < {alpha:g})")
+            out.append(
+                f"{row['arm']}: reached 4° in {row['successes'][0]} of {row['seeds'][0]} against "
+                f"{row['successes'][1]} of {row['seeds'][1]} (Fisher p = {row['p_success']:.2g} < {alpha:g})"
+            )
     only_ref, only_cand = missing
     if only_ref:
         out.append(f"in the reference only: {', '.join(only_ref)}")
@@ -177,22 +193,35 @@ def reasons(rows: list[dict], max_z: float = 1.0, alpha: float = 0.05,
     return out
 
 
-def to_markdown(rows: list[dict], labels=("reference", "candidate"), max_z: float = 1.0, alpha: float = 0.05,
-                missing: tuple[list[str], list[str]] | None = ([], [])) -> str:
+def to_markdown(
+    rows: list[dict],
+    labels=("reference", "candidate"),
+    max_z: float = 1.0,
+    alpha: float = 0.05,
+    missing: tuple[list[str], list[str]] | None = ([], []),
+) -> str:
     """The comparison table; a z at or above ``max_z`` in bold; the verdict and its reasons
     (``missing`` None: only the common arms were compared, as ``--common-only`` asks)."""
     keys = [m for m in METRICS if any(m[0] in r for r in rows)]
-    head = (["arm", "seeds", "reached 4° (k of n)", "p"]
-            + [f"{title} ({lab})" for _, title, _ in keys for lab in (*labels, "z", "p")])
-    lines = [f"Reference: {labels[0]}; candidate: {labels[1]}. Mean ± std (population) over the seeds; "
-             "z = (candidate - reference) / sqrt(s_c² + s_r²), the paper's effect size (n/a where undefined; "
-             "the steps' z needs two successful runs a side); p: two-sided, Welch's t from the means, stds and "
-             "seed counts (Fisher's exact for reached 4°), not adjusted for the many comparisons.", "",
-             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    head = ["arm", "seeds", "reached 4° (k of n)", "p"] + [
+        f"{title} ({lab})" for _, title, _ in keys for lab in (*labels, "z", "p")
+    ]
+    lines = [
+        f"Reference: {labels[0]}; candidate: {labels[1]}. Mean ± std (population) over the seeds; "
+        "z = (candidate - reference) / sqrt(s_c² + s_r²), the paper's effect size (n/a where undefined; "
+        "the steps' z needs two successful runs a side); p: two-sided, Welch's t from the means, stds and "
+        "seed counts (Fisher's exact for reached 4°), not adjusted for the many comparisons.",
+        "",
+        "| " + " | ".join(head) + " |",
+        "|" + "---|" * len(head),
+    ]
     for row in rows:
-        cells = [row["arm"], "{} / {}".format(*row["seeds"]),
-                 "{} of {} / {} of {}".format(row["successes"][0], row["seeds"][0], row["successes"][1],
-                                              row["seeds"][1]), _p(row["p_success"])]
+        cells = [
+            row["arm"],
+            "{} / {}".format(*row["seeds"]),
+            "{} of {} / {} of {}".format(row["successes"][0], row["seeds"][0], row["successes"][1], row["seeds"][1]),
+            _p(row["p_success"]),
+        ]
         for key, _, _ in keys:
             rm, rs, cm, cs, z, pv = row.get(key, (None, None, None, None, math.nan, math.nan))
             zt = "n/a" if not math.isfinite(z) else (f"**{z:+.2f}**" if abs(z) >= max_z else f"{z:+.2f}")
@@ -202,10 +231,15 @@ def to_markdown(rows: list[dict], labels=("reference", "candidate"), max_z: floa
     z, where = worst_z(rows)
     arms = "the arms both tables hold compared (--common-only)" if missing is None else "every arm in both"
     if not why:
-        verdict = [f"The same within the seeds' spread: every |z| < {max_z:g} (largest {z:.2f}"
-                   + (f", {where}" if where else "") + f"), no success rate differs at p < {alpha:g}, {arms}."]
+        verdict = [
+            f"The same within the seeds' spread: every |z| < {max_z:g} (largest {z:.2f}"
+            + (f", {where}" if where else "")
+            + f"), no success rate differs at p < {alpha:g}, {arms}."
+        ]
     else:
-        verdict = [f"Not shown to be the same ({len(why)} reason{'s' if len(why) != 1 else ''}):"] + [f"- {w}" for w in why]
+        verdict = [f"Not shown to be the same ({len(why)} reason{'s' if len(why) != 1 else ''}):"] + [
+            f"- {w}" for w in why
+        ]
     return "\n".join(lines + [""] + verdict) + "\n"
 
 
@@ -221,10 +255,17 @@ def main(argv=None) -> int:
     p.add_argument("candidate", type=Path, help="the candidate run's table.csv (the same arms)")
     p.add_argument("--labels", default="reference,candidate", help="two comma-separated column labels")
     p.add_argument("--max-z", type=float, default=1.0, help="largest |z| that counts as the same (default 1)")
-    p.add_argument("--alpha", type=float, default=0.05,
-                   help="a success rate differs when Fisher's exact test gives p below this (default 0.05)")
-    p.add_argument("--common-only", action="store_true",
-                   help="compare the arms both tables hold; without it an arm in one table only fails the verdict")
+    p.add_argument(
+        "--alpha",
+        type=float,
+        default=0.05,
+        help="a success rate differs when Fisher's exact test gives p below this (default 0.05)",
+    )
+    p.add_argument(
+        "--common-only",
+        action="store_true",
+        help="compare the arms both tables hold; without it an arm in one table only fails the verdict",
+    )
     p.add_argument("--out", type=Path, help="also write the markdown here (atomically)")
     args = p.parse_args(argv)
     labels = tuple(s.strip() for s in args.labels.split(","))

@@ -8,6 +8,7 @@ import sys
 
 from aero_jax.task.paper import TABLE2
 
+
 def comparison_markdown(tables) -> str:
     """The paper's Table 2 beside one or more of our runs of it, per arm: steps to 4 deg (success
     rate), deviation and voltage. ``tables`` is a ``table.csv`` path or ``{label: path}``
@@ -38,11 +39,17 @@ def comparison_markdown(tables) -> str:
         p = TABLE2.get(arm)
         cells = [arm]
         cells += [steps(*p["steps"]) if p else "-"] + [
-            steps(t.get(arm, {}).get("steps_to_4_mean"), t.get(arm, {}).get("steps_to_4_std"),
-                  t.get(arm, {}).get("success_rate")) for t in ours.values()]
+            steps(
+                t.get(arm, {}).get("steps_to_4_mean"),
+                t.get(arm, {}).get("steps_to_4_std"),
+                t.get(arm, {}).get("success_rate"),
+            )
+            for t in ours.values()
+        ]
         for key in ("deviation", "voltage"):
             cells += [ms(*p[key]) if p else "-"] + [
-                ms(t.get(arm, {}).get(f"{key}_mean"), t.get(arm, {}).get(f"{key}_std")) for t in ours.values()]
+                ms(t.get(arm, {}).get(f"{key}_mean"), t.get(arm, {}).get(f"{key}_std")) for t in ours.values()
+            ]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 

@@ -79,10 +79,13 @@ def evaluations(out, runs: dict | None = None) -> tuple[list[str], int, np.ndarr
 def table_markdown(arms, seeds, steps, dev, volt) -> str:
     """Each arm at the latest evaluation all its seeds have reached (an in-training evaluation:
     the policy at that step, not the final policy), over the seeds."""
-    lines = [f"In-training evaluations logged so far: each arm at the latest one all its {seeds} seeds have reached "
-             f"(the policy at that step, not the final policy); mean ± std and median over the seeds.", "",
-             "| arm | step | deviation ° (mean ± std) | median ° | mean voltage V | seeds < 4° |",
-             "|---|---|---|---|---|---|"]
+    lines = [
+        f"In-training evaluations logged so far: each arm at the latest one all its {seeds} seeds have reached "
+        f"(the policy at that step, not the final policy); mean ± std and median over the seeds.",
+        "",
+        "| arm | step | deviation ° (mean ± std) | median ° | mean voltage V | seeds < 4° |",
+        "|---|---|---|---|---|---|",
+    ]
     for i, arm in enumerate(arms):
         complete = np.where(np.isfinite(dev[i]).all(axis=0))[0]
         if not complete.size:
@@ -90,8 +93,10 @@ def table_markdown(arms, seeds, steps, dev, volt) -> str:
             continue
         e = complete[-1]
         d, v = dev[i, :, e], volt[i, :, e]
-        lines.append(f"| {_md(arm)} | {int(steps[e]):,} | {d.mean():.2f} ± {d.std():.2f} | {np.median(d):.2f} | "
-                     f"{v.mean():.2f} | {int((d < THRESHOLD_DEG).sum())}/{seeds} |")
+        lines.append(
+            f"| {_md(arm)} | {int(steps[e]):,} | {d.mean():.2f} ± {d.std():.2f} | {np.median(d):.2f} | "
+            f"{v.mean():.2f} | {int((d < THRESHOLD_DEG).sum())}/{seeds} |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -112,32 +117,42 @@ def main(argv=None) -> int:
         runs, cut = _read_progress(args.dir)
         arms, seeds, steps, dev, volt = evaluations(args.dir, runs)
     except FileNotFoundError:
-        print(f"error: {progress}: missing; the study has not finished its first chunk "
-              f"(or was written by an aero_jax without live logs)", file=sys.stderr)
+        print(
+            f"error: {progress}: missing; the study has not finished its first chunk "
+            f"(or was written by an aero_jax without live logs)",
+            file=sys.stderr,
+        )
         return 2
     except (OSError, ValueError, KeyError, csv.Error) as err:
         print(f"error: {progress}: unreadable ({type(err).__name__}: {' '.join(str(err).split())})", file=sys.stderr)
         return 2
     if not arms:
-        print(f"error: {progress}: no rows yet (the study is compiling or in its first chunk); peek again after "
-              f"its first chunk", file=sys.stderr)
+        print(
+            f"error: {progress}: no rows yet (the study is compiling or in its first chunk); peek again after "
+            f"its first chunk",
+            file=sys.stderr,
+        )
         return 2
     if cut:
-        print(f"warning: {progress}: its last row was cut mid-line (a write stopped by a crash or a full disk); "
-              f"left out", file=sys.stderr)
+        print(
+            f"warning: {progress}: its last row was cut mid-line (a write stopped by a crash or a full disk); left out",
+            file=sys.stderr,
+        )
     out = args.out or args.dir / DEFAULT_SUBDIR
     text = table_markdown(arms, seeds, steps, dev, volt)
     try:
         files.atomic_write_text(out / "table.md", text)
         if steps.size:
-            report.plot_deviation_curves(steps, dev, arms, arms, seeds, out / "curves.png",
-                                         title_note=", logged so far")
+            report.plot_deviation_curves(
+                steps, dev, arms, arms, seeds, out / "curves.png", title_note=", logged so far"
+            )
     except OSError as err:
         print(f"error: --out {out}: cannot write there ({err.strerror or err})", file=sys.stderr)
         return 2
     print(text, end="")
-    print(f"wrote {out}/table.md" + (", curves.png" if steps.size else " (no evaluation yet: no curves)"),
-          file=sys.stderr)
+    print(
+        f"wrote {out}/table.md" + (", curves.png" if steps.size else " (no evaluation yet: no curves)"), file=sys.stderr
+    )
     return 0
 
 

@@ -27,8 +27,8 @@ from pathlib import Path
 import numpy as np
 
 from aero_jax.config import ConfigError
-from aero_jax.store.checkpointer import old_format
 from aero_jax.learner import ppo
+from aero_jax.store.checkpointer import old_format
 from aero_jax.sweep import outputs, report, spec
 from aero_jax.task.evaluation import THRESHOLD_DEG
 
@@ -64,15 +64,30 @@ def arm_stats_from_files(out) -> tuple[list[report.ArmStats], list[dict]]:
         raise ConfigError(f"{manifest_path}: its arms {list(arms_info)} are not metrics.npz's {arms}")
     shape = (len(arms), seeds, len(eval_steps))
     if dev.shape != shape or volt.shape != shape or gen.shape[:2] != shape[:2]:
-        raise ConfigError(f"{metrics_path}: deviation {dev.shape}, voltage {volt.shape}, generalization "
-                          f"{gen.shape}: expected [arms, seeds, evaluations] = {list(shape)}")
+        raise ConfigError(
+            f"{metrics_path}: deviation {dev.shape}, voltage {volt.shape}, generalization "
+            f"{gen.shape}: expected [arms, seeds, evaluations] = {list(shape)}"
+        )
     # Every saved column is an evaluation, so the first one under 4 deg is the run's step.
     steps = ppo.steps_to_threshold(np.broadcast_to(eval_steps, dev.shape), dev, THRESHOLD_DEG)
     try:
-        stats = [report.ArmStats(a, arms_info[a]["label"], arms_info[a]["reference"], seeds, steps[i],
-                                 dev[i, :, -1], volt[i, :, -1], gen[i].mean(axis=-1)) for i, a in enumerate(arms)]
+        stats = [
+            report.ArmStats(
+                a,
+                arms_info[a]["label"],
+                arms_info[a]["reference"],
+                seeds,
+                steps[i],
+                dev[i, :, -1],
+                volt[i, :, -1],
+                gen[i].mean(axis=-1),
+            )
+            for i, a in enumerate(arms)
+        ]
     except (KeyError, TypeError) as err:
-        raise ConfigError(f"{manifest_path}: an arm without its label or reference ({type(err).__name__}: {err})") from None
+        raise ConfigError(
+            f"{manifest_path}: an arm without its label or reference ({type(err).__name__}: {err})"
+        ) from None
     return stats, _reference_rows(manifest_path, manifest)
 
 
@@ -82,8 +97,9 @@ def _reference_rows(manifest_path: Path, manifest: dict) -> list[dict]:
     if rows is None:
         raise ConfigError(old_format(manifest_path, "a manifest"))
     if not isinstance(rows, list) or not all(isinstance(r, dict) and "arm" in r for r in rows):
-        raise ConfigError(f"{manifest_path}: 'reference_rows' must be a list of rows, each with an 'arm'; "
-                          f"it was edited")
+        raise ConfigError(
+            f"{manifest_path}: 'reference_rows' must be a list of rows, each with an 'arm'; it was edited"
+        )
     for i, row in enumerate(rows):  # the sweep file's rules: a hand-edited value is refused, not printed
         spec.check_reference_row(f"{manifest_path}: reference_rows[{i}]", row)
     return [dict(r) for r in rows]
@@ -106,8 +122,9 @@ def main(argv=None) -> int:
     p.add_argument("dirs", nargs="+", type=Path, metavar="DIR", help="a finished sweep's output directory")
     p.add_argument("--check", action="store_true", help="write nothing; exit 1 when a table would change")
     args = p.parse_args(argv)
-    return outputs.over_directories(args.dirs, rerender, args.check, (ConfigError, OSError),
-                                    ("would change", "rewritten", "tables current"))
+    return outputs.over_directories(
+        args.dirs, rerender, args.check, (ConfigError, OSError), ("would change", "rewritten", "tables current")
+    )
 
 
 if __name__ == "__main__":

@@ -66,8 +66,10 @@ def parse_axis(text: str) -> Axis:
     """``FIELD=LO:HI:N`` or ``FIELD*=LO:HI:N``; :class:`ConfigError` naming ``--grid``."""
     m = _AXIS.match(text)
     if not m:
-        raise ConfigError(f"--grid {text!r}: expected FIELD=LO:HI:N (or FIELD*=LO:HI:N for multiples of the "
-                          f"nominal value), e.g. thrust_scale=0.6:1.4:9")
+        raise ConfigError(
+            f"--grid {text!r}: expected FIELD=LO:HI:N (or FIELD*=LO:HI:N for multiples of the "
+            f"nominal value), e.g. thrust_scale=0.6:1.4:9"
+        )
     field, star, lo, hi, n = m.groups()
     if field not in RANDOMIZABLE:
         raise ConfigError(f"--grid {text!r}: unknown plant field {field!r}; valid fields: {', '.join(RANDOMIZABLE)}")
@@ -99,8 +101,10 @@ def check_axes(axes: list[Axis], nominals: dict[str, Aero2Params]) -> None:
         for arm, plant in nominals.items():
             base = float(getattr(plant, a.field)) if a.factor else 1.0
             if a.factor and base == 0.0:
-                raise ConfigError(f"--grid {a.field}*=...: arm {arm}'s nominal {a.field} is 0, so every multiple of "
-                                  f"it is the same plant; give the values themselves ({a.field}=LO:HI:N)")
+                raise ConfigError(
+                    f"--grid {a.field}*=...: arm {arm}'s nominal {a.field} is 0, so every multiple of "
+                    f"it is the same plant; give the values themselves ({a.field}=LO:HI:N)"
+                )
             for v in (a.values[0] * base, a.values[-1] * base):
                 check_value(Aero2Params, a.field, float(v), f"--grid {a.field} (arm {arm})")
 
@@ -177,8 +181,7 @@ def load_study(study: Path, axes: list[Axis], arms: list[str] | None = None) -> 
     return _Study(names, int(index["seeds"]), params, train)
 
 
-def evaluate(loaded: _Study, axes: list[Axis], n_profiles: int = N_GENERALIZATION_PROFILES,
-             stream=None) -> MapResult:
+def evaluate(loaded: _Study, axes: list[Axis], n_profiles: int = N_GENERALIZATION_PROFILES, stream=None) -> MapResult:
     """Every policy of ``loaded`` on every plant of the grid (and its arm's nominal plant); a
     progress line with an ETA on ``stream`` (stderr) per slice of a large grid."""
     names, train = loaded.names, loaded.train
@@ -191,7 +194,7 @@ def evaluate(loaded: _Study, axes: list[Axis], n_profiles: int = N_GENERALIZATIO
     t0 = time.time()
     parts, first = [], None
     for k in range(0, len(padded), step):
-        parts.append(jax.device_get(fn(env_params, loaded.params, padded[k:k + step])))
+        parts.append(jax.device_get(fn(env_params, loaded.params, padded[k : k + step])))
         if step < n:
             done, now = min(k + step, n), time.time()
             if first is None:
@@ -199,8 +202,11 @@ def evaluate(loaded: _Study, axes: list[Axis], n_profiles: int = N_GENERALIZATIO
                 eta = "after the next slice"
             else:
                 eta = _hms((n - done) * (now - first[0]) / max(done - first[1], 1))
-            print(f"[robustness_map] plants {done}/{n} ({100 * done // n}%) | elapsed {_hms(now - t0)} | ETA {eta}",
-                  file=stream or sys.stderr, flush=True)
+            print(
+                f"[robustness_map] plants {done}/{n} ({100 * done // n}%) | elapsed {_hms(now - t0)} | ETA {eta}",
+                file=stream or sys.stderr,
+                flush=True,
+            )
     dev, volt, crashed, gen = (np.concatenate([p[i] for p in parts])[:n] for i in range(4))
     wall = time.time() - t0
     shape = tuple(len(a.values) for a in axes)
@@ -210,16 +216,28 @@ def evaluate(loaded: _Study, axes: list[Axis], n_profiles: int = N_GENERALIZATIO
         return x.reshape(*x.shape[:2], *shape, *x.shape[3:])
 
     ranges = {a: _ranges_in_grid(train[a], axes) for a in names if train[a].randomization is not None}
-    return MapResult(arms=names, seeds=loaded.seeds, axes=axes, deviation=grid(dev), voltage=grid(volt),
-                     crashed=grid(crashed), random_deviation=grid(gen).mean(axis=-1),
-                     nominal_deviation=np.asarray(dev[0]), nominal_voltage=np.asarray(volt[0]),
-                     nominal_random_deviation=np.asarray(gen[0]).mean(axis=-1), ranges=ranges,
-                     nominal_point=np.asarray([[1.0 if x.factor else float(getattr(train[a].plant, x.field))
-                                                for x in axes] for a in names]), wall_s=wall)
+    return MapResult(
+        arms=names,
+        seeds=loaded.seeds,
+        axes=axes,
+        deviation=grid(dev),
+        voltage=grid(volt),
+        crashed=grid(crashed),
+        random_deviation=grid(gen).mean(axis=-1),
+        nominal_deviation=np.asarray(dev[0]),
+        nominal_voltage=np.asarray(volt[0]),
+        nominal_random_deviation=np.asarray(gen[0]).mean(axis=-1),
+        ranges=ranges,
+        nominal_point=np.asarray(
+            [[1.0 if x.factor else float(getattr(train[a].plant, x.field)) for x in axes] for a in names]
+        ),
+        wall_s=wall,
+    )
 
 
-def compute(study: Path, axes: list[Axis], n_profiles: int = N_GENERALIZATION_PROFILES,
-            arms: list[str] | None = None) -> MapResult:
+def compute(
+    study: Path, axes: list[Axis], n_profiles: int = N_GENERALIZATION_PROFILES, arms: list[str] | None = None
+) -> MapResult:
     """Evaluate the final policies of the finished study in ``study`` on the grid."""
     return evaluate(load_study(study, axes, arms), axes, n_profiles)
 
@@ -252,11 +270,15 @@ def _check_out(out: Path, force: bool) -> bool:
         entries = sorted(p.name for p in out.iterdir())
         foreign = [e for e in entries if not (e in out_dir.MAP_FILES or e.endswith(".png"))]
         if foreign:
-            raise ConfigError(f"--out {out}: holds files a robustness map does not write ({', '.join(foreign[:5])}); "
-                              f"give --out a new or empty directory")
+            raise ConfigError(
+                f"--out {out}: holds files a robustness map does not write ({', '.join(foreign[:5])}); "
+                f"give --out a new or empty directory"
+            )
         if entries and not force:
-            raise ConfigError(f"--out {out}: holds a robustness map already; --force to replace it, --out DIR to "
-                              f"write elsewhere, or --rerender to redraw it from its files")
+            raise ConfigError(
+                f"--out {out}: holds a robustness map already; --force to replace it, --out DIR to "
+                f"write elsewhere, or --rerender to redraw it from its files"
+            )
     created = not out.exists()
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -268,19 +290,32 @@ def _check_out(out: Path, force: bool) -> bool:
 
 
 def main(argv=None) -> int:
-    p = OneLineParser(prog="python -m aero_jax.analysis.robustness_map",
-                      description="every final policy of a finished study on a grid of plants")
+    p = OneLineParser(
+        prog="python -m aero_jax.analysis.robustness_map",
+        description="every final policy of a finished study on a grid of plants",
+    )
     p.add_argument("study", type=Path, help="a finished sweep's output directory (holding policies.json)")
-    p.add_argument("--grid", action="append", metavar="FIELD=LO:HI:N",
-                   help=f"a grid axis, repeatable (one or two; FIELD*=LO:HI:N: multiples of the nominal); "
-                        f"default {' '.join(DEFAULT_GRID)}")
-    p.add_argument("--random-profiles", type=int, default=N_GENERALIZATION_PROFILES,
-                   help="seeded random 80 s profiles per plant (the study's generalization set)")
+    p.add_argument(
+        "--grid",
+        action="append",
+        metavar="FIELD=LO:HI:N",
+        help=f"a grid axis, repeatable (one or two; FIELD*=LO:HI:N: multiples of the nominal); "
+        f"default {' '.join(DEFAULT_GRID)}",
+    )
+    p.add_argument(
+        "--random-profiles",
+        type=int,
+        default=N_GENERALIZATION_PROFILES,
+        help="seeded random 80 s profiles per plant (the study's generalization set)",
+    )
     p.add_argument("--arms", help="comma-separated subset of the study's arms")
     p.add_argument("--out", type=Path, help=f"output directory (default STUDY/{DEFAULT_SUBDIR})")
     p.add_argument("--force", action="store_true", help="replace a robustness map already in --out")
-    p.add_argument("--rerender", action="store_true",
-                   help="STUDY is a map's directory: write its tables and figures again from its files")
+    p.add_argument(
+        "--rerender",
+        action="store_true",
+        help="STUDY is a map's directory: write its tables and figures again from its files",
+    )
     args = p.parse_args(argv)
 
     if args.rerender:
@@ -301,8 +336,12 @@ def main(argv=None) -> int:
         arms = args.arms.split(",") if args.arms else None
         loaded = load_study(args.study, axes, arms)
         created = _check_out(out, args.force)
-        print(f"[robustness_map] {args.study}: {' x '.join(f'{a.field} {len(a.values)}' for a in axes)} plants, "
-              f"the profile and {args.random_profiles} random profiles; compiling ...", file=sys.stderr, flush=True)
+        print(
+            f"[robustness_map] {args.study}: {' x '.join(f'{a.field} {len(a.values)}' for a in axes)} plants, "
+            f"the profile and {args.random_profiles} random profiles; compiling ...",
+            file=sys.stderr,
+            flush=True,
+        )
         result = evaluate(loaded, axes, args.random_profiles)
         for old in out.iterdir() if args.force else ():
             old.unlink()  # the previous map's own files (checked above): no ARM.png of it stays
@@ -313,8 +352,11 @@ def main(argv=None) -> int:
         print(f"error: {' '.join(str(err).split())}", file=sys.stderr)
         return 2 if isinstance(err, (ConfigError, FileNotFoundError, ValueError)) else 1
     plants = math.prod(len(a.values) for a in axes)
-    print(f"[robustness_map] {len(result.arms)} arms x {result.seeds} seeds x {plants} plants in "
-          f"{result.wall_s:.0f} s (compile included) -> {out}", file=sys.stderr)
+    print(
+        f"[robustness_map] {len(result.arms)} arms x {result.seeds} seeds x {plants} plants in "
+        f"{result.wall_s:.0f} s (compile included) -> {out}",
+        file=sys.stderr,
+    )
     return 0
 
 

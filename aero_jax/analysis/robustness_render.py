@@ -20,9 +20,18 @@ from aero_jax.analysis.robustness_grid import Axis, MapResult
 from aero_jax.store import file_names, files
 from aero_jax.task.evaluation import THRESHOLD_DEG
 
-_COLUMNS = ("arm", "seeds (n)", "nominal deviation (deg)", "nominal random profiles (deg)", "nominal voltage (V)",
-            "grid median deviation (deg)", "worst plant deviation (deg)", "worst plant",
-            "plants with half the seeds < 4 deg", "grid median voltage (V)")
+_COLUMNS = (
+    "arm",
+    "seeds (n)",
+    "nominal deviation (deg)",
+    "nominal random profiles (deg)",
+    "nominal voltage (V)",
+    "grid median deviation (deg)",
+    "worst plant deviation (deg)",
+    "worst plant",
+    "plants with half the seeds < 4 deg",
+    "grid median voltage (V)",
+)
 
 
 def arm_rows(result) -> list[dict]:
@@ -34,35 +43,45 @@ def arm_rows(result) -> list[dict]:
         ok = np.mean(result.deviation[i] < THRESHOLD_DEG, axis=0) >= 0.5
         worst = np.unravel_index(int(np.argmax(med)), med.shape)
         where = ", ".join(f"{a.field}{'x' if a.factor else '='}{a.values[j]:.3g}" for a, j in zip(result.axes, worst))
-        rows.append({
-            "arm": arm, "seeds (n)": int(result.seeds),
-            "nominal deviation (deg)": float(np.median(result.nominal_deviation[i])),
-            "nominal random profiles (deg)": float(np.median(result.nominal_random_deviation[i])),
-            "nominal voltage (V)": float(np.median(result.nominal_voltage[i])),
-            "grid median deviation (deg)": float(np.median(med)),
-            "worst plant deviation (deg)": float(med[worst]),
-            "worst plant": where,
-            "plants with half the seeds < 4 deg": float(ok.mean()),
-            "grid median voltage (V)": float(np.median(np.median(result.voltage[i], axis=0))),
-        })
+        rows.append(
+            {
+                "arm": arm,
+                "seeds (n)": int(result.seeds),
+                "nominal deviation (deg)": float(np.median(result.nominal_deviation[i])),
+                "nominal random profiles (deg)": float(np.median(result.nominal_random_deviation[i])),
+                "nominal voltage (V)": float(np.median(result.nominal_voltage[i])),
+                "grid median deviation (deg)": float(np.median(med)),
+                "worst plant deviation (deg)": float(med[worst]),
+                "worst plant": where,
+                "plants with half the seeds < 4 deg": float(ok.mean()),
+                "grid median voltage (V)": float(np.median(np.median(result.voltage[i], axis=0))),
+            }
+        )
     return rows
 
 
 def table_markdown(result) -> str:
-    head = ("| arm | n | nominal ° | nominal, random profiles ° | nominal V | grid median ° | worst plant ° "
-            "| worst plant | plants ≤ 4° (half the seeds) | grid median V |")
+    head = (
+        "| arm | n | nominal ° | nominal, random profiles ° | nominal V | grid median ° | worst plant ° "
+        "| worst plant | plants ≤ 4° (half the seeds) | grid median V |"
+    )
     lines = [head, "|---|---|---|---|---|---|---|---|---|---|"]
     for r in arm_rows(result):
-        lines.append(f"| {_md(r['arm'])} | {r['seeds (n)']} | {r['nominal deviation (deg)']:.2f} | "
-                     f"{r['nominal random profiles (deg)']:.2f} | "
-                     f"{r['nominal voltage (V)']:.2f} | {r['grid median deviation (deg)']:.2f} | "
-                     f"{r['worst plant deviation (deg)']:.2f} | {_md(r['worst plant'])} | "
-                     f"{100 * r['plants with half the seeds < 4 deg']:.0f}% | {r['grid median voltage (V)']:.2f} |")
+        lines.append(
+            f"| {_md(r['arm'])} | {r['seeds (n)']} | {r['nominal deviation (deg)']:.2f} | "
+            f"{r['nominal random profiles (deg)']:.2f} | "
+            f"{r['nominal voltage (V)']:.2f} | {r['grid median deviation (deg)']:.2f} | "
+            f"{r['worst plant deviation (deg)']:.2f} | {_md(r['worst plant'])} | "
+            f"{100 * r['plants with half the seeds < 4 deg']:.0f}% | {r['grid median voltage (V)']:.2f} |"
+        )
     grid = " x ".join(f"{a.label} {a.values[0]:g}-{a.values[-1]:g} ({len(a.values)})" for a in result.axes)
-    return (f"Every number is of the final policies of n = {result.seeds} seeds per arm: per plant their median "
-            f"(the share: of plants where at least half of them stay under {THRESHOLD_DEG:g}°); over the grid, the "
-            f"median and the worst of those per-plant medians. Grid {grid}; the 80 s profile unless said.\n\n"
-            + "\n".join(lines) + "\n")
+    return (
+        f"Every number is of the final policies of n = {result.seeds} seeds per arm: per plant their median "
+        f"(the share: of plants where at least half of them stay under {THRESHOLD_DEG:g}°); over the grid, the "
+        f"median and the worst of those per-plant medians. Grid {grid}; the 80 s profile unless said.\n\n"
+        + "\n".join(lines)
+        + "\n"
+    )
 
 
 def _md(text: str) -> str:
@@ -82,13 +101,20 @@ def table_csv(result) -> str:
 
 def arrays(result) -> dict:
     """Everything of the map for ``robustness_map.npz``."""
-    out = {"arms": np.asarray(result.arms), "seeds": np.arange(result.seeds),
-           "fields": np.asarray([a.field for a in result.axes]),
-           "factor": np.asarray([a.factor for a in result.axes]),
-           "deviation": result.deviation, "voltage": result.voltage, "crashed": result.crashed,
-           "random_deviation": result.random_deviation, "nominal_deviation": result.nominal_deviation,
-           "nominal_voltage": result.nominal_voltage, "nominal_random_deviation": result.nominal_random_deviation,
-           "nominal_point": result.nominal_point}
+    out = {
+        "arms": np.asarray(result.arms),
+        "seeds": np.arange(result.seeds),
+        "fields": np.asarray([a.field for a in result.axes]),
+        "factor": np.asarray([a.factor for a in result.axes]),
+        "deviation": result.deviation,
+        "voltage": result.voltage,
+        "crashed": result.crashed,
+        "random_deviation": result.random_deviation,
+        "nominal_deviation": result.nominal_deviation,
+        "nominal_voltage": result.nominal_voltage,
+        "nominal_random_deviation": result.nominal_random_deviation,
+        "nominal_point": result.nominal_point,
+    }
     for k, a in enumerate(result.axes):
         out[f"axis{k}_values"] = a.values
     return out
@@ -98,12 +124,23 @@ def _panels(result, i: int):
     """The three per-plant statistics of arm ``i``: (title, array, kind), each named for what it
     is: a median (or a fraction) over the arm's ``n`` seeds' final policies."""
     n = result.seeds
-    return ((f"median over n = {n} seeds' final policies:\ndeviation on the 80 s profile (°)",
-             np.median(result.deviation[i], axis=0), "deg"),
-            (f"median over n = {n} seeds' final policies:\nmean deviation on the random profiles (°)",
-             np.median(result.random_deviation[i], axis=0), "deg"),
-            (f"fraction of the n = {n} seeds' final policies\nunder {THRESHOLD_DEG:g}° on the 80 s profile",
-             np.mean(result.deviation[i] < THRESHOLD_DEG, axis=0), "frac"))
+    return (
+        (
+            f"median over n = {n} seeds' final policies:\ndeviation on the 80 s profile (°)",
+            np.median(result.deviation[i], axis=0),
+            "deg",
+        ),
+        (
+            f"median over n = {n} seeds' final policies:\nmean deviation on the random profiles (°)",
+            np.median(result.random_deviation[i], axis=0),
+            "deg",
+        ),
+        (
+            f"fraction of the n = {n} seeds' final policies\nunder {THRESHOLD_DEG:g}° on the 80 s profile",
+            np.mean(result.deviation[i] < THRESHOLD_DEG, axis=0),
+            "frac",
+        ),
+    )
 
 
 def plot_map(result, path, arms: list[int] | None = None) -> None:
@@ -126,8 +163,15 @@ def plot_map(result, path, arms: list[int] | None = None) -> None:
                 y = result.axes[0]
                 # Deviations on a linear 0-2x threshold scale (darker is worse, beyond saturates),
                 # with the 4 deg contour: the question is which plants a policy still holds.
-                im = ax.imshow(data, origin="lower", aspect="auto", extent=_extent(x.values) + _extent(y.values),
-                               cmap="magma_r" if deg else "RdYlGn", vmin=0.0, vmax=2 * THRESHOLD_DEG if deg else 1.0)
+                im = ax.imshow(
+                    data,
+                    origin="lower",
+                    aspect="auto",
+                    extent=_extent(x.values) + _extent(y.values),
+                    cmap="magma_r" if deg else "RdYlGn",
+                    vmin=0.0,
+                    vmax=2 * THRESHOLD_DEG if deg else 1.0,
+                )
                 fig.colorbar(im, ax=ax, extend="max" if deg else "neither")
                 if deg and np.nanmin(data) < THRESHOLD_DEG < np.nanmax(data) and min(data.shape) > 1:
                     ax.contour(x.values, y.values, data, levels=[THRESHOLD_DEG], colors="white", linewidths=1.2)
@@ -158,15 +202,30 @@ def plot_map(result, path, arms: list[int] | None = None) -> None:
             _limit(ax.set_xlim, x.values)
             ax.set_xlabel(x.label)
             ax.set_title(title, fontsize=9)
-        axs[row, 0].annotate(result.arms[i], xy=(0, 0.5), xycoords="axes fraction", xytext=(-58, 0),
-                             textcoords="offset points", rotation=90, ha="right", va="center", fontsize=10,
-                             fontweight="bold")
+        axs[row, 0].annotate(
+            result.arms[i],
+            xy=(0, 0.5),
+            xycoords="axes fraction",
+            xytext=(-58, 0),
+            textcoords="offset points",
+            rotation=90,
+            ha="right",
+            va="center",
+            fontsize=10,
+            fontweight="bold",
+        )
     if two:
-        legend = ["+: nominal plant"] + (["red dashes: training ranges"] if marks["range"] else []) + \
-            ([f"white: {THRESHOLD_DEG:g}° contour"] if marks["contour"] else [])
+        legend = (
+            ["+: nominal plant"]
+            + (["red dashes: training ranges"] if marks["range"] else [])
+            + ([f"white: {THRESHOLD_DEG:g}° contour"] if marks["contour"] else [])
+        )
     else:
-        legend = ["red line: nominal plant"] + (["red band: training range"] if marks["range"] else []) + \
-            [f"dotted: {THRESHOLD_DEG:g}°"]
+        legend = (
+            ["red line: nominal plant"]
+            + (["red band: training range"] if marks["range"] else [])
+            + [f"dotted: {THRESHOLD_DEG:g}°"]
+        )
     fig.suptitle(f"Final policies on plants they were not trained on ({'; '.join(legend)})", fontsize=10)
     fig.tight_layout()
     files.atomic_save_figure(fig, path)
@@ -205,13 +264,24 @@ def load(out: Path):
         manifest = files.read_json(out / "manifest.json", "the map's manifest")
         with np.load(out / "robustness_map.npz") as z:
             a = {k: z[k] for k in z.files}
-        axes = [Axis(str(f), a[f"axis{k}_values"], bool(fac)) for k, (f, fac) in enumerate(zip(a["fields"], a["factor"]))]
-        return MapResult(arms=[str(x) for x in a["arms"]], seeds=len(a["seeds"]), axes=axes, deviation=a["deviation"],
-                         voltage=a["voltage"], crashed=a["crashed"], random_deviation=a["random_deviation"],
-                         nominal_deviation=a["nominal_deviation"], nominal_voltage=a["nominal_voltage"],
-                         nominal_random_deviation=a["nominal_random_deviation"],
-                         ranges=manifest["training_ranges"], nominal_point=a["nominal_point"],
-                         wall_s=float(manifest["wall_s"]))
+        axes = [
+            Axis(str(f), a[f"axis{k}_values"], bool(fac)) for k, (f, fac) in enumerate(zip(a["fields"], a["factor"]))
+        ]
+        return MapResult(
+            arms=[str(x) for x in a["arms"]],
+            seeds=len(a["seeds"]),
+            axes=axes,
+            deviation=a["deviation"],
+            voltage=a["voltage"],
+            crashed=a["crashed"],
+            random_deviation=a["random_deviation"],
+            nominal_deviation=a["nominal_deviation"],
+            nominal_voltage=a["nominal_voltage"],
+            nominal_random_deviation=a["nominal_random_deviation"],
+            ranges=manifest["training_ranges"],
+            nominal_point=a["nominal_point"],
+            wall_s=float(manifest["wall_s"]),
+        )
     except (OSError, KeyError, TypeError, files.FileFormatError) as err:
         raise ValueError(f"{out}: not a robustness map ({type(err).__name__}: {err})") from None
 
@@ -221,10 +291,19 @@ def write(result, out: Path, study: Path, argv: list[str], record: dict) -> None
     under ``out``, each written atomically."""
     files.atomic_savez(out / "robustness_map.npz", **arrays(result))
     write_views(result, out)
-    files.atomic_write_json(out / "manifest.json", {
-        "command": "python -m aero_jax.analysis.robustness_map " + " ".join(argv),
-        "study": str(study), "arms": result.arms, "seeds": result.seeds,
-        "axes": [{"field": a.field, "factor": a.factor, "values": [float(v) for v in a.values]} for a in result.axes],
-        "training_ranges": result.ranges, "wall_s": round(result.wall_s, 1),
-        "plants": math.prod(len(a.values) for a in result.axes), **record})
-
+    files.atomic_write_json(
+        out / "manifest.json",
+        {
+            "command": "python -m aero_jax.analysis.robustness_map " + " ".join(argv),
+            "study": str(study),
+            "arms": result.arms,
+            "seeds": result.seeds,
+            "axes": [
+                {"field": a.field, "factor": a.factor, "values": [float(v) for v in a.values]} for a in result.axes
+            ],
+            "training_ranges": result.ranges,
+            "wall_s": round(result.wall_s, 1),
+            "plants": math.prod(len(a.values) for a in result.axes),
+            **record,
+        },
+    )

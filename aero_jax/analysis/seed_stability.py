@@ -67,8 +67,9 @@ def subset_arrows(per_seed: dict, size: int, draws: int, seed: int = 0):
         table = {}
         for a in ag.ARMS:
             s, idx = per_seed[a], picks[a][b]
-            table[a] = ag._arm_from_runs(a, np.asarray(s.steps)[idx], np.asarray(s.deviation)[idx],
-                                         np.asarray(s.voltage)[idx])
+            table[a] = ag._arm_from_runs(
+                a, np.asarray(s.steps)[idx], np.asarray(s.deviation)[idx], np.asarray(s.voltage)[idx]
+            )
         ours = ag.pattern(table, "paper")
         for key in arrows:
             arrows[key].append(ours[key][0])
@@ -81,15 +82,20 @@ def stability(study, size: int = 10, draws: int = DRAWS, seed: int = 0) -> Stabi
     study = Path(study)
     per_seed = ag._per_seed(study / "table.csv")
     if per_seed is None:
-        raise ConfigError(f"{study}: not a finished Table 2 study (needs metrics.npz, manifest.json and the arms "
-                          f"{', '.join(ag.ARMS)})")
+        raise ConfigError(
+            f"{study}: not a finished Table 2 study (needs metrics.npz, manifest.json and the arms "
+            f"{', '.join(ag.ARMS)})"
+        )
     seeds = min(len(s.steps) for s in per_seed.values())
     if not 2 <= size <= seeds:
         raise ConfigError(f"--size {size}: must be from 2 to the study's {seeds} seeds per arm")
     if draws < 1:
         raise ConfigError(f"--draws {draws}: must be >= 1")
-    full_table = {a: ag._arm_from_runs(a, np.asarray(s.steps), np.asarray(s.deviation), np.asarray(s.voltage))
-                  for a, s in per_seed.items() if a in ag.ARMS}
+    full_table = {
+        a: ag._arm_from_runs(a, np.asarray(s.steps), np.asarray(s.deviation), np.asarray(s.voltage))
+        for a, s in per_seed.items()
+        if a in ag.ARMS
+    }
     full = {k: v[0] for k, v in ag.pattern(full_table, "paper").items()}
     arrows, counts = subset_arrows(per_seed, size, draws, seed)
     shares = {k: {w: float(np.mean(v == w)) for w in ("up", "down", "neutral")} for k, v in arrows.items()}
@@ -101,35 +107,70 @@ _WORDS = {"up": "↑", "down": "↓", "neutral": "∼"}
 
 def to_markdown(s: Stability) -> str:
     lo, med, hi = np.quantile(s.counts, [0.05, 0.5, 0.95], method="nearest")
-    lines = [f"Seed stability of `{s.study}`: {s.draws} studies of {s.size} seeds per arm drawn (without "
-             f"replacement) from its {s.seeds}; per cell, the share of those studies whose arrow (the paper's rule, "
-             f"|z| > 1) is the paper's, and the share that reproduce the {s.seeds}-seed study's own arrow.", "",
-             "| row | metric | paper | ours at all seeds | share giving the paper's arrow | share giving ours "
-             "| ↑ / ∼ / ↓ |", "|---|---|---|---|---|---|---|"]
+    lines = [
+        f"Seed stability of `{s.study}`: {s.draws} studies of {s.size} seeds per arm drawn (without "
+        f"replacement) from its {s.seeds}; per cell, the share of those studies whose arrow (the paper's rule, "
+        f"|z| > 1) is the paper's, and the share that reproduce the {s.seeds}-seed study's own arrow.",
+        "",
+        "| row | metric | paper | ours at all seeds | share giving the paper's arrow | share giving ours | ↑ / ∼ / ↓ |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for arm, _ in ag.ROWS:
         for m, title in ag.METRICS:
             sh = s.shares[arm, m]
-            lines.append(f"| {arm} | {title} | {_WORDS[TABLE2_ARROWS[arm][m]]} | {_WORDS[s.full[arm, m]]} | "
-                         f"{s.paper_share(arm, m):.2f} | {s.full_share(arm, m):.2f} | "
-                         f"{sh['up']:.2f} / {sh['neutral']:.2f} / {sh['down']:.2f} |")
+            lines.append(
+                f"| {arm} | {title} | {_WORDS[TABLE2_ARROWS[arm][m]]} | {_WORDS[s.full[arm, m]]} | "
+                f"{s.paper_share(arm, m):.2f} | {s.full_share(arm, m):.2f} | "
+                f"{sh['up']:.2f} / {sh['neutral']:.2f} / {sh['down']:.2f} |"
+            )
     stable = sum(s.full_share(arm, m) >= 0.9 for arm, _ in ag.ROWS for m, _ in ag.METRICS)
-    lines += ["", f"Agreement with the paper over the {s.size}-seed studies: median {med} of {ag.CELLS}, 90 % "
-              f"between {lo} and {hi}. Cells whose {s.seeds}-seed arrow {s.size} seeds reproduce in at least 90 % "
-              f"of the draws: {stable} of {ag.CELLS}."]
+    lines += [
+        "",
+        f"Agreement with the paper over the {s.size}-seed studies: median {med} of {ag.CELLS}, 90 % "
+        f"between {lo} and {hi}. Cells whose {s.seeds}-seed arrow {s.size} seeds reproduce in at least 90 % "
+        f"of the draws: {stable} of {ag.CELLS}.",
+    ]
     return "\n".join(lines) + "\n"
 
 
 def to_csv(s: Stability) -> str:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["arm", "metric", "paper", "full", "share_paper", "share_full", "share_up", "share_neutral",
-                "share_down", "size", "draws", "seeds"])
+    w.writerow(
+        [
+            "arm",
+            "metric",
+            "paper",
+            "full",
+            "share_paper",
+            "share_full",
+            "share_up",
+            "share_neutral",
+            "share_down",
+            "size",
+            "draws",
+            "seeds",
+        ]
+    )
     for arm, _ in ag.ROWS:
         for m, _ in ag.METRICS:
             sh = s.shares[arm, m]
-            w.writerow([arm, m, TABLE2_ARROWS[arm][m], s.full[arm, m], f"{s.paper_share(arm, m):.4f}",
-                        f"{s.full_share(arm, m):.4f}", f"{sh['up']:.4f}", f"{sh['neutral']:.4f}",
-                        f"{sh['down']:.4f}", s.size, s.draws, s.seeds])
+            w.writerow(
+                [
+                    arm,
+                    m,
+                    TABLE2_ARROWS[arm][m],
+                    s.full[arm, m],
+                    f"{s.paper_share(arm, m):.4f}",
+                    f"{s.full_share(arm, m):.4f}",
+                    f"{sh['up']:.4f}",
+                    f"{sh['neutral']:.4f}",
+                    f"{sh['down']:.4f}",
+                    s.size,
+                    s.draws,
+                    s.seeds,
+                ]
+            )
     return buf.getvalue()
 
 
@@ -142,8 +183,14 @@ def plot(s: Stability, path) -> None:
     im = ax.imshow(grid, vmin=0, vmax=1, cmap="RdYlGn", aspect="auto")
     for i, (arm, _) in enumerate(ag.ROWS):
         for j, (m, _) in enumerate(ag.METRICS):
-            ax.text(j, i, f"{grid[i, j]:.2f}\npaper {_WORDS[TABLE2_ARROWS[arm][m]]} / ours {_WORDS[s.full[arm, m]]}",
-                    ha="center", va="center", fontsize=7.5)
+            ax.text(
+                j,
+                i,
+                f"{grid[i, j]:.2f}\npaper {_WORDS[TABLE2_ARROWS[arm][m]]} / ours {_WORDS[s.full[arm, m]]}",
+                ha="center",
+                va="center",
+                fontsize=7.5,
+            )
     ax.set_xticks(range(len(ag.METRICS)))
     ax.set_xticklabels([t for _, t in ag.METRICS])
     ax.set_yticks(range(len(ag.ROWS)))

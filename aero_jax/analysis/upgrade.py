@@ -49,8 +49,13 @@ def _non_arm_rows(table: Path, arms) -> list[dict]:
         with open(table, newline="") as fh:
             for row in csv.DictReader(fh):
                 if row.get("arm") not in arms:
-                    rows.append({k: (_number(v) if k not in ("arm", "reference") else v) for k, v in row.items()
-                                 if v not in ("", None)})
+                    rows.append(
+                        {
+                            k: (_number(v) if k not in ("arm", "reference") else v)
+                            for k, v in row.items()
+                            if v not in ("", None)
+                        }
+                    )
     except (OSError, ValueError, csv.Error) as err:
         raise ConfigError(f"{table}: its rows that are not arms are unreadable ({type(err).__name__}: {err})") from None
     return rows
@@ -76,8 +81,9 @@ def manifest_upgrade(out: Path) -> dict | None:
         return None
     manifest = files.read_json(path, "the sweep's manifest", error=ConfigError)
     if not _of_aero_jax(manifest):
-        raise ConfigError(f"{path}: not a manifest of aero_jax (no sweep, arms or provenance record); nothing "
-                          f"to upgrade")
+        raise ConfigError(
+            f"{path}: not a manifest of aero_jax (no sweep, arms or provenance record); nothing to upgrade"
+        )
     if "sweep" not in manifest or "arms" not in manifest:
         return None  # another command's manifest (the SB3 cross-check's, a map's): not a sweep's
     added = {}
@@ -90,8 +96,15 @@ def manifest_upgrade(out: Path) -> dict | None:
         added["chunk_wall_s"] = None
     if not added:
         return None
-    return {**manifest, **added, "upgraded": {"by": "python -m aero_jax.analysis.upgrade",
-                                              "added": sorted(added), "note": "null: not recorded by the run"}}
+    return {
+        **manifest,
+        **added,
+        "upgraded": {
+            "by": "python -m aero_jax.analysis.upgrade",
+            "added": sorted(added),
+            "note": "null: not recorded by the run",
+        },
+    }
 
 
 def upgrade(out, check: bool = False) -> list[str]:
@@ -132,8 +145,13 @@ def main(argv=None) -> int:
     p.add_argument("dirs", nargs="+", type=Path, metavar="DIR", help="a sweep output or hardware run directory")
     p.add_argument("--check", action="store_true", help="write nothing; exit 1 when something would change")
     args = p.parse_args(argv)
-    return over_directories(args.dirs, upgrade, args.check, (ConfigError, CheckpointError, OSError),
-                            ("would be upgraded", "upgraded", "current"))
+    return over_directories(
+        args.dirs,
+        upgrade,
+        args.check,
+        (ConfigError, CheckpointError, OSError),
+        ("would be upgraded", "upgraded", "current"),
+    )
 
 
 if __name__ == "__main__":

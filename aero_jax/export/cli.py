@@ -44,11 +44,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--arm", help="the arm (default: the only one)")
     p.add_argument("--seed", type=int, default=0, help="the seed (default 0)")
     p.add_argument("--format", required=True, choices=FORMATS, help="onnx, c or npz")
-    p.add_argument("--out", required=True, metavar="F",
-                   help="output path: F.onnx; F.h and F.c; F.npz and F.json (the suffix may be given)")
+    p.add_argument(
+        "--out",
+        required=True,
+        metavar="F",
+        help="output path: F.onnx; F.h and F.c; F.npz and F.json (the suffix may be given)",
+    )
     p.add_argument("--force", action="store_true", help="overwrite existing outputs")
-    p.add_argument("--name", default=DEFAULT_NAME,
-                   help=f"the C function's name (--format c; default {DEFAULT_NAME})")
+    p.add_argument("--name", default=DEFAULT_NAME, help=f"the C function's name (--format c; default {DEFAULT_NAME})")
     return p
 
 
@@ -65,15 +68,18 @@ def _load(path: Path, arm: str | None, seed: int):
         raise UsageError(f"{path}: not a directory; give a sweep's output directory")
     if not (path / policy_files.POLICIES_INDEX).is_file():
         if (path / "run.json").is_file():
-            raise UsageError(f"{path}: a hardware run; export reads a sweep's output directory "
-                             f"({policy_files.POLICIES_INDEX})")
+            raise UsageError(
+                f"{path}: a hardware run; export reads a sweep's output directory ({policy_files.POLICIES_INDEX})"
+            )
         raise UsageError(f"{path}: no {policy_files.POLICIES_INDEX}; is this a sweep output directory?")
     try:
         index = policy_files.read_policies_index(path)
         if arm is None:
             if len(index["arms"]) != 1:
-                raise UsageError(f"{path}: pick the run with --arm (one of: {', '.join(index['arms'])}) "
-                                 f"and --seed (0..{index['seeds'] - 1})")
+                raise UsageError(
+                    f"{path}: pick the run with --arm (one of: {', '.join(index['arms'])}) "
+                    f"and --seed (0..{index['seeds'] - 1})"
+                )
             arm = index["arms"][0]
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
@@ -129,8 +135,9 @@ def main(argv=None) -> int:
             from aero_jax.export.formats import _C_IDENT
 
             if not _C_IDENT.match(args.name):
-                raise UsageError(f"--name {args.name!r}: not a C identifier (letters, digits and _, "
-                                 f"not starting with a digit)")
+                raise UsageError(
+                    f"--name {args.name!r}: not a C identifier (letters, digits and _, not starting with a digit)"
+                )
         policy, source = _load(Path(args.dir), args.arm, args.seed)
         _check_writable(args.out, targets)
     except UsageError as err:
@@ -141,12 +148,16 @@ def main(argv=None) -> int:
     try:
         written = write(policy, args.format, args.out, source, args.name)
     except OSError as err:  # a full disk, a folder gone: one line (the writes are atomic: no half file)
-        print(f"{PROG}: error: --out {args.out}: the write failed ({err.strerror or err}: {err.filename})",
-              file=sys.stderr)
+        print(
+            f"{PROG}: error: --out {args.out}: the write failed ({err.strerror or err}: {err.filename})",
+            file=sys.stderr,
+        )
         return 1
     m = policy.deployed
     shape = "-".join(str(d) for d in [3] + [k.shape[1] for k, _ in m.layers])
-    print(f"wrote {', '.join(map(str, written))}: {policy.arm} seed {policy.seed} of {args.dir}, "
-          f"{shape} tanh MLP, observation scaling {'on' if m.normalize_observation else 'off'}, "
-          f"volts = clip(mean, +-{float(m.action_bound):g}) x {float(m.action_gain):g} in +-{m.max_voltage:g} V")
+    print(
+        f"wrote {', '.join(map(str, written))}: {policy.arm} seed {policy.seed} of {args.dir}, "
+        f"{shape} tanh MLP, observation scaling {'on' if m.normalize_observation else 'off'}, "
+        f"volts = clip(mean, +-{float(m.action_bound):g}) x {float(m.action_gain):g} in +-{m.max_voltage:g} V"
+    )
     return 0

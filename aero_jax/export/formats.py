@@ -46,19 +46,28 @@ def description(policy: LoadedPolicy, source: dict | None = None) -> dict:
     observation's layout and units): the npz's JSON, the ONNX model's metadata."""
     m = policy.deployed
     n = len(m.layers)
-    layers = [{"kernel": f"layer{i}_kernel", "bias": f"layer{i}_bias", "shape": list(k.shape),
-               "activation": "tanh" if i < n - 1 else "linear"} for i, (k, _) in enumerate(m.layers)]
+    layers = [
+        {
+            "kernel": f"layer{i}_kernel",
+            "bias": f"layer{i}_bias",
+            "shape": list(k.shape),
+            "activation": "tanh" if i < n - 1 else "linear",
+        }
+        for i, (k, _) in enumerate(m.layers)
+    ]
     f = policy.env_params.formulation
     return {
         "what": "aero_jax deployed policy: raw observation -> clipped volts",
         "formula": "volts = clip(mlp(obs / obs_scale), -action_bound, action_bound) * action_gain; "
-                   "mlp: x @ kernel + bias per layer, tanh after all but the last",
+        "mlp: x @ kernel + bias per layer, tanh after all but the last",
         "source": {"arm": policy.arm, "seed": int(policy.seed), **(source or {})},
         "observation": {
-            "shape": [3], "dtype": "float32", "layout": list(OBS_LAYOUT),
+            "shape": [3],
+            "dtype": "float32",
+            "layout": list(OBS_LAYOUT),
             "sample_time_s": float(policy.env_params.plant.dt),
             "note": "theta_prev is the pitch one sample earlier; r is the target pitch; angles from "
-                    "the level beam, positive up as in aero_jax's plant",
+            "the level beam, positive up as in aero_jax's plant",
         },
         "normalize_observation": m.normalize_observation,
         "obs_scale": [float(v) for v in m.obs_scale],
@@ -67,15 +76,13 @@ def description(policy: LoadedPolicy, source: dict | None = None) -> dict:
         "action_bound": float(m.action_bound),
         "action_gain": float(m.action_gain),
         "clip": [-float(m.action_bound), float(m.action_bound)],
-        "output": {"name": "volts", "shape": [1], "units": "V",
-                   "range": [-m.max_voltage, m.max_voltage]},
+        "output": {"name": "volts", "shape": [1], "units": "V", "range": [-m.max_voltage, m.max_voltage]},
         "max_voltage": m.max_voltage,
         "non_finite_volts": NON_FINITE_VOLTS,
         "non_finite_note": "an observation with a NaN or infinite entry gives non_finite_volts (0 V) in every "
-                           "format: act, ONNX, npz and C (whose function also returns -1)",
+        "format: act, ONNX, npz and C (whose function also returns -1)",
         "log_std": [float(v) for v in np.asarray(policy.params["log_std"]).ravel()],
-        "log_std_note": "the training Gaussian's log std in action units (not part of the deployed, "
-                        "deterministic map)",
+        "log_std_note": "the training Gaussian's log std in action units (not part of the deployed, deterministic map)",
         "pitch_limit_rad": float(f.pitch_limit),
     }
 
@@ -106,28 +113,35 @@ def onnx_model(m: DeployedMap, doc: dict | None = None):
         if i < n - 1:
             x = f"h{i}"
             nodes.append(helper.make_node("Tanh", [z], [x], name=f"tanh{i}"))
-    inits += [const("action_low", -m.action_bound), const("action_high", m.action_bound),
-              const("action_gain", m.action_gain)]
+    inits += [
+        const("action_low", -m.action_bound),
+        const("action_high", m.action_bound),
+        const("action_gain", m.action_gain),
+    ]
     inits.append(const("non_finite_volts", NON_FINITE_VOLTS))
-    nodes += [helper.make_node("Clip", ["mean", "action_low", "action_high"], ["action"], name="action_clip"),
-              helper.make_node("Mul", ["action", "action_gain"], ["mapped"], name="action_to_volts"),
-              # A row with a NaN or infinite entry gives NON_FINITE_VOLTS (0 V), as act, npz and C do.
-              helper.make_node("IsNaN", ["obs"], ["obs_nan"], name="obs_is_nan"),
-              helper.make_node("IsInf", ["obs"], ["obs_inf"], name="obs_is_inf"),
-              helper.make_node("Or", ["obs_nan", "obs_inf"], ["obs_bad"], name="obs_non_finite"),
-              helper.make_node("Cast", ["obs_bad"], ["obs_bad_f"], to=TensorProto.FLOAT, name="obs_bad_to_float"),
-              helper.make_node("ReduceMax", ["obs_bad_f"], ["row_bad_f"], axes=[1], keepdims=1, name="row_non_finite"),
-              helper.make_node("Cast", ["row_bad_f"], ["row_bad"], to=TensorProto.BOOL, name="row_bad_to_bool"),
-              helper.make_node("Where", ["row_bad", "non_finite_volts", "mapped"], ["volts"], name="non_finite_to_0V")]
+    nodes += [
+        helper.make_node("Clip", ["mean", "action_low", "action_high"], ["action"], name="action_clip"),
+        helper.make_node("Mul", ["action", "action_gain"], ["mapped"], name="action_to_volts"),
+        # A row with a NaN or infinite entry gives NON_FINITE_VOLTS (0 V), as act, npz and C do.
+        helper.make_node("IsNaN", ["obs"], ["obs_nan"], name="obs_is_nan"),
+        helper.make_node("IsInf", ["obs"], ["obs_inf"], name="obs_is_inf"),
+        helper.make_node("Or", ["obs_nan", "obs_inf"], ["obs_bad"], name="obs_non_finite"),
+        helper.make_node("Cast", ["obs_bad"], ["obs_bad_f"], to=TensorProto.FLOAT, name="obs_bad_to_float"),
+        helper.make_node("ReduceMax", ["obs_bad_f"], ["row_bad_f"], axes=[1], keepdims=1, name="row_non_finite"),
+        helper.make_node("Cast", ["row_bad_f"], ["row_bad"], to=TensorProto.BOOL, name="row_bad_to_bool"),
+        helper.make_node("Where", ["row_bad", "non_finite_volts", "mapped"], ["volts"], name="non_finite_to_0V"),
+    ]
     graph = helper.make_graph(
-        nodes, "aero_jax_policy",
+        nodes,
+        "aero_jax_policy",
         [helper.make_tensor_value_info("obs", TensorProto.FLOAT, ["N", 3])],
         [helper.make_tensor_value_info("volts", TensorProto.FLOAT, ["N", 1])],
         initializer=inits,
         doc_string="obs = (theta [rad], theta - theta_prev [rad per 0.1 s], r [rad]) -> volts [V]",
     )
-    model = helper.make_model(graph, producer_name="aero_jax", opset_imports=[helper.make_opsetid("", ONNX_OPSET)],
-                              ir_version=ONNX_IR_VERSION)
+    model = helper.make_model(
+        graph, producer_name="aero_jax", opset_imports=[helper.make_opsetid("", ONNX_OPSET)], ir_version=ONNX_IR_VERSION
+    )
     if doc is not None:
         helper.set_model_props(model, {"aero_jax": json.dumps(doc, sort_keys=True)})
     onnx.checker.check_model(model, full_check=True)
@@ -135,7 +149,7 @@ def onnx_model(m: DeployedMap, doc: dict | None = None):
 
 
 def write_onnx(policy: LoadedPolicy, out, source: dict | None = None) -> list[Path]:
-    path, = outputs("onnx", out)
+    (path,) = outputs("onnx", out)
     model = onnx_model(policy.deployed, description(policy, source))
     atomic_write_bytes(path, model.SerializeToString())
     return [path]
@@ -161,8 +175,9 @@ def _c_array(name: str, a: np.ndarray) -> str:
     return f"static const float {name}[{a.shape[0]}][{a.shape[1]}] = {{\n{rows}\n}};\n"
 
 
-def c_sources(m: DeployedMap, name: str = DEFAULT_NAME, header_name: str | None = None,
-              doc: dict | None = None) -> tuple[str, str]:
+def c_sources(
+    m: DeployedMap, name: str = DEFAULT_NAME, header_name: str | None = None, doc: dict | None = None
+) -> tuple[str, str]:
     """``(header, source)`` of the C99 function ``int NAME(const float obs[3], float *volts)``.
     (Long because most of it is the two files' text, kept in one piece to read as C.)"""
     if not _C_IDENT.match(name):
@@ -187,7 +202,9 @@ def c_sources(m: DeployedMap, name: str = DEFAULT_NAME, header_name: str | None 
  * measured now and one sample ago. volts gets the motor voltage, clipped to
  * +-{macro}_MAX_VOLTAGE. Returns 0, or -1 (and volts = 0) when an observation is NaN or
  * infinite (-1 too for a null pointer).
- * Network {shape}, tanh hidden layers; observation scaling {"on" if m.normalize_observation else "off"}; action normalization {"on" if m.normalize_action else "off"}.
+ * Network {shape}, tanh hidden layers;
+ * observation scaling {"on" if m.normalize_observation else "off"};
+ * action normalization {"on" if m.normalize_action else "off"}.
  */
 #ifndef {guard}
 #define {guard}
@@ -208,33 +225,44 @@ int {name}(const float obs[3], float *volts);
 
 #endif /* {guard} */
 """
-    parts = [f"/* {name}: see {header_name}. Generated by aero_jax.export; do not edit. */\n",
-             "#include <math.h>\n\n", f'#include "{header_name}"\n\n',
-             _c_array("OBS_SCALE", m.obs_scale)]
+    parts = [
+        f"/* {name}: see {header_name}. Generated by aero_jax.export; do not edit. */\n",
+        "#include <math.h>\n\n",
+        f'#include "{header_name}"\n\n',
+        _c_array("OBS_SCALE", m.obs_scale),
+    ]
     for i, (kernel, bias) in enumerate(m.layers):
         parts += [_c_array(f"W{i}", kernel), _c_array(f"B{i}", bias)]
-    parts += [f"static const float ACTION_BOUND = {_c_float(m.action_bound)};\n",
-              f"static const float ACTION_GAIN = {_c_float(m.action_gain)};\n\n"]
-    body = [f"int {name}(const float obs[3], float *volts)\n{{\n",
-            f"    float a[{width}], b[{width}];\n    float s;\n    int i, j;\n\n",
-            "    if (volts == 0 || obs == 0) {\n        return -1;\n    }\n",
-            "    for (i = 0; i < 3; ++i) {\n",
-            "        if (!(obs[i] - obs[i] == 0.0f)) { /* NaN or infinite */\n",
-            f"            *volts = {_c_float(NON_FINITE_VOLTS)}; /* NON_FINITE_VOLTS, as every format gives */\n"
-            "            return -1;\n        }\n",
-            "        a[i] = obs[i] / OBS_SCALE[i];\n    }\n"]
+    parts += [
+        f"static const float ACTION_BOUND = {_c_float(m.action_bound)};\n",
+        f"static const float ACTION_GAIN = {_c_float(m.action_gain)};\n\n",
+    ]
+    body = [
+        f"int {name}(const float obs[3], float *volts)\n{{\n",
+        f"    float a[{width}], b[{width}];\n    float s;\n    int i, j;\n\n",
+        "    if (volts == 0 || obs == 0) {\n        return -1;\n    }\n",
+        "    for (i = 0; i < 3; ++i) {\n",
+        "        if (!(obs[i] - obs[i] == 0.0f)) { /* NaN or infinite */\n",
+        f"            *volts = {_c_float(NON_FINITE_VOLTS)}; /* NON_FINITE_VOLTS, as every format gives */\n"
+        "            return -1;\n        }\n",
+        "        a[i] = obs[i] / OBS_SCALE[i];\n    }\n",
+    ]
     src_buf, dst_buf = "a", "b"
     for i, (kernel, _) in enumerate(m.layers):
         n_in, n_out = kernel.shape
         last = i == n - 1
         body.append(f"    /* layer {i}: {n_in} -> {n_out}{'' if last else ', tanh'} */\n")
-        body.append(f"    for (j = 0; j < {n_out}; ++j) {{\n        s = B{i}[j];\n"
-                    f"        for (i = 0; i < {n_in}; ++i) {{\n            s += {src_buf}[i] * W{i}[i][j];\n        }}\n"
-                    f"        {dst_buf}[j] = {'s' if last else 'tanhf(s)'};\n    }}\n")
+        body.append(
+            f"    for (j = 0; j < {n_out}; ++j) {{\n        s = B{i}[j];\n"
+            f"        for (i = 0; i < {n_in}; ++i) {{\n            s += {src_buf}[i] * W{i}[i][j];\n        }}\n"
+            f"        {dst_buf}[j] = {'s' if last else 'tanhf(s)'};\n    }}\n"
+        )
         src_buf, dst_buf = dst_buf, src_buf
-    body.append(f"    s = {src_buf}[0];\n"
-                "    if (s > ACTION_BOUND) {\n        s = ACTION_BOUND;\n    } else if (s < -ACTION_BOUND) {\n"
-                "        s = -ACTION_BOUND;\n    }\n    *volts = s * ACTION_GAIN;\n    return 0;\n}\n")
+    body.append(
+        f"    s = {src_buf}[0];\n"
+        "    if (s > ACTION_BOUND) {\n        s = ACTION_BOUND;\n    } else if (s < -ACTION_BOUND) {\n"
+        "        s = -ACTION_BOUND;\n    }\n    *volts = s * ACTION_GAIN;\n    return 0;\n}\n"
+    )
     return header, "".join(parts) + "".join(body)
 
 
@@ -257,10 +285,13 @@ def write_npz(policy: LoadedPolicy, out, source: dict | None = None) -> list[Pat
     npz_path, json_path = outputs("npz", out)
     m = policy.deployed
     doc = description(policy, source)
-    arrays = {"obs_scale": m.obs_scale, "action_bound": np.float32(m.action_bound),
-              "action_gain": np.float32(m.action_gain),
-              "log_std": np.asarray(policy.params["log_std"], np.float32),
-              "description": np.array(json.dumps(doc, sort_keys=True))}
+    arrays = {
+        "obs_scale": m.obs_scale,
+        "action_bound": np.float32(m.action_bound),
+        "action_gain": np.float32(m.action_gain),
+        "log_std": np.asarray(policy.params["log_std"], np.float32),
+        "description": np.array(json.dumps(doc, sort_keys=True)),
+    }
     for i, (kernel, bias) in enumerate(m.layers):
         arrays[f"layer{i}_kernel"], arrays[f"layer{i}_bias"] = kernel, bias
     atomic_savez(npz_path, **arrays)

@@ -42,9 +42,18 @@ over Ctrl-C before JAX is imported.
 
 import importlib
 
-_EXPORTS = {"Backend": "backend", "HardwareFault": "backend", "Reading": "backend",
-            "FakeClock": "realtime", "RealClock": "realtime", "Ticker": "realtime",
-            "SafetyConfig": "safety", "Faults": "sim", "SimBackend": "sim", "SimConfig": "sim"}
+_EXPORTS = {
+    "Backend": "backend",
+    "HardwareFault": "backend",
+    "Reading": "backend",
+    "FakeClock": "realtime",
+    "RealClock": "realtime",
+    "Ticker": "realtime",
+    "SafetyConfig": "safety",
+    "Faults": "sim",
+    "SimBackend": "sim",
+    "SimConfig": "sim",
+}
 
 __all__ = sorted(_EXPORTS)
 

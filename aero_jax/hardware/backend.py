@@ -154,7 +154,8 @@ class TimedBackend:
     """``backend`` with every call bounded by a deadline (see the module docstring).
 
     Each call runs on a worker thread while the caller waits at most ``timeout_s`` [s]
-    (``slow_timeout_s``, default ``SLOW_CALL_FACTOR * timeout_s``, for ``open`` and ``close``); a call that misses its deadline raises
+    (``slow_timeout_s``, default ``SLOW_CALL_FACTOR * timeout_s``, for ``open`` and ``close``); a call
+    that misses its deadline raises
     :class:`BackendTimeout` here and its worker is abandoned (a daemon thread: it may never
     return), so the next call, the safe stop's included, gets a fresh worker. The wait is on
     the caller's thread (under the device commands Ctrl-C is recorded and acted on at the next
@@ -165,8 +166,7 @@ class TimedBackend:
     taken because the alternative, waiting, is a host that hangs with the amplifier on.
     """
 
-    def __init__(self, backend, timeout_s: float = DEFAULT_CALL_TIMEOUT_S,
-                 slow_timeout_s: float | None = None):
+    def __init__(self, backend, timeout_s: float = DEFAULT_CALL_TIMEOUT_S, slow_timeout_s: float | None = None):
         self.inner = backend
         self.name = backend.name
         self.timeout_s = float(timeout_s)
@@ -187,8 +187,9 @@ class TimedBackend:
         if not done.wait(timeout):
             self._worker = None  # stuck in the call: the next call starts a new thread
             self.abandoned += 1
-            raise BackendTimeout(f"{self.name}: {what}() did not return within {timeout:g} s "
-                                 f"(the device stopped answering)")
+            raise BackendTimeout(
+                f"{self.name}: {what}() did not return within {timeout:g} s (the device stopped answering)"
+            )
         ok, value = box[0]
         if not ok:
             raise value

@@ -45,13 +45,21 @@ from aero_jax.hardware.device_eval import run_device_eval
 from aero_jax.hardware.host_env import DEVICES_OPENED, INCOMPLETE_STOPS, Device
 from aero_jax.hardware.interrupts import INTERRUPTS
 from aero_jax.hardware.logs import EventLog, TransitionLog, close_quietly
-from aero_jax.hardware.options import (OneLineParser, UsageError, add_device_arguments, build_device,
-                                       log_fault_from_args, one_line, parse_kv, safety_from_args, validate_args)
+from aero_jax.hardware.options import (
+    OneLineParser,
+    UsageError,
+    add_device_arguments,
+    build_device,
+    log_fault_from_args,
+    one_line,
+    parse_kv,
+    safety_from_args,
+    validate_args,
+)
 from aero_jax.hardware.plots import plot_trace
 from aero_jax.hardware.policy_np import NumpyPolicy
 from aero_jax.hardware.train import TrainSetup, load_run_policy, read_run_file, train, validate_setup
-from aero_jax.learner import policy_files
-from aero_jax.learner import ppo
+from aero_jax.learner import policy_files, ppo
 from aero_jax.store import provenance
 from aero_jax.store.files import atomic_write_json
 from aero_jax.task import env as env_lib
@@ -60,8 +68,9 @@ DEFAULT_PRESET = "new_setting+action_penalty"
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = OneLineParser(prog="python -m aero_jax.hardware", description=__doc__,
-                           formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = OneLineParser(
+        prog="python -m aero_jax.hardware", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
 
     e = sub.add_parser("eval", help="the 80 s evaluation profile on the device")
@@ -77,19 +86,33 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--arm", default=None, help="the arm of a sweep output given as --policy")
     t.add_argument("--seed", type=int, default=None, help="seed index of the policy in a sweep (default 0)")
     t.add_argument("--preset", default=None, help=f"formulation without --policy (default {DEFAULT_PRESET})")
-    t.add_argument("--set", type=parse_kv, nargs="*", default=[], metavar="FIELD=VALUE",
-                   help="formulation/plant overrides for env.make_params")
+    t.add_argument(
+        "--set",
+        type=parse_kv,
+        nargs="*",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="formulation/plant overrides for env.make_params",
+    )
     t.add_argument("--steps", type=int, required=True, help="training steps (rounded up to whole rollouts)")
     t.add_argument("--out", required=True)
     t.add_argument("--resume", action="store_true")
-    t.add_argument("--fallback", action="store_true",
-                   help="with --resume: when the newest checkpoint is damaged (or latest.json deleted), resume "
-                        "from the newest intact one")
+    t.add_argument(
+        "--fallback",
+        action="store_true",
+        help="with --resume: when the newest checkpoint is damaged (or latest.json deleted), resume "
+        "from the newest intact one",
+    )
     t.add_argument("--train-seed", type=int, default=None, help="the run's seed (default 0; a resume keeps the run's)")
     t.add_argument("--label", default=None, help="the run's name in summary.json")
     for name in ("n_steps", "batch_size", "n_epochs", "eval_freq"):
-        t.add_argument("--" + name.replace("_", "-"), type=int, default=None, dest=name,
-                       help=f"PPOConfig.{name} (default: SB3's, PPOConfig)")
+        t.add_argument(
+            "--" + name.replace("_", "-"),
+            type=int,
+            default=None,
+            dest=name,
+            help=f"PPOConfig.{name} (default: SB3's, PPOConfig)",
+        )
 
     c = sub.add_parser("check", help="apply a small voltage and report the sign of the pitch response")
     add_device_arguments(c)
@@ -102,7 +125,8 @@ def build_parser() -> argparse.ArgumentParser:
     # Every subcommand's own usage under the overview (it listed `check --backend quanser` only);
     # `python -m aero_jax.hardware COMMAND --help` explains each option.
     parser.epilog = "usage of each subcommand (COMMAND --help for its options):\n\n" + "\n".join(
-        p.format_usage().replace("usage: ", "  ") for p in (e, t, c, x))
+        p.format_usage().replace("usage: ", "  ") for p in (e, t, c, x)
+    )
     return parser
 
 
@@ -149,8 +173,9 @@ def resolve_policy(path, arm, seed) -> ResolvedPolicy:
         arms, n_seeds = index["arms"], index["seeds"]
         if arm is None:
             if len(arms) != 1:
-                raise UsageError(f"{path}: pick the run with --arm (one of: {', '.join(arms)}) "
-                                 f"and --seed (0..{n_seeds - 1})")
+                raise UsageError(
+                    f"{path}: pick the run with --arm (one of: {', '.join(arms)}) and --seed (0..{n_seeds - 1})"
+                )
             arm = arms[0]
         seed = 0 if seed is None else seed
         try:
@@ -158,19 +183,27 @@ def resolve_policy(path, arm, seed) -> ResolvedPolicy:
             spec = index["specs"][arm]
         except (ValueError, KeyError, FileNotFoundError) as err:  # unknown arm/seed, damaged files
             raise UsageError(f"--policy {path}: {one_line(err)}") from None
-        return ResolvedPolicy(lp.params, spec, tuple(lp.hidden), f"{path} arm={arm} seed={seed}",
-                              f"{path.resolve().name}_{arm}_seed{seed}")
+        return ResolvedPolicy(
+            lp.params,
+            spec,
+            tuple(lp.hidden),
+            f"{path} arm={arm} seed={seed}",
+            f"{path.resolve().name}_{arm}_seed{seed}",
+        )
     if (path / "run.json").is_file():
         if arm is not None or seed is not None:
-            raise UsageError(f"--policy {path} is a hardware run (one policy, its latest checkpoint): "
-                             f"--arm and --seed are for a sweep output; drop them")
+            raise UsageError(
+                f"--policy {path} is a hardware run (one policy, its latest checkpoint): "
+                f"--arm and --seed are for a sweep output; drop them"
+            )
         try:
             params, spec, config = load_run_policy(path)
         except (ValueError, FileNotFoundError) as err:  # damaged run.json or checkpoint, none yet
             raise UsageError(f"--policy {path}: {one_line(err)}") from None
         return ResolvedPolicy(params, spec, tuple(config.hidden), f"{path} (hardware run)", path.resolve().name)
-    raise UsageError(f"--policy {path}: neither a sweep output (no {policy_files.POLICIES_INDEX}) nor a "
-                     f"hardware run (no run.json)")
+    raise UsageError(
+        f"--policy {path}: neither a sweep output (no {policy_files.POLICIES_INDEX}) nor a hardware run (no run.json)"
+    )
 
 
 def _env_params(spec, where, plant_file=None):
@@ -193,21 +226,36 @@ def cmd_eval(args) -> int:
         events = EventLog(out / "events.jsonl", clock, fault=log_fault)
         transitions = TransitionLog(out / "transitions.csv", fault=log_fault)
         try:
-            with Device(backend, clock, safety, transitions, events,
-                        period=float(env_params.plant.dt), plant=env_params.plant) as device:
+            with Device(
+                backend, clock, safety, transitions, events, period=float(env_params.plant.dt), plant=env_params.plant
+            ) as device:
                 ev = run_device_eval(device, env_params, NumpyPolicy(params), require_settled=True)
         finally:
             close_quietly(transitions, events)
         model = jax.device_get(ppo.evaluate_policy(jax.tree.map(jax.numpy.asarray, params), env_params))
         ev.save(out / "eval_trace.npz")
-        metrics = {"policy": source, "spec": spec, "backend": info, **ev.metrics(),
-                   "model": {"deviation_deg": float(model.deviation_deg), "voltage": float(model.voltage)},
-                   **provenance.record()}
+        metrics = {
+            "policy": source,
+            "spec": spec,
+            "backend": info,
+            **ev.metrics(),
+            "model": {"deviation_deg": float(model.deviation_deg), "voltage": float(model.voltage)},
+            **provenance.record(),
+        }
         atomic_write_json(out / "eval_metrics.json", metrics)
-        plot_trace(out / "eval_trace.png", ev.theta, ev.target, ev.voltage,
-                   title=f"{source} on {info['name']}: {ev.deviation_deg:.2f} deg, {ev.voltage_mean:.2f} V")
-        print(json.dumps({k: metrics[k] for k in ("deviation_deg", "voltage", "crashed")} |
-                         {"model_deviation_deg": metrics["model"]["deviation_deg"], "out": str(out)}))
+        plot_trace(
+            out / "eval_trace.png",
+            ev.theta,
+            ev.target,
+            ev.voltage,
+            title=f"{source} on {info['name']}: {ev.deviation_deg:.2f} deg, {ev.voltage_mean:.2f} V",
+        )
+        print(
+            json.dumps(
+                {k: metrics[k] for k in ("deviation_deg", "voltage", "crashed")}
+                | {"model_deviation_deg": metrics["model"]["deviation_deg"], "out": str(out)}
+            )
+        )
         return 0
 
 
@@ -232,8 +280,10 @@ def _check_run_settings(args, ppo_over: dict) -> None:
     for key, value in given.items():
         if key in recorded and recorded[key] != value:
             flag = "--train-seed" if key == "seed" else "--" + key.replace("_", "-")
-            raise UsageError(f"--resume {flag} {value}: the run in {args.out} trained with {key} = {recorded[key]} "
-                             f"({run_file.name}); drop {flag} to continue it, or train into another --out")
+            raise UsageError(
+                f"--resume {flag} {value}: the run in {args.out} trained with {key} = {recorded[key]} "
+                f"({run_file.name}); drop {flag} to continue it, or train into another --out"
+            )
 
 
 def cmd_train(args) -> int:
@@ -246,8 +296,9 @@ def cmd_train(args) -> int:
         init_params, spec, hidden, init_from, _ = resolve_policy(args.policy, args.arm, args.seed)
     else:
         if args.arm is not None or args.seed is not None:
-            raise UsageError("--arm and --seed pick a policy from the sweep output given as --policy; "
-                             "there is no --policy")
+            raise UsageError(
+                "--arm and --seed pick a policy from the sweep output given as --policy; there is no --policy"
+            )
         spec = {"preset": args.preset or DEFAULT_PRESET, "overrides": overrides}
         hidden = None
     if args.plant is not None:  # recorded in run.json with the run's formulation
@@ -255,8 +306,9 @@ def cmd_train(args) -> int:
             spec = {**spec, "overrides": {**read_plant_file(args.plant), **spec.get("overrides", {})}}
         except ConfigError as err:
             raise UsageError(one_line(err)) from None
-    ppo_over = {k: getattr(args, k) for k in ("n_steps", "batch_size", "n_epochs", "eval_freq")
-                if getattr(args, k) is not None}
+    ppo_over = {
+        k: getattr(args, k) for k in ("n_steps", "batch_size", "n_epochs", "eval_freq") if getattr(args, k) is not None
+    }
     _check_resume_settings(args, ppo_over)
     if hidden is not None:
         ppo_over["hidden"] = list(hidden)
@@ -264,11 +316,20 @@ def cmd_train(args) -> int:
         config = ppo.PPOConfig.from_defaults(where="hardware train", **ppo_over)
     except ValueError as err:
         raise UsageError(one_line(err)) from None
-    setup = TrainSetup(out=Path(args.out), steps=args.steps, spec=spec, config=config,
-                       safety=safety_from_args(args), seed=args.train_seed or 0, resume=args.resume,
-                       fallback=args.fallback,
-                       init_params=init_params, init_from=init_from, label="",
-                       log_fault=log_fault_from_args(args))
+    setup = TrainSetup(
+        out=Path(args.out),
+        steps=args.steps,
+        spec=spec,
+        config=config,
+        safety=safety_from_args(args),
+        seed=args.train_seed or 0,
+        resume=args.resume,
+        fallback=args.fallback,
+        init_params=init_params,
+        init_from=init_from,
+        label="",
+        log_fault=log_fault_from_args(args),
+    )
     env_params = _env_params(spec, "hardware train")
     backend, clock, info = build_device(args, env_params.plant)  # opens nothing
     kind = "hardware twin" if info["name"] == "sim" else "real Aero 2"
@@ -294,8 +355,7 @@ def cmd_check(args) -> int:
     # The model check off: `check` is the command that asks whether the beam follows a drive at
     # all, and "no motion: check the amplifier" is its answer to a beam that does not.
     safety = dataclasses.replace(safety_from_args(args), model_check_steps=0)
-    with Device(backend, clock, safety, None, EventLog(None, clock), period=float(plant.dt),
-                plant=plant) as device:
+    with Device(backend, clock, safety, None, EventLog(None, clock), period=float(plant.dt), plant=plant) as device:
         device.hold(10, "hold")
         before = device.theta
         for _ in range(max(1, int(round(args.seconds / float(plant.dt))))):
@@ -306,15 +366,24 @@ def cmd_check(args) -> int:
         device.stop_motors("check done", level=logging.INFO)
         device.settle()
     sign = "+1 (as the model assumes)" if moved > 0 else "-1: pass --pitch-sign -1"
-    print(json.dumps({"volts": args.volts, "pitch_change_deg": round(math.degrees(moved), 3),
-                      "pitch_sign": sign if abs(moved) > 1e-6 else "no motion: check the amplifier"}))
+    print(
+        json.dumps(
+            {
+                "volts": args.volts,
+                "pitch_change_deg": round(math.degrees(moved), 3),
+                "pitch_sign": sign if abs(moved) > 1e-6 else "no motion: check the amplifier",
+            }
+        )
+    )
     return 0
 
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO),
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=getattr(logging, str(args.log_level).upper(), logging.INFO),
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
     logging.getLogger("absl").setLevel(logging.WARNING)  # orbax logs ~10 INFO lines per save
     # JAX's INFO lines ("Unable to initialize backend 'tpu'") are not the device's news; its
     # warnings (a GPU present but unusable) still show.
@@ -345,18 +414,24 @@ def main(argv=None) -> int:
         if not DEVICES_OPENED:
             print("interrupted before the device was opened: nothing was driven", file=sys.stderr)
             return 130
-        print("interrupted: the stop sequence ran (0 V, amplifier disabled, device closed; each step "
-              "and any failure in events.jsonl)", file=sys.stderr)
+        print(
+            "interrupted: the stop sequence ran (0 V, amplifier disabled, device closed; each step "
+            "and any failure in events.jsonl)",
+            file=sys.stderr,
+        )
         return 130
     except (HardwareFault, OSError) as err:  # the device is stopped: Device's exit ran the sequence
         if INCOMPLETE_STOPS:
             return _unless_the_stop_failed(1, args)
         if not DEVICES_OPENED:  # the open failed (unplugged, wrong id, hung), a full disk before the start
-            print(f"error: {type(err).__name__}: {one_line(err)}; no device was opened, nothing was driven",
-                  file=sys.stderr)
+            print(
+                f"error: {type(err).__name__}: {one_line(err)}; no device was opened, nothing was driven",
+                file=sys.stderr,
+            )
             return 1
-        print(f"stopped safely after a fault: {type(err).__name__}: {one_line(err)} (see events.jsonl)",
-              file=sys.stderr)
+        print(
+            f"stopped safely after a fault: {type(err).__name__}: {one_line(err)} (see events.jsonl)", file=sys.stderr
+        )
         return 1
     finally:
         for sig, handler in old_handlers.items():
@@ -377,9 +452,12 @@ def _unless_the_stop_failed(code: int, args) -> int:
     if not INCOMPLETE_STOPS:
         return code
     failed = sorted({step for stop in INCOMPLETE_STOPS for step in stop})
-    print(f"error: the stop could not complete (failed: {', '.join(failed)}): the drive may still be on; only the "
-          f"HIL watchdog ({getattr(args, 'watchdog_s', '?')} s) cuts it now: check the device before anything else "
-          f"(details in events.jsonl)", file=sys.stderr)
+    print(
+        f"error: the stop could not complete (failed: {', '.join(failed)}): the drive may still be on; only the "
+        f"HIL watchdog ({getattr(args, 'watchdog_s', '?')} s) cuts it now: check the device before anything else "
+        f"(details in events.jsonl)",
+        file=sys.stderr,
+    )
     return EXIT_STOP_FAILED
 
 

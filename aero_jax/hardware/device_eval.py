@@ -18,12 +18,12 @@ import math
 import jax
 import numpy as np
 
-from aero_jax.store.files import atomic_savez
-from aero_jax.task import evaluation
-from aero_jax.task import formulation as fm
 from aero_jax.hardware.backend import RecoveryLimitExceeded
 from aero_jax.hardware.host_env import Device, HostEnv
 from aero_jax.hardware.policy_np import NumpyPolicy
+from aero_jax.store.files import atomic_savez
+from aero_jax.task import evaluation
+from aero_jax.task import formulation as fm
 
 
 @dataclasses.dataclass
@@ -45,20 +45,30 @@ class DeviceEval:
     segments: dict
 
     def metrics(self) -> dict:
-        return {"deviation_deg": self.deviation_deg, "voltage": self.voltage_mean,
-                "crashed": self.crashed_any, "settled": self.settled, "segments": self.segments}
+        return {
+            "deviation_deg": self.deviation_deg,
+            "voltage": self.voltage_mean,
+            "crashed": self.crashed_any,
+            "settled": self.settled,
+            "segments": self.segments,
+        }
 
     def save(self, path) -> None:
-        atomic_savez(path, theta=self.theta, target=self.target, voltage=self.voltage,
-                     crashed=self.crashed)
+        atomic_savez(path, theta=self.theta, target=self.target, voltage=self.voltage, crashed=self.crashed)
 
 
 def _floats(x):
     return [None if not math.isfinite(v) else round(float(v), 6) for v in np.asarray(x).tolist()]
 
 
-def run_device_eval(device: Device, env_params, policy: NumpyPolicy, iteration: int | None = None,
-                    seed: int = 0, require_settled: bool = False) -> DeviceEval:
+def run_device_eval(
+    device: Device,
+    env_params,
+    policy: NumpyPolicy,
+    iteration: int | None = None,
+    seed: int = 0,
+    require_settled: bool = False,
+) -> DeviceEval:
     """Evaluate ``policy`` on the profile with ``env_params``' scaling (module docstring).
 
     ``require_settled``: a beam that does not come to rest near 0 deg at 0 V before the profile
@@ -76,7 +86,8 @@ def run_device_eval(device: Device, env_params, policy: NumpyPolicy, iteration: 
         raise RecoveryLimitExceeded(
             f"the beam did not come to rest near 0 deg at 0 V within {device.safety.settle_timeout_steps} periods "
             f"before the profile (last reading {math.degrees(device.theta):.1f} deg): the zero disagrees with the "
-            f"beam's rest pose (a beam held or moving when it was zeroed?); the profile was not driven")
+            f"beam's rest pose (a beam held or moving when it was zeroed?); the profile was not driven"
+        )
     obs = env.start_episode(settle=None)
     n = evaluation.EVAL_STEPS
     theta = np.zeros(n, np.float32)
@@ -91,7 +102,7 @@ def run_device_eval(device: Device, env_params, policy: NumpyPolicy, iteration: 
             # Crashed: the rest of the run is scored worst-case, as in the simulation; the
             # motors are already at 0 V and the run stops here.
             crashed[t:] = True
-            theta[t + 1:] = np.nan  # not run (scored worst-case; blank in the plot)
+            theta[t + 1 :] = np.nan  # not run (scored worst-case; blank in the plot)
             for k in range(t + 1, n):
                 target[k] = fm.profile_target(env.f, k, np)
             break
@@ -102,10 +113,22 @@ def run_device_eval(device: Device, env_params, policy: NumpyPolicy, iteration: 
     device.pause("scoring the evaluation")
     trace = evaluation.EvalTrace(theta=theta, target=target, voltage=voltage, crashed=crashed)
     m = jax.device_get(evaluation.metrics(trace, ep))
-    seg = jax.device_get(evaluation.segment_metrics(trace, dt=float(ep.plant.dt),
-                                                    seg=int(ep.formulation.profile_segment_steps)))
-    segments = {"rise_time_s": _floats(seg.rise_time), "overshoot_pct": _floats(seg.overshoot),
-                "steady_state_error_deg": _floats(seg.steady_state_error)}
-    return DeviceEval(theta=theta, target=target, voltage=voltage, crashed=crashed,
-                      deviation_deg=float(m.deviation_deg), voltage_mean=float(m.voltage),
-                      crashed_any=bool(m.crashed), settled=settled, segments=segments)
+    seg = jax.device_get(
+        evaluation.segment_metrics(trace, dt=float(ep.plant.dt), seg=int(ep.formulation.profile_segment_steps))
+    )
+    segments = {
+        "rise_time_s": _floats(seg.rise_time),
+        "overshoot_pct": _floats(seg.overshoot),
+        "steady_state_error_deg": _floats(seg.steady_state_error),
+    }
+    return DeviceEval(
+        theta=theta,
+        target=target,
+        voltage=voltage,
+        crashed=crashed,
+        deviation_deg=float(m.deviation_deg),
+        voltage_mean=float(m.voltage),
+        crashed_any=bool(m.crashed),
+        settled=settled,
+        segments=segments,
+    )

@@ -94,8 +94,10 @@ class ExciteConfig:
         if not (math.isfinite(self.seconds) and self.seconds > 0):
             raise ValueError(f"--seconds must be a positive duration, got {self.seconds}")
         if not self.segment_s >= self.ramp_s + self.release_s + 4.0:
-            raise ValueError(f"--segment-s {self.segment_s}: must be >= ramp + release + 4 s "
-                             f"({self.ramp_s + self.release_s + 4.0:g} s)")
+            raise ValueError(
+                f"--segment-s {self.segment_s}: must be >= ramp + release + 4 s "
+                f"({self.ramp_s + self.release_s + 4.0:g} s)"
+            )
         if not (0.0 <= self.prbs_v <= options.PRBS_MAX_VOLTS):
             raise ValueError(f"--prbs-v must be in [0, {options.PRBS_MAX_VOLTS:g}] V, got {self.prbs_v}")
         if any(abs(o) > 40.0 for o in self.ops_deg):
@@ -132,17 +134,17 @@ def segment_signals(cfg: ExciteConfig, index: int, theta_start: float, dt: float
     toward = -math.copysign(step, op) if op != 0.0 else step
     ref[a:b] = op + toward
     if op == 0.0:
-        ref[b:n - n_rel] = op - step
+        ref[b : n - n_rel] = op - step
     rng = np.random.default_rng([cfg.seed, index])
     prbs = np.zeros(n)
     k = n_ramp
     while k < n - n_rel:
         hold_len = int(rng.integers(1, 5))
-        prbs[k:k + hold_len] = cfg.prbs_v * rng.choice((-1.0, 1.0))
+        prbs[k : k + hold_len] = cfg.prbs_v * rng.choice((-1.0, 1.0))
         k += hold_len
-    prbs[n - n_rel:] = 0.0
+    prbs[n - n_rel :] = 0.0
     release = np.zeros(n, bool)
-    release[n - n_rel:] = True
+    release[n - n_rel :] = True
     return ref, prbs, release
 
 
@@ -165,8 +167,9 @@ def run_segment(device, cfg: ExciteConfig, index: int, plant) -> str:
         if abs(theta) >= device.safety.pitch_limit:
             device.stop_motors("safety pitch limit during excitation")
             device.safety_stops += 1
-            device.log_row(phase="excite", iteration=index, step=k, target_rad=float(ref[k]),
-                           action=0.0, safety_stop=True)
+            device.log_row(
+                phase="excite", iteration=index, step=k, target_rad=float(ref[k]), action=0.0, safety_stop=True
+            )
             device.events("segment_aborted", segment=index, step=k, pitch_deg=round(math.degrees(theta), 3))
             device.settle(mode="recover")
             return "aborted"
@@ -214,22 +217,27 @@ def load_plan(out) -> dict | None:
         raise ValueError(f"{path}: not a readable excitation plan ({type(err).__name__}: {err})") from None
 
 
-def run_excite(backend, clock, safety, out, cfg: ExciteConfig, plant, backend_info: dict,
-               log_fault=None) -> dict:
+def run_excite(backend, clock, safety, out, cfg: ExciteConfig, plant, backend_info: dict, log_fault=None) -> dict:
     """Run (or continue) the plan ``cfg`` in ``out`` inside a :class:`Device`. Returns a
     summary dict. A plan already in ``out`` must equal ``cfg`` (``ValueError`` otherwise)."""
     out = Path(out)
     plan = load_plan(out)
     if plan is not None and ExciteConfig.from_json(plan["config"]) != cfg:
-        raise ValueError(f"{out / PLAN_FILE}: holds another plan ({plan['config']}); rerun with the same "
-                         f"arguments to continue it, or choose a new --out")
+        raise ValueError(
+            f"{out / PLAN_FILE}: holds another plan ({plan['config']}); rerun with the same "
+            f"arguments to continue it, or choose a new --out"
+        )
     done = finished_segments(out / "events.jsonl")
     todo = [i for i in range(cfg.n_segments) if i not in done]
     if not todo:
         return {"out": str(out), "segments": cfg.n_segments, "done_now": 0, "complete": True}
     out.mkdir(parents=True, exist_ok=True)
-    session = {"backend": backend_info, "max_voltage": safety.voltage_limit,
-               "pitch_limit_deg": math.degrees(safety.pitch_limit), "start_segment": todo[0]}
+    session = {
+        "backend": backend_info,
+        "max_voltage": safety.voltage_limit,
+        "pitch_limit_deg": math.degrees(safety.pitch_limit),
+        "start_segment": todo[0],
+    }
     if plan is None:
         plan = {"config": cfg.to_json(), "dt": float(plant.dt), "sessions": []}
     plan["sessions"].append(session)
@@ -245,9 +253,13 @@ def run_excite(backend, clock, safety, out, cfg: ExciteConfig, plant, backend_in
                 transitions.sync()
     finally:
         close_quietly(transitions, events)
-    return {"out": str(out), "segments": cfg.n_segments, "done_now": len(status),
-            "aborted": [i for i, s in status.items() if s == "aborted"],
-            "complete": len(finished_segments(out / "events.jsonl")) >= cfg.n_segments}
+    return {
+        "out": str(out),
+        "segments": cfg.n_segments,
+        "done_now": len(status),
+        "aborted": [i for i, s in status.items() if s == "aborted"],
+        "complete": len(finished_segments(out / "events.jsonl")) >= cfg.n_segments,
+    }
 
 
 def cmd_excite(args) -> int:
@@ -260,8 +272,10 @@ def cmd_excite(args) -> int:
     except ValueError as err:
         raise options.UsageError(options.one_line(err)) from None
     if plan is not None and ExciteConfig.from_json(plan["config"]) != cfg:
-        raise options.UsageError(f"{Path(args.out) / PLAN_FILE}: holds another plan ({plan['config']}); "
-                                 f"rerun with the same arguments to continue it, or choose a new --out")
+        raise options.UsageError(
+            f"{Path(args.out) / PLAN_FILE}: holds another plan ({plan['config']}); "
+            f"rerun with the same arguments to continue it, or choose a new --out"
+        )
     plant = env_lib.make_params("baseline").plant  # the nominal model: only the feed-forward uses it
     safety = options.safety_from_args(args)
     backend, clock, info = options.build_device(args, plant)
@@ -274,8 +288,12 @@ def cmd_excite(args) -> int:
 def add_arguments(p) -> None:
     """The ``excite`` options beyond the device's (:func:`options.add_device_arguments`)."""
     p.add_argument("--out", required=True, help="output directory (an existing one is continued)")
-    p.add_argument("--seconds", type=float, default=ExciteConfig.seconds,
-                   help="excitation time, settling not counted [s] (whole segments)")
+    p.add_argument(
+        "--seconds",
+        type=float,
+        default=ExciteConfig.seconds,
+        help="excitation time, settling not counted [s] (whole segments)",
+    )
     p.add_argument("--segment-s", type=float, default=ExciteConfig.segment_s, help="segment length [s]")
     p.add_argument("--prbs-v", type=float, default=ExciteConfig.prbs_v, help="random excitation amplitude [V]")
     p.add_argument("--excite-seed", type=int, default=ExciteConfig.seed, help="seed of the random excitation (>= 0)")

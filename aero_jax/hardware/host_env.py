@@ -42,11 +42,7 @@ import math
 import jax
 import numpy as np
 
-from aero_jax.task import formulation as fm
-from aero_jax.task.env import NOISE_DIM, EnvParams
-from aero_jax.task.plant import Aero2Params
-from aero_jax.hardware.backend import (RecoveryLimitExceeded, SensorReadError, StaleReadError, TimedBackend,
-                                       ZeroMismatch)
+from aero_jax.hardware.backend import RecoveryLimitExceeded, SensorReadError, StaleReadError, TimedBackend, ZeroMismatch
 from aero_jax.hardware.interrupts import INTERRUPTS
 from aero_jax.hardware.model_check import ModelCheck
 from aero_jax.hardware.realtime import Ticker
@@ -60,7 +56,9 @@ from aero_jax.hardware.safety import (
     hold_signals,
     safe_stop,
 )
-
+from aero_jax.task import formulation as fm
+from aero_jax.task.env import NOISE_DIM, EnvParams
+from aero_jax.task.plant import Aero2Params
 
 DEVICES_OPENED: list[str] = []
 """Every device this process began to open: a fault before the first says "nothing was driven"."""
@@ -90,8 +88,7 @@ class Device:
     ``raw_backend`` is the one passed in.
     """
 
-    def __init__(self, backend, clock, safety: SafetyConfig, transitions, events, period: float = 0.1,
-                 plant=None):
+    def __init__(self, backend, clock, safety: SafetyConfig, transitions, events, period: float = 0.1, plant=None):
         self.raw_backend = backend
         self.backend = TimedBackend(backend, safety.call_timeout_s)
         self.clock = clock
@@ -99,12 +96,18 @@ class Device:
         self.transitions = transitions
         self.events = events
         self.ticker = Ticker(clock, period, safety.max_overruns, on_overrun=self._log_overrun)
-        self.stuck = StuckDetector(safety.stuck_steps, safety.stuck_voltage_std, safety.stuck_fast_steps,
-                                   safety.stuck_voltage_shift)
+        self.stuck = StuckDetector(
+            safety.stuck_steps, safety.stuck_voltage_std, safety.stuck_fast_steps, safety.stuck_voltage_shift
+        )
         self.plausible = PlausibilityCheck(safety.max_pitch_rate, safety.max_pitch_reading)
         # The model the check compares with: the run's (``plant``), else the nominal Aero 2.
-        self.model_check = ModelCheck(plant if plant is not None else Aero2Params(), safety.model_check_steps,
-                                      safety.model_check_factor, safety.model_check_volts, dt=period)
+        self.model_check = ModelCheck(
+            plant if plant is not None else Aero2Params(),
+            safety.model_check_steps,
+            safety.model_check_factor,
+            safety.model_check_volts,
+            dt=period,
+        )
         self.theta = 0.0
         """Latest pitch reading [rad]."""
         self.prev_theta = 0.0
@@ -132,9 +135,13 @@ class Device:
         # compiles) ends the command here, before anything is opened or driven.
         INTERRUPTS.check()
         try:
-            self.events("startup", backend=self.backend.name, voltage_limit=self.safety.voltage_limit,
-                        pitch_limit_deg=round(math.degrees(self.safety.pitch_limit), 3),
-                        realtime=getattr(self.clock, "realtime", None))
+            self.events(
+                "startup",
+                backend=self.backend.name,
+                voltage_limit=self.safety.voltage_limit,
+                pitch_limit_deg=round(math.degrees(self.safety.pitch_limit), 3),
+                realtime=getattr(self.clock, "realtime", None),
+            )
             self.backend.open()
             self.opened = True
             DEVICES_OPENED.append(self.backend.name)
@@ -167,11 +174,16 @@ class Device:
             self.voltage = 0.0
             self.enabled = False
             if self.transitions is not None:
-                _quiet(self.log_row, phase="stop", step=0,
-                       voltage_v=None if "0 V written" in failed else 0.0)
+                _quiet(self.log_row, phase="stop", step=0, voltage_v=None if "0 V written" in failed else 0.0)
                 _quiet(self.transitions.sync)
-            _quiet(self.events, "stopped", overruns=self.ticker.overruns_total,
-                   safety_stops=self.safety_stops, reason=reason, failed_steps=failed)
+            _quiet(
+                self.events,
+                "stopped",
+                overruns=self.ticker.overruns_total,
+                safety_stops=self.safety_stops,
+                reason=reason,
+                failed_steps=failed,
+            )
 
     def pause(self, why: str) -> None:
         """0 V and the amplifier disabled (the watchdog with it), e.g. while PPO updates."""
@@ -224,15 +236,25 @@ class Device:
         worst = max(seen, key=abs)
         span = max(seen) - min(seen)
         if abs(worst) > s.zero_tol or span > s.rest_tol:
-            why = (f"reads {math.degrees(worst):.2f} deg at 0 V right after the encoder was zeroed at rest "
-                   f"(tolerance {math.degrees(s.zero_tol):g} deg)" if abs(worst) > s.zero_tol else
-                   f"moved {math.degrees(span):.2f} deg at 0 V right after the encoder was zeroed (tolerance "
-                   f"{math.degrees(s.rest_tol):g} deg): it was not at rest")
-            raise ZeroMismatch(f"{self.backend.name}: the beam {why}; the zero disagrees with the beam's rest "
-                               f"pose, so the run is refused before any drive: let the beam hang at rest, check "
-                               f"the encoder, and start again")
-        self.events("zero_checked", level=logging.DEBUG, periods=s.start_check_steps,
-                    pitch_deg=round(math.degrees(worst), 3), span_deg=round(math.degrees(span), 3))
+            why = (
+                f"reads {math.degrees(worst):.2f} deg at 0 V right after the encoder was zeroed at rest "
+                f"(tolerance {math.degrees(s.zero_tol):g} deg)"
+                if abs(worst) > s.zero_tol
+                else f"moved {math.degrees(span):.2f} deg at 0 V right after the encoder was zeroed (tolerance "
+                f"{math.degrees(s.rest_tol):g} deg): it was not at rest"
+            )
+            raise ZeroMismatch(
+                f"{self.backend.name}: the beam {why}; the zero disagrees with the beam's rest "
+                f"pose, so the run is refused before any drive: let the beam hang at rest, check "
+                f"the encoder, and start again"
+            )
+        self.events(
+            "zero_checked",
+            level=logging.DEBUG,
+            periods=s.start_check_steps,
+            pitch_deg=round(math.degrees(worst), 3),
+            span_deg=round(math.degrees(span), 3),
+        )
 
     def count_safety_stop(self, ep_step: int) -> None:
         """A safety stop at step ``ep_step`` of its episode; ``safety.max_quick_stops`` in a row,
@@ -244,7 +266,8 @@ class Device:
             raise RecoveryLimitExceeded(
                 f"{self.quick_stops_in_a_row} safety stops in a row, each within {QUICK_STOP_STEPS} periods of "
                 f"its episode's start (limit {limit}): the beam reads beyond the limit as soon as it is driven; "
-                f"a wrong zero or a changed device, not learning: check the zero and the encoder")
+                f"a wrong zero or a changed device, not learning: check the zero and the encoder"
+            )
 
     # --- one period ---------------------------------------------------------------------
 
@@ -267,8 +290,7 @@ class Device:
         expected, such as a limit reached while learning, is not a warning."""
         self.backend.write_voltage(0.0)
         self.voltage = 0.0
-        self.events("motors_stopped", level=level, why=why,
-                    pitch_deg=round(math.degrees(self.theta), 3))
+        self.events("motors_stopped", level=level, why=why, pitch_deg=round(math.degrees(self.theta), 3))
 
     def hold(self, n: int, phase: str) -> None:
         """``n`` periods at 0 V, each logged."""
@@ -298,14 +320,21 @@ class Device:
                 self.settle_timeouts_in_a_row = 0
                 return True
         self.settle_timeouts_in_a_row += 1
-        self.events("settle_timeout", level=logging.WARNING, periods=s.settle_timeout_steps, mode=mode,
-                    pitch_deg=round(math.degrees(self.theta), 3), in_a_row=self.settle_timeouts_in_a_row)
+        self.events(
+            "settle_timeout",
+            level=logging.WARNING,
+            periods=s.settle_timeout_steps,
+            mode=mode,
+            pitch_deg=round(math.degrees(self.theta), 3),
+            in_a_row=self.settle_timeouts_in_a_row,
+        )
         if s.max_settle_timeouts and self.settle_timeouts_in_a_row >= s.max_settle_timeouts:
             raise RecoveryLimitExceeded(
                 f"{self.settle_timeouts_in_a_row} settle timeouts in a row (limit {s.max_settle_timeouts}; "
                 f"{s.settle_timeout_steps * self.ticker.period:g} s each at 0 V, last pitch reading "
                 f"{math.degrees(self.theta):.1f} deg): the beam does not come back where the zero says it "
-                f"rests; a wrong zero or a changed device: check the zero and the encoder")
+                f"rests; a wrong zero or a changed device: check the zero and the encoder"
+            )
         return False
 
     def log_row(self, **row) -> None:
@@ -313,9 +342,13 @@ class Device:
         if self.transitions is None:
             return
         tick = self.last_tick
-        fields = {"clock_s": self.clock.now(), "pitch_rad": self.theta, "voltage_v": self.voltage,
-                  "late_ms": None if tick is None else tick.late_s * 1e3,
-                  "compute_ms": self.last_compute_s * 1e3}
+        fields = {
+            "clock_s": self.clock.now(),
+            "pitch_rad": self.theta,
+            "voltage_v": self.voltage,
+            "late_ms": None if tick is None else tick.late_s * 1e3,
+            "compute_ms": self.last_compute_s * 1e3,
+        }
         fields.update(row)
         self.transitions.write(**fields)
 
@@ -327,8 +360,9 @@ class Device:
         if reading is None or reading.pitch is None or not math.isfinite(reading.pitch):
             raise SensorReadError(f"{self.backend.name}: read returned no valid pitch ({reading!r})")
         if self._stamp is not None and reading.stamp <= self._stamp:
-            raise StaleReadError(f"{self.backend.name}: read returned the previous sample again "
-                                 f"(stamp {reading.stamp})")
+            raise StaleReadError(
+                f"{self.backend.name}: read returned the previous sample again (stamp {reading.stamp})"
+            )
         self._stamp = reading.stamp
         # The host's clock, not the backend's stamp: the period arithmetic runs on it (and a
         # real card's stamps are wall time even under a test's fake clock).
@@ -338,8 +372,14 @@ class Device:
         return reading
 
     def _log_overrun(self, tick: int, late_s: float) -> None:
-        self.events("overrun", level=logging.WARNING, tick=tick, late_ms=round(late_s * 1e3, 3),
-                    in_phase=self.ticker.overruns_phase, limit=self.safety.max_overruns)
+        self.events(
+            "overrun",
+            level=logging.WARNING,
+            tick=tick,
+            late_ms=round(late_s * 1e3, 3),
+            in_phase=self.ticker.overruns_phase,
+            limit=self.safety.max_overruns,
+        )
 
 
 @dataclasses.dataclass
@@ -382,8 +422,7 @@ class HostEnv:
         self.f = host_formulation(env_params.formulation)
         # The reward of a safety stop in "terminate" mode: the formulation's termination rule,
         # with its scaling capped at safety.stop_cap (SafetyConfig.stop_mode).
-        self.f_stop = self.f.replace(
-            termination_remaining_cap=np.asarray(device.safety.stop_cap, np.float32))
+        self.f_stop = self.f.replace(termination_remaining_cap=np.asarray(device.safety.stop_cap, np.float32))
         if noise is None:
             rng = np.random.default_rng(seed)
             noise = lambda: rng.random(NOISE_DIM, dtype=np.float32)  # noqa: E731
@@ -418,13 +457,13 @@ class HostEnv:
     def observe_now(self) -> np.ndarray:
         """The observation of the latest two readings and the current target, ``[3]``."""
         d = self.device
-        return np.asarray(fm.observe(self.f, np.float32(d.theta), np.float32(d.prev_theta),
-                                     self.target, np), np.float32)
+        return np.asarray(
+            fm.observe(self.f, np.float32(d.theta), np.float32(d.prev_theta), self.target, np), np.float32
+        )
 
     # --- one step -----------------------------------------------------------------------
 
-    def step(self, action, phase: str = "train", iteration: int | None = None,
-             step: int | None = None) -> StepResult:
+    def step(self, action, phase: str = "train", iteration: int | None = None, step: int | None = None) -> StepResult:
         """Apply ``action`` (scalar or ``[1]``, action units) for one period.
 
         The same sequence as ``env.step_with_noise``: Box clip and scaling, penalty window,
@@ -445,8 +484,10 @@ class HostEnv:
         if terminated or safety_stop:
             # While learning a limit is part of exploring (counted in train's iteration line);
             # in an evaluation it is the policy's crash: a warning.
-            d.stop_motors("pitch limit" if terminated else "safety pitch limit",
-                          level=logging.DEBUG if phase == "train" else logging.WARNING)
+            d.stop_motors(
+                "pitch limit" if terminated else "safety pitch limit",
+                level=logging.DEBUG if phase == "train" else logging.WARNING,
+            )
             if safety_stop:
                 d.count_safety_stop(self.time)
         elif self.time >= QUICK_STOP_STEPS:
@@ -454,9 +495,19 @@ class HostEnv:
         stop_terminates = safety_stop and d.safety.stop_mode == "terminate"
         # The reward pairs the pitch reached with the target the agent was shown when it acted.
         deviation = float(np.abs(theta - self.target))
-        reward = float(np.float32(fm.reward(self.f_stop if stop_terminates else f, theta, self.target,
-                                            penalty, terminated or stop_terminates,
-                                            f.episode_steps - self.time, np)))
+        reward = float(
+            np.float32(
+                fm.reward(
+                    self.f_stop if stop_terminates else f,
+                    theta,
+                    self.target,
+                    penalty,
+                    terminated or stop_terminates,
+                    f.episode_steps - self.time,
+                    np,
+                )
+            )
+        )
         terminated = terminated or stop_terminates
         time = self.time + 1
         truncated = (bool(time >= f.episode_steps) and not terminated) or (safety_stop and not stop_terminates)
@@ -464,10 +515,28 @@ class HostEnv:
         target = np.float32(fm.next_target(f, self.target, time, u[0], u[1], np))
         obs = np.asarray(fm.observe(f, theta, prev, target, np), np.float32)
 
-        d.log_row(phase=phase, iteration=iteration, step=step, ep_step=self.time, voltage_v=float(v32),
-                  target_rad=float(self.target), action=float(a), reward=reward,
-                  terminated=terminated, truncated=truncated, safety_stop=safety_stop)
+        d.log_row(
+            phase=phase,
+            iteration=iteration,
+            step=step,
+            ep_step=self.time,
+            voltage_v=float(v32),
+            target_rad=float(self.target),
+            action=float(a),
+            reward=reward,
+            terminated=terminated,
+            truncated=truncated,
+            safety_stop=safety_stop,
+        )
         self.history, self.time, self.target = history, time, target
-        return StepResult(obs=obs, reward=reward, terminated=terminated, truncated=truncated,
-                          safety_stop=safety_stop, voltage=float(v32), theta=float(theta),
-                          deviation=deviation, penalty=float(penalty))
+        return StepResult(
+            obs=obs,
+            reward=reward,
+            terminated=terminated,
+            truncated=truncated,
+            safety_stop=safety_stop,
+            voltage=float(v32),
+            theta=float(theta),
+            deviation=deviation,
+            penalty=float(penalty),
+        )

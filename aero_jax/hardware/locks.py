@@ -43,8 +43,10 @@ class _Lock:
         except BlockingIOError:
             holder = os.pread(fd, 512, 0).decode("utf-8", "replace").strip() or "another process"
             os.close(fd)
-            raise LockedError(f"{self.what} is in use by {holder} ({self.path}); wait for that command to end or "
-                              f"stop it, or choose another") from None
+            raise LockedError(
+                f"{self.what} is in use by {holder} ({self.path}); wait for that command to end or "
+                f"stop it, or choose another"
+            ) from None
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"pid {os.getpid()} on {socket.gethostname()} since {time.strftime('%H:%M:%S')}".encode(), 0)
         self._fd = fd

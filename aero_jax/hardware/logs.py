@@ -30,8 +30,21 @@ from pathlib import Path
 log = logging.getLogger("aero_jax.hardware")
 
 TRANSITION_COLUMNS = (
-    "phase", "iteration", "step", "ep_step", "clock_s", "pitch_rad", "target_rad", "action",
-    "voltage_v", "reward", "terminated", "truncated", "safety_stop", "late_ms", "compute_ms",
+    "phase",
+    "iteration",
+    "step",
+    "ep_step",
+    "clock_s",
+    "pitch_rad",
+    "target_rad",
+    "action",
+    "voltage_v",
+    "reward",
+    "terminated",
+    "truncated",
+    "safety_stop",
+    "late_ms",
+    "compute_ms",
 )
 """Columns of the transition log. ``phase``: train, eval, settle, hold, or stop (one row after
 each safe stop: the final 0 V write, ``voltage_v`` 0, blank if that write failed, with the last
@@ -206,7 +219,7 @@ def set_aside_after(path, keep_bytes: int) -> int:
     keep = int(keep_bytes) if int(keep_bytes) >= len(header) else 0  # 0: nothing kept
     tail = data[keep:]
     if keep == 0 and tail.startswith(header):
-        tail = tail[len(header):]
+        tail = tail[len(header) :]
     if not tail.strip():
         return 0
     if not tail.endswith(b"\n"):

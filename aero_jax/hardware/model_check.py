@@ -73,8 +73,9 @@ class ModelCheck:
         back = float(p.kt) * float(p.km) / float(p.Rm) + float(p.kd)
         self._rotor_rate = back / jeq  # 1/s: the rotor's first-order response
         self._rotor_gain = (float(p.kt) / float(p.Rm)) / back  # rad/s per effective volt at rest
-        self._thrust = (float(p.Dt) * float(p.thrust_scale) * float(p.kt_p)
-                        * (1.0 + float(p.reverse_thrust_ratio)) / float(p.Jp))  # rad/s^2 per rad/s
+        self._thrust = (
+            float(p.Dt) * float(p.thrust_scale) * float(p.kt_p) * (1.0 + float(p.reverse_thrust_ratio)) / float(p.Jp)
+        )  # rad/s^2 per rad/s
         self._grav = float(p.Mb) * float(p.g) * float(p.Dm) / float(p.Jp)  # rad/s^2 at sin = 1
         self._damp = float(p.Dp) / float(p.Jp)
         self._allowed = SLACK + float(p.pitch_friction) / float(p.Jp)
@@ -119,7 +120,7 @@ class ModelCheck:
         ``S = sum_j w_j a_j`` with weights ``w_j >= 0`` (``dt^2 (n/m - 1)(j - 1/2)`` up to ``m``,
         ``dt^2 (n - j + 1/2)`` after): the last periods weigh little, so a drive that changed
         only at the end (the beam has not had time to move) does not count as disagreement."""
-        rows = list(self._run)[-(n + 1):]
+        rows = list(self._run)[-(n + 1) :]
         m, dt = max(n // 2, 1), self.dt
         p0 = rows[0][0]
         g_lo, g_hi = self._gravity_band(p0)
@@ -170,9 +171,10 @@ class ModelCheck:
                 speed = (self._run[0][0] - self._before) / self.dt
                 raise ModelDisagreement(
                     f"pitch reading stopped dead at {math.degrees(pitch):.2f} deg (within one count for {STOP_STEPS} "
-                    f"periods) right after moving at {math.degrees(speed):.0f} deg/s, under {row[3]:.1f} V: no plant near "
-                    f"the model (thrust and gravity each within x{self.factor:g}) stops that fast; the sensor is frozen "
-                    f"(the drive is blind)")
+                    f"periods) right after moving at {math.degrees(speed):.0f} deg/s, under {row[3]:.1f} V: "
+                    f"no plant near the model (thrust and gravity each within x{self.factor:g}) stops that fast; "
+                    f"the sensor is frozen (the drive is blind)"
+                )
         if n < self.steps + 1 or self._at_end_stop(pitch):
             return
         # Every window from ``steps`` periods up to the whole run: a short one sees a strong
@@ -188,4 +190,6 @@ class ModelCheck:
             f"pitch reading {math.degrees(pitch):.2f} deg held within one count for {periods} periods under "
             f"{min(volts):.1f}..{max(volts):.1f} V, where no plant near the model (thrust and gravity each within "
             f"x{self.factor:g}, a {self.volts:g} V dead band, friction) rests: its readings would have curved away by "
-            f"at least {math.degrees(off):.1f} deg more; the sensor is frozen (the drive was blind) or the zero is wrong")
+            f"at least {math.degrees(off):.1f} deg more; the sensor is frozen (the drive was blind) or the zero is "
+            f"wrong"
+        )

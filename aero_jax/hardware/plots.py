@@ -36,8 +36,14 @@ def plot_learning_curve(path, history: list[dict], label: str, show_paper: bool 
         steps = np.array([h["eval_step"] for h in evals])
         ax.plot(steps, [h["eval_deviation"] for h in evals], "o-", ms=3, label=f"{label}: device eval")
         if all("model_deviation" in h for h in evals):
-            ax.plot(steps, [h["model_deviation"] for h in evals], "--", color="gray", lw=1,
-                    label="same policy on the JAX model")
+            ax.plot(
+                steps,
+                [h["model_deviation"] for h in evals],
+                "--",
+                color="gray",
+                lw=1,
+                label="same policy on the JAX model",
+            )
     ax.axhline(THRESHOLD_DEG, color="k", lw=0.8, ls=":", label=f"{THRESHOLD_DEG:g} deg")
     if show_paper:
         real = paper.REAL_SYSTEM

@@ -23,8 +23,7 @@ def _layers(mlp: dict) -> list[tuple[np.ndarray, np.ndarray]]:
     names = [f"Dense_{i}" for i in range(n)]
     if sorted(mlp) != sorted(names):
         raise ValueError(f"policy_np: expected layers {names}, got {sorted(mlp)}")
-    return [(np.asarray(mlp[k]["kernel"], np.float32), np.asarray(mlp[k]["bias"], np.float32))
-            for k in names]
+    return [(np.asarray(mlp[k]["kernel"], np.float32), np.asarray(mlp[k]["bias"], np.float32)) for k in names]
 
 
 # The one numpy port of ``networks._dense_stack`` (the package's only forward pass outside JAX):

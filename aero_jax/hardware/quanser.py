@@ -49,7 +49,8 @@ HIL calls assumed (names and signatures from Quanser's Python HIL documentation,
 ``read_encoder(channels, n, buffer)``, ``watchdog_set_analog_expiration_state(channels, n,
 voltages)``, ``watchdog_set_digital_expiration_state(channels, n, states)`` with
 ``DigitalState.LOW``, ``watchdog_start(timeout_s)``, ``watchdog_reload() -> bool`` (False:
-it had expired), ``watchdog_is_expired()``, ``watchdog_clear()``, ``watchdog_stop()``, ``set_digital_directions(inputs, n_in, outputs, n_out)``,
+it had expired), ``watchdog_is_expired()``, ``watchdog_clear()``, ``watchdog_stop()``,
+``set_digital_directions(inputs, n_in, outputs, n_out)``,
 ``task_stop_all()``, ``task_delete_all()``, ``read_digital(channels, n, buffer)``, ``close()``,
 and the exception ``HILError``.
 """
@@ -89,9 +90,10 @@ INSTALL_HINT = (
     "is not on PyPI. Install the Quanser SDK for your OS (Windows: QUARC or the Quanser SDK from "
     "quanser.com; Linux: https://github.com/quanser/quanser_sdk_linux), then install the Python "
     "wheel it ships, e.g.\n"
-    "    python -m pip install --upgrade --find-links \"$QSDK_DIR/python\" quanser_api\n"
-    "(on Windows: --find-links \"%QSDK_DIR%python\"). Check with: python -c \"from quanser.hardware "
-    "import HIL\". Without a device, use --backend sim.")
+    '    python -m pip install --upgrade --find-links "$QSDK_DIR/python" quanser_api\n'
+    '(on Windows: --find-links "%QSDK_DIR%python"). Check with: python -c "from quanser.hardware '
+    'import HIL". Without a device, use --backend sim.'
+)
 
 
 def import_hil():
@@ -117,12 +119,21 @@ class QuanserBackend:
 
     name = "quanser"
 
-    def __init__(self, board_id: str = "0", board_type: str = BOARD_TYPE,
-                 watchdog_timeout: float = 0.5, pitch_sign: float = 1.0, hil_module=None,
-                 amp_fault_inputs=AMP_FAULT_INPUTS, require_expiration_states: bool = True):
+    def __init__(
+        self,
+        board_id: str = "0",
+        board_type: str = BOARD_TYPE,
+        watchdog_timeout: float = 0.5,
+        pitch_sign: float = 1.0,
+        hil_module=None,
+        amp_fault_inputs=AMP_FAULT_INPUTS,
+        require_expiration_states: bool = True,
+    ):
         if not watchdog_timeout > 0:  # NaN too
-            raise ValueError("quanser: watchdog_timeout must be > 0 s (the watchdog is what keeps "
-                             "a dead host from leaving a motor driven)")
+            raise ValueError(
+                "quanser: watchdog_timeout must be > 0 s (the watchdog is what keeps "
+                "a dead host from leaving a motor driven)"
+            )
         self.board_id = str(board_id)
         self.board_type = board_type
         self.watchdog_timeout = float(watchdog_timeout)
@@ -163,8 +174,13 @@ class QuanserBackend:
         self._hil_call("write_digital", card.write_digital, self._amps, 2, np.array([0, 0], dtype=np.int8))
         self._hil_call("set_encoder_counts", card.set_encoder_counts, self._pitch, 1, np.zeros(1, dtype=np.int32))
         self._set_expiration_states()
-        log.info("quanser: opened %s %s; watchdog cleared, 0 V written, amplifiers off, pitch encoder zeroed, "
-                 "watchdog %.2f s configured", self.board_type, self.board_id, self.watchdog_timeout)
+        log.info(
+            "quanser: opened %s %s; watchdog cleared, 0 V written, amplifiers off, pitch encoder zeroed, "
+            "watchdog %.2f s configured",
+            self.board_type,
+            self.board_id,
+            self.watchdog_timeout,
+        )
 
     def enable(self) -> None:
         card = self._require_card()
@@ -190,8 +206,9 @@ class QuanserBackend:
         if self.amp_enabled:
             self._check_amplifier()
         counts = int(self._enc_buf[0])
-        return Reading(pitch=self.pitch_sign * 2.0 * math.pi * counts / PITCH_COUNTS_PER_REV,
-                       stamp=stamp, counts=counts)
+        return Reading(
+            pitch=self.pitch_sign * 2.0 * math.pi * counts / PITCH_COUNTS_PER_REV, stamp=stamp, counts=counts
+        )
 
     def write_voltage(self, voltage: float) -> None:
         self._require_card()
@@ -219,8 +236,10 @@ class QuanserBackend:
             self._clear_if_expired()
         except Exception as err:
             failed.append(f"watchdog clear: {err!r}")
-        steps = [("amplifier off", lambda: card.write_digital(self._amps, 2, np.array([0, 0], dtype=np.int8))),
-                 ("0 V", lambda: self._write(0.0))]
+        steps = [
+            ("amplifier off", lambda: card.write_digital(self._amps, 2, np.array([0, 0], dtype=np.int8))),
+            ("0 V", lambda: self._write(0.0)),
+        ]
         for name, fn in steps:
             try:
                 fn()
@@ -234,8 +253,11 @@ class QuanserBackend:
                 failed.append(f"watchdog stop: {err!r}")
         if failed:
             self.left_to_expire = self.watchdog_running
-            note = (f"; the watchdog is left running, to expire within {self.watchdog_timeout:g} s"
-                    if self.watchdog_running else "")
+            note = (
+                f"; the watchdog is left running, to expire within {self.watchdog_timeout:g} s"
+                if self.watchdog_running
+                else ""
+            )
             raise HardwareFault(f"quanser: disable failed in part ({'; '.join(failed)}){note}")
 
     def close(self) -> None:
@@ -268,9 +290,11 @@ class QuanserBackend:
         try:
             self.card.read_digital(self._faults, len(self.amp_fault_inputs), self._fault_buf)
         except Exception as err:
-            raise AmplifierFault(f"quanser: reading the amplifier fault inputs {list(self.amp_fault_inputs)} "
-                                 f"failed ({err}); if this card has no such inputs, pass "
-                                 f"--amp-fault-inputs none") from err
+            raise AmplifierFault(
+                f"quanser: reading the amplifier fault inputs {list(self.amp_fault_inputs)} "
+                f"failed ({err}); if this card has no such inputs, pass "
+                f"--amp-fault-inputs none"
+            ) from err
         bad = [c for c, v in zip(self.amp_fault_inputs, self._fault_buf.tolist()) if v]
         if bad:
             raise AmplifierFault(f"quanser: the amplifier reports a fault (digital inputs {bad} high)")
@@ -282,8 +306,9 @@ class QuanserBackend:
 
     def _write(self, voltage):
         # The motors act in opposition: motor 0 gets +V, motor 1 gets -V (docs/hardware.md).
-        self._hil_call("write_analog", self.card.write_analog, self._motors, 2,
-                       np.array([voltage, -voltage], dtype=np.float64))
+        self._hil_call(
+            "write_analog", self.card.write_analog, self._motors, 2, np.array([voltage, -voltage], dtype=np.float64)
+        )
 
     def _hil_call(self, what, fn, *args):
         """``fn(*args)``; any failure (``HILError``: a USB unplug, an expired watchdog, ...) becomes
@@ -303,9 +328,11 @@ class QuanserBackend:
             card.watchdog_clear()
         except Exception as err:
             if self._hil_call("watchdog_is_expired", card.watchdog_is_expired):
-                raise HardwareFault(f"quanser: the HIL watchdog has expired (a run before this one was killed or "
-                                    f"hung) and watchdog_clear failed ({err}): the card refuses every output until "
-                                    f"it is cleared; unplug and replug the Aero 2") from err
+                raise HardwareFault(
+                    f"quanser: the HIL watchdog has expired (a run before this one was killed or "
+                    f"hung) and watchdog_clear failed ({err}): the card refuses every output until "
+                    f"it is cleared; unplug and replug the Aero 2"
+                ) from err
 
     def _clear_if_expired(self) -> bool:
         """Clear the watchdog if it has expired (a failed reload said so, or the card does);
@@ -332,6 +359,10 @@ class QuanserBackend:
                     f"quanser: the card refused the watchdog's expiration states ({type(err).__name__}: {err}): "
                     f"on an expired watchdog it would not be known to cut the drive; nothing was driven. Pass "
                     f"--watchdog-states card-default to run with the card's own expiry behaviour "
-                    f"(docs/hardware.md)") from err
-            log.warning("quanser: the card refused the watchdog's expiration states (%s); running with its own "
-                        "expiry behaviour (--watchdog-states card-default)", err)
+                    f"(docs/hardware.md)"
+                ) from err
+            log.warning(
+                "quanser: the card refused the watchdog's expiration states (%s); running with its own "
+                "expiry behaviour (--watchdog-states card-default)",
+                err,
+            )

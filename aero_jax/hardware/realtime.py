@@ -83,8 +83,9 @@ class Ticker:
     ``on_overrun(step, late_s)`` is called for each overrun (the host loop logs it).
     """
 
-    def __init__(self, clock, period: float = 0.1, max_overruns: int = 10,
-                 on_overrun: Callable[[int, float], None] | None = None):
+    def __init__(
+        self, clock, period: float = 0.1, max_overruns: int = 10, on_overrun: Callable[[int, float], None] | None = None
+    ):
         if period <= 0:
             raise ValueError(f"Ticker: period must be > 0 s, got {period}")
         self.clock = clock
@@ -122,7 +123,8 @@ class Ticker:
             if self.overruns_phase > self.max_overruns:
                 raise OverrunLimitExceeded(
                     f"{self.overruns_phase} overruns of the {self.period * 1e3:.0f} ms period in this "
-                    f"phase (limit {self.max_overruns}); last one {late * 1e3:.1f} ms late")
+                    f"phase (limit {self.max_overruns}); last one {late * 1e3:.1f} ms late"
+                )
             return TickStats(True, late)
         self.clock.sleep_until(target)
         self.deadline = target

@@ -138,9 +138,16 @@ class SafetyConfig:
         if not (math.isfinite(self.model_check_factor) and self.model_check_factor > 1.0):
             raise ValueError(f"safety: model_check_factor must be a finite number > 1, got {self.model_check_factor}")
         if not (math.isfinite(self.model_check_volts) and 0.0 <= self.model_check_volts <= ABSOLUTE_MAX_VOLTAGE):
-            raise ValueError(f"safety: model_check_volts must be in [0, {ABSOLUTE_MAX_VOLTAGE:g}] V, got "
-                             f"{self.model_check_volts}")
-        for name in ("stuck_fast_steps", "model_check_steps", "start_check_steps", "max_settle_timeouts", "max_quick_stops"):
+            raise ValueError(
+                f"safety: model_check_volts must be in [0, {ABSOLUTE_MAX_VOLTAGE:g}] V, got {self.model_check_volts}"
+            )
+        for name in (
+            "stuck_fast_steps",
+            "model_check_steps",
+            "start_check_steps",
+            "max_settle_timeouts",
+            "max_quick_stops",
+        ):
             if int(getattr(self, name)) < 0:
                 raise ValueError(f"safety: {name} must be >= 0 (0: off), got {getattr(self, name)}")
         for name in ("stuck_voltage_shift", "zero_tol", "rest_tol"):
@@ -174,7 +181,8 @@ class StuckDetector:
     """Raises :class:`StuckSensorError` when the same reading repeats ``steps`` times in a row
     while the applied voltage over those periods has a std >= ``voltage_std`` [V], or
     while the mean voltage of the last ``fast_steps`` periods differs from that of the run's first
-    ``fast_steps`` by >= ``voltage_shift`` [V] and is itself that far from 0 (the fast check, ``SafetyConfig.stuck_fast_steps``:
+    ``fast_steps`` by >= ``voltage_shift`` [V] and is itself that far from 0 (the fast check,
+    ``SafetyConfig.stuck_fast_steps``:
     with the std check alone a stuck sensor drove the twin's beam for 15-30 s before it was caught).
 
     The beam can legitimately hold still (at rest under 0 V, or holding a target under a
@@ -215,12 +223,14 @@ class StuckDetector:
             if abs(now - before) >= self.voltage_shift and abs(now) >= self.voltage_shift:
                 raise StuckSensorError(
                     f"pitch reading {value} unchanged for {self._n} periods while the mean drive moved from "
-                    f"{before:.1f} V to {now:.1f} V (by and to >= {self.voltage_shift:g} V over {k} periods): the sensor "
-                    f"is stuck, the drive was blind")
+                    f"{before:.1f} V to {now:.1f} V (by and to >= {self.voltage_shift:g} V over {k} periods): "
+                    f"the sensor is stuck, the drive was blind"
+                )
         if 0 < self.steps <= self._n and float(np.std(self._run)) >= self.voltage_std:
             raise StuckSensorError(
                 f"pitch reading {value} unchanged for {self._n} periods while the voltage "
-                f"varied (std {np.std(self._run):.1f} V >= {self.voltage_std} V)")
+                f"varied (std {np.std(self._run):.1f} V >= {self.voltage_std} V)"
+            )
 
 
 class PlausibilityCheck:
@@ -247,7 +257,8 @@ class PlausibilityCheck:
         if self.max_reading > 0 and abs(pitch) > self.max_reading:
             raise ImplausibleReading(
                 f"pitch reading {math.degrees(pitch):.2f} deg is outside the beam's travel "
-                f"(|pitch| <= {math.degrees(self.max_reading):.0f} deg): encoder fault or slip")
+                f"(|pitch| <= {math.degrees(self.max_reading):.0f} deg): encoder fault or slip"
+            )
         if self.max_rate > 0 and self._prev is not None:
             prev_pitch, prev_stamp = self._prev
             dt = max(float(stamp) - float(prev_stamp), 0.0)
@@ -256,7 +267,8 @@ class PlausibilityCheck:
                 raise ImplausibleReading(
                     f"pitch jumped {math.degrees(jump):.2f} deg in {dt * 1e3:.0f} ms "
                     f"({math.degrees(prev_pitch):.2f} -> {math.degrees(pitch):.2f} deg; the beam moves "
-                    f"at most {self.max_rate:g} rad/s): encoder slip or glitch")
+                    f"at most {self.max_rate:g} rad/s): encoder slip or glitch"
+                )
         self._prev = (float(pitch), float(stamp))
 
 
@@ -276,8 +288,9 @@ def describe_exit(exc: BaseException | None) -> str:
 SHUTDOWN_STEPS = ("0 V written", "amplifier disabled", "device closed")
 """The safe stop's steps, in order (``amplifier disabled`` is the backend's ``disable``:
 amplifier off, 0 V, watchdog stopped)."""
-_HELD_SIGNALS = tuple(getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGHUP", "SIGQUIT")
-                      if hasattr(signal, name))
+_HELD_SIGNALS = tuple(
+    getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGHUP", "SIGQUIT") if hasattr(signal, name)
+)
 """Every catchable signal that ends the process by default (a closed terminal's SIGHUP included)."""
 
 
@@ -331,16 +344,20 @@ def safe_stop(backend, events, reason: str) -> list[str]:
                 outcome.append((name, None))
             except BaseException as err:  # noqa: BLE001 - keep going: the next step may still make it safe
                 outcome.append((name, err))
-        _quiet(events, "safe_stop", level=logging.WARNING if reason != "normal end" else logging.INFO,
-               reason=reason)
+        _quiet(events, "safe_stop", level=logging.WARNING if reason != "normal end" else logging.INFO, reason=reason)
         for name, err in outcome:
             if err is None:
                 _quiet(events, "shutdown", step=name)
             else:
                 _quiet(events, "shutdown_failed", level=logging.ERROR, step=name, error=repr(err))
         if arrived:
-            _quiet(events, "signal_ignored", level=logging.WARNING,
-                   signals=[signal.Signals(s).name for s in arrived], note="during the safe stop")
+            _quiet(
+                events,
+                "signal_ignored",
+                level=logging.WARNING,
+                signals=[signal.Signals(s).name for s in arrived],
+                note="during the safe stop",
+            )
     return [name for name, err in outcome if err is not None]
 
 

@@ -63,8 +63,9 @@ class NumpyPlant:
         self._rotor_in = float(p.kt) / float(p.Rm) / jeq  # (kt/Rm) / Jeq
         self._km = float(p.km)
         self._kd = float(p.kd) / jeq
-        self._thrust = (float(p.Dt) * float(p.thrust_scale) * float(p.kt_p)
-                        * (1.0 + float(p.reverse_thrust_ratio)) / float(p.Jp))
+        self._thrust = (
+            float(p.Dt) * float(p.thrust_scale) * float(p.kt_p) * (1.0 + float(p.reverse_thrust_ratio)) / float(p.Jp)
+        )
         self.dead_zone = float(p.dead_zone)
         self._friction = float(p.pitch_friction) / float(p.Jp)  # speed lost per second [rad/s^2]
         self._damp = float(p.Dp) / float(p.Jp)
@@ -88,9 +89,11 @@ class NumpyPlant:
         a3, b3, c3 = self.derivatives(t0 + 0.5 * h * a2, w0 + 0.5 * h * b2, r0 + 0.5 * h * c2, voltage)
         a4, b4, c4 = self.derivatives(t0 + h * a3, w0 + h * b3, r0 + h * c3, voltage)
         k = h / 6.0
-        return (t0 + k * (a1 + 2.0 * a2 + 2.0 * a3 + a4),
-                w0 + k * (b1 + 2.0 * b2 + 2.0 * b3 + b4),
-                r0 + k * (c1 + 2.0 * c2 + 2.0 * c3 + c4))
+        return (
+            t0 + k * (a1 + 2.0 * a2 + 2.0 * a3 + a4),
+            w0 + k * (b1 + 2.0 * b2 + 2.0 * b3 + b4),
+            r0 + k * (c1 + 2.0 * c2 + 2.0 * c3 + c4),
+        )
 
     def end_stop_projection(self, x):
         """``plant.apply_end_stop``: clip the pitch to the travel, reflect outward velocity."""
@@ -150,8 +153,9 @@ def with_mismatch(p: Aero2Params, mismatch: dict[str, float] | None) -> Aero2Par
     names = {f.name for f in dataclasses.fields(Aero2Params)}
     for k in mismatch:
         if k not in names or k == "substeps":
-            raise ValueError(f"sim mismatch: unknown Aero2Params field {k!r}; valid: "
-                             f"{', '.join(sorted(names - {'substeps'}))}")
+            raise ValueError(
+                f"sim mismatch: unknown Aero2Params field {k!r}; valid: {', '.join(sorted(names - {'substeps'}))}"
+            )
     return p.replace(**{k: float(getattr(p, k)) * float(v) for k, v in mismatch.items()})
 
 
@@ -199,7 +203,7 @@ FAULT_NAMES = {
     "stale": "3 reads return the previous sample (StaleReadError)",
     "stuck": "the encoder freezes (StuckSensorError once the drive varies)",
     "overrun": "every read from then on stalls 0.25 s, a host too slow for the period (OverrunLimitExceeded "
-               "after --max-overruns)",
+    "after --max-overruns)",
     "watchdog": "one 0.8 s stall with the amplifier on (WatchdogExpired)",
     "hang": "every call from then on blocks (BackendTimeout; the shutdown's calls time out too)",
     "slip": "the encoder slips +60 deg for good (ImplausibleReading)",
@@ -224,9 +228,11 @@ def parse_faults(texts) -> Faults:
         name = str(text).partition("@")[0].strip().lower()
         key = _SHARED_FIELDS.get(name, name)
         if key in seen:
-            raise ValueError(f"--fault {text}: {'the same fault' if seen[key] == name else seen[key]} is already "
-                             f"given ({seen[key]!r}); give each fault once (overrun and watchdog are both stalls: "
-                             f"one of them)")
+            raise ValueError(
+                f"--fault {text}: {'the same fault' if seen[key] == name else seen[key]} is already "
+                f"given ({seen[key]!r}); give each fault once (overrun and watchdog are both stalls: "
+                f"one of them)"
+            )
         seen[key] = name
         faults = parse_fault(text, faults)
     return faults
@@ -240,8 +246,9 @@ def parse_fault(text: str, faults: Faults | None = None) -> Faults:
     name, _, at = str(text).partition("@")
     name = name.strip().lower()
     if name not in FAULT_NAMES:
-        raise ValueError(f"--fault: unknown fault {name!r} in {text!r}; valid: {', '.join(FAULT_NAMES)} "
-                         f"(as NAME or NAME@READ)")
+        raise ValueError(
+            f"--fault: unknown fault {name!r} in {text!r}; valid: {', '.join(FAULT_NAMES)} (as NAME or NAME@READ)"
+        )
     if at:
         try:
             k = int(at)
@@ -251,11 +258,17 @@ def parse_fault(text: str, faults: Faults | None = None) -> Faults:
             raise ValueError(f"--fault: READ in {text!r} must be an integer >= 0 (the read number)")
     else:
         k = DEFAULT_FAULT_READ
-    fields = {"drop": dict(drop_read_at=k), "stale": dict(stale_from=k, stale_count=3),
-              "stuck": dict(stuck_from=k), "overrun": dict(overrun_from=k, overrun_count=10**9, overrun_s=0.25),
-              "watchdog": dict(overrun_from=k, overrun_count=1, overrun_s=0.8),
-              "hang": dict(hang_from=k), "slip": dict(slip_at=k), "amp": dict(amp_fault_at=k),
-              "logfail": dict(log_fail_at=k)}[name]
+    fields = {
+        "drop": dict(drop_read_at=k),
+        "stale": dict(stale_from=k, stale_count=3),
+        "stuck": dict(stuck_from=k),
+        "overrun": dict(overrun_from=k, overrun_count=10**9, overrun_s=0.25),
+        "watchdog": dict(overrun_from=k, overrun_count=1, overrun_s=0.8),
+        "hang": dict(hang_from=k),
+        "slip": dict(slip_at=k),
+        "amp": dict(amp_fault_at=k),
+        "logfail": dict(log_fail_at=k),
+    }[name]
     return dataclasses.replace(faults, **fields)
 
 
@@ -295,8 +308,7 @@ class SimBackend:
 
     name = "sim"
 
-    def __init__(self, plant: Aero2Params, clock, config: SimConfig | None = None,
-                 record_calls: int = 256):
+    def __init__(self, plant: Aero2Params, clock, config: SimConfig | None = None, record_calls: int = 256):
         self.config = config or SimConfig()
         self.clock = clock
         self.plant = NumpyPlant(with_mismatch(plant, self.config.mismatch))

@@ -61,13 +61,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from aero_jax.task import env as env_lib
-from aero_jax.task import evaluation
-from aero_jax.learner import networks, ppo
-from aero_jax.store import provenance, scalar_log
-from aero_jax.store.checkpointer import Checkpointer, canonical, json_normal, sha256_bytes
-from aero_jax.store.files import atomic_write_json, atomic_write_text
-from aero_jax.task import figures, paper
 from aero_jax.hardware.backend import RecoveryLimitExceeded
 from aero_jax.hardware.device_eval import run_device_eval
 from aero_jax.hardware.host_env import Device, HostEnv
@@ -75,6 +68,12 @@ from aero_jax.hardware.logs import DiskFull, EventLog, TransitionLog, close_quie
 from aero_jax.hardware.plots import plot_learning_curve
 from aero_jax.hardware.policy_np import NumpyPolicy, to_numpy
 from aero_jax.hardware.safety import DeferInterrupt, SafetyConfig
+from aero_jax.learner import networks, ppo
+from aero_jax.store import provenance, scalar_log
+from aero_jax.store.checkpointer import Checkpointer, canonical, json_normal, sha256_bytes
+from aero_jax.store.files import atomic_write_json, atomic_write_text
+from aero_jax.task import env as env_lib
+from aero_jax.task import evaluation, figures, paper
 
 log = logging.getLogger("aero_jax.hardware")
 
@@ -95,8 +94,9 @@ def live_row(h: dict, label: str, seed: int, n_steps: int) -> scalar_log.Row:
     model = h.get("model_deviation") if h.get("eval_step", -1) >= 0 else None
     values["eval/model_mean_deviation_deg"] = math.nan if model is None else float(model)
     values["rollout/safety_stops"] = float(h.get("safety_stops", 0))
-    return scalar_log.Row(keys=(label, seed, int(h["iteration"]), int(h["steps"])), run=(), step=int(h["steps"]),
-                          values=values)
+    return scalar_log.Row(
+        keys=(label, seed, int(h["iteration"]), int(h["steps"])), run=(), step=int(h["steps"]), values=values
+    )
 
 
 # --------------------------------------------------------------------------------------
@@ -105,8 +105,20 @@ def live_row(h: dict, label: str, seed: int, n_steps: int) -> scalar_log.Row:
 
 
 @jax.jit
-def host_update(config: ppo.PPOConfig, params, opt_state, obs, actions, rewards, terminated,
-                truncated, final_obs, voltage, last_obs, key):
+def host_update(
+    config: ppo.PPOConfig,
+    params,
+    opt_state,
+    obs,
+    actions,
+    rewards,
+    terminated,
+    truncated,
+    final_obs,
+    voltage,
+    last_obs,
+    key,
+):
     """``ppo.ppo_update`` on a rollout collected on the host.
 
     ``obs, final_obs: [T, 3]``, ``actions: [T, 1]`` (unclipped), ``rewards, voltage: [T]``,
@@ -115,8 +127,19 @@ def host_update(config: ppo.PPOConfig, params, opt_state, obs, actions, rewards,
     under the collecting ``params``, the timeout bootstrap; the host does not keep the means, so
     they are recomputed here with the same params). Returns ``(params, opt_state, aux, stats)``.
     """
-    rollout, last_value = ppo.finish_rollout(config, params, obs, actions, networks.action_mean(params, obs),
-                                             rewards, terminated, truncated, final_obs, voltage, last_obs)
+    rollout, last_value = ppo.finish_rollout(
+        config,
+        params,
+        obs,
+        actions,
+        networks.action_mean(params, obs),
+        rewards,
+        terminated,
+        truncated,
+        final_obs,
+        voltage,
+        last_obs,
+    )
     new_params, new_opt, aux = ppo.ppo_update(config, params, opt_state, rollout, last_value, key)
     stats = {**ppo.rollout_stats(rollout), "finite": ppo.all_finite(new_params, aux)}
     return new_params, new_opt, aux, stats
@@ -156,8 +179,7 @@ class TrainSetup:
 
     @property
     def env_params(self):
-        return env_lib.make_params(self.spec["preset"], where="hardware train",
-                                   **self.spec.get("overrides", {}))
+        return env_lib.make_params(self.spec["preset"], where="hardware train", **self.spec.get("overrides", {}))
 
 
 def config_to_json(config: ppo.PPOConfig) -> dict:
@@ -176,8 +198,7 @@ def _template(config: ppo.PPOConfig):
     """Zeros in the shape of the checkpointed tree (the restore target)."""
     shapes = jax.eval_shape(lambda k: networks.init_policy(k, config.hidden), jax.random.PRNGKey(0))
     params = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), shapes)
-    return {"params": params, "opt_state": ppo.make_optimizer(config).init(params),
-            "key": np.zeros(2, np.uint32)}
+    return {"params": params, "opt_state": ppo.make_optimizer(config).init(params), "key": np.zeros(2, np.uint32)}
 
 
 RUN_CHECKSUM = "sha256"
@@ -201,9 +222,11 @@ def read_run_file(run_file) -> dict:
         if isinstance(run, dict) and RUN_CHECKSUM in run:
             body = {k: v for k, v in run.items() if k != RUN_CHECKSUM}
             if sha256_bytes(canonical(body)) != run[RUN_CHECKSUM]:
-                raise ValueError(f"{run_file}: edited or damaged (its {RUN_CHECKSUM} does not match its contents): "
-                                 f"the run's settings are those it trained with; train a new run into another --out "
-                                 f"to change them")
+                raise ValueError(
+                    f"{run_file}: edited or damaged (its {RUN_CHECKSUM} does not match its contents): "
+                    f"the run's settings are those it trained with; train a new run into another --out "
+                    f"to change them"
+                )
         config = config_from_json(run["config"])
         spec = run["spec"]
         if not isinstance(spec, dict) or "preset" not in spec:
@@ -211,11 +234,15 @@ def read_run_file(run_file) -> dict:
     except ValueError as err:
         if "edited or damaged" in str(err):
             raise
-        raise ValueError(f"{run_file}: not a readable hardware run record ({type(err).__name__}: "
-                         f"{str(err).splitlines()[0] if str(err) else err!r})") from err
+        raise ValueError(
+            f"{run_file}: not a readable hardware run record ({type(err).__name__}: "
+            f"{str(err).splitlines()[0] if str(err) else err!r})"
+        ) from err
     except (OSError, KeyError, TypeError) as err:
-        raise ValueError(f"{run_file}: not a readable hardware run record ({type(err).__name__}: "
-                         f"{str(err).splitlines()[0] if str(err) else err!r})") from err
+        raise ValueError(
+            f"{run_file}: not a readable hardware run record ({type(err).__name__}: "
+            f"{str(err).splitlines()[0] if str(err) else err!r})"
+        ) from err
     return {**run, "config_obj": config}
 
 
@@ -262,13 +289,15 @@ def validate_setup(setup: TrainSetup) -> dict | None:
         raise ValueError(f"--steps must be a positive number of training steps, got {setup.steps}")
     meta = Checkpointer(out / "checkpoints").latest(fallback=setup.fallback) if out.is_dir() else None
     if meta is not None and not setup.resume:
-        raise FileExistsError(f"{out}: holds a checkpoint at step {meta['step']}; pass --resume to "
-                              f"continue it or choose another --out")
+        raise FileExistsError(
+            f"{out}: holds a checkpoint at step {meta['step']}; pass --resume to continue it or choose another --out"
+        )
     if setup.resume and meta is not None:
         run = read_run_file(out / "run.json")
         if run["spec"] != setup.spec:
-            raise ValueError(f"{out / 'run.json'}: --resume with another formulation ({setup.spec}) "
-                             f"than the run's ({run['spec']})")
+            raise ValueError(
+                f"{out / 'run.json'}: --resume with another formulation ({setup.spec}) than the run's ({run['spec']})"
+            )
         _check_same_device_settings(out / "run.json", run, setup)
     return meta
 
@@ -288,9 +317,11 @@ def _check_same_device_settings(run_file: Path, run: dict, setup: TrainSetup) ->
     for key in sorted(given) if isinstance(recorded, dict) else ():
         if key in recorded and recorded[key] != given[key]:
             flag = SAFETY_FLAGS.get(key, f"SafetyConfig.{key}")
-            raise ValueError(f"{run_file}: --resume with {flag} giving {key} = {given[key]!r}, the run trained with "
-                             f"{recorded[key]!r}; drop the option (or give the run's value) to continue it, or "
-                             f"train into another --out")
+            raise ValueError(
+                f"{run_file}: --resume with {flag} giving {key} = {given[key]!r}, the run trained with "
+                f"{recorded[key]!r}; drop the option (or give the run's value) to continue it, or "
+                f"train into another --out"
+            )
     recorded = run.get("backend")
     if isinstance(recorded, dict) and setup.backend_info:
         given = json_normal(setup.backend_info)
@@ -298,9 +329,11 @@ def _check_same_device_settings(run_file: Path, run: dict, setup: TrainSetup) ->
             if key in RESUME_FREE_BACKEND_KEYS or recorded.get(key) == given.get(key):
                 continue
             flag = BACKEND_FLAGS.get(key, key)
-            raise ValueError(f"{run_file}: --resume with {flag} giving {key} = {given.get(key)!r}, the run trained "
-                             f"on {recorded.get(key)!r}; drop the option (or give the run's value) to continue it, "
-                             f"or train into another --out")
+            raise ValueError(
+                f"{run_file}: --resume with {flag} giving {key} = {given.get(key)!r}, the run trained "
+                f"on {recorded.get(key)!r}; drop the option (or give the run's value) to continue it, "
+                f"or train into another --out"
+            )
 
 
 def _f(x):
@@ -312,8 +345,9 @@ def steps_to_threshold(history: list[dict], threshold: float = evaluation.THRESH
     evals = [h for h in history if h.get("eval_step", -1) >= 0 and h.get("eval_deviation") is not None]
     if not evals:
         return None
-    first = ppo.steps_to_threshold(np.array([h["eval_step"] for h in evals]),
-                                   np.array([h["eval_deviation"] for h in evals]), threshold)
+    first = ppo.steps_to_threshold(
+        np.array([h["eval_step"] for h in evals]), np.array([h["eval_deviation"] for h in evals]), threshold
+    )
     return None if int(first) < 0 else int(first)
 
 
@@ -342,11 +376,15 @@ def write_outputs(out: Path, history: list[dict], setup_label: str, steps: int, 
         npz = out / "evals" / f"eval_{last['eval_step']:07d}.npz"
         if npz.is_file():
             tr = np.load(npz)
-            trace = evaluation.EvalTrace(theta=tr["theta"], target=tr["target"], voltage=tr["voltage"],
-                                         crashed=tr.get("crashed"))
-            figures.plot_trace(trace, out / "trace.png",
-                              f"{setup_label}, evaluation at {last['eval_step']:,} steps: "
-                              f"{last['eval_deviation']:.2f} deg, {last['eval_voltage']:.2f} V")
+            trace = evaluation.EvalTrace(
+                theta=tr["theta"], target=tr["target"], voltage=tr["voltage"], crashed=tr.get("crashed")
+            )
+            figures.plot_trace(
+                trace,
+                out / "trace.png",
+                f"{setup_label}, evaluation at {last['eval_step']:,} steps: "
+                f"{last['eval_deviation']:.2f} deg, {last['eval_voltage']:.2f} V",
+            )
     return summary
 
 
@@ -424,13 +462,19 @@ class _Buffers:
 
     @classmethod
     def zeros(cls, T: int) -> "_Buffers":
-        return cls(np.zeros((T, 3), np.float32), np.zeros((T, 1), np.float32), np.zeros(T, np.float32),
-                   np.zeros(T, bool), np.zeros(T, bool), np.zeros((T, 3), np.float32), np.zeros(T, np.float32))
+        return cls(
+            np.zeros((T, 3), np.float32),
+            np.zeros((T, 1), np.float32),
+            np.zeros(T, np.float32),
+            np.zeros(T, bool),
+            np.zeros(T, bool),
+            np.zeros((T, 3), np.float32),
+            np.zeros(T, np.float32),
+        )
 
     def arrays(self) -> tuple:
         """In :func:`host_update`'s order."""
-        return (self.obs, self.actions, self.rewards, self.terminated, self.truncated, self.final_obs,
-                self.voltage)
+        return (self.obs, self.actions, self.rewards, self.terminated, self.truncated, self.final_obs, self.voltage)
 
 
 def _write_metrics(out: Path, history: list[dict]) -> None:
@@ -448,16 +492,16 @@ def _open(setup: TrainSetup, clock) -> _Run:
     rng = np.random.default_rng(setup.seed)
     clock0 = clock.now()
     events = EventLog(out / "events.jsonl", clock, fault=setup.log_fault)
-    run = _Run(setup=setup, clock=clock, events=events, ck=ck, config=setup.config, rng=rng,
-               wall0=wall0, clock0=clock0)
+    run = _Run(setup=setup, clock=clock, events=events, ck=ck, config=setup.config, rng=rng, wall0=wall0, clock0=clock0)
     if setup.resume and meta is not None:
         meta = _resume(run)  # the checkpoint restored: with --fallback an older one than latest.json's
     # The rows after that checkpoint belong to an attempt that is abandoned now, unless that
     # attempt ended cleanly after it (its closing rows are then part of the record).
     moved = set_aside_after(out / "transitions.csv", _kept_bytes(out, meta))
     if moved:
-        events("transitions_set_aside", rows=moved, to="transitions.abandoned.csv",
-               after_step=(meta or {}).get("step", 0))
+        events(
+            "transitions_set_aside", rows=moved, to="transitions.abandoned.csv", after_step=(meta or {}).get("step", 0)
+        )
     if not (setup.resume and meta is not None):
         _start(run)
     recorded = read_run_file(out / "run.json")
@@ -479,8 +523,10 @@ def _resume(run: _Run) -> dict:
     run.config = recorded["config_obj"]
     tree, meta = run.ck.restore(_template(run.config), fallback=run.setup.fallback)
     if recorded.get("run_id") and meta.get("run_id") != recorded["run_id"]:
-        raise ValueError(f"{run.ck.directory}: step {meta['step']} belongs to another run (its run_id is not "
-                         f"{run.out / 'run.json'}'s): checkpoints copied between runs are not resumed")
+        raise ValueError(
+            f"{run.ck.directory}: step {meta['step']} belongs to another run (its run_id is not "
+            f"{run.out / 'run.json'}'s): checkpoints copied between runs are not resumed"
+        )
     run.params, run.opt_state, run.key = tree["params"], tree["opt_state"], jnp.asarray(tree["key"])
     run.iteration, run.history = meta["iteration"], meta["history"]
     run.wall_before, run.device_before = meta.get("wall_s", 0.0), meta.get("device_time_s", 0.0)
@@ -502,11 +548,21 @@ def _start(run: _Run) -> None:
     else:
         run.params = _init_policy(k_init, tuple(config.hidden), log_std_init=config.log_std_init)
     run.opt_state = ppo.make_optimizer(config).init(run.params)
-    atomic_write_json(run.out / "run.json", run_record({
-        "spec": setup.spec, "config": config_to_json(config), "seed": setup.seed, "run_id": uuid.uuid4().hex,
-        "safety": dataclasses.asdict(setup.safety), "label": setup.label,
-        "init_from": setup.init_from, "backend": setup.backend_info,
-    }))
+    atomic_write_json(
+        run.out / "run.json",
+        run_record(
+            {
+                "spec": setup.spec,
+                "config": config_to_json(config),
+                "seed": setup.seed,
+                "run_id": uuid.uuid4().hex,
+                "safety": dataclasses.asdict(setup.safety),
+                "label": setup.label,
+                "init_from": setup.init_from,
+                "backend": setup.backend_info,
+            }
+        ),
+    )
 
 
 def _evaluate(run: _Run, device: Device, policy: NumpyPolicy, it: int, eval_step: int) -> dict:
@@ -515,11 +571,22 @@ def _evaluate(run: _Run, device: Device, policy: NumpyPolicy, it: int, eval_step
     ev = run_device_eval(device, run.env_params, policy, iteration=it)
     ev.save(run.out / "evals" / f"eval_{eval_step:07d}.npz")
     model = jax.device_get(_model_eval(run.params, run.env_params))
-    fields = dict(eval_step=int(eval_step), eval_deviation=ev.deviation_deg, eval_voltage=ev.voltage_mean,
-                  eval_crashed=ev.crashed_any, eval_settled=ev.settled,
-                  model_deviation=float(model.deviation_deg), model_voltage=float(model.voltage))
-    run.events("eval", step=int(eval_step), deviation_deg=round(ev.deviation_deg, 4),
-               voltage=round(ev.voltage_mean, 4), model_deviation_deg=round(float(model.deviation_deg), 4))
+    fields = dict(
+        eval_step=int(eval_step),
+        eval_deviation=ev.deviation_deg,
+        eval_voltage=ev.voltage_mean,
+        eval_crashed=ev.crashed_any,
+        eval_settled=ev.settled,
+        model_deviation=float(model.deviation_deg),
+        model_voltage=float(model.voltage),
+    )
+    run.events(
+        "eval",
+        step=int(eval_step),
+        deviation_deg=round(ev.deviation_deg, 4),
+        voltage=round(ev.voltage_mean, 4),
+        model_deviation_deg=round(float(model.deviation_deg), 4),
+    )
     return fields
 
 
@@ -545,27 +612,46 @@ def _update(run: _Run, buf: _Buffers, last_obs, it: int) -> tuple[dict, dict]:
     ``FloatingPointError`` if it produced non-finite parameters or losses."""
     run.key, k_update = jax.random.split(run.key)
     run.params, run.opt_state, aux, stats = host_update(
-        run.config, run.params, run.opt_state, *buf.arrays(), last_obs, k_update)
+        run.config, run.params, run.opt_state, *buf.arrays(), last_obs, k_update
+    )
     aux, stats = jax.device_get((aux, stats))
     if not bool(stats["finite"]):
-        raise FloatingPointError(f"PPO update {it} produced non-finite parameters or "
-                                 f"losses; the last finite state is checkpointed")
+        raise FloatingPointError(
+            f"PPO update {it} produced non-finite parameters or losses; the last finite state is checkpointed"
+        )
     return aux, stats
 
 
 def _checkpoint(run: _Run, entry: dict, it: int, step: int, rows_bytes: int) -> None:
     """``entry`` into the history, the train state checkpointed, the metrics line appended."""
     run.history.append({k: (_f(v) if isinstance(v, float) else v) for k, v in entry.items()})
-    run.ck.save(step, {"params": run.params, "opt_state": run.opt_state, "key": run.key}, {
-        "iteration": it + 1, "history": run.history, "rng": run.rng.bit_generator.state,
-        "wall_s": run.wall_s(), "device_time_s": run.device_time_s(), "transitions_bytes": rows_bytes,
-        **({"run_id": run.run_id} if run.run_id else {})})
+    run.ck.save(
+        step,
+        {"params": run.params, "opt_state": run.opt_state, "key": run.key},
+        {
+            "iteration": it + 1,
+            "history": run.history,
+            "rng": run.rng.bit_generator.state,
+            "wall_s": run.wall_s(),
+            "device_time_s": run.device_time_s(),
+            "transitions_bytes": rows_bytes,
+            **({"run_id": run.run_id} if run.run_id else {}),
+        },
+    )
     with open(run.out / "metrics.jsonl", "a") as fh:
         fh.write(json.dumps(run.history[-1]) + "\n")
 
 
-def _iteration(run: _Run, device: Device, train_env: HostEnv, transitions: TransitionLog, buf: _Buffers,
-               policy: NumpyPolicy, obs, it: int):
+def _iteration(
+    run: _Run,
+    device: Device,
+    train_env: HostEnv,
+    transitions: TransitionLog,
+    buf: _Buffers,
+    policy: NumpyPolicy,
+    obs,
+    it: int,
+):
     """One PPO iteration as SB3's ``learn`` has it (module docstring, steps 1-4); returns the
     next ``(policy, obs)``."""
     t_iter = time.perf_counter()
@@ -590,13 +676,15 @@ def _iteration(run: _Run, device: Device, train_env: HostEnv, transitions: Trans
         aux, stats = _update(run, buf, obs, it)
         policy = NumpyPolicy(to_numpy(run.params))
         entry.update({k: float(v) for k, v in aux.items()})
-        entry.update(rollout_reward=float(stats["rollout_reward"]),
-                     rollout_voltage=float(stats["rollout_voltage"]),
-                     episodes=int(stats["episodes"]),
-                     safety_stops=device.safety_stops - stops_before,
-                     overruns_total=device.ticker.overruns_total,
-                     update_s=round(time.perf_counter() - t_update, 3),
-                     iteration_s=round(time.perf_counter() - t_iter, 3))
+        entry.update(
+            rollout_reward=float(stats["rollout_reward"]),
+            rollout_voltage=float(stats["rollout_voltage"]),
+            episodes=int(stats["episodes"]),
+            safety_stops=device.safety_stops - stops_before,
+            overruns_total=device.ticker.overruns_total,
+            update_s=round(time.perf_counter() - t_update, 3),
+            iteration_s=round(time.perf_counter() - t_iter, 3),
+        )
         _checkpoint(run, entry, it, steps_after, rows_bytes)
         run.live.append([live_row(run.history[-1], run.label, run.seed, run.T)])
     log.info("%s", progress_line(run, it))
@@ -625,19 +713,33 @@ def progress_line(run: _Run, it: int) -> str:
         run.rate_from = (now, done)
     eta = (total - done) / rate if rate > 0 else math.nan
     last = next((e for e in reversed(run.history) if e.get("eval_step", -1) >= 0), None)
-    ev = ("no evaluation yet" if last is None or last.get("eval_deviation") is None else
-          f"last eval {last['eval_deviation']:.2f} deg at {last['eval_step']:,} steps")
+    ev = (
+        "no evaluation yet"
+        if last is None or last.get("eval_deviation") is None
+        else f"last eval {last['eval_deviation']:.2f} deg at {last['eval_step']:,} steps"
+    )
     speed = f"{rate:,.0f}" if math.isfinite(rate) else "?"
-    return (f"iteration {it + 1}/{run.n_iter}: {done:,}/{total:,} steps ({100 * done / total:.0f}%), "
-            f"elapsed {_hms(run.wall_s())}, ETA {_hms(eta)} at {speed} steps/s; "
-            f"{h.get('episodes', 0)} episodes, {h.get('safety_stops', 0)} safety stops; {ev}")
+    return (
+        f"iteration {it + 1}/{run.n_iter}: {done:,}/{total:,} steps ({100 * done / total:.0f}%), "
+        f"elapsed {_hms(run.wall_s())}, ETA {_hms(eta)} at {speed} steps/s; "
+        f"{h.get('episodes', 0)} episodes, {h.get('safety_stops', 0)} safety stops; {ev}"
+    )
 
 
 def _finish(run: _Run) -> dict:
     """``summary.json``, ``metrics.jsonl`` and the plots (:func:`write_outputs`); the summary."""
-    return write_outputs(run.out, run.history, run.label, len(run.history) * run.T,
-                         {"wall_s": round(run.wall_s(), 1), "device_time_s": round(run.device_time_s(), 1),
-                          "backend": run.setup.backend_info.get("name"), **provenance.record()})
+    return write_outputs(
+        run.out,
+        run.history,
+        run.label,
+        len(run.history) * run.T,
+        {
+            "wall_s": round(run.wall_s(), 1),
+            "device_time_s": round(run.device_time_s(), 1),
+            "backend": run.setup.backend_info.get("name"),
+            **provenance.record(),
+        },
+    )
 
 
 def train(backend, clock, setup: TrainSetup) -> dict:
@@ -647,13 +749,26 @@ def train(backend, clock, setup: TrainSetup) -> dict:
         run.events("nothing_to_do", iteration=run.iteration, n_iterations=run.n_iter)
         close_quietly(run.events, run.live)
         return _finish(run)
-    log.info("training %s steps: %d rollouts of %d%s; live logs %s and %s (tensorboard --logdir %s)",
-             f"{run.n_iter * run.T:,}", run.n_iter, run.T,
-             f", resuming after rollout {run.iteration}" if run.iteration else "",
-             run.out / scalar_log.PROGRESS, run.out / scalar_log.TB_DIR, run.out / scalar_log.TB_DIR)
+    log.info(
+        "training %s steps: %d rollouts of %d%s; live logs %s and %s (tensorboard --logdir %s)",
+        f"{run.n_iter * run.T:,}",
+        run.n_iter,
+        run.T,
+        f", resuming after rollout {run.iteration}" if run.iteration else "",
+        run.out / scalar_log.PROGRESS,
+        run.out / scalar_log.TB_DIR,
+        run.out / scalar_log.TB_DIR,
+    )
     transitions = TransitionLog(run.out / "transitions.csv", fault=setup.log_fault)
-    device = Device(backend, clock, setup.safety, transitions, run.events, period=float(run.env_params.plant.dt),
-                    plant=run.env_params.plant)
+    device = Device(
+        backend,
+        clock,
+        setup.safety,
+        transitions,
+        run.events,
+        period=float(run.env_params.plant.dt),
+        plant=run.env_params.plant,
+    )
     policy = NumpyPolicy(to_numpy(run.params))
     buf = _Buffers.zeros(run.T)
     # Everything that may call JAX before the device opens: from the start-up hold on, the
@@ -670,7 +785,8 @@ def train(backend, clock, setup: TrainSetup) -> dict:
                     f"at start-up the beam did not come to rest near 0 deg at 0 V within "
                     f"{setup.safety.settle_timeout_steps} periods (last reading {math.degrees(device.theta):.1f} deg): "
                     f"the zero disagrees with the beam's rest pose (a beam held or moving when it was zeroed?); "
-                    f"nothing was driven")
+                    f"nothing was driven"
+                )
             obs = train_env.start_episode(settle=None)
             for it in range(run.iteration, run.n_iter):
                 policy, obs = _iteration(run, device, train_env, transitions, buf, policy, obs, it)

@@ -26,21 +26,36 @@ from aero_jax.identify.run import identify
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m aero_jax.identify", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="python -m aero_jax.identify", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("logs", nargs="+", metavar="DIR", help="run directories (transitions.csv) or log files")
     p.add_argument("--out", required=True, help="the plant file to write (FILE.toml)")
-    p.add_argument("--fit", default=",".join(DEFAULT_FIT),
-                   help=f"comma-separated fields (default {','.join(DEFAULT_FIT)}); any of: "
-                        f"{', '.join(fittable_fields())}")
+    p.add_argument(
+        "--fit",
+        default=",".join(DEFAULT_FIT),
+        help=f"comma-separated fields (default {','.join(DEFAULT_FIT)}); any of: {', '.join(fittable_fields())}",
+    )
     p.add_argument("--plot", action="store_true", help="also write FILE.png: measured vs simulated pitch")
-    p.add_argument("--latency", type=float, default=None,
-                   help="actuation latency [s] (default: as recorded in excite.json, fitted where unknown)")
+    p.add_argument(
+        "--latency",
+        type=float,
+        default=None,
+        help="actuation latency [s] (default: as recorded in excite.json, fitted where unknown)",
+    )
     p.add_argument("--window-s", type=float, default=FitOptions.window_s, help="window length [s]")
-    p.add_argument("--holdout-every", type=int, default=FitOptions.holdout_every,
-                   help="hold out every N-th window for the errors (N >= 2)")
-    p.add_argument("--rel-std-limit", type=float, default=FitOptions.rel_std_limit,
-                   help="relative std above which a field is not identifiable")
+    p.add_argument(
+        "--holdout-every",
+        type=int,
+        default=FitOptions.holdout_every,
+        help="hold out every N-th window for the errors (N >= 2)",
+    )
+    p.add_argument(
+        "--rel-std-limit",
+        type=float,
+        default=FitOptions.rel_std_limit,
+        help="relative std above which a field is not identifiable",
+    )
     return p
 
 
@@ -63,8 +78,9 @@ def main(argv=None) -> int:
             raise ValueError(f"--out {out}: the plant file must end in .toml")
         if out.is_dir():
             raise ValueError(f"--out {out}: is a directory; name the .toml file to write")
-        options = dataclasses.replace(FitOptions(), window_s=args.window_s, holdout_every=args.holdout_every,
-                                      rel_std_limit=args.rel_std_limit)
+        options = dataclasses.replace(
+            FitOptions(), window_s=args.window_s, holdout_every=args.holdout_every, rel_std_limit=args.rel_std_limit
+        )
         report = identify(args.logs, fields, options=options, latency=args.latency)
     except (LogError, ConfigError, ValueError, FloatingPointError) as err:
         print(f"error: {' '.join(str(err).split())}", file=sys.stderr)
@@ -74,7 +90,16 @@ def main(argv=None) -> int:
     if args.plot:
         plot_fit(out.with_suffix(".png"), report)
     ident = report["identification"]
-    print(json.dumps({"out": str(out), "plant": report["plant"],
-                      "relative_std": ident["relative_std"], "not_identifiable": ident["not_identifiable"],
-                      "latency_s": ident["latency_s"], "error_deg": ident["error_deg"]}))
+    print(
+        json.dumps(
+            {
+                "out": str(out),
+                "plant": report["plant"],
+                "relative_std": ident["relative_std"],
+                "not_identifiable": ident["not_identifiable"],
+                "latency_s": ident["latency_s"],
+                "error_deg": ident["error_deg"],
+            }
+        )
+    )
     return 0

@@ -86,6 +86,7 @@ class FitResult:
 def _residual_fn(model: M.Model, lead: int):
     def one(z, l, u, y, theta_lead, rate0):
         return M.window_residuals(model, z, l, u, y, theta_lead, rate0, lead)
+
     return one
 
 
@@ -128,8 +129,10 @@ def _adam_stage(blocks, z, l, options: FitOptions, history: list):
     for _ in range(options.adam_steps):
         r, jz, jl = blocks(params["z"], params["l"])
         history.append(0.5 * float(np.sum(r * r)))
-        grad = {"z": jnp.asarray(np.einsum("wri,wr->i", jz, r), jnp.float32),
-                "l": jnp.asarray(np.einsum("wri,wr->wi", jl, r), jnp.float32)}
+        grad = {
+            "z": jnp.asarray(np.einsum("wri,wr->i", jz, r), jnp.float32),
+            "l": jnp.asarray(np.einsum("wri,wr->wi", jl, r), jnp.float32),
+        }
         updates, state = opt.update(grad, state, params)
         params = optax.apply_updates(params, updates)
     return np.asarray(params["z"], np.float64), np.asarray(params["l"], np.float64)
@@ -208,8 +211,9 @@ def weak_directions(result: FitResult, limit: float) -> list[dict]:
         if std <= limit:
             continue
         v = vec[:, i] * np.sign(vec[np.argmax(np.abs(vec[:, i])), i])
-        out.append({"std": std, "direction": {s.name: round(float(c), 3) for s, c in zip(result.specs, v)
-                                               if abs(c) >= 0.05}})
+        out.append(
+            {"std": std, "direction": {s.name: round(float(c), 3) for s, c in zip(result.specs, v) if abs(c) >= 0.05}}
+        )
     return out
 
 
@@ -225,8 +229,10 @@ def fit_identifiable(base, names, latency, w: Windows, options: FitOptions):
     while True:
         specs = tuple(M.field_spec(n, base) for n in names)
         model = M.Model(base=base, specs=specs, latency=float(latency))
-        z0 = [s.to_z(latency) if s.name == M.LATENCY else s.to_z(0.05 * s.scale) if s.kind == "softplus"
-              else 0.0 for s in specs]
+        z0 = [
+            s.to_z(latency) if s.name == M.LATENCY else s.to_z(0.05 * s.scale) if s.kind == "softplus" else 0.0
+            for s in specs
+        ]
         result = fit(model, w, options, z0=z0)
         first = first or result
         std = np.where(np.isfinite(result.std_z), result.std_z, np.inf)
@@ -255,6 +261,7 @@ def predictions(model: M.Model, z, w: Windows):
         def one(u, y, tl, rate):
             theta, rotor = M.window_theta(model, z, u, tl, y[0], rate[0], lead)
             return theta, M.one_step(model, z, u, y, rate, rotor, lead)
+
         return jax.vmap(one)(u, y, theta_lead, rate)
 
     free, step = run(jnp.asarray(w.u), jnp.asarray(w.y), jnp.asarray(w.theta_lead), jnp.asarray(w.rate))
@@ -268,6 +275,8 @@ def errors_deg(model: M.Model, z, w: Windows) -> dict:
     free, step = predictions(model, z, w)
     e_free = free[:, 1:] - w.y[:, 1:]
     e_step = step - w.y[:, 1:]
-    return {"free_run_rms_deg": float(np.degrees(np.sqrt(np.mean(e_free ** 2)))),
-            "one_step_rms_deg": float(np.degrees(np.sqrt(np.mean(e_step ** 2)))),
-            "free_run_max_deg": float(np.degrees(np.max(np.abs(e_free))))}
+    return {
+        "free_run_rms_deg": float(np.degrees(np.sqrt(np.mean(e_free**2)))),
+        "one_step_rms_deg": float(np.degrees(np.sqrt(np.mean(e_step**2)))),
+        "free_run_max_deg": float(np.degrees(np.max(np.abs(e_free)))),
+    }

@@ -62,7 +62,8 @@ def log_files(arg) -> list[Path]:
                     f"{path}: holds the excitation plan (excite.json) but not its transitions.csv (the logs of "
                     f"results/ are not committed): record one, on the twin in about a minute: python -m "
                     f"aero_jax.hardware excite --backend sim --no-realtime --seconds 60 --mismatch thrust_scale=0.8 "
-                    f"Dm=1.3 --out runs/excite, then identify runs/excite (docs/hardware.md)")
+                    f"Dm=1.3 --out runs/excite, then identify runs/excite (docs/hardware.md)"
+                )
             raise LogError(f"{path}: no transitions.csv in this directory (give a run directory or a log file)")
         return [f]
     if not path.is_file():
@@ -119,8 +120,10 @@ def _read_rows(path: Path) -> list[dict]:
         raise LogError(f"{path}: empty file (no header row)")
     missing = [c for c in REQUIRED_COLUMNS if c not in header]
     if missing:
-        raise LogError(f"{path}: missing column(s) {', '.join(missing)}; a transition log has "
-                       f"{', '.join(REQUIRED_COLUMNS)} (python -m aero_jax.hardware writes them)")
+        raise LogError(
+            f"{path}: missing column(s) {', '.join(missing)}; a transition log has "
+            f"{', '.join(REQUIRED_COLUMNS)} (python -m aero_jax.hardware writes them)"
+        )
     return rows
 
 
@@ -153,12 +156,13 @@ def _stretches(path: Path, rows: list[dict], dt: float) -> list[Stretch]:
         prev_clock = clock
     if bad:
         i, col = bad[0]
-        raise LogError(f"{path}: row {i}: {col} is NaN or blank ({len(bad)} such value(s) in the log): "
-                       f"a damaged log; remove those rows or rerun the experiment")
+        raise LogError(
+            f"{path}: row {i}: {col} is NaN or blank ({len(bad)} such value(s) in the log): "
+            f"a damaged log; remove those rows or rerun the experiment"
+        )
     if current:
         stretches.append((start, current))
-    return [Stretch(str(path), s, np.array([p for p, _ in c]), np.array([v for _, v in c]))
-            for s, c in stretches if c]
+    return [Stretch(str(path), s, np.array([p for p, _ in c]), np.array([v for _, v in c])) for s, c in stretches if c]
 
 
 def _check_usable(path: Path, out: list[Stretch], dt: float, min_periods: int) -> None:
@@ -166,9 +170,11 @@ def _check_usable(path: Path, out: list[Stretch], dt: float, min_periods: int) -
     or saturated)."""
     longest = max((len(s.pitch) for s in out), default=0)
     if longest < min_periods:
-        raise LogError(f"{path}: too short: the longest contiguous stretch is {longest} periods "
-                       f"({longest * dt:.1f} s); identification needs at least {min_periods} "
-                       f"({min_periods * dt:.1f} s)")
+        raise LogError(
+            f"{path}: too short: the longest contiguous stretch is {longest} periods "
+            f"({longest * dt:.1f} s); identification needs at least {min_periods} "
+            f"({min_periods * dt:.1f} s)"
+        )
     volts = np.concatenate([s.voltage for s in out])
     vmax = float(np.max(np.abs(volts)))
     if vmax == 0.0:
@@ -176,9 +182,11 @@ def _check_usable(path: Path, out: list[Stretch], dt: float, min_periods: int) -
     driven = volts[volts != 0.0]
     saturated = float(np.mean(np.abs(driven) >= 0.98 * vmax))
     if saturated > 0.9:
-        raise LogError(f"{path}: the voltage is saturated at +-{vmax:.3g} V in {100 * saturated:.0f}% of the "
-                       f"driven periods: the response cannot be told from the limit; rerun the excitation "
-                       f"with a smaller --prbs-v or a larger --max-voltage")
+        raise LogError(
+            f"{path}: the voltage is saturated at +-{vmax:.3g} V in {100 * saturated:.0f}% of the "
+            f"driven periods: the response cannot be told from the limit; rerun the excitation "
+            f"with a smaller --prbs-v or a larger --max-voltage"
+        )
 
 
 @dataclasses.dataclass
@@ -210,8 +218,16 @@ class Windows:
 
     def take(self, idx) -> "Windows":
         idx = np.asarray(idx, int)
-        return Windows(self.u[idx], self.y[idx], self.theta_lead[idx], self.rate[idx],
-                       [self.source[i] for i in idx], self.row[idx], self.lead, self.length)
+        return Windows(
+            self.u[idx],
+            self.y[idx],
+            self.theta_lead[idx],
+            self.rate[idx],
+            [self.source[i] for i in idx],
+            self.row[idx],
+            self.lead,
+            self.length,
+        )
 
 
 def sg_rate(pitch: np.ndarray, dt: float) -> np.ndarray:
@@ -236,15 +252,14 @@ def make_windows(stretches, length: int, lead: int, dt: float, end_stop: float) 
         r = sg_rate(s.pitch, dt)
         n = len(s.pitch)
         for start in range(lead, n - length - SG_HALF, length):
-            yy = s.pitch[start:start + length + 1]
+            yy = s.pitch[start : start + length + 1]
             if np.max(np.abs(yy)) >= margin:
                 continue
-            u.append(s.voltage[start - lead:start + length + 1])
+            u.append(s.voltage[start - lead : start + length + 1])
             y.append(yy)
             th.append(s.pitch[start - lead])
-            rate.append(r[start:start + length + 1])
+            rate.append(r[start : start + length + 1])
             src.append(s.source)
             row.append(s.first_row + start)
     f32 = lambda a: np.asarray(a, np.float32).reshape(len(a), -1) if a else np.zeros((0, 0), np.float32)  # noqa
-    return Windows(f32(u), f32(y), np.asarray(th, np.float32), f32(rate), src, np.asarray(row, int),
-                   lead, length)
+    return Windows(f32(u), f32(y), np.asarray(th, np.float32), f32(rate), src, np.asarray(row, int), lead, length)

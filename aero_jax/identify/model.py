@@ -133,13 +133,14 @@ def window_theta(model: Model, z, u, theta_lead, theta0, rate0, lead: int):
         i, vv = xs
         x = period(p, x, vv[0], vv[1], lat)
         start = i == lead - 1
-        x = PlantState(theta=jnp.where(start, theta0, x.theta), theta_dot=jnp.where(start, rate0, x.theta_dot),
-                       rotor=x.rotor)
+        x = PlantState(
+            theta=jnp.where(start, theta0, x.theta), theta_dot=jnp.where(start, rate0, x.theta_dot), rotor=x.rotor
+        )
         return x, (x.theta, x.rotor)
 
     x = PlantState.at_rest(theta_lead)
     _, (theta, rotor) = jax.lax.scan(body, x, (jnp.arange(pairs.shape[0]), pairs))
-    return theta[lead - 1:], rotor[lead - 1:]
+    return theta[lead - 1 :], rotor[lead - 1 :]
 
 
 def window_residuals(model: Model, z, l, u, y, theta_lead, rate0, lead: int):
@@ -154,6 +155,6 @@ def one_step(model: Model, z, u, y, rate, rotor, lead: int):
     """One-period predictions of a window from each measured pitch, its smoothed rate and the
     model's rotor speed: ``theta_pred [W]`` for readings ``1..W``."""
     p, lat = model.plant_and_latency(z)
-    v_prev, v = u[lead:-1], u[lead + 1:]
+    v_prev, v = u[lead:-1], u[lead + 1 :]
     x = PlantState(theta=y[:-1], theta_dot=rate[:-1], rotor=rotor[:-1])
     return jax.vmap(lambda xx, a, b: period(p, xx, a, b, lat).theta)(x, v_prev, v)

@@ -61,11 +61,14 @@ def plot_fit(path, report: dict, n_windows: int = 8, title: str = "") -> None:
         ax1.plot(t, np.degrees(w.y[i]), ".", color="k", ms=3, label="measured" if i == 0 else None)
         ax1.plot(t, np.degrees(sims["identified"][i]), "-", color="C0", label="identified" if i == 0 else None)
         ax1.plot(t, np.degrees(sims["nominal"][i]), "--", color="C3", lw=1, label="nominal" if i == 0 else None)
-        ax2.step(t, w.u[i, w.lead:], where="pre", color="C2")
+        ax2.step(t, w.u[i, w.lead :], where="pre", color="C2")
     e = report["identification"]["error_deg"]
     ax1.set_ylabel("pitch [deg]")
-    ax1.set_title(title or f"held-out windows, free run from each start: RMS {e['heldout_free_run_rms']:.2f} deg "
-                           f"identified, {e['heldout_free_run_rms_nominal']:.2f} deg nominal")
+    ax1.set_title(
+        title
+        or f"held-out windows, free run from each start: RMS {e['heldout_free_run_rms']:.2f} deg "
+        f"identified, {e['heldout_free_run_rms_nominal']:.2f} deg nominal"
+    )
     ax1.legend(loc="upper right", fontsize=8)
     ax2.set_ylabel("voltage [V]")
     ax2.set_xlabel(f"time [s] ({w.n} windows of {W * dt:g} s, gaps between them)")

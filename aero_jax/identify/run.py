@@ -35,9 +35,16 @@ def load_windows(paths, base, options: F.FitOptions):
             parts.append(w)
     w = parts[0]
     for p in parts[1:]:
-        w = L.Windows(np.concatenate([w.u, p.u]), np.concatenate([w.y, p.y]),
-                      np.concatenate([w.theta_lead, p.theta_lead]), np.concatenate([w.rate, p.rate]),
-                      w.source + p.source, np.concatenate([w.row, p.row]), lead, length)
+        w = L.Windows(
+            np.concatenate([w.u, p.u]),
+            np.concatenate([w.y, p.y]),
+            np.concatenate([w.theta_lead, p.theta_lead]),
+            np.concatenate([w.rate, p.rate]),
+            w.source + p.source,
+            np.concatenate([w.row, p.row]),
+            lead,
+            length,
+        )
     return w, datas
 
 
@@ -56,8 +63,10 @@ def thin_and_split(w: L.Windows, datas, options: F.FitOptions):
         w = w.take(np.linspace(0, w.n - 1, options.max_windows).round().astype(int))
     train, held = split(w, options.holdout_every)
     if train.n < 4:
-        raise L.LogError(f"{', '.join(str(d.path) for d in datas)}: too short: {w.n} windows of "
-                         f"{options.window_s:g} s; the fit needs at least 6")
+        raise L.LogError(
+            f"{', '.join(str(d.path) for d in datas)}: too short: {w.n} windows of "
+            f"{options.window_s:g} s; the fit needs at least 6"
+        )
     return train, held
 
 
@@ -72,20 +81,24 @@ def resolve_latency(datas, fields, latency):
         guess = next((v for v in known if v is not None), DEFAULT_LATENCY_GUESS)
         return fields, guess, "fitted"
     if None in known:
-        return fields + [M.LATENCY], DEFAULT_LATENCY_GUESS, "fitted (not recorded in " + \
-            ", ".join(str(d.path) for d in datas if d.latency_s is None) + ")"
+        return (
+            fields + [M.LATENCY],
+            DEFAULT_LATENCY_GUESS,
+            "fitted (not recorded in " + ", ".join(str(d.path) for d in datas if d.latency_s is None) + ")",
+        )
     if len(known) > 1:
-        raise L.LogError(f"the logs were recorded with different latencies {sorted(known)}; identify them apart "
-                         f"or pass --latency")
+        raise L.LogError(
+            f"the logs were recorded with different latencies {sorted(known)}; identify them apart or pass --latency"
+        )
     return fields, float(known.pop()), datas[0].latency_source
 
 
-def identify(paths, fields=F.DEFAULT_FIT, base=None, options: F.FitOptions = F.FitOptions(),
-             latency=None) -> dict:
+def identify(paths, fields=F.DEFAULT_FIT, base=None, options: F.FitOptions | None = None, latency=None) -> dict:
     """Identify ``fields`` of ``base`` (default: the nominal plant) from the logs ``paths``.
 
     Returns ``{"plant": {field: value}, "identification": {...}, "_windows": (train, held),
     "_models": {...}}``; the keys starting with ``_`` are for the plots, not the file."""
+    options = F.FitOptions() if options is None else options
     base = base or env_lib.make_params("baseline").plant
     for name in fields:
         M.field_spec(name, base)  # ValueError naming the valid fields
@@ -97,20 +110,26 @@ def identify(paths, fields=F.DEFAULT_FIT, base=None, options: F.FitOptions = F.F
     stds = result.stds() if result is not None else {}
     fitted_latency = values.pop(M.LATENCY, None)
     lat_std = stds.pop(M.LATENCY, None)
-    nominal = M.Model(base=base.replace(substeps=options.substeps), specs=(),
-                      latency=float(lat if fitted_latency is None else fitted_latency))
+    nominal = M.Model(
+        base=base.replace(substeps=options.substeps),
+        specs=(),
+        latency=float(lat if fitted_latency is None else fitted_latency),
+    )
     z = result.z if result is not None else np.zeros(0)
-    err = {"heldout": F.errors_deg(model, z, held), "train": F.errors_deg(model, z, train),
-           "heldout_nominal": F.errors_deg(nominal, np.zeros(0), held)}
+    err = {
+        "heldout": F.errors_deg(model, z, held),
+        "train": F.errors_deg(model, z, train),
+        "heldout_nominal": F.errors_deg(nominal, np.zeros(0), held),
+    }
     weak = F.weak_directions(first, options.rel_std_limit) if first is not None and len(first.specs) else []
     ident = {
         "data": [str(d.path) for d in datas],
         "fitted": list(values),
         "not_identifiable": [f["field"] for f in fixed],
         "not_identifiable_note": "left at the nominal value: relative std above "
-                                 f"{options.rel_std_limit:g} in the fit with all requested fields",
-        "nominal": {k: float(getattr(base, k)) for k in values} |
-                   {f["field"]: float(getattr(base, f["field"])) for f in fixed if f["field"] != M.LATENCY},
+        f"{options.rel_std_limit:g} in the fit with all requested fields",
+        "nominal": {k: float(getattr(base, k)) for k in values}
+        | {f["field"]: float(getattr(base, f["field"])) for f in fixed if f["field"] != M.LATENCY},
         "std": stds,
         "relative_std": {k: stds[k] / abs(v) if v else math.inf for k, v in values.items()},
         "latency_s": float(lat if fitted_latency is None else fitted_latency),
@@ -120,17 +139,24 @@ def identify(paths, fields=F.DEFAULT_FIT, base=None, options: F.FitOptions = F.F
         "window_s": options.window_s,
         "lead_s": options.lead_s,
         "residual_rms_counts": math.sqrt(result.s2) if result is not None else math.nan,
-        "error_deg": {"heldout_free_run_rms": err["heldout"]["free_run_rms_deg"],
-                      "heldout_one_step_rms": err["heldout"]["one_step_rms_deg"],
-                      "heldout_free_run_rms_nominal": err["heldout_nominal"]["free_run_rms_deg"],
-                      "heldout_one_step_rms_nominal": err["heldout_nominal"]["one_step_rms_deg"],
-                      "train_free_run_rms": err["train"]["free_run_rms_deg"]},
-        "weak_directions": [" ".join(f"{c:+.2f} {n}" for n, c in d["direction"].items())
-                            + f" (std {d['std']:.3g})" for d in weak],
+        "error_deg": {
+            "heldout_free_run_rms": err["heldout"]["free_run_rms_deg"],
+            "heldout_one_step_rms": err["heldout"]["one_step_rms_deg"],
+            "heldout_free_run_rms_nominal": err["heldout_nominal"]["free_run_rms_deg"],
+            "heldout_one_step_rms_nominal": err["heldout_nominal"]["one_step_rms_deg"],
+            "train_free_run_rms": err["train"]["free_run_rms_deg"],
+        },
+        "weak_directions": [
+            " ".join(f"{c:+.2f} {n}" for n, c in d["direction"].items()) + f" (std {d['std']:.3g})" for d in weak
+        ],
         "method": "multiple shooting over windows, optax.adam then Levenberg-Marquardt; std from the "
-                  "Gauss-Newton curvature with per-window initial states marginalised",
+        "Gauss-Newton curvature with per-window initial states marginalised",
     }
     if fitted_latency is not None:
         ident["std"]["latency_s"] = lat_std
-    return {"plant": values, "identification": ident, "_windows": (train, held),
-            "_models": {"identified": (model, z), "nominal": (nominal, np.zeros(0))}}
+    return {
+        "plant": values,
+        "identification": ident,
+        "_windows": (train, held),
+        "_models": {"identified": (model, z), "nominal": (nominal, np.zeros(0))},
+    }

@@ -48,8 +48,15 @@ def run_excitation(out: Path, seconds: float, seed: int):
     clock = FakeClock()
     cfg = SimConfig(mismatch=dict(TRUTH), seed=seed)  # default noise, quantisation, latency
     backend = SimBackend(plant, clock, cfg)
-    info = {"name": "sim", "realtime": False, "sensor_noise_deg": math.degrees(cfg.sensor_noise_std),
-            "quantize": cfg.quantize, "latency_s": cfg.latency_s, "mismatch": cfg.mismatch, "seed": seed}
+    info = {
+        "name": "sim",
+        "realtime": False,
+        "sensor_noise_deg": math.degrees(cfg.sensor_noise_std),
+        "quantize": cfg.quantize,
+        "latency_s": cfg.latency_s,
+        "mismatch": cfg.mismatch,
+        "seed": seed,
+    }
     safety = SafetyConfig(max_voltage=24.0, pitch_limit=math.radians(55.0))
     return run_excite(backend, clock, safety, out, ExciteConfig(seconds=seconds, seed=seed), plant, info)
 
@@ -101,12 +108,17 @@ def train_and_evaluate(plant_file, truth_plant, seeds: int, steps: int):
     out = {}
     for i, n in enumerate(names):
         sl = slice(i * seeds, (i + 1) * seeds)
-        out[n] = {"deviation_deg_true_plant": [float(v) for v in m_true.deviation_deg[sl]],
-                  "voltage_true_plant": [float(v) for v in m_true.voltage[sl]],
-                  "crashed_true_plant": [bool(v) for v in m_true.crashed[sl]],
-                  "deviation_deg_own_model": [float(v) for v in m_own.deviation_deg[sl]],
-                  "traces": {"theta": np.asarray(tr_true.theta[sl]), "target": np.asarray(tr_true.target[sl]),
-                             "voltage": np.asarray(tr_true.voltage[sl])}}
+        out[n] = {
+            "deviation_deg_true_plant": [float(v) for v in m_true.deviation_deg[sl]],
+            "voltage_true_plant": [float(v) for v in m_true.voltage[sl]],
+            "crashed_true_plant": [bool(v) for v in m_true.crashed[sl]],
+            "deviation_deg_own_model": [float(v) for v in m_own.deviation_deg[sl]],
+            "traces": {
+                "theta": np.asarray(tr_true.theta[sl]),
+                "target": np.asarray(tr_true.target[sl]),
+                "voltage": np.asarray(tr_true.voltage[sl]),
+            },
+        }
         out[n]["mean_deviation_deg_true_plant"] = float(np.mean(out[n]["deviation_deg_true_plant"]))
         out[n]["mean_voltage_true_plant"] = float(np.mean(out[n]["voltage_true_plant"]))
     return out, {"steps_per_run": config.steps_per_run, "seeds": seeds, "wall_s": wall}
@@ -126,8 +138,13 @@ def plot_closed_loop(path, results):
         t = np.arange(tr["theta"].shape[1]) * 0.1
         if j == 0:
             ax2.plot(t, np.degrees(tr["target"][best]), color="k", lw=0.8, label="target")
-        ax2.plot(t, np.degrees(tr["theta"][best]), color=colors[n], lw=1,
-                 label=f"trained on {n} (best seed, {d[best]:.2f} deg)")
+        ax2.plot(
+            t,
+            np.degrees(tr["theta"][best]),
+            color=colors[n],
+            lw=1,
+            label=f"trained on {n} (best seed, {d[best]:.2f} deg)",
+        )
     ax1.set_xticks(range(len(results)), [f"trained on\n{n}" for n in results])
     ax1.set_ylabel("mean |theta - r| on the true plant [deg]")
     ax1.set_xlim(-0.6, len(results) - 0.4)
@@ -140,8 +157,11 @@ def plot_closed_loop(path, results):
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m aero_jax.identify.validate", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="python -m aero_jax.identify.validate",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("--out", default="results/reference/identification")
     p.add_argument("--seconds", type=float, default=180.0, help="excitation time [s]")
     p.add_argument("--seeds", type=int, default=3)
@@ -172,22 +192,40 @@ def main(argv=None) -> int:
     summary = {
         "truth_factors": TRUTH,
         "excitation": excitation,
-        "parameters": {n: {"nominal": float(getattr(nominal_plant, n)), "truth": float(getattr(truth_plant, n)),
-                           "identified": report["plant"][n], "std": ident["std"][n],
-                           "error_over_std": (report["plant"][n] - float(getattr(truth_plant, n))) / ident["std"][n],
-                           "relative_error": report["plant"][n] / float(getattr(truth_plant, n)) - 1.0}
-                       for n in ident["fitted"]},
+        "parameters": {
+            n: {
+                "nominal": float(getattr(nominal_plant, n)),
+                "truth": float(getattr(truth_plant, n)),
+                "identified": report["plant"][n],
+                "std": ident["std"][n],
+                "error_over_std": (report["plant"][n] - float(getattr(truth_plant, n))) / ident["std"][n],
+                "relative_error": report["plant"][n] / float(getattr(truth_plant, n)) - 1.0,
+            }
+            for n in ident["fitted"]
+        },
         "not_identifiable": ident["not_identifiable"],
         "error_deg": ident["error_deg"],
         "closed_loop": {n: {k: v for k, v in r.items() if k != "traces"} for n, r in closed.items()},
         "training": train_info,
-        "wall_s": {"excite": t_excite, "identify": t_identify, "train_and_eval": train_info["wall_s"],
-                   "total": time.time() - t0},
+        "wall_s": {
+            "excite": t_excite,
+            "identify": t_identify,
+            "train_and_eval": train_info["wall_s"],
+            "total": time.time() - t0,
+        },
     }
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
-    print(json.dumps({"parameters": summary["parameters"], "error_deg": summary["error_deg"],
-                      "mean_deviation_deg_true_plant": {n: r["mean_deviation_deg_true_plant"] for n, r in closed.items()},
-                      "wall_s": summary["wall_s"]}, indent=1))
+    print(
+        json.dumps(
+            {
+                "parameters": summary["parameters"],
+                "error_deg": summary["error_deg"],
+                "mean_deviation_deg_true_plant": {n: r["mean_deviation_deg_true_plant"] for n, r in closed.items()},
+                "wall_s": summary["wall_s"],
+            },
+            indent=1,
+        )
+    )
     return 0
 
 

@@ -26,6 +26,7 @@ def orthogonal(scale: float = 1.0):
     custom call in the same program as the training scan deadlocks once about 20 runs are
     vmapped (seen here: ``jit(vmap(train))`` never returns).
     """
+
     def init(key, shape, dtype=jnp.float32):
         n_rows, n_cols = shape
         m, n = max(n_rows, n_cols), min(n_rows, n_cols)
@@ -55,14 +56,11 @@ class MLP(nn.Module):
     @nn.compact
     def __call__(self, x):
         for width in self.hidden:
-            x = nn.tanh(nn.Dense(width, kernel_init=orthogonal(math.sqrt(2.0)),
-                                 bias_init=nn.initializers.zeros)(x))
-        return nn.Dense(self.out, kernel_init=orthogonal(self.head_gain),
-                        bias_init=nn.initializers.zeros)(x)
+            x = nn.tanh(nn.Dense(width, kernel_init=orthogonal(math.sqrt(2.0)), bias_init=nn.initializers.zeros)(x))
+        return nn.Dense(self.out, kernel_init=orthogonal(self.head_gain), bias_init=nn.initializers.zeros)(x)
 
 
-def init_policy(key: jax.Array, hidden: Sequence[int], obs_dim: int = 3, act_dim: int = 1,
-                log_std_init=0.0) -> dict:
+def init_policy(key: jax.Array, hidden: Sequence[int], obs_dim: int = 3, act_dim: int = 1, log_std_init=0.0) -> dict:
     """Parameters ``{"actor", "critic", "log_std" [act_dim]}`` initialised as SB3 does."""
     k_actor, k_critic = jax.random.split(key)
     dummy = jnp.zeros((obs_dim,), jnp.float32)
@@ -142,7 +140,8 @@ accumulation."""
 
 def _dense_stack(layers: dict, x, precision: str = "f32"):
     """Same function as ``MLP.apply`` (a test checks it), written out so that the matmul
-    layout stays in our hands for the batched-runs performance work. Apply the Dense_0..Dense_n of an :class:`MLP` params dict: tanh between, linear head."""
+    layout stays in our hands for the batched-runs performance work. Apply the Dense_0..Dense_n of
+    an :class:`MLP` params dict: tanh between, linear head."""
     n = len(layers)
     for i in range(n):
         layer = layers[f"Dense_{i}"]

@@ -39,12 +39,12 @@ def num_rounds(n: int) -> int:
     """``jax.random.permutation``'s round count (exponent 3) for keys of ``32 - index_bits(n)``
     random bits."""
     key_bits = 32 - index_bits(n)
-    return max(1, math.ceil(3 * math.log(max(1, n)) / math.log(2.0 ** key_bits - 1)))
+    return max(1, math.ceil(3 * math.log(max(1, n)) / math.log(2.0**key_bits - 1)))
 
 
 def permutation(key: jax.Array, n: int) -> jax.Array:
     """A uniform random permutation ``[n]`` (int32) of ``range(n)``; ``n < 2**24``."""
-    if not 1 <= n < 2 ** 24:
+    if not 1 <= n < 2**24:
         raise ValueError(f"permutation: n must be in [1, 2**24), got {n}")
     bits = index_bits(n)
     low = jnp.uint32((1 << bits) - 1)

@@ -30,9 +30,20 @@ from typing import Any
 import jax
 import numpy as np
 
-from aero_jax.store.checkpointer import (CHECKSUMS, MANIFEST_KEY, CheckpointError, canonical, old_format,
-                                         json_normal, orbax_restore, orbax_save, read_json_file,
-                                         sha256_bytes, verify_checksums, write_checksums)
+from aero_jax.store.checkpointer import (
+    CHECKSUMS,
+    MANIFEST_KEY,
+    CheckpointError,
+    canonical,
+    json_normal,
+    old_format,
+    orbax_restore,
+    orbax_save,
+    read_json_file,
+    sha256_bytes,
+    verify_checksums,
+    write_checksums,
+)
 from aero_jax.store.files import atomic_write_json, fsync_dir
 from aero_jax.task import env as env_lib
 from aero_jax.task import evaluation
@@ -41,11 +52,12 @@ POLICIES_DIR = "policies"
 POLICIES_INDEX = "policies.json"
 STAGING_DIR = POLICIES_DIR + ".tmp"
 """Where :func:`save_policies` writes before the rename (a killed save leaves it behind)."""
-_INDEX_SELF_KEY = "index_sha256"    # in policies.json: sha256 of its other fields
+_INDEX_SELF_KEY = "index_sha256"  # in policies.json: sha256 of its other fields
 
 
-def save_policies(out_dir, params, arms: list[str], arm_specs: dict[str, dict], n_seeds: int,
-                  hidden, writer: bool = True) -> None:
+def save_policies(
+    out_dir, params, arms: list[str], arm_specs: dict[str, dict], n_seeds: int, hidden, writer: bool = True
+) -> None:
     """Save stacked policy params ``[n_arms, n_seeds, ...]`` and an index under ``out_dir``.
 
     ``arm_specs[arm]`` is ``{"preset": str, "overrides": {...}}``: enough to rebuild the
@@ -66,10 +78,15 @@ def save_policies(out_dir, params, arms: list[str], arm_specs: dict[str, dict], 
     shutil.rmtree(ck_dir, ignore_errors=True)
     os.replace(tmp_dir, ck_dir)
     fsync_dir(out_dir)
-    index = json_normal({
-        "arms": list(arms), "seeds": int(n_seeds), "hidden": list(hidden),
-        "specs": {a: arm_specs[a] for a in arms}, MANIFEST_KEY: manifest_sha,
-    })
+    index = json_normal(
+        {
+            "arms": list(arms),
+            "seeds": int(n_seeds),
+            "hidden": list(hidden),
+            "specs": {a: arm_specs[a] for a in arms},
+            MANIFEST_KEY: manifest_sha,
+        }
+    )
     index[_INDEX_SELF_KEY] = sha256_bytes(canonical(index))
     atomic_write_json(out_dir / POLICIES_INDEX, index)
 
@@ -81,24 +98,31 @@ def _read_index(path: Path) -> dict:
         raise FileNotFoundError(f"{path}: no {POLICIES_INDEX}; is this a sweep output directory?")
     index, _ = read_json_file(index_file, "the policy index")
     if not isinstance(index, dict):
-        raise CheckpointError(f"{index_file}: holds a JSON {type(index).__name__}, not an object; "
-                              f"the index is corrupted")
+        raise CheckpointError(
+            f"{index_file}: holds a JSON {type(index).__name__}, not an object; the index is corrupted"
+        )
     if _INDEX_SELF_KEY in index:
         rest = {k: v for k, v in index.items() if k != _INDEX_SELF_KEY}
         if sha256_bytes(canonical(rest)) != index[_INDEX_SELF_KEY]:
-            raise CheckpointError(f"{index_file}: content differs from its recorded sha256; it was "
-                                  f"edited or corrupted")
+            raise CheckpointError(f"{index_file}: content differs from its recorded sha256; it was edited or corrupted")
     elif MANIFEST_KEY not in index and not (path / POLICIES_DIR / CHECKSUMS).exists():
         raise CheckpointError(old_format(index_file, "a policy index"))
     else:
-        raise CheckpointError(f"{index_file}: lacks its '{_INDEX_SELF_KEY}' although the policies "
-                              f"have checksums; the index was edited")
+        raise CheckpointError(
+            f"{index_file}: lacks its '{_INDEX_SELF_KEY}' although the policies have checksums; the index was edited"
+        )
     arms, seeds, specs = index.get("arms"), index.get("seeds"), index.get("specs")
-    if not (isinstance(arms, list) and all(isinstance(a, str) for a in arms) and isinstance(seeds, int)
-            and isinstance(specs, dict) and all(a in specs for a in arms)
-            and isinstance(index.get("hidden"), list)):
-        raise CheckpointError(f"{index_file}: lacks 'arms', 'seeds', 'hidden' or 'specs' of every "
-                              f"arm; the index is corrupted")
+    if not (
+        isinstance(arms, list)
+        and all(isinstance(a, str) for a in arms)
+        and isinstance(seeds, int)
+        and isinstance(specs, dict)
+        and all(a in specs for a in arms)
+        and isinstance(index.get("hidden"), list)
+    ):
+        raise CheckpointError(
+            f"{index_file}: lacks 'arms', 'seeds', 'hidden' or 'specs' of every arm; the index is corrupted"
+        )
     return index
 
 
@@ -117,8 +141,10 @@ def _as_obs(obs) -> tuple[np.ndarray, bool]:
     """``(obs [N, 3] float32, single)``; ValueError for another shape."""
     x = np.asarray(obs, np.float32)
     if x.ndim not in (1, 2) or x.shape[-1] != 3:
-        raise ValueError(f"observation of shape {x.shape}: expected [3] or [N, 3] = (theta [rad], "
-                         f"theta - theta_prev [rad per step], r [rad])")
+        raise ValueError(
+            f"observation of shape {x.shape}: expected [3] or [N, 3] = (theta [rad], "
+            f"theta - theta_prev [rad per step], r [rad])"
+        )
     return x.reshape(-1, 3), x.ndim == 1
 
 
@@ -168,23 +194,31 @@ class DeployedMap:
         names = [f"Dense_{i}" for i in range(len(actor))]
         if sorted(actor) != sorted(names):
             raise ValueError(f"policy params: expected actor layers {names}, got {sorted(actor)}")
-        layers = tuple((np.asarray(actor[k]["kernel"], np.float32), np.asarray(actor[k]["bias"], np.float32))
-                       for k in names)
+        layers = tuple(
+            (np.asarray(actor[k]["kernel"], np.float32), np.asarray(actor[k]["bias"], np.float32)) for k in names
+        )
         width = 3
         for i, (kernel, bias) in enumerate(layers):
             if kernel.ndim != 2 or kernel.shape[0] != width or bias.shape != kernel.shape[1:]:
-                raise ValueError(f"policy params: actor Dense_{i} has kernel {kernel.shape} and bias "
-                                 f"{bias.shape}; expected [{width}, n] and [n]")
+                raise ValueError(
+                    f"policy params: actor Dense_{i} has kernel {kernel.shape} and bias "
+                    f"{bias.shape}; expected [{width}, n] and [n]"
+                )
             width = kernel.shape[1]
         if width != 1:
             raise ValueError(f"policy params: the actor's head has {width} outputs; the voltage is one")
         angle = float(f.pitch_scale) if norm_obs else 1.0
         omega = float(f.velocity_scale) if norm_obs else 1.0
         max_v = float(f.max_voltage)
-        return cls(obs_scale=np.asarray([angle, omega, angle], np.float32), layers=layers,
-                   action_bound=np.float32(1.0 if norm_act else max_v),
-                   action_gain=np.float32(max_v if norm_act else 1.0), max_voltage=max_v,
-                   normalize_observation=norm_obs, normalize_action=norm_act)
+        return cls(
+            obs_scale=np.asarray([angle, omega, angle], np.float32),
+            layers=layers,
+            action_bound=np.float32(1.0 if norm_act else max_v),
+            action_gain=np.float32(max_v if norm_act else 1.0),
+            max_voltage=max_v,
+            normalize_observation=norm_obs,
+            normalize_action=norm_act,
+        )
 
     @property
     def hidden(self) -> tuple:
@@ -307,8 +341,14 @@ def load_policy(path, arm: str, seed: int) -> LoadedPolicy:
     a = index["arms"].index(arm)
     params = jax.tree.map(lambda x: np.asarray(x[a, seed]), stacked)
     train_params = arm_train_params(index, arm, index_file)
-    return LoadedPolicy(params=params, env_params=evaluation.eval_params(train_params), arm=arm, seed=seed,
-                        hidden=tuple(index["hidden"]), train_env_params=train_params)
+    return LoadedPolicy(
+        params=params,
+        env_params=evaluation.eval_params(train_params),
+        arm=arm,
+        seed=seed,
+        hidden=tuple(index["hidden"]),
+        train_env_params=train_params,
+    )
 
 
 def load_all_policies(path) -> tuple[dict, dict]:
@@ -325,8 +365,9 @@ def arm_train_params(index: dict, arm: str, where) -> Any:
     """The training :class:`aero_jax.env.EnvParams` of ``arm`` rebuilt from a policy index
     (its preset, overrides and plant ranges)."""
     spec = index["specs"][arm]
-    return env_lib.make_params(spec["preset"], where=f"{where}: specs.{arm}", randomize=spec.get("randomize"),
-                               **spec.get("overrides", {}))
+    return env_lib.make_params(
+        spec["preset"], where=f"{where}: specs.{arm}", randomize=spec.get("randomize"), **spec.get("overrides", {})
+    )
 
 
 def _restore_checked(path: Path, index: dict):

@@ -22,10 +22,10 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
+from aero_jax.config import ConfigError, check_value, is_number, knob
+from aero_jax.learner import networks, permutation
 from aero_jax.task import env as env_lib
 from aero_jax.task import evaluation
-from aero_jax.learner import networks, permutation
-from aero_jax.config import ConfigError, check_value, is_number, knob
 from aero_jax.task.env import EnvParams, EnvState
 
 _POS = dict(lo=0.0, lo_closed=False, hi_closed=False)  # (0, inf)
@@ -100,7 +100,9 @@ class PPOConfig:
                 values[name] = _check_hidden(value, where)
             elif name == "precision":
                 if value not in networks.PRECISIONS:
-                    raise ConfigError(f"{where}: precision = {value!r}; valid choices: {', '.join(networks.PRECISIONS)}")
+                    raise ConfigError(
+                        f"{where}: precision = {value!r}; valid choices: {', '.join(networks.PRECISIONS)}"
+                    )
                 values[name] = value
             else:
                 values[name] = check_value(cls, name, value, where)
@@ -111,22 +113,32 @@ class PPOConfig:
     def validate(self, where: str = "PPOConfig") -> None:
         """The checks that involve several fields."""
         if self.n_steps % self.batch_size:
-            raise ConfigError(f"{where}: n_steps ({self.n_steps}) must be a multiple of batch_size "
-                              f"({self.batch_size}) (SB3 would use a short last minibatch)")
+            raise ConfigError(
+                f"{where}: n_steps ({self.n_steps}) must be a multiple of batch_size "
+                f"({self.batch_size}) (SB3 would use a short last minibatch)"
+            )
         if self.eval_freq < self.n_steps:
-            raise ConfigError(f"{where}: eval_freq ({self.eval_freq}) must be >= n_steps ({self.n_steps}): "
-                              f"the compiled loop records at most one evaluation per rollout")
+            raise ConfigError(
+                f"{where}: eval_freq ({self.eval_freq}) must be >= n_steps ({self.n_steps}): "
+                f"the compiled loop records at most one evaluation per rollout"
+            )
         if self.eval_freq > self.steps_per_run:
-            raise ConfigError(f"{where}: eval_freq ({self.eval_freq}) must be <= the steps per run "
-                              f"({self.steps_per_run:,}), or no evaluation would run")
+            raise ConfigError(
+                f"{where}: eval_freq ({self.eval_freq}) must be <= the steps per run "
+                f"({self.steps_per_run:,}), or no evaluation would run"
+            )
 
 
 def _check_hidden(value, where: str) -> tuple:
-    ok = (isinstance(value, (list, tuple)) and len(value) > 0
-          and all(is_number(w) and float(w) == int(w) and w >= 1 for w in value))
+    ok = (
+        isinstance(value, (list, tuple))
+        and len(value) > 0
+        and all(is_number(w) and float(w) == int(w) and w >= 1 for w in value)
+    )
     if not ok:
-        raise ConfigError(f"{where}: hidden = {value!r} must be a non-empty list of positive integer widths, "
-                          f"e.g. [64, 64]")
+        raise ConfigError(
+            f"{where}: hidden = {value!r} must be a non-empty list of positive integer widths, e.g. [64, 64]"
+        )
     return tuple(int(w) for w in value)
 
 
@@ -225,8 +237,9 @@ def init_train_state(config: PPOConfig, env_params: EnvParams, key: jax.Array) -
     )
 
 
-def collect_rollout(config: PPOConfig, params, env_params: EnvParams, env_state: EnvState,
-                    obs: jax.Array, key: jax.Array):
+def collect_rollout(
+    config: PPOConfig, params, env_params: EnvParams, env_state: EnvState, obs: jax.Array, key: jax.Array
+):
     """SB3 ``collect_rollouts`` for one env: ``(Rollout, env_state, last_obs, last_value)``.
 
     The sampled action is clipped to the Box by the environment; the unclipped one is stored.
@@ -246,19 +259,23 @@ def collect_rollout(config: PPOConfig, params, env_params: EnvParams, env_state:
         mean = networks.action_mean(params, obs, config.precision)
         action = mean + std * eps_t
         next_obs, env_state, reward, terminated, truncated, info = env_lib.step_with_noise(
-            noise_t, env_state, action[0], env_params)
+            noise_t, env_state, action[0], env_params
+        )
         out = (obs, action, mean, reward, terminated, truncated, info["final_observation"], info["voltage"])
         return (env_state, next_obs), out
 
-    (env_state, last_obs), (obs_buf, actions, means, rewards, terminated, truncated, final_obs, voltage) = (
-        jax.lax.scan(one_step, (env_state, obs), (eps, env_noise)))
-    rollout, last_value = finish_rollout(config, params, obs_buf, actions, means, rewards, terminated,
-                                         truncated, final_obs, voltage, last_obs)
+    (env_state, last_obs), (obs_buf, actions, means, rewards, terminated, truncated, final_obs, voltage) = jax.lax.scan(
+        one_step, (env_state, obs), (eps, env_noise)
+    )
+    rollout, last_value = finish_rollout(
+        config, params, obs_buf, actions, means, rewards, terminated, truncated, final_obs, voltage, last_obs
+    )
     return rollout, env_state, last_obs, last_value
 
 
-def finish_rollout(config: PPOConfig, params, obs, actions, means, rewards, terminated, truncated,
-                   final_obs, voltage, last_obs):
+def finish_rollout(
+    config: PPOConfig, params, obs, actions, means, rewards, terminated, truncated, final_obs, voltage, last_obs
+):
     """SB3's post-processing of collected transitions: ``(Rollout, last_value)``.
 
     ``obs, final_obs: [T, 3]``, ``actions, means: [T, 1]`` (the unclipped sample and the
@@ -358,8 +375,7 @@ def update_epoch(config: PPOConfig, params, opt_state, data: Batch, key):
         params, opt_state, aux = minibatch_update(config, params, opt_state, batch)
         return (params, opt_state), aux
 
-    (params, opt_state), aux = jax.lax.scan(one_minibatch, (params, opt_state), perm,
-                                            unroll=config.minibatch_unroll)
+    (params, opt_state), aux = jax.lax.scan(one_minibatch, (params, opt_state), perm, unroll=config.minibatch_unroll)
     return params, opt_state, aux
 
 
@@ -369,18 +385,23 @@ def ppo_update(config: PPOConfig, params, opt_state, rollout: Rollout, last_valu
     ``rollout`` may come from :func:`collect_rollout` or from the host (the hardware loop).
     Returns ``(params, opt_state, aux)`` with ``aux`` the losses averaged over all steps.
     """
-    advantages, returns = compute_gae(rollout.rewards, rollout.values, rollout.dones, last_value,
-                                      config.gamma, config.gae_lambda)
-    data = Batch(obs=rollout.obs, actions=rollout.actions, old_log_probs=rollout.log_probs,
-                 advantages=advantages, returns=returns)
+    advantages, returns = compute_gae(
+        rollout.rewards, rollout.values, rollout.dones, last_value, config.gamma, config.gae_lambda
+    )
+    data = Batch(
+        obs=rollout.obs,
+        actions=rollout.actions,
+        old_log_probs=rollout.log_probs,
+        advantages=advantages,
+        returns=returns,
+    )
 
     def one_epoch(carry, k):
         params, opt_state = carry
         params, opt_state, aux = update_epoch(config, params, opt_state, data, k)
         return (params, opt_state), aux
 
-    (params, opt_state), aux = jax.lax.scan(
-        one_epoch, (params, opt_state), jax.random.split(key, config.n_epochs))
+    (params, opt_state), aux = jax.lax.scan(one_epoch, (params, opt_state), jax.random.split(key, config.n_epochs))
     return params, opt_state, jax.tree.map(jnp.mean, aux)
 
 
@@ -415,9 +436,11 @@ def eval_callback_step(config: PPOConfig, iteration):
 
 def rollout_stats(rollout: Rollout) -> dict:
     """The logged summary of a rollout: mean reward per step, mean |V| [V], episodes ended."""
-    return {"rollout_reward": jnp.mean(rollout.rewards),
-            "rollout_voltage": jnp.mean(jnp.abs(rollout.voltage)),
-            "episodes": jnp.sum(rollout.dones).astype(jnp.int32)}
+    return {
+        "rollout_reward": jnp.mean(rollout.rewards),
+        "rollout_voltage": jnp.mean(jnp.abs(rollout.voltage)),
+        "episodes": jnp.sum(rollout.dones).astype(jnp.int32),
+    }
 
 
 def all_finite(params, aux):
@@ -437,14 +460,21 @@ def ppo_iteration(config: PPOConfig, env_params: EnvParams, state: TrainState, i
     ev = jax.lax.cond(has_eval, lambda: evaluate_policy(state.params, env_params), _nan_eval)
 
     rollout, env_state, last_obs, last_value = collect_rollout(
-        config, state.params, env_params, state.env_state, state.obs, k_rollout)
+        config, state.params, env_params, state.env_state, state.obs, k_rollout
+    )
     params, opt_state, aux = ppo_update(config, state.params, state.opt_state, rollout, last_value, k_epochs)
 
     finite = all_finite(params, aux)
     diverged_at = jnp.where((state.diverged_at < 0) & ~finite, steps_after, state.diverged_at)
 
-    new_state = TrainState(params=params, opt_state=opt_state, env_state=env_state, obs=last_obs,
-                           key=key, diverged_at=diverged_at.astype(jnp.int32))
+    new_state = TrainState(
+        params=params,
+        opt_state=opt_state,
+        env_state=env_state,
+        obs=last_obs,
+        key=key,
+        diverged_at=diverged_at.astype(jnp.int32),
+    )
     metrics = IterationMetrics(
         eval_step=jnp.where(has_eval, eval_step, -1).astype(jnp.int32),
         eval_deviation=ev.deviation_deg,
@@ -461,9 +491,9 @@ def ppo_iteration(config: PPOConfig, env_params: EnvParams, state: TrainState, i
     return new_state, metrics
 
 
-def run_iterations(config: PPOConfig, env_params: EnvParams, state: TrainState, first_iteration,
-                   n_iterations: int):
+def run_iterations(config: PPOConfig, env_params: EnvParams, state: TrainState, first_iteration, n_iterations: int):
     """``n_iterations`` (static) PPO iterations from ``first_iteration`` (unbatched)."""
+
     def body(state, iteration):
         return ppo_iteration(config, env_params, state, iteration)
 

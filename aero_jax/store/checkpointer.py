@@ -41,7 +41,7 @@ CHECKSUMS = "checksums.json"
 POINTER = "latest.json"
 CHECKSUMS_FORMAT = "aero_jax-checksums-1"
 MANIFEST_KEY = "checksums_sha256"  # in latest.json / policies.json: sha256 of the manifest
-_SELF_KEY = "pointer_sha256"       # in latest.json: sha256 of its other fields
+_SELF_KEY = "pointer_sha256"  # in latest.json: sha256 of its other fields
 _STEP_RE = re.compile(r"^step_(\d+)$")
 UPGRADE_COMMAND = "python -m aero_jax.analysis.upgrade"
 FALLBACK_HINT = "resume with --resume --fallback (restore(..., fallback=True))"
@@ -51,8 +51,10 @@ FALLBACK_HINT = "resume with --resume --fallback (restore(..., fallback=True))"
 
 def old_format(path, what: str) -> str:
     """The one-line refusal of a file in an older aero_jax format, naming the upgrade command."""
-    return (f"{path}: {what} written by an older aero_jax (no checksums); rewrite it in today's format "
-            f"with {UPGRADE_COMMAND} DIR")
+    return (
+        f"{path}: {what} written by an older aero_jax (no checksums); rewrite it in today's format "
+        f"with {UPGRADE_COMMAND} DIR"
+    )
 
 
 class CheckpointError(ValueError):
@@ -108,8 +110,10 @@ def _data_files(directory: Path) -> list[str]:
 def write_checksums(directory, meta: dict | None = None) -> str:
     """Write ``directory/checksums.json`` (size + sha256 of every file, and ``meta``); its sha256."""
     directory = Path(directory)
-    files = {rel: {"size": (directory / rel).stat().st_size, "sha256": _sha256_file(directory / rel)}
-             for rel in _data_files(directory)}
+    files = {
+        rel: {"size": (directory / rel).stat().st_size, "sha256": _sha256_file(directory / rel)}
+        for rel in _data_files(directory)
+    }
     manifest = {"format": CHECKSUMS_FORMAT, "files": files}
     if meta is not None:
         manifest["meta"] = meta
@@ -137,27 +141,31 @@ def verify_checksums(directory, expected_sha256: str | None = None) -> dict | No
         raise CheckpointError(f"{directory}: missing; the checkpoint it should hold was deleted")
     manifest, data = read_json_file(mpath, "the checksum manifest")
     if expected_sha256 is not None and sha256_bytes(data) != expected_sha256:
-        raise CheckpointError(f"{mpath}: its sha256 differs from the one recorded for it; the "
-                              f"manifest was corrupted or replaced")
+        raise CheckpointError(
+            f"{mpath}: its sha256 differs from the one recorded for it; the manifest was corrupted or replaced"
+        )
     files = manifest.get("files") if isinstance(manifest, dict) else None
     if not isinstance(files, dict) or manifest.get("format") != CHECKSUMS_FORMAT:
         raise CheckpointError(f"{mpath}: not an {CHECKSUMS_FORMAT} manifest (no 'files' object)")
     present = set(_data_files(directory))
     missing, extra = sorted(set(files) - present), sorted(present - set(files))
     if missing:
-        raise CheckpointError(f"{directory / missing[0]}: missing (listed in {mpath.name}); the "
-                              f"checkpoint is incomplete")
+        raise CheckpointError(
+            f"{directory / missing[0]}: missing (listed in {mpath.name}); the checkpoint is incomplete"
+        )
     if extra:
-        raise CheckpointError(f"{directory / extra[0]}: unexpected file, not in {mpath.name}; the "
-                              f"checkpoint was altered")
+        raise CheckpointError(
+            f"{directory / extra[0]}: unexpected file, not in {mpath.name}; the checkpoint was altered"
+        )
     for rel in sorted(files):
         entry, path = files[rel], directory / rel
         if not isinstance(entry, dict) or "size" not in entry or "sha256" not in entry:
             raise CheckpointError(f"{mpath}: malformed entry for {rel!r}")
         size = path.stat().st_size
         if size != entry["size"]:
-            raise CheckpointError(f"{path}: {size} bytes, {entry['size']} expected; the file was "
-                                  f"truncated or overwritten")
+            raise CheckpointError(
+                f"{path}: {size} bytes, {entry['size']} expected; the file was truncated or overwritten"
+            )
         if _sha256_file(path) != entry["sha256"]:
             raise CheckpointError(f"{path}: sha256 differs from {mpath.name}; the file is corrupted")
     meta = manifest.get("meta")
@@ -171,8 +179,7 @@ def orbax_restore(directory: Path, like=None):
         return orbax_checkpointer().restore(*args)
     except Exception as err:  # orbax/tensorstore raise many types; all mean "unreadable"
         cause = str(err).strip().splitlines()[0] if str(err).strip() else ""
-        raise CheckpointError(f"{directory}: orbax could not restore it ({type(err).__name__}: "
-                              f"{cause[:300]})") from err
+        raise CheckpointError(f"{directory}: orbax could not restore it ({type(err).__name__}: {cause[:300]})") from err
 
 
 _DISK_FULL = ("RESOURCE_EXHAUSTED", "No space left on device", "ENOSPC", "Disk quota exceeded")
@@ -330,8 +337,9 @@ class Checkpointer:
             return None
         pointer, _ = read_json_file(path, "the checkpoint pointer")
         if not isinstance(pointer, dict):
-            raise CheckpointError(f"{path}: holds a JSON {type(pointer).__name__}, not an object; "
-                                  f"the pointer is corrupted")
+            raise CheckpointError(
+                f"{path}: holds a JSON {type(pointer).__name__}, not an object; the pointer is corrupted"
+            )
         name = pointer.get("path")
         step_name = _STEP_RE.match(name) if isinstance(name, str) else None
         if step_name is None or not isinstance(name, str):
@@ -343,13 +351,16 @@ class Checkpointer:
             recorded = pointer[_SELF_KEY]
             rest = {k: v for k, v in pointer.items() if k != _SELF_KEY}
             if sha256_bytes(canonical(rest)) != recorded:
-                raise CheckpointError(f"{path}: content differs from its recorded sha256 "
-                                      f"({self._edited_fields(rest)}); it was edited or corrupted")
+                raise CheckpointError(
+                    f"{path}: content differs from its recorded sha256 "
+                    f"({self._edited_fields(rest)}); it was edited or corrupted"
+                )
             if MANIFEST_KEY not in pointer:
                 raise CheckpointError(f"{path}: lacks '{MANIFEST_KEY}'; the pointer was edited")
         elif MANIFEST_KEY in pointer or (self.directory / name / CHECKSUMS).exists():
-            raise CheckpointError(f"{path}: lacks its '{_SELF_KEY}' although the checkpoint has "
-                                  f"checksums; the pointer was edited")
+            raise CheckpointError(
+                f"{path}: lacks its '{_SELF_KEY}' although the checkpoint has checksums; the pointer was edited"
+            )
         else:
             raise CheckpointError(old_format(path, "a checkpoint"))
         if not (self.directory / name).is_dir():
@@ -368,8 +379,9 @@ class Checkpointer:
         diff = sorted(k for k in set(a) | set(b) if a.get(k, "<absent>") != b.get(k, "<absent>"))
         if not diff:
             return "no field differs from the step's own record"
-        shown = ", ".join(f"{k!r} is {a.get(k, '<absent>')!r}, the step recorded "
-                          f"{b.get(k, '<absent>')!r}" for k in diff[:3])
+        shown = ", ".join(
+            f"{k!r} is {a.get(k, '<absent>')!r}, the step recorded {b.get(k, '<absent>')!r}" for k in diff[:3]
+        )
         return shown[:300]
 
     @staticmethod
@@ -398,8 +410,10 @@ class Checkpointer:
         if not committed:
             return None
         if not fallback:
-            raise CheckpointError(f"{self._pointer}: missing beside the committed {committed[0].name}; the pointer "
-                                  f"was deleted: {FALLBACK_HINT} from the newest intact step")
+            raise CheckpointError(
+                f"{self._pointer}: missing beside the committed {committed[0].name}; the pointer "
+                f"was deleted: {FALLBACK_HINT} from the newest intact step"
+            )
         intact = self._find_intact(None)
         if intact is None:
             raise CheckpointError(f"{self.directory}: no intact checkpoint to fall back to")
@@ -453,7 +467,7 @@ class Checkpointer:
     def _prune(self, step: int, target: Path) -> None:
         """Delete all steps but ``target`` and the newest ``keep - 1`` committed older ones."""
         older = [p for n, p in self._steps() if n < step and (p / CHECKSUMS).is_file()]
-        survivors = {target} | set(older[-(self.keep - 1):] if self.keep > 1 else [])
+        survivors = {target} | set(older[-(self.keep - 1) :] if self.keep > 1 else [])
         for _, p in self._steps():
             if p not in survivors:  # older ones, uncommitted ones, and orphans beyond ``step``
                 shutil.rmtree(p, ignore_errors=True)
@@ -475,14 +489,14 @@ class Checkpointer:
         if meta is None:
             raise CheckpointError(f"{step_dir / CHECKSUMS}: has no 'meta' record of the step")
         if pointer is not None and canonical(self._public(pointer)) != canonical(meta):
-            raise CheckpointError(f"{self._pointer}: differs from the step's own record "
-                                  f"({self._edited_fields(pointer)})")
+            raise CheckpointError(
+                f"{self._pointer}: differs from the step's own record ({self._edited_fields(pointer)})"
+            )
         return orbax_restore(step_dir, like), dict(meta)
 
     def _older_candidates(self, below: int | None) -> list[Path]:
         """Committed step directories (with a manifest), newest first, numbered below ``below``."""
-        return [p for n, p in reversed(self._steps())
-                if (below is None or n < below) and (p / CHECKSUMS).is_file()]
+        return [p for n, p in reversed(self._steps()) if (below is None or n < below) and (p / CHECKSUMS).is_file()]
 
     def restore(self, like, fallback: bool = False):
         """Restore the latest checkpoint into the structure of ``like``; ``(tree, meta)``.
@@ -502,23 +516,25 @@ class Checkpointer:
             if pointer is None:  # exists() above, gone now: a concurrent delete
                 raise CheckpointError(f"{self._pointer}: vanished while being read")
             below = pointer["step"]
-            return self._restore_step(self.directory / pointer["path"], like,
-                                      pointer.get(MANIFEST_KEY), pointer)
+            return self._restore_step(self.directory / pointer["path"], like, pointer.get(MANIFEST_KEY), pointer)
         except CheckpointError as err:
             first = err
         if not fallback:
             intact = self._find_intact(below)
             if intact is None:
                 raise CheckpointError(f"{first}; no older intact checkpoint to fall back to") from first
-            raise CheckpointError(f"{first}; an intact checkpoint {intact.name} exists: {FALLBACK_HINT} from it",
-                                  fallback=intact.name) from first
+            raise CheckpointError(
+                f"{first}; an intact checkpoint {intact.name} exists: {FALLBACK_HINT} from it", fallback=intact.name
+            ) from first
         for cand in self._older_candidates(below):
             try:
                 tree, meta = self._restore_step(cand, like, None, None)
             except CheckpointError:
                 continue
-            warnings.warn(CheckpointWarning(f"{first}; resuming from the newest intact checkpoint "
-                                            f"{cand.name} instead"), stacklevel=2)
+            warnings.warn(
+                CheckpointWarning(f"{first}; resuming from the newest intact checkpoint {cand.name} instead"),
+                stacklevel=2,
+            )
             return tree, {**meta, "fallback_from": str(first)}
         raise CheckpointError(f"{first}; no older intact checkpoint to fall back to") from first
 

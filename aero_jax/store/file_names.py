@@ -52,14 +52,20 @@ def check_names(names, what: str = "arm") -> None:
             raise ValueError(f"{what} '': a name must not be empty")
         bad = [c for c in name if _unprintable(c)]
         if bad:
-            raise ValueError(f"{what} {name!r}: holds the control character(s) {''.join(bad)!r}, which break the "
-                              f"tables and file names; rename it")
+            raise ValueError(
+                f"{what} {name!r}: holds the control character(s) {''.join(bad)!r}, which break the "
+                f"tables and file names; rename it"
+            )
         size = len(file_name(name).encode("utf-8"))
         if size > MAX_BYTES:
-            raise ValueError(f"{what} {name[:40]!r}...: its file name would be {size} bytes, more than {MAX_BYTES} "
-                              f"(file systems allow 255); give it a shorter name")
+            raise ValueError(
+                f"{what} {name[:40]!r}...: its file name would be {size} bytes, more than {MAX_BYTES} "
+                f"(file systems allow 255); give it a shorter name"
+            )
         key = file_name(name).casefold()
         if key in seen:
-            raise ValueError(f"{what}s {seen[key]!r} and {name!r}: their file names differ only in case, one "
-                              f"directory on a case-insensitive file system; rename one")
+            raise ValueError(
+                f"{what}s {seen[key]!r} and {name!r}: their file names differ only in case, one "
+                f"directory on a case-insensitive file system; rename one"
+            )
         seen[key] = name

@@ -164,8 +164,10 @@ def parse_json_bytes(path, data: bytes, what: str, error=FileFormatError):
     try:
         return json.loads(text)
     except json.JSONDecodeError as err:
-        raise error(f"{path}: not valid JSON ({err.msg} at line {err.lineno} column "
-                    f"{err.colno}); the file is corrupted or was edited") from None
+        raise error(
+            f"{path}: not valid JSON ({err.msg} at line {err.lineno} column "
+            f"{err.colno}); the file is corrupted or was edited"
+        ) from None
 
 
 def read_json_bytes(path, what: str, error=FileFormatError):
@@ -185,6 +187,7 @@ def read_json(path, what: str, kind: type = dict, error=FileFormatError):
     """The JSON of ``path``, checked to be a ``kind`` (default an object); ``error`` otherwise."""
     obj, _ = read_json_bytes(path, what, error)
     if not isinstance(obj, kind):
-        raise error(f"{path}: holds a JSON {type(obj).__name__}, not {'an object' if kind is dict else kind.__name__} "
-                    f"({what})")
+        raise error(
+            f"{path}: holds a JSON {type(obj).__name__}, not {'an object' if kind is dict else kind.__name__} ({what})"
+        )
     return obj

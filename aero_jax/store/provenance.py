@@ -48,5 +48,9 @@ def peak_rss_gib() -> float:
 def record(extra_packages: tuple[str, ...] = ()) -> dict:
     """The provenance block a result's manifest carries: ``packages``, ``platform``, ``machine``,
     ``peak_rss_gib``."""
-    return {"packages": package_versions(extra_packages), "platform": platform.platform(),
-            "machine": machine(), "peak_rss_gib": round(peak_rss_gib(), 2)}
+    return {
+        "packages": package_versions(extra_packages),
+        "platform": platform.platform(),
+        "machine": machine(),
+        "peak_rss_gib": round(peak_rss_gib(), 2),
+    }

@@ -70,8 +70,9 @@ def sb3_fps(steps: int, seconds: float) -> float:
     return float(int(steps / seconds)) if seconds > 0 else math.nan
 
 
-def sb3_derived(steps: int, learning_rate: float, eval_deviation_deg: float, evaluated: bool, crashed: bool,
-                eval_steps: int) -> dict[str, float]:
+def sb3_derived(
+    steps: int, learning_rate: float, eval_deviation_deg: float, evaluated: bool, crashed: bool, eval_steps: int
+) -> dict[str, float]:
     """SB3's tags of one iteration of one run, from the study's record:
 
     * ``time/total_timesteps``: the run's env steps after the iteration's rollout (``steps``).
@@ -83,8 +84,12 @@ def sb3_derived(steps: int, learning_rate: float, eval_deviation_deg: float, eva
       its length ``eval_steps``. A crashed evaluation (the pitch limit reached: SB3's episode ends
       there, with the termination's scaled reward) is NaN, as an iteration without evaluation.
     """
-    values = {TOTAL_TIMESTEPS: float(steps), LEARNING_RATE: float(learning_rate), EVAL_REWARD: math.nan,
-              EVAL_LENGTH: math.nan}
+    values = {
+        TOTAL_TIMESTEPS: float(steps),
+        LEARNING_RATE: float(learning_rate),
+        EVAL_REWARD: math.nan,
+        EVAL_LENGTH: math.nan,
+    }
     if evaluated and not crashed:
         values[EVAL_REWARD] = -eval_steps * math.radians(float(eval_deviation_deg))
         values[EVAL_LENGTH] = float(eval_steps)

@@ -40,6 +40,7 @@ from pathlib import Path
 
 from aero_jax.config import count
 from aero_jax.sweep import parallel
+
 # Everything that imports JAX is imported inside the functions below: XLA's host device count must be
 # in XLA_FLAGS before JAX starts (parallel imports JAX lazily for the same reason).
 
@@ -66,8 +67,11 @@ class OneLineParser(argparse.ArgumentParser):
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    p = OneLineParser(prog="python -m aero_jax.sweep", description=__doc__.split("\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = OneLineParser(
+        prog="python -m aero_jax.sweep",
+        description=__doc__.split("\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("sweep", nargs="?", help="a sweep name from sweeps/ or a path to a .toml file")
     p.add_argument("--list", action="store_true", help="list the sweeps and their arms")
     p.add_argument("--arms", help="comma-separated subset of the sweep's arms")
@@ -76,42 +80,83 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--out", type=Path, help="output directory (default results/NAME/)")
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
     p.add_argument("--force", action="store_true", help="overwrite an existing output directory")
-    p.add_argument("--fallback", action="store_true",
-                   help="with --resume: when the newest checkpoint is damaged (or its latest.json deleted), "
-                        "resume from the newest intact one")
-    p.add_argument("--set", action="append", metavar="FIELD=VALUE", default=[],
-                   help="override an environment field (formulation or plant) for every arm, or a PPO "
-                        "field for the sweep; repeatable (e.g. --set dead_zone=1.0 --set learning_rate=1e-4)")
-    p.add_argument("--plant", type=Path, metavar="FILE.toml",
-                   help="a plant-override file ([plant] table, e.g. from python -m aero_jax.identify) "
-                        "applied to every arm")
-    p.add_argument("--randomize-from", type=Path, metavar="FILE.toml",
-                   help="train every arm on plants drawn per episode from an identification's ranges "
-                        "(python -m aero_jax.identify's file: [plant] value +- K [identification.std]); "
-                        "needs --randomize-k")
-    p.add_argument("--randomize-k", type=float, metavar="K",
-                   help="standard deviations each --randomize-from range spans on either side")
-    p.add_argument("--max-parallel", type=_positive,
-                   help="train at most this many runs at once (default: all on an accelerator; on a CPU "
-                        "host up to 25 per host device, in equal groups: 150 runs on 2 cores at once, 300 as 2 x 150)")
+    p.add_argument(
+        "--fallback",
+        action="store_true",
+        help="with --resume: when the newest checkpoint is damaged (or its latest.json deleted), "
+        "resume from the newest intact one",
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        metavar="FIELD=VALUE",
+        default=[],
+        help="override an environment field (formulation or plant) for every arm, or a PPO "
+        "field for the sweep; repeatable (e.g. --set dead_zone=1.0 --set learning_rate=1e-4)",
+    )
+    p.add_argument(
+        "--plant",
+        type=Path,
+        metavar="FILE.toml",
+        help="a plant-override file ([plant] table, e.g. from python -m aero_jax.identify) applied to every arm",
+    )
+    p.add_argument(
+        "--randomize-from",
+        type=Path,
+        metavar="FILE.toml",
+        help="train every arm on plants drawn per episode from an identification's ranges "
+        "(python -m aero_jax.identify's file: [plant] value +- K [identification.std]); "
+        "needs --randomize-k",
+    )
+    p.add_argument(
+        "--randomize-k",
+        type=float,
+        metavar="K",
+        help="standard deviations each --randomize-from range spans on either side",
+    )
+    p.add_argument(
+        "--max-parallel",
+        type=_positive,
+        help="train at most this many runs at once (default: all on an accelerator; on a CPU "
+        "host up to 25 per host device, in equal groups: 150 runs on 2 cores at once, 300 as 2 x 150)",
+    )
     p.add_argument("--debug", action="store_true", help="show tracebacks instead of one-line errors")
-    p.add_argument("--host-devices", type=_positive, default=None,
-                   help="CPU only: XLA host devices to split the runs over (default: up to three per "
-                        "core, as many as the runs need); with several processes, per process")
-    p.add_argument("--layout", default="auto", type=_layout_option, metavar="auto|auto:bf16|default|fixed:DEVICES[,partitioner][,bf16]",
-                   help="CPU only: how the runs are laid out (aero_jax.sweep.layout). auto (default): a study large "
-                        "enough times the candidate layouts once and caches the fastest (small ones take the "
-                        "default rule); auto:bf16 lets bf16 hidden dots compete (they change the numbers); "
-                        "default: three host devices per core, per-device program; a resume keeps its recorded one")
+    p.add_argument(
+        "--host-devices",
+        type=_positive,
+        default=None,
+        help="CPU only: XLA host devices to split the runs over (default: up to three per "
+        "core, as many as the runs need); with several processes, per process",
+    )
+    p.add_argument(
+        "--layout",
+        default="auto",
+        type=_layout_option,
+        metavar="auto|auto:bf16|default|fixed:DEVICES[,partitioner][,bf16]",
+        help="CPU only: how the runs are laid out (aero_jax.sweep.layout). auto (default): a study large "
+        "enough times the candidate layouts once and caches the fastest (small ones take the "
+        "default rule); auto:bf16 lets bf16 hidden dots compete (they change the numbers); "
+        "default: three host devices per core, per-device program; a resume keeps its recorded one",
+    )
     dist = p.add_argument_group("several processes (hosts); SLURM and Open MPI launches are detected without these")
-    dist.add_argument("--coordinator", metavar="HOST:PORT",
-                      help="address of process 0 and a free port there, the same for every process")
+    dist.add_argument(
+        "--coordinator",
+        metavar="HOST:PORT",
+        help="address of process 0 and a free port there, the same for every process",
+    )
     dist.add_argument("--num-processes", type=_positive, metavar="N", help="how many processes take part")
-    dist.add_argument("--process-id", type=_natural, metavar="I", help="this process's id, 0 to N-1 (0 writes the outputs)")
-    dist.add_argument("--heartbeat-timeout", type=_positive, metavar="S", default=parallel.HEARTBEAT_TIMEOUT_S,
-                      help="seconds without a heartbeat after which JAX counts a process as dead (default "
-                           "%(default)s, JAX's): a death during a checkpoint save ends the others only then; "
-                           "one during training ends them at once")
+    dist.add_argument(
+        "--process-id", type=_natural, metavar="I", help="this process's id, 0 to N-1 (0 writes the outputs)"
+    )
+    dist.add_argument(
+        "--heartbeat-timeout",
+        type=_positive,
+        metavar="S",
+        default=parallel.HEARTBEAT_TIMEOUT_S,
+        help="seconds without a heartbeat after which JAX counts a process as dead (default "
+        "%(default)s, JAX's): a death during a checkpoint save ends the others only then; "
+        "one during training ends them at once",
+    )
     return p.parse_args(argv)
 
 
@@ -122,9 +167,11 @@ def list_sweeps() -> str:
     for name in sweep_config.available_sweeps():
         try:
             s = sweep_config.build(name).spec  # resolved: every value checked
-            lines.append(f"{name}: {count(len(s.arms), 'arm')} x {count(s.seeds, 'seed')} x "
-                         f"{count(s.total_timesteps, 'step')}"
-                         f" -- {s.description}")
+            lines.append(
+                f"{name}: {count(len(s.arms), 'arm')} x {count(s.seeds, 'seed')} x "
+                f"{count(s.total_timesteps, 'step')}"
+                f" -- {s.description}"
+            )
             lines += [f"    {a.name}" + (f"  (vs {a.reference})" if a.reference else "") for a in s.arms]
         except ValueError as err:
             lines.append(f"{name}: INVALID: {err}")
@@ -142,6 +189,7 @@ def _exit_now(code: int) -> None:
 
 def _at_least(low: int):
     """argparse type: an integer >= ``low``."""
+
     def parse(text: str) -> int:
         try:
             value = int(text)
@@ -150,6 +198,7 @@ def _at_least(low: int):
         if value < low:
             raise argparse.ArgumentTypeError(f"{value} must be >= {low}")
         return value
+
     return parse
 
 
@@ -194,13 +243,18 @@ def _start(args) -> int | None:
     devices = args.host_devices
     set_by_flags = "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", "")
     if devices is not None and set_by_flags:
-        print("error: --host-devices and XLA_FLAGS' --xla_force_host_platform_device_count both set the host "
-              "device count: give one", file=sys.stderr)
+        print(
+            "error: --host-devices and XLA_FLAGS' --xla_force_host_platform_device_count both set the host "
+            "device count: give one",
+            file=sys.stderr,
+        )
         return 2
     if devices is not None and devices > MAX_HOST_DEVICES_PER_CORE * (os.cpu_count() or 1):
-        print(f"error: --host-devices {devices}: at most {MAX_HOST_DEVICES_PER_CORE} per core "
-              f"({MAX_HOST_DEVICES_PER_CORE * (os.cpu_count() or 1)} here); more only pad the runs and cost time",
-              file=sys.stderr)
+        print(
+            f"error: --host-devices {devices}: at most {MAX_HOST_DEVICES_PER_CORE} per core "
+            f"({MAX_HOST_DEVICES_PER_CORE * (os.cpu_count() or 1)} here); more only pad the runs and cost time",
+            file=sys.stderr,
+        )
         return 2
     runs = sweep_config.planned_runs(args.sweep, args.arms.split(",") if args.arms is not None else None, args.seeds)
     args.layout_choice = args.layout_why = None
@@ -214,8 +268,11 @@ def _start(args) -> int | None:
             return 2
         devices = args.layout_choice.devices
     elif args.layout != "auto":
-        print(f"error: --layout {args.layout}: --host-devices, XLA_FLAGS' device count or several processes "
-              f"lay the runs out already: give one", file=sys.stderr)
+        print(
+            f"error: --layout {args.layout}: --host-devices, XLA_FLAGS' device count or several processes "
+            f"lay the runs out already: give one",
+            file=sys.stderr,
+        )
         return 2
     if devices is None and runs:
         # Each process's share of the runs (all of them on one process).
@@ -239,15 +296,20 @@ def _check_backend() -> int | None:
     import jax
 
     if jax.config.jax_enable_x64:
-        print("error: JAX_ENABLE_X64 is on: the study computes in float32 (as SB3's torch does); unset it",
-              file=sys.stderr)
+        print(
+            "error: JAX_ENABLE_X64 is on: the study computes in float32 (as SB3's torch does); unset it",
+            file=sys.stderr,
+        )
         return 2
     try:
         jax.devices()
     except Exception as err:  # RuntimeError for an unknown platform; jax 0.10 may assert instead
         cause = (str(err).strip().splitlines() or [type(err).__name__])[0][:200] or type(err).__name__
-        print(f"error: JAX cannot start its backend ({cause}); check JAX_PLATFORMS "
-              f"(now {os.environ.get('JAX_PLATFORMS', 'unset')!r}) and the installed jaxlib", file=sys.stderr)
+        print(
+            f"error: JAX cannot start its backend ({cause}); check JAX_PLATFORMS "
+            f"(now {os.environ.get('JAX_PLATFORMS', 'unset')!r}) and the installed jaxlib",
+            file=sys.stderr,
+        )
         return 2
     return None
 
@@ -279,8 +341,10 @@ class _Session:
         codes = parallel.gather_codes(states.index(state) if parallel.is_main_process() else 0)
         if any(c == _FAILED for c in codes):
             failed = ", ".join(str(i) for i, c in enumerate(codes) if c == _FAILED)
-            raise ConfigError(f"process(es) {failed} of {self.n_processes} stopped before training "
-                              f"(see their messages); nothing was trained")
+            raise ConfigError(
+                f"process(es) {failed} of {self.n_processes} stopped before training "
+                f"(see their messages); nothing was trained"
+            )
         return states[codes[0]]
 
 
@@ -307,8 +371,10 @@ def _train(args, session: _Session) -> int:
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out {out}: exists and is not a directory")
     if out.is_symlink() and not out.exists():
-        raise ConfigError(f"--out {out}: a symbolic link to {os.readlink(out)}, which does not exist; create that "
-                          f"directory or give --out another one")
+        raise ConfigError(
+            f"--out {out}: a symbolic link to {os.readlink(out)}, which does not exist; create that "
+            f"directory or give --out another one"
+        )
     if main_process and out_dir.foreign(out):  # before anything below --out is removed, stale temps included
         raise ConfigError(out_dir.describe_foreign(out, out_dir.foreign(out)))
     if main_process:
@@ -316,10 +382,11 @@ def _train(args, session: _Session) -> int:
         try:
             out.mkdir(parents=True, exist_ok=True)
         except OSError as err:  # /proc/x, a read-only mount: input, before anything ran
-            raise ConfigError(f"--out {out}: cannot create it ({err.strerror or err}); give --out a directory "
-                              f"you can write") from None
+            raise ConfigError(
+                f"--out {out}: cannot create it ({err.strerror or err}); give --out a directory you can write"
+            ) from None
     # Only process 0 holds the lock and touches --out; the others only read checkpoints.
-    with (OutputLock(out) if main_process else contextlib.nullcontext()) as lock:
+    with OutputLock(out) if main_process else contextlib.nullcontext() as lock:
         state = None
         if main_process:
             if lock.took_over_from:
@@ -330,30 +397,49 @@ def _train(args, session: _Session) -> int:
         if session.owes_agreement:
             state = session.agree(state)
         if state == "complete":
-            runner.check_finished(sweep, out, runner.plan(sweep, parallel.run_mesh(), args.max_parallel,
-                                                             program).layout)
+            runner.check_finished(
+                sweep, out, runner.plan(sweep, parallel.run_mesh(), args.max_parallel, program).layout
+            )
             if main_process:
-                print(f"[{sweep.name}] {out} is complete already and of these settings; nothing to resume",
-                      file=sys.stderr)
+                print(
+                    f"[{sweep.name}] {out} is complete already and of these settings; nothing to resume",
+                    file=sys.stderr,
+                )
             return 0
         if main_process and lay is not None and args.layout_why != layout.DEFAULT_RULE:
             print(f"[{sweep.name}] layout {lay.spec()}: {args.layout_why}", file=sys.stderr)
         if main_process:
-            print(f"[{sweep.name}] {count(len(sweep.arms), 'arm')} x {count(sweep.seeds, 'seed')} x "
-                  f"{count(sweep.config.steps_per_run, 'step')} on {runner.describe_devices()} -> {out}",
-                  file=sys.stderr)
-        result = lifecycle.train(sweep, out, args.resume, args.max_parallel, args.stop_after, args.fallback,
-                                 [dict(r) for r in sweep.spec.reference_rows], program=program)
+            print(
+                f"[{sweep.name}] {count(len(sweep.arms), 'arm')} x {count(sweep.seeds, 'seed')} x "
+                f"{count(sweep.config.steps_per_run, 'step')} on {runner.describe_devices()} -> {out}",
+                file=sys.stderr,
+            )
+        result = lifecycle.train(
+            sweep,
+            out,
+            args.resume,
+            args.max_parallel,
+            args.stop_after,
+            args.fallback,
+            [dict(r) for r in sweep.spec.reference_rows],
+            program=program,
+        )
         if result is None:
             if main_process:
-                print(f"[{sweep.name}] stopped after {count(args.stop_after, 'chunk')} ({STOP_ENV}); the checkpoint in "
-                      f"{out}/{runner.CHECKPOINT_DIR} is intact: continue with --resume", file=sys.stderr)
+                print(
+                    f"[{sweep.name}] stopped after {count(args.stop_after, 'chunk')} ({STOP_ENV}); the checkpoint in "
+                    f"{out}/{runner.CHECKPOINT_DIR} is intact: continue with --resume",
+                    file=sys.stderr,
+                )
             return EXIT_STOPPED
         if not main_process:
             return 0  # process 0 wrote the outputs
     print((out / "table.md").read_text())
-    print(f"[{sweep.name}] done in {result.wall_s:.0f} s, peak memory {provenance.peak_rss_gib():.2f} GiB; "
-          f"results in {out}", file=sys.stderr)
+    print(
+        f"[{sweep.name}] done in {result.wall_s:.0f} s, peak memory {provenance.peak_rss_gib():.2f} GiB; "
+        f"results in {out}",
+        file=sys.stderr,
+    )
     return 0
 
 
@@ -380,9 +466,15 @@ def _failure(err: BaseException, args, session: _Session) -> int:
     if isinstance(err, KeyboardInterrupt):
         if QUIET_AFTER_INTERRUPT:  # the entry point's: a second Ctrl-C now would tear the exit apart
             signal.signal(signal.SIGINT, signal.SIG_IGN)
-        where = (f"; the last checkpoint in {ckpt_dir} is intact: continue with --resume" if session.has_checkpoint()
-                 else ("; it stopped before the first checkpoint: rerun (--force to clear the directory)"
-                       if out is not None else ""))
+        where = (
+            f"; the last checkpoint in {ckpt_dir} is intact: continue with --resume"
+            if session.has_checkpoint()
+            else (
+                "; it stopped before the first checkpoint: rerun (--force to clear the directory)"
+                if out is not None
+                else ""
+            )
+        )
         terminated = isinstance(err, _Terminated)
         print(f"\n{who}{'terminated (SIGTERM)' if terminated else 'interrupted'}{where}", file=sys.stderr)
         return EXIT_TERMINATED if terminated else 130
@@ -391,20 +483,32 @@ def _failure(err: BaseException, args, session: _Session) -> int:
     # heartbeat timeout), and parallel's own collectives raise PeerLost (a RuntimeError; gloo's
     # ValueError "Gloo AllGather failed ... Connection reset by peer" among them). One process
     # has no collectives (a TimeoutError there is an OSError).
-    if (isinstance(err, parallel.PeerLost) or several and isinstance(err, (RuntimeError, TimeoutError))) \
-            and not args.debug:
+    if (
+        isinstance(err, parallel.PeerLost) or several and isinstance(err, (RuntimeError, TimeoutError))
+    ) and not args.debug:
         cause = (str(err).strip().splitlines() or [type(err).__name__])[0][:200]
-        where = (f"; the last checkpoint in {ckpt_dir} is intact: start every process again with --resume"
-                 if session.has_checkpoint() else "")
-        print(f"error: {who}the processes lost each other (another process stopped or its host went "
-              f"away: {cause}){where}", file=sys.stderr)
+        where = (
+            f"; the last checkpoint in {ckpt_dir} is intact: start every process again with --resume"
+            if session.has_checkpoint()
+            else ""
+        )
+        print(
+            f"error: {who}the processes lost each other (another process stopped or its host went "
+            f"away: {cause}){where}",
+            file=sys.stderr,
+        )
         _exit_now(1)
     if isinstance(err, OSError) and not args.debug:
         hint = " (the disk is full)" if err.errno == errno.ENOSPC else ""
-        then = ("what was checkpointed is intact: fix the cause and rerun with --resume" if session.has_checkpoint()
-                else "nothing was checkpointed: fix the cause and rerun")
-        print(f"error: {who}{err.filename or out}: {err.strerror or err}{hint}; {then} (--debug shows the traceback)",
-              file=sys.stderr)
+        then = (
+            "what was checkpointed is intact: fix the cause and rerun with --resume"
+            if session.has_checkpoint()
+            else "nothing was checkpointed: fix the cause and rerun"
+        )
+        print(
+            f"error: {who}{err.filename or out}: {err.strerror or err}{hint}; {then} (--debug shows the traceback)",
+            file=sys.stderr,
+        )
         if session.owes_agreement:
             parallel.gather_codes(_FAILED)
         if several:
@@ -451,6 +555,7 @@ class _Terminated(KeyboardInterrupt):
 def _sigterm_as_ctrl_c():
     """While the sweep runs, SIGTERM raises :class:`_Terminated` (Python's default is to die at
     once, without the line, the lock released or the exit status a scheduler expects)."""
+
     def raise_terminated(signum, frame):
         raise _Terminated()
 

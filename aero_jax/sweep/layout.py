@@ -88,9 +88,9 @@ class Layout:
 
     def spec(self) -> str:
         """The ``--layout fixed:...`` that pins this layout."""
-        return "fixed:" + ",".join([str(self.devices)] + (["partitioner"] if not self.per_device else [])
-                                   + (["bf16"] if self.bf16 else []))
-
+        return "fixed:" + ",".join(
+            [str(self.devices)] + (["partitioner"] if not self.per_device else []) + (["bf16"] if self.bf16 else [])
+        )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -105,20 +105,28 @@ class Request:
 def parse(text: str, cores: int | None = None) -> Request:
     """``--layout`` as a :class:`Request`; :class:`LayoutError` (one line) for anything else."""
     cores = cores or os.cpu_count() or 1
-    valid = ("valid: auto, auto:bf16, default, fixed:DEVICES[,partitioner][,bf16] "
-             f"(DEVICES 1-{8 * cores}, e.g. fixed:{3 * cores})")
+    valid = (
+        "valid: auto, auto:bf16, default, fixed:DEVICES[,partitioner][,bf16] "
+        f"(DEVICES 1-{8 * cores}, e.g. fixed:{3 * cores})"
+    )
     t = text.strip()
     if t in ("auto", "auto:bf16"):
         return Request("auto", bf16=t.endswith("bf16"))
     if t == "default":
         return Request("default")
     if t.startswith("fixed:"):
-        parts = [p.strip() for p in t[len("fixed:"):].split(",")]
+        parts = [p.strip() for p in t[len("fixed:") :].split(",")]
         extra = set(parts[1:])
-        if parts[0].isdigit() and 1 <= int(parts[0]) <= 8 * cores and extra <= {"partitioner", "bf16"} \
-                and len(extra) == len(parts) - 1:
-            return Request("fixed", fixed=Layout(int(parts[0]), "partitioner" if "partitioner" in extra
-                                                 else "per-device", "bf16" in extra))
+        if (
+            parts[0].isdigit()
+            and 1 <= int(parts[0]) <= 8 * cores
+            and extra <= {"partitioner", "bf16"}
+            and len(extra) == len(parts) - 1
+        ):
+            return Request(
+                "fixed",
+                fixed=Layout(int(parts[0]), "partitioner" if "partitioner" in extra else "per-device", "bf16" in extra),
+            )
     raise LayoutError(f"--layout {text!r}: {valid}")
 
 
@@ -157,13 +165,14 @@ def candidates(runs_at_once: int, cores: int | None = None, bf16: bool = False) 
     return list(dict.fromkeys(out))
 
 
-def worth_calibrating(n_runs: int, n_iterations: int, n_groups: int, n_candidates: int,
-                      rounds: int = ROUNDS) -> bool:
+def worth_calibrating(n_runs: int, n_iterations: int, n_groups: int, n_candidates: int, rounds: int = ROUNDS) -> bool:
     """Whether a study of ``n_runs`` x ``n_iterations`` (``n_groups`` groups) is large enough
     for the calibration to cost at most a few percent (:data:`MIN_RUN_ITERATIONS`,
     :data:`MIN_ITERATIONS_PER_CALIBRATION_ITERATION`)."""
-    return (n_runs * n_iterations >= MIN_RUN_ITERATIONS
-            and n_groups * n_iterations >= MIN_ITERATIONS_PER_CALIBRATION_ITERATION * rounds * n_candidates)
+    return (
+        n_runs * n_iterations >= MIN_RUN_ITERATIONS
+        and n_groups * n_iterations >= MIN_ITERATIONS_PER_CALIBRATION_ITERATION * rounds * n_candidates
+    )
 
 
 # --------------------------------------------------------------------------------------
@@ -185,9 +194,16 @@ def cache_key(n_runs: int, runs_at_once: int, program: dict, bf16: bool) -> dict
 
     from aero_jax.store import provenance
 
-    return {"cpu": provenance.cpu_model(), "cores": os.cpu_count(), "runs": n_runs, "runs_at_once": runs_at_once,
-            "jax": jax.__version__, "jaxlib": jaxlib.__version__, "bf16_allowed": bool(bf16),
-            "program_sha256": hashlib.sha256(json.dumps(program, sort_keys=True).encode()).hexdigest()[:16]}
+    return {
+        "cpu": provenance.cpu_model(),
+        "cores": os.cpu_count(),
+        "runs": n_runs,
+        "runs_at_once": runs_at_once,
+        "jax": jax.__version__,
+        "jaxlib": jaxlib.__version__,
+        "bf16_allowed": bool(bf16),
+        "program_sha256": hashlib.sha256(json.dumps(program, sort_keys=True).encode()).hexdigest()[:16],
+    }
 
 
 def _key_id(key: dict) -> str:
@@ -227,8 +243,10 @@ def store(key: dict, entry: dict, path: Path | None = None) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
         atomic_write_text(path, json.dumps(data, indent=1, sort_keys=True) + "\n")
     except OSError as err:
-        print(f"warning: the layout cache {path} cannot be written ({err.strerror or err}); the choice is "
-              f"not remembered", file=sys.stderr)
+        print(
+            f"warning: the layout cache {path} cannot be written ({err.strerror or err}); the choice is not remembered",
+            file=sys.stderr,
+        )
 
 
 # --------------------------------------------------------------------------------------
@@ -285,9 +303,14 @@ def _program(args) -> dict:
         except OSError:
             return str(path)
 
-    return {"sweep": text(sweep_config.resolve(args.sweep)), "arms": args.arms,
-            "set": sorted(s for s in args.set if not s.startswith(("total_timesteps=", "n_iterations="))),
-            "plant": text(args.plant), "randomize_from": text(args.randomize_from), "randomize_k": args.randomize_k}
+    return {
+        "sweep": text(sweep_config.resolve(args.sweep)),
+        "arms": args.arms,
+        "set": sorted(s for s in args.set if not s.startswith(("total_timesteps=", "n_iterations="))),
+        "plant": text(args.plant),
+        "randomize_from": text(args.randomize_from),
+        "randomize_k": args.randomize_k,
+    }
 
 
 def choose(args, runs: int | None, log=None) -> tuple[Layout, str]:
@@ -311,8 +334,11 @@ def choose(args, runs: int | None, log=None) -> tuple[Layout, str]:
         return default, "--layout default"
     bf16 = req.bf16 and native_bf16()
     if req.bf16 and not bf16:
-        print("note: --layout auto:bf16: this CPU has no native bf16 dots (avx512_bf16/amx_bf16); bf16 is not "
-              "a candidate", file=sys.stderr)
+        print(
+            "note: --layout auto:bf16: this CPU has no native bf16 dots (avx512_bf16/amx_bf16); bf16 is not "
+            "a candidate",
+            file=sys.stderr,
+        )
     layouts = candidates(at_once, bf16=bf16)
     groups = -(-runs // at_once)
     if planned is None or not worth_calibrating(runs, planned[2], groups, len(layouts)):
@@ -322,12 +348,13 @@ def choose(args, runs: int | None, log=None) -> tuple[Layout, str]:
     if hit is not None:
         return parse(hit["layout"]).fixed, f"the layout calibrated on {hit.get('when', '?')} ({cache_path()})"
     if log:
-        log(f"calibrating the layout: {len(layouts)} candidates x {ROUNDS} rounds of one iteration "
-            f"({', '.join(lay.spec() for lay in layouts)})")
+        log(
+            f"calibrating the layout: {len(layouts)} candidates x {ROUNDS} rounds of one iteration "
+            f"({', '.join(lay.spec() for lay in layouts)})"
+        )
     result = calibrate(build_options(args), layouts, at_once, groups, planned[1], log=log, n_iterations=planned[2])
     store(key, result)
-    return (parse(result["layout"]).fixed,
-            f"calibrated now in {result['wall_s']:.0f} s, cached in {cache_path()}")
+    return (parse(result["layout"]).fixed, f"calibrated now in {result['wall_s']:.0f} s, cached in {cache_path()}")
 
 
 def _worker_bytes(runs_at_once: int, n_steps: int) -> int:
@@ -337,9 +364,12 @@ def _worker_bytes(runs_at_once: int, n_steps: int) -> int:
 def _batches(layouts: list[Layout], runs_at_once: int, n_steps: int) -> list[list[Layout]]:
     """The candidates in groups whose workers fit in the memory rule together (at least one each)."""
     memory = parallel.machine_memory_bytes()
-    fit = len(layouts) if not memory else max(1, int(parallel.MEMORY_SHARE * memory // _worker_bytes(runs_at_once,
-                                                                                                      n_steps)))
-    return [layouts[i:i + fit] for i in range(0, len(layouts), fit)]
+    fit = (
+        len(layouts)
+        if not memory
+        else max(1, int(parallel.MEMORY_SHARE * memory // _worker_bytes(runs_at_once, n_steps)))
+    )
+    return [layouts[i : i + fit] for i in range(0, len(layouts), fit)]
 
 
 BUILD_OPTIONS = ("sweep", "arms", "seeds", "steps", "set", "plant", "randomize_from", "randomize_k")
@@ -356,9 +386,16 @@ def build_sweep(options: dict):
     from aero_jax.sweep import spec as sweep_config
 
     o = options
-    return sweep_config.build(o["sweep"], arms=o["arms"].split(",") if o["arms"] is not None else None,
-                              seeds=o["seeds"], steps=o["steps"], sets=o["set"], plant_file=o["plant"],
-                              randomize_from=o["randomize_from"], randomize_k=o["randomize_k"])
+    return sweep_config.build(
+        o["sweep"],
+        arms=o["arms"].split(",") if o["arms"] is not None else None,
+        seeds=o["seeds"],
+        steps=o["steps"],
+        sets=o["set"],
+        plant_file=o["plant"],
+        randomize_from=o["randomize_from"],
+        randomize_k=o["randomize_k"],
+    )
 
 
 class _Worker:
@@ -368,8 +405,14 @@ class _Worker:
         env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
         self.layout = layout
         spec = json.dumps({"options": options, "layout": layout.spec(), "runs_at_once": runs_at_once})
-        self.proc = subprocess.Popen([sys.executable, "-m", "aero_jax.sweep.layout", "--worker", spec], env=env,
-                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "aero_jax.sweep.layout", "--worker", spec],
+            env=env,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
 
     def read(self) -> dict:
         line = self.proc.stdout.readline()
@@ -394,8 +437,16 @@ class _Worker:
                 self.proc.wait()
 
 
-def calibrate(options: dict, layouts: list[Layout], runs_at_once: int, n_groups: int, n_steps: int,
-              rounds: int = ROUNDS, log=None, n_iterations: int | None = None) -> dict:
+def calibrate(
+    options: dict,
+    layouts: list[Layout],
+    runs_at_once: int,
+    n_groups: int,
+    n_steps: int,
+    rounds: int = ROUNDS,
+    log=None,
+    n_iterations: int | None = None,
+) -> dict:
     """Time ``layouts`` on the sweep of ``options`` (:func:`build_options`): ``{"layout":
     the fastest's spec, "timings": {spec: [s per iteration of all runs, per round]}, "compile_s":
     {spec: s}, "wall_s": the calibration's wall time}``. With ``n_iterations`` (the study's),
@@ -410,8 +461,12 @@ def calibrate(options: dict, layouts: list[Layout], runs_at_once: int, n_groups:
             for w in workers:  # they compile side by side; the timing starts when all are ready
                 compile_s[w.layout.spec()] = float(w.read()["compile_s"])
             for r in range(rounds):
-                if r > 0 and n_iterations and time.time() - t_start > MAX_SHARE * n_iterations * min(
-                        statistics.median(v) for v in timings.values()):
+                if (
+                    r > 0
+                    and n_iterations
+                    and time.time() - t_start
+                    > MAX_SHARE * n_iterations * min(statistics.median(v) for v in timings.values())
+                ):
                     stopped = True
                     break
                 for w in workers:
@@ -431,8 +486,15 @@ def calibrate(options: dict, layouts: list[Layout], runs_at_once: int, n_groups:
         # 95 % bootstrap interval excluding 1, aero_jax.tools.bench_stats).
         if not all(d > b for d, b in zip(timings[default], timings[best])):
             best = default
-    return {"layout": best, "timings": timings, "compile_s": compile_s, "wall_s": time.time() - t_start,
-            "rounds": rounds, "stopped_early": stopped, "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    return {
+        "layout": best,
+        "timings": timings,
+        "compile_s": compile_s,
+        "wall_s": time.time() - t_start,
+        "rounds": rounds,
+        "stopped_early": stopped,
+        "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
 
 
 def _worker_main(spec_json: str) -> int:
@@ -453,14 +515,17 @@ def _worker_main(spec_json: str) -> int:
     sweep = build_sweep(options)
     mesh = parallel.run_mesh()
     p = runner.plan(sweep, mesh, spec["runs_at_once"])
-    rows = lambda tree: runner._pad_runs(jax.tree.map(lambda x: np.asarray(x)[:p.group], tree), p.group)  # noqa: E731
+    rows = lambda tree: runner._pad_runs(jax.tree.map(lambda x: np.asarray(x)[: p.group], tree), p.group)  # noqa: E731
     env_g = parallel.shard_runs(rows(sweep.run_env_params()), mesh)
     ppo_g = parallel.shard_runs(rows(sweep.per_run_ppo), mesh)
     keys = parallel.shard_runs(rows(runner.run_keys(sweep)), mesh)
     state = runner.make_init_fn(sweep.config, mesh)(env_g, keys, ppo_g)
     t0 = time.time()
-    chunk = runner.make_chunk_fn(sweep.config, 1, mesh, per_device=lay.per_device).lower(
-        env_g, state, jnp.int32(0), ppo_g).compile()
+    chunk = (
+        runner.make_chunk_fn(sweep.config, 1, mesh, per_device=lay.per_device)
+        .lower(env_g, state, jnp.int32(0), ppo_g)
+        .compile()
+    )
     print(json.dumps({"compile_s": time.time() - t0}), flush=True)
     iteration = 0
     for line in sys.stdin:
@@ -477,6 +542,9 @@ def _worker_main(spec_json: str) -> int:
 if __name__ == "__main__":
     if len(sys.argv) == 3 and sys.argv[1] == "--worker":
         sys.exit(_worker_main(sys.argv[2]))
-    print("usage: python -m aero_jax.sweep.layout --worker JSON (the calibration's worker; "
-          "use python -m aero_jax.sweep --layout)", file=sys.stderr)
+    print(
+        "usage: python -m aero_jax.sweep.layout --worker JSON (the calibration's worker; "
+        "use python -m aero_jax.sweep --layout)",
+        file=sys.stderr,
+    )
     sys.exit(2)

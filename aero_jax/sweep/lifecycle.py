@@ -40,14 +40,29 @@ def checkpointed_chunks(out: Path) -> int:
     return len(meta.get("chunk_wall_s", [])) if meta else 0
 
 
-def train(sweep, out: Path, resume: bool, max_parallel: int | None = None, stop_after_chunks: int | None = None,
-          fallback: bool = False, extra_rows: list | None = None, program: str = "per-device"):
+def train(
+    sweep,
+    out: Path,
+    resume: bool,
+    max_parallel: int | None = None,
+    stop_after_chunks: int | None = None,
+    fallback: bool = False,
+    extra_rows: list | None = None,
+    program: str = "per-device",
+):
     """Train ``sweep`` into ``out`` (continuing from its checkpoint with ``resume``), write the
     outputs and prune the checkpoint to its final step; the :class:`runner.SweepResult`, or None
     when ``stop_after_chunks`` stopped it (the checkpoint intact). ``program``: the layout's
     (:func:`runner.plan`)."""
-    result = runner.run_sweep(sweep, out, resume=resume, max_parallel=max_parallel,
-                              stop_after_chunks=stop_after_chunks, fallback=fallback, program=program)
+    result = runner.run_sweep(
+        sweep,
+        out,
+        resume=resume,
+        max_parallel=max_parallel,
+        stop_after_chunks=stop_after_chunks,
+        fallback=fallback,
+        program=program,
+    )
     if result is None:
         return None
     outputs.write_outputs(result, out, extra_rows or [])

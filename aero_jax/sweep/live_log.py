@@ -21,8 +21,17 @@ import math
 import numpy as np
 
 from aero_jax.store import scalar_log
-from aero_jax.store.scalar_log import (EVAL_LENGTH, EVAL_REWARD, FPS, PROGRESS, SB3_DERIVED, SCALARS,  # noqa: F401
-                                       TB_DIR, Row, ScalarLog)  # re-exported
+from aero_jax.store.scalar_log import (
+    EVAL_LENGTH,
+    EVAL_REWARD,
+    FPS,
+    PROGRESS,  # noqa: F401 (re-exported: the live log's names)
+    SB3_DERIVED,
+    SCALARS,  # noqa: F401
+    TB_DIR,  # noqa: F401 (re-exported)
+    Row,
+    ScalarLog,
+)  # re-exported
 from aero_jax.task.evaluation import EVAL_STEPS
 
 KEYS = ["arm", "seed", "iteration", "env_steps"]
@@ -45,12 +54,21 @@ class LiveLog:
     since then (the chunks' wall times, an iteration's share of its chunk's; every session's).
     """
 
-    def __init__(self, out, arms: list[str], seeds: int, n_steps: int, tensorboard: bool = True,
-                 learning_rates=None, chunk_iterations: int | None = None):
+    def __init__(
+        self,
+        out,
+        arms: list[str],
+        seeds: int,
+        n_steps: int,
+        tensorboard: bool = True,
+        learning_rates=None,
+        chunk_iterations: int | None = None,
+    ):
         self.arms, self.seeds, self.n_steps = list(arms), seeds, n_steps
         n_runs = len(self.arms) * seeds
-        self.learning_rates = np.broadcast_to(np.asarray(3e-4 if learning_rates is None else learning_rates,
-                                                         np.float64), (n_runs,))
+        self.learning_rates = np.broadcast_to(
+            np.asarray(3e-4 if learning_rates is None else learning_rates, np.float64), (n_runs,)
+        )
         self.chunk_iterations = chunk_iterations
         self._elapsed: dict[int, float] = {}  # seconds trained so far by the group whose first run is the key
         self._log = ScalarLog(out, KEYS, TAGS, tensorboard=tensorboard)
@@ -78,12 +96,25 @@ class LiveLog:
                 arm, seed = self.arms[r // self.seeds], r % self.seeds
                 values = scalar_log.sb3_values({k: x[r, it] for k, x in fields.items()}, bool(evaluated[r, it]))
                 values[FPS] = fps
-                values.update(scalar_log.sb3_derived(step, self.learning_rates[r], fields["eval_deviation"][r, it],
-                                                     bool(evaluated[r, it]), bool(crashed[r, it]), EVAL_STEPS))
+                values.update(
+                    scalar_log.sb3_derived(
+                        step,
+                        self.learning_rates[r],
+                        fields["eval_deviation"][r, it],
+                        bool(evaluated[r, it]),
+                        bool(crashed[r, it]),
+                        EVAL_STEPS,
+                    )
+                )
                 # SB3's EvalCallback dumps its tags at the evaluation's step, not the rollout's end.
                 at_eval = {EVAL_REWARD: int(eval_step[r, it]), EVAL_LENGTH: int(eval_step[r, it])}
-                yield Row(keys=(arm, seed, it, step), run=(arm, f"seed_{seed}"), step=step, values=values,
-                          tag_steps=at_eval if evaluated[r, it] else {})
+                yield Row(
+                    keys=(arm, seed, it, step),
+                    run=(arm, f"seed_{seed}"),
+                    step=step,
+                    values=values,
+                    tag_steps=at_eval if evaluated[r, it] else {},
+                )
 
     def append(self, metrics, runs: range, lo: int, hi: int, chunk_s: float) -> None:
         """Log iterations ``[lo, hi)`` of runs ``runs`` (host metrics ``[R, iterations]``, the run

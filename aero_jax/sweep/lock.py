@@ -42,8 +42,7 @@ def describe(holder: dict | None) -> str:
         return "an unknown process (no holder recorded)"
     if "raw" in holder:
         return f"an unknown process (unreadable record {holder['raw'][:60]!r})"
-    return (f"pid {holder.get('pid', '?')} on {holder.get('host', '?')} since "
-            f"{holder.get('since', '?')}")
+    return f"pid {holder.get('pid', '?')} on {holder.get('host', '?')} since {holder.get('since', '?')}"
 
 
 def _parse(data: bytes) -> dict | None:
@@ -99,9 +98,12 @@ class OutputLock:
             except BlockingIOError:
                 holder = _parse(_read_fd(fd)) or {}
                 os.close(fd)
-                raise LockedError(f"{self.path}: the output directory is in use by "
-                                  f"{describe(holder)}; wait for that run to finish, stop it, or "
-                                  f"choose another output directory", holder) from None
+                raise LockedError(
+                    f"{self.path}: the output directory is in use by "
+                    f"{describe(holder)}; wait for that run to finish, stop it, or "
+                    f"choose another output directory",
+                    holder,
+                ) from None
             # A holder that was releasing may have unlinked the file we opened: then our
             # flock is on a dead inode and a third process could lock a new file. Retry.
             try:
@@ -111,8 +113,11 @@ class OutputLock:
             if same:
                 return fd
             os.close(fd)
-        raise LockedError(f"{self.path}: the lock file keeps being replaced; another process is "
-                          f"starting and stopping runs here, retry later", {})
+        raise LockedError(
+            f"{self.path}: the lock file keeps being replaced; another process is "
+            f"starting and stopping runs here, retry later",
+            {},
+        )
 
     def acquire(self) -> "OutputLock":
         """Take the lock (creating ``directory``), record this process in it; ``self``."""
@@ -122,9 +127,12 @@ class OutputLock:
         fd = self._open_locked()
         try:
             self.took_over_from = _parse(_read_fd(fd))  # a record left by a dead process
-            self.holder = {"pid": os.getpid(), "host": socket.gethostname(),
-                           "since": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-                           "command": " ".join(sys.argv)[:500]}
+            self.holder = {
+                "pid": os.getpid(),
+                "host": socket.gethostname(),
+                "since": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+                "command": " ".join(sys.argv)[:500],
+            }
             data = (json.dumps(self.holder, sort_keys=True) + "\n").encode()
             os.ftruncate(fd, 0)
             os.pwrite(fd, data, 0)

@@ -20,8 +20,21 @@ from pathlib import Path
 from aero_jax.store import files
 from aero_jax.store.checkpointer import CHECKSUMS, POINTER
 
-TOP_FILES = frozenset({"metrics.npz", "table.csv", "table.md", "table.tex", "curves.png", "eval_trace.png",
-                       "intervals.png", "policies.json", "manifest.json", "progress.csv", ".lock"})
+TOP_FILES = frozenset(
+    {
+        "metrics.npz",
+        "table.csv",
+        "table.md",
+        "table.tex",
+        "curves.png",
+        "eval_trace.png",
+        "intervals.png",
+        "policies.json",
+        "manifest.json",
+        "progress.csv",
+        ".lock",
+    }
+)
 """The plain files a sweep writes at the top of its output directory."""
 LIVE_FILES = frozenset({"table.md", "curves.png"})  # aero_jax.analysis.peek's
 MAP_FILES = frozenset({"robustness_map.npz", "manifest.json", "table.md", "table.csv", "map.png"})
@@ -88,8 +101,12 @@ def _flat(directory: Path, prefix: str, names: frozenset, pngs: bool = False) ->
     """A reader's directory: only its own file names (and, with ``pngs``, any ``*.png``)."""
     bad = []
     for rel in _tree(directory):
-        ok = "/" not in rel and not (directory / rel).is_symlink() and (directory / rel).is_file() and (
-            rel in names or _TEMP.match(rel) or (pngs and rel.endswith(".png")))
+        ok = (
+            "/" not in rel
+            and not (directory / rel).is_symlink()
+            and (directory / rel).is_file()
+            and (rel in names or _TEMP.match(rel) or (pngs and rel.endswith(".png")))
+        )
         if not ok:
             bad.append(f"{prefix}/{rel}")
     return bad
@@ -101,8 +118,9 @@ def _is_map(directory: Path) -> bool:
         command = json.loads((directory / "manifest.json").read_text()).get("command", "")
     except (OSError, ValueError, AttributeError):
         return False
-    return isinstance(command, str) and command.startswith(("python -m aero_jax.analysis.robustness_map",
-                                                            "python -m aero_jax.sweep.robustness_map"))
+    return isinstance(command, str) and command.startswith(
+        ("python -m aero_jax.analysis.robustness_map", "python -m aero_jax.sweep.robustness_map")
+    )
 
 
 def foreign(out: Path) -> list[str]:
@@ -136,5 +154,7 @@ def foreign(out: Path) -> list[str]:
 
 def describe_foreign(out: Path, bad: list[str]) -> str:
     """The one-line refusal of a directory holding ``bad``."""
-    return (f"--out {out}: holds files a sweep did not write ({', '.join(bad[:5])}{', ...' if len(bad) > 5 else ''});"
-            f" nothing was changed: move them, or give --out a new or empty directory")
+    return (
+        f"--out {out}: holds files a sweep did not write ({', '.join(bad[:5])}{', ...' if len(bad) > 5 else ''});"
+        f" nothing was changed: move them, or give --out a new or empty directory"
+    )

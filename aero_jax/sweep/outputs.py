@@ -40,10 +40,22 @@ def write_outputs(result, out: Path, extra_rows: list[dict] | None = None) -> No
     out = Path(out)
     spec = result.spec
     writer = parallel.is_main_process()
-    policy_files.save_policies(out, jax.tree.map(result.per_arm, result.final_params), spec.arm_names,
-                               {a.name: {"preset": a.preset, "overrides": a.overrides,
-                                         **({"randomize": a.randomize} if a.randomize else {})} for a in spec.arms},
-                               spec.seeds, result.config.hidden, writer=writer)
+    policy_files.save_policies(
+        out,
+        jax.tree.map(result.per_arm, result.final_params),
+        spec.arm_names,
+        {
+            a.name: {
+                "preset": a.preset,
+                "overrides": a.overrides,
+                **({"randomize": a.randomize} if a.randomize else {}),
+            }
+            for a in spec.arms
+        },
+        spec.seeds,
+        result.config.hidden,
+        writer=writer,
+    )
     if not writer:
         return
     write_metrics(result, out)
@@ -60,7 +72,8 @@ def write_metrics(result, out: Path) -> None:
     eval_cols = np.asarray(m.eval_step)[0] >= 0
     files.atomic_savez(
         out / "metrics.npz",
-        arms=np.asarray(result.spec.arm_names), seeds=np.arange(result.spec.seeds),
+        arms=np.asarray(result.spec.arm_names),
+        seeds=np.arange(result.spec.seeds),
         eval_steps=np.asarray(m.eval_step)[0, eval_cols],
         deviation=result.per_arm(np.asarray(m.eval_deviation)[:, eval_cols]),
         voltage=result.per_arm(np.asarray(m.eval_voltage)[:, eval_cols]),
@@ -72,9 +85,19 @@ def write_metrics(result, out: Path) -> None:
         steady_state_error=result.per_arm(result.segments.steady_state_error),
         generalization=result.per_arm(result.generalization),
         diverged_at=result.per_arm(result.diverged_at),
-        **{f"train_{k}": result.per_arm(getattr(m, k)) for k in
-           ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction", "rollout_reward",
-            "rollout_voltage", "episodes")},
+        **{
+            f"train_{k}": result.per_arm(getattr(m, k))
+            for k in (
+                "policy_loss",
+                "value_loss",
+                "entropy",
+                "approx_kl",
+                "clip_fraction",
+                "rollout_reward",
+                "rollout_voltage",
+                "episodes",
+            )
+        },
     )
 
 
@@ -104,29 +127,44 @@ def write_figures(result, out: Path) -> None:
     r = arms.index(trace_arm) * result.spec.seeds  # seed 0 of that arm
     trace = jax.tree.map(lambda x: x[r], result.final_trace)
     dev, volt = float(result.final_eval.deviation_deg[r]), float(result.final_eval.voltage[r])
-    figures.plot_trace(trace, out / "eval_trace.png",
-                       f"{trace_arm}, seed 0, final policy: {dev:.2f}° mean deviation, {volt:.2f} V mean |V|")
+    figures.plot_trace(
+        trace,
+        out / "eval_trace.png",
+        f"{trace_arm}, seed 0, final policy: {dev:.2f}° mean deviation, {volt:.2f} V mean |V|",
+    )
 
 
 def manifest_record(result, out: Path, extra_rows: list[dict]) -> dict:
     """What ``manifest.json`` holds: the sweep as run (arms, seeds, PPO, overrides, the
     configuration hash and its parts), its layout and timings, and the provenance."""
     spec, config = result.spec, result.config
-    diverged = [{"arm": spec.arm_names[i // spec.seeds], "seed": int(i % spec.seeds), "step": int(s)}
-                for i, s in enumerate(result.diverged_at) if s >= 0]
+    diverged = [
+        {"arm": spec.arm_names[i // spec.seeds], "seed": int(i % spec.seeds), "step": int(s)}
+        for i, s in enumerate(result.diverged_at)
+        if s >= 0
+    ]
     return {
-        "sweep": spec.name, "sweep_file": spec.spec.display_path(out),
-        "config_hash": spec.config_hash(result.layout), "hash_parts": spec.hash_parts_with(result.layout),
-        "layout": result.layout, "chunk_wall_s": result.chunk_s,
+        "sweep": spec.name,
+        "sweep_file": spec.spec.display_path(out),
+        "config_hash": spec.config_hash(result.layout),
+        "hash_parts": spec.hash_parts_with(result.layout),
+        "layout": result.layout,
+        "chunk_wall_s": result.chunk_s,
         "chunk_iterations": min(spec.spec.chunk_iterations, config.n_iterations),
-        "arms": {a.name: a.as_dict() for a in spec.arms}, "seeds": spec.seeds,
+        "arms": {a.name: a.as_dict() for a in spec.arms},
+        "seeds": spec.seeds,
         "overrides_for_every_arm": spec.spec.global_overrides,
         "reference_rows": list(extra_rows),  # the table's rows that are not arms (rerender reads them)
-        "steps_per_run": config.steps_per_run, "iterations": config.n_iterations,
-        "eval_freq": config.eval_freq, "ppo": dataclasses.asdict(config),
-        "device": result.device, "compile_s": round(result.compile_s, 2),
+        "steps_per_run": config.steps_per_run,
+        "iterations": config.n_iterations,
+        "eval_freq": config.eval_freq,
+        "ppo": dataclasses.asdict(config),
+        "device": result.device,
+        "compile_s": round(result.compile_s, 2),
         "compile_and_first_chunk_s": round(result.compile_s + (result.chunk_s[0] if result.chunk_s else 0.0), 2),
-        "wall_s": round(result.wall_s, 2), **provenance.record(), "diverged_runs": diverged,
+        "wall_s": round(result.wall_s, 2),
+        **provenance.record(),
+        "diverged_runs": diverged,
     }
 
 

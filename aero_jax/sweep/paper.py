@@ -1,2 +1,5 @@
 """Moved to :mod:`aero_jax.analysis.paper` (this path is kept for the 0.2 release only)."""
-from aero_jax.sweep._moved import forward; forward(__name__, "aero_jax.analysis.paper")  # noqa: E702
+
+from aero_jax.sweep._moved import forward
+
+forward(__name__, "aero_jax.analysis.paper")  # noqa: E702

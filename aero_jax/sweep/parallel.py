@@ -26,7 +26,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-
 HOST_DEVICES_PER_CORE = 3
 """The default number of XLA host devices per CPU core: the fastest count measured
 (``results/reference/bench/README.md``)."""
@@ -105,8 +104,9 @@ def machine_memory_bytes(accelerator: bool = False) -> int | None:
         return None
 
 
-def default_runs_at_once(n_runs: int, cores: int | None = None, processes: int = 1,
-                         accelerator: bool = False, memory_cap: int | None = None) -> int:
+def default_runs_at_once(
+    n_runs: int, cores: int | None = None, processes: int = 1, accelerator: bool = False, memory_cap: int | None = None
+) -> int:
     """How many of ``n_runs`` runs a sweep trains at once when ``--max-parallel`` is not given.
 
     On accelerators, all of them (one program, the largest batch). On CPU hosts at most
@@ -164,8 +164,11 @@ class DistributedSetup:
     how: str
 
     def initialize_kwargs(self) -> dict:
-        kwargs = {"coordinator_address": self.coordinator, "num_processes": self.num_processes,
-                  "process_id": self.process_id}
+        kwargs = {
+            "coordinator_address": self.coordinator,
+            "num_processes": self.num_processes,
+            "process_id": self.process_id,
+        }
         return {k: v for k, v in kwargs.items() if v is not None}
 
 
@@ -198,13 +201,16 @@ def detected_cluster(env=None) -> tuple[str, int] | None:
 def _check_coordinator(text: str) -> str:
     host, sep, port = text.rpartition(":")
     if not sep or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
-        raise DistributedError(f"--coordinator {text!r}: give HOST:PORT (e.g. 10.0.0.1:1234), the address "
-                               f"of process 0 and a free port from 1 to 65535")
+        raise DistributedError(
+            f"--coordinator {text!r}: give HOST:PORT (e.g. 10.0.0.1:1234), the address "
+            f"of process 0 and a free port from 1 to 65535"
+        )
     return text
 
 
-def distributed_setup(coordinator: str | None = None, num_processes: int | None = None,
-                      process_id: int | None = None, env=None) -> DistributedSetup | None:
+def distributed_setup(
+    coordinator: str | None = None, num_processes: int | None = None, process_id: int | None = None, env=None
+) -> DistributedSetup | None:
     """How to start ``jax.distributed`` for this process, or None for a single process.
 
     In order: the flags ``--coordinator HOST:PORT --num-processes N --process-id I`` (all three,
@@ -217,8 +223,9 @@ def distributed_setup(coordinator: str | None = None, num_processes: int | None 
     env = os.environ if env is None else env
     flag = env.get(DISTRIBUTED_ENV, "")
     if flag not in ("", "0", "1"):
-        raise DistributedError(f"{DISTRIBUTED_ENV}={flag!r}: use 1 to run as one of several processes, "
-                               f"0 to run alone, or leave it unset")
+        raise DistributedError(
+            f"{DISTRIBUTED_ENV}={flag!r}: use 1 to run as one of several processes, 0 to run alone, or leave it unset"
+        )
     if coordinator is not None:
         _check_coordinator(coordinator)
     if num_processes is not None and num_processes < 1:
@@ -226,14 +233,18 @@ def distributed_setup(coordinator: str | None = None, num_processes: int | None 
     if process_id is not None and process_id < 0:
         raise DistributedError(f"--process-id {process_id}: must be >= 0")
     if num_processes is not None and process_id is not None and process_id >= num_processes:
-        raise DistributedError(f"--process-id {process_id}: out of range for --num-processes {num_processes} "
-                               f"(ids are 0 to {num_processes - 1})")
+        raise DistributedError(
+            f"--process-id {process_id}: out of range for --num-processes {num_processes} "
+            f"(ids are 0 to {num_processes - 1})"
+        )
     flags = {"--coordinator": coordinator, "--num-processes": num_processes, "--process-id": process_id}
     given = [k for k, v in flags.items() if v is not None]
     if flag == "0":
         if given:
-            raise DistributedError(f"{DISTRIBUTED_ENV}=0 asks for a single process, but {', '.join(given)} "
-                                   f"asks for several: drop one or the other")
+            raise DistributedError(
+                f"{DISTRIBUTED_ENV}=0 asks for a single process, but {', '.join(given)} "
+                f"asks for several: drop one or the other"
+            )
         return None
     if len(given) == 3:
         if num_processes == 1:
@@ -242,16 +253,20 @@ def distributed_setup(coordinator: str | None = None, num_processes: int | None 
     cluster = detected_cluster(env)
     missing = [k for k, v in flags.items() if v is None]
     if cluster is not None:
-        return DistributedSetup(coordinator, num_processes, process_id,
-                                f"a {cluster[0]} launch of {cluster[1]} processes")
+        return DistributedSetup(
+            coordinator, num_processes, process_id, f"a {cluster[0]} launch of {cluster[1]} processes"
+        )
     if flag == "1":
         if env.get("JAX_COORDINATOR_ADDRESS") and num_processes is not None and process_id is not None:
             return DistributedSetup(None, num_processes, process_id, "JAX_COORDINATOR_ADDRESS")
-        return DistributedSetup(coordinator, num_processes, process_id,
-                                f"{DISTRIBUTED_ENV}=1 (JAX's cluster detection)")
+        return DistributedSetup(
+            coordinator, num_processes, process_id, f"{DISTRIBUTED_ENV}=1 (JAX's cluster detection)"
+        )
     if given:
-        raise DistributedError(f"{', '.join(given)} without {', '.join(missing)}: outside SLURM or Open MPI, "
-                               f"give all of --coordinator HOST:PORT --num-processes N --process-id I")
+        raise DistributedError(
+            f"{', '.join(given)} without {', '.join(missing)}: outside SLURM or Open MPI, "
+            f"give all of --coordinator HOST:PORT --num-processes N --process-id I"
+        )
     return None
 
 
@@ -269,8 +284,9 @@ HEARTBEAT_TIMEOUT_S = 100
 """JAX's default: a process silent this long [s] counts as dead, and JAX then terminates the others."""
 
 
-def maybe_initialize_distributed(setup: DistributedSetup | None = None, timeout_s: int = 300,
-                                 heartbeat_timeout_s: int = HEARTBEAT_TIMEOUT_S) -> None:
+def maybe_initialize_distributed(
+    setup: DistributedSetup | None = None, timeout_s: int = 300, heartbeat_timeout_s: int = HEARTBEAT_TIMEOUT_S
+) -> None:
     """``jax.distributed.initialize`` as ``setup`` says (default: :func:`distributed_setup` of the
     environment); nothing for a single process. Call before the first JAX computation.
 
@@ -291,14 +307,17 @@ def maybe_initialize_distributed(setup: DistributedSetup | None = None, timeout_
     if setup is None:
         return
     try:
-        jax.distributed.initialize(**setup.initialize_kwargs(), initialization_timeout=timeout_s,
-                                   heartbeat_timeout_seconds=heartbeat_timeout_s)
+        jax.distributed.initialize(
+            **setup.initialize_kwargs(), initialization_timeout=timeout_s, heartbeat_timeout_seconds=heartbeat_timeout_s
+        )
     except (ValueError, TypeError, RuntimeError) as err:  # XlaRuntimeError is a RuntimeError
         cause = (str(err).strip().splitlines() or [type(err).__name__])[0][:300].rstrip(".")
         hint = ""
         if "coordinator_address" in cause or "must be defined" in cause:
-            hint = ("; no SLURM or Open MPI launch was detected: give --coordinator HOST:PORT "
-                    "--num-processes N --process-id I (or JAX_COORDINATOR_ADDRESS)")
+            hint = (
+                "; no SLURM or Open MPI launch was detected: give --coordinator HOST:PORT "
+                "--num-processes N --process-id I (or JAX_COORDINATOR_ADDRESS)"
+            )
         raise DistributedError(f"jax.distributed.initialize (settings from {setup.how}) failed: {cause}{hint}") from err
 
 
@@ -312,13 +331,15 @@ def run_mesh():
 
 def run_sharding(mesh):
     """Leading (run) axis split over the mesh."""
-    from jax.sharding import NamedSharding, PartitionSpec as P
+    from jax.sharding import NamedSharding
+    from jax.sharding import PartitionSpec as P
 
     return NamedSharding(mesh, P("runs"))
 
 
 def replicated_sharding(mesh):
-    from jax.sharding import NamedSharding, PartitionSpec as P
+    from jax.sharding import NamedSharding
+    from jax.sharding import PartitionSpec as P
 
     return NamedSharding(mesh, P())
 
@@ -396,14 +417,14 @@ def to_host(tree):
     import jax
 
     leaves, treedef = jax.tree.flatten(tree)
-    spread = [i for i, x in enumerate(leaves)
-              if isinstance(x, jax.Array) and not x.is_fully_addressable]
+    spread = [i for i, x in enumerate(leaves) if isinstance(x, jax.Array) and not x.is_fully_addressable]
     out = [np.asarray(x) if i not in spread else None for i, x in enumerate(leaves)]
     if spread:
         from jax.experimental import multihost_utils
 
-        gathered = _collective("gathering the runs' results", multihost_utils.process_allgather,
-                               [leaves[i] for i in spread], tiled=True)
+        gathered = _collective(
+            "gathering the runs' results", multihost_utils.process_allgather, [leaves[i] for i in spread], tiled=True
+        )
         for i, x in zip(spread, gathered):
             out[i] = np.asarray(x)
     return jax.tree.unflatten(treedef, out)

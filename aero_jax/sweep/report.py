@@ -30,17 +30,41 @@ from aero_jax.store.files import atomic_save_figure, pyplot
 from aero_jax.task.evaluation import THRESHOLD_DEG
 
 TABLE_COLUMNS = [
-    "arm", "reference", "seeds", "steps_to_4_mean", "steps_to_4_std", "success_rate",
-    "deviation_mean", "deviation_std", "voltage_mean", "voltage_std", "z_steps", "z_deviation",
+    "arm",
+    "reference",
+    "seeds",
+    "steps_to_4_mean",
+    "steps_to_4_std",
+    "success_rate",
+    "deviation_mean",
+    "deviation_std",
+    "voltage_mean",
+    "voltage_std",
+    "z_steps",
+    "z_deviation",
     "z_voltage",
 ]
 EXTRA_COLUMNS = ["generalization_mean", "generalization_std"]
 """After the paper's columns: mean deviation of the final policies on the seeded random profiles."""
 STATS_COLUMNS = [
-    "successes", "success_ci_low", "success_ci_high", "p_success",
-    "steps_to_4_ci_low", "steps_to_4_ci_high", "p_steps", "p_steps_test",
-    "deviation_ci_low", "deviation_ci_high", "deviation_iqm", "p_deviation", "p_deviation_test",
-    "p_better_deviation", "voltage_ci_low", "voltage_ci_high", "p_voltage", "p_voltage_test",
+    "successes",
+    "success_ci_low",
+    "success_ci_high",
+    "p_success",
+    "steps_to_4_ci_low",
+    "steps_to_4_ci_high",
+    "p_steps",
+    "p_steps_test",
+    "deviation_ci_low",
+    "deviation_ci_high",
+    "deviation_iqm",
+    "p_deviation",
+    "p_deviation_test",
+    "p_better_deviation",
+    "voltage_ci_low",
+    "voltage_ci_high",
+    "p_voltage",
+    "p_voltage_test",
 ]
 """Last: the uncertainty (95 % intervals: Wilson for the success rate, bootstrap over seeds for
 the means), the IQM of the deviation, and per arm against its reference a two-sided test and its
@@ -58,7 +82,7 @@ def z_score(mu1, s1, mu2, s2) -> float:
     """
     if any(v is None or not np.isfinite(v) for v in (mu1, s1, mu2, s2)):
         return math.nan
-    denom = math.sqrt(s1 ** 2 + s2 ** 2)
+    denom = math.sqrt(s1**2 + s2**2)
     return math.nan if denom == 0 else (mu1 - mu2) / denom
 
 
@@ -143,8 +167,9 @@ def arm_stats(result) -> list[ArmStats]:
     out = []
     for i, a in enumerate(result.spec.arms):
         sl = slice(i * result.spec.seeds, (i + 1) * result.spec.seeds)
-        out.append(ArmStats(a.name, a.label, a.reference, result.spec.seeds, steps[sl], dev_last[sl],
-                            volt_last[sl], gen[sl]))
+        out.append(
+            ArmStats(a.name, a.label, a.reference, result.spec.seeds, steps[sl], dev_last[sl], volt_last[sl], gen[sl])
+        )
     return out
 
 
@@ -156,10 +181,21 @@ def table_rows(stats: list[ArmStats]) -> list[dict]:
         sm, ss = s.steps_stats()
         dm, ds = s.stats(s.deviation)
         vm, vs = s.stats(s.voltage)
-        row = {"arm": s.arm, "reference": s.reference, "seeds": s.seeds, "steps_to_4_mean": sm,
-               "steps_to_4_std": ss, "success_rate": s.success_rate, "deviation_mean": dm,
-               "deviation_std": ds, "voltage_mean": vm, "voltage_std": vs,
-               "z_steps": None, "z_deviation": None, "z_voltage": None}
+        row = {
+            "arm": s.arm,
+            "reference": s.reference,
+            "seeds": s.seeds,
+            "steps_to_4_mean": sm,
+            "steps_to_4_std": ss,
+            "success_rate": s.success_rate,
+            "deviation_mean": dm,
+            "deviation_std": ds,
+            "voltage_mean": vm,
+            "voltage_std": vs,
+            "z_steps": None,
+            "z_deviation": None,
+            "z_voltage": None,
+        }
         if s.generalization is not None:
             row["generalization_mean"], row["generalization_std"] = s.stats(s.generalization)
         row.update(_uncertainty(s))
@@ -171,8 +207,9 @@ def table_rows(stats: list[ArmStats]) -> list[dict]:
                 ("z_voltage", z_score(vm, vs, *ref.stats(ref.voltage))),
             ):
                 row[key] = None if not np.isfinite(z) else z
-            row["_steps_arrow"] = steps_arrow(row["z_steps"] if row["z_steps"] is not None else math.nan,
-                                              s.success_rate, ref.success_rate)
+            row["_steps_arrow"] = steps_arrow(
+                row["z_steps"] if row["z_steps"] is not None else math.nan, s.success_rate, ref.success_rate
+            )
             row.update(_tests(s, ref))
         row["_label"] = s.label
         rows.append(row)
@@ -204,8 +241,11 @@ def _tests(s: ArmStats, ref: ArmStats) -> dict:
     :func:`aero_jax.stats.difference_p` (steps over the successful runs, deviation, voltage),
     the test's name beside each, and P(the arm's run has the smaller deviation)."""
     out = {"p_success": _none(st.fisher_p(s.successes, len(s.steps), ref.successes, len(ref.steps)))}
-    for name, a, b in (("steps", s.successful_steps, ref.successful_steps), ("deviation", s.deviation, ref.deviation),
-                       ("voltage", s.voltage, ref.voltage)):
+    for name, a, b in (
+        ("steps", s.successful_steps, ref.successful_steps),
+        ("deviation", s.deviation, ref.deviation),
+        ("voltage", s.voltage, ref.voltage),
+    ):
         p, test = st.difference_p(a, b)
         out[f"p_{name}"], out[f"p_{name}_test"] = _none(p), (test or None)
     out["p_better_deviation"] = _none(st.probability_of_improvement(s.deviation, ref.deviation))
@@ -257,7 +297,7 @@ def _mean_std(m, s, digits=2) -> str:
 
 TABLE_LEGEND = (
     "Mean ± std (population) over the seeds; deviation and voltage: each run's last evaluation on the "
-    "80 s profile; steps to 4°: over the runs that reached 4° (reached / seeds in brackets; \"never\": none did). "
+    '80 s profile; steps to 4°: over the runs that reached 4° (reached / seeds in brackets; "never": none did). '
     "z: the paper's effect size against the row's reference, ↑ better (z < −1), ↓ worse (z > 1), ∼ neither; "
     "it does not grow with the number of seeds and is not a test (the tests are in the next table). "
     "Random profiles: the final policies' mean deviation on the seeded random profiles."
@@ -305,38 +345,64 @@ def _uncertainty_cells(r) -> list[str]:
     has_ref = r.get("reference") not in (None, r["arm"])
     cell = (lambda key, test=None: _p_text(r.get(key), test)) if has_ref else (lambda key, test=None: "")
     better = r.get("p_better_deviation")
-    return [_reached_text(r), cell("p_success", "F" if r.get("p_success") is not None else None),
-            _steps_ci_text(r), cell("p_steps", r.get("p_steps_test")),
-            _ci_text(r["deviation_mean"], r.get("deviation_ci_low"), r.get("deviation_ci_high")),
-            "" if r.get("deviation_iqm") is None else f"{r['deviation_iqm']:.2f}",
-            cell("p_deviation", r.get("p_deviation_test")),
-            f"{better:.2f}" if has_ref and better is not None else "",
-            _ci_text(r["voltage_mean"], r.get("voltage_ci_low"), r.get("voltage_ci_high")),
-            cell("p_voltage", r.get("p_voltage_test"))]
+    return [
+        _reached_text(r),
+        cell("p_success", "F" if r.get("p_success") is not None else None),
+        _steps_ci_text(r),
+        cell("p_steps", r.get("p_steps_test")),
+        _ci_text(r["deviation_mean"], r.get("deviation_ci_low"), r.get("deviation_ci_high")),
+        "" if r.get("deviation_iqm") is None else f"{r['deviation_iqm']:.2f}",
+        cell("p_deviation", r.get("p_deviation_test")),
+        f"{better:.2f}" if has_ref and better is not None else "",
+        _ci_text(r["voltage_mean"], r.get("voltage_ci_low"), r.get("voltage_ci_high")),
+        cell("p_voltage", r.get("p_voltage_test")),
+    ]
 
 
-_UNCERTAINTY_HEADER = ["reached 4° [95 % CI]", "p", "steps to 4° [95 % CI]", "p", "deviation (°) [95 % CI]", "IQM",
-                       "p", "P(better)", "voltage (V) [95 % CI]", "p"]
+_UNCERTAINTY_HEADER = [
+    "reached 4° [95 % CI]",
+    "p",
+    "steps to 4° [95 % CI]",
+    "p",
+    "deviation (°) [95 % CI]",
+    "IQM",
+    "p",
+    "P(better)",
+    "voltage (V) [95 % CI]",
+    "p",
+]
 
 
 def to_markdown(rows: list[dict], extra_rows: list[dict] = ()) -> str:
     """Table 2's layout in markdown (plus the generalization column), its legend, then the
     uncertainty table (intervals, tests and p against each row's reference) and its legend."""
-    lines = ["| Method | steps to 4° (reached) | z steps | deviation (°) | z deviation | voltage (V) | z voltage "
-             "| random profiles (°) |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| Method | steps to 4° (reached) | z steps | deviation (°) | z deviation | voltage (V) | z voltage "
+        "| random profiles (°) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
         lines.append(
             f"| {r['_label']} | {_steps_text(r)} | {_z_text(r, 'z_steps', _ARROWS_MD)} | "
             f"{_mean_std(r['deviation_mean'], r['deviation_std'])} | {_z_text(r, 'z_deviation', _ARROWS_MD)} | "
             f"{_mean_std(r['voltage_mean'], r['voltage_std'])} | {_z_text(r, 'z_voltage', _ARROWS_MD)} | "
-            f"{_mean_std(r.get('generalization_mean'), r.get('generalization_std'))} |")
+            f"{_mean_std(r.get('generalization_mean'), r.get('generalization_std'))} |"
+        )
     for r in extra_rows:
         steps = "" if r.get("steps_to_4_mean") is None else f"{r['steps_to_4_mean']:.0f}"
-        lines.append(f"| {r['arm']} | {steps} |  | {_cell_2(r.get('deviation_mean'))} |  | "
-                     f"{_cell_2(r.get('voltage_mean'))} |  | {_cell_2(r.get('generalization_mean'))} |")
-    lines += ["", TABLE_LEGEND, "", "Uncertainty and tests:", "",
-              "| Method | " + " | ".join(_UNCERTAINTY_HEADER) + " |", "|---" * (len(_UNCERTAINTY_HEADER) + 1) + "|"]
+        lines.append(
+            f"| {r['arm']} | {steps} |  | {_cell_2(r.get('deviation_mean'))} |  | "
+            f"{_cell_2(r.get('voltage_mean'))} |  | {_cell_2(r.get('generalization_mean'))} |"
+        )
+    lines += [
+        "",
+        TABLE_LEGEND,
+        "",
+        "Uncertainty and tests:",
+        "",
+        "| Method | " + " | ".join(_UNCERTAINTY_HEADER) + " |",
+        "|---" * (len(_UNCERTAINTY_HEADER) + 1) + "|",
+    ]
     for r in rows:
         lines.append(f"| {r['_label']} | " + " | ".join(_uncertainty_cells(r)) + " |")
     lines += ["", UNCERTAINTY_LEGEND]
@@ -350,8 +416,11 @@ def _cell_2(v) -> str:
 def table_texts(stats: list[ArmStats], extra_rows: list[dict] = ()) -> dict[str, str]:
     """``{file name: text}`` of a sweep's tables: ``table.csv``, ``table.md``, ``table.tex``."""
     rows = table_rows(stats)
-    return {"table.csv": to_csv(rows, extra_rows), "table.md": to_markdown(rows, extra_rows),
-            "table.tex": to_latex(rows, extra_rows)}
+    return {
+        "table.csv": to_csv(rows, extra_rows),
+        "table.md": to_markdown(rows, extra_rows),
+        "table.tex": to_latex(rows, extra_rows),
+    }
 
 
 LATEX_PREAMBLE = r"""% Table 2 of an aero_jax study. A document of its own: pdflatex table.tex. To use the table in a
@@ -375,8 +444,19 @@ LATEX_END = "% ---- end of tabular ----\n\\end{document}\n"
 """The document around :func:`to_latex`'s tabular: the packages and the paper's macros it uses."""
 
 
-_TEX_SPECIAL = {"&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#", "_": r"\_", "{": r"\{", "}": r"\}",
-                "~": r"\textasciitilde{}", "^": r"\textasciicircum{}", "\\": r"\textbackslash{}", "|": r"\textbar{}"}
+_TEX_SPECIAL = {
+    "&": r"\&",
+    "%": r"\%",
+    "$": r"\$",
+    "#": r"\#",
+    "_": r"\_",
+    "{": r"\{",
+    "}": r"\}",
+    "~": r"\textasciitilde{}",
+    "^": r"\textasciicircum{}",
+    "\\": r"\textbackslash{}",
+    "|": r"\textbar{}",
+}
 
 
 def _tex_text(s: str) -> str:
@@ -387,27 +467,46 @@ def _tex_text(s: str) -> str:
 def to_latex(rows: list[dict], extra_rows: list[dict] = ()) -> str:
     """Table 2's layout as a LaTeX document of its own (:data:`LATEX_PREAMBLE`: the packages and the
     paper's \\improve, \\decline, \\neutral macros declared), then the uncertainty table."""
-    out = [LATEX_PREAMBLE, r"\begin{tabular}{@{}l|ll|ll|ll@{}}", r"\toprule",
-           r"\textbf{Method} & \textbf{steps to \ang{4}} & $\boldsymbol{z}$ & \textbf{deviation (\unit{\degree})} "
-           r"& $\boldsymbol{z}$ & \textbf{voltage (V)} & $\boldsymbol{z}$ \\ \midrule"]
+    out = [
+        LATEX_PREAMBLE,
+        r"\begin{tabular}{@{}l|ll|ll|ll@{}}",
+        r"\toprule",
+        r"\textbf{Method} & \textbf{steps to \ang{4}} & $\boldsymbol{z}$ & \textbf{deviation (\unit{\degree})} "
+        r"& $\boldsymbol{z}$ & \textbf{voltage (V)} & $\boldsymbol{z}$ \\ \midrule",
+    ]
     tex = lambda s: s.replace("±", r"$\pm$").replace("%", r"\%").replace("°", r"\unit{\degree}")
     for r in rows:
-        out.append(f"{_tex_text(r['_label'])} & {tex(_steps_text(r))} & {_z_text(r, 'z_steps', _ARROWS_TEX)} & "
-                   f"{tex(_mean_std(r['deviation_mean'], r['deviation_std']))} & "
-                   f"{_z_text(r, 'z_deviation', _ARROWS_TEX)} & "
-                   f"{tex(_mean_std(r['voltage_mean'], r['voltage_std']))} & "
-                   f"{_z_text(r, 'z_voltage', _ARROWS_TEX)} \\\\")
+        out.append(
+            f"{_tex_text(r['_label'])} & {tex(_steps_text(r))} & {_z_text(r, 'z_steps', _ARROWS_TEX)} & "
+            f"{tex(_mean_std(r['deviation_mean'], r['deviation_std']))} & "
+            f"{_z_text(r, 'z_deviation', _ARROWS_TEX)} & "
+            f"{tex(_mean_std(r['voltage_mean'], r['voltage_std']))} & "
+            f"{_z_text(r, 'z_voltage', _ARROWS_TEX)} \\\\"
+        )
     for r in extra_rows:
         steps = "" if r.get("steps_to_4_mean") is None else f"{r['steps_to_4_mean']:.0f}"
-        out.append(f"{_tex_text(r['arm'])} & {steps} & & {_cell_2(r.get('deviation_mean'))} & & "
-                   f"{_cell_2(r.get('voltage_mean'))} & \\\\")
-    out += [r"\bottomrule", r"\end{tabular}", "", r"\bigskip", "",
-            r"\begin{tabular}{@{}l|ll|ll|llll|ll@{}}", r"\toprule",
-            r"\textbf{Method} & " + " & ".join(tex(h).replace("[95 \\% CI]", r"[95\,\% CI]")
-                                               for h in _UNCERTAINTY_HEADER) + r" \\ \midrule"]
+        out.append(
+            f"{_tex_text(r['arm'])} & {steps} & & {_cell_2(r.get('deviation_mean'))} & & "
+            f"{_cell_2(r.get('voltage_mean'))} & \\\\"
+        )
+    out += [
+        r"\bottomrule",
+        r"\end{tabular}",
+        "",
+        r"\bigskip",
+        "",
+        r"\begin{tabular}{@{}l|ll|ll|llll|ll@{}}",
+        r"\toprule",
+        r"\textbf{Method} & "
+        + " & ".join(tex(h).replace("[95 \\% CI]", r"[95\,\% CI]") for h in _UNCERTAINTY_HEADER)
+        + r" \\ \midrule",
+    ]
     for r in rows:
-        out.append(f"{_tex_text(r['_label'])} & " + " & ".join(tex(c).replace("<", r"$<$")
-                                                             for c in _uncertainty_cells(r)) + r" \\")
+        out.append(
+            f"{_tex_text(r['_label'])} & "
+            + " & ".join(tex(c).replace("<", r"$<$") for c in _uncertainty_cells(r))
+            + r" \\"
+        )
     out += [r"\bottomrule", r"\end{tabular}"]
     return "\n".join(out) + "\n" + LATEX_END
 
@@ -426,13 +525,19 @@ def plot_curves(result, path) -> None:
     m = result.metrics
     steps = np.asarray(m.eval_step)[0]
     has = steps >= 0
-    plot_deviation_curves(steps[has], result.per_arm(np.asarray(m.eval_deviation)[:, has]),
-                          [a.name for a in result.spec.arms], [a.label for a in result.spec.arms],
-                          result.spec.seeds, path)
+    plot_deviation_curves(
+        steps[has],
+        result.per_arm(np.asarray(m.eval_deviation)[:, has]),
+        [a.name for a in result.spec.arms],
+        [a.label for a in result.spec.arms],
+        result.spec.seeds,
+        path,
+    )
 
 
-def plot_deviation_curves(steps, dev, names: list[str], labels: list[str], seeds: int, path,
-                          title_note: str = "") -> None:
+def plot_deviation_curves(
+    steps, dev, names: list[str], labels: list[str], seeds: int, path, title_note: str = ""
+) -> None:
     """Mean +- std over seeds of the evaluation deviation [deg] ``dev [arms, seeds, evaluations]``
     against the training steps ``[evaluations]``: the Baseline's arms and the New setting's side by
     side, a labelled log axis, the legends below the curves (they never cover one). The titles
@@ -441,12 +546,13 @@ def plot_deviation_curves(steps, dev, names: list[str], labels: list[str], seeds
     plt = pyplot()
     from matplotlib.ticker import FixedLocator, FormatStrFormatter, NullFormatter
 
-    groups = [("baseline", [i for i, a in enumerate(names) if a.startswith("baseline")]),
-              ("new_setting", [i for i, a in enumerate(names) if not a.startswith("baseline")])]
+    groups = [
+        ("baseline", [i for i, a in enumerate(names) if a.startswith("baseline")]),
+        ("new_setting", [i for i, a in enumerate(names) if not a.startswith("baseline")]),
+    ]
     groups = [g for g in groups if g[1]]
     rows = max(len(idx) for _, idx in groups)
-    fig, axes = plt.subplots(1, len(groups), figsize=(7 * len(groups), 4.6 + 0.22 * rows), squeeze=False,
-                             sharey=True)
+    fig, axes = plt.subplots(1, len(groups), figsize=(7 * len(groups), 4.6 + 0.22 * rows), squeeze=False, sharey=True)
     cmap = plt.get_cmap("tab20")
     finite = np.asarray(dev)[np.isfinite(dev)]
     hi = max(float(finite.max()) * 1.3 if finite.size else 20.0, 2 * THRESHOLD_DEG)
@@ -460,8 +566,9 @@ def plot_deviation_curves(steps, dev, names: list[str], labels: list[str], seeds
             ax.fill_between(steps, np.maximum(mu - sd, lo), mu + sd, color=c, alpha=0.15)
         ax.axhline(THRESHOLD_DEG, color="k", ls="--", lw=1, label="4° threshold")
         ax.set_xlabel("training steps")
-        ax.set_title(f"{title} arms: in-training evaluations, mean ± std over {count(seeds, 'seed')}{title_note}",
-                     fontsize=10)
+        ax.set_title(
+            f"{title} arms: in-training evaluations, mean ± std over {count(seeds, 'seed')}{title_note}", fontsize=10
+        )
         ax.set_yscale("log")
         ax.set_ylim(lo, hi)
         ax.yaxis.set_major_locator(FixedLocator([t for t in LOG_TICKS_DEG if lo <= t <= hi]))
@@ -480,11 +587,18 @@ def plot_intervals(rows: list[dict], path, title: str = "") -> None:
     4 deg over the successful runs, the deviation (mean, and the IQM as a hollow mark) and the
     voltage (bootstrap over seeds), each run's last evaluation; the references' rows in black."""
     plt = pyplot()
-    panels = [("reached 4° [%]", "success_rate", "success_ci_low", "success_ci_high", 100.0),
-              ("steps to 4° (runs that reached it) [thousands]", "steps_to_4_mean", "steps_to_4_ci_low",
-               "steps_to_4_ci_high", 1e-3),
-              ("deviation [°]", "deviation_mean", "deviation_ci_low", "deviation_ci_high", 1.0),
-              ("voltage [V]", "voltage_mean", "voltage_ci_low", "voltage_ci_high", 1.0)]
+    panels = [
+        ("reached 4° [%]", "success_rate", "success_ci_low", "success_ci_high", 100.0),
+        (
+            "steps to 4° (runs that reached it) [thousands]",
+            "steps_to_4_mean",
+            "steps_to_4_ci_low",
+            "steps_to_4_ci_high",
+            1e-3,
+        ),
+        ("deviation [°]", "deviation_mean", "deviation_ci_low", "deviation_ci_high", 1.0),
+        ("voltage [V]", "voltage_mean", "voltage_ci_low", "voltage_ci_high", 1.0),
+    ]
     n = len(rows)
     fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels) + 2.5, 0.42 * n + 1.6), sharey=True)
     palette = [c for i, c in enumerate(plt.get_cmap("tab10").colors) if i != 7]  # no grey: grey reads as a reference
@@ -495,8 +609,15 @@ def plot_intervals(rows: list[dict], path, title: str = "") -> None:
             color = "black" if is_ref else palette[i % len(palette)]
             m, lo, hi = r.get(key), r.get(lo_key), r.get(hi_key)
             if m is None:
-                ax.text(0.02, y[i], "never" if key == "steps_to_4_mean" else "n/a", va="center", fontsize=8,
-                        color="0.4", transform=ax.get_yaxis_transform())
+                ax.text(
+                    0.02,
+                    y[i],
+                    "never" if key == "steps_to_4_mean" else "n/a",
+                    va="center",
+                    fontsize=8,
+                    color="0.4",
+                    transform=ax.get_yaxis_transform(),
+                )
                 continue
             if lo is not None:
                 ax.barh(y[i], (hi - lo) * scale, left=lo * scale, height=0.6, color=color, alpha=0.45)
@@ -510,7 +631,11 @@ def plot_intervals(rows: list[dict], path, title: str = "") -> None:
     axes[0].set_yticks(y)
     axes[0].set_yticklabels([f"{r['_label']} (n = {r['seeds']})" for r in rows], fontsize=8)
     axes[0].set_xlim(-3, 103)
-    fig.suptitle(title or "95 % intervals over the seeds: Wilson for the success rate, a bootstrap over seeds for "
-                 "the means (bar: interval, tick: mean, ring: IQM); each run's last evaluation", fontsize=10)
+    fig.suptitle(
+        title
+        or "95 % intervals over the seeds: Wilson for the success rate, a bootstrap over seeds for "
+        "the means (bar: interval, tick: mean, ring: IQM); each run's last evaluation",
+        fontsize=10,
+    )
     fig.tight_layout()
     atomic_save_figure(fig, path)

@@ -34,16 +34,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from aero_jax.task import env as env_lib
-from aero_jax.task import evaluation
-from aero_jax.sweep import out_dir, parallel
+from aero_jax.config import ConfigError, count
 from aero_jax.learner import ppo
 from aero_jax.store.checkpointer import Checkpointer
-from aero_jax.config import ConfigError
-from aero_jax.task.formulation import EVAL_PROFILE_DEG
+from aero_jax.sweep import out_dir, parallel
 from aero_jax.sweep.live_log import LiveLog
 from aero_jax.sweep.spec import ResolvedSweep
-from aero_jax.config import count
+from aero_jax.task import env as env_lib
+from aero_jax.task import evaluation
+from aero_jax.task.formulation import EVAL_PROFILE_DEG
 
 CHECKPOINT_DIR = "checkpoint"
 LOCK_FILE = ".lock"  # aero_jax.sweep.lock.OutputLock's file
@@ -91,10 +90,12 @@ def run_keys(spec: ResolvedSweep) -> np.ndarray:
 
 def _pad_runs(tree, n_padded: int):
     """Pad the run axis to ``n_padded`` by repeating the last run (its results are dropped)."""
+
     def pad(x):
         x = np.asarray(x)
         extra = n_padded - x.shape[0]
         return x if extra == 0 else np.concatenate([x, np.repeat(x[-1:], extra, axis=0)])
+
     return jax.tree.map(pad, tree)
 
 
@@ -133,16 +134,17 @@ def make_chunk_fn(config: ppo.PPOConfig, n_chunk: int, mesh=None, per_device: bo
             first, stop = first_iteration, n_total
         else:
             first, stop = first_iteration[0], jnp.minimum(first_iteration[1], n_total)
-        metrics_shape = jax.eval_shape(
-            lambda s: ppo.ppo_iteration(config_run, env_params, s, first)[1], state)
+        metrics_shape = jax.eval_shape(lambda s: ppo.ppo_iteration(config_run, env_params, s, first)[1], state)
 
         def skip(state):
-            return state, jax.tree.map(lambda s: jnp.full(s.shape, -1 if s.dtype == jnp.int32 else 0, s.dtype),
-                                       metrics_shape)
+            return state, jax.tree.map(
+                lambda s: jnp.full(s.shape, -1 if s.dtype == jnp.int32 else 0, s.dtype), metrics_shape
+            )
 
         def body(state, iteration):
-            return jax.lax.cond(iteration < stop,
-                                lambda s: ppo.ppo_iteration(config_run, env_params, s, iteration), skip, state)
+            return jax.lax.cond(
+                iteration < stop, lambda s: ppo.ppo_iteration(config_run, env_params, s, iteration), skip, state
+            )
 
         return jax.lax.scan(body, state, first + jnp.arange(n_chunk, dtype=jnp.int32))
 
@@ -152,13 +154,13 @@ def make_chunk_fn(config: ppo.PPOConfig, n_chunk: int, mesh=None, per_device: bo
     runs, scalar = parallel.run_sharding(mesh), parallel.replicated_sharding(mesh)
     if per_device:
         fn = parallel.per_device(fn, mesh, (True, True, False, True))
-    return jax.jit(fn, donate_argnums=(1,), in_shardings=(runs, runs, scalar, runs),
-                   out_shardings=(runs, runs))
+    return jax.jit(fn, donate_argnums=(1,), in_shardings=(runs, runs, scalar, runs), out_shardings=(runs, runs))
 
 
 def make_init_fn(config: ppo.PPOConfig, mesh):
     """``jit`` of ``(env_params [R], keys [R], ppo_runs) -> TrainState [R]`` (SB3's init, with
     each run's own ``log_std_init`` where ``ppo_runs`` sets it)."""
+
     def one_run(env_params, key, ppo_run):
         return ppo.init_train_state(config.replace(**ppo_run), env_params, key)
 
@@ -199,10 +201,18 @@ class Progress:
         self.start = (time.time(), done)
 
     def compiled(self, seconds: float, runs_at_once: int, chunk: int = 1) -> None:
-        then = (f"a first line after one iteration; the checkpoint, progress.csv and tb/ after the first chunk "
-                f"({count(chunk, 'iteration')})" if chunk > 1 else "the checkpoint and the logs after each iteration")
-        print(f"[{self.spec.name}] compiled the training program in {seconds:.0f} s ({count(runs_at_once, 'run')} "
-              f"at once); {then}", file=self.stream or sys.stderr, flush=True)
+        then = (
+            f"a first line after one iteration; the checkpoint, progress.csv and tb/ after the first chunk "
+            f"({count(chunk, 'iteration')})"
+            if chunk > 1
+            else "the checkpoint and the logs after each iteration"
+        )
+        print(
+            f"[{self.spec.name}] compiled the training program in {seconds:.0f} s ({count(runs_at_once, 'run')} "
+            f"at once); {then}",
+            file=self.stream or sys.stderr,
+            flush=True,
+        )
 
     def update(self, done: int, latest_dev: np.ndarray | None, first_iteration: bool = False) -> None:
         """A progress line at ``done`` iterations (of all groups); ``first_iteration``: the early
@@ -212,15 +222,18 @@ class Progress:
             self.start = (self.t0, 0)
         rate = (done - self.start[1]) / max(now - self.start[0], 1e-9)
         eta = _hms((self.total - done) / rate) if rate > 0 else "?"
-        line = (f"[{self.spec.name}] iteration {done}/{self.total} "
-                f"({100.0 * done / self.total:.0f}%, {done * self.config.n_steps:,} steps per run) | "
-                f"elapsed {_hms(now - self.t0)} | ETA {eta}")
+        line = (
+            f"[{self.spec.name}] iteration {done}/{self.total} "
+            f"({100.0 * done / self.total:.0f}%, {done * self.config.n_steps:,} steps per run) | "
+            f"elapsed {_hms(now - self.t0)} | ETA {eta}"
+        )
         if first_iteration:
             line += " (from the first iteration; the logs follow the first chunk)"
         if latest_dev is not None and np.isfinite(latest_dev).any():
             med = [np.nanmedian(d) if np.isfinite(d).any() else np.nan for d in latest_dev]
             line += "\n    median deviation [deg]: " + ", ".join(
-                f"{a.name} {m:.2f}" for a, m in zip(self.spec.arms, med))
+                f"{a.name} {m:.2f}" for a, m in zip(self.spec.arms, med)
+            )
         print(line, file=self.stream or sys.stderr, flush=True)
 
 
@@ -229,8 +242,17 @@ def _hms(seconds: float) -> str:
     return f"{seconds // 3600:d}:{seconds % 3600 // 60:02d}:{seconds % 60:02d}"
 
 
-OUTPUTS = ("metrics.npz", "table.csv", "table.md", "table.tex", "curves.png", "eval_trace.png", "policies.json",
-           "policies", "manifest.json")
+OUTPUTS = (
+    "metrics.npz",
+    "table.csv",
+    "table.md",
+    "table.tex",
+    "curves.png",
+    "eval_trace.png",
+    "policies.json",
+    "policies",
+    "manifest.json",
+)
 """What a finished sweep holds (``manifest.json`` is written last)."""
 WRITTEN = frozenset({*OUTPUTS, CHECKPOINT_DIR, LOCK_FILE, "policies.tmp", "progress.csv", "tb", "live"})
 """Every name a sweep writes in its output directory: ``--force`` deletes these and nothing else."""
@@ -262,12 +284,16 @@ def prepare_out_dir(out: Path, resume: bool, force: bool) -> str:
             if complete and not missing:
                 return "complete"
             if not (out / CHECKPOINT_DIR / "latest.json").is_file() and complete:
-                raise ConfigError(f"--out {out}: a finished sweep without {', '.join(missing)} and without the "
-                                  f"final checkpoint to rewrite them from; --force to train it again")
+                raise ConfigError(
+                    f"--out {out}: a finished sweep without {', '.join(missing)} and without the "
+                    f"final checkpoint to rewrite them from; --force to train it again"
+                )
             return "resume"
         what = "holds a finished sweep" if complete else "holds an interrupted sweep"
-        raise ConfigError(f"--out {out}: the directory {what}; pass --resume to continue it (or rewrite what is "
-                          f"missing), --force to delete it and start again, or --out DIR to write elsewhere")
+        raise ConfigError(
+            f"--out {out}: the directory {what}; pass --resume to continue it (or rewrite what is "
+            f"missing), --force to delete it and start again, or --out DIR to write elsewhere"
+        )
     if resume:
         raise ConfigError(f"--out {out}: nothing to resume (no output directory or it is empty); drop --resume")
     out.mkdir(parents=True, exist_ok=True)
@@ -280,8 +306,10 @@ def check_finished(sweep: ResolvedSweep, out: Path, layout: dict) -> None:
     manifest = json.loads((out / "manifest.json").read_text())
     if manifest.get("config_hash") != sweep.config_hash(layout):
         diff = _describe_difference(manifest.get("hash_parts"), sweep.hash_parts_with(layout))
-        raise ConfigError(f"--out {out}: holds a finished sweep of other settings ({diff}); --out DIR to write "
-                          f"elsewhere, or --force to replace it")
+        raise ConfigError(
+            f"--out {out}: holds a finished sweep of other settings ({diff}); --out DIR to write "
+            f"elsewhere, or --force to replace it"
+        )
 
 
 def _unset(x: np.ndarray) -> np.ndarray:
@@ -293,8 +321,9 @@ def _unset(x: np.ndarray) -> np.ndarray:
 def _checkpoint_like(config, env0, keys0, ppo0, n_rows: int, init_fn):
     """Zeros with the structure and shapes of a checkpoint, to restore into."""
     state = jax.eval_shape(init_fn, env0, keys0, ppo0)
-    m = jax.eval_shape(lambda e, s: jax.vmap(
-        lambda e1, s1: ppo.ppo_iteration(config, e1, s1, jnp.int32(0))[1])(e, s), env0, state)
+    m = jax.eval_shape(
+        lambda e, s: jax.vmap(lambda e1, s1: ppo.ppo_iteration(config, e1, s1, jnp.int32(0))[1])(e, s), env0, state
+    )
     zeros = lambda s, lead: np.zeros(lead + tuple(s.shape[1:]), s.dtype)
     return {
         "state": jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), state),
@@ -384,11 +413,17 @@ def _agree_on_resume(out: Path, ckpt: Checkpointer, resume: bool, config_hash: s
     codes = parallel.gather_codes(code)
     if len(set(codes)) > 1:
         first = next(i for i, c in enumerate(codes) if c != codes[0])
-        what = {0: "does not see the output directory (no lock file of process 0 in it)",
-                1: "sees no checkpoint", 2: "sees a checkpoint of other settings", 3: "sees the checkpoint"}
-        raise ConfigError(f"{out}: process 0 {what[codes[0]]}, process {first} "
-                          f"{what[codes[first]]}; every process must see the same --out directory (a "
-                          f"filesystem shared by every host)")
+        what = {
+            0: "does not see the output directory (no lock file of process 0 in it)",
+            1: "sees no checkpoint",
+            2: "sees a checkpoint of other settings",
+            3: "sees the checkpoint",
+        }
+        raise ConfigError(
+            f"{out}: process 0 {what[codes[0]]}, process {first} "
+            f"{what[codes[first]]}; every process must see the same --out directory (a "
+            f"filesystem shared by every host)"
+        )
     return meta
 
 
@@ -426,9 +461,11 @@ def check_host_memory(sweep: ResolvedSweep, n_rows: int, n_iterations: int) -> N
     except (ValueError, OSError, AttributeError):
         return
     if need > have / 2:
-        raise ConfigError(f"{sweep.spec.path}: {n_rows} runs x {n_iterations:,} iterations "
-                          f"(total_timesteps {sweep.spec.total_timesteps:,}) need about {need / 2**30:,.1f} GiB for "
-                          f"their metrics alone; this machine has {have / 2**30:.1f} GiB: fewer steps or runs")
+        raise ConfigError(
+            f"{sweep.spec.path}: {n_rows} runs x {n_iterations:,} iterations "
+            f"(total_timesteps {sweep.spec.total_timesteps:,}) need about {need / 2**30:,.1f} GiB for "
+            f"their metrics alone; this machine has {have / 2**30:.1f} GiB: fewer steps or runs"
+        )
 
 
 def plan(sweep: ResolvedSweep, mesh, max_parallel: int | None = None, program: str = "per-device") -> Plan:
@@ -439,20 +476,34 @@ def plan(sweep: ResolvedSweep, mesh, max_parallel: int | None = None, program: s
     n_runs = sweep.n_runs
     if max_parallel is None:
         accelerator = mesh.devices.flat[0].platform != "cpu"
-        memory_cap = parallel.memory_runs_cap(parallel.machine_memory_bytes(accelerator),
-                                              parallel.run_bytes(sweep.config.n_steps), mesh.devices.size, accelerator)
+        memory_cap = parallel.memory_runs_cap(
+            parallel.machine_memory_bytes(accelerator),
+            parallel.run_bytes(sweep.config.n_steps),
+            mesh.devices.size,
+            accelerator,
+        )
         if memory_cap is not None and not accelerator:
             memory_cap *= jax.process_count()  # each process has its own host memory
-        max_parallel = parallel.default_runs_at_once(n_runs, processes=jax.process_count(), accelerator=accelerator,
-                                                     memory_cap=memory_cap)
+        max_parallel = parallel.default_runs_at_once(
+            n_runs, processes=jax.process_count(), accelerator=accelerator, memory_cap=memory_cap
+        )
     group = parallel.padded_size(min(max_parallel, n_runs), mesh)
     n_total = sweep.config.n_iterations
     n_chunk = min(sweep.spec.chunk_iterations, n_total)
     check_host_memory(sweep, math.ceil(n_runs / group) * group, n_total)
-    return Plan(n_runs=n_runs, group=group, n_groups=math.ceil(n_runs / group), n_chunk=n_chunk,
-                n_chunks=math.ceil(n_total / n_chunk), n_iterations=n_total,
-                layout={"devices": int(mesh.devices.size), "runs_at_once": int(group),
-                        **({"program": program} if program != "per-device" else {})})
+    return Plan(
+        n_runs=n_runs,
+        group=group,
+        n_groups=math.ceil(n_runs / group),
+        n_chunk=n_chunk,
+        n_chunks=math.ceil(n_total / n_chunk),
+        n_iterations=n_total,
+        layout={
+            "devices": int(mesh.devices.size),
+            "runs_at_once": int(group),
+            **({"program": program} if program != "per-device" else {}),
+        },
+    )
 
 
 @dataclasses.dataclass
@@ -467,7 +518,7 @@ class _Inputs:
     compiled: object = None  # chunk_fn compiled for the group shapes (on the first group trained)
 
     def rows(self, p: Plan, g: int, tree):
-        return jax.tree.map(lambda x: x[g * p.group:(g + 1) * p.group], tree)
+        return jax.tree.map(lambda x: x[g * p.group : (g + 1) * p.group], tree)
 
 
 @dataclasses.dataclass
@@ -483,12 +534,19 @@ class _Progress:
     chunk_s: list = dataclasses.field(default_factory=list)  # wall time of every chunk so far [s], all sessions
 
 
-def _restore_or_init(sweep: ResolvedSweep, p: Plan, inputs: _Inputs, ckpt: Checkpointer, out: Path,
-                     resume: bool, fallback: bool = False) -> _Progress:
+def _restore_or_init(
+    sweep: ResolvedSweep, p: Plan, inputs: _Inputs, ckpt: Checkpointer, out: Path, resume: bool, fallback: bool = False
+) -> _Progress:
     """The training so far: from the checkpoint when resuming one of these settings (refused
     with the difference named when its settings differ), else empty buffers."""
-    like = _checkpoint_like(sweep.config, inputs.rows(p, 0, inputs.env), inputs.keys[:p.group],
-                            inputs.rows(p, 0, inputs.ppo_runs), p.n_rows, inputs.init_fn)
+    like = _checkpoint_like(
+        sweep.config,
+        inputs.rows(p, 0, inputs.env),
+        inputs.keys[: p.group],
+        inputs.rows(p, 0, inputs.ppo_runs),
+        p.n_rows,
+        inputs.init_fn,
+    )
     config_hash = sweep.config_hash(p.layout)
     meta = _agree_on_resume(out, ckpt, resume, config_hash, fallback)
     if meta is None:
@@ -496,18 +554,25 @@ def _restore_or_init(sweep: ResolvedSweep, p: Plan, inputs: _Inputs, ckpt: Check
             print(f"[{sweep.name}] {out / CHECKPOINT_DIR}: no checkpoint yet; training from the start", file=sys.stderr)
         return _Progress(0, 0, jax.tree.map(_unset, like["metrics"]), like["final_params"])
     if meta.get("config_hash") != config_hash:
-        raise ConfigError(f"{out}: the checkpoint was made with another configuration "
-                          f"({_describe_difference(meta.get('hash_parts'), sweep.hash_parts_with(p.layout))}); "
-                          f"rerun with the same settings, or pass --force to start again")
+        raise ConfigError(
+            f"{out}: the checkpoint was made with another configuration "
+            f"({_describe_difference(meta.get('hash_parts'), sweep.hash_parts_with(p.layout))}); "
+            f"rerun with the same settings, or pass --force to start again"
+        )
     tree, meta = ckpt.restore(like, fallback=fallback)
     chunk_s = [float(x) for x in meta.get("chunk_wall_s", [])]
     if parallel.is_main_process():
         if meta["group"] >= p.n_groups:
-            print(f"[{sweep.name}] the checkpoint holds the finished training; writing the outputs from it",
-                  file=sys.stderr)
+            print(
+                f"[{sweep.name}] the checkpoint holds the finished training; writing the outputs from it",
+                file=sys.stderr,
+            )
         else:
-            print(f"[{sweep.name}] resuming at group {meta['group'] + 1}/{p.n_groups}, iteration "
-                  f"{meta['chunk'] * p.n_chunk}/{p.n_iterations}", file=sys.stderr)
+            print(
+                f"[{sweep.name}] resuming at group {meta['group'] + 1}/{p.n_groups}, iteration "
+                f"{meta['chunk'] * p.n_chunk}/{p.n_iterations}",
+                file=sys.stderr,
+            )
     # At a group boundary (chunk 0) the saved state is the previous group's: the next group starts fresh.
     state = tree["state"] if meta["chunk"] > 0 else None
     return _Progress(meta["group"], meta["chunk"], tree["metrics"], tree["final_params"], state, chunk_s)
@@ -543,19 +608,26 @@ class ChunkDone:
 
 def progress_callback(progress: Progress, n_runs: int):
     """The progress lines as a callback: one after every chunk (and the early one)."""
+
     def on_chunk(event: ChunkDone) -> None:
         if parallel.is_main_process():
-            progress.update(event.done, _latest_eval(event.metrics, n_runs, len(event.sweep.arms), event.hi),
-                            first_iteration=not event.checkpointed)
+            progress.update(
+                event.done,
+                _latest_eval(event.metrics, n_runs, len(event.sweep.arms), event.hi),
+                first_iteration=not event.checkpointed,
+            )
+
     return on_chunk
 
 
 def live_log_callback(log: LiveLog):
     """The live logs as a callback: the rows of every checkpointed chunk (the logs are derived
     from the checkpoint, so the early first iteration is not logged)."""
+
     def on_chunk(event: ChunkDone) -> None:
         if event.checkpointed:
             log.append(event.metrics, event.runs, event.lo, event.hi, event.chunk_s)
+
     return on_chunk
 
 
@@ -569,11 +641,21 @@ def stop_after(n_chunks: int):
             return False
         left[0] -= 1
         return left[0] == 0  # as before the seam: a count of 0 never stops (tune passes what is left)
+
     return on_chunk
 
 
-def _train_group(sweep: ResolvedSweep, p: Plan, inputs: _Inputs, mesh, g: int, done: _Progress, ckpt: Checkpointer,
-                 progress: Progress, callbacks) -> bool:
+def _train_group(
+    sweep: ResolvedSweep,
+    p: Plan,
+    inputs: _Inputs,
+    mesh,
+    g: int,
+    done: _Progress,
+    ckpt: Checkpointer,
+    progress: Progress,
+    callbacks,
+) -> bool:
     """Train group ``g`` from ``done``'s chunk to its end, writing into ``done``'s host buffers
     and checkpointing after every chunk (the last one too: if anything fails after training, a
     full disk or a plot, ``--resume`` rewrites every output from it without training again),
@@ -597,9 +679,20 @@ def _train_group(sweep: ResolvedSweep, p: Plan, inputs: _Inputs, mesh, g: int, d
     runs = range(g * p.group, min((g + 1) * p.group, p.n_runs))
 
     def event(c, lo, hi, seconds, checkpointed, host_state):
-        return ChunkDone(sweep=sweep, group=g, chunk=c, runs=runs, lo=lo, hi=hi, metrics=done.metrics,
-                         chunk_s=seconds, done=g * p.n_iterations + hi, total=p.n_iterations * p.n_groups,
-                         checkpointed=checkpointed, params=host_state.params)
+        return ChunkDone(
+            sweep=sweep,
+            group=g,
+            chunk=c,
+            runs=runs,
+            lo=lo,
+            hi=hi,
+            metrics=done.metrics,
+            chunk_s=seconds,
+            done=g * p.n_iterations + hi,
+            total=p.n_iterations * p.n_groups,
+            checkpointed=checkpointed,
+            params=host_state.params,
+        )
 
     def train(state, lo, hi):
         """Iterations ``[lo, hi)`` into the host buffers: ``(state, seconds)``."""
@@ -629,10 +722,19 @@ def _train_group(sweep: ResolvedSweep, p: Plan, inputs: _Inputs, mesh, g: int, d
             for dst, src in zip(jax.tree.leaves(done.final_params), jax.tree.leaves(host_state.params)):
                 dst[rows] = src
         nxt = (g + 1, 0) if group_done else (g, c + 1)
-        save_checkpoint(ckpt, g * p.n_chunks + c + 1,
-                        {"state": host_state, "metrics": done.metrics, "final_params": done.final_params},
-                        {"group": nxt[0], "chunk": nxt[1], "config_hash": config_hash, "sweep": sweep.name,
-                         "hash_parts": sweep.hash_parts_with(p.layout), "chunk_wall_s": done.chunk_s})
+        save_checkpoint(
+            ckpt,
+            g * p.n_chunks + c + 1,
+            {"state": host_state, "metrics": done.metrics, "final_params": done.final_params},
+            {
+                "group": nxt[0],
+                "chunk": nxt[1],
+                "config_hash": config_hash,
+                "sweep": sweep.name,
+                "hash_parts": sweep.hash_parts_with(p.layout),
+                "chunk_wall_s": done.chunk_s,
+            },
+        )
         finished = event(c, lo, hi, done.chunk_s[-1], True, host_state)
         if any([cb(finished) for cb in callbacks]):  # a list: every callback sees every chunk
             return True
@@ -645,24 +747,44 @@ def _span(first: int, stop: int) -> jax.Array:
     return jnp.array([first, stop], jnp.int32)
 
 
-def _final_results(sweep: ResolvedSweep, p: Plan, inputs: _Inputs, done: _Progress, compile_s: float,
-                   wall_s: float) -> SweepResult:
+def _final_results(
+    sweep: ResolvedSweep, p: Plan, inputs: _Inputs, done: _Progress, compile_s: float, wall_s: float
+) -> SweepResult:
     """The finished runs (padding dropped) with their final evaluations. From host arrays:
     every process evaluates every run on its own device, so to_host has nothing to gather."""
-    take = lambda tree: jax.tree.map(lambda x: np.asarray(x)[:p.n_runs], tree)
+    take = lambda tree: jax.tree.map(lambda x: np.asarray(x)[: p.n_runs], tree)
     metrics, final_params = take(done.metrics), take(done.final_params)
     ev, trace, seg, gen = parallel.to_host(jax.jit(jax.vmap(final_evaluation))(take(inputs.env), final_params))
     return SweepResult(
-        spec=sweep, config=sweep.config, metrics=metrics, final_params=final_params,
-        diverged_at=diverged_at(metrics, sweep.config), final_eval=ev, final_trace=trace, segments=seg,
-        generalization=np.asarray(gen), compile_s=compile_s, wall_s=wall_s, device=describe_devices(),
-        chunk_s=done.chunk_s, layout=p.layout,
+        spec=sweep,
+        config=sweep.config,
+        metrics=metrics,
+        final_params=final_params,
+        diverged_at=diverged_at(metrics, sweep.config),
+        final_eval=ev,
+        final_trace=trace,
+        segments=seg,
+        generalization=np.asarray(gen),
+        compile_s=compile_s,
+        wall_s=wall_s,
+        device=describe_devices(),
+        chunk_s=done.chunk_s,
+        layout=p.layout,
     )
 
 
-def run_sweep(sweep: ResolvedSweep, out, resume: bool = False, max_parallel: int | None = None,
-              stop_after_chunks: int | None = None, progress: Progress | None = None, log_dir: bool = True,
-              fallback: bool = False, callbacks=(), program: str = "per-device"):
+def run_sweep(
+    sweep: ResolvedSweep,
+    out,
+    resume: bool = False,
+    max_parallel: int | None = None,
+    stop_after_chunks: int | None = None,
+    progress: Progress | None = None,
+    log_dir: bool = True,
+    fallback: bool = False,
+    callbacks=(),
+    program: str = "per-device",
+):
     """Train every run of ``sweep``, checkpointing into ``out/checkpoint`` after every chunk:
     restore or initialise, train each group, evaluate the final policies.
 
@@ -685,15 +807,23 @@ def run_sweep(sweep: ResolvedSweep, out, resume: bool = False, max_parallel: int
     mesh = parallel.run_mesh()
     p = plan(sweep, mesh, max_parallel, program)
     init_fn = make_init_fn(sweep.config, mesh)
-    inputs = _Inputs(env=_pad_runs(sweep.run_env_params(), p.n_rows), keys=_pad_runs(run_keys(sweep), p.n_rows),
-                     ppo_runs=_pad_runs(sweep.per_run_ppo, p.n_rows), init_fn=init_fn,
-                     chunk_fn=make_chunk_fn(sweep.config, p.n_chunk, mesh, per_device=program == "per-device"))
+    inputs = _Inputs(
+        env=_pad_runs(sweep.run_env_params(), p.n_rows),
+        keys=_pad_runs(run_keys(sweep), p.n_rows),
+        ppo_runs=_pad_runs(sweep.per_run_ppo, p.n_rows),
+        init_fn=init_fn,
+        chunk_fn=make_chunk_fn(sweep.config, p.n_chunk, mesh, per_device=program == "per-device"),
+    )
     ckpt = Checkpointer(out / CHECKPOINT_DIR)
     progress = progress or Progress(sweep, sweep.config, p.n_groups)
     done = _restore_or_init(sweep, p, inputs, ckpt, out, resume, fallback)
     log = _open_log(sweep, p, done, out) if parallel.is_main_process() and log_dir else None
-    seam = [*([live_log_callback(log)] if log is not None else []), progress_callback(progress, p.n_runs),
-            *callbacks, *([stop_after(stop_after_chunks)] if stop_after_chunks is not None else [])]
+    seam = [
+        *([live_log_callback(log)] if log is not None else []),
+        progress_callback(progress, p.n_runs),
+        *callbacks,
+        *([stop_after(stop_after_chunks)] if stop_after_chunks is not None else []),
+    ]
     t_start = time.time()
     try:
         for g in range(done.group, p.n_groups):
@@ -709,10 +839,20 @@ def run_sweep(sweep: ResolvedSweep, out, resume: bool = False, max_parallel: int
 def _open_log(sweep: ResolvedSweep, p: Plan, done: _Progress, out: Path) -> LiveLog:
     """The live logs, rebuilt from what the checkpoint holds (nothing on a fresh start)."""
     rates = np.asarray(sweep.per_run_ppo.get("learning_rate", np.full(sweep.n_runs, sweep.config.learning_rate)))
-    log = LiveLog(out, sweep.arm_names, sweep.seeds, sweep.config.n_steps, learning_rates=rates[:sweep.n_runs],
-                  chunk_iterations=p.n_chunk)
-    trained = [(range(g * p.group, min((g + 1) * p.group, p.n_runs)),
-                p.n_iterations if g < done.group else min(done.chunk * p.n_chunk, p.n_iterations))
-               for g in range(min(done.group + 1, p.n_groups))]
+    log = LiveLog(
+        out,
+        sweep.arm_names,
+        sweep.seeds,
+        sweep.config.n_steps,
+        learning_rates=rates[: sweep.n_runs],
+        chunk_iterations=p.n_chunk,
+    )
+    trained = [
+        (
+            range(g * p.group, min((g + 1) * p.group, p.n_runs)),
+            p.n_iterations if g < done.group else min(done.chunk * p.n_chunk, p.n_iterations),
+        )
+        for g in range(min(done.group + 1, p.n_groups))
+    ]
     log.rebuild(done.metrics, [t for t in trained if t[1] > 0], done.chunk_s)
     return log

@@ -55,8 +55,16 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from aero_jax.config import ConfigError, check_keys, check_value, read_toml, resolve_named_toml, sweep_dir, toml_key
-from aero_jax.config import toml_value
+from aero_jax.config import (
+    ConfigError,
+    check_keys,
+    check_value,
+    read_toml,
+    resolve_named_toml,
+    sweep_dir,
+    toml_key,
+    toml_value,
+)
 from aero_jax.learner import ppo as ppo_lib
 from aero_jax.learner.ppo import PPOConfig
 from aero_jax.task import env as env_lib
@@ -67,14 +75,32 @@ DEFAULT_SEEDS = 10
 """Seeds per arm when ``[sweep] seeds`` is not given (the paper's 10)."""
 
 _SWEEP_KEYS = {
-    "seeds": int, "total_timesteps": int, "eval_freq": int, "chunk_iterations": int,
-    "seed_offset": int, "description": str,
+    "seeds": int,
+    "total_timesteps": int,
+    "eval_freq": int,
+    "chunk_iterations": int,
+    "seed_offset": int,
+    "description": str,
 }
-_ARM_KEYS = {"preset": str, "reference": str, "label": str, "overrides": dict, "ppo": dict, "randomize": dict,
-             "randomize_from": dict}
+_ARM_KEYS = {
+    "preset": str,
+    "reference": str,
+    "label": str,
+    "overrides": dict,
+    "ppo": dict,
+    "randomize": dict,
+    "randomize_from": dict,
+}
 _TOP_KEYS = {"sweep", "ppo", "arms", "reference_rows"}
-_REFERENCE_ROW_KEYS = {"arm": str, "seeds": int, "steps_to_4_mean": (int, float), "deviation_mean": (int, float),
-                       "voltage_mean": (int, float), "generalization_mean": (int, float), "source": str}
+_REFERENCE_ROW_KEYS = {
+    "arm": str,
+    "seeds": int,
+    "steps_to_4_mean": (int, float),
+    "deviation_mean": (int, float),
+    "voltage_mean": (int, float),
+    "generalization_mean": (int, float),
+    "source": str,
+}
 SEED_OFFSET_MAX = 2**31 - 1 - 10_000
 """``PRNGKey(seed)`` takes the seed modulo 2^32 (2^32 is the key of 0): offsets stay well inside."""
 
@@ -106,11 +132,13 @@ class ArmSpec:
         return params.replace(randomization=resolve_ranges(self.randomize, params.plant, f"{arm_where}.randomize"))
 
     def as_dict(self) -> dict:
-        d = {"preset": self.preset, "overrides": self.overrides, "reference": self.reference,
-             "label": self.label}
+        d = {"preset": self.preset, "overrides": self.overrides, "reference": self.reference, "label": self.label}
         # Each key only when set, so the hashes of sweeps that predate it hold.
-        extra = {k: v for k, v in (("ppo", self.ppo), ("randomize", self.randomize),
-                                    ("randomize_from", self.randomize_from)) if v}
+        extra = {
+            k: v
+            for k, v in (("ppo", self.ppo), ("randomize", self.randomize), ("randomize_from", self.randomize_from))
+            if v
+        }
         return {**d, **extra}
 
 
@@ -158,18 +186,30 @@ class SweepSpec:
         """The sweep as the tables of a sweep file (what :func:`from_table` reads): the command
         line's overrides folded into the arms, an identification's ranges as the ``randomize``
         table they became (the file they came from is not needed to read it)."""
-        sweep = {"description": self.description, "seeds": self.seeds, "total_timesteps": self.total_timesteps,
-                 "eval_freq": self.eval_freq, "chunk_iterations": self.chunk_iterations,
-                 "seed_offset": self.seed_offset}
+        sweep = {
+            "description": self.description,
+            "seeds": self.seeds,
+            "total_timesteps": self.total_timesteps,
+            "eval_freq": self.eval_freq,
+            "chunk_iterations": self.chunk_iterations,
+            "seed_offset": self.seed_offset,
+        }
         arms = {}
         for a in self.arms:
-            table = {"preset": a.preset, **({"reference": a.reference} if a.reference is not None else {}),
-                     "label": a.label}
-            table.update({k: v for k, v in (("overrides", a.overrides), ("ppo", a.ppo), ("randomize", a.randomize))
-                          if v})
+            table = {
+                "preset": a.preset,
+                **({"reference": a.reference} if a.reference is not None else {}),
+                "label": a.label,
+            }
+            table.update(
+                {k: v for k, v in (("overrides", a.overrides), ("ppo", a.ppo), ("randomize", a.randomize)) if v}
+            )
             arms[a.name] = table
-        raw = {"sweep": sweep, "ppo": {k: list(v) if isinstance(v, tuple) else v
-                                       for k, v in self.ppo_overrides.items()}, "arms": arms}
+        raw = {
+            "sweep": sweep,
+            "ppo": {k: list(v) if isinstance(v, tuple) else v for k, v in self.ppo_overrides.items()},
+            "arms": arms,
+        }
         if self.reference_rows:
             raw["reference_rows"] = [dict(r) for r in self.reference_rows]
         return raw
@@ -209,16 +249,19 @@ class SweepSpec:
                 value = tomllib.loads(f"v = {text.strip()}")["v"]
             except tomllib.TOMLDecodeError:
                 if not _BARE_WORD.fullmatch(text.strip()):
-                    raise ConfigError(f"--set {item!r}: {text!r} is not a TOML value (a number, true/false, "
-                                      "a list, a string)") from None
+                    raise ConfigError(
+                        f"--set {item!r}: {text!r} is not a TOML value (a number, true/false, a list, a string)"
+                    ) from None
                 value = text.strip()  # a bare word is a string (--set precision=bf16); its field checks it
             if name in ppo_lib.FIELDS:
                 ppo_over[name] = value
             elif name in env_lib.field_names():
                 env_over[name] = value
             else:
-                raise ConfigError(f"--set {name}: unknown field; valid fields: {', '.join(env_lib.field_names())}"
-                                  f"; PPO fields: {', '.join(sorted(ppo_lib.FIELDS))}")
+                raise ConfigError(
+                    f"--set {name}: unknown field; valid fields: {', '.join(env_lib.field_names())}"
+                    f"; PPO fields: {', '.join(sorted(ppo_lib.FIELDS))}"
+                )
         if not env_over and not ppo_over:
             return self
         arms = []
@@ -228,9 +271,17 @@ class SweepSpec:
             arms.append(dataclasses.replace(a, overrides={**own, **env_over}, ppo=arm_ppo))
         if "total_timesteps" in ppo_over or "eval_freq" in ppo_over:
             raise ConfigError("--set: total_timesteps and eval_freq are [sweep] keys; use --steps or the sweep file")
-        return dataclasses.replace(self, arms=tuple(arms), ppo_overrides={**self.ppo_overrides, **ppo_over},
-                                   global_overrides={**self.global_overrides, **env_over, **ppo_over,
-                                                     **({"plant_file": Path(plant_file).name} if plant_file else {})})
+        return dataclasses.replace(
+            self,
+            arms=tuple(arms),
+            ppo_overrides={**self.ppo_overrides, **ppo_over},
+            global_overrides={
+                **self.global_overrides,
+                **env_over,
+                **ppo_over,
+                **({"plant_file": Path(plant_file).name} if plant_file else {}),
+            },
+        )
 
     def with_randomization(self, randomize_from=None, k=None) -> "SweepSpec":
         """``--randomize-from FILE.toml --randomize-k K``: every arm trains on the ranges value
@@ -239,37 +290,55 @@ class SweepSpec:
         if randomize_from is None and k is None:
             return self
         if randomize_from is None or k is None:
-            raise ConfigError("--randomize-from and --randomize-k go together: the file of an identification "
-                              "and how many standard deviations each range spans (e.g. --randomize-k 3)")
+            raise ConfigError(
+                "--randomize-from and --randomize-k go together: the file of an identification "
+                "and how many standard deviations each range spans (e.g. --randomize-k 3)"
+            )
         table = ranges_from_identification(randomize_from, k, "--randomize-k")
         origin = {"file": Path(randomize_from).name, "k": float(k)}
-        arms = tuple(dataclasses.replace(a, randomize={**a.randomize, **table}, randomize_from=origin)
-                     for a in self.arms)
-        return dataclasses.replace(self, arms=arms, global_overrides={**self.global_overrides,
-                                                                      "randomize_from": origin})
+        arms = tuple(
+            dataclasses.replace(a, randomize={**a.randomize, **table}, randomize_from=origin) for a in self.arms
+        )
+        return dataclasses.replace(
+            self, arms=arms, global_overrides={**self.global_overrides, "randomize_from": origin}
+        )
 
-    def select(self, arms: list[str] | None = None, seeds: int | None = None,
-               steps: int | None = None) -> "SweepSpec":
+    def select(self, arms: list[str] | None = None, seeds: int | None = None, steps: int | None = None) -> "SweepSpec":
         """The command line's ``--arms``, ``--seeds``, ``--steps`` applied."""
         spec = self
         if arms is not None:
             if not arms or any(not a.strip() for a in arms):
-                raise ConfigError(f"--arms {','.join(arms)!r}: give one or more arm names, separated by commas; "
-                                  f"valid arms in {self.path}: {', '.join(self.arm_names)}")
+                raise ConfigError(
+                    f"--arms {','.join(arms)!r}: give one or more arm names, separated by commas; "
+                    f"valid arms in {self.path}: {', '.join(self.arm_names)}"
+                )
             if ",".join(arms) in self.arm_names:  # one arm whose name has commas (--arms "a|b,c")
                 arms = [",".join(arms)]
             unknown = [a for a in arms if a not in self.arm_names]
             if unknown:
-                raise ConfigError(f"--arms: unknown arm(s) {', '.join(unknown)}; valid arms in "
-                                  f"{self.path}: {', '.join(self.arm_names)}")
+                raise ConfigError(
+                    f"--arms: unknown arm(s) {', '.join(unknown)}; valid arms in "
+                    f"{self.path}: {', '.join(self.arm_names)}"
+                )
             kept = tuple(a for a in self.arms if a.name in arms)
             # A reference outside the subset: the row is reported without z (and says why).
-            spec = dataclasses.replace(spec, arms=tuple(
-                a if a.reference in arms or a.reference is None else dataclasses.replace(
-                    a, reference=None, label=f"{a.label} (no z: its reference {a.reference} is not in --arms)")
-                for a in kept))
-            spec = dataclasses.replace(spec, dropped_references={
-                a.name: a.reference for a in kept if a.reference is not None and a.reference not in arms})
+            spec = dataclasses.replace(
+                spec,
+                arms=tuple(
+                    a
+                    if a.reference in arms or a.reference is None
+                    else dataclasses.replace(
+                        a, reference=None, label=f"{a.label} (no z: its reference {a.reference} is not in --arms)"
+                    )
+                    for a in kept
+                ),
+            )
+            spec = dataclasses.replace(
+                spec,
+                dropped_references={
+                    a.name: a.reference for a in kept if a.reference is not None and a.reference not in arms
+                },
+            )
         if seeds is not None:
             if seeds < 1:
                 raise ConfigError(f"--seeds must be >= 1, got {seeds}")
@@ -319,8 +388,10 @@ def _sweep_table(raw: dict, where: str) -> dict:
         if key in sweep and sweep[key] < 1:
             raise ConfigError(f"{where}: [sweep] {key} = {sweep[key]} must be >= 1")
     if not 0 <= sweep.get("seed_offset", 0) <= SEED_OFFSET_MAX:
-        raise ConfigError(f"{where}: [sweep] seed_offset = {sweep['seed_offset']} is outside its valid range "
-                          f"[0, {SEED_OFFSET_MAX}] (PRNGKey takes seeds modulo 2^32)")
+        raise ConfigError(
+            f"{where}: [sweep] seed_offset = {sweep['seed_offset']} is outside its valid range "
+            f"[0, {SEED_OFFSET_MAX}] (PRNGKey takes seeds modulo 2^32)"
+        )
     return sweep
 
 
@@ -339,16 +410,24 @@ def _arm(name: str, table, where: str, presets: list[str]) -> ArmSpec:
     arm_ppo = dict(table.get("ppo", {}))
     for key in arm_ppo:
         if key in ppo_lib.STATIC_FIELDS:
-            raise ConfigError(f"{w}.ppo: {key} is a static PPO field (it sets shapes or loop lengths, the "
-                              f"same for every run of one program); set it in [ppo] or run the arm as its "
-                              f"own sweep; an arm may set: {', '.join(ppo_lib.TRACED_FIELDS)}")
+            raise ConfigError(
+                f"{w}.ppo: {key} is a static PPO field (it sets shapes or loop lengths, the "
+                f"same for every run of one program); set it in [ppo] or run the arm as its "
+                f"own sweep; an arm may set: {', '.join(ppo_lib.TRACED_FIELDS)}"
+            )
         if key not in ppo_lib.TRACED_FIELDS:
-            raise ConfigError(f"{w}.ppo: unknown PPO field {key!r}; an arm may set: "
-                              f"{', '.join(ppo_lib.TRACED_FIELDS)}")
+            raise ConfigError(f"{w}.ppo: unknown PPO field {key!r}; an arm may set: {', '.join(ppo_lib.TRACED_FIELDS)}")
     randomize, origin = _arm_randomization(w, table)
-    return ArmSpec(name=name, preset=table["preset"], overrides=dict(table.get("overrides", {})),
-                   reference=table.get("reference"), label=table.get("label", name), ppo=arm_ppo,
-                   randomize=randomize, randomize_from=origin)
+    return ArmSpec(
+        name=name,
+        preset=table["preset"],
+        overrides=dict(table.get("overrides", {})),
+        reference=table.get("reference"),
+        label=table.get("label", name),
+        ppo=arm_ppo,
+        randomize=randomize,
+        randomize_from=origin,
+    )
 
 
 def _arm_randomization(w: str, table: dict) -> tuple[dict, dict]:
@@ -359,8 +438,10 @@ def _arm_randomization(w: str, table: dict) -> tuple[dict, dict]:
     if source is None:
         return own, {}
     if set(source) != {"file", "k"} or not isinstance(source["file"], str):
-        raise ConfigError(f"{w}.randomize_from: must be {{ file = \"PLANT.toml\", k = STDS }} (an identification's "
-                          f"plant file and how many standard deviations each range spans); got {source!r}")
+        raise ConfigError(
+            f'{w}.randomize_from: must be {{ file = "PLANT.toml", k = STDS }} (an identification\'s '
+            f"plant file and how many standard deviations each range spans); got {source!r}"
+        )
     derived = ranges_from_identification(source["file"], source["k"], f"{w}.randomize_from")
     return {**derived, **own}, {"file": Path(source["file"]).name, "k": float(source["k"])}
 
@@ -375,8 +456,10 @@ def _arms(raw: dict, where: str) -> tuple[ArmSpec, ...]:
     names = [a.name for a in arms]
     for a in arms:
         if a.reference is not None and a.reference not in names:
-            raise ConfigError(f"{where}: arms.{a.name}: reference {a.reference!r} is not an arm of "
-                              f"this sweep; valid arms: {', '.join(names)}")
+            raise ConfigError(
+                f"{where}: arms.{a.name}: reference {a.reference!r} is not an arm of "
+                f"this sweep; valid arms: {', '.join(names)}"
+            )
     return arms
 
 
@@ -428,17 +511,30 @@ def from_table(raw: dict, where: str, name: str) -> SweepSpec:
             raise ConfigError(f"{where}: unknown table [{key}]; valid tables: {', '.join(sorted(_TOP_KEYS))}")
     sweep = _sweep_table(raw, where)
     return SweepSpec(
-        name=name, path=where, arms=_arms(raw, where),
-        seeds=sweep.get("seeds", DEFAULT_SEEDS), total_timesteps=sweep.get("total_timesteps", 1_000_000),
-        eval_freq=sweep.get("eval_freq", 10_000), chunk_iterations=sweep.get("chunk_iterations", 10),
-        seed_offset=sweep.get("seed_offset", 0), ppo_overrides=_ppo_table(raw, where),
-        description=sweep.get("description", ""), reference_rows=_reference_rows(raw, where),
+        name=name,
+        path=where,
+        arms=_arms(raw, where),
+        seeds=sweep.get("seeds", DEFAULT_SEEDS),
+        total_timesteps=sweep.get("total_timesteps", 1_000_000),
+        eval_freq=sweep.get("eval_freq", 10_000),
+        chunk_iterations=sweep.get("chunk_iterations", 10),
+        seed_offset=sweep.get("seed_offset", 0),
+        ppo_overrides=_ppo_table(raw, where),
+        description=sweep.get("description", ""),
+        reference_rows=_reference_rows(raw, where),
     )
 
 
-def build(name_or_path: str, arms: list[str] | None = None, seeds: int | None = None, steps: int | None = None,
-          sets: list[str] | None = None, plant_file=None, randomize_from=None,
-          randomize_k=None) -> "ResolvedSweep":
+def build(
+    name_or_path: str,
+    arms: list[str] | None = None,
+    seeds: int | None = None,
+    steps: int | None = None,
+    sets: list[str] | None = None,
+    plant_file=None,
+    randomize_from=None,
+    randomize_k=None,
+) -> "ResolvedSweep":
     """A sweep file with the command line's selections and overrides, resolved: the one way in.
 
     Raises :class:`aero_jax.config.ConfigError` naming the file (or the flag), the key and the
@@ -452,8 +548,21 @@ def build(name_or_path: str, arms: list[str] | None = None, seeds: int | None = 
 # The resolved sweep
 # --------------------------------------------------------------------------------------
 
-_ISA_FLAGS = ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512bw", "avx512vl", "avx512_bf16", "avx512_fp16",
-              "amx_bf16", "amx_tile", "asimd", "sve")
+_ISA_FLAGS = (
+    "sse4_2",
+    "avx",
+    "avx2",
+    "fma",
+    "avx512f",
+    "avx512bw",
+    "avx512vl",
+    "avx512_bf16",
+    "avx512_fp16",
+    "amx_bf16",
+    "amx_tile",
+    "asimd",
+    "sve",
+)
 """CPU features XLA's CPU backend compiles for: another set, another program (float-level
 differences)."""
 _DEVICE_COUNT_FLAG = "--xla_force_host_platform_device_count"
@@ -475,19 +584,25 @@ def numerics_settings() -> dict:
                 break
     except OSError:
         pass
-    return {"jax": jax.__version__, "jaxlib": getattr(jaxlib, "__version__", "?"),
-            "jax_threefry_partitionable": bool(jax.config.jax_threefry_partitionable),
-            "jax_default_prng_impl": str(jax.config.jax_default_prng_impl),
-            "jax_enable_x64": bool(jax.config.jax_enable_x64), "xla_flags": flags,
-            "cpu_isa": ",".join(isa) or platform.machine()}
+    return {
+        "jax": jax.__version__,
+        "jaxlib": getattr(jaxlib, "__version__", "?"),
+        "jax_threefry_partitionable": bool(jax.config.jax_threefry_partitionable),
+        "jax_default_prng_impl": str(jax.config.jax_default_prng_impl),
+        "jax_enable_x64": bool(jax.config.jax_enable_x64),
+        "xla_flags": flags,
+        "cpu_isa": ",".join(isa) or platform.machine(),
+    }
 
 
 def env_record(params: env_lib.EnvParams) -> dict:
     """Every field of an arm's resolved environment, as hashable text (the preset's and the plant
     file's contents, not only their names)."""
     f, p = params.formulation, params.plant
-    record = {**{k.name: repr(np.asarray(getattr(f, k.name)).tolist()) for k in dataclasses.fields(f)},
-              **{k.name: repr(np.asarray(getattr(p, k.name)).tolist()) for k in dataclasses.fields(p)}}
+    record = {
+        **{k.name: repr(np.asarray(getattr(f, k.name)).tolist()) for k in dataclasses.fields(f)},
+        **{k.name: repr(np.asarray(getattr(p, k.name)).tolist()) for k in dataclasses.fields(p)},
+    }
     if params.randomization is not None:  # (absent without ranges: the hashes of fixed plants hold)
         record["randomization"] = repr(params.randomization.table())
     return record
@@ -522,31 +637,51 @@ class ResolvedSweep:
         PPOConfig.from_defaults(where=f"{spec.path}: [ppo]", **file_ppo)  # each value where it was written
         PPOConfig.from_defaults(where="--set", **cli_ppo)
         where = f"{spec.path}: [sweep] and [ppo]" + (" with --set" if cli_ppo else "")
-        config = PPOConfig.from_defaults(where=where, total_timesteps=spec.total_timesteps,
-                                         eval_freq=spec.eval_freq, **spec.ppo_overrides)
-        arm_configs = tuple(config.replace(**{k: check_value(PPOConfig, k, v, f"{spec.path}: arms.{a.name}.ppo")
-                                              for k, v in a.ppo.items()}) for a in spec.arms)
+        config = PPOConfig.from_defaults(
+            where=where, total_timesteps=spec.total_timesteps, eval_freq=spec.eval_freq, **spec.ppo_overrides
+        )
+        arm_configs = tuple(
+            config.replace(
+                **{k: check_value(PPOConfig, k, v, f"{spec.path}: arms.{a.name}.ppo") for k, v in a.ppo.items()}
+            )
+            for a in spec.arms
+        )
         from_set = [k for k in spec.global_overrides if k not in ppo_lib.FIELDS]
-        env_params = tuple(a.env_params(where=f"{spec.path}: arms.{a.name}.overrides"
-                                        + (" with --set/--plant" if from_set else ""),
-                                        arm_where=f"{spec.path}: arms.{a.name}") for a in spec.arms)
+        env_params = tuple(
+            a.env_params(
+                where=f"{spec.path}: arms.{a.name}.overrides" + (" with --set/--plant" if from_set else ""),
+                arm_where=f"{spec.path}: arms.{a.name}",
+            )
+            for a in spec.arms
+        )
         if any(p.randomization is not None for p in env_params):
             # One program: the fixed-plant arms draw their nominal plant (PlantRanges.none()).
-            env_params = tuple(p if p.randomization is not None else p.replace(randomization=PlantRanges.none())
-                               for p in env_params)
+            env_params = tuple(
+                p if p.randomization is not None else p.replace(randomization=PlantRanges.none()) for p in env_params
+            )
         names = sorted({k for a in spec.arms for k in a.ppo})
-        per_run = {k: np.repeat(np.asarray([getattr(c, k) for c in arm_configs], np.float32), spec.seeds)
-                   for k in names}
+        per_run = {
+            k: np.repeat(np.asarray([getattr(c, k) for c in arm_configs], np.float32), spec.seeds) for k in names
+        }
         hash_parts = {
-            "arms": {a.name: a.as_dict() for a in spec.arms}, "seeds": spec.seeds,
-            "total_timesteps": spec.total_timesteps, "eval_freq": spec.eval_freq,
-            "seed_offset": spec.seed_offset, "chunk_iterations": spec.chunk_iterations,
+            "arms": {a.name: a.as_dict() for a in spec.arms},
+            "seeds": spec.seeds,
+            "total_timesteps": spec.total_timesteps,
+            "eval_freq": spec.eval_freq,
+            "seed_offset": spec.seed_offset,
+            "chunk_iterations": spec.chunk_iterations,
             "ppo": {k: str(v) for k, v in dataclasses.asdict(config).items()},
             "env": {a.name: env_record(p) for a, p in zip(spec.arms, env_params)},
             "numerics": numerics_settings(),
         }
-        return cls(spec=spec, config=config, arm_configs=arm_configs, arm_env_params=env_params,
-                   per_run_ppo=per_run, hash_parts=json.loads(json.dumps(hash_parts, default=str)))
+        return cls(
+            spec=spec,
+            config=config,
+            arm_configs=arm_configs,
+            arm_env_params=env_params,
+            per_run_ppo=per_run,
+            hash_parts=json.loads(json.dumps(hash_parts, default=str)),
+        )
 
     # The declaration's names, for the runner and the report.
     @property

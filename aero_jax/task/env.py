@@ -41,18 +41,34 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from aero_jax.config import ConfigError, check_value, is_number, load_presets, read_plant_file
 from aero_jax.task import formulation as fm
 from aero_jax.task import plant
 from aero_jax.task import randomization as rnd
-from aero_jax.config import ConfigError, check_value, is_number, load_presets, read_plant_file
 from aero_jax.task.formulation import Formulation
 from aero_jax.task.plant import Aero2Params, PlantState
 
 __all__ = [
-    "NOISE_DIM", "EnvParams", "EnvState", "Formulation", "Aero2Params", "PlantState", "ANGLE_FIELDS",
-    "PlantRanges", "noise_dim", "draw_noise",
-    "preset_names", "field_names", "validate_field", "make_params", "stack",
-    "reset", "reset_with_noise", "step", "step_with_noise", "step_no_reset",
+    "NOISE_DIM",
+    "EnvParams",
+    "EnvState",
+    "Formulation",
+    "Aero2Params",
+    "PlantState",
+    "ANGLE_FIELDS",
+    "PlantRanges",
+    "noise_dim",
+    "draw_noise",
+    "preset_names",
+    "field_names",
+    "validate_field",
+    "make_params",
+    "stack",
+    "reset",
+    "reset_with_noise",
+    "step",
+    "step_with_noise",
+    "step_no_reset",
 ]
 
 NOISE_DIM = 4
@@ -132,13 +148,16 @@ def read_plant_overrides(plant_file) -> dict:
     table = read_plant_file(plant_file)
     unknown = sorted(set(table) - _PLANT_FIELDS)
     if unknown:
-        raise ConfigError(f"{plant_file}: [plant] unknown field(s) {', '.join(unknown)}; valid fields: "
-                          f"{', '.join(sorted(_PLANT_FIELDS))}")
+        raise ConfigError(
+            f"{plant_file}: [plant] unknown field(s) {', '.join(unknown)}; valid fields: "
+            f"{', '.join(sorted(_PLANT_FIELDS))}"
+        )
     return table
 
 
-def make_params(preset: str = "baseline", where: str = "make_params", plant_file=None,
-                randomize: dict | None = None, **overrides) -> EnvParams:
+def make_params(
+    preset: str = "baseline", where: str = "make_params", plant_file=None, randomize: dict | None = None, **overrides
+) -> EnvParams:
     """Parameters of a preset from ``configs/presets.toml`` with field overrides.
 
     Override names are :class:`Formulation` or :class:`Aero2Params` field names; an angle
@@ -154,8 +173,11 @@ def make_params(preset: str = "baseline", where: str = "make_params", plant_file
         raise ConfigError(f"{where}: unknown preset {preset!r}; valid presets: {', '.join(presets)}")
     plant_over = {} if plant_file is None else read_plant_overrides(plant_file)
     f_kw, p_kw = {}, {}
-    for source, table in ((f"configs/presets.toml [{preset}]", presets[preset]),
-                          (str(plant_file), plant_over), (where, overrides)):
+    for source, table in (
+        (f"configs/presets.toml [{preset}]", presets[preset]),
+        (str(plant_file), plant_over),
+        (where, overrides),
+    ):
         given: dict[str, Any] = {}
         for key, value in table.items():
             name = key
@@ -185,9 +207,11 @@ def _check_consistency(params: EnvParams, where: str) -> None:
     travel = min(p.end_stop, f.pitch_limit)
     worst = float(np.max(np.abs(np.asarray(f.profile))))
     if worst > travel:
-        raise ConfigError(f"{where}: profile reaches {math.degrees(worst):.1f} deg, beyond the pitch travel "
-                          f"(end_stop {math.degrees(p.end_stop):.1f} deg, pitch_limit "
-                          f"{math.degrees(f.pitch_limit):.1f} deg); profile angles are in rad")
+        raise ConfigError(
+            f"{where}: profile reaches {math.degrees(worst):.1f} deg, beyond the pitch travel "
+            f"(end_stop {math.degrees(p.end_stop):.1f} deg, pitch_limit "
+            f"{math.degrees(f.pitch_limit):.1f} deg); profile angles are in rad"
+        )
     for name in ("initial_pitch_range", "target_range"):
         if getattr(f, name) > travel:
             raise ConfigError(
@@ -230,7 +254,7 @@ def reset_with_noise(noise: jax.Array, params: EnvParams):
     f = params.formulation
     drawn = None
     if params.randomization is not None:
-        drawn = rnd.draw(params.randomization, params.plant, noise[NOISE_DIM:NOISE_DIM + rnd.N_RANDOM])
+        drawn = rnd.draw(params.randomization, params.plant, noise[NOISE_DIM : NOISE_DIM + rnd.N_RANDOM])
     theta0 = jnp.asarray(fm.initial_pitch(f, noise[2]), jnp.float32)
     target0 = jnp.asarray(fm.initial_target(f, noise[3]), jnp.float32)
     state = EnvState(
@@ -270,8 +294,12 @@ def step_no_reset(noise: jax.Array, state: EnvState, action, params: EnvParams):
     target = fm.next_target(f, state.target, time, noise[0], noise[1])
     next_obs = fm.observe(f, theta, state.plant.theta, target)
     next_state = EnvState(
-        plant=new_plant, prev_theta=state.plant.theta, target=target, time=time,
-        voltage_history=history, plant_params=state.plant_params,
+        plant=new_plant,
+        prev_theta=state.plant.theta,
+        target=target,
+        time=time,
+        voltage_history=history,
+        plant_params=state.plant_params,
     )
     info = {"voltage": voltage, "theta": theta, "deviation": deviation, "penalty": penalty}
     if state.plant_params is not None:

@@ -63,8 +63,13 @@ class EvalMetrics:
 def eval_params(params: EnvParams) -> EnvParams:
     """The evaluation environment of a run: the Baseline's task, the run's own scaling, on the
     run's nominal plant (a randomised run is evaluated on the plant its ranges are around)."""
-    f = dataclasses.replace(params.formulation, random_targets=False, random_initial_pitch=False,
-                            episode_steps=EVAL_STEPS, action_penalty=0.0)
+    f = dataclasses.replace(
+        params.formulation,
+        random_targets=False,
+        random_initial_pitch=False,
+        episode_steps=EVAL_STEPS,
+        action_penalty=0.0,
+    )
     return dataclasses.replace(params, formulation=f, randomization=None)
 
 
@@ -97,8 +102,7 @@ def rollout_stateful(controller, init_state, params: EnvParams):
         crashed = crashed | terminated
         return (obs, state, crashed, memory), (EvalTrace(info["theta"], target, info["voltage"], crashed), memory)
 
-    _, (trace, states) = jax.lax.scan(one_step, (obs, state, jnp.array(False), init_state), None,
-                                      length=EVAL_STEPS)
+    _, (trace, states) = jax.lax.scan(one_step, (obs, state, jnp.array(False), init_state), None, length=EVAL_STEPS)
     return trace, states
 
 

@@ -82,9 +82,7 @@ class Formulation:
     profile_repeat: bool = knob(True)
     """What the fixed target does after the 80 s profile in a longer episode: True (default)
     repeats it; False holds its last value (0 deg)."""
-    profile: jax.Array = struct.field(
-        default_factory=lambda: jnp.deg2rad(jnp.asarray(EVAL_PROFILE_DEG, jnp.float32))
-    )
+    profile: jax.Array = struct.field(default_factory=lambda: jnp.deg2rad(jnp.asarray(EVAL_PROFILE_DEG, jnp.float32)))
     """The fixed target profile [rad], one value per segment."""
 
 

@@ -11,12 +11,20 @@ TABLE2 = {
     "baseline+norm": {"steps": (63000, 22825, 1.0), "deviation": (2.91, 0.23), "voltage": (8.78, 5.42)},
     "baseline+random_targets": {"steps": (940000, 0, 0.1), "deviation": (6.37, 1.66), "voltage": (2.84, 0.38)},
     "baseline+long_episodes": {"steps": (886667, 26247, 0.3), "deviation": (5.47, 2.04), "voltage": (3.15, 0.79)},
-    "baseline+random_initial_pitch": {"steps": (872500, 83179, 0.4), "deviation": (4.80, 1.21), "voltage": (3.37, 0.55)},
+    "baseline+random_initial_pitch": {
+        "steps": (872500, 83179, 0.4),
+        "deviation": (4.80, 1.21),
+        "voltage": (3.37, 0.55),
+    },
     "new_setting": {"steps": (40000, 11832, 1.0), "deviation": (3.05, 0.15), "voltage": (21.47, 2.28)},
     "new_setting-norm": {"steps": (595000, 123119, 0.6), "deviation": (3.72, 1.27), "voltage": (3.84, 0.63)},
     "new_setting-random_targets": {"steps": (42000, 22271, 1.0), "deviation": (2.88, 0.23), "voltage": (10.29, 6.36)},
     "new_setting-long_episodes": {"steps": (35000, 9220, 1.0), "deviation": (2.97, 0.31), "voltage": (13.00, 6.12)},
-    "new_setting-random_initial_pitch": {"steps": (34000, 14967, 1.0), "deviation": (3.05, 0.16), "voltage": (21.30, 2.22)},
+    "new_setting-random_initial_pitch": {
+        "steps": (34000, 14967, 1.0),
+        "deviation": (3.05, 0.16),
+        "voltage": (21.30, 2.22),
+    },
     "new_setting+action_penalty": {"steps": (26000, 9165, 1.0), "deviation": (3.08, 0.23), "voltage": (4.29, 0.19)},
 }
 REAL_SYSTEM = {"steps_to_4": 200_000, "deviation": 3.58, "voltage": 3.85}

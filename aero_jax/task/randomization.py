@@ -31,8 +31,9 @@ from flax import struct
 from aero_jax.config import ConfigError, check_keys, check_value, is_number, read_toml
 from aero_jax.task.plant import Aero2Params
 
-RANDOMIZABLE = tuple(f.name for f in dataclasses.fields(Aero2Params)
-                     if f.metadata.get("pytree_node", True) and f.name != "dt")
+RANDOMIZABLE = tuple(
+    f.name for f in dataclasses.fields(Aero2Params) if f.metadata.get("pytree_node", True) and f.name != "dt"
+)
 """Plant fields a range may be declared for: every traced constant but the sample time ``dt``
 (the controller's, not the unit's). ``substeps`` is static (it sets the loop length)."""
 N_RANDOM = len(RANDOMIZABLE)
@@ -64,8 +65,11 @@ class PlantRanges:
     def table(self) -> dict:
         """The drawn fields as ``{field: {low, high, log}}`` (host floats), for records."""
         on, low, high, log = (np.asarray(x) for x in (self.on, self.low, self.high, self.log))
-        return {name: {"low": float(low[i]), "high": float(high[i]), "log": bool(log[i])}
-                for i, name in enumerate(RANDOMIZABLE) if on[i]}
+        return {
+            name: {"low": float(low[i]), "high": float(high[i]), "log": bool(log[i])}
+            for i, name in enumerate(RANDOMIZABLE)
+            if on[i]
+        }
 
 
 def draw(ranges: PlantRanges, nominal: Aero2Params, u: jax.Array) -> Aero2Params:
@@ -77,8 +81,10 @@ def draw(ranges: PlantRanges, nominal: Aero2Params, u: jax.Array) -> Aero2Params
     lo = jnp.log(jnp.where(ranges.log, ranges.low, 1.0))
     hi = jnp.log(jnp.where(ranges.log, ranges.high, 1.0))
     value = jnp.where(ranges.log, jnp.exp(lo + u * (hi - lo)), lin)
-    drawn: dict[str, Any] = {name: jnp.where(ranges.on[i], value[i], jnp.asarray(getattr(nominal, name), jnp.float32))
-             for i, name in enumerate(RANDOMIZABLE)}
+    drawn: dict[str, Any] = {
+        name: jnp.where(ranges.on[i], value[i], jnp.asarray(getattr(nominal, name), jnp.float32))
+        for i, name in enumerate(RANDOMIZABLE)
+    }
     return dataclasses.replace(nominal, **drawn)
 
 
@@ -87,8 +93,9 @@ def resolve(table, nominal: Aero2Params, where: str) -> PlantRanges:
     ranges and return the absolute :class:`PlantRanges`. Raises :class:`ConfigError` naming
     ``where``, the field and the valid choices."""
     if not isinstance(table, dict) or not table:
-        raise ConfigError(f"{where}: must be a non-empty table {{FIELD = {{low, high}}}}; fields: "
-                          f"{', '.join(RANDOMIZABLE)}")
+        raise ConfigError(
+            f"{where}: must be a non-empty table {{FIELD = {{low, high}}}}; fields: {', '.join(RANDOMIZABLE)}"
+        )
     on = np.zeros((N_RANDOM,), bool)
     low = np.zeros((N_RANDOM,), np.float32)
     high = np.zeros((N_RANDOM,), np.float32)
@@ -112,8 +119,10 @@ def resolve(table, nominal: Aero2Params, where: str) -> PlantRanges:
         if spec.get("factor", False):
             base = float(getattr(nominal, name))
             if base == 0.0:
-                raise ConfigError(f"{w}: factor = true scales the nominal {name} = 0 to 0; give low and "
-                                  f"high in the field's unit instead")
+                raise ConfigError(
+                    f"{w}: factor = true scales the nominal {name} = 0 to 0; give low and "
+                    f"high in the field's unit instead"
+                )
             lo, hi = sorted((lo * base, hi * base))
         if lo > hi:
             raise ConfigError(f"{w}: low = {lo!r} is above high = {hi!r}")
@@ -134,15 +143,19 @@ def ranges_from_identification(path, k, where: str = "--randomize-from") -> dict
     if not is_number(k) or not math.isfinite(float(k)) or float(k) <= 0.0:
         raise ConfigError(f"{where}: k = {k!r} must be a finite number > 0 (standard deviations)")
     if Path(path).is_dir():  # read_toml would call it "no such file"
-        raise ConfigError(f"--randomize-from {path}: a directory; "
-                          f"give the identification's plant file (python -m aero_jax.identify writes "
-                          f"identified_plant.toml)")
+        raise ConfigError(
+            f"--randomize-from {path}: a directory; "
+            f"give the identification's plant file (python -m aero_jax.identify writes "
+            f"identified_plant.toml)"
+        )
     raw = read_toml(Path(path))
     plant = raw.get("plant")
     std = raw.get("identification", {}).get("std") if isinstance(raw.get("identification"), dict) else None
     if not isinstance(plant, dict) or not isinstance(std, dict) or not std:
-        raise ConfigError(f"{path}: needs a [plant] table and an [identification.std] table (the output of "
-                          f"python -m aero_jax.identify)")
+        raise ConfigError(
+            f"{path}: needs a [plant] table and an [identification.std] table (the output of "
+            f"python -m aero_jax.identify)"
+        )
     table = {}
     for name, sd in std.items():
         if name not in plant:
@@ -150,13 +163,19 @@ def ranges_from_identification(path, k, where: str = "--randomize-from") -> dict
         if not is_number(sd) or not math.isfinite(float(sd)) or float(sd) < 0.0:
             raise ConfigError(f"{path}: [identification.std] {name} = {sd!r} must be a finite number >= 0")
         if name not in RANDOMIZABLE:
-            raise ConfigError(f"{path}: [identification.std] {name} cannot be randomised; valid fields: "
-                              f"{', '.join(RANDOMIZABLE)}")
+            raise ConfigError(
+                f"{path}: [identification.std] {name} cannot be randomised; valid fields: {', '.join(RANDOMIZABLE)}"
+            )
         value = float(plant[name])
         table[name] = {"low": value - float(k) * float(sd), "high": value + float(k) * float(sd)}
         # A range off the field's valid range is this file's (and K's), not the sweep file's: named here.
         for end, v in (("low", table[name]["low"]), ("high", table[name]["high"])):
-            check_value(Aero2Params, name, v, f"{path}: [plant] {name} = {value:g} "
-                                              f"{'-' if end == 'low' else '+'} {float(k):g} x [identification.std] "
-                                              f"{float(sd):g} (--randomize-k {float(k):g})")
+            check_value(
+                Aero2Params,
+                name,
+                v,
+                f"{path}: [plant] {name} = {value:g} "
+                f"{'-' if end == 'low' else '+'} {float(k):g} x [identification.std] "
+                f"{float(sd):g} (--randomize-k {float(k):g})",
+            )
     return table

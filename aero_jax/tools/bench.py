@@ -51,9 +51,18 @@ from pathlib import Path
 
 from aero_jax.store import provenance
 from aero_jax.sweep import parallel  # no JAX import: the workers configure XLA's devices first
-
 from aero_jax.tools.bench_levers import (  # noqa: F401 (the benchmark's public names)
-    CHUNK, CORES, GROUPINGS, LAYOUT_LEVERS, LEVERS, OUT, PRECISIONS, STUDY_ITERATIONS, STUDY_RUNS, Lever)
+    CHUNK,
+    CORES,
+    GROUPINGS,
+    LAYOUT_LEVERS,
+    LEVERS,
+    OUT,
+    PRECISIONS,
+    STUDY_ITERATIONS,
+    STUDY_RUNS,
+    Lever,
+)
 
 
 def _log(message: str) -> None:
@@ -61,9 +70,16 @@ def _log(message: str) -> None:
     print(message, file=sys.stderr)
 
 
-def worker(n_runs: int, devices: int, single_threaded_eigen: bool, per_device: bool = True,
-           minibatch_unroll: int | None = None, precision: str = "f32", serve: bool = False,
-           iterations: int = CHUNK) -> dict:
+def worker(
+    n_runs: int,
+    devices: int,
+    single_threaded_eigen: bool,
+    per_device: bool = True,
+    minibatch_unroll: int | None = None,
+    precision: str = "f32",
+    serve: bool = False,
+    iterations: int = CHUNK,
+) -> dict:
     """Time the chunk program for ``n_runs`` runs in this (fresh) process. With ``serve``, print
     the first row and then time one more chunk per ``go`` line on stdin (:func:`_serve`), so
     that one compilation serves every interleaved round. ``iterations`` per chunk: the default 5
@@ -74,12 +90,13 @@ def worker(n_runs: int, devices: int, single_threaded_eigen: bool, per_device: b
     import jax.numpy as jnp
     import numpy as np
 
-    from aero_jax.task import env
     from aero_jax.learner import ppo
     from aero_jax.sweep import runner
+    from aero_jax.task import env
 
-    config = ppo.PPOConfig.from_defaults(precision=precision, **({} if minibatch_unroll is None else
-                                                                 {"minibatch_unroll": minibatch_unroll}))
+    config = ppo.PPOConfig.from_defaults(
+        precision=precision, **({} if minibatch_unroll is None else {"minibatch_unroll": minibatch_unroll})
+    )
     mesh = parallel.run_mesh()
     n_padded = parallel.padded_size(n_runs, mesh)
     presets = ["baseline", "new_setting", "new_setting+action_penalty"]
@@ -110,10 +127,15 @@ def worker(n_runs: int, devices: int, single_threaded_eigen: bool, per_device: b
 
     timed = timed_chunk()
     row = {
-        "runs": n_runs, "precision": precision, "devices": len(jax.devices()),
-        "device_kind": jax.devices()[0].device_kind, "single_threaded_eigen": single_threaded_eigen,
-        "per_device": per_device, "steps_per_s": n_runs * iterations * config.n_steps / timed,
-        "s_per_iteration": timed / iterations, "iterations": iterations,
+        "runs": n_runs,
+        "precision": precision,
+        "devices": len(jax.devices()),
+        "device_kind": jax.devices()[0].device_kind,
+        "single_threaded_eigen": single_threaded_eigen,
+        "per_device": per_device,
+        "steps_per_s": n_runs * iterations * config.n_steps / timed,
+        "s_per_iteration": timed / iterations,
+        "iterations": iterations,
         "compile_s": max(first - timed, 0.0),
         "peak_rss_gib": provenance.peak_rss_gib(),
     }
@@ -122,15 +144,31 @@ def worker(n_runs: int, devices: int, single_threaded_eigen: bool, per_device: b
     return row
 
 
-def run_worker(n_runs: int, devices: int, single_threaded_eigen: bool, xla_flags: str = "",
-               kind: str = "--worker", per_device: bool = True, minibatch_unroll: int | None = None,
-               precision: str = "f32") -> dict:
+def run_worker(
+    n_runs: int,
+    devices: int,
+    single_threaded_eigen: bool,
+    xla_flags: str = "",
+    kind: str = "--worker",
+    per_device: bool = True,
+    minibatch_unroll: int | None = None,
+    precision: str = "f32",
+) -> dict:
     """One measurement in a fresh process (XLA reads its flags once per process)."""
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     if xla_flags:
         env["XLA_FLAGS"] = xla_flags
-    cmd = [sys.executable, "-m", "aero_jax.bench", kind, str(n_runs), "--devices", str(devices),
-           "--eigen", "single" if single_threaded_eigen else "multi"] + ([] if per_device else ["--partitioner"])
+    cmd = [
+        sys.executable,
+        "-m",
+        "aero_jax.bench",
+        kind,
+        str(n_runs),
+        "--devices",
+        str(devices),
+        "--eigen",
+        "single" if single_threaded_eigen else "multi",
+    ] + ([] if per_device else ["--partitioner"])
     if minibatch_unroll is not None:
         cmd += ["--minibatch-unroll", str(minibatch_unroll)]
     cmd += ["--precision", precision]
@@ -163,10 +201,24 @@ def rejax_worker(n_runs: int, serve: bool = False, iterations: int = CHUNK) -> d
     env, params = aero_gymnax.make("new_setting")
     steps = 2048
     algo = rejax.PPO.create(
-        env=env, env_params=params, num_envs=1, num_steps=steps, num_epochs=10, num_minibatches=32,
-        learning_rate=3e-4, gamma=0.99, gae_lambda=0.95, clip_eps=0.2, ent_coef=0.0, vf_coef=0.5,
-        max_grad_norm=0.5, total_timesteps=iterations * steps, eval_freq=iterations * steps, skip_initial_evaluation=True,
-        agent_kwargs={"activation": "tanh", "hidden_layer_sizes": (64, 64)})
+        env=env,
+        env_params=params,
+        num_envs=1,
+        num_steps=steps,
+        num_epochs=10,
+        num_minibatches=32,
+        learning_rate=3e-4,
+        gamma=0.99,
+        gae_lambda=0.95,
+        clip_eps=0.2,
+        ent_coef=0.0,
+        vf_coef=0.5,
+        max_grad_norm=0.5,
+        total_timesteps=iterations * steps,
+        eval_freq=iterations * steps,
+        skip_initial_evaluation=True,
+        agent_kwargs={"activation": "tanh", "hidden_layer_sizes": (64, 64)},
+    )
     algo = algo.replace(eval_callback=lambda algo, ts, rng: jnp.zeros(()))  # training alone
     keys = jax.random.split(jax.random.PRNGKey(0), n_runs)
     t0 = time.perf_counter()
@@ -184,8 +236,14 @@ def rejax_worker(n_runs: int, serve: bool = False, iterations: int = CHUNK) -> d
         return timed
 
     timed = timed_train()
-    row = {"runs": n_runs, "s_per_iteration": timed / iterations, "steps_per_s": n_runs * iterations * steps / timed,
-           "compile_s": compile_s, "devices": len(jax.devices()), "iterations": iterations}
+    row = {
+        "runs": n_runs,
+        "s_per_iteration": timed / iterations,
+        "steps_per_s": n_runs * iterations * steps / timed,
+        "compile_s": compile_s,
+        "devices": len(jax.devices()),
+        "iterations": iterations,
+    }
     if serve:
         _serve(row, lambda: {"s_per_iteration": timed_train() / iterations})
     return row
@@ -219,8 +277,14 @@ def peer_worker(library: str, steps: int = PEER_STEPS, serve: bool = False) -> d
         model.learn(total_timesteps=steps, reset_num_timesteps=False)
         return steps / (time.perf_counter() - t0)
 
-    row = {"library": library, "steps_per_s": timed_learn(), "warm_up_s": warm_s, "n_steps": model.n_steps,
-           "batch_size": model.batch_size, "n_epochs": model.n_epochs}
+    row = {
+        "library": library,
+        "steps_per_s": timed_learn(),
+        "warm_up_s": warm_s,
+        "n_steps": model.n_steps,
+        "batch_size": model.batch_size,
+        "n_epochs": model.n_epochs,
+    }
     if serve:
         _serve(row, lambda: {"steps_per_s": timed_learn()})
     return row
@@ -291,14 +355,19 @@ class _Served:
         if job.xla_flags:
             env["XLA_FLAGS"] = job.xla_flags
         cmd = [sys.executable, "-m", "aero_jax.bench", *job.args, "--serve"]
-        self.procs = [subprocess.Popen(cmd, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                       stderr=subprocess.PIPE, text=True) for _ in range(job.copies)]
+        self.procs = [
+            subprocess.Popen(
+                cmd, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+            )
+            for _ in range(job.copies)
+        ]
 
     def _read(self, proc) -> dict:
         line = proc.stdout.readline()
         if not line:
-            raise RuntimeError(f"benchmark worker {self.job.name!r} failed: {' '.join(self.job.args)}\n"
-                               f"{proc.stderr.read()[-3000:]}")
+            raise RuntimeError(
+                f"benchmark worker {self.job.name!r} failed: {' '.join(self.job.args)}\n{proc.stderr.read()[-3000:]}"
+            )
         return json.loads(line)
 
     def first(self) -> list[dict]:
@@ -352,12 +421,31 @@ def run_rounds(jobs: list[Job], rounds: int, log=_log) -> dict:
     return out
 
 
-def _aero_job(name: str, n_runs: int, devices: int, single: bool, precision: str = "f32", per_device: bool = True,
-              minibatch_unroll: int | None = None, xla_flags: str = "", iterations: int = CHUNK) -> Job:
+def _aero_job(
+    name: str,
+    n_runs: int,
+    devices: int,
+    single: bool,
+    precision: str = "f32",
+    per_device: bool = True,
+    minibatch_unroll: int | None = None,
+    xla_flags: str = "",
+    iterations: int = CHUNK,
+) -> Job:
     from aero_jax.sweep import parallel as par
 
-    args = ["--worker", str(n_runs), "--devices", str(devices), "--eigen", "single" if single else "multi",
-            "--precision", precision, "--iterations", str(iterations)] + ([] if per_device else ["--partitioner"])
+    args = [
+        "--worker",
+        str(n_runs),
+        "--devices",
+        str(devices),
+        "--eigen",
+        "single" if single else "multi",
+        "--precision",
+        precision,
+        "--iterations",
+        str(iterations),
+    ] + ([] if per_device else ["--partitioner"])
     if minibatch_unroll is not None:
         args += ["--minibatch-unroll", str(minibatch_unroll)]
     return Job(name, tuple(args), par.BASE_BYTES + n_runs * par.RUN_BYTES, xla_flags)
@@ -371,8 +459,9 @@ def _row(result: dict) -> dict:
     row = dict(result["first"][0])
     key = "s_per_iteration" if "s_per_iteration" in row else "steps_per_s"
     st = summary(result["rounds"])
-    row.update({key: st["median"], "rounds": result["rounds"], "interval": [st["low"], st["high"]],
-                "batch": result["batch"]})
+    row.update(
+        {key: st["median"], "rounds": result["rounds"], "interval": [st["low"], st["high"]], "batch": result["batch"]}
+    )
     if key == "s_per_iteration" and "runs" in row:
         row["steps_per_s"] = row["runs"] * 2048 / st["median"]
     return row
@@ -394,26 +483,55 @@ def plan_jobs(args: argparse.Namespace) -> tuple[list[Job], dict]:
         _log("rejax is not installed (pip install -e '.[gymnax]'): no rejax rows")
     for n in args.runs:
         for prec in args.precision:
-            jobs.append(_aero_job(f"aero_jax {n} {prec}", n, args.devices or parallel.default_host_devices(n), single,
-                                  prec, iterations=args.iterations))
+            jobs.append(
+                _aero_job(
+                    f"aero_jax {n} {prec}",
+                    n,
+                    args.devices or parallel.default_host_devices(n),
+                    single,
+                    prec,
+                    iterations=args.iterations,
+                )
+            )
         if rejax:
-            jobs.append(Job(f"rejax {n}", ("--rejax-worker", str(n), "--iterations", str(args.iterations)),
-                            jobs[-1].memory_bytes))
+            jobs.append(
+                Job(
+                    f"rejax {n}",
+                    ("--rejax-worker", str(n), "--iterations", str(args.iterations)),
+                    jobs[-1].memory_bytes,
+                )
+            )
     levers = {}
     if args.levers:
         study_devices = args.devices or parallel.default_host_devices(STUDY_RUNS)
         for key, lv in LEVERS.items():
             if not _wanted_lever(args.levers, key):
                 continue
-            same_setting = (not lv.xla_flags and lv.per_device and lv.minibatch_unroll is None
-                            and lv.devices == study_devices and lv.single_threaded_eigen == single)
+            same_setting = (
+                not lv.xla_flags
+                and lv.per_device
+                and lv.minibatch_unroll is None
+                and lv.devices == study_devices
+                and lv.single_threaded_eigen == single
+            )
             scaled = f"aero_jax {STUDY_RUNS} {lv.precision or 'f32'}"
             if same_setting and any(j.name == scaled for j in jobs):
                 levers[key] = scaled  # the scaling series measures this setting already
                 continue
             levers[key] = f"lever {key}"
-            jobs.append(_aero_job(levers[key], STUDY_RUNS, lv.devices, lv.single_threaded_eigen, lv.precision or "f32",
-                                  lv.per_device, lv.minibatch_unroll, lv.xla_flags, args.iterations))
+            jobs.append(
+                _aero_job(
+                    levers[key],
+                    STUDY_RUNS,
+                    lv.devices,
+                    lv.single_threaded_eigen,
+                    lv.precision or "f32",
+                    lv.per_device,
+                    lv.minibatch_unroll,
+                    lv.xla_flags,
+                    args.iterations,
+                )
+            )
     peer_bytes = 2**30
     for flag, module, lib in ((args.vs_sb3, "stable_baselines3", "sb3"), (args.vs_sbx, "sbx", "sbx")):
         if not flag:
@@ -438,8 +556,10 @@ def measure_parts(precisions: list[str], study_devices: int, single_threaded_eig
     """``(components, kernels)``: an iteration split into its parts at 150 runs for f32 and each
     of ``precisions`` (:func:`bench_parts.component_times`), and :func:`bench_parts.kernel_times`
     on one device with its per-device share of the runs."""
-    parts = {prec: run_worker(STUDY_RUNS, study_devices, single_threaded_eigen, kind="--parts-worker",
-                              precision=prec) for prec in dict.fromkeys(["f32", *precisions])}
+    parts = {
+        prec: run_worker(STUDY_RUNS, study_devices, single_threaded_eigen, kind="--parts-worker", precision=prec)
+        for prec in dict.fromkeys(["f32", *precisions])
+    }
     kernels = run_worker(STUDY_RUNS // study_devices, 1, True, kind="--kernels-worker")
     _log(f"components: {parts}\nkernels: {kernels}")
     return parts, kernels
@@ -461,19 +581,32 @@ def measured_study(study_dir: Path) -> dict:
         raise ConfigError(f"--study {study_dir}: {path} has no chunk_wall_s/layout (a run before they were recorded)")
     per_chunk = m.get("chunk_iterations") or 10
     runs = len(m.get("arms", [])) * int(m.get("seeds", 0))
-    precision = (m.get("overrides_for_every_arm") or {}).get("precision") or (m.get("ppo") or {}).get("precision", "f32")
-    return {"dir": str(study_dir), "sweep": m.get("sweep"), "runs": runs, "wall_s": m["wall_s"],
-            "compile_and_first_chunk_s": m.get("compile_and_first_chunk_s"), "precision": precision,
-            "runs_at_once": m["layout"]["runs_at_once"], "devices": m["layout"]["devices"],
-            "median_s_per_iteration": chunks[len(chunks) // 2] / per_chunk, "iterations": m.get("iterations")}
+    precision = (m.get("overrides_for_every_arm") or {}).get("precision") or (m.get("ppo") or {}).get(
+        "precision", "f32"
+    )
+    return {
+        "dir": str(study_dir),
+        "sweep": m.get("sweep"),
+        "runs": runs,
+        "wall_s": m["wall_s"],
+        "compile_and_first_chunk_s": m.get("compile_and_first_chunk_s"),
+        "precision": precision,
+        "runs_at_once": m["layout"]["runs_at_once"],
+        "devices": m["layout"]["devices"],
+        "median_s_per_iteration": chunks[len(chunks) // 2] / per_chunk,
+        "iterations": m.get("iterations"),
+    }
 
 
 def load() -> dict:
     """The machine's load as the benchmark saw it: the 1/5/15-minute load averages, the core
     count, and ``top``'s first lines where it runs (the machine is shared: every figure is an
     upper bound of what this code costs)."""
-    out = {"loadavg": list(os.getloadavg()), "cores": CORES, "when": time.strftime("%Y-%m-%d %H:%M:%S UTC",
-                                                                                   time.gmtime())}
+    out = {
+        "loadavg": list(os.getloadavg()),
+        "cores": CORES,
+        "when": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
+    }
     try:
         top = subprocess.run(["top", "-b", "-n", "1"], capture_output=True, text=True, timeout=10).stdout
         out["top"] = top.splitlines()[:12]
@@ -497,9 +630,18 @@ def measure(args: argparse.Namespace) -> dict:
     grouping = measure_grouping(args.grouping, single, _log) if args.grouping else None
     parts, kernels = measure_levers_parts(args, single)
     sb3 = peers["sb3"]["steps_per_s"] if "sb3" in peers else None
-    return {"rows": rows, "levers": levers, "sb3": sb3, "parts": parts, "kernels": kernels, "rejax": rejax,
-            "studies": studies, "grouping": grouping, "peers": peers,
-            "load": {"before": load_before, "after": load()}}
+    return {
+        "rows": rows,
+        "levers": levers,
+        "sb3": sb3,
+        "parts": parts,
+        "kernels": kernels,
+        "rejax": rejax,
+        "studies": studies,
+        "grouping": grouping,
+        "peers": peers,
+        "load": {"before": load_before, "after": load()},
+    }
 
 
 def worker_command(args: argparse.Namespace) -> int:
@@ -512,15 +654,27 @@ def worker_command(args: argparse.Namespace) -> int:
         result = peer_worker(args.peer_worker, serve=args.serve)
     elif args.worker:
         devices = args.devices or parallel.default_host_devices(args.worker)
-        result = worker(args.worker, devices, args.eigen == "single", not args.partitioner,
-                        args.minibatch_unroll, precision, args.serve, args.iterations)
+        result = worker(
+            args.worker,
+            devices,
+            args.eigen == "single",
+            not args.partitioner,
+            args.minibatch_unroll,
+            precision,
+            args.serve,
+            args.iterations,
+        )
     else:
         from aero_jax.tools import bench_parts
 
-        parallel.configure_host_devices(args.devices or parallel.default_host_devices(STUDY_RUNS),
-                                        single_threaded_eigen=args.eigen == "single")
-        result = (bench_parts.component_times(args.parts_worker, precision) if args.parts_worker
-                  else bench_parts.kernel_times(args.kernels_worker))
+        parallel.configure_host_devices(
+            args.devices or parallel.default_host_devices(STUDY_RUNS), single_threaded_eigen=args.eigen == "single"
+        )
+        result = (
+            bench_parts.component_times(args.parts_worker, precision)
+            if args.parts_worker
+            else bench_parts.kernel_times(args.kernels_worker)
+        )
     if not args.serve:  # a served worker printed its rows already
         print(json.dumps(result))
     return 0
@@ -533,8 +687,9 @@ def _csv_list(text: str, cast, valid=None, what="value") -> list:
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r}: expected comma-separated {what}s") from None
     if not values or (valid is not None and any(v not in valid for v in values)):
-        raise argparse.ArgumentTypeError(f"{text!r}: expected comma-separated {what}s"
-                                         + (f" from {', '.join(valid)}" if valid else ""))
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: expected comma-separated {what}s" + (f" from {', '.join(valid)}" if valid else "")
+        )
     if cast is int and any(v < 1 for v in values):
         raise argparse.ArgumentTypeError(f"{text!r}: run counts are positive")
     return values
@@ -555,34 +710,74 @@ def _wanted_lever(choice: str, key: str) -> bool:
 def parse_args(argv=None) -> argparse.Namespace:
     """The command line (the suppressed options are the worker processes')."""
     p = argparse.ArgumentParser(prog="python -m aero_jax.bench", description=__doc__.split("\n")[0])
-    p.add_argument("--runs", default=[1, 10, 50, 150, 300, 600], type=lambda t: _csv_list(t, int, what="run count"),
-                   help="comma-separated parallel run counts (default 1,10,50,150,300,600: the study's 150 and "
-                        "the larger batches of a search)")
-    p.add_argument("--precision", default=["f32"], type=lambda t: _csv_list(t, str, PRECISIONS, "precision"),
-                   help="comma-separated matmul precisions of the scaling series: f32, bf16 (PPOConfig.precision)")
-    p.add_argument("--levers", nargs="?", const="all", type=_lever_choice,
-                   help="also time the XLA CPU settings side by side at 150 runs, and split an iteration into its "
-                        "parts; --levers layout: only the layouts --layout auto chooses among, no parts; "
-                        f"--levers ID,ID,...: those of {', '.join(LEVERS)}, no parts")
-    p.add_argument("--iterations", type=lambda t: _csv_list(t, int, what="iteration count")[0], default=CHUNK,
-                   help=f"PPO iterations per timed chunk (default {CHUNK}: iterations 5..9, one evaluation; fewer: "
-                        "shorter rounds, without the evaluation)")
+    p.add_argument(
+        "--runs",
+        default=[1, 10, 50, 150, 300, 600],
+        type=lambda t: _csv_list(t, int, what="run count"),
+        help="comma-separated parallel run counts (default 1,10,50,150,300,600: the study's 150 and "
+        "the larger batches of a search)",
+    )
+    p.add_argument(
+        "--precision",
+        default=["f32"],
+        type=lambda t: _csv_list(t, str, PRECISIONS, "precision"),
+        help="comma-separated matmul precisions of the scaling series: f32, bf16 (PPOConfig.precision)",
+    )
+    p.add_argument(
+        "--levers",
+        nargs="?",
+        const="all",
+        type=_lever_choice,
+        help="also time the XLA CPU settings side by side at 150 runs, and split an iteration into its "
+        "parts; --levers layout: only the layouts --layout auto chooses among, no parts; "
+        f"--levers ID,ID,...: those of {', '.join(LEVERS)}, no parts",
+    )
+    p.add_argument(
+        "--iterations",
+        type=lambda t: _csv_list(t, int, what="iteration count")[0],
+        default=CHUNK,
+        help=f"PPO iterations per timed chunk (default {CHUNK}: iterations 5..9, one evaluation; fewer: "
+        "shorter rounds, without the evaluation)",
+    )
     p.add_argument("--vs-sb3", action="store_true", help="also time SB3 PPO (needs stable-baselines3)")
-    p.add_argument("--vs-sbx", action="store_true", help="also time SBX PPO (SB3's API on JAX; the sbx extra), "
-                                                          "one and two processes")
-    p.add_argument("--rounds", type=lambda t: _csv_list(t, int, what="round count")[0], default=3,
-                   help="interleaved rounds of every compared row (default 3): medians and 95%% intervals")
-    p.add_argument("--vs-rejax", action="store_true", help="also time rejax's PPO at the same run counts "
-                                                            "(needs the gymnax extra)")
-    p.add_argument("--grouping", type=int, default=0, metavar="ROUNDS",
-                   help=f"also time the study's {STUDY_RUNS} runs in groups of {', '.join(map(str, GROUPINGS))} "
-                        "over ROUNDS interleaved rounds (what --max-parallel's default rests on)")
-    p.add_argument("--study", type=Path, metavar="DIR", action="append", default=[],
-                   help="a finished sweep's output directory: its measured time beside the projection (repeatable)")
+    p.add_argument(
+        "--vs-sbx",
+        action="store_true",
+        help="also time SBX PPO (SB3's API on JAX; the sbx extra), one and two processes",
+    )
+    p.add_argument(
+        "--rounds",
+        type=lambda t: _csv_list(t, int, what="round count")[0],
+        default=3,
+        help="interleaved rounds of every compared row (default 3): medians and 95%% intervals",
+    )
+    p.add_argument(
+        "--vs-rejax", action="store_true", help="also time rejax's PPO at the same run counts (needs the gymnax extra)"
+    )
+    p.add_argument(
+        "--grouping",
+        type=int,
+        default=0,
+        metavar="ROUNDS",
+        help=f"also time the study's {STUDY_RUNS} runs in groups of {', '.join(map(str, GROUPINGS))} "
+        "over ROUNDS interleaved rounds (what --max-parallel's default rests on)",
+    )
+    p.add_argument(
+        "--study",
+        type=Path,
+        metavar="DIR",
+        action="append",
+        default=[],
+        help="a finished sweep's output directory: its measured time beside the projection (repeatable)",
+    )
     p.add_argument("--out", type=Path, default=OUT)
-    p.add_argument("--rerender", type=Path, metavar="BENCH.json",
-                   help="write bench.md and scaling.png again from a bench.json (the report's code changed, "
-                        "the measurements did not); into --out")
+    p.add_argument(
+        "--rerender",
+        type=Path,
+        metavar="BENCH.json",
+        help="write bench.md and scaling.png again from a bench.json (the report's code changed, "
+        "the measurements did not); into --out",
+    )
     p.add_argument("--devices", type=int, help=argparse.SUPPRESS)  # default: what the sweep would use
     p.add_argument("--eigen", choices=["single", "multi"], default="single", help=argparse.SUPPRESS)
     p.add_argument("--worker", type=int, help=argparse.SUPPRESS)

@@ -37,25 +37,38 @@ LEVERS = {
     "device_per_core": Lever("one host device per core, single-threaded Eigen", CORES),
     "two_per_core_partitioner": Lever(
         "two host devices per core, single-threaded Eigen, XLA's partitioner splits the program",
-        2 * CORES, per_device=False),
+        2 * CORES,
+        per_device=False,
+    ),
     "two_per_core": Lever("two host devices per core, single-threaded Eigen, per-device program", 2 * CORES),
-    "three_per_core": Lever("three host devices per core, single-threaded Eigen, per-device program "
-                            "(aero_jax's default for 150 at once)", 3 * CORES),
+    "three_per_core": Lever(
+        "three host devices per core, single-threaded Eigen, per-device program (aero_jax's default for 150 at once)",
+        3 * CORES,
+    ),
     "four_per_core": Lever("four host devices per core, single-threaded Eigen, per-device program", 4 * CORES),
     "three_per_core_unroll2": Lever(
         "three host devices per core, the minibatch loop unrolled x2 (`PPOConfig.minibatch_unroll`)",
-        3 * CORES, minibatch_unroll=2),
+        3 * CORES,
+        minibatch_unroll=2,
+    ),
     "three_per_core_bf16": Lever(
-        "three host devices per core, bf16 hidden-layer matmuls (`PPOConfig.precision`)", 3 * CORES,
-        precision="bf16"),
-    "device_per_core_no_ynnpack": Lever("one host device per core, YNNPACK off (Eigen dots)", CORES,
-                                        xla_flags="--xla_cpu_experimental_ynn_fusion_type="),
+        "three host devices per core, bf16 hidden-layer matmuls (`PPOConfig.precision`)", 3 * CORES, precision="bf16"
+    ),
+    "device_per_core_no_ynnpack": Lever(
+        "one host device per core, YNNPACK off (Eigen dots)", CORES, xla_flags="--xla_cpu_experimental_ynn_fusion_type="
+    ),
 }
 """XLA CPU settings compared at 150 runs, by a short id (the report's order)."""
 
 GROUPINGS = (150, 75, 50, 30, 25)
 """Runs at once compared for the study's 150 runs by ``--grouping`` (each divides 150)."""
 
-LAYOUT_LEVERS = ("device_per_core", "two_per_core_partitioner", "two_per_core", "three_per_core", "four_per_core",
-                 "three_per_core_bf16")
+LAYOUT_LEVERS = (
+    "device_per_core",
+    "two_per_core_partitioner",
+    "two_per_core",
+    "three_per_core",
+    "four_per_core",
+    "three_per_core_bf16",
+)
 """The lever rows that are layouts ``--layout auto`` chooses among (:mod:`aero_jax.sweep.layout`)."""

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import time
 
-FLOP_64 = 2 * 64 ** 3
+FLOP_64 = 2 * 64**3
 """Flops of one 64 x 64 x 64 matmul."""
 BIG_DOTS_PER_MINIBATCH = 6
 """Per run and minibatch: forward, input gradient and weight gradient of the 64 x 64 layer of
@@ -46,15 +46,17 @@ def component_times(n_runs: int, precision: str = "f32") -> dict:
     import jax
     import numpy as np
 
-    from aero_jax.task import env
-    from aero_jax.sweep import parallel
     from aero_jax.learner import ppo
+    from aero_jax.sweep import parallel
+    from aero_jax.task import env
 
     config = ppo.PPOConfig.from_defaults(precision=precision)
     mesh = parallel.run_mesh()
     n = parallel.padded_size(n_runs, mesh)
     rs = parallel.run_sharding(mesh)
-    params = parallel.shard_runs(env.stack([env.make_params(["baseline", "new_setting"][i % 2]) for i in range(n)]), mesh)
+    params = parallel.shard_runs(
+        env.stack([env.make_params(["baseline", "new_setting"][i % 2]) for i in range(n)]), mesh
+    )
     keys = parallel.shard_runs(np.stack([np.asarray(jax.random.PRNGKey(i)) for i in range(n)]), mesh)
     st = jax.jit(jax.vmap(ppo.init_train_state, in_axes=(None, 0, 0)), out_shardings=rs)(config, params, keys)
     roll = jax.jit(jax.vmap(lambda p, e, s, o, k: ppo.collect_rollout(config, p, e, s, o, k)), out_shardings=rs)
@@ -63,7 +65,8 @@ def component_times(n_runs: int, precision: str = "f32") -> dict:
     rollout, _, _, last_value = roll(st.params, params, st.env_state, st.obs, st.key)
     iterations_per_eval = config.eval_freq / config.n_steps
     return {
-        "runs": n_runs, "precision": precision,
+        "runs": n_runs,
+        "precision": precision,
         "rollout_s": _best(roll, st.params, params, st.env_state, st.obs, st.key, reps=3),
         "update_s": _best(upd, st.params, st.opt_state, rollout, last_value, st.key, reps=3),
         "evaluation_s_per_iteration": _best(ev, st.params, params, reps=3) / iterations_per_eval,
@@ -92,6 +95,7 @@ def kernel_times(n_runs: int = 38) -> dict:
         def run(x, w, b):
             body = lambda c, _: (c + 1e-6 * step(x, w + c, b), None)  # noqa: E731
             return jax.lax.scan(body, jnp.zeros_like(w), None, length=reps)[0]
+
         return jax.jit(run)
 
     def weight_grad(layer):
@@ -102,8 +106,11 @@ def kernel_times(n_runs: int = 38) -> dict:
     out["hidden_layer_grad_autodiff_us"] = 1e6 * _best(scanned(weight_grad(plain)), x, w, b) / reps
     out["hidden_layer_grad_custom_vjp_us"] = 1e6 * _best(scanned(weight_grad(networks.dense)), x, w, b) / reps
     out["hidden_layer_grad_bf16_us"] = 1e6 * _best(scanned(weight_grad(networks.dense_bf16)), x, w, b) / reps
-    layouts = {"forward x W": "rbi,rij->rbj", "input gradient g W^T": "rbj,rij->rbi",
-               "weight gradient x^T g": "rbi,rbj->rij"}
+    layouts = {
+        "forward x W": "rbi,rij->rbj",
+        "input gradient g W^T": "rbj,rij->rbi",
+        "weight gradient x^T g": "rbi,rbj->rij",
+    }
     bf16 = lambda a: a.astype(jnp.bfloat16)  # noqa: E731  (cast inside the loop, as in the program)
     for name, spec in layouts.items():
         f = scanned(lambda x, w, b, spec=spec: jnp.einsum(spec, x, w))
@@ -114,8 +121,9 @@ def kernel_times(n_runs: int = 38) -> dict:
     return out
 
 
-def dot_floor_minutes(gflops_per_core: float, cores: int, runs: int = 150, iterations: int = 489,
-                      minibatches: int = 320) -> float:
+def dot_floor_minutes(
+    gflops_per_core: float, cores: int, runs: int = 150, iterations: int = 489, minibatches: int = 320
+) -> float:
     """Wall time [min] of the study's 64 x 64 dots alone at ``gflops_per_core`` on every core."""
     flop = runs * iterations * minibatches * BIG_DOTS_PER_MINIBATCH * FLOP_64
     return flop / (gflops_per_core * 1e9 * cores) / 60.0

@@ -65,9 +65,7 @@ from flax import struct
 
 from aero_jax.store.files import atomic_write_text
 from aero_jax.task import env as env_lib
-from aero_jax.task import evaluation
-from aero_jax.task import figures
-from aero_jax.task import plant
+from aero_jax.task import evaluation, figures, plant
 from aero_jax.task.env import EnvParams
 
 # Bryson's-rule numbers of step 4 (module docstring).
@@ -203,8 +201,9 @@ class LQIDesign:
         return np.linalg.eigvals(self.a_aug - self.b_aug @ self.k)
 
 
-def design_lqi(params: EnvParams, e_max_deg: float = E_MAX_DEG,
-               integral_window_s: float = INTEGRAL_WINDOW_S, v_max: float = V_MAX) -> LQIDesign:
+def design_lqi(
+    params: EnvParams, e_max_deg: float = E_MAX_DEG, integral_window_s: float = INTEGRAL_WINDOW_S, v_max: float = V_MAX
+) -> LQIDesign:
     """Steps 1-6 of the module docstring for the plant and sample time of ``params``."""
     p = params.plant
     dt = float(p.dt)
@@ -220,9 +219,24 @@ def design_lqi(params: EnvParams, e_max_deg: float = E_MAX_DEG,
     pr, iterations = solve_dare(a_aug, b_aug, q, r)
     k = lqr_gain(a_aug, b_aug, q, r, pr)
     n = np.linalg.solve(np.block([[ad - np.eye(3), bd], [c, np.zeros((1, 1))]]), np.array([0, 0, 0, 1.0]))
-    return LQIDesign(dt=dt, a=a, b=b, ad=ad, bd=bd, a_aug=a_aug, b_aug=b_aug, q=q, r=r, p=pr,
-                     dare_iterations=iterations, k=k, nx=n[:3], nu=float(n[3]),
-                     max_voltage=float(params.formulation.max_voltage), bryson_max=bryson_max)
+    return LQIDesign(
+        dt=dt,
+        a=a,
+        b=b,
+        ad=ad,
+        bd=bd,
+        a_aug=a_aug,
+        b_aug=b_aug,
+        q=q,
+        r=r,
+        p=pr,
+        dare_iterations=iterations,
+        k=k,
+        nx=n[:3],
+        nu=float(n[3]),
+        max_voltage=float(params.formulation.max_voltage),
+        bryson_max=bryson_max,
+    )
 
 
 # --------------------------------------------------------------------------------------
@@ -276,9 +290,13 @@ def lqi_step(design: LQIDesign, params: EnvParams, obs: jax.Array, cs: Controlle
     pushes_out = jnp.sign(-kz * error) == jnp.sign(v_lin)
     frozen = (jnp.abs(v_lin) > design.max_voltage) & pushes_out
     integral = cs.integral + jnp.where(frozen, 0.0, design.dt * error)
-    new = ControllerState(rotor=rotor.astype(jnp.float32), voltage=v.astype(jnp.float32),
-                          integral=integral.astype(jnp.float32), first=jnp.array(False),
-                          theta_dot=theta_dot.astype(jnp.float32))
+    new = ControllerState(
+        rotor=rotor.astype(jnp.float32),
+        voltage=v.astype(jnp.float32),
+        integral=integral.astype(jnp.float32),
+        first=jnp.array(False),
+        theta_dot=theta_dot.astype(jnp.float32),
+    )
     action = v / jnp.where(f.normalize_action, f.max_voltage, 1.0)
     return action.astype(jnp.float32), new
 
@@ -292,7 +310,9 @@ def evaluate_lqi(params: EnvParams | None = None, design: LQIDesign | None = Non
 
     @jax.jit
     def run():
-        trace, states = evaluation.rollout_stateful(functools.partial(lqi_step, design, ep), ControllerState.initial(), ep)
+        trace, states = evaluation.rollout_stateful(
+            functools.partial(lqi_step, design, ep), ControllerState.initial(), ep
+        )
         return evaluation.metrics(trace, ep), evaluation.segment_metrics(trace, dt=design.dt), trace, states
 
     return run()
@@ -351,25 +371,38 @@ def main(argv=None) -> None:
         },
         "design": {
             "procedure": "LQI: jacfwd linearisation at theta=0, ZOH at dt, Bryson weights, DARE by "
-                         "Riccati iteration, Nx/Nu reference input, clamping anti-windup",
+            "Riccati iteration, Nx/Nu reference input, clamping anti-windup",
             "dt_s": design.dt,
-            "bryson_max": {"pitch_error_deg": math.degrees(design.bryson_max[0]),
-                           "pitch_rate": "not weighted", "rotor_speed": "not weighted",
-                           "integral_deg_s": math.degrees(design.bryson_max[3]),
-                           "voltage_V": design.bryson_max[4]},
-            "A": design.a.tolist(), "B": design.b[:, 0].tolist(),
-            "Ad": design.ad.tolist(), "Bd": design.bd[:, 0].tolist(),
-            "K": {"pitch_V_per_rad": design.k[0, 0], "rate_V_s_per_rad": design.k[0, 1],
-                  "rotor_V_s_per_rad": design.k[0, 2], "integral_V_per_rad_s": design.k[0, 3]},
-            "Nx": design.nx.tolist(), "Nu_V_per_rad": design.nu,
+            "bryson_max": {
+                "pitch_error_deg": math.degrees(design.bryson_max[0]),
+                "pitch_rate": "not weighted",
+                "rotor_speed": "not weighted",
+                "integral_deg_s": math.degrees(design.bryson_max[3]),
+                "voltage_V": design.bryson_max[4],
+            },
+            "A": design.a.tolist(),
+            "B": design.b[:, 0].tolist(),
+            "Ad": design.ad.tolist(),
+            "Bd": design.bd[:, 0].tolist(),
+            "K": {
+                "pitch_V_per_rad": design.k[0, 0],
+                "rate_V_s_per_rad": design.k[0, 1],
+                "rotor_V_s_per_rad": design.k[0, 2],
+                "integral_V_per_rad_s": design.k[0, 3],
+            },
+            "Nx": design.nx.tolist(),
+            "Nu_V_per_rad": design.nu,
             "dare_iterations": design.dare_iterations,
             "dare_residual": dare_residual(design.a_aug, design.b_aug, design.q, design.r, design.p),
             "closed_loop_eigenvalue_moduli": np.sort(np.abs(eig)).tolist(),
         },
     }
     atomic_write_text(out / "rows.json", json.dumps(doc, indent=2) + "\n")
-    figures.plot_trace(trace, out / "trace.png",
-                      f"LQI (model-based) on the 80 s profile: {row['deviation']:.2f} deg, {row['voltage']:.2f} V")
+    figures.plot_trace(
+        trace,
+        out / "trace.png",
+        f"LQI (model-based) on the 80 s profile: {row['deviation']:.2f} deg, {row['voltage']:.2f} V",
+    )
     print(f"wrote {out / 'rows.json'} and {out / 'trace.png'}")
 
 

@@ -69,11 +69,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from aero_jax.task import evaluation
 from aero_jax.learner import ppo
-from aero_jax.sweep import report, spec
 from aero_jax.store import provenance
 from aero_jax.store.files import atomic_save_figure, atomic_write_json, atomic_write_text, pyplot, read_json
+from aero_jax.sweep import report, spec
+from aero_jax.task import evaluation
 from aero_jax.task.env import EnvParams
 
 SWEEP = "ablations"
@@ -133,9 +133,13 @@ def run_aero_jax(config: ppo.PPOConfig, params: EnvParams, seeds: int) -> Curves
     seconds = time.perf_counter() - start
     step = np.asarray(m.eval_step[0])
     has = step >= 0
-    return Curves(step=step[has], deviation=np.asarray(m.eval_deviation)[:, has],
-                  voltage=np.asarray(m.eval_voltage)[:, has], crashed=np.asarray(m.eval_crashed)[:, has],
-                  seconds=seconds)
+    return Curves(
+        step=step[has],
+        deviation=np.asarray(m.eval_deviation)[:, has],
+        voltage=np.asarray(m.eval_voltage)[:, has],
+        crashed=np.asarray(m.eval_crashed)[:, has],
+        seconds=seconds,
+    )
 
 
 # --------------------------------------------------------------------------------------
@@ -163,8 +167,9 @@ def profile_evaluation(predict, eval_env, params: EnvParams) -> evaluation.EvalM
             break
         if truncated and t != n - 1:
             raise RuntimeError("the evaluation env truncated before 800 steps")
-    trace = evaluation.EvalTrace(theta=jnp.asarray(theta), target=jnp.asarray(target),
-                                 voltage=jnp.asarray(voltage), crashed=jnp.asarray(crashed))
+    trace = evaluation.EvalTrace(
+        theta=jnp.asarray(theta), target=jnp.asarray(target), voltage=jnp.asarray(voltage), crashed=jnp.asarray(crashed)
+    )
     return evaluation.metrics(trace, evaluation.eval_params(params))
 
 
@@ -208,8 +213,13 @@ def _run_sb3_job(params: EnvParams, steps: int, seed: int, eval_freq: int, torch
 
     torch.set_num_threads(torch_threads)
     step, dev, volt, crashed, seconds = run_sb3(params, steps, seed, eval_freq)
-    record = {"step": step.tolist(), "deviation": dev.tolist(), "voltage": volt.tolist(),
-              "crashed": crashed.tolist(), "seconds": seconds}
+    record = {
+        "step": step.tolist(),
+        "deviation": dev.tolist(),
+        "voltage": volt.tolist(),
+        "crashed": crashed.tolist(),
+        "seconds": seconds,
+    }
     atomic_write_json(path, {"key": _run_key(steps, eval_freq), **record})
     return record
 
@@ -231,14 +241,25 @@ def _curves(records: list[dict]) -> Curves:
     step = np.asarray(records[0]["step"], np.int64)
     for r in records:
         assert np.array_equal(r["step"], step), "runs evaluated at different steps"
-    return Curves(step=step, deviation=np.array([r["deviation"] for r in records], np.float64).reshape(len(records), -1),
-                  voltage=np.array([r["voltage"] for r in records], np.float64).reshape(len(records), -1),
-                  crashed=np.array([r["crashed"] for r in records], bool).reshape(len(records), -1),
-                  seconds=float(sum(r["seconds"] for r in records)))
+    return Curves(
+        step=step,
+        deviation=np.array([r["deviation"] for r in records], np.float64).reshape(len(records), -1),
+        voltage=np.array([r["voltage"] for r in records], np.float64).reshape(len(records), -1),
+        crashed=np.array([r["crashed"] for r in records], bool).reshape(len(records), -1),
+        seconds=float(sum(r["seconds"] for r in records)),
+    )
 
 
-def run_sb3_all(params: dict[str, EnvParams], steps: int, seeds: int, eval_freq: int, runs_dir: Path,
-                jobs: int, torch_threads: int, log) -> dict[str, Curves]:
+def run_sb3_all(
+    params: dict[str, EnvParams],
+    steps: int,
+    seeds: int,
+    eval_freq: int,
+    runs_dir: Path,
+    jobs: int,
+    torch_threads: int,
+    log,
+) -> dict[str, Curves]:
     """Every (arm, seed) SB3 run not stored yet in ``runs_dir``, ``jobs`` at a time (spawned
     processes: forking a process that has started JAX's threads is unsafe)."""
     paths = {(a, s): runs_dir / f"{a}__sb3__seed{s}.json" for a in params for s in range(seeds)}
@@ -254,9 +275,11 @@ def run_sb3_all(params: dict[str, EnvParams], steps: int, seeds: int, eval_freq:
         records[key] = record
         elapsed = time.perf_counter() - start
         eta = elapsed / done * (len(todo) - done)
-        log(f"  sb3 {key[0]} seed {key[1]}: {record['seconds']:.0f} s ({steps / record['seconds']:.0f} steps/s), "
+        log(
+            f"  sb3 {key[0]} seed {key[1]}: {record['seconds']:.0f} s ({steps / record['seconds']:.0f} steps/s), "
             f"final deviation {record['deviation'][-1] if record['deviation'] else float('nan'):.2f} deg "
-            f"[{done}/{len(todo)}, ETA {eta / 60:.0f} min]")
+            f"[{done}/{len(todo)}, ETA {eta / 60:.0f} min]"
+        )
 
     if jobs <= 1:
         for key in todo:
@@ -265,8 +288,10 @@ def run_sb3_all(params: dict[str, EnvParams], steps: int, seeds: int, eval_freq:
         import multiprocessing
 
         with concurrent.futures.ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-            futures = {pool.submit(_run_sb3_job, params[k[0]], steps, k[1], eval_freq, torch_threads,
-                                   str(paths[k])): k for k in todo}
+            futures = {
+                pool.submit(_run_sb3_job, params[k[0]], steps, k[1], eval_freq, torch_threads, str(paths[k])): k
+                for k in todo
+            }
             for fut in concurrent.futures.as_completed(futures):
                 finished(futures[fut], fut.result())
     return {a: _curves([records[(a, s)] for s in range(seeds)]) for a in params}
@@ -285,8 +310,9 @@ def arm_stats(arm: str, c: Curves) -> report.ArmStats:
     def final(x):  # the last evaluation of each run
         return x[:, -1] if x.shape[1] else np.full(n, np.nan)
 
-    return report.ArmStats(arm=arm, label=arm, reference=None, seeds=n, steps=steps,
-                           deviation=final(c.deviation), voltage=final(c.voltage))
+    return report.ArmStats(
+        arm=arm, label=arm, reference=None, seeds=n, steps=steps, deviation=final(c.deviation), voltage=final(c.voltage)
+    )
 
 
 def summarize(c: Curves) -> dict:
@@ -295,13 +321,30 @@ def summarize(c: Curves) -> dict:
     s = arm_stats("", c)
     (sm, ss), (dm, ds), (vm, vs) = s.steps_stats(), s.stats(s.deviation), s.stats(s.voltage)
     nan = lambda v: math.nan if v is None else v  # noqa: E731
-    return {"seeds": s.seeds, "steps_to_4_mean": nan(sm), "steps_to_4_std": nan(ss),
-            "success_rate": s.success_rate, "deviation_mean": dm, "deviation_std": ds,
-            "voltage_mean": vm, "voltage_std": vs}
+    return {
+        "seeds": s.seeds,
+        "steps_to_4_mean": nan(sm),
+        "steps_to_4_std": nan(ss),
+        "success_rate": s.success_rate,
+        "deviation_mean": dm,
+        "deviation_std": ds,
+        "voltage_mean": vm,
+        "voltage_std": vs,
+    }
 
 
-TABLE_COLUMNS = ["arm", "trainer", "seeds", "steps_to_4_mean", "steps_to_4_std", "success_rate",
-                 "deviation_mean", "deviation_std", "voltage_mean", "voltage_std"]
+TABLE_COLUMNS = [
+    "arm",
+    "trainer",
+    "seeds",
+    "steps_to_4_mean",
+    "steps_to_4_std",
+    "success_rate",
+    "deviation_mean",
+    "deviation_std",
+    "voltage_mean",
+    "voltage_std",
+]
 Z_COLUMNS = ["arm", "z_steps", "z_deviation", "z_voltage"]
 
 
@@ -331,10 +374,12 @@ def plot_curves(results: dict, path: Path, threshold: float = THRESHOLD_DEG) -> 
                 continue
             for row, (values, floor) in enumerate([(c.deviation, 1e-2), (c.voltage, 0.0)]):
                 mean, std = values.mean(0), values.std(0)
-                axes[row][j].plot(c.step, mean, color=colors[trainer],
-                                  label=f"{labels[trainer]}, {values.shape[0]} seeds")
-                axes[row][j].fill_between(c.step, np.maximum(mean - std, floor), mean + std,
-                                          color=colors[trainer], alpha=0.2)
+                axes[row][j].plot(
+                    c.step, mean, color=colors[trainer], label=f"{labels[trainer]}, {values.shape[0]} seeds"
+                )
+                axes[row][j].fill_between(
+                    c.step, np.maximum(mean - std, floor), mean + std, color=colors[trainer], alpha=0.2
+                )
         axes[0][j].axhline(threshold, color="k", ls="--", lw=0.8)
         axes[0][j].set_yscale("log")
         axes[0][j].set_title(arm)
@@ -364,13 +409,19 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description="SB3 PPO vs aero_jax PPO on the same formulations.")
     parser.add_argument("--steps", type=int, default=200_000, help="env steps per run (SB3 total_timesteps)")
     parser.add_argument("--seeds", type=int, default=5, help="seeds per arm and trainer (0..N-1)")
-    parser.add_argument("--arms", default=",".join(ARMS),
-                        help=f"comma-separated arms of sweeps/{SWEEP}.toml (default {','.join(ARMS)})")
+    parser.add_argument(
+        "--arms", default=",".join(ARMS), help=f"comma-separated arms of sweeps/{SWEEP}.toml (default {','.join(ARMS)})"
+    )
     parser.add_argument("--trainers", default=",".join(TRAINERS), help="comma-separated; sb3, aero_jax")
-    parser.add_argument("--eval-freq", type=int, default=None,
-                        help="evaluation period [env steps]; default PPOConfig.eval_freq (10000)")
-    parser.add_argument("--torch-threads", type=int, default=1,
-                        help="torch intra-op threads for SB3 (1: SB3 on a 64-64 MLP gains nothing from more)")
+    parser.add_argument(
+        "--eval-freq", type=int, default=None, help="evaluation period [env steps]; default PPOConfig.eval_freq (10000)"
+    )
+    parser.add_argument(
+        "--torch-threads",
+        type=int,
+        default=1,
+        help="torch intra-op threads for SB3 (1: SB3 on a 64-64 MLP gains nothing from more)",
+    )
     parser.add_argument("--jobs", type=int, default=1, help="SB3 runs trained at a time, one process each")
     parser.add_argument("--out", default="results/crosscheck", help="output folder")
     args = parser.parse_args(argv)
@@ -409,19 +460,31 @@ def run_aero_jax_arm(arm: str, params: EnvParams, config: ppo.PPOConfig, seeds: 
     record = _load_run(path, config.steps_per_run, config.eval_freq)
     if record is None:
         c = run_aero_jax(config, params, seeds)
-        record = {"seeds": [{"step": c.step.tolist(), "deviation": d.tolist(), "voltage": v.tolist(),
-                             "crashed": k.tolist(), "seconds": c.seconds / seeds}
-                            for d, v, k in zip(c.deviation, c.voltage, c.crashed)]}
+        record = {
+            "seeds": [
+                {
+                    "step": c.step.tolist(),
+                    "deviation": d.tolist(),
+                    "voltage": v.tolist(),
+                    "crashed": k.tolist(),
+                    "seconds": c.seconds / seeds,
+                }
+                for d, v, k in zip(c.deviation, c.voltage, c.crashed)
+            ]
+        }
         atomic_write_json(path, {"key": _run_key(config.steps_per_run, config.eval_freq), **record})
         _log(f"arm {arm}: aero_jax {seeds} seeds in {c.seconds:.0f} s (compile included)")
     if len(record["seeds"]) < seeds:
-        raise SystemExit(f"crosscheck: {path} holds {len(record['seeds'])} seeds, fewer than --seeds "
-                         f"{seeds}; delete it to train them")
+        raise SystemExit(
+            f"crosscheck: {path} holds {len(record['seeds'])} seeds, fewer than --seeds "
+            f"{seeds}; delete it to train them"
+        )
     return _curves(record["seeds"][:seeds])
 
 
-def train(args: argparse.Namespace, params: dict[str, EnvParams], config: ppo.PPOConfig,
-          runs_dir: Path) -> dict[str, dict[str, Curves]]:
+def train(
+    args: argparse.Namespace, params: dict[str, EnvParams], config: ppo.PPOConfig, runs_dir: Path
+) -> dict[str, dict[str, Curves]]:
     """``{arm: {trainer: Curves}}`` for the trainers of ``args``, every run stored in ``runs_dir``
     (and taken from there where it already is)."""
     runs_dir.mkdir(parents=True, exist_ok=True)
@@ -430,8 +493,9 @@ def train(args: argparse.Namespace, params: dict[str, EnvParams], config: ppo.PP
         for arm in params:
             results[arm]["aero_jax"] = run_aero_jax_arm(arm, params[arm], config, args.seeds, runs_dir)
     if "sb3" in args.trainers:
-        sb3 = run_sb3_all(params, config.steps_per_run, args.seeds, config.eval_freq, runs_dir, args.jobs,
-                          args.torch_threads, _log)
+        sb3 = run_sb3_all(
+            params, config.steps_per_run, args.seeds, config.eval_freq, runs_dir, args.jobs, args.torch_threads, _log
+        )
         for arm in params:
             results[arm]["sb3"] = sb3[arm]
     return results
@@ -451,17 +515,27 @@ def tabulate(results: dict[str, dict[str, Curves]]) -> tuple[list[dict], list[di
         for t, s in summary.items():
             table.append({"arm": arm, "trainer": t, **s})
             c = by_trainer[t]
-            curve_rows += [{"arm": arm, "trainer": t, "seed": i, "step": int(step),
-                            "deviation": float(c.deviation[i, j]), "voltage": float(c.voltage[i, j]),
-                            "crashed": bool(c.crashed[i, j])}
-                           for i in range(c.deviation.shape[0]) for j, step in enumerate(c.step)]
+            curve_rows += [
+                {
+                    "arm": arm,
+                    "trainer": t,
+                    "seed": i,
+                    "step": int(step),
+                    "deviation": float(c.deviation[i, j]),
+                    "voltage": float(c.voltage[i, j]),
+                    "crashed": bool(c.crashed[i, j]),
+                }
+                for i in range(c.deviation.shape[0])
+                for j, step in enumerate(c.step)
+            ]
         if len(summary) == 2:
             zrows.append(z_row(arm, summary["sb3"], summary["aero_jax"]))
     return table, zrows, curve_rows
 
 
-def build_manifest(args: argparse.Namespace, argv, config: ppo.PPOConfig,
-                   results: dict[str, dict[str, Curves]]) -> dict:
+def build_manifest(
+    args: argparse.Namespace, argv, config: ppo.PPOConfig, results: dict[str, dict[str, Curves]]
+) -> dict:
     """``manifest.json``: arguments, arms, PPO config, timings, versions and machine (the floor's,
     under this manifest's keys)."""
     arms = list(results)
@@ -475,10 +549,11 @@ def build_manifest(args: argparse.Namespace, argv, config: ppo.PPOConfig,
         "threshold_deg": THRESHOLD_DEG,
         "ppo_config": {f.name: getattr(config, f.name) for f in dataclasses.fields(config)},
         "statistics": "steps_to_4 over the runs that reach 4 deg; final = last evaluation; std ddof=0; "
-                      "z = (mu_sb3 - mu_aero_jax) / sqrt(s_sb3^2 + s_aero_jax^2)",
+        "z = (mu_sb3 - mu_aero_jax) / sqrt(s_sb3^2 + s_aero_jax^2)",
         "seconds": {a: {t: c.seconds for t, c in results[a].items()} for a in arms},
-        "env_steps_per_second": {a: {t: args.seeds * config.steps_per_run / c.seconds for t, c in results[a].items()}
-                                 for a in arms},
+        "env_steps_per_second": {
+            a: {t: args.seeds * config.steps_per_run / c.seconds for t, c in results[a].items()} for a in arms
+        },
         "torch_threads": args.torch_threads,
         "jobs": args.jobs,
         "versions": provenance.package_versions(SB3_PACKAGES),
@@ -487,8 +562,14 @@ def build_manifest(args: argparse.Namespace, argv, config: ppo.PPOConfig,
     }
 
 
-def write_outputs(out: Path, results: dict[str, dict[str, Curves]], table: list[dict], zrows: list[dict],
-                  curve_rows: list[dict], manifest: dict) -> None:
+def write_outputs(
+    out: Path,
+    results: dict[str, dict[str, Curves]],
+    table: list[dict],
+    zrows: list[dict],
+    curve_rows: list[dict],
+    manifest: dict,
+) -> None:
     """``table.csv``, ``z.csv``, ``curves.csv``, ``curves.png`` and ``manifest.json`` in ``out``
     (each written atomically), and the table and z scores on stdout."""
     write_csv(out / "table.csv", TABLE_COLUMNS, table)

@@ -59,8 +59,23 @@ def parse_unit(text: str, dz1: Path) -> tuple[str, list[str]]:
 
 def eval_argv(study: Path, arm: str, seed: int, flags: list[str], out: Path) -> list[str]:
     """The arguments of ``python -m aero_jax.hardware`` for one twin evaluation."""
-    return ["eval", "--backend", "sim", "--no-realtime", "--policy", str(study), "--arm", arm, "--seed", str(seed),
-            "--out", str(out), "--log-level", "WARNING", *flags]
+    return [
+        "eval",
+        "--backend",
+        "sim",
+        "--no-realtime",
+        "--policy",
+        str(study),
+        "--arm",
+        arm,
+        "--seed",
+        str(seed),
+        "--out",
+        str(out),
+        "--log-level",
+        "WARNING",
+        *flags,
+    ]
 
 
 def run_eval(study: Path, arm: str, seed: int, flags: list[str], out: Path) -> dict:
@@ -160,46 +175,74 @@ def table(rows: dict, arms: list[str], units: list[str]) -> list[dict]:
             wlo, whi = stats.wilson(k, len(dev))
             ref = np.asarray([r["deviation_deg"] for r in rows[arms[0]][unit]])
             p, test = (math.nan, "") if arm == arms[0] else stats.difference_p(dev, ref)
-            out.append({"arm": arm, "unit": unit, "seeds": len(dev), "median deviation (deg)": float(np.median(dev)),
-                        "mean deviation (deg)": float(dev.mean()), "worst deviation (deg)": float(dev.max()),
-                        "seeds < 4 deg": k, "median voltage (V)": float(np.median(volt)),
-                        "mean deviation 95% low (deg)": lo, "mean deviation 95% high (deg)": hi,
-                        "share < 4 deg Wilson 95% low": wlo, "share < 4 deg Wilson 95% high": whi,
-                        "mean voltage (V)": float(volt.mean()),
-                        f"p deviation vs {arms[0]}": p, "test": test})
+            out.append(
+                {
+                    "arm": arm,
+                    "unit": unit,
+                    "seeds": len(dev),
+                    "median deviation (deg)": float(np.median(dev)),
+                    "mean deviation (deg)": float(dev.mean()),
+                    "worst deviation (deg)": float(dev.max()),
+                    "seeds < 4 deg": k,
+                    "median voltage (V)": float(np.median(volt)),
+                    "mean deviation 95% low (deg)": lo,
+                    "mean deviation 95% high (deg)": hi,
+                    "share < 4 deg Wilson 95% low": wlo,
+                    "share < 4 deg Wilson 95% high": whi,
+                    "mean voltage (V)": float(volt.mean()),
+                    f"p deviation vs {arms[0]}": p,
+                    "test": test,
+                }
+            )
     return out
 
 
 def markdown(rows: list[dict]) -> str:
-    lines = ["| arm | unit | median ° | mean ° [95 % CI] | worst ° | seeds < 4° [Wilson 95 %] | median V | "
-             "p (mean °) vs first arm |", "|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| arm | unit | median ° | mean ° [95 % CI] | worst ° | seeds < 4° [Wilson 95 %] | median V | "
+        "p (mean °) vs first arm |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
         p = next(v for key, v in r.items() if key.startswith("p deviation vs "))
         test = f"{stats.format_p(p)} ({r['test']}, n = {r['seeds']} + {r['seeds']})" if r["test"] else "reference"
         wlo, whi = 100 * r["share < 4 deg Wilson 95% low"], 100 * r["share < 4 deg Wilson 95% high"]
-        lines.append(f"| {r['arm']} | {r['unit']} | {r['median deviation (deg)']:.2f} | "
-                     f"{r['mean deviation (deg)']:.2f} "
-                     f"[{r['mean deviation 95% low (deg)']:.2f}, {r['mean deviation 95% high (deg)']:.2f}] | "
-                     f"{r['worst deviation (deg)']:.2f} | {r['seeds < 4 deg']}/{r['seeds']} [{wlo:.0f}-{whi:.0f} %] | "
-                     f"{r['median voltage (V)']:.2f} | {test} |")
-    lines += ["", "Each row: the final policy of every seed (n = the seeds column) on the twin unit, the 80 s "
-              "profile once per seed. Mean 95 % CI: percentile bootstrap over the seeds (10^4 resamples); seeds "
-              "< 4°: the count, with its Wilson 95 % interval; p: two-sided test of the mean deviation against the "
-              "first arm on the same unit (Welch's t with 5 or more seeds a side, else an exact permutation test)."]
+        lines.append(
+            f"| {r['arm']} | {r['unit']} | {r['median deviation (deg)']:.2f} | "
+            f"{r['mean deviation (deg)']:.2f} "
+            f"[{r['mean deviation 95% low (deg)']:.2f}, {r['mean deviation 95% high (deg)']:.2f}] | "
+            f"{r['worst deviation (deg)']:.2f} | {r['seeds < 4 deg']}/{r['seeds']} [{wlo:.0f}-{whi:.0f} %] | "
+            f"{r['median voltage (V)']:.2f} | {test} |"
+        )
+    lines += [
+        "",
+        "Each row: the final policy of every seed (n = the seeds column) on the twin unit, the 80 s "
+        "profile once per seed. Mean 95 % CI: percentile bootstrap over the seeds (10^4 resamples); seeds "
+        "< 4°: the count, with its Wilson 95 % interval; p: two-sided test of the mean deviation against the "
+        "first arm on the same unit (Welch's t with 5 or more seeds a side, else an exact permutation test).",
+    ]
     return "\n".join(lines) + "\n"
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m aero_jax.tools.twin_units", description=__doc__.split("\n")[0])
     p.add_argument("study", type=Path, help="a finished sweep's output directory")
-    p.add_argument("--unit", action="append", metavar="NAME=FLAGS",
-                   help="a unit: flags of python -m aero_jax.hardware eval (repeatable; default: the "
-                        "identification's twin, with and without a 1 V dead band)")
+    p.add_argument(
+        "--unit",
+        action="append",
+        metavar="NAME=FLAGS",
+        help="a unit: flags of python -m aero_jax.hardware eval (repeatable; default: the "
+        "identification's twin, with and without a 1 V dead band)",
+    )
     p.add_argument("--seeds", type=int, help="the first N seeds of every arm (default all)")
     p.add_argument("--arms", help="comma-separated subset of the study's arms")
     p.add_argument("--out", type=Path, help="output directory (default STUDY/twin_units)")
-    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
-                   help="worker processes (default: one per core; 1: every eval in this process)")
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=os.cpu_count() or 1,
+        help="worker processes (default: one per core; 1: every eval in this process)",
+    )
     args = p.parse_args(argv)
     try:
         if args.jobs < 1:
@@ -216,22 +259,28 @@ def main(argv=None) -> int:
         units = [parse_unit(u, dz1) for u in (args.unit or DEFAULT_UNITS)]
         labels = [(arm, name, s) for arm in arms for name, _ in units for s in seeds]
         flags_of = dict(units)
-        jobs = [(args.study, arm, s, flags_of[name], out / "evals" / f"{_safe(arm)}_{name}_seed{s}")
-                for arm, name, s in labels]
+        jobs = [
+            (args.study, arm, s, flags_of[name], out / "evals" / f"{_safe(arm)}_{name}_seed{s}")
+            for arm, name, s in labels
+        ]
         label_of = {job[4]: label for job, label in zip(jobs, labels)}
         done = [0]
 
         def progress(job, m):
             done[0] += 1
             arm, name, s = label_of[job[4]]
-            print(f"[twin_units] {done[0]}/{len(jobs)} {arm} on {name}, seed {s}: {m['deviation_deg']:.2f} deg",
-                  file=sys.stderr, flush=True)
+            print(
+                f"[twin_units] {done[0]}/{len(jobs)} {arm} on {name}, seed {s}: {m['deviation_deg']:.2f} deg",
+                file=sys.stderr,
+                flush=True,
+            )
 
         metrics = run_evals(jobs, min(args.jobs, len(jobs)), progress)
         rows = {a: {name: [] for name, _ in units} for a in arms}
         for (arm, name, s), m in zip(labels, metrics):
-            rows[arm][name].append({"seed": s, "deviation_deg": m["deviation_deg"], "voltage": m["voltage"],
-                                    "crashed": m["crashed"]})
+            rows[arm][name].append(
+                {"seed": s, "deviation_deg": m["deviation_deg"], "voltage": m["voltage"], "crashed": m["crashed"]}
+            )
     except (ValueError, RuntimeError, FileNotFoundError) as err:
         print(f"error: {' '.join(str(err).split())}", file=sys.stderr)
         return 2 if not isinstance(err, RuntimeError) else 1

@@ -53,8 +53,11 @@ def frames(policy, stride: int = 1) -> tuple[list[np.ndarray], dict]:
         if t % stride == 0:
             out.append(env.render())
     env.close()
-    return out, {"steps": t, "mean_deviation_deg": float(np.rad2deg(np.mean(dev))),
-                 "mean_abs_voltage": float(np.mean(volt))}
+    return out, {
+        "steps": t,
+        "mean_deviation_deg": float(np.rad2deg(np.mean(dev))),
+        "mean_abs_voltage": float(np.mean(volt)),
+    }
 
 
 def gif_bytes(images: list[np.ndarray], frame_s: float) -> bytes:
@@ -63,8 +66,9 @@ def gif_bytes(images: list[np.ndarray], frame_s: float) -> bytes:
 
     pics = [Image.fromarray(np.asarray(im, np.uint8)) for im in images]
     buf = io.BytesIO()
-    pics[0].save(buf, format="GIF", save_all=True, append_images=pics[1:], duration=round(1000 * frame_s),
-                 loop=0, optimize=False)
+    pics[0].save(
+        buf, format="GIF", save_all=True, append_images=pics[1:], duration=round(1000 * frame_s), loop=0, optimize=False
+    )
     return buf.getvalue()
 
 
@@ -74,8 +78,13 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--arm", help="the arm (default: the only one)")
     p.add_argument("--seed", type=int, default=0, help="the seed (default 0)")
     p.add_argument("--out", type=Path, required=True, metavar="F.gif", help="the GIF to write")
-    p.add_argument("--stride", type=int, default=1, metavar="K",
-                   help="keep every K-th frame, each shown K x 0.1 s (default 1: 801 frames)")
+    p.add_argument(
+        "--stride",
+        type=int,
+        default=1,
+        metavar="K",
+        help="keep every K-th frame, each shown K x 0.1 s (default 1: 801 frames)",
+    )
     p.add_argument("--force", action="store_true", help="overwrite an existing F")
     return p
 
@@ -89,8 +98,10 @@ def _load(path: Path, arm: str | None, seed: int):
         index = policy_files.read_policies_index(path)
         if arm is None:
             if len(index["arms"]) != 1:
-                raise _UsageError(f"{path}: pick the run with --arm (one of: {', '.join(index['arms'])}) "
-                                  f"and --seed (0..{index['seeds'] - 1})")
+                raise _UsageError(
+                    f"{path}: pick the run with --arm (one of: {', '.join(index['arms'])}) "
+                    f"and --seed (0..{index['seeds'] - 1})"
+                )
             arm = index["arms"][0]
         return policy_files.load_policy(path, arm, seed)
     except _UsageError:
@@ -118,9 +129,12 @@ def main(argv=None) -> int:
 
     images, episode = frames(policy, args.stride)
     atomic_write_bytes(args.out, gif_bytes(images, 0.1 * args.stride))
-    print(f"wrote {args.out}: {policy.arm} seed {policy.seed} of {args.dir} (final policy) on the 80 s profile, "
-          f"{len(images)} frames at {10 / args.stride:g} fps; {episode['mean_deviation_deg']:.2f}° mean deviation, "
-          f"{episode['mean_abs_voltage']:.2f} V mean |V| over {episode['steps']} steps", file=sys.stderr)
+    print(
+        f"wrote {args.out}: {policy.arm} seed {policy.seed} of {args.dir} (final policy) on the 80 s profile, "
+        f"{len(images)} frames at {10 / args.stride:g} fps; {episode['mean_deviation_deg']:.2f}° mean deviation, "
+        f"{episode['mean_abs_voltage']:.2f} V mean |V| over {episode['steps']} steps",
+        file=sys.stderr,
+    )
     return 0
 
 

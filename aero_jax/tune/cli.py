@@ -38,24 +38,39 @@ EXIT_STOPPED = 3
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="python -m aero_jax.tune", description=__doc__.split("\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="python -m aero_jax.tune",
+        description=__doc__.split("\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("spec", nargs="?", help="a search file (.toml) or the name of an example")
     p.add_argument("--list", action="store_true", help="list the example searches")
     p.add_argument("--out", type=Path, help="the search's directory (default results/tuning/NAME/)")
     p.add_argument("--resume", action="store_true", help="continue the search in --out")
-    p.add_argument("--max-parallel", type=int, metavar="N",
-                   help="train at most this many runs of a batch at once (as python -m aero_jax.sweep)")
+    p.add_argument(
+        "--max-parallel",
+        type=int,
+        metavar="N",
+        help="train at most this many runs of a batch at once (as python -m aero_jax.sweep)",
+    )
     p.add_argument("--no-plots", action="store_true", help="skip Optuna's plots")
-    p.add_argument("--storage", metavar="URL",
-                   help="the Optuna study's storage: an RDB URL (postgresql://USER@HOST:PORT/DB, sqlite:///FILE.db) "
-                        "or journal:FILE (Optuna's journal file on a shared filesystem); default --out/optuna.db")
-    p.add_argument("--worker", action="store_true",
-                   help="one of several workers of one search in --out: start it or join it, claim a batch at a "
-                        "time (a killed worker's batch is continued by the next claim); no --resume needed")
+    p.add_argument(
+        "--storage",
+        metavar="URL",
+        help="the Optuna study's storage: an RDB URL (postgresql://USER@HOST:PORT/DB, sqlite:///FILE.db) "
+        "or journal:FILE (Optuna's journal file on a shared filesystem); default --out/optuna.db",
+    )
+    p.add_argument(
+        "--worker",
+        action="store_true",
+        help="one of several workers of one search in --out: start it or join it, claim a batch at a "
+        "time (a killed worker's batch is continued by the next claim); no --resume needed",
+    )
     p.add_argument("--debug", action="store_true", help="show tracebacks instead of one-line errors")
-    dist = p.add_argument_group("one batch over several processes (hosts), as python -m aero_jax.sweep; SLURM and "
-                                "Open MPI launches are detected without these")
+    dist = p.add_argument_group(
+        "one batch over several processes (hosts), as python -m aero_jax.sweep; SLURM and "
+        "Open MPI launches are detected without these"
+    )
     dist.add_argument("--coordinator", metavar="HOST:PORT", help="address of process 0 and a free port there")
     dist.add_argument("--num-processes", type=int, metavar="N", help="how many processes take part")
     dist.add_argument("--process-id", type=int, metavar="I", help="this process's id, 0 to N-1 (0 writes the files)")
@@ -69,9 +84,11 @@ def list_examples() -> str:
     for name in tune_spec.available_examples():
         try:
             s = tune_spec.load(name)
-            lines.append(f"{name}: {s.preset}, {s.n_trials} trials x {s.seeds} seeds x {s.total_timesteps:,} steps, "
-                         f"{s.trials_per_batch} per batch, objective{'s' if s.multi else ''} {', '.join(s.objectives)} -- "
-                         f"{s.description}")
+            lines.append(
+                f"{name}: {s.preset}, {s.n_trials} trials x {s.seeds} seeds x {s.total_timesteps:,} steps, "
+                f"{s.trials_per_batch} per batch, objective{'s' if s.multi else ''} {', '.join(s.objectives)} -- "
+                f"{s.description}"
+            )
         except ValueError as err:
             lines.append(f"{name}: INVALID: {err}")
     return "\n".join(lines)
@@ -106,8 +123,11 @@ def _check_budget(spec) -> None:
     from aero_jax.sweep import runner
     from aero_jax.sweep import spec as sweep_spec
 
-    raw = {"sweep": {"seeds": spec.seeds, "total_timesteps": spec.total_timesteps, "eval_freq": spec.eval_freq},
-           "ppo": {k: v for k, v in spec.ppo.items()}, "arms": {"a": {"preset": spec.preset}}}
+    raw = {
+        "sweep": {"seeds": spec.seeds, "total_timesteps": spec.total_timesteps, "eval_freq": spec.eval_freq},
+        "ppo": {k: v for k, v in spec.ppo.items()},
+        "arms": {"a": {"preset": spec.preset}},
+    }
     probe = sweep_spec.from_table(raw, spec.path, spec.name).resolve()
     runner.check_host_memory(probe, spec.runs_per_batch, probe.config.n_iterations)
 
@@ -138,8 +158,9 @@ def main(argv=None) -> int:
         try:
             import optuna  # noqa: F401 - the search's one optional dependency
         except ImportError:
-            raise ConfigError("python -m aero_jax.tune needs Optuna: pip install 'aero_jax[tune]' "
-                              "(or pip install optuna)") from None
+            raise ConfigError(
+                "python -m aero_jax.tune needs Optuna: pip install 'aero_jax[tune]' (or pip install optuna)"
+            ) from None
         from aero_jax.tune import spec as tune_spec
 
         stop = _stop_after_chunks()
@@ -167,9 +188,17 @@ def main(argv=None) -> int:
             out.mkdir(parents=True, exist_ok=True)
         # One process (no --worker) holds the directory for its life; workers take it to claim.
         with OutputLock(out) if main_process and not args.worker else contextlib.nullcontext():
-            finished = search.run_search(spec, out, resume=args.resume, stop_after_chunks=stop,
-                                         max_parallel=args.max_parallel, plots=not args.no_plots,
-                                         storage=args.storage, worker=args.worker, fingerprint=fingerprint)
+            finished = search.run_search(
+                spec,
+                out,
+                resume=args.resume,
+                stop_after_chunks=stop,
+                max_parallel=args.max_parallel,
+                plots=not args.no_plots,
+                storage=args.storage,
+                worker=args.worker,
+                fingerprint=fingerprint,
+            )
         return 0 if finished else EXIT_STOPPED
     except (ConfigError, FileFormatError, CheckpointError, LockedError, DistributedError) as err:
         if args.debug:
@@ -186,10 +215,15 @@ def main(argv=None) -> int:
         if args.debug:
             raise
         trained = out is not None and out.is_dir() and any(out.glob("batch_*/*/checkpoint/latest.json"))
-        then = ("--resume continues from what was checkpointed" if trained else "nothing was checkpointed: fix the "
-                "cause and rerun")
-        print(f"error: {err.filename or out}: {err.strerror or err}; {then} (--debug shows the traceback)",
-              file=sys.stderr)
+        then = (
+            "--resume continues from what was checkpointed"
+            if trained
+            else "nothing was checkpointed: fix the cause and rerun"
+        )
+        print(
+            f"error: {err.filename or out}: {err.strerror or err}; {then} (--debug shows the traceback)",
+            file=sys.stderr,
+        )
         return 1
 
 

@@ -68,8 +68,12 @@ def rows(spec: TuneSpec, out: Path, study) -> list[dict]:
         for e in record["trials"]:
             t, v = trials.get(e["number"]), values.get(e["number"])
             told = _told(spec, t)
-            row = {"number": e["number"], "batch": record["batch"], "program": e["program"],
-                   "state": t.state.name if t is not None else "MISSING"}
+            row = {
+                "number": e["number"],
+                "batch": record["batch"],
+                "program": e["program"],
+                "state": t.state.name if t is not None else "MISSING",
+            }
             if spec.multi:
                 row.update({f"objective_{k}": None if told is None else told[i] for i, k in enumerate(spec.objectives)})
                 row["pareto"] = int(e["number"] in front)
@@ -135,8 +139,10 @@ def best_line(spec: TuneSpec, table: list[dict]) -> str:
     if spec.multi:
         return f"Pareto front so far: trials {', '.join(str(r['number']) for r in top[:12])}"
     r = top[0]
-    return (f"best so far trial {r['number']} {fmt(r['objective'])} "
-            f"({', '.join(f'{k} {_cell(v)}' for k, v in r['_params'].items())})")
+    return (
+        f"best so far trial {r['number']} {fmt(r['objective'])} "
+        f"({', '.join(f'{k} {_cell(v)}' for k, v in r['_params'].items())})"
+    )
 
 
 def front_members(spec: TuneSpec, table: list[dict]) -> list[dict]:
@@ -145,7 +151,7 @@ def front_members(spec: TuneSpec, table: list[dict]) -> list[dict]:
     (by its first objective, both ends kept)."""
     top = ranked(table, spec)
     if not spec.multi or len(top) <= spec.best:
-        return top[:spec.best]
+        return top[: spec.best]
     idx = np.unique(np.round(np.linspace(0, len(top) - 1, spec.best)).astype(int))
     return [top[i] for i in idx]
 
@@ -174,33 +180,54 @@ def best_sweeps(spec: TuneSpec, out: Path, table: list[dict]) -> dict[str, tuple
         name = BEST_TOML if i == 0 else f"best_{i + 1}.toml"
         values = {k: members[0]["_params"][k] for k in static}
         untuned = all(values[k] == _default_static(spec, k) for k in static)
-        trained = (f"seed {spec.seed_offset}" if spec.seeds == 1 else
-                   f"seeds {spec.seed_offset}-{spec.seed_offset + spec.seeds - 1}")
-        comment = [f"The {what} ({len(members)}) of {len(table)} trials of the search {spec.name} ({spec.path}),",
-                   f"written by python -m aero_jax.tune. Objective{'s' if spec.multi else ''} {objectives}.",
-                   f"Each trial reruns at {spec.best_seeds} seeds from seed {spec.best_seed_offset} (the search "
-                   f"trained {trained}):",
-                   f"  python -m aero_jax.sweep {Path(out) / name} --out {Path(out) / name[:-5]}"]
+        trained = (
+            f"seed {spec.seed_offset}"
+            if spec.seeds == 1
+            else f"seeds {spec.seed_offset}-{spec.seed_offset + spec.seeds - 1}"
+        )
+        comment = [
+            f"The {what} ({len(members)}) of {len(table)} trials of the search {spec.name} ({spec.path}),",
+            f"written by python -m aero_jax.tune. Objective{'s' if spec.multi else ''} {objectives}.",
+            f"Each trial reruns at {spec.best_seeds} seeds from seed {spec.best_seed_offset} (the search "
+            f"trained {trained}):",
+            f"  python -m aero_jax.sweep {Path(out) / name} --out {Path(out) / name[:-5]}",
+        ]
         if not untuned:
-            comment += ["Its static PPO values differ from the search's fixed ones, so the untuned arm",
-                        "cannot train in this program: compare against a sweep of its own."]
+            comment += [
+                "Its static PPO values differ from the search's fixed ones, so the untuned arm",
+                "cannot train in this program: compare against a sweep of its own.",
+            ]
         arms, reference = {}, None
         overrides = {"overrides": dict(spec.overrides)} if spec.overrides else {}
         if untuned:  # the reference arms: compare_with's preset, the searched one, untuned
             for preset in ([spec.compare_with] if spec.compare_with else []) + [spec.preset]:
-                arms[preset] = {"preset": preset, "label": preset + " untuned",
-                                **({"reference": reference} if reference else {}), **overrides}
+                arms[preset] = {
+                    "preset": preset,
+                    "label": preset + " untuned",
+                    **({"reference": reference} if reference else {}),
+                    **overrides,
+                }
                 reference = reference or preset
             reference = spec.compare_with or spec.preset
         for r in members:
             shown = fmt_values(spec, r)
-            label = f"trial {r['number']} ({', '.join(spec.objectives)} {shown} at {spec.seeds} " \
-                    f"seed{'s' if spec.seeds > 1 else ''})"
+            label = (
+                f"trial {r['number']} ({', '.join(spec.objectives)} {shown} at {spec.seeds} "
+                f"seed{'s' if spec.seeds > 1 else ''})"
+            )
             arms[arm_name(spec, r["number"])] = batches.trial_arm(spec, r["_params"], label, reference)
-        raw = {"sweep": {"description": f"the {what} of the search {spec.name}", "seeds": spec.best_seeds,
-                         "total_timesteps": spec.total_timesteps, "eval_freq": spec.eval_freq,
-                         "chunk_iterations": spec.chunk_iterations, "seed_offset": spec.best_seed_offset},
-               "ppo": {**spec.ppo, **values}, "arms": arms}
+        raw = {
+            "sweep": {
+                "description": f"the {what} of the search {spec.name}",
+                "seeds": spec.best_seeds,
+                "total_timesteps": spec.total_timesteps,
+                "eval_freq": spec.eval_freq,
+                "chunk_iterations": spec.chunk_iterations,
+                "seed_offset": spec.best_seed_offset,
+            },
+            "ppo": {**spec.ppo, **values},
+            "arms": arms,
+        }
         sweeps[name] = (sweep_spec.from_table(raw, str(Path(out) / name), name[:-5]), "\n".join(comment))
     return sweeps
 
@@ -247,9 +274,14 @@ def reference_points(spec: TuneSpec) -> list[dict]:
             if spec.pareto_reference_arms and r.get("arm") not in spec.pareto_reference_arms:
                 continue
             try:
-                out.append({"arm": r["arm"], "deviation": float(r["deviation_mean"]),
-                            "voltage": float(r["voltage_mean"]),
-                            "steps": float(r["steps_to_4_mean"]) if r.get("steps_to_4_mean") else math.nan})
+                out.append(
+                    {
+                        "arm": r["arm"],
+                        "deviation": float(r["deviation_mean"]),
+                        "voltage": float(r["voltage_mean"]),
+                        "steps": float(r["steps_to_4_mean"]) if r.get("steps_to_4_mean") else math.nan,
+                    }
+                )
             except (KeyError, ValueError):
                 continue
         return out
@@ -267,23 +299,58 @@ def write_pareto_figure(spec: TuneSpec, out: Path, table: list[dict]) -> None:
     steps += [p["steps"] for p in refs if math.isfinite(p["steps"])]
     vmin, vmax = (min(steps), max(steps)) if steps else (0, 1)
     fig, ax = plt.subplots(figsize=(8, 5.5))
-    ax.scatter([_num(r["final_deviation"]) for r in done], [_num(r["voltage"]) for r in done], s=14, color="0.75",
-               label=f"trials ({len(done)})")
+    ax.scatter(
+        [_num(r["final_deviation"]) for r in done],
+        [_num(r["voltage"]) for r in done],
+        s=14,
+        color="0.75",
+        label=f"trials ({len(done)})",
+    )
     if front:
-        sc = ax.scatter([_num(r["final_deviation"]) for r in front], [_num(r["voltage"]) for r in front],
-                        c=steps[:len(front)], cmap="viridis", vmin=vmin, vmax=vmax or 1, s=46, edgecolor="k",
-                        label=f"Pareto front ({len(front)})", zorder=3)
+        sc = ax.scatter(
+            [_num(r["final_deviation"]) for r in front],
+            [_num(r["voltage"]) for r in front],
+            c=steps[: len(front)],
+            cmap="viridis",
+            vmin=vmin,
+            vmax=vmax or 1,
+            s=46,
+            edgecolor="k",
+            label=f"Pareto front ({len(front)})",
+            zorder=3,
+        )
         for r in front:
-            ax.annotate(str(r["number"]), (_num(r["final_deviation"]), _num(r["voltage"])), fontsize=7,
-                        xytext=(3, 3), textcoords="offset points")
+            ax.annotate(
+                str(r["number"]),
+                (_num(r["final_deviation"]), _num(r["voltage"])),
+                fontsize=7,
+                xytext=(3, 3),
+                textcoords="offset points",
+            )
         fig.colorbar(sc, ax=ax, label="steps to 4 deg (mean over the seeds that reached it; never: steps + 1)")
     if refs:
-        ax.scatter([p["deviation"] for p in refs], [p["voltage"] for p in refs], marker="*", s=160,
-                   c=[p["steps"] for p in refs], cmap="viridis", vmin=vmin, vmax=vmax or 1, edgecolor="C3",
-                   label=f"{Path(spec.pareto_reference).name} at SB3 defaults", zorder=4)
+        ax.scatter(
+            [p["deviation"] for p in refs],
+            [p["voltage"] for p in refs],
+            marker="*",
+            s=160,
+            c=[p["steps"] for p in refs],
+            cmap="viridis",
+            vmin=vmin,
+            vmax=vmax or 1,
+            edgecolor="C3",
+            label=f"{Path(spec.pareto_reference).name} at SB3 defaults",
+            zorder=4,
+        )
         for p in refs:
-            ax.annotate(p["arm"], (p["deviation"], p["voltage"]), fontsize=7, color="C3", xytext=(4, -8),
-                        textcoords="offset points")
+            ax.annotate(
+                p["arm"],
+                (p["deviation"], p["voltage"]),
+                fontsize=7,
+                color="C3",
+                xytext=(4, -8),
+                textcoords="offset points",
+            )
     ax.set_xlabel("final deviation [deg] (last evaluation, mean over seeds)")
     ax.set_ylabel("mean |voltage| [V] (last evaluation, mean over seeds)")
     ax.set_title(f"search {spec.name}: objectives {', '.join(spec.objectives)}", fontsize=10)
@@ -300,8 +367,12 @@ def importances(spec: TuneSpec, study) -> dict:
     found = {}
     for i, name in enumerate(spec.objectives):
         try:
-            found[name] = {k: float(v) for k, v in optuna.importance.get_param_importances(
-                study, target=(lambda t, i=i: t.values[i]) if spec.multi else None).items()}
+            found[name] = {
+                k: float(v)
+                for k, v in optuna.importance.get_param_importances(
+                    study, target=(lambda t, i=i: t.values[i]) if spec.multi else None
+                ).items()
+            }
         except Exception:  # too few completed trials, one distinct value...
             continue
     return found
@@ -334,12 +405,15 @@ def write_plots(study, out: Path, spec: TuneSpec) -> list[str]:
         target = (lambda t, i=i: t.values[i]) if spec.multi else None
         suffix = f"_{objective}" if spec.multi else ""
         makers = {
-            f"optimization_history{suffix}.png": lambda s: vis.plot_optimization_history(
-                s, target=target, target_name=objective),
-            f"param_importances{suffix}.png": lambda s: vis.plot_param_importances(
-                s, evaluator=evaluator() if evaluator else None, target=target, target_name=objective),
-            f"parallel_coordinate{suffix}.png": lambda s: vis.plot_parallel_coordinate(
-                s, target=target, target_name=objective),
+            f"optimization_history{suffix}.png": lambda s, target=target, objective=objective: (
+                vis.plot_optimization_history(s, target=target, target_name=objective)
+            ),
+            f"param_importances{suffix}.png": lambda s, target=target, objective=objective: vis.plot_param_importances(
+                s, evaluator=evaluator() if evaluator else None, target=target, target_name=objective
+            ),
+            f"parallel_coordinate{suffix}.png": lambda s, target=target, objective=objective: (
+                vis.plot_parallel_coordinate(s, target=target, target_name=objective)
+            ),
         }
         for name, make in makers.items():
             try:

@@ -36,10 +36,13 @@ def plant_points(plants) -> tuple[tuple[str, ...], np.ndarray]:
 def _map_fn(fields: tuple[str, ...]):
     """``jit`` of ``(eval env params [A], policy params [A, S, ...], points [P, K]) -> deviation
     [P, A, S]`` (deg, the 80 s profile)."""
+
     def one(env_params, params, point):
         nominal = env_params.plant
-        new = {f: jnp.where(jnp.isnan(point[k]), jnp.asarray(getattr(nominal, f), jnp.float32), point[k])
-               for k, f in enumerate(fields)}
+        new = {
+            f: jnp.where(jnp.isnan(point[k]), jnp.asarray(getattr(nominal, f), jnp.float32), point[k])
+            for k, f in enumerate(fields)
+        }
         ep = env_params.replace(plant=nominal.replace(**new))
         return evaluation.evaluate(ppo.deterministic_policy(params), ep)[0].deviation_deg
 
@@ -54,12 +57,12 @@ def evaluate(out: Path, plants) -> np.ndarray:
     params, index = policy_files.load_all_policies(out)
     names = list(index["arms"])
     where = out / policy_files.POLICIES_INDEX
-    env_params = env_lib.stack([evaluation.eval_params(policy_files.arm_train_params(index, a, where))
-                                for a in names])
+    env_params = env_lib.stack([evaluation.eval_params(policy_files.arm_train_params(index, a, where)) for a in names])
     fields, points = plant_points(plants)
     dev = np.asarray(jax.device_get(_map_fn(fields)(env_params, params, points)), np.float64)
-    files.atomic_savez(out / ROBUST_FILE, arms=np.asarray(names), fields=np.asarray(fields), points=points,
-                       deviation=dev)
+    files.atomic_savez(
+        out / ROBUST_FILE, arms=np.asarray(names), fields=np.asarray(fields), points=points, deviation=dev
+    )
     return dev
 
 
@@ -71,6 +74,9 @@ def read(out: Path, plants) -> tuple[list[str], np.ndarray] | None:
         return None
     fields, points = plant_points(plants)
     with np.load(path) as z:
-        same = (tuple(str(f) for f in z["fields"]) == fields and z["points"].shape == points.shape
-                and np.array_equal(z["points"], points, equal_nan=True))
+        same = (
+            tuple(str(f) for f in z["fields"]) == fields
+            and z["points"].shape == points.shape
+            and np.array_equal(z["points"], points, equal_nan=True)
+        )
         return ([str(a) for a in z["arms"]], np.asarray(z["deviation"], np.float64)) if same else None

@@ -47,7 +47,15 @@ from aero_jax.sweep.lock import LockedError, OutputLock, describe
 from aero_jax.tune import objective, robust
 from aero_jax.tune import outputs as tune_outputs
 from aero_jax.tune.batches import (  # noqa: F401 (search's public names)
-    DB_FILE, TRIALS_FILE, _optuna, batch_dir, batch_records, batch_values, read_batch, trial_arm)
+    DB_FILE,
+    TRIALS_FILE,
+    _optuna,
+    batch_dir,
+    batch_records,
+    batch_values,
+    read_batch,
+    trial_arm,
+)
 from aero_jax.tune.spec import EXTENDABLE, TuneSpec, arm_name, differences
 
 STUDY_NAME = "aero_jax.tune"
@@ -68,8 +76,9 @@ def sampler_for(spec: TuneSpec, batch: int):
     if spec.sampler == "nsga2":
         return optuna.samplers.NSGAIISampler(seed=seed, population_size=max(spec.population, 2))
     # constant_liar: the trials asked together (still running) push the next ask elsewhere.
-    return optuna.samplers.TPESampler(seed=seed, n_startup_trials=spec.startup_trials, multivariate=True,
-                                      constant_liar=True)
+    return optuna.samplers.TPESampler(
+        seed=seed, n_startup_trials=spec.startup_trials, multivariate=True, constant_liar=True
+    )
 
 
 # --------------------------------------------------------------------------------------
@@ -97,10 +106,12 @@ def open_storage(url: str | None, out: Path):
     if url is None:
         return optuna.storages.RDBStorage(f"sqlite:///{(Path(out) / DB_FILE).resolve()}")
     if url.startswith(JOURNAL):
-        path = Path(url[len(JOURNAL):])
-        if not url[len(JOURNAL):] or path.is_dir() or not path.parent.is_dir():
-            raise ConfigError(f"--storage {url}: give journal:PATH, a file in an existing directory (a shared "
-                              f"filesystem for workers on several hosts)")
+        path = Path(url[len(JOURNAL) :])
+        if not url[len(JOURNAL) :] or path.is_dir() or not path.parent.is_dir():
+            raise ConfigError(
+                f"--storage {url}: give journal:PATH, a file in an existing directory (a shared "
+                f"filesystem for workers on several hosts)"
+            )
         from optuna.storages.journal import JournalFileBackend, JournalStorage
 
         return JournalStorage(JournalFileBackend(str(path)))
@@ -111,14 +122,17 @@ def open_storage(url: str | None, out: Path):
         return optuna.storages.RDBStorage(url)
     except Exception as err:  # sqlalchemy's ArgumentError, OperationalError, a missing driver (ImportError)
         cause = (str(err).strip().splitlines() or [type(err).__name__])[0][:200]
-        raise ConfigError(f"--storage {shown_storage(url)}: cannot open it ({cause}); give an RDB URL "
-                          f"(postgresql://USER@HOST:PORT/DB, sqlite:///FILE.db) or journal:FILE") from None
+        raise ConfigError(
+            f"--storage {shown_storage(url)}: cannot open it ({cause}); give an RDB URL "
+            f"(postgresql://USER@HOST:PORT/DB, sqlite:///FILE.db) or journal:FILE"
+        ) from None
 
 
 def load_study(out: Path, sampler=None, store=None, study_name: str | None = None):
     optuna = _optuna()
-    return optuna.load_study(study_name=study_name or STUDY_NAME, storage=store or open_storage(None, out),
-                             sampler=sampler)
+    return optuna.load_study(
+        study_name=study_name or STUDY_NAME, storage=store or open_storage(None, out), sampler=sampler
+    )
 
 
 # --------------------------------------------------------------------------------------
@@ -141,8 +155,14 @@ class _Search:
 
 
 def _record(spec: TuneSpec, fingerprint: dict, storage: str | None, study_name: str) -> dict:
-    return {"spec_file": spec.path, "spec": spec.record, "fingerprint": fingerprint,
-            "optuna": _optuna().__version__, "storage": shown_storage(storage), "study_name": study_name}
+    return {
+        "spec_file": spec.path,
+        "spec": spec.record,
+        "fingerprint": fingerprint,
+        "optuna": _optuna().__version__,
+        "storage": shown_storage(storage),
+        "study_name": study_name,
+    }
 
 
 def prepare_out(s: _Search, resume: bool, worker: bool = False, fingerprint: dict | None = None) -> str:
@@ -173,45 +193,60 @@ def prepare_out(s: _Search, resume: bool, worker: bool = False, fingerprint: dic
     old = files.read_json(record_path, "the search's record")
     diff = differences(old.get("spec", {}), spec.record)
     if diff:
-        raise ConfigError(f"--out {out}: the search there has other settings ({'; '.join(diff[:3])}); only "
-                          f"{', '.join(EXTENDABLE)} may change "
-                          f"on --resume: --out DIR for a new search")
+        raise ConfigError(
+            f"--out {out}: the search there has other settings ({'; '.join(diff[:3])}); only "
+            f"{', '.join(EXTENDABLE)} may change "
+            f"on --resume: --out DIR for a new search"
+        )
     if "fingerprint" in old:
         diff = differences(old["fingerprint"], fingerprint)
         if diff:
-            raise ConfigError(f"--out {out}: the search there began under other presets or numerics "
-                              f"({'; '.join(diff[:3])}): AERO_JAX_CONFIGS, JAX_DEFAULT_PRNG_IMPL, XLA_FLAGS or the "
-                              f"jax version changed; restore them, or --out DIR for a new search")
+            raise ConfigError(
+                f"--out {out}: the search there began under other presets or numerics "
+                f"({'; '.join(diff[:3])}): AERO_JAX_CONFIGS, JAX_DEFAULT_PRNG_IMPL, XLA_FLAGS or the "
+                f"jax version changed; restore them, or --out DIR for a new search"
+            )
     else:
         say_note = "the search began before its presets and numerics were recorded: they are not checked"
         s.say(f"note: {say_note}")
     recorded_storage = old.get("storage")
     if s.storage_url is None and recorded_storage is not None:
         if recorded_storage != shown_storage(recorded_storage) or "***" in recorded_storage:
-            raise ConfigError(f"--out {out}: the search's study is in {recorded_storage}: give --storage again "
-                              f"(with its password)")
+            raise ConfigError(
+                f"--out {out}: the search's study is in {recorded_storage}: give --storage again (with its password)"
+            )
         s.storage_url = recorded_storage
     if shown_storage(s.storage_url) != recorded_storage:
-        raise ConfigError(f"--out {out}: the search's study is in {recorded_storage or 'its ' + DB_FILE}, not in "
-                          f"{shown_storage(s.storage_url) or DB_FILE}: give --storage as it began")
+        raise ConfigError(
+            f"--out {out}: the search's study is in {recorded_storage or 'its ' + DB_FILE}, not in "
+            f"{shown_storage(s.storage_url) or DB_FILE}: give --storage as it began"
+        )
     if s.storage_url is None and not (out / DB_FILE).is_file():
-        raise ConfigError(f"--out {out}: {DB_FILE} is missing (deleted?): the batch directories record trials of a "
-                          f"study that is gone; start the search again in a new --out")
+        raise ConfigError(
+            f"--out {out}: {DB_FILE} is missing (deleted?): the batch directories record trials of a "
+            f"study that is gone; start the search again in a new --out"
+        )
     s.study_name = old.get("study_name", STUDY_NAME)
     s.store = open_storage(s.storage_url, out)
     try:
         study = s.study()
     except KeyError:
-        raise ConfigError(f"--out {out}: the storage {recorded_storage or DB_FILE} holds no study "
-                          f"{s.study_name!r}; start the search again in a new --out") from None
+        raise ConfigError(
+            f"--out {out}: the storage {recorded_storage or DB_FILE} holds no study "
+            f"{s.study_name!r}; start the search again in a new --out"
+        ) from None
     records = batch_records(out)
     if len(records) > spec.n_batches:
-        raise ConfigError(f"{spec.path}: [search] asks for {spec.n_trials} trials, but {out} holds "
-                          f"{len(records) * spec.trials_per_batch} already ({len(records)} batches): give at least that many")
+        raise ConfigError(
+            f"{spec.path}: [search] asks for {spec.n_trials} trials, but {out} holds "
+            f"{len(records) * spec.trials_per_batch} already ({len(records)} batches): give at least that many"
+        )
     check_agreement(study, records, out)
     if old.get("optuna") != optuna.__version__:
-        s.say(f"note: the search began with Optuna {old.get('optuna')}, this is {optuna.__version__}: its next "
-              f"samples may differ from an uninterrupted search's")
+        s.say(
+            f"note: the search began with Optuna {old.get('optuna')}, this is {optuna.__version__}: its next "
+            f"samples may differ from an uninterrupted search's"
+        )
     if old.get("spec") != spec.record:
         files.atomic_write_json(record_path, {**old, "spec": spec.record})
     return "resume"
@@ -229,14 +264,21 @@ def check_agreement(study, records: list[dict], out: Path) -> None:
     recorded = {e["number"] for r in records for e in r["trials"]}
     next_batch = max((r["batch"] for r in records), default=-1) + 1
     running = _optuna().trial.TrialState.RUNNING
-    stray = [t for t in by_number.values() if t.number not in recorded and t.state.name != "FAIL"
-             and not (t.state == running and t.user_attrs.get("batch", next_batch) >= next_batch)]
+    stray = [
+        t
+        for t in by_number.values()
+        if t.number not in recorded
+        and t.state.name != "FAIL"
+        and not (t.state == running and t.user_attrs.get("batch", next_batch) >= next_batch)
+    ]
     if stray:
         batches = sorted({t.user_attrs.get("batch", -1) for t in stray})
         where = ", ".join(batch_dir(out, b).name for b in batches if b >= 0) or "unknown batches"
-        raise ConfigError(f"--out {out}: the study holds trial(s) {', '.join(str(t.number) for t in stray[:6])} "
-                          f"that no batch directory records ({where} deleted?): the study and the batch directories "
-                          f"disagree; start the search again in a new --out")
+        raise ConfigError(
+            f"--out {out}: the study holds trial(s) {', '.join(str(t.number) for t in stray[:6])} "
+            f"that no batch directory records ({where} deleted?): the study and the batch directories "
+            f"disagree; start the search again in a new --out"
+        )
 
 
 def check_batch(study, record: dict, bdir: Path, by_number: dict | None = None) -> None:
@@ -246,8 +288,10 @@ def check_batch(study, record: dict, bdir: Path, by_number: dict | None = None) 
         t = by_number.get(e["number"])
         if t is None or t.params != e["optuna_params"]:
             what = "lacks" if t is None else "holds other parameters for"
-            raise ConfigError(f"{bdir / TRIALS_FILE}: the study in {DB_FILE} {what} trial {e['number']}; was "
-                              f"{DB_FILE} replaced? Start the search again in a new --out")
+            raise ConfigError(
+                f"{bdir / TRIALS_FILE}: the study in {DB_FILE} {what} trial {e['number']}; was "
+                f"{DB_FILE} replaced? Start the search again in a new --out"
+            )
 
 
 # --------------------------------------------------------------------------------------
@@ -268,8 +312,7 @@ def ask_batch(spec: TuneSpec, study, b: int) -> dict:
         t = study.ask(dists)
         t.set_user_attr("batch", b)
         params = {p.name: _jsonable(p.decode(t.params[p.name])) for p in spec.space}
-        entry = {"number": t.number, "arm": arm_name(spec, t.number), "params": params,
-                 "optuna_params": dict(t.params)}
+        entry = {"number": t.number, "arm": arm_name(spec, t.number), "params": params, "optuna_params": dict(t.params)}
         entries.append(entry)
         groups.setdefault(json.dumps({k: params[k] for k in static}, sort_keys=True), []).append(entry)
     programs = []
@@ -277,8 +320,14 @@ def ask_batch(spec: TuneSpec, study, b: int) -> dict:
         name = f"p{j}"
         for e in members:
             e["program"] = name
-        programs.append({"name": name, "sweep": f"batch_{b:03d}.{name}.toml", "static": json.loads(key),
-                         "arms": [e["arm"] for e in members]})
+        programs.append(
+            {
+                "name": name,
+                "sweep": f"batch_{b:03d}.{name}.toml",
+                "static": json.loads(key),
+                "arms": [e["arm"] for e in members],
+            }
+        )
     return {"batch": b, "sampler": spec.sampler, "trials": entries, "programs": programs}
 
 
@@ -287,17 +336,26 @@ def program_sweep(spec: TuneSpec, record: dict, program: dict, bdir: Path) -> sw
     b = record["batch"]
     members = [e for e in record["trials"] if e["program"] == program["name"]]
     numbers = [e["number"] for e in members]
-    raw = {"sweep": {"description": f"search {spec.name}, batch {b}, trials {numbers[0]}-{numbers[-1]}",
-                     "seeds": spec.seeds, "total_timesteps": spec.total_timesteps, "eval_freq": spec.eval_freq,
-                     "chunk_iterations": spec.chunk_iterations, "seed_offset": spec.seed_offset},
-           "ppo": {**spec.ppo, **program["static"]},
-           "arms": {e["arm"]: trial_arm(spec, e["params"], f"trial {e['number']}") for e in members}}
+    raw = {
+        "sweep": {
+            "description": f"search {spec.name}, batch {b}, trials {numbers[0]}-{numbers[-1]}",
+            "seeds": spec.seeds,
+            "total_timesteps": spec.total_timesteps,
+            "eval_freq": spec.eval_freq,
+            "chunk_iterations": spec.chunk_iterations,
+            "seed_offset": spec.seed_offset,
+        },
+        "ppo": {**spec.ppo, **program["static"]},
+        "arms": {e["arm"]: trial_arm(spec, e["params"], f"trial {e['number']}") for e in members},
+    }
     return sweep_spec.from_table(raw, str(bdir / program["sweep"]), program["sweep"][:-5])
 
 
 def _program_comment(spec: TuneSpec, record: dict, program: dict) -> str:
-    return (f"Batch {record['batch']} of the search {spec.name} ({spec.path}), program {program['name']}, written "
-            f"by\npython -m aero_jax.tune: each arm is one trial of the search's Optuna study.")
+    return (
+        f"Batch {record['batch']} of the search {spec.name} ({spec.path}), program {program['name']}, written "
+        f"by\npython -m aero_jax.tune: each arm is one trial of the search's Optuna study."
+    )
 
 
 def write_program_file(spec: TuneSpec, bdir: Path, record: dict, program: dict) -> None:
@@ -328,8 +386,7 @@ def fail_orphans(study, known: set[int], say) -> None:
             say(f"trial {t.number} was asked but never recorded in a batch (an interruption): told failed")
 
 
-def train_program(spec: TuneSpec, bdir: Path, record: dict, program: dict, stop: int | None,
-                  max_parallel: int | None):
+def train_program(spec: TuneSpec, bdir: Path, record: dict, program: dict, stop: int | None, max_parallel: int | None):
     """Train (or continue, or skip when finished) one program, then its robust evaluation;
     ``(finished, chunks left of stop)``."""
     out = bdir / program["name"]
@@ -445,9 +502,18 @@ def _broadcast(value: int) -> int:
     return parallel.gather_codes(value if parallel.is_main_process() else 0)[0]
 
 
-def run_search(spec: TuneSpec, out, resume: bool = False, stop_after_chunks: int | None = None,
-               max_parallel: int | None = None, plots: bool = True, stream=None, storage: str | None = None,
-               worker: bool = False, fingerprint: dict | None = None) -> bool:
+def run_search(
+    spec: TuneSpec,
+    out,
+    resume: bool = False,
+    stop_after_chunks: int | None = None,
+    max_parallel: int | None = None,
+    plots: bool = True,
+    stream=None,
+    storage: str | None = None,
+    worker: bool = False,
+    fingerprint: dict | None = None,
+) -> bool:
     """Run (or continue, or as a ``worker`` join) the search in ``out``; True when this process
     has nothing left to train (every batch told, the outputs written; or the rest held by other
     workers), False when stopped by ``stop_after_chunks`` (chunks trained in this call).
@@ -469,7 +535,7 @@ def run_search(spec: TuneSpec, out, resume: bool = False, stop_after_chunks: int
         claimed = None
         try:
             if main:
-                with (_directory_lock(out, CLAIM_WAIT_S) if worker else contextlib.nullcontext()):
+                with _directory_lock(out, CLAIM_WAIT_S) if worker else contextlib.nullcontext():
                     if first:
                         prepare_out(s, resume, worker, fingerprint)
                     claimed = claim(s)
@@ -486,31 +552,38 @@ def run_search(spec: TuneSpec, out, resume: bool = False, stop_after_chunks: int
         record = claimed[1] if main else read_batch(bdir)
         try:
             numbers = [e["number"] for e in record["trials"]]
-            say(f"batch {b + 1}/{spec.n_batches}: trials {numbers[0]}-{numbers[-1]} x {spec.seeds} seeds "
-                f"= {len(numbers) * spec.seeds} runs in {len(record['programs'])} program(s) -> {bdir}")
+            say(
+                f"batch {b + 1}/{spec.n_batches}: trials {numbers[0]}-{numbers[-1]} x {spec.seeds} seeds "
+                f"= {len(numbers) * spec.seeds} runs in {len(record['programs'])} program(s) -> {bdir}"
+            )
             for program in record["programs"]:
                 finished, stop = train_program(spec, bdir, record, program, stop, max_parallel)
                 if not finished:
                     say(f"stopped after the requested chunks; --resume continues batch {b + 1} from {bdir}")
                     return False
             if main:
-                with (_directory_lock(out, CLAIM_WAIT_S) if worker else contextlib.nullcontext()):
+                with _directory_lock(out, CLAIM_WAIT_S) if worker else contextlib.nullcontext():
                     study = s.study()
                     tell_batch(spec, study, bdir, record)
                     rows = tune_outputs.write_tables(spec, out, study)
                 done = [r for r in rows if r["batch"] == b]
-                say(f"batch {b + 1} done: " + ", ".join(f"trial {r['number']} {tune_outputs.fmt_values(spec, r)}"
-                                                       for r in done) + f"; {tune_outputs.best_line(spec, rows)}")
+                say(
+                    f"batch {b + 1} done: "
+                    + ", ".join(f"trial {r['number']} {tune_outputs.fmt_values(spec, r)}" for r in done)
+                    + f"; {tune_outputs.best_line(spec, rows)}"
+                )
         finally:
             if main:
                 claimed[2].release()
     if not main:
         return True
-    with (_directory_lock(out, CLAIM_WAIT_S) if worker else contextlib.nullcontext()):
+    with _directory_lock(out, CLAIM_WAIT_S) if worker else contextlib.nullcontext():
         others = held_batches(s)
         if others:
-            say(f"this worker is done; batch(es) {', '.join(str(b + 1) for b in others)} are held by other "
-                f"workers (the last to finish writes the outputs)")
+            say(
+                f"this worker is done; batch(es) {', '.join(str(b + 1) for b in others)} are held by other "
+                f"workers (the last to finish writes the outputs)"
+            )
             return True
         study = s.study()
         rows = tune_outputs.write_tables(spec, out, study)
@@ -518,6 +591,8 @@ def run_search(spec: TuneSpec, out, resume: bool = False, stop_after_chunks: int
     for note in notes:
         say(note)
     rerun = f"python -m aero_jax.sweep {out / 'best.toml'} --out {out / 'best'}"
-    say(f"done: {len(rows)} trials; {tune_outputs.best_line(spec, rows)}; rerun "
-        f"{'the front' if spec.multi else 'the best'} at {spec.best_seeds} seeds: {rerun}")
+    say(
+        f"done: {len(rows)} trials; {tune_outputs.best_line(spec, rows)}; rerun "
+        f"{'the front' if spec.multi else 'the best'} at {spec.best_seeds} seeds: {rerun}"
+    )
     return True

@@ -80,10 +80,10 @@ OBJECTIVES = {
     "final_deviation": "mean |theta - r| [deg] of the last evaluation (Table 2's deviation column)",
     "voltage": "mean |V| [V] of the last evaluation (Table 2's voltage column)",
     "steps_to_4": "env steps to the first evaluation at or under 4 deg; a run that never gets there "
-                  "counts the steps per run + 1 (trials.csv writes 'never' for it)",
+    "counts the steps per run + 1 (trials.csv writes 'never' for it)",
     "auc": "mean deviation [deg] over every evaluation of the run (the area under the evaluation curve)",
     "robust_deviation": "median over [search] robust_plants of the final policy's deviation [deg] on the "
-                        "80 s profile (each plant the arm's nominal one with those fields replaced)",
+    "80 s profile (each plant the arm's nominal one with those fields replaced)",
 }
 """The objectives, by name; each is per run, averaged over a trial's seeds, and minimised."""
 SAMPLERS = ("tpe", "random", "nsga2")
@@ -94,28 +94,67 @@ _NOT_SEARCHABLE_ENV = {
     "dt": "the controller's sample time: the evaluation's time base",
     "substeps": "static (the plant's loop length): each value would compile a program of its own",
 }
-ENV_SEARCHABLE = tuple(f.name for cls in (Formulation, Aero2Params) for f in dataclasses.fields(cls)
-                       if f.name not in _NOT_SEARCHABLE_ENV)
+ENV_SEARCHABLE = tuple(
+    f.name for cls in (Formulation, Aero2Params) for f in dataclasses.fields(cls) if f.name not in _NOT_SEARCHABLE_ENV
+)
 """The formulation's and the plant's fields a space may search: every traced knob (a per-arm
 override of one program) but those of :data:`_NOT_SEARCHABLE_ENV`; an angle also as ``NAME_deg``."""
 _ANGLES = ("target_range", "initial_pitch_range", "pitch_limit", "end_stop", "pitch_scale")
-SEARCHABLE = tuple(ppo_lib.TRACED_FIELDS) + SEARCHABLE_STATIC + ENV_SEARCHABLE + tuple(
-    a + "_deg" for a in _ANGLES)
+SEARCHABLE = tuple(ppo_lib.TRACED_FIELDS) + SEARCHABLE_STATIC + ENV_SEARCHABLE + tuple(a + "_deg" for a in _ANGLES)
 BUDGET_KEYS = ("total_timesteps", "eval_freq")
 
 _SEARCH_KEYS = {
-    "description": str, "preset": str, "overrides": dict, "plant": str, "objective": str, "objectives": list,
-    "robust_plants": list, "pareto_reference": str, "pareto_reference_arms": list, "population": int, "seeds": int,
-    "trials_per_batch": int, "trials": int, "batches": int, "sampler": str, "sampler_seed": int,
-    "startup_trials": int, "total_timesteps": int, "eval_freq": int, "chunk_iterations": int,
-    "seed_offset": int, "best": int, "best_seeds": int, "best_seed_offset": int, "compare_with": str,
+    "description": str,
+    "preset": str,
+    "overrides": dict,
+    "plant": str,
+    "objective": str,
+    "objectives": list,
+    "robust_plants": list,
+    "pareto_reference": str,
+    "pareto_reference_arms": list,
+    "population": int,
+    "seeds": int,
+    "trials_per_batch": int,
+    "trials": int,
+    "batches": int,
+    "sampler": str,
+    "sampler_seed": int,
+    "startup_trials": int,
+    "total_timesteps": int,
+    "eval_freq": int,
+    "chunk_iterations": int,
+    "seed_offset": int,
+    "best": int,
+    "best_seeds": int,
+    "best_seed_offset": int,
+    "compare_with": str,
 }
-_POSITIVE = ("seeds", "trials_per_batch", "trials", "batches", "total_timesteps", "eval_freq", "chunk_iterations",
-             "best", "best_seeds", "population")
+_POSITIVE = (
+    "seeds",
+    "trials_per_batch",
+    "trials",
+    "batches",
+    "total_timesteps",
+    "eval_freq",
+    "chunk_iterations",
+    "best",
+    "best_seeds",
+    "population",
+)
 _TOP_TABLES = ("search", "ppo", "space")
 _SPACE_KEYS = {"low": object, "high": object, "log": object, "choices": object}  # values checked in _param
-EXTENDABLE = ("trials", "batches", "best", "best_seeds", "best_seed_offset", "compare_with", "description",
-              "pareto_reference", "pareto_reference_arms")
+EXTENDABLE = (
+    "trials",
+    "batches",
+    "best",
+    "best_seeds",
+    "best_seed_offset",
+    "compare_with",
+    "description",
+    "pareto_reference",
+    "pareto_reference_arms",
+)
 """``[search]`` keys a resumed search may change (more trials, another rerun); any other change is refused."""
 
 EXAMPLES = "examples"
@@ -289,8 +328,10 @@ class TuneSpec:
         from aero_jax.task import env as env_lib
 
         presets = [self.preset] + ([self.compare_with] if self.compare_with else [])
-        return {"env": {p: sweep_spec.env_record(env_lib.make_params(p, **self.overrides)) for p in presets},
-                "numerics": sweep_spec.numerics_settings()}
+        return {
+            "env": {p: sweep_spec.env_record(env_lib.make_params(p, **self.overrides)) for p in presets},
+            "numerics": sweep_spec.numerics_settings(),
+        }
 
 
 def _field_class(name: str):
@@ -328,9 +369,13 @@ def _param(name: str, table, where: str) -> Param:
     """One checked ``[space.NAME]`` table."""
     w = f"{where}: [space.{name}]"
     if name not in SEARCHABLE:
-        why = ("the budget is a [search] key" if name in BUDGET_KEYS else
-               "a performance setting, not one of PPO's" if name in ppo_lib.FIELDS else
-               _NOT_SEARCHABLE_ENV.get(name, "unknown PPO, formulation or plant field"))
+        why = (
+            "the budget is a [search] key"
+            if name in BUDGET_KEYS
+            else "a performance setting, not one of PPO's"
+            if name in ppo_lib.FIELDS
+            else _NOT_SEARCHABLE_ENV.get(name, "unknown PPO, formulation or plant field")
+        )
         raise ConfigError(f"{w}: {name} is not searchable ({why}); searchable fields: {', '.join(SEARCHABLE)}")
     if not isinstance(table, dict):
         raise ConfigError(f"{w}: must be a table with low/high (and log) or choices")
@@ -349,8 +394,9 @@ def _param(name: str, table, where: str) -> Param:
             raise ConfigError(f"{w}: choices = {choices!r} holds a value twice")
         return Param(name, choices=tuple(checked))
     if name in ppo_lib.STATIC_FIELDS:
-        raise ConfigError(f"{w}: {name} is static (each value compiles a program of its own): give "
-                          f"choices = [...], not low/high")
+        raise ConfigError(
+            f"{w}: {name} is static (each value compiles a program of its own): give choices = [...], not low/high"
+        )
     if _is_bool_field(name):
         raise ConfigError(f"{w}: {name} is true or false: give choices = [true, false], not low/high")
     integer = _is_int_field(name)
@@ -367,8 +413,10 @@ def _param(name: str, table, where: str) -> Param:
     if not math.isfinite(low) or not math.isfinite(high):
         raise ConfigError(f"{w}: low and high must be finite, got [{low:g}, {high:g}]")
     if not low < high:
-        raise ConfigError(f"{w}: low = {low:g} must be below high = {high:g} (one value: set it in "
-                          f"{'[search] overrides' if name not in ppo_lib.FIELDS else '[ppo]'})")
+        raise ConfigError(
+            f"{w}: low = {low:g} must be below high = {high:g} (one value: set it in "
+            f"{'[search] overrides' if name not in ppo_lib.FIELDS else '[ppo]'})"
+        )
     if log and low <= 0:
         raise ConfigError(f"{w}: log = true needs low > 0, got low = {low:g}")
     return Param(name, low=low, high=high, log=log, integer=integer)
@@ -380,7 +428,9 @@ def _static_combinations(spec_path: str, fixed: dict, static: tuple, budget: dic
     for combo in itertools.product(*(p.choices for p in static)):
         values = dict(zip(names, combo))
         shown = ", ".join(f"{k} = {list(v) if isinstance(v, tuple) else v}" for k, v in values.items())
-        where = f"{spec_path}: [ppo] and [search] with [space] {shown}" if values else f"{spec_path}: [ppo] and [search]"
+        where = (
+            f"{spec_path}: [ppo] and [search] with [space] {shown}" if values else f"{spec_path}: [ppo] and [search]"
+        )
         PPOConfig.from_defaults(where=where, **budget, **fixed, **values)
 
 
@@ -403,19 +453,25 @@ def _search_table(raw: dict, where: str, presets: list[str]) -> dict:
     compare_with = search.get("compare_with")
     if compare_with is not None and (compare_with not in presets or compare_with == search["preset"]):
         why = "is the searched preset itself" if compare_with == search["preset"] else "unknown"
-        raise ConfigError(f"{where}: [search] compare_with {compare_with!r} {why}; valid presets: "
-                          f"{', '.join(p for p in presets if p != search['preset'])}")
+        raise ConfigError(
+            f"{where}: [search] compare_with {compare_with!r} {why}; valid presets: "
+            f"{', '.join(p for p in presets if p != search['preset'])}"
+        )
     sampler = search.get("sampler", "tpe")
     if sampler not in SAMPLERS:
         raise ConfigError(f"{where}: [search] sampler {sampler!r} unknown; valid samplers: {', '.join(SAMPLERS)}")
     k = search["trials_per_batch"]
     if ("trials" in search) == ("batches" in search):
-        raise ConfigError(f"{where}: [search] give trials (a multiple of trials_per_batch = {k}) or batches, "
-                          f"{'not both' if 'trials' in search else 'one of them'}")
+        raise ConfigError(
+            f"{where}: [search] give trials (a multiple of trials_per_batch = {k}) or batches, "
+            f"{'not both' if 'trials' in search else 'one of them'}"
+        )
     if "trials" in search and search["trials"] % k:
         lo = search["trials"] // k * k
-        raise ConfigError(f"{where}: [search] trials = {search['trials']} does not fill the last batch of "
-                          f"trials_per_batch = {k}: give {lo or k} or {lo + k}")
+        raise ConfigError(
+            f"{where}: [search] trials = {search['trials']} does not fill the last batch of "
+            f"trials_per_batch = {k}: give {lo or k} or {lo + k}"
+        )
     n_batches = search["batches"] if "batches" in search else search["trials"] // k
     for key in ("sampler_seed", "startup_trials"):
         if search.get(key, 0) < 0:
@@ -429,20 +485,31 @@ def _search_table(raw: dict, where: str, presets: list[str]) -> dict:
 
     if "population" in search and sampler != "nsga2":
         raise ConfigError(f"{where}: [search] population is NSGA-II's (sampler = \"nsga2\"), not {sampler}'s")
-    return {**search, "n_batches": n_batches, "seed_offset": seed_offset, "best_seed_offset": best_seed_offset,
-            "sampler": sampler, "objectives": objectives, "robust_plants": _robust_plants(search, objectives, where)}
+    return {
+        **search,
+        "n_batches": n_batches,
+        "seed_offset": seed_offset,
+        "best_seed_offset": best_seed_offset,
+        "sampler": sampler,
+        "objectives": objectives,
+        "robust_plants": _robust_plants(search, objectives, where),
+    }
 
 
 def _objectives(search: dict, where: str) -> tuple[str, ...]:
     """``objective = NAME`` or ``objectives = [NAMES]`` (one of them), each known, none twice."""
     if ("objective" in search) == ("objectives" in search):
-        raise ConfigError(f"{where}: [search] give objective = NAME or objectives = [NAMES], "
-                          f"{'not both' if 'objective' in search else 'one of them'}; valid objectives: "
-                          f"{', '.join(OBJECTIVES)}")
+        raise ConfigError(
+            f"{where}: [search] give objective = NAME or objectives = [NAMES], "
+            f"{'not both' if 'objective' in search else 'one of them'}; valid objectives: "
+            f"{', '.join(OBJECTIVES)}"
+        )
     names = [search["objective"]] if "objective" in search else search["objectives"]
     key = "objective" if "objective" in search else "objectives"
     if not names:
-        raise ConfigError(f"{where}: [search] objectives = [] names no objective; valid objectives: {', '.join(OBJECTIVES)}")
+        raise ConfigError(
+            f"{where}: [search] objectives = [] names no objective; valid objectives: {', '.join(OBJECTIVES)}"
+        )
     for name in names:
         if name not in OBJECTIVES:
             raise ConfigError(f"{where}: [search] {key} {name!r} unknown; valid objectives: {', '.join(OBJECTIVES)}")
@@ -458,15 +525,22 @@ def _robust_plants(search: dict, objectives: tuple, where: str) -> tuple[dict, .
 
     plants = search.get("robust_plants")
     if ("robust_deviation" in objectives) != (plants is not None):
-        raise ConfigError(f"{where}: [search] " + ("objective robust_deviation needs robust_plants = [{ FIELD = "
-                                                   "VALUE, ... }, ...] (the plants of its median)"
-                                                   if plants is None else
-                                                   "robust_plants is robust_deviation's: add it to objectives"))
+        raise ConfigError(
+            f"{where}: [search] "
+            + (
+                "objective robust_deviation needs robust_plants = [{ FIELD = "
+                "VALUE, ... }, ...] (the plants of its median)"
+                if plants is None
+                else "robust_plants is robust_deviation's: add it to objectives"
+            )
+        )
     if plants is None:
         return ()
     if not plants or not all(isinstance(p, dict) and p for p in plants):
-        raise ConfigError(f"{where}: [search] robust_plants must be a non-empty list of non-empty tables "
-                          f"{{ FIELD = VALUE }} of plant fields: {', '.join(RANDOMIZABLE)}")
+        raise ConfigError(
+            f"{where}: [search] robust_plants must be a non-empty list of non-empty tables "
+            f"{{ FIELD = VALUE }} of plant fields: {', '.join(RANDOMIZABLE)}"
+        )
     checked = []
     for i, plant in enumerate(plants):
         w = f"{where}: [search] robust_plants[{i}]"
@@ -489,7 +563,9 @@ def _fixed_and_space(raw: dict, where: str, search: dict):
 
     space_raw = raw.get("space", {})
     if not space_raw:
-        raise ConfigError(f"{where}: needs at least one [space.FIELD] table; searchable fields: {', '.join(SEARCHABLE)}")
+        raise ConfigError(
+            f"{where}: needs at least one [space.FIELD] table; searchable fields: {', '.join(SEARCHABLE)}"
+        )
     space = tuple(_param(name, table, where) for name, table in space_raw.items())
     both = [p.name for p in space if p.name in fixed]
     if both:
@@ -550,20 +626,41 @@ def load(name_or_path: str) -> TuneSpec:
             raise ConfigError(f"{where}: [space.{p.name}] is searched and {source} sets {given[0]}: give it in one")
     reference = search.get("pareto_reference")
     if reference is not None and not (Path(reference) / "table.csv").is_file():
-        raise ConfigError(f"{where}: [search] pareto_reference {reference!r}: not a finished study (no table.csv "
-                          f"there; the path is relative to the working directory), e.g. results/reference/ablations")
+        raise ConfigError(
+            f"{where}: [search] pareto_reference {reference!r}: not a finished study (no table.csv "
+            f"there; the path is relative to the working directory), e.g. results/reference/ablations"
+        )
     reference_arms = _reference_arms(search, reference, where)
     record = json.loads(json.dumps({**raw, "plant_values": plant_values}, default=str))
     return TuneSpec(
-        path=where, name=path.name[:-5] if path.name.endswith(".toml") else path.name, preset=search["preset"],
-        overrides=overrides, objectives=search["objectives"], seeds=seeds, trials_per_batch=k,
-        n_batches=n_batches, sampler=sampler, sampler_seed=search.get("sampler_seed", 0),
-        startup_trials=search.get("startup_trials", 10), total_timesteps=budget["total_timesteps"],
-        eval_freq=budget["eval_freq"], chunk_iterations=search.get("chunk_iterations", 10), seed_offset=seed_offset,
-        best=search.get("best", 3), best_seeds=search.get("best_seeds", 10), best_seed_offset=best_seed_offset,
-        ppo=fixed, space=space, description=search.get("description", ""), plant_file=plant_file,
-        compare_with=compare_with, record=record, robust_plants=search["robust_plants"],
-        population=search.get("population", k), pareto_reference=reference, pareto_reference_arms=reference_arms,
+        path=where,
+        name=path.name[:-5] if path.name.endswith(".toml") else path.name,
+        preset=search["preset"],
+        overrides=overrides,
+        objectives=search["objectives"],
+        seeds=seeds,
+        trials_per_batch=k,
+        n_batches=n_batches,
+        sampler=sampler,
+        sampler_seed=search.get("sampler_seed", 0),
+        startup_trials=search.get("startup_trials", 10),
+        total_timesteps=budget["total_timesteps"],
+        eval_freq=budget["eval_freq"],
+        chunk_iterations=search.get("chunk_iterations", 10),
+        seed_offset=seed_offset,
+        best=search.get("best", 3),
+        best_seeds=search.get("best_seeds", 10),
+        best_seed_offset=best_seed_offset,
+        ppo=fixed,
+        space=space,
+        description=search.get("description", ""),
+        plant_file=plant_file,
+        compare_with=compare_with,
+        record=record,
+        robust_plants=search["robust_plants"],
+        population=search.get("population", k),
+        pareto_reference=reference,
+        pareto_reference_arms=reference_arms,
     )
 
 
@@ -580,8 +677,10 @@ def _reference_arms(search: dict, reference: str | None, where: str) -> tuple[st
         there = [r.get("arm", "") for r in csv.DictReader(fh)]
     unknown = [a for a in arms if a not in there]
     if unknown or not arms:
-        raise ConfigError(f"{where}: [search] pareto_reference_arms: {unknown[0] if unknown else '[]'!r} is not an arm "
-                          f"of {reference}; its arms: {', '.join(there)}")
+        raise ConfigError(
+            f"{where}: [search] pareto_reference_arms: {unknown[0] if unknown else '[]'!r} is not an arm "
+            f"of {reference}; its arms: {', '.join(there)}"
+        )
     return tuple(arms)
 
 
@@ -592,6 +691,7 @@ def arm_name(spec: TuneSpec, number: int) -> str:
 
 def differences(old: dict, new: dict) -> list[str]:
     """What differs between two :attr:`TuneSpec.record` s, less :data:`EXTENDABLE`, in words."""
+
     def flat(d, prefix=""):
         out = {}
         for k, v in d.items():
@@ -604,5 +704,8 @@ def differences(old: dict, new: dict) -> list[str]:
         return out
 
     a, b = flat(old), flat(new)
-    return [f"{k}: {a.get(k, '<absent>')!r} -> {b.get(k, '<absent>')!r}" for k in sorted(set(a) | set(b))
-            if a.get(k, "<absent>") != b.get(k, "<absent>")]
+    return [
+        f"{k}: {a.get(k, '<absent>')!r} -> {b.get(k, '<absent>')!r}"
+        for k in sorted(set(a) | set(b))
+        if a.get(k, "<absent>") != b.get(k, "<absent>")
+    ]
