@@ -200,6 +200,15 @@ def count(n: int, noun: str, plural: str | None = None) -> str:
     return f"{n:,} {noun if n == 1 else (plural or noun + 's')}"
 
 
+def hms(seconds: float) -> str:
+    """A duration as ``H:MM:SS`` (rounded to the second; ``"?"`` when not finite): the progress
+    lines' elapsed time and ETA, of the sweep, the robustness map and the device's training."""
+    if not math.isfinite(seconds):
+        return "?"
+    s = int(round(seconds))
+    return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}"
+
+
 # --------------------------------------------------------------------------------------
 # Tables: the one key/type check, and the one TOML value writer
 # --------------------------------------------------------------------------------------

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib
+import math
 import os
 from pathlib import Path
 
@@ -91,3 +92,11 @@ def test_counts_are_worded_in_the_number_they_ask_for(tmp_path, monkeypatch):
     )
     monkeypatch.setenv("AERO_JAX_SWEEPS", str(tmp_path))
     assert sweep_cli.list_sweeps().startswith("one: 1 arm x 1 seed x 2,048 steps")
+
+
+def test_durations_are_hours_minutes_seconds():
+    # The one duration format of every progress line (sweep, robustness map, device training).
+    from aero_jax.config import hms
+
+    assert hms(3725.4) == "1:02:05" and hms(59.6) == "0:01:00" and hms(0) == "0:00:00"
+    assert hms(100 * 3600 + 1) == "100:00:01" and hms(math.inf) == "?" and hms(math.nan) == "?"

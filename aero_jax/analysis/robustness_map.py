@@ -44,7 +44,7 @@ import numpy as np
 
 from aero_jax.analysis import robustness_render as render
 from aero_jax.analysis.robustness_grid import Axis, MapResult
-from aero_jax.config import ConfigError, check_value
+from aero_jax.config import ConfigError, check_value, hms
 from aero_jax.learner import policy_files, ppo
 from aero_jax.store import provenance
 from aero_jax.sweep import out_dir
@@ -201,9 +201,9 @@ def evaluate(loaded: _Study, axes: list[Axis], n_profiles: int = N_GENERALIZATIO
                 first = (now, done)  # the first slice includes the compile: the rate comes from the others
                 eta = "after the next slice"
             else:
-                eta = _hms((n - done) * (now - first[0]) / max(done - first[1], 1))
+                eta = hms((n - done) * (now - first[0]) / max(done - first[1], 1))
             print(
-                f"[robustness_map] plants {done}/{n} ({100 * done // n}%) | elapsed {_hms(now - t0)} | ETA {eta}",
+                f"[robustness_map] plants {done}/{n} ({100 * done // n}%) | elapsed {hms(now - t0)} | ETA {eta}",
                 file=stream or sys.stderr,
                 flush=True,
             )
@@ -240,11 +240,6 @@ def compute(
 ) -> MapResult:
     """Evaluate the final policies of the finished study in ``study`` on the grid."""
     return evaluate(load_study(study, axes, arms), axes, n_profiles)
-
-
-def _hms(seconds: float) -> str:
-    seconds = int(round(seconds))
-    return f"{seconds // 3600:d}:{seconds % 3600 // 60:02d}:{seconds % 60:02d}"
 
 
 def _ranges_in_grid(params, axes: list[Axis]) -> dict:

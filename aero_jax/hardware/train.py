@@ -61,6 +61,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from aero_jax.config import hms
 from aero_jax.hardware.backend import RecoveryLimitExceeded
 from aero_jax.hardware.device_eval import run_device_eval
 from aero_jax.hardware.host_env import Device, HostEnv
@@ -691,13 +692,6 @@ def _iteration(
     return policy, obs
 
 
-def _hms(seconds: float) -> str:
-    if not math.isfinite(seconds):
-        return "?"
-    s = int(round(seconds))
-    return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}"
-
-
 def progress_line(run: _Run, it: int) -> str:
     """The line after iteration ``it``: steps done of the total, elapsed time (all sessions), the
     ETA from this session's measured rate (evaluations and updates included; from the end of the
@@ -721,7 +715,7 @@ def progress_line(run: _Run, it: int) -> str:
     speed = f"{rate:,.0f}" if math.isfinite(rate) else "?"
     return (
         f"iteration {it + 1}/{run.n_iter}: {done:,}/{total:,} steps ({100 * done / total:.0f}%), "
-        f"elapsed {_hms(run.wall_s())}, ETA {_hms(eta)} at {speed} steps/s; "
+        f"elapsed {hms(run.wall_s())}, ETA {hms(eta)} at {speed} steps/s; "
         f"{h.get('episodes', 0)} episodes, {h.get('safety_stops', 0)} safety stops; {ev}"
     )
 

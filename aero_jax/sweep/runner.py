@@ -34,7 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from aero_jax.config import ConfigError, count
+from aero_jax.config import ConfigError, count, hms
 from aero_jax.learner import ppo
 from aero_jax.store.checkpointer import Checkpointer
 from aero_jax.sweep import out_dir, parallel
@@ -221,11 +221,11 @@ class Progress:
         if self.start is None:
             self.start = (self.t0, 0)
         rate = (done - self.start[1]) / max(now - self.start[0], 1e-9)
-        eta = _hms((self.total - done) / rate) if rate > 0 else "?"
+        eta = hms((self.total - done) / rate) if rate > 0 else "?"
         line = (
             f"[{self.spec.name}] iteration {done}/{self.total} "
             f"({100.0 * done / self.total:.0f}%, {done * self.config.n_steps:,} steps per run) | "
-            f"elapsed {_hms(now - self.t0)} | ETA {eta}"
+            f"elapsed {hms(now - self.t0)} | ETA {eta}"
         )
         if first_iteration:
             line += " (from the first iteration; the logs follow the first chunk)"
@@ -235,11 +235,6 @@ class Progress:
                 f"{a.name} {m:.2f}" for a, m in zip(self.spec.arms, med)
             )
         print(line, file=self.stream or sys.stderr, flush=True)
-
-
-def _hms(seconds: float) -> str:
-    seconds = int(round(seconds))
-    return f"{seconds // 3600:d}:{seconds % 3600 // 60:02d}:{seconds % 60:02d}"
 
 
 OUTPUTS = (
