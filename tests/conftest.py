@@ -269,3 +269,26 @@ def random_policy_sweep(tmp_path_factory) -> pathlib.Path:
 
 
 # ---- end of hardware twin fixtures -----------------------------------------------------------
+
+
+# ---- device fixtures -------------------------------------------------------------------------
+
+
+@pytest.fixture
+def ctrl_c_at_read():
+    """``arm = ctrl_c_at_read(sim)`` makes the twin's ``read`` raise KeyboardInterrupt (a Ctrl-C
+    where the device loop waits for its sample); ``arm(n)`` sets it to come ``n`` reads from
+    now. The one injection of a Ctrl-C inside a period (test_hardware_stop, test_hardware_train)."""
+
+    def install(sim):
+        real_read, at = sim.read, {"read": None}
+
+        def read():
+            if at["read"] is not None and sim.n_reads >= at["read"]:
+                raise KeyboardInterrupt
+            return real_read()
+
+        sim.read = read
+        return lambda n: at.update(read=sim.n_reads + n)
+
+    return install

@@ -300,21 +300,14 @@ def test_ctrl_c_over_the_checkpoint_keeps_metrics_in_step(tmp_path, monkeypatch,
     assert [h["iteration"] for h in _metrics(tmp_path)] == [0, 1], "metrics.jsonl agrees with the checkpoint"
 
 
-def test_abandoned_rollout_is_set_aside_on_resume(tmp_path, monkeypatch, twin):
+def test_abandoned_rollout_is_set_aside_on_resume(tmp_path, monkeypatch, twin, ctrl_c_at_read):
     """Interrupted 20 periods into rollout 2: after the resume transitions.csv holds each
     training step once (1..192), the lost attempt's rows (and its stop row) are in
     transitions.abandoned.csv, and a clean session ends in a ``stop`` row with 0 V."""
     sim = twin.sim()
-    update, _ = _fake_update(lambda n: setattr(sim, "_ctrl_c_at", sim.n_reads + 20))
+    arm = ctrl_c_at_read(sim)
+    update, _ = _fake_update(lambda n: arm(20))
     monkeypatch.setattr(train_mod, "host_update", update)
-    real_read = sim.read
-
-    def read():
-        if getattr(sim, "_ctrl_c_at", None) is not None and sim.n_reads >= sim._ctrl_c_at:
-            raise KeyboardInterrupt
-        return real_read()
-
-    sim.read = read
     with pytest.raises(KeyboardInterrupt):
         train_mod.train(sim, sim.clock, twin.train_setup(tmp_path, 192))
     lost = _train_steps(tmp_path / "transitions.csv")

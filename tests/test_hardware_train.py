@@ -117,26 +117,19 @@ def _setup(twin, out, steps, resume=False):
     return twin.train_setup(out, steps, resume=resume, eval_freq=128, label="resume test")
 
 
-def test_interrupt_mid_rollout_and_resume(tmp_path, monkeypatch, twin):
+def test_interrupt_mid_rollout_and_resume(tmp_path, monkeypatch, twin, ctrl_c_at_read):
     clock = FakeClock()
     sim = twin.sim(clock)
     real_update = train_mod.host_update
     calls = {"n": 0}
+    arm = ctrl_c_at_read(sim)
 
     def update_then_arm(*args):
         calls["n"] += 1
         if calls["n"] == 2:  # Ctrl-C 20 periods into the third rollout
-            sim._interrupt_at = sim.n_reads + 20
+            arm(20)
         return real_update(*args)
 
-    orig_read = sim.read
-
-    def read():
-        if getattr(sim, "_interrupt_at", None) is not None and sim.n_reads >= sim._interrupt_at:
-            raise KeyboardInterrupt
-        return orig_read()
-
-    sim.read = read
     monkeypatch.setattr(train_mod, "host_update", update_then_arm)
     with pytest.raises(KeyboardInterrupt):
         train_mod.train(sim, clock, _setup(twin, tmp_path, 256))
