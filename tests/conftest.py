@@ -292,3 +292,43 @@ def ctrl_c_at_read():
         return lambda n: at.update(read=sim.n_reads + n)
 
     return install
+
+
+# ---- policy fixtures -------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="session")
+def pd_policies():
+    """``pd_policies(formulations, seeds, hidden, key_offset)``: ``[A, S, ...]`` actor-critic
+    parameters that track the profile, with weights of a trained policy's order: SB3-initialised
+    networks (scaled down, seeded ``key_offset + 10 a + s``) with a PD law written in, 60 V/rad on
+    the tracking error r - theta (the first half of the hidden units) and 200 V per rad/step on
+    the velocity (the second half, its input scaled by 10), each gain spread over its half's
+    units of the head, in each formulation's own observation and action scaling. The one
+    hand-built policy of test_export and test_policy_files."""
+    import jax
+    import numpy as np
+
+    from aero_jax.learner import networks
+
+    def build(formulations, seeds: int, hidden: tuple, key_offset: int = 0):
+        half = hidden[0] // 2
+        runs = []
+        for a, f in enumerate(formulations):
+            sa, sw = (f.pitch_scale, f.velocity_scale) if f.normalize_observation else (1.0, 1.0)
+            gain = f.max_voltage if f.normalize_action else 1.0
+            for s in range(seeds):
+                p = jax.tree.map(np.array, networks.init_policy(jax.random.key(key_offset + 10 * a + s), hidden))
+                actor = p["actor"]
+                k0 = 0.05 * actor["Dense_0"]["kernel"]
+                k0[:, :half] += np.array([[-sa], [0.0], [sa]])
+                k0[:, half:] += np.array([[0.0], [-10.0 * sw], [0.0]])
+                k1 = 0.05 * actor["Dense_1"]["kernel"] + np.eye(hidden[0], hidden[1])
+                k2 = np.array([[60.0 / half]] * half + [[20.0 / half]] * half) / gain
+                for name, k in (("Dense_0", k0), ("Dense_1", k1), ("Dense_2", k2)):
+                    actor[name]["kernel"] = k.astype(np.float32)
+                runs.append(p)
+        stacked = jax.tree.map(lambda *x: np.stack(x), *runs)
+        return jax.tree.map(lambda x: x.reshape((len(formulations), seeds) + x.shape[1:]), stacked)
+
+    return build

@@ -64,37 +64,13 @@ def _jax_volts(params, env_params, theta, prev, r):
     return fm.action_to_voltage(f, mean[..., 0])
 
 
-def _params():
-    """Policies that track the profile, with weights of a trained policy's order: SB3-initialised
-    networks (scaled down) with a PD law written in, 60 V/rad on the tracking error r - theta
-    (hidden units 0-7) and 200 V per rad/step on the velocity (units 8-15, input scaled by 10),
-    each gain spread over 8 units of the head (7.5 and 2.5 V per unit). Most of the random
-    observations saturate the Box, a good part does not."""
-    runs = []
-    for a, arm in enumerate(ARMS):
-        f = env_lib.make_params(ARMS[arm][0], **ARMS[arm][1]).formulation
-        sa, sw = (f.pitch_scale, f.velocity_scale) if f.normalize_observation else (1.0, 1.0)
-        gain = f.max_voltage if f.normalize_action else 1.0
-        for s in range(N_SEEDS):
-            p = jax.tree.map(np.array, networks.init_policy(jax.random.key(100 + 10 * a + s), HIDDEN))
-            actor = p["actor"]
-            k0 = 0.05 * actor["Dense_0"]["kernel"]
-            k0[:, :8] += np.array([[-sa], [0.0], [sa]])
-            k0[:, 8:] += np.array([[0.0], [-10.0 * sw], [0.0]])
-            k1 = 0.05 * actor["Dense_1"]["kernel"] + np.eye(HIDDEN[0], HIDDEN[1])
-            k2 = np.array([[7.5]] * 8 + [[2.5]] * 8) / gain
-            for name, k in (("Dense_0", k0), ("Dense_1", k1), ("Dense_2", k2)):
-                actor[name]["kernel"] = k.astype(np.float32)
-            runs.append(p)
-    stacked = jax.tree.map(lambda *x: np.stack(x), *runs)
-    return jax.tree.map(lambda x: x.reshape((len(ARMS), N_SEEDS) + x.shape[1:]), stacked)
-
-
 @pytest.fixture(scope="module")
-def sweep(tmp_path_factory):
+def sweep(tmp_path_factory, pd_policies):
+    # Most of the random observations saturate the Box with these gains, a good part does not.
     out = tmp_path_factory.mktemp("sweep")
     specs = {arm: {"preset": p, "overrides": o} for arm, (p, o) in ARMS.items()}
-    save_policies(out, _params(), list(ARMS), specs, N_SEEDS, HIDDEN)
+    formulations = [env_lib.make_params(p, **o).formulation for p, o in ARMS.values()]
+    save_policies(out, pd_policies(formulations, N_SEEDS, HIDDEN, key_offset=100), list(ARMS), specs, N_SEEDS, HIDDEN)
     return out
 
 

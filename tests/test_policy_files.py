@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from aero_jax.learner import networks, ppo
+from aero_jax.learner import ppo
 from aero_jax.learner.policy_files import DeployedMap, LoadedPolicy, load_policy, save_policies
 from aero_jax.task import env as env_lib
 from aero_jax.task import evaluation
@@ -162,39 +162,15 @@ N_SEEDS = 2
 HIDDEN = (8, 8)
 
 
-def _saved_params():
-    """Policies of every (arm, seed) that track the profile: SB3-initialised networks (scaled
-    down) with a PD law written in, 60 V/rad on the tracking error r - theta (hidden units 0-3)
-    and 200 V per rad/step on the velocity (units 4-7, its input scaled by 10). The gains are
-    spread over four units each, keeping the head's weights (<= 15 V per unit) of a trained
-    policy's order: float32 rounding in the hidden layers reaches the volts times them. About
-    4 deg on the profile, saturating on the large steps (a freshly initialised head outputs
-    ~0.01 of the Box and holds the beam at 0)."""
-    runs = []
-    for a, arm in enumerate(SAVED_ARMS):
-        f = env_lib.make_params(ARMS[arm][0], **ARMS[arm][1]).formulation
-        sa, sw = (f.pitch_scale, f.velocity_scale) if f.normalize_observation else (1.0, 1.0)
-        gain = f.max_voltage if f.normalize_action else 1.0
-        for s in range(N_SEEDS):
-            p = jax.tree.map(np.asarray, networks.init_policy(jax.random.key(10 * a + s), HIDDEN))
-            actor = p["actor"]
-            k0 = 0.05 * actor["Dense_0"]["kernel"]
-            k0[:, :4] += np.array([[-sa], [0.0], [sa]])
-            k0[:, 4:] += np.array([[0.0], [-10.0 * sw], [0.0]])
-            k1 = 0.05 * actor["Dense_1"]["kernel"] + np.eye(HIDDEN[0], HIDDEN[1])
-            k2 = np.array([[15.0]] * 4 + [[5.0]] * 4) / gain
-            for name, k in (("Dense_0", k0), ("Dense_1", k1), ("Dense_2", k2)):
-                actor[name]["kernel"] = k.astype(np.float32)
-            runs.append(p)
-    stacked = jax.tree.map(lambda *x: np.stack(x), *runs)
-    return jax.tree.map(lambda x: x.reshape((len(SAVED_ARMS), N_SEEDS) + x.shape[1:]), stacked)
-
-
 @pytest.fixture(scope="module")
-def saved(tmp_path_factory):
+def saved(tmp_path_factory, pd_policies):
+    # About 4 deg on the profile, saturating on the large steps (a freshly initialised head
+    # outputs ~0.01 of the Box and holds the beam at 0); the head's weights (<= 15 V per unit)
+    # of a trained policy's order: float32 rounding in the hidden layers reaches the volts times them.
     out = tmp_path_factory.mktemp("policies")
     specs = {arm: {"preset": ARMS[arm][0], "overrides": ARMS[arm][1]} for arm in SAVED_ARMS}
-    save_policies(out, _saved_params(), SAVED_ARMS, specs, N_SEEDS, HIDDEN)
+    formulations = [env_lib.make_params(ARMS[a][0], **ARMS[a][1]).formulation for a in SAVED_ARMS]
+    save_policies(out, pd_policies(formulations, N_SEEDS, HIDDEN), SAVED_ARMS, specs, N_SEEDS, HIDDEN)
     return out
 
 
