@@ -305,12 +305,12 @@ def agreement(path, rule: str = "paper", resamples: int = RESAMPLES, seed: int =
         if own[arm, m] is not None and own[arm, m] != report_rule[arm, m][0]
     ]
     counts = {r: _count(table, r) for r in RULES}
-    per_seed = _per_seed(table_path(path))
+    per_seed = per_seed_stats(table_path(path))
     resampled = None if per_seed is None or resamples <= 0 else resample_counts(per_seed, rule, resamples, seed)
     return Agreement(table_path(path), table, cells, mismatched, rule, counts, resampled)
 
 
-def _per_seed(path: Path) -> dict[str, ArmStats] | None:
+def per_seed_stats(path: Path) -> dict[str, ArmStats] | None:
     """The per-seed statistics of the study whose ``table.csv`` is ``path``, when its directory
     holds ``metrics.npz`` and ``manifest.json`` (None otherwise: a bare or hand-made table)."""
     study = path.parent
@@ -323,7 +323,7 @@ def _per_seed(path: Path) -> dict[str, ArmStats] | None:
     return by_arm if all(a in by_arm for a in ARMS) else None
 
 
-def _arm_from_runs(name: str, steps, deviation, voltage) -> Arm:
+def arm_from_runs(name: str, steps, deviation, voltage) -> Arm:
     """An :class:`Arm` row (population stds, as ``table.csv``) from one draw of runs."""
     ok = steps[steps >= 0].astype(float)
     st = (float(ok.mean()), float(ok.std())) if ok.size else (None, None)
@@ -338,6 +338,19 @@ def _arm_from_runs(name: str, steps, deviation, voltage) -> Arm:
     )
 
 
+def drawn_tables(per_seed: dict[str, ArmStats], picks: dict[str, np.ndarray]):
+    """For each row ``b`` of ``picks`` (``{arm: [draws, k] run indices}``), the table of
+    :data:`ARMS` rows those runs give: the one loop of the resampling and the seed subsets."""
+    for b in range(len(picks[ARMS[0]])):
+        table = {}
+        for a in ARMS:
+            s, idx = per_seed[a], picks[a][b]
+            table[a] = arm_from_runs(
+                a, np.asarray(s.steps)[idx], np.asarray(s.deviation)[idx], np.asarray(s.voltage)[idx]
+            )
+        yield table
+
+
 def resample_counts(
     per_seed: dict[str, ArmStats], rule: str = "paper", resamples: int = RESAMPLES, seed: int = 0
 ) -> np.ndarray:
@@ -345,16 +358,7 @@ def resample_counts(
     (independently per arm, as many as it has), under ``rule``."""
     rng = np.random.default_rng(seed)
     draws = {a: rng.integers(0, len(per_seed[a].steps), size=(resamples, len(per_seed[a].steps))) for a in ARMS}
-    counts = np.empty(resamples, dtype=int)
-    for b in range(resamples):
-        table = {}
-        for a in ARMS:
-            s, idx = per_seed[a], draws[a][b]
-            table[a] = _arm_from_runs(
-                a, np.asarray(s.steps)[idx], np.asarray(s.deviation)[idx], np.asarray(s.voltage)[idx]
-            )
-        counts[b] = _count(table, rule)
-    return counts
+    return np.array([_count(table, rule) for table in drawn_tables(per_seed, draws)], dtype=int)
 
 
 def _z_text(arm, metric, z, table) -> str:

@@ -58,18 +58,12 @@ class Stability:
 def subset_arrows(per_seed: dict, size: int, draws: int, seed: int = 0):
     """``(arrows {(arm, metric): [draws] of "up"/"down"/"neutral"}, counts [draws])`` of
     ``draws`` studies of ``size`` runs per arm drawn without replacement from ``per_seed``
-    (``{arm: ArmStats}``, as :func:`.agreement._per_seed` reads them)."""
+    (``{arm: ArmStats}``, as :func:`.agreement.per_seed_stats` reads them)."""
     rng = np.random.default_rng(seed)
     picks = {a: np.argsort(rng.random((draws, len(per_seed[a].steps))), axis=1)[:, :size] for a in ag.ARMS}
     arrows = {(arm, m): [] for arm, _ in ag.ROWS for m, _ in ag.METRICS}
     counts = np.empty(draws, dtype=int)
-    for b in range(draws):
-        table = {}
-        for a in ag.ARMS:
-            s, idx = per_seed[a], picks[a][b]
-            table[a] = ag._arm_from_runs(
-                a, np.asarray(s.steps)[idx], np.asarray(s.deviation)[idx], np.asarray(s.voltage)[idx]
-            )
+    for b, table in enumerate(ag.drawn_tables(per_seed, picks)):
         ours = ag.pattern(table, "paper")
         for key in arrows:
             arrows[key].append(ours[key][0])
@@ -80,7 +74,7 @@ def subset_arrows(per_seed: dict, size: int, draws: int, seed: int = 0):
 def stability(study, size: int = 10, draws: int = DRAWS, seed: int = 0) -> Stability:
     """The seed stability of the finished study in ``study`` (a sweep directory)."""
     study = Path(study)
-    per_seed = ag._per_seed(study / "table.csv")
+    per_seed = ag.per_seed_stats(study / "table.csv")
     if per_seed is None:
         raise ConfigError(
             f"{study}: not a finished Table 2 study (needs metrics.npz, manifest.json and the arms "
@@ -92,7 +86,7 @@ def stability(study, size: int = 10, draws: int = DRAWS, seed: int = 0) -> Stabi
     if draws < 1:
         raise ConfigError(f"--draws {draws}: must be >= 1")
     full_table = {
-        a: ag._arm_from_runs(a, np.asarray(s.steps), np.asarray(s.deviation), np.asarray(s.voltage))
+        a: ag.arm_from_runs(a, np.asarray(s.steps), np.asarray(s.deviation), np.asarray(s.voltage))
         for a, s in per_seed.items()
         if a in ag.ARMS
     }
