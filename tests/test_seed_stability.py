@@ -68,3 +68,27 @@ def test_cli_writes_its_files_and_refuses_bad_input(tmp_path, capsys):
     assert "--size 11: must be from 2 to the study's 10 seeds" in capsys.readouterr().err
     assert stab.main([str(tmp_path)]) == 2
     assert "not a finished Table 2 study" in capsys.readouterr().err
+
+
+def test_curve_over_sizes_ends_at_the_study_itself(tmp_path, capsys):
+    # At n = the study's seeds every draw is the study: each cell's share of its own arrow is 1,
+    # the count is the study's; the curve's rows are the single-size results, size by size.
+    study = REPO / "results/reference/ablations"
+    out = tmp_path / "curve"
+    assert stab.main([str(study), "--size", "5", "--draws", "30", "--sizes", "10,3,5", "--out", str(out)]) == 0
+    rows = (out / "seed_curve.csv").read_text().splitlines()
+    header, *body = [r.split(",") for r in rows]
+    assert [int(r[0]) for r in body] == [3, 5, 10] and len(header) == 7 + ag.CELLS
+    full = body[-1]
+    assert all(float(v) == 1.0 for v in full[7:]) and int(full[6]) == ag.CELLS
+    count = ag.agreement(study, resamples=0).count
+    assert int(full[3]) == int(full[4]) == int(full[5]) == count
+    three = stab.stability(study, 3, 30)
+    cells = [(arm, m) for arm, _ in ag.ROWS for m, _ in ag.METRICS]
+    assert [float(v) for v in body[0][7:]] == pytest.approx([three.full_share(a, m) for a, m in cells], abs=1e-4)
+    assert (out / "seed_curve.png").read_bytes()[:4] == b"\x89PNG"
+    capsys.readouterr()
+    assert stab.main([str(study), "--sizes", "3,x"]) == 2
+    assert "--sizes '3,x': give whole numbers" in capsys.readouterr().err
+    assert stab.main([str(study), "--sizes", "3,11", "--out", str(tmp_path / "no")]) == 2
+    assert not (tmp_path / "no").exists()

@@ -13,7 +13,12 @@ share is near 1 is a conclusion that ten seeds reproduce; one near 0.5 is a coin
 reports the distribution of the agreement count over the subsets.
 
 Writes ``seed_stability.md``, ``seed_stability.csv`` and ``seed_stability.png`` into ``--out``
-(default ``STUDY/seed_stability/``; atomic). Exit status 0; 2 for bad input (one line).
+(default ``STUDY/seed_stability/``; atomic). ``--sizes 3,5,10,15`` adds the curve over study
+sizes (:func:`curve`): ``seed_curve.csv`` and ``seed_curve.png``, per size the share of drawn
+studies that reproduce each cell's arrow of the whole study and the agreement count's median and
+90 % range. Subsets are drawn from the same runs, so near the study's own size they overlap it
+and each other (two subsets of n of N share n²/N runs on average): read the curve where n is at
+most about N/2. Exit status 0; 2 for bad input (one line).
 """
 
 from __future__ import annotations
@@ -168,6 +173,83 @@ def to_csv(s: Stability) -> str:
     return buf.getvalue()
 
 
+def curve(study, sizes, draws: int = DRAWS, seed: int = 0) -> list[Stability]:
+    """:func:`stability` of ``study`` at each of ``sizes`` (seeds per arm), same draws and seed."""
+    sizes = sorted(set(int(n) for n in sizes))
+    if not sizes:
+        raise ConfigError("--sizes: give at least one size, e.g. --sizes 3,5,10")
+    return [stability(study, n, draws, seed) for n in sizes]
+
+
+def curve_csv(results: list[Stability]) -> str:
+    """One row per size: the count's median and 90 % range, the cells reproduced in >= 90 % of
+    the draws, then one column per cell (``arm:metric``) with its share giving the study's arrow."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    cells = [(arm, m) for arm, _ in ag.ROWS for m, _ in ag.METRICS]
+    w.writerow(
+        [
+            "size",
+            "seeds",
+            "draws",
+            "count_median",
+            "count_p05",
+            "count_p95",
+            "cells_stable_90",
+            *[f"{arm}:{m}" for arm, m in cells],
+        ]
+    )
+    for s in results:
+        lo, med, hi = np.quantile(s.counts, [0.05, 0.5, 0.95], method="nearest")
+        stable = sum(s.full_share(arm, m) >= 0.9 for arm, m in cells)
+        w.writerow([s.size, s.seeds, s.draws, med, lo, hi, stable, *[f"{s.full_share(a, m):.4f}" for a, m in cells]])
+    return buf.getvalue()
+
+
+def plot_curve(results: list[Stability], path) -> None:
+    """Left: per cell, the share of n-seed studies that reproduce the whole study's arrow against
+    n (one line per cell, coloured by metric); right: the agreement count with the paper (median
+    and 90 % range of the draws) against n."""
+    plt = files.pyplot()
+    sizes = [s.size for s in results]
+    last = results[-1]
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(13, 5))
+    colours = dict(zip([m for m, _ in ag.METRICS], ["tab:blue", "tab:orange", "tab:green"]))
+    for arm, _ in ag.ROWS:
+        for m, title in ag.METRICS:
+            ax.plot(
+                sizes,
+                [s.full_share(arm, m) for s in results],
+                color=colours[m],
+                alpha=0.55,
+                lw=1.2,
+                marker="o",
+                ms=3,
+                label=title if arm == ag.ROWS[0][0] else None,
+            )
+    ax.axhline(0.9, color="k", ls=":", lw=1)
+    ax.set_xlabel(f"seeds per arm of each drawn study (n, drawn without replacement from {last.seeds})")
+    ax.set_ylabel(f"share of {last.draws} draws giving the {last.seeds}-seed study's arrow")
+    ax.set_ylim(0, 1.02)
+    ax.set_xticks(sizes)
+    ax.grid(True, alpha=0.3)
+    ax.legend(title="metric (one line per Table 2 row)", fontsize=8)
+    ax.set_title(
+        f"each of the {ag.CELLS} cells; dotted: 0.9 (near n = {last.seeds} the draws overlap the study)", fontsize=10
+    )
+    q = np.array([np.quantile(s.counts, [0.05, 0.5, 0.95], method="nearest") for s in results])
+    bx.fill_between(sizes, q[:, 0], q[:, 2], color="tab:blue", alpha=0.25, label="90 % of the draws")
+    bx.plot(sizes, q[:, 1], color="tab:blue", marker="o", label="median")
+    bx.set_xlabel("seeds per arm of each drawn study (n)")
+    bx.set_ylabel(f"cells agreeing with the paper (of {ag.CELLS}), paper's rule")
+    bx.set_xticks(sizes)
+    bx.grid(True, alpha=0.3)
+    bx.legend(fontsize=8)
+    bx.set_title(f"agreement count over {last.draws} drawn studies per n", fontsize=10)
+    fig.tight_layout()
+    files.atomic_save_figure(fig, path)
+
+
 def plot(s: Stability, path) -> None:
     """Left: per cell the share of subsets giving the paper's arrow (colour) with the study's
     own arrow written in; right: the agreement count over the subsets."""
@@ -207,9 +289,12 @@ def main(argv=None) -> int:
     p.add_argument("--size", type=int, default=10, help="seeds per arm of each drawn study (default 10)")
     p.add_argument("--draws", type=int, default=DRAWS, help=f"studies drawn (default {DRAWS})")
     p.add_argument("--out", type=Path, help="output directory (default STUDY/seed_stability)")
+    p.add_argument("--sizes", help="also the curve over these sizes, comma-separated (e.g. 3,5,10,15)")
     args = p.parse_args(argv)
     try:
         result = stability(args.study, args.size, args.draws)
+        sizes = _sizes(args.sizes) if args.sizes is not None else None
+        results = curve(args.study, sizes, args.draws) if sizes is not None else None
     except ConfigError as err:
         print(f"error: {' '.join(str(err).split())}", file=sys.stderr)
         return 2
@@ -220,11 +305,21 @@ def main(argv=None) -> int:
         files.atomic_write_text(out / "seed_stability.md", text)
         files.atomic_write_text(out / "seed_stability.csv", to_csv(result))
         plot(result, out / "seed_stability.png")
+        if results is not None:
+            files.atomic_write_text(out / "seed_curve.csv", curve_csv(results))
+            plot_curve(results, out / "seed_curve.png")
     except OSError as err:
         print(f"error: --out {out}: {err.strerror or err}", file=sys.stderr)
         return 2
     print(text, end="")
     return 0
+
+
+def _sizes(text: str) -> list[int]:
+    try:
+        return [int(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        raise ConfigError(f"--sizes {text!r}: give whole numbers separated by commas, e.g. 3,5,10") from None
 
 
 if __name__ == "__main__":
