@@ -281,7 +281,20 @@ def test_eval_writes_under_results_by_default(tmp_path, monkeypatch, random_poli
     assert cli.default_eval_out("sweep_baseline_seed1", "sim") == Path(
         "results/hardware_eval/sweep_baseline_seed1_sim_2"
     )
-    assert cli.default_eval_out("a/b|c", "sim", root=tmp_path) == tmp_path / "a_b_c_sim"
+
+
+def test_default_eval_out_gives_distinct_arms_distinct_directories(tmp_path):
+    """One filename rule (aero_jax.store.file_names): arms that differ only in a character a file
+    name cannot carry get distinct directories (the earlier own rule wrote all three ``a_b``)."""
+    outs = [cli.default_eval_out(f"sweep_{arm}_seed0", "sim", root=tmp_path) for arm in ("a/b", "a|b", "a_b")]
+    assert [o.name for o in outs] == ["sweep_a%2Fb_seed0_sim", "sweep_a|b_seed0_sim", "sweep_a_b_seed0_sim"]
+    assert all(o.parent == tmp_path for o in outs)  # no separator became a subdirectory
+    # the names of letters, digits and +-._ map as before
+    for name in ("sweep_baseline_seed1", "run-3", "new_setting+action_penalty_seed2", "v1.2"):
+        assert cli.default_eval_out(name, "quanser", root=tmp_path).name == f"{name}_quanser"
+    # a taken directory still gets _2, _3, ...
+    outs[0].mkdir()
+    assert cli.default_eval_out("sweep_a/b_seed0", "sim", root=tmp_path).name == "sweep_a%2Fb_seed0_sim_2"
 
 
 # ---- bad numbers and malformed options: one line, exit 2, nothing driven or written ----------

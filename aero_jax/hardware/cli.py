@@ -60,7 +60,7 @@ from aero_jax.hardware.plots import plot_trace
 from aero_jax.hardware.policy_np import NumpyPolicy
 from aero_jax.hardware.train import TrainSetup, load_run_policy, read_run_file, train, validate_setup
 from aero_jax.learner import policy_files, ppo
-from aero_jax.store import provenance
+from aero_jax.store import file_names, provenance
 from aero_jax.store.files import atomic_write_json
 from aero_jax.task import env as env_lib
 
@@ -150,8 +150,11 @@ EVAL_ROOT = "results/hardware_eval"
 
 def default_eval_out(name: str, backend: str, root=EVAL_ROOT) -> Path:
     """``root/NAME_BACKEND``, or with ``_2``, ``_3``, ... if that is taken (one evaluation a
-    folder: the logs of a folder are appended to)."""
-    base = Path(root) / "".join(c if c.isalnum() or c in "+-._" else "_" for c in f"{name}_{backend}")
+    folder: the logs of a folder are appended to). ``NAME_BACKEND`` becomes a directory name by
+    the project's one rule, :func:`aero_jax.store.file_names.file_name` (``a/b`` is ``a%2Fb``):
+    two arms get two directories, where the earlier own rule wrote ``a/b``, ``a|b`` and ``a_b`` all
+    as ``a_b``."""
+    base = Path(root) / file_names.file_name(f"{name}_{backend}")
     out, k = base, 1
     while out.exists():
         k += 1
