@@ -21,6 +21,7 @@ from aero_jax.hardware.cli import main
 from aero_jax.hardware.logs import read_events
 from aero_jax.learner import policy_files, ppo
 from aero_jax.store import checkpointer, files
+from aero_jax.task.evaluation import EvalMetrics
 
 SIM = ["--backend", "sim", "--no-realtime", "--log-level", "ERROR"]
 TINY = ["--n-steps", "64", "--batch-size", "16", "--n-epochs", "2"]
@@ -281,6 +282,23 @@ def test_eval_writes_under_results_by_default(tmp_path, monkeypatch, random_poli
     assert cli.default_eval_out("sweep_baseline_seed1", "sim") == Path(
         "results/hardware_eval/sweep_baseline_seed1_sim_2"
     )
+
+
+def test_eval_options_skip_the_plot_and_take_the_callers_model_run(tmp_path, random_policy_sweep):
+    """The in-process seam (twin_units' lean eval): ``eval_options`` leaves out the PNG and scores
+    the JAX model with the caller's function, whose numbers ``eval_metrics.json`` records."""
+    calls = []
+
+    def model_run(params, env_params):
+        calls.append(sorted(params))
+        return EvalMetrics(deviation_deg=np.float32(1.25), voltage=np.float32(0.5), crashed=np.bool_(False))
+
+    out = tmp_path / "lean"
+    argv = ["eval", *SIM, "--policy", str(random_policy_sweep), "--arm", "baseline", "--out", str(out)]
+    assert main(argv, eval_options=cli.EvalOptions(plot=False, evaluate_model=model_run)) == 0
+    metrics = json.loads((out / "eval_metrics.json").read_text())
+    assert metrics["model"] == {"deviation_deg": 1.25, "voltage": 0.5} and len(calls) == 1
+    assert (out / "eval_trace.npz").exists() and not (out / "eval_trace.png").exists()
 
 
 def test_default_eval_out_gives_distinct_arms_distinct_directories(tmp_path):

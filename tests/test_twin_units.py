@@ -84,6 +84,7 @@ def test_an_eval_in_process_gives_the_eval_commands_own_numbers(tmp_path, random
 
     unit = "--mismatch thrust_scale=0.8 Dp=1.5"
     out = tmp_path / "lean"
+    module_before = dict(vars(cli))
     assert (
         twin_units.main(
             [str(random_policy_sweep), "--seeds", "1", "--jobs", "1", "--unit", f"u={unit}", "--out", str(out)]
@@ -91,7 +92,7 @@ def test_an_eval_in_process_gives_the_eval_commands_own_numbers(tmp_path, random
         == 0
     )
     lean = json.loads((out / "runs.json").read_text())["runs"]["baseline"]["u"][0]
-    assert cli.plot_trace is not None and cli.ppo.__name__ == "aero_jax.learner.ppo"  # restored after the eval
+    assert dict(vars(cli)) == module_before  # the lean eval is cli.main's own options: nothing patched
     assert cli.main(twin_units.eval_argv(random_policy_sweep, "baseline", 0, unit.split(), tmp_path / "cmd")) == 0
     m = json.loads((tmp_path / "cmd" / "eval_metrics.json").read_text())
     assert (lean["deviation_deg"], lean["voltage"]) == (m["deviation_deg"], m["voltage"])

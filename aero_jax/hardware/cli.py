@@ -34,7 +34,7 @@ import math
 import signal
 import sys
 from pathlib import Path
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import jax
 
@@ -216,7 +216,25 @@ def _env_params(spec, where, plant_file=None):
         raise UsageError(one_line(err)) from None
 
 
-def cmd_eval(args) -> int:
+@dataclasses.dataclass(frozen=True)
+class EvalOptions:
+    """What an in-process caller of ``eval`` (:func:`main`'s ``eval_options``) may do otherwise
+    than the command line, which always runs with the defaults. Neither touches the device's
+    numbers: the twin's or the device's run, its scoring and ``eval_trace.npz`` are the same."""
+
+    plot: bool = True
+    """Write ``eval_trace.png`` (~12 s a plot on a loaded 2-core machine; the trace is in
+    ``eval_trace.npz`` either way)."""
+    evaluate_model: Callable | None = None
+    """``(params, env_params) -> Metrics``: the JAX model's reference score of the policy (the
+    ``model`` entry of ``eval_metrics.json``). Default :func:`aero_jax.learner.ppo.evaluate_policy`
+    op by op, which compiles its scan at every call (~35 s); a caller that evaluates many policies
+    passes ``jax.jit(ppo.evaluate_policy)``, compiled once per process and shape."""
+
+
+def cmd_eval(args, options: EvalOptions | None = None) -> int:
+    options = options or EvalOptions()
+    evaluate_model = options.evaluate_model or ppo.evaluate_policy
     validate_args(args)
     params, spec, _, source, name = resolve_policy(args.policy, args.arm, args.seed)
     env_params = _env_params(spec, str(args.policy), args.plant)
@@ -235,7 +253,7 @@ def cmd_eval(args) -> int:
                 ev = run_device_eval(device, env_params, NumpyPolicy(params), require_settled=True)
         finally:
             close_quietly(transitions, events)
-        model = jax.device_get(ppo.evaluate_policy(jax.tree.map(jax.numpy.asarray, params), env_params))
+        model = jax.device_get(evaluate_model(jax.tree.map(jax.numpy.asarray, params), env_params))
         ev.save(out / "eval_trace.npz")
         metrics = {
             "policy": source,
@@ -246,13 +264,14 @@ def cmd_eval(args) -> int:
             **provenance.record(),
         }
         atomic_write_json(out / "eval_metrics.json", metrics)
-        plot_trace(
-            out / "eval_trace.png",
-            ev.theta,
-            ev.target,
-            ev.voltage,
-            title=f"{source} on {info['name']}: {ev.deviation_deg:.2f} deg, {ev.voltage_mean:.2f} V",
-        )
+        if options.plot:
+            plot_trace(
+                out / "eval_trace.png",
+                ev.theta,
+                ev.target,
+                ev.voltage,
+                title=f"{source} on {info['name']}: {ev.deviation_deg:.2f} deg, {ev.voltage_mean:.2f} V",
+            )
         print(
             json.dumps(
                 {k: metrics[k] for k in ("deviation_deg", "voltage", "crashed")}
@@ -381,7 +400,9 @@ def cmd_check(args) -> int:
     return 0
 
 
-def main(argv=None) -> int:
+def main(argv=None, *, eval_options: EvalOptions | None = None) -> int:
+    """The command on ``argv`` (default ``sys.argv[1:]``); its exit status. ``eval_options``: an
+    in-process caller's :class:`EvalOptions` for ``eval`` (ignored by the other subcommands)."""
     args = build_parser().parse_args(argv)
     logging.basicConfig(
         level=getattr(logging, str(args.log_level).upper(), logging.INFO),
@@ -400,7 +421,7 @@ def main(argv=None) -> int:
     INTERRUPTS.install()  # Ctrl-C recorded as well as raised (python -m installed it before the imports)
     try:
         INTERRUPTS.check()  # one that arrived during the imports and was lost
-        code = COMMANDS[args.command](args)
+        code = cmd_eval(args, eval_options) if args.command == "eval" else COMMANDS[args.command](args)
         if INTERRUPTS.pending:  # its KeyboardInterrupt was lost after the device had stopped
             print("interrupted (Ctrl-C): the command had stopped the device; see events.jsonl", file=sys.stderr)
             code = 130

@@ -83,7 +83,7 @@ def run_eval(study: Path, arm: str, seed: int, flags: list[str], out: Path) -> d
     with the command, its exit status and its last line of error output, if it failed).
 
     The eval command's own ``main`` (its checks, its device, its scoring, its exit statuses), with
-    two of its costs cut (:func:`_lean_eval`): no ``eval_trace.png`` (the trace stays in
+    two of its costs cut (:func:`_lean_options`): no ``eval_trace.png`` (the trace stays in
     ``eval_trace.npz``) and no ``transitions.csv`` (the per-period log), and its JAX-model
     reference run compiled once per process and arm instead of once per eval. The twin's
     numbers are untouched (``tests/test_twin_units.py`` checks them against the command). The
@@ -96,9 +96,9 @@ def run_eval(study: Path, arm: str, seed: int, flags: list[str], out: Path) -> d
 
     argv = eval_argv(study, arm, seed, flags, out)
     err = io.StringIO()
-    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(err), _lean_eval(cli):
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(err):
         try:
-            code = cli.main(argv)
+            code = cli.main(argv, eval_options=_lean_options(cli))
         except SystemExit as exit_:  # argparse refusing a flag of the unit
             code = exit_.code if isinstance(exit_.code, int) else 2
     (out / "transitions.csv").unlink(missing_ok=True)
@@ -111,27 +111,18 @@ def run_eval(study: Path, arm: str, seed: int, flags: list[str], out: Path) -> d
 _JITTED_MODEL = {}
 
 
-@contextlib.contextmanager
-def _lean_eval(cli):
-    """``cli``'s plot and JAX-model run replaced for the duration (restored after). Measured on
-    the loaded 2-core machine: of an eval's ~60 s, ~35 s were the model run's compile (the
-    op-by-op ``evaluate_policy`` compiles its scan at every call) and ~12 s the PNG."""
-    import jax
-
-    from aero_jax.learner import ppo
-
+def _lean_options(cli):
+    """The eval command's :class:`~aero_jax.hardware.cli.EvalOptions` without the plot and with
+    the JAX-model run jitted once per process. Measured on the loaded 2-core machine: of an eval's
+    ~60 s, ~35 s were the model run's compile (the op-by-op ``evaluate_policy`` compiles its scan
+    at every call) and ~12 s the PNG."""
     if "f" not in _JITTED_MODEL:
+        import jax
+
+        from aero_jax.learner import ppo
+
         _JITTED_MODEL["f"] = jax.jit(ppo.evaluate_policy)  # pure (evaluation.rollout): one compile per arm
-
-    class _Ppo:
-        evaluate_policy = staticmethod(_JITTED_MODEL["f"])
-
-    saved = cli.plot_trace, cli.ppo
-    cli.plot_trace, cli.ppo = (lambda *a, **k: None), _Ppo
-    try:
-        yield
-    finally:
-        cli.plot_trace, cli.ppo = saved
+    return cli.EvalOptions(plot=False, evaluate_model=_JITTED_MODEL["f"])
 
 
 def run_evals(jobs: list[tuple], workers: int, progress=None) -> list[dict]:
