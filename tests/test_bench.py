@@ -321,6 +321,22 @@ def test_median_interval_by_hand():
     assert (med, lo, hi) == (5.0, 2.0, 8.0)
 
 
+def test_median_interval_is_the_projects_bootstrap():
+    """One bootstrap in the project (aero_jax.stats.bootstrap_ci, itself checked against scipy in
+    test_stats): 8 rounds where the bench's earlier own one (4,000 resamples, its ends rounded to
+    the resampled medians) gave [0.828, 1.0025] and bootstrap_ci's 10,000 give [0.828, 1.007]."""
+    import numpy as np
+
+    from aero_jax import stats
+    from aero_jax.tools import bench_stats
+
+    rounds = [0.782, 0.872, 0.986, 0.828, 0.981, 1.019, 1.007, 0.904]
+    med, lo, hi = bench_stats.median_interval(rounds)
+    assert med == float(np.median(rounds)) == (0.904 + 0.981) / 2
+    assert (lo, hi) == stats.bootstrap_ci(rounds, np.median)
+    assert (lo, hi) == pytest.approx((0.828, 1.007))
+
+
 def test_paired_ratio_takes_each_rounds_pair():
     from aero_jax.tools import bench_stats
 

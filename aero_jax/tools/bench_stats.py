@@ -12,32 +12,28 @@ compared setting once per round (A B C, A B C, ...) and ranks by what the rounds
 
 With 3 rounds the bootstrap interval of a median is the range of the rounds (the median of 3
 draws is the least value with probability 7/27 > 2.5 %): a wide, honest interval. More rounds
-narrow it. The resampling is seeded, so a report renders the same from the same timings.
+narrow it. The resampling is :func:`aero_jax.stats.bootstrap_ci`'s, seeded, so a report renders
+the same from the same timings.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-BOOTSTRAP_RESAMPLES = 4000
-LEVEL = 0.95
+from aero_jax import stats
+
+LEVEL = stats.LEVEL
 
 
-def median_interval(samples, level: float = LEVEL, resamples: int = BOOTSTRAP_RESAMPLES) -> tuple[float, float, float]:
+def median_interval(samples, level: float = LEVEL) -> tuple[float, float, float]:
     """``(median, low, high)`` of ``samples`` (one value per round): the median and the
-    percentile-bootstrap ``level`` interval of the median. One sample: ``(x, x, x)``."""
+    percentile-bootstrap ``level`` interval of the median, :func:`aero_jax.stats.bootstrap_ci`'s
+    (the project's one bootstrap: its resamples and its seed). One sample: ``(x, x, x)``."""
     x = np.asarray(samples, float)
     if x.size == 0:
         raise ValueError("no samples")
-    med = float(np.median(x))
-    if x.size == 1:
-        return med, med, med
-    rng = np.random.default_rng(0)  # seeded: the same timings give the same report
-    boot = np.median(x[rng.integers(0, x.size, size=(resamples, x.size))], axis=1)
-    tail = (1.0 - level) / 2.0
-    # "lower"/"higher": the interval's ends are medians of resamples, i.e. values the rounds took
-    low, high = np.quantile(boot, tail, method="lower"), np.quantile(boot, 1.0 - tail, method="higher")
-    return med, float(low), float(high)
+    low, high = stats.bootstrap_ci(x, np.median, level=level)
+    return float(np.median(x)), low, high
 
 
 def summary(samples) -> dict:
