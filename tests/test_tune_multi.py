@@ -82,6 +82,23 @@ def _front(points: np.ndarray) -> set[int]:
     }
 
 
+def test_the_formulation_examples_find_their_reference_study_from_any_directory(tmp_path, monkeypatch, capsys):
+    """``pareto_reference = "results/reference/ablations"`` is the checkout's path: from another
+    directory it was refused as "not a finished study" and ``--list`` showed both formulation
+    examples INVALID; it is now found as the hardware eval's ``--policy`` is."""
+    monkeypatch.chdir(tmp_path)
+    for name, study in (("formulation_nominal", "ablations"), ("formulation_dead_zone_1V", "ablations_dead_zone_1V")):
+        s = tune_spec.load(name)
+        assert Path(s.pareto_reference) == REFERENCE.parent / study and len(s.pareto_reference_arms) == 6
+        assert s.record["search"]["pareto_reference"] == f"results/reference/{study}"  # recorded as written
+    assert cli.main(["--list"]) == 0
+    listing = capsys.readouterr().out
+    assert "formulation_nominal: " in listing and "INVALID" not in listing, listing
+    # a relative path that is nowhere is still refused, naming the file and the key
+    with pytest.raises(ConfigError, match=r"\[search\] pareto_reference 'results/reference/nothing': not a finished"):
+        tune_spec.load(write(tmp_path, multi_text().replace(str(REFERENCE), "results/reference/nothing")))
+
+
 def test_a_tiny_multi_objective_search_tells_and_draws_its_front(tmp_path, monkeypatch):
     from aero_jax.learner import policy_files, ppo
     from aero_jax.task import env as env_lib

@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import logging
 import math
 import os
 from pathlib import Path
@@ -23,9 +22,8 @@ from aero_jax.hardware.quanser import QuanserBackend, import_hil
 from aero_jax.hardware.realtime import FakeClock, RealClock
 from aero_jax.hardware.safety import ABSOLUTE_MAX_VOLTAGE, QUANSER_RECOMMENDED_VOLTAGE, SafetyConfig
 from aero_jax.hardware.sim import DEFAULT_FAULT_READ, FAULT_NAMES, Faults, SimBackend, SimConfig, parse_faults
+from aero_jax.store.references import CHECKOUT, resolve_reference
 from aero_jax.task.plant import Aero2Params
-
-log = logging.getLogger("aero_jax.hardware")
 
 
 class UsageError(Exception):
@@ -384,21 +382,6 @@ def _check_ranges(args) -> None:
                 f"--mismatch {field}={factor!r}: the factor must be a finite number > 0 "
                 f"(it multiplies the plant's {field})"
             )
-
-
-CHECKOUT = Path(__file__).resolve().parents[2]
-"""The checkout this package runs from (where ``results/reference/`` is committed)."""
-
-
-def resolve_reference(path) -> Path:
-    """``path``, or, when it is relative, missing under the current directory and present in the
-    package's checkout, the checkout's (``--policy results/reference/ablations`` worked only
-    from the repository root)."""
-    p = Path(path)
-    if p.is_absolute() or p.exists() or not (CHECKOUT / p).exists():
-        return p
-    log.info("--policy %s: not under %s; using the aero_jax checkout's %s", path, Path.cwd(), CHECKOUT / p)
-    return CHECKOUT / p
 
 
 def check_out_dir(out) -> None:

@@ -12,7 +12,7 @@ combination is one :class:`aero_jax.config.ConfigError` naming the file and the 
     objective = "final_deviation"  # or "steps_to_4", "auc", "voltage", "robust_deviation" (OBJECTIVES),
                                    # minimised; or several: objectives = ["final_deviation", "voltage"]
     robust_plants = [{ thrust_scale = 0.7 }, { dead_zone = 2.0 }]  # robust_deviation's plants
-    pareto_reference = "results/reference/ablations"  # a finished study drawn on pareto.png
+    pareto_reference = "results/reference/ablations"  # a finished study drawn on pareto.png (found as --policy is)
     seeds = 3                      # S: seeds per trial; the objective is their mean
     trials_per_batch = 16          # K: a batch's K x S runs train as one compiled program
     trials = 64                    # a multiple of K (or: batches = 4)
@@ -72,6 +72,7 @@ from pathlib import Path
 from aero_jax.config import ConfigError, check_keys, check_value, is_number, read_toml, resolve_named_toml
 from aero_jax.learner import ppo as ppo_lib
 from aero_jax.learner.ppo import PPOConfig
+from aero_jax.store.references import resolve_reference
 from aero_jax.sweep.spec import SEED_OFFSET_MAX
 from aero_jax.task.formulation import Formulation
 from aero_jax.task.plant import Aero2Params
@@ -625,11 +626,15 @@ def load(name_or_path: str) -> TuneSpec:
             source = "the plant file " + plant_file if given[0] in plant_values else "[search] overrides"
             raise ConfigError(f"{where}: [space.{p.name}] is searched and {source} sets {given[0]}: give it in one")
     reference = search.get("pareto_reference")
-    if reference is not None and not (Path(reference) / "table.csv").is_file():
-        raise ConfigError(
-            f"{where}: [search] pareto_reference {reference!r}: not a finished study (no table.csv "
-            f"there; the path is relative to the working directory), e.g. results/reference/ablations"
-        )
+    if reference is not None:
+        # as the hardware eval's --policy: a committed study is found from any directory
+        given, reference = reference, str(resolve_reference(reference, f"{where}: [search] pareto_reference"))
+        if not (Path(reference) / "table.csv").is_file():
+            raise ConfigError(
+                f"{where}: [search] pareto_reference {given!r}: not a finished study (no table.csv there; a "
+                f"relative path is looked up under the working directory, then the aero_jax checkout), "
+                f"e.g. results/reference/ablations"
+            )
     reference_arms = _reference_arms(search, reference, where)
     record = json.loads(json.dumps({**raw, "plant_values": plant_values}, default=str))
     return TuneSpec(
