@@ -315,6 +315,47 @@ def test_default_eval_out_gives_distinct_arms_distinct_directories(tmp_path):
     assert cli.default_eval_out("sweep_a/b_seed0", "sim", root=tmp_path).name == "sweep_a%2Fb_seed0_sim_2"
 
 
+def test_options_take_their_type_and_default_from_the_dataclass_field():
+    """One builder (options.add_field_arguments) for the device's safety options and identify's fit
+    options: each option's type is its field's annotation, its default the field's value."""
+    import argparse
+    import dataclasses
+
+    from aero_jax.hardware import options
+    from aero_jax.hardware.safety import SafetyConfig
+    from aero_jax.identify.cli import build_parser as identify_parser
+    from aero_jax.identify.fit import FitOptions
+
+    args = cli.build_parser().parse_args(["eval", "--backend", "sim", "--policy", "p"])
+    s = SafetyConfig()
+    assert (args.max_overruns, args.watchdog_s, args.stop_cap, args.model_check_factor, args.max_quick_stops) == (
+        s.max_overruns,
+        s.watchdog_timeout,
+        s.stop_cap,
+        s.model_check_factor,
+        s.max_quick_stops,
+    )
+    fit = identify_parser().parse_args(["d", "--out", "p.toml", "--holdout-every", "3"])
+    assert (fit.window_s, fit.holdout_every, fit.rel_std_limit) == (
+        FitOptions().window_s,
+        3,
+        FitOptions().rel_std_limit,
+    )
+
+    @dataclasses.dataclass(frozen=True)
+    class Toy:
+        count: int = 3
+        gain: float = 0.5
+
+    p = argparse.ArgumentParser()
+    options.add_field_arguments(p, Toy(), {"count": "how many", "gain": "how much"}, {"gain": "--k"})
+    assert vars(p.parse_args([])) == {"count": 3, "k": 0.5}
+    parsed = p.parse_args(["--count", "7", "--k", "2"])
+    assert parsed.count == 7 and type(parsed.count) is int and parsed.k == 2.0 and type(parsed.k) is float
+    with pytest.raises(SystemExit):
+        p.parse_args(["--count", "1.5"])  # an int field takes no fraction
+
+
 # ---- bad numbers and malformed options: one line, exit 2, nothing driven or written ----------
 # (each passed, crashed or printed argparse's 25 lines of usage before)
 

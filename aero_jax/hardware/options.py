@@ -15,6 +15,8 @@ import dataclasses
 import json
 import math
 import os
+import typing
+from collections.abc import Mapping
 from pathlib import Path
 
 from aero_jax.hardware.logs import DiskFull
@@ -57,6 +59,17 @@ def _deg(rad: float) -> float:
     return round(math.degrees(rad), 9)
 
 
+def add_field_arguments(group, defaults, helps: dict[str, str], flags: Mapping[str, str] | None = None) -> None:
+    """One option per ``field: help`` of ``helps``, in that order: ``flags[field]`` (default
+    ``--field-name``), of the field's annotated type, defaulting to the field's value in
+    ``defaults`` (a dataclass instance: the command line states no default of its own). The
+    device's options and ``python -m aero_jax.identify``'s fit options are built by it."""
+    types = typing.get_type_hints(type(defaults))
+    for field, text in helps.items():
+        flag = (flags or {}).get(field, "--" + field.replace("_", "-"))
+        group.add_argument(flag, type=types[field], default=getattr(defaults, field), help=text)
+
+
 def add_device_arguments(p: argparse.ArgumentParser) -> None:
     """The ``device`` and ``sim backend`` groups and ``--log-level`` (every subcommand has them);
     every default is that of :class:`SafetyConfig` or :class:`SimConfig`."""
@@ -90,48 +103,23 @@ def add_device_arguments(p: argparse.ArgumentParser) -> None:
         default=_SAFETY.stop_mode,
         help="how the learner sees a safety stop (SafetyConfig.stop_mode)",
     )
-    g.add_argument(
-        "--stop-cap",
-        type=float,
-        default=_SAFETY.stop_cap,
-        help="termination scaling cap at a safety stop [steps] (1/(1-gamma)); inf: the formulation's own",
-    )
-    g.add_argument(
-        "--max-overruns", type=int, default=_SAFETY.max_overruns, help="overruns allowed per rollout/evaluation"
-    )
-    g.add_argument("--watchdog-s", type=float, default=_SAFETY.watchdog_timeout, help="HIL watchdog timeout [s]")
-    g.add_argument(
-        "--stuck-steps",
-        type=int,
-        default=_SAFETY.stuck_steps,
-        help="periods of an unchanged reading under a varying drive = stuck sensor (0: off)",
-    )
-    g.add_argument(
-        "--stuck-fast-steps",
-        type=int,
-        default=_SAFETY.stuck_fast_steps,
-        help="the fast stuck-sensor check: an unchanged reading while the mean drive of the last N "
-        "periods moved by >= 3 V from the first N of the run, to >= 3 V (0: off)",
-    )
-    g.add_argument(
-        "--model-check-steps",
-        type=int,
-        default=_SAFETY.model_check_steps,
-        help="the model check: a reading within one count for N periods where no plant near the model "
-        "rests under the applied drive (a sensor frozen under a constant drive, a wrong zero) (0: off)",
-    )
-    g.add_argument(
-        "--model-check-factor",
-        type=float,
-        default=_SAFETY.model_check_factor,
-        help="... the unit's thrust and gravity torque may each differ from the model's by this factor "
-        "(> 1; with an identified --plant it can be tighter)",
-    )
-    g.add_argument(
-        "--model-check-volts",
-        type=float,
-        default=_SAFETY.model_check_volts,
-        help="... and its drive may lose this much to a motor dead band [V]",
+    add_field_arguments(
+        g,
+        _SAFETY,
+        {
+            "stop_cap": "termination scaling cap at a safety stop [steps] (1/(1-gamma)); inf: the formulation's own",
+            "max_overruns": "overruns allowed per rollout/evaluation",
+            "watchdog_timeout": "HIL watchdog timeout [s]",
+            "stuck_steps": "periods of an unchanged reading under a varying drive = stuck sensor (0: off)",
+            "stuck_fast_steps": "the fast stuck-sensor check: an unchanged reading while the mean drive of the last N "
+            "periods moved by >= 3 V from the first N of the run, to >= 3 V (0: off)",
+            "model_check_steps": "the model check: a reading within one count for N periods where no plant near the "
+            "model rests under the applied drive (a sensor frozen under a constant drive, a wrong zero) (0: off)",
+            "model_check_factor": "... the unit's thrust and gravity torque may each differ from the model's by this "
+            "factor (> 1; with an identified --plant it can be tighter)",
+            "model_check_volts": "... and its drive may lose this much to a motor dead band [V]",
+        },
+        SAFETY_FLAGS,
     )
     g.add_argument(
         "--zero-tol-deg",
@@ -140,17 +128,14 @@ def add_device_arguments(p: argparse.ArgumentParser) -> None:
         help="start-up: the beam at rest at 0 V must read within this of its zeroed rest pitch (0) "
         "[deg], else the zero is refused before any drive (0: no check)",
     )
-    g.add_argument(
-        "--max-settle-timeouts",
-        type=int,
-        default=_SAFETY.max_settle_timeouts,
-        help="settle timeouts in a row (60 s each at 0 V) that end the run (0: no limit)",
-    )
-    g.add_argument(
-        "--max-quick-stops",
-        type=int,
-        default=_SAFETY.max_quick_stops,
-        help="safety stops in a row, each within 3 periods of its episode's start, that end the run (0: no limit)",
+    add_field_arguments(
+        g,
+        _SAFETY,
+        {
+            "max_settle_timeouts": "settle timeouts in a row (60 s each at 0 V) that end the run (0: no limit)",
+            "max_quick_stops": "safety stops in a row, each within 3 periods of its episode's start, that end the "
+            "run (0: no limit)",
+        },
     )
     g.add_argument("--board-id", default="0", help='quanser board identifier ("0"; QLabs: "0@tcpip://localhost:18950")')
     g.add_argument(

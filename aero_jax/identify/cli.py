@@ -18,6 +18,7 @@ import sys
 from pathlib import Path
 
 from aero_jax.config import ConfigError
+from aero_jax.hardware.options import add_field_arguments
 from aero_jax.identify.fit import DEFAULT_FIT, FitOptions
 from aero_jax.identify.logs import LogError
 from aero_jax.identify.model import fittable_fields
@@ -43,18 +44,14 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="actuation latency [s] (default: as recorded in excite.json, fitted where unknown)",
     )
-    p.add_argument("--window-s", type=float, default=FitOptions.window_s, help="window length [s]")
-    p.add_argument(
-        "--holdout-every",
-        type=int,
-        default=FitOptions.holdout_every,
-        help="hold out every N-th window for the errors (N >= 2)",
-    )
-    p.add_argument(
-        "--rel-std-limit",
-        type=float,
-        default=FitOptions.rel_std_limit,
-        help="relative std above which a field is not identifiable",
+    add_field_arguments(
+        p,
+        FitOptions(),
+        {
+            "window_s": "window length [s]",
+            "holdout_every": "hold out every N-th window for the errors (N >= 2)",
+            "rel_std_limit": "relative std above which a field is not identifiable",
+        },
     )
     return p
 
