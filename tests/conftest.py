@@ -294,6 +294,59 @@ def ctrl_c_at_read():
     return install
 
 
+@pytest.fixture
+def tiny_train():
+    """``tiny_train(out, *flags)``: ``python -m aero_jax.hardware train`` in this process on the
+    twin without real time, 64 steps in one rollout of 64 (batches of 32, one epoch, no
+    evaluation), ``flags`` after (a later ``--steps`` wins); its exit status. The one tiny device
+    training of test_hardware_cli and test_hardware_round3."""
+    from aero_jax.hardware.cli import main
+
+    def run(out, *flags):
+        return main(
+            [
+                "train",
+                "--backend",
+                "sim",
+                "--no-realtime",
+                "--steps",
+                "64",
+                "--n-steps",
+                "64",
+                "--batch-size",
+                "32",
+                "--n-epochs",
+                "1",
+                "--eval-freq",
+                "100000",
+                "--out",
+                str(out),
+                *flags,
+            ]
+        )
+
+    return run
+
+
+@pytest.fixture
+def damage_newest_checkpoint():
+    """``damage_newest_checkpoint(run_dir)`` flips one bit in the middle of the largest file (not
+    ``checksums.json``) of the run's newest checkpoint, ``checkpoints/step_*``: the damage a
+    ``--resume --fallback`` steps over (test_hardware_cli, test_hardware_round3)."""
+
+    def damage(run_dir):
+        newest = sorted((run_dir / "checkpoints").glob("step_*"))[-1]
+        victim = max(
+            (p for p in newest.rglob("*") if p.is_file() and p.name != "checksums.json"),
+            key=lambda p: p.stat().st_size,
+        )
+        raw = bytearray(victim.read_bytes())
+        raw[len(raw) // 2] ^= 0x01
+        victim.write_bytes(bytes(raw))
+
+    return damage
+
+
 # ---- policy fixtures -------------------------------------------------------------------------
 
 

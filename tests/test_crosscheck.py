@@ -107,26 +107,22 @@ def _read(path):
         return list(csv.DictReader(fh))
 
 
+def _args(out, steps: int, seeds: int, trainers: str | None = None, jobs: int | None = None) -> list[str]:
+    """The cross-check's arguments for the ``baseline`` arm with an evaluation every 2,048 steps."""
+    return [
+        *("--steps", str(steps), "--seeds", str(seeds), "--arms", "baseline"),
+        *(("--trainers", trainers) if trainers else ()),
+        *("--eval-freq", "2048"),
+        *(("--jobs", str(jobs)) if jobs else ()),
+        *("--out", str(out)),
+    ]
+
+
 def test_sb3_side_tiny_run(tmp_path):
     pytest.importorskip("stable_baselines3")
     # eval_freq >= n_steps: the aero_jax side records at most one evaluation per rollout, and
     # the config is validated for both trainers alike.
-    crosscheck.main(
-        [
-            "--steps",
-            "4096",
-            "--seeds",
-            "1",
-            "--arms",
-            "baseline",
-            "--trainers",
-            "sb3",
-            "--eval-freq",
-            "2048",
-            "--out",
-            str(tmp_path),
-        ]
-    )
+    crosscheck.main(_args(tmp_path, 4096, 1, trainers="sb3"))
     rows = _read(tmp_path / "curves.csv")
     assert [int(r["step"]) for r in rows] == [2048, 4096]  # EvalCallback's timing
     # The first evaluation runs the untrained policy (mean ~ 0 V): about the profile's mean |r|.
@@ -142,9 +138,7 @@ def evaluation_profile_deg():
 def test_end_to_end_tiny(tmp_path):
     """Both trainers, 4096 steps, 1 seed (most of the time is the compilation of ppo.train)."""
     pytest.importorskip("stable_baselines3")
-    crosscheck.main(
-        ["--steps", "4096", "--seeds", "1", "--arms", "baseline", "--eval-freq", "2048", "--out", str(tmp_path)]
-    )
+    crosscheck.main(_args(tmp_path, 4096, 1))
     table = _read(tmp_path / "table.csv")
     assert list(table[0]) == crosscheck.TABLE_COLUMNS
     assert {r["trainer"] for r in table} == {"sb3", "aero_jax"}
@@ -166,22 +160,7 @@ def test_stored_runs_are_reused(tmp_path, monkeypatch):
     """A second call with the same budget trains nothing: an interrupted cross-check resumes.
     With another budget the stored runs do not match and are trained again."""
     pytest.importorskip("stable_baselines3")
-    args = [
-        "--steps",
-        "2048",
-        "--seeds",
-        "2",
-        "--arms",
-        "baseline",
-        "--trainers",
-        "sb3",
-        "--eval-freq",
-        "2048",
-        "--jobs",
-        "2",
-        "--out",
-        str(tmp_path),
-    ]
+    args = _args(tmp_path, 2048, 2, trainers="sb3", jobs=2)
     crosscheck.main(args)
     first = _read(tmp_path / "curves.csv")
     assert sorted(p.name for p in (tmp_path / "runs").iterdir()) == [
@@ -195,20 +174,7 @@ def test_stored_runs_are_reused(tmp_path, monkeypatch):
     monkeypatch.setattr(crosscheck, "run_sb3", no_training)
     crosscheck.main(args)
     assert _read(tmp_path / "curves.csv") == first
-    other_budget = [
-        "--steps",
-        "4096",
-        "--seeds",
-        "1",
-        "--arms",
-        "baseline",
-        "--trainers",
-        "sb3",
-        "--eval-freq",
-        "2048",
-        "--out",
-        str(tmp_path),
-    ]  # in-process (--jobs 1): patched
+    other_budget = _args(tmp_path, 4096, 1, trainers="sb3")  # in-process (--jobs 1): patched
     with pytest.raises(AssertionError, match="trained again"):
         crosscheck.main(other_budget)
 
@@ -219,7 +185,7 @@ def test_main_from_stored_runs_writes_every_output(tmp_path, monkeypatch):
     monkeypatch.setattr(crosscheck, "_require_sb3", lambda torch_threads: None)
     monkeypatch.setattr(crosscheck, "run_sb3", lambda *a, **k: pytest.fail("a stored SB3 run was trained"))
     monkeypatch.setattr(crosscheck, "run_aero_jax", lambda *a, **k: pytest.fail("a stored run was trained"))
-    args = ["--steps", "4096", "--seeds", "2", "--arms", "baseline", "--eval-freq", "2048", "--out", str(tmp_path)]
+    args = _args(tmp_path, 4096, 2)
     config = crosscheck.ppo_config(crosscheck.parse_args(args))
     key = {"steps": config.steps_per_run, "eval_freq": config.eval_freq}
     run = lambda dev: {

@@ -71,48 +71,32 @@ def test_out_is_an_existing_file(capsys, tmp_path):
     assert f.read_text() == "x"
 
 
+def _eval_refused(capsys, tmp_path, policy, flags, *words):
+    """``eval --policy POLICY FLAGS`` is refused (:func:`_usage_error`) and writes no ``--out``."""
+    out = tmp_path / "ev"
+    _usage_error(capsys, ["eval", *SIM, "--policy", str(policy), *flags, "--out", str(out)], *words)
+    assert not out.exists()
+
+
 def test_corrupt_run_json(capsys, tmp_path, hardware_run):
     (hardware_run / "run.json").write_text("{not json")
-    out = tmp_path / "ev"
-    _usage_error(capsys, ["eval", *SIM, "--policy", str(hardware_run), "--out", str(out)], "run.json")
-    assert not out.exists()
+    _eval_refused(capsys, tmp_path, hardware_run, [], "run.json")
 
 
 def test_corrupt_policies_json(capsys, tmp_path):
     sweep = tmp_path / "sweep"
     sweep.mkdir()
     (sweep / policy_files.POLICIES_INDEX).write_text('{"arms": ')
-    out = tmp_path / "ev"
-    _usage_error(capsys, ["eval", *SIM, "--policy", str(sweep), "--out", str(out)], "policies.json")
-    assert not out.exists()
+    _eval_refused(capsys, tmp_path, sweep, [], "policies.json")
 
 
 def test_unknown_arm_and_seed(capsys, tmp_path, random_policy_sweep):
-    out = tmp_path / "ev"
-    _usage_error(
-        capsys,
-        ["eval", *SIM, "--policy", str(random_policy_sweep), "--arm", "nope", "--out", str(out)],
-        "'nope'",
-        "baseline",
-    )
-    _usage_error(
-        capsys,
-        ["eval", *SIM, "--policy", str(random_policy_sweep), "--arm", "baseline", "--seed", "5", "--out", str(out)],
-        "seed",
-        "0..1",
-    )
-    assert not out.exists()
+    _eval_refused(capsys, tmp_path, random_policy_sweep, ["--arm", "nope"], "'nope'", "baseline")
+    _eval_refused(capsys, tmp_path, random_policy_sweep, ["--arm", "baseline", "--seed", "5"], "seed", "0..1")
 
 
 def test_arm_with_a_hardware_run(capsys, tmp_path, hardware_run):
-    out = tmp_path / "ev"
-    _usage_error(
-        capsys,
-        ["eval", *SIM, "--policy", str(hardware_run), "--arm", "baseline", "--out", str(out)],
-        "--arm",
-        "hardware run",
-    )
-    assert not out.exists()
+    _eval_refused(capsys, tmp_path, hardware_run, ["--arm", "baseline"], "--arm", "hardware run")
 
 
 def test_quanser_without_the_sdk(capsys, tmp_path, monkeypatch, hardware_run):
@@ -426,105 +410,54 @@ def test_a_hung_device_whose_stop_cannot_complete_says_so_and_exits_4(tmp_path, 
     assert "stopped safely" not in " ".join(err)
 
 
-def _tiny_train(out, *extra):
-    return main(
-        [
-            "train",
-            "--backend",
-            "sim",
-            "--no-realtime",
-            "--steps",
-            "64",
-            "--n-steps",
-            "64",
-            "--batch-size",
-            "32",
-            "--n-epochs",
-            "1",
-            "--eval-freq",
-            "100000",
-            "--out",
-            str(out),
-            *extra,
-        ]
-    )
-
-
-def test_resume_with_other_ppo_settings_or_seed_is_refused(tmp_path, capsys):
-    out = tmp_path / "run"
-    assert _tiny_train(out) == 0
-    capsys.readouterr()
-    for flags in (["--n-steps", "128", "--batch-size", "32", "--n-epochs", "1"], ["--train-seed", "3"]):
-        args = [
-            "train",
-            "--backend",
-            "sim",
-            "--no-realtime",
-            "--steps",
-            "128",
-            "--eval-freq",
-            "100000",
-            "--out",
-            str(out),
-            "--resume",
-            *flags,
-        ]
-        assert main(args) == 2
-        err = capsys.readouterr().err
-        assert "--resume" in err and "trained with" in err and len(err.strip().splitlines()) == 1
-
-
-def test_a_checkpoint_copied_from_another_run_is_refused(tmp_path, capsys):
-    import shutil
-
-    a, b = tmp_path / "a", tmp_path / "b"
-    assert _tiny_train(a) == 0 and _tiny_train(b, "--train-seed", "1") == 0
-    shutil.rmtree(b / "checkpoints")
-    shutil.copytree(a / "checkpoints", b / "checkpoints")
-    capsys.readouterr()
-    code = main(
-        [
-            "train",
-            "--backend",
-            "sim",
-            "--no-realtime",
-            "--steps",
-            "128",
-            "--eval-freq",
-            "100000",
-            "--out",
-            str(b),
-            "--resume",
-        ]
-    )
-    err = capsys.readouterr().err
-    assert code in (1, 2) and "another run" in err and "Traceback" not in err
-
-
-def test_fallback_resumes_a_run_whose_newest_checkpoint_is_damaged(tmp_path, capsys):
-    out = tmp_path / "run"
-    assert _tiny_train(out, "--steps", "128") == 0
-    newest = sorted((out / "checkpoints").glob("step_*"))[-1]
-    victim = max(
-        (p for p in newest.rglob("*") if p.is_file() and p.name != "checksums.json"), key=lambda p: p.stat().st_size
-    )
-    raw = bytearray(victim.read_bytes())
-    raw[len(raw) // 2] ^= 0x01
-    victim.write_bytes(bytes(raw))
-    capsys.readouterr()
-    resume = [
+def _resume_argv(out, steps: int) -> list[str]:
+    """``train --resume`` of the run in ``out`` to ``steps``, the run's own PPO settings."""
+    return [
         "train",
         "--backend",
         "sim",
         "--no-realtime",
         "--steps",
-        "192",
+        str(steps),
         "--eval-freq",
         "100000",
         "--out",
         str(out),
         "--resume",
     ]
+
+
+def test_resume_with_other_ppo_settings_or_seed_is_refused(tmp_path, capsys, tiny_train):
+    out = tmp_path / "run"
+    assert tiny_train(out) == 0
+    capsys.readouterr()
+    for flags in (["--n-steps", "128", "--batch-size", "32", "--n-epochs", "1"], ["--train-seed", "3"]):
+        assert main([*_resume_argv(out, 128), *flags]) == 2
+        err = capsys.readouterr().err
+        assert "--resume" in err and "trained with" in err and len(err.strip().splitlines()) == 1
+
+
+def test_a_checkpoint_copied_from_another_run_is_refused(tmp_path, capsys, tiny_train):
+    import shutil
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert tiny_train(a) == 0 and tiny_train(b, "--train-seed", "1") == 0
+    shutil.rmtree(b / "checkpoints")
+    shutil.copytree(a / "checkpoints", b / "checkpoints")
+    capsys.readouterr()
+    code = main(_resume_argv(b, 128))
+    err = capsys.readouterr().err
+    assert code in (1, 2) and "another run" in err and "Traceback" not in err
+
+
+def test_fallback_resumes_a_run_whose_newest_checkpoint_is_damaged(
+    tmp_path, capsys, tiny_train, damage_newest_checkpoint
+):
+    out = tmp_path / "run"
+    assert tiny_train(out, "--steps", "128") == 0
+    damage_newest_checkpoint(out)
+    capsys.readouterr()
+    resume = _resume_argv(out, 192)
     assert main(resume) == 2
     err = capsys.readouterr().err
     assert "--fallback" in err and len(err.strip().splitlines()) == 1
@@ -546,10 +479,10 @@ def test_a_torn_event_line_is_ended_before_the_next_run_appends(tmp_path):
     assert [r["event"] for r in read_events(path)] == ["a", "resume"]
 
 
-def test_a_file_fault_before_any_device_opened_says_nothing_was_driven(tmp_path, capsys):
+def test_a_file_fault_before_any_device_opened_says_nothing_was_driven(tmp_path, capsys, tiny_train):
     blocker = tmp_path / "file"
     blocker.write_text("x")  # a path below a file cannot be created, for root too
-    code = _tiny_train(blocker / "run")
+    code = tiny_train(blocker / "run")
     err = capsys.readouterr().err.strip().splitlines()
     assert code in (1, 2) and len(err) == 1 and "stopped safely" not in err[0] and "events.jsonl" not in err[0], err
 
@@ -691,12 +624,12 @@ def test_a_wrong_zero_is_refused_on_the_command_line_before_any_drive(tmp_path, 
     assert not (tmp_path / "ev" / "eval_metrics.json").exists()
 
 
-def test_a_wrong_zero_past_the_start_check_ends_training_at_its_start(tmp_path, capsys):
+def test_a_wrong_zero_past_the_start_check_ends_training_at_its_start(tmp_path, capsys, tiny_train):
     """``--fault slip@0`` with the start check off: the beam never settles where the zero says; the
     run used to go on for 12.8 device-hours (then: two settle timeouts in a row ended it). Since
     issue 38 training starts only from a beam at rest at its zero: the first settle's timeout ends
     it, exit 1, nothing driven."""
-    code = _tiny_train(tmp_path / "run", "--fault", "slip@0", "--zero-tol-deg", "0", "--log-level", "ERROR")
+    code = tiny_train(tmp_path / "run", "--fault", "slip@0", "--zero-tol-deg", "0", "--log-level", "ERROR")
     err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
     assert code == 1 and len(err) == 1 and "RecoveryLimitExceeded" in err[0] and "at start-up" in err[0], err
     assert sum(e["event"] == "settle_timeout" for e in read_events(tmp_path / "run" / "events.jsonl")) == 1

@@ -30,7 +30,8 @@ from aero_jax.task import env as env_lib
 REPO = Path(__file__).resolve().parent.parent
 REFERENCE = REPO / "results" / "reference" / "ablations"
 ARM = "new_setting+action_penalty"
-SIM = ["--backend", "sim", "--no-realtime", "--log-level", "ERROR"]
+QUIET = ["--log-level", "ERROR"]
+SIM = ["--backend", "sim", "--no-realtime", *QUIET]
 
 
 def _reference_policy(seed: int = 0):
@@ -260,43 +261,15 @@ def _train_steps(out) -> list[int]:
         return [int(r["step"]) for r in csv.DictReader(fh) if r["phase"] == "train"]
 
 
-def _tiny_train(out, *extra):
-    return main(
-        [
-            "train",
-            *SIM,
-            "--steps",
-            "64",
-            "--n-steps",
-            "64",
-            "--batch-size",
-            "32",
-            "--n-epochs",
-            "1",
-            "--eval-freq",
-            "100000",
-            "--out",
-            str(out),
-            *extra,
-        ]
-    )
-
-
-def test_a_fallback_resume_sets_aside_the_rows_of_the_abandoned_rollout(tmp_path):
+def test_a_fallback_resume_sets_aside_the_rows_of_the_abandoned_rollout(tmp_path, tiny_train, damage_newest_checkpoint):
     """The newest checkpoint damaged, ``--resume --fallback`` continues from the one before it, but
     kept the rows of the rollout it abandoned (384 rows for 320 steps). Now every training step
     is in ``transitions.csv`` once, the abandoned ones in ``transitions.abandoned.csv``."""
     out = tmp_path / "run"
-    assert _tiny_train(out, "--steps", "128") == 0
+    assert tiny_train(out, *QUIET, "--steps", "128") == 0
     assert _train_steps(out) == list(range(1, 129))
-    newest = sorted((out / "checkpoints").glob("step_*"))[-1]
-    victim = max(
-        (p for p in newest.rglob("*") if p.is_file() and p.name != "checksums.json"), key=lambda p: p.stat().st_size
-    )
-    raw = bytearray(victim.read_bytes())
-    raw[len(raw) // 2] ^= 0x01
-    victim.write_bytes(bytes(raw))
-    assert _tiny_train(out, "--steps", "192", "--resume", "--fallback") == 0
+    damage_newest_checkpoint(out)
+    assert tiny_train(out, *QUIET, "--steps", "192", "--resume", "--fallback") == 0
     assert _train_steps(out) == list(range(1, 193))
     aside = (out / "transitions.abandoned.csv").read_text().splitlines()
     assert sum(1 for ln in aside[1:] if ln.startswith("train,")) == 64
@@ -335,28 +308,28 @@ def test_a_torn_last_row_is_set_aside_before_the_log_is_appended_to(tmp_path):
         ["--latency-s", "0.1"],
     ],
 )
-def test_a_resume_with_other_device_settings_is_refused(flags, tmp_path, capsys):
+def test_a_resume_with_other_device_settings_is_refused(flags, tmp_path, capsys, tiny_train):
     """``train --resume`` used the changed option while ``run.json`` still recorded the old one."""
     out = tmp_path / "run"
-    assert _tiny_train(out) == 0
+    assert tiny_train(out, *QUIET) == 0
     before = (out / "transitions.csv").read_bytes()
     capsys.readouterr()
-    assert _tiny_train(out, "--steps", "128", "--resume", *flags) == 2
+    assert tiny_train(out, *QUIET, "--steps", "128", "--resume", *flags) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and flags[0] in err[0] and "run.json" in err[0], err
     assert (out / "transitions.csv").read_bytes() == before, "nothing written"
 
 
-def test_an_edited_run_json_is_refused(tmp_path, capsys):
+def test_an_edited_run_json_is_refused(tmp_path, capsys, tiny_train):
     import json
 
     out = tmp_path / "run"
-    assert _tiny_train(out) == 0
+    assert tiny_train(out, *QUIET) == 0
     run = json.loads((out / "run.json").read_text())
     run["config"]["learning_rate"] = 0.1
     (out / "run.json").write_text(json.dumps(run))
     capsys.readouterr()
-    assert _tiny_train(out, "--steps", "128", "--resume") == 2
+    assert tiny_train(out, *QUIET, "--steps", "128", "--resume") == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "run.json" in err[0] and "edited" in err[0], err
 
@@ -398,18 +371,18 @@ def test_faults_that_would_do_nothing_are_refused(argv, needle, tmp_path, capsys
 # --------------------------------------------------------------------------------------
 
 
-def test_a_second_command_on_a_locked_out_is_refused(tmp_path, capsys):
+def test_a_second_command_on_a_locked_out_is_refused(tmp_path, capsys, tiny_train):
     """Two ``train --out D`` 2 s apart both exited 0 and mixed their rows and checkpoints."""
     from aero_jax.hardware import locks
 
     out = tmp_path / "run"
     with locks.hold(out, {"name": "sim"}):
-        assert _tiny_train(out) == 2
+        assert tiny_train(out, *QUIET) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and "in use by pid" in err[0], err
         assert not (out / "transitions.csv").exists()
     assert not (out / ".lock").exists()
-    assert _tiny_train(out) == 0
+    assert tiny_train(out, *QUIET) == 0
 
 
 def test_the_board_is_locked_across_output_directories(tmp_path):
