@@ -139,7 +139,7 @@ class Arm:
         return ArmStats(self.arm, self.arm, None, self.seeds, steps, np.zeros(0), np.zeros(0))
 
 
-def table_path(path) -> Path:
+def _table_path(path) -> Path:
     """``path`` itself, or ``path/table.csv`` when it is a directory."""
     path = Path(path)
     return path / "table.csv" if path.is_dir() else path
@@ -190,7 +190,7 @@ def _parse_arm(path, r: dict, has_z: set) -> Arm:
 def read_table(path) -> dict[str, Arm]:
     """``{arm: Arm}`` of the eleven arms Table 2's pattern needs, from a ``table.csv`` (or a
     sweep directory); :class:`ConfigError` naming the file otherwise."""
-    path = table_path(path)
+    path = _table_path(path)
     try:
         with open(path, newline="") as fh:
             reader = csv.DictReader(fh)
@@ -305,9 +305,9 @@ def agreement(path, rule: str = "paper", resamples: int = RESAMPLES, seed: int =
         if own[arm, m] is not None and own[arm, m] != report_rule[arm, m][0]
     ]
     counts = {r: _count(table, r) for r in RULES}
-    per_seed = per_seed_stats(table_path(path))
+    per_seed = per_seed_stats(_table_path(path))
     resampled = None if per_seed is None or resamples <= 0 else resample_counts(per_seed, rule, resamples, seed)
-    return Agreement(table_path(path), table, cells, mismatched, rule, counts, resampled)
+    return Agreement(_table_path(path), table, cells, mismatched, rule, counts, resampled)
 
 
 def per_seed_stats(path: Path) -> dict[str, ArmStats] | None:
@@ -421,7 +421,7 @@ SERIES_PANELS = [
 """(key, title, arm) of the series' panels."""
 
 
-def parse_series(items) -> list[tuple[float, Path]]:
+def _parse_series(items) -> list[tuple[float, Path]]:
     """``["DEAD_BAND=DIR", ...]`` as ``[(dead band [V], table path)]`` sorted by the dead band."""
     out = []
     for item in items:
@@ -439,7 +439,7 @@ def parse_series(items) -> list[tuple[float, Path]]:
     return sorted(out, key=lambda t: t[0])
 
 
-def series_points(series, rule: str = "paper", resamples: int = RESAMPLES) -> list[dict]:
+def _series_points(series, rule: str = "paper", resamples: int = RESAMPLES) -> list[dict]:
     """Per ``(dead band, path)``: the dead band, the path, the agreement (under ``rule``, under
     every rule, and its resampling range) and the plotted values."""
     points = []
@@ -474,7 +474,7 @@ def _ms(ms, digits=2, steps=False) -> str:
     return f"{m:,.0f} ± {s:,.0f}" if steps else f"{m:.{digits}f} ± {s:.{digits}f}"
 
 
-def series_markdown(points) -> str:
+def _series_markdown(points) -> str:
     """The series as a markdown table, one row per dead band and the paper's row."""
     p = TABLE2
     rule = points[0]["rule"] if points else "paper"
@@ -522,7 +522,7 @@ def _study_name(path: Path) -> str:
     return "/".join(d.parts[-2:]) or str(path)
 
 
-def plot_series(points, path) -> None:
+def _plot_series(points, path) -> None:
     """The series' figure: one panel per :data:`SERIES_PANELS` against the dead band (ours: mean
     ± std over the seeds), the paper's value as a dashed line with its ± std band, and a panel
     of notes. (One long function on purpose: five short panels that share one style and scale.)"""
@@ -681,16 +681,16 @@ def plot_series(points, path) -> None:
     atomic_save_figure(fig, path)
 
 
-def write_series(series, out_dir, rule: str = "paper", resamples: int = RESAMPLES) -> tuple[Path, Path]:
+def _write_series(series, out_dir, rule: str = "paper", resamples: int = RESAMPLES) -> tuple[Path, Path]:
     """``dead_zone_series.png`` and ``.md`` of ``[(dead band, path)]`` in ``out_dir``."""
     from aero_jax.store.files import atomic_write_text
 
-    points = series_points(series, rule, resamples)
+    points = _series_points(series, rule, resamples)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     png, md = out_dir / "dead_zone_series.png", out_dir / "dead_zone_series.md"
-    plot_series(points, png)
-    atomic_write_text(md, series_markdown(points))
+    _plot_series(points, png)
+    atomic_write_text(md, _series_markdown(points))
     return png, md
 
 
@@ -725,7 +725,7 @@ def main(argv=None) -> int:
             if args.out_dir is None:
                 raise ConfigError("--series needs --out-dir")
             try:
-                png, md = write_series(parse_series(args.series), args.out_dir, args.rule, args.resamples)
+                png, md = _write_series(_parse_series(args.series), args.out_dir, args.rule, args.resamples)
             except OSError as err:  # #37 item 7: one line, not a traceback
                 raise ConfigError(f"--out-dir {args.out_dir}: cannot write there ({err.strerror or err})") from None
             print(Path(md).read_text(), end="")

@@ -149,7 +149,7 @@ def _ms(m, s, steps=False):
     return f"{m:,.0f} ± {s or 0:,.0f}" if steps else f"{m:.2f} ± {s or 0:.2f}"
 
 
-def worst_z(rows: list[dict]) -> tuple[float, str]:
+def _worst_z(rows: list[dict]) -> tuple[float, str]:
     """The largest finite |z| and where (``arm: metric``); (0, "") if none is finite."""
     best = (0.0, "")
     for row in rows:
@@ -228,7 +228,7 @@ def to_markdown(
             cells += [_ms(rm, rs, key == "steps"), _ms(cm, cs, key == "steps"), zt, _p(pv)]
         lines.append("| " + " | ".join(cells) + " |")
     why = reasons(rows, max_z, alpha, missing or ([], []))
-    z, where = worst_z(rows)
+    z, where = _worst_z(rows)
     arms = "the arms both tables hold compared (--common-only)" if missing is None else "every arm in both"
     if not why:
         verdict = [

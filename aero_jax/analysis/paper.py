@@ -9,7 +9,7 @@ import sys
 from aero_jax.task.paper import TABLE2
 
 
-def comparison_markdown(tables) -> str:
+def _comparison_markdown(tables) -> str:
     """The paper's Table 2 beside one or more of our runs of it, per arm: steps to 4 deg (success
     rate), deviation and voltage. ``tables`` is a ``table.csv`` path or ``{label: path}``
     (e.g. the default plant and a plant variant); arms missing from the paper show ``-``."""
@@ -66,7 +66,7 @@ def main(argv=None) -> int:
         print(f"error: {bad[0]!r}: expected LABEL=TABLE.csv", file=sys.stderr)
         return 2
     try:
-        print(comparison_markdown(dict(a.split("=", 1) for a in args.tables)), end="")
+        print(_comparison_markdown(dict(a.split("=", 1) for a in args.tables)), end="")
     except (OSError, KeyError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -12,7 +12,7 @@ import numpy as np
 
 
 @cache
-def field_units() -> dict[str, str]:
+def _field_units() -> dict[str, str]:
     """``{plant field: unit}`` read from :class:`~aero_jax.task.plant.Aero2Params`'s field
     docstrings (each states its unit in brackets: "Motor dead band [V]: ..."), so that
     the map's axes carry the plant's own units; ``-`` for a dimensionless field."""
@@ -35,7 +35,7 @@ class Axis:
         """The axis title: ``dead_zone (V)``, ``thrust_scale (-)``, ``Dp (x nominal)``."""
         if self.factor:
             return f"{self.field} (x nominal)"
-        unit = field_units().get(self.field)
+        unit = _field_units().get(self.field)
         return f"{self.field} ({unit})" if unit else self.field
 
 

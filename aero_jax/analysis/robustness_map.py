@@ -62,7 +62,7 @@ MAX_POINTS = 101
 _AXIS = re.compile(r"^\s*([A-Za-z_][A-Za-z0-9_]*)\s*(\*?)=\s*([^:]+):([^:]+):([^:]+)\s*$")
 
 
-def parse_axis(text: str) -> Axis:
+def _parse_axis(text: str) -> Axis:
     """``FIELD=LO:HI:N`` or ``FIELD*=LO:HI:N``; :class:`ConfigError` naming ``--grid``."""
     m = _AXIS.match(text)
     if not m:
@@ -84,7 +84,7 @@ def parse_axis(text: str) -> Axis:
     return Axis(field, np.linspace(lo, hi, int(n_f)), bool(star))
 
 
-def check_axis_set(axes: list[Axis]) -> None:
+def _check_axis_set(axes: list[Axis]) -> None:
     """Two axes at most, on distinct fields (nothing of the study is needed to check that)."""
     if not 1 <= len(axes) <= 2:
         raise ConfigError(f"--grid: give one or two axes, got {len(axes)}")
@@ -92,11 +92,11 @@ def check_axis_set(axes: list[Axis]) -> None:
         raise ConfigError(f"--grid: the axes set the same field twice ({', '.join(a.field for a in axes)})")
 
 
-def check_axes(axes: list[Axis], nominals: dict[str, Aero2Params]) -> None:
-    """:func:`check_axis_set`, and every plant of the grid valid for every arm (the field's
+def _check_axes(axes: list[Axis], nominals: dict[str, Aero2Params]) -> None:
+    """:func:`_check_axis_set`, and every plant of the grid valid for every arm (the field's
     declared range), and no factor axis on a field whose nominal is 0 (every multiple of 0 is
     the nominal plant again), before anything compiles."""
-    check_axis_set(axes)
+    _check_axis_set(axes)
     for a in axes:
         for arm, plant in nominals.items():
             base = float(getattr(plant, a.field)) if a.factor else 1.0
@@ -109,7 +109,7 @@ def check_axes(axes: list[Axis], nominals: dict[str, Aero2Params]) -> None:
                 check_value(Aero2Params, a.field, float(v), f"--grid {a.field} (arm {arm})")
 
 
-def grid_points(axes: list[Axis]) -> np.ndarray:
+def _grid_points(axes: list[Axis]) -> np.ndarray:
     """``[1 + G, K]``: row 0 is NaN (each arm's nominal plant), then the grid, the last axis
     fastest (``G = N_1 N_2``)."""
     mesh = np.meshgrid(*[a.values for a in axes], indexing="ij")
@@ -177,7 +177,7 @@ def load_study(study: Path, axes: list[Axis], arms: list[str] | None = None) -> 
         names = list(arms)
     where = study / policy_files.POLICIES_INDEX
     train = {a: policy_files.arm_train_params(index, a, where) for a in names}
-    check_axes(axes, {a: p.plant for a, p in train.items()})
+    _check_axes(axes, {a: p.plant for a, p in train.items()})
     return _Study(names, int(index["seeds"]), params, train)
 
 
@@ -186,7 +186,7 @@ def evaluate(loaded: _Study, axes: list[Axis], n_profiles: int = N_GENERALIZATIO
     progress line with an ETA on ``stream`` (stderr) per slice of a large grid."""
     names, train = loaded.names, loaded.train
     env_params = env_lib.stack([evaluation.eval_params(train[a]) for a in names])
-    points = grid_points(axes)
+    points = _grid_points(axes)
     fn = make_map_fn(axes, n_profiles)
     n = len(points)
     step = n if n <= PROGRESS_PLANTS else -(-n // PROGRESS_STEPS)
@@ -326,8 +326,8 @@ def main(argv=None) -> int:
             raise ConfigError(f"{args.study}: no manifest.json: not a finished study (its manifest is written last)")
         if not 1 <= args.random_profiles <= 1000:
             raise ConfigError(f"--random-profiles {args.random_profiles}: must be from 1 to 1000")
-        axes = [parse_axis(t) for t in (args.grid or DEFAULT_GRID)]
-        check_axis_set(axes)
+        axes = [_parse_axis(t) for t in (args.grid or DEFAULT_GRID)]
+        _check_axis_set(axes)
         arms = args.arms.split(",") if args.arms else None
         loaded = load_study(args.study, axes, arms)
         created = _check_out(out, args.force)

@@ -34,7 +34,7 @@ _COLUMNS = (
 )
 
 
-def arm_rows(result) -> list[dict]:
+def _arm_rows(result) -> list[dict]:
     """One row per arm (floats; the worst plant as ``field=value`` text): every deviation and
     voltage a median over the arm's ``n`` seeds' final policies (``seeds (n)``)."""
     rows = []
@@ -66,7 +66,7 @@ def table_markdown(result) -> str:
         "| worst plant | plants ≤ 4° (half the seeds) | grid median V |"
     )
     lines = [head, "|---|---|---|---|---|---|---|---|---|---|"]
-    for r in arm_rows(result):
+    for r in _arm_rows(result):
         lines.append(
             f"| {_md(r['arm'])} | {r['seeds (n)']} | {r['nominal deviation (deg)']:.2f} | "
             f"{r['nominal random profiles (deg)']:.2f} | "
@@ -90,11 +90,11 @@ def _md(text: str) -> str:
     return str(text).replace("|", "\\|")
 
 
-def table_csv(result) -> str:
+def _table_csv(result) -> str:
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=list(_COLUMNS), lineterminator="\n")
     w.writeheader()
-    for r in arm_rows(result):
+    for r in _arm_rows(result):
         w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()})
     return buf.getvalue()
 
@@ -251,7 +251,7 @@ def _span(box: dict, axis, nominal: float) -> tuple[float, float]:
 def write_views(result, out: Path) -> None:
     """``table.md``, ``table.csv``, ``map.png`` and ``ARM.png`` under ``out`` (atomic)."""
     files.atomic_write_text(out / "table.md", table_markdown(result))
-    files.atomic_write_text(out / "table.csv", table_csv(result))
+    files.atomic_write_text(out / "table.csv", _table_csv(result))
     plot_map(result, out / "map.png")
     for i, arm in enumerate(result.arms):
         plot_map(result, out / f"{file_names.file_name(arm)}.png", arms=[i])

@@ -74,7 +74,7 @@ def _of_aero_jax(manifest) -> bool:
     return isinstance(manifest, dict) and ("arms" in manifest or {"packages", "platform"} <= manifest.keys())
 
 
-def manifest_upgrade(out: Path) -> dict | None:
+def _manifest_upgrade(out: Path) -> dict | None:
     """The upgraded ``manifest.json`` of ``out``, or None when it is current (or absent)."""
     path = out / MANIFEST
     if not path.is_file():
@@ -130,7 +130,7 @@ def upgrade(out, check: bool = False) -> list[str]:
                 changed.append(f"{d}/")
                 if not check:
                     Checkpointer(out / d).upgrade()
-    manifest = manifest_upgrade(out)
+    manifest = _manifest_upgrade(out)
     if manifest is not None:
         changed.append(MANIFEST)
         if not check:

@@ -162,7 +162,7 @@ def default_eval_out(name: str, backend: str, root=EVAL_ROOT) -> Path:
     return out
 
 
-def resolve_policy(path, arm, seed) -> ResolvedPolicy:
+def _resolve_policy(path, arm, seed) -> ResolvedPolicy:
     """``(params numpy dict, spec, hidden, description, name)`` of a sweep run or a hardware run.
 
     Every problem with ``path`` (a damaged index, ``run.json`` or checkpoint, an unknown arm or
@@ -236,7 +236,7 @@ def cmd_eval(args, options: EvalOptions | None = None) -> int:
     options = options or EvalOptions()
     evaluate_model = options.evaluate_model or ppo.evaluate_policy
     validate_args(args)
-    params, spec, _, source, name = resolve_policy(args.policy, args.arm, args.seed)
+    params, spec, _, source, name = _resolve_policy(args.policy, args.arm, args.seed)
     env_params = _env_params(spec, str(args.policy), args.plant)
     backend, clock, info = build_device(args, env_params.plant)
     safety = safety_from_args(args)
@@ -315,7 +315,7 @@ def cmd_train(args) -> int:
     if args.policy is not None:
         if args.preset is not None or overrides:
             raise UsageError("--policy brings its own formulation; drop --preset/--set")
-        init_params, spec, hidden, init_from, _ = resolve_policy(args.policy, args.arm, args.seed)
+        init_params, spec, hidden, init_from, _ = _resolve_policy(args.policy, args.arm, args.seed)
     else:
         if args.arm is not None or args.seed is not None:
             raise UsageError(

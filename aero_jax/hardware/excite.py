@@ -148,17 +148,17 @@ def segment_signals(cfg: ExciteConfig, index: int, theta_start: float, dt: float
     return ref, prbs, release
 
 
-def feedforward(plant, ref):
+def _feedforward(plant, ref):
     """Nominal holding voltage of each reference angle ``ref [n]`` [rad] -> ``[n]`` [V]."""
     return np.asarray(steady_state_voltage(plant, jnp.asarray(ref, jnp.float32)), np.float64)
 
 
-def run_segment(device, cfg: ExciteConfig, index: int, plant) -> str:
+def _run_segment(device, cfg: ExciteConfig, index: int, plant) -> str:
     """One segment on ``device`` (a :class:`~aero_jax.hardware.host_env.Device`); returns
     ``"done"`` or ``"aborted"`` (safety pitch limit). Every period is logged."""
     dt = float(plant.dt)
     ref, prbs, release = segment_signals(cfg, index, device.theta, dt)
-    ff = feedforward(plant, ref)
+    ff = _feedforward(plant, ref)
     soft = math.radians(cfg.soft_limit_deg)
     device.events("segment_start", segment=index, op_deg=cfg.ops_deg[index % len(cfg.ops_deg)])
     integral = 0.0
@@ -204,7 +204,7 @@ def finished_segments(events_path) -> set[int]:
     return done
 
 
-def load_plan(out) -> dict | None:
+def _load_plan(out) -> dict | None:
     """The ``excite.json`` of ``out`` or None; ``ValueError`` if it is damaged."""
     path = Path(out) / PLAN_FILE
     if not path.is_file():
@@ -221,7 +221,7 @@ def run_excite(backend, clock, safety, out, cfg: ExciteConfig, plant, backend_in
     """Run (or continue) the plan ``cfg`` in ``out`` inside a :class:`Device`. Returns a
     summary dict. A plan already in ``out`` must equal ``cfg`` (``ValueError`` otherwise)."""
     out = Path(out)
-    plan = load_plan(out)
+    plan = _load_plan(out)
     if plan is not None and ExciteConfig.from_json(plan["config"]) != cfg:
         raise ValueError(
             f"{out / PLAN_FILE}: holds another plan ({plan['config']}); rerun with the same "
@@ -249,7 +249,7 @@ def run_excite(backend, clock, safety, out, cfg: ExciteConfig, plant, backend_in
         with Device(backend, clock, safety, transitions, events, period=float(plant.dt), plant=plant) as device:
             device.settle()  # start from rest: the first ramp begins at a known pose
             for i in todo:
-                status[i] = run_segment(device, cfg, i, plant)
+                status[i] = _run_segment(device, cfg, i, plant)
                 transitions.sync()
     finally:
         close_quietly(transitions, events)
@@ -268,7 +268,7 @@ def cmd_excite(args) -> int:
     cfg = ExciteConfig(seconds=args.seconds, segment_s=args.segment_s, prbs_v=args.prbs_v, seed=args.excite_seed)
     try:
         cfg.validate()
-        plan = load_plan(args.out)
+        plan = _load_plan(args.out)
     except ValueError as err:
         raise options.UsageError(options.one_line(err)) from None
     if plan is not None and ExciteConfig.from_json(plan["config"]) != cfg:

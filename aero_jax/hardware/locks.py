@@ -65,7 +65,7 @@ class _Lock:
             os.close(fd)
 
 
-def device_lock_path(backend_info: dict) -> Path | None:
+def _device_lock_path(backend_info: dict) -> Path | None:
     """The lock file of the device a command drives (None: the twin)."""
     if backend_info.get("name") != "quanser":
         return None
@@ -79,7 +79,7 @@ def hold(out, backend_info: dict):
     (created if missing) for the ``with`` body; :class:`LockedError` if either is in use."""
     locks = []
     try:
-        device = device_lock_path(backend_info)
+        device = _device_lock_path(backend_info)
         if device is not None:
             locks.append(_Lock(device, f"the Aero 2 board {backend_info.get('board_id')!r}").acquire())
         if out is not None:

@@ -268,7 +268,7 @@ def faults_from_args(args) -> Faults:
     return faults
 
 
-def amp_inputs(text: str) -> tuple:
+def _amp_inputs(text: str) -> tuple:
     """The channels of ``--amp-fault-inputs`` (``()`` for ``none``; UsageError if bad)."""
     if str(text).strip().lower() in ("none", ""):
         return ()
@@ -369,7 +369,7 @@ def _check_ranges(args) -> None:
             )
 
 
-def check_out_dir(out) -> None:
+def _check_out_dir(out) -> None:
     """``--out`` must be a directory this process can write, or a path it can create one at
     (a read-only or dangling one failed with exit 1 once the device had been built)."""
     path = Path(out)
@@ -401,13 +401,13 @@ def validate_args(args) -> None:
             f"--fault is for the sim backend only (got --backend {args.backend}): faults are rehearsed on the twin"
         )
     faults_from_args(args)
-    amp_inputs(args.amp_fault_inputs)
+    _amp_inputs(args.amp_fault_inputs)
     safety_from_args(args)
     if getattr(args, "steps", 1) is not None and getattr(args, "steps", 1) <= 0:
         raise UsageError(f"--steps must be a positive number of training steps, got {args.steps}")
     out = getattr(args, "out", None)
     if out is not None:
-        check_out_dir(out)
+        _check_out_dir(out)
     policy = getattr(args, "policy", None)
     if policy is not None:
         args.policy = str(resolve_reference(policy))
@@ -459,7 +459,7 @@ def build_device(args, plant_params):
         "board_id": args.board_id,
         "watchdog_s": args.watchdog_s,
         "pitch_sign": args.pitch_sign,
-        "amp_fault_inputs": list(amp_inputs(args.amp_fault_inputs)),
+        "amp_fault_inputs": list(_amp_inputs(args.amp_fault_inputs)),
         "watchdog_states": args.watchdog_states,
     }
     return (
@@ -467,7 +467,7 @@ def build_device(args, plant_params):
             board_id=args.board_id,
             watchdog_timeout=args.watchdog_s,
             pitch_sign=args.pitch_sign,
-            amp_fault_inputs=amp_inputs(args.amp_fault_inputs),
+            amp_fault_inputs=_amp_inputs(args.amp_fault_inputs),
             require_expiration_states=args.watchdog_states == "required",
         ),
         clock,

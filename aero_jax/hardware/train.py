@@ -189,7 +189,7 @@ def config_to_json(config: ppo.PPOConfig) -> dict:
     return {k: (float(v) if isinstance(v, (jax.Array, np.ndarray)) else v) for k, v in d.items()}
 
 
-def config_from_json(d: dict) -> ppo.PPOConfig:
+def _config_from_json(d: dict) -> ppo.PPOConfig:
     d = dict(d)
     d["hidden"] = tuple(d["hidden"])
     return ppo.PPOConfig(**d)
@@ -207,7 +207,7 @@ RUN_CHECKSUM = "sha256"
 an edited ``learning_rate``, ``gamma`` or preset used to resume with the edited values."""
 
 
-def run_record(record: dict) -> dict:
+def _run_record(record: dict) -> dict:
     """``record`` with its checksum (what ``run.json`` holds)."""
     body = json_normal({k: v for k, v in record.items() if k != RUN_CHECKSUM})
     return {**body, RUN_CHECKSUM: sha256_bytes(canonical(body))}
@@ -228,7 +228,7 @@ def read_run_file(run_file) -> dict:
                     f"the run's settings are those it trained with; train a new run into another --out "
                     f"to change them"
                 )
-        config = config_from_json(run["config"])
+        config = _config_from_json(run["config"])
         spec = run["spec"]
         if not isinstance(spec, dict) or "preset" not in spec:
             raise KeyError("spec.preset")
@@ -551,7 +551,7 @@ def _start(run: _Run) -> None:
     run.opt_state = ppo.make_optimizer(config).init(run.params)
     atomic_write_json(
         run.out / "run.json",
-        run_record(
+        _run_record(
             {
                 "spec": setup.spec,
                 "config": config_to_json(config),
@@ -688,11 +688,11 @@ def _iteration(
         )
         _checkpoint(run, entry, it, steps_after, rows_bytes)
         run.live.append([live_row(run.history[-1], run.label, run.seed, run.T)])
-    log.info("%s", progress_line(run, it))
+    log.info("%s", _progress_line(run, it))
     return policy, obs
 
 
-def progress_line(run: _Run, it: int) -> str:
+def _progress_line(run: _Run, it: int) -> str:
     """The line after iteration ``it``: steps done of the total, elapsed time (all sessions), the
     ETA from this session's measured rate (evaluations and updates included; from the end of the
     session's first iteration on, which it records in ``run.rate_from``), the rollout's

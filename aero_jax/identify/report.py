@@ -30,7 +30,7 @@ def _table(name: str, table: dict, lines: list) -> None:
         _table(f"{name}.{k}", v, lines)
 
 
-def plant_toml(report: dict, command: str = "") -> str:
+def _plant_toml(report: dict, command: str = "") -> str:
     """The plant file's text (``[plant]`` and ``[identification]``)."""
     lines = ["# Identified Aero 2 plant: python -m aero_jax.identify", f"# {command}".rstrip(), ""]
     _table("plant", report["plant"], lines)
@@ -40,7 +40,7 @@ def plant_toml(report: dict, command: str = "") -> str:
 
 def write_plant_toml(path, report: dict, command: str = "") -> None:
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(path, plant_toml(report, command))
+    atomic_write_text(path, _plant_toml(report, command))
 
 
 def plot_fit(path, report: dict, n_windows: int = 8, title: str = "") -> None:

@@ -19,7 +19,7 @@ DEFAULT_LATENCY_GUESS = 0.02
 """Start value of a fitted latency [s] (the twin's default)."""
 
 
-def load_windows(paths, base, options: F.FitOptions):
+def _load_windows(paths, base, options: F.FitOptions):
     """``(windows, log_datas)`` of all the logs named by ``paths`` (``LogError`` on a bad one)."""
     dt = float(base.dt)
     length = int(round(options.window_s / dt))
@@ -56,7 +56,7 @@ def split(w: L.Windows, every: int):
     return w.take(idx[~held]), w.take(idx[held])
 
 
-def thin_and_split(w: L.Windows, datas, options: F.FitOptions):
+def _thin_and_split(w: L.Windows, datas, options: F.FitOptions):
     """``(train, held_out)`` of ``w`` thinned evenly to ``options.max_windows`` (the fit's cost is
     linear in the windows); ``LogError`` if too few remain to fit."""
     if w.n > options.max_windows:
@@ -70,7 +70,7 @@ def thin_and_split(w: L.Windows, datas, options: F.FitOptions):
     return train, held
 
 
-def resolve_latency(datas, fields, latency):
+def _resolve_latency(datas, fields, latency):
     """``(fields, latency guess [s], source)``: the logged latency unless given or fitted; fitted
     (``latency`` added to ``fields``) where the logs do not record one."""
     fields = list(fields)
@@ -102,9 +102,9 @@ def identify(paths, fields=F.DEFAULT_FIT, base=None, options: F.FitOptions | Non
     base = base or env_lib.make_params("baseline").plant
     for name in fields:
         M.field_spec(name, base)  # ValueError naming the valid fields
-    w, datas = load_windows(paths, base, options)
-    train, held = thin_and_split(w, datas, options)
-    fields, lat, lat_source = resolve_latency(datas, fields, latency)
+    w, datas = _load_windows(paths, base, options)
+    train, held = _thin_and_split(w, datas, options)
+    fields, lat, lat_source = _resolve_latency(datas, fields, latency)
     model, result, first, fixed = F.fit_identifiable(base, fields, lat, train, options)
     values = result.values() if result is not None else {}
     stds = result.stds() if result is not None else {}

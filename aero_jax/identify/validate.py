@@ -42,7 +42,7 @@ TRUTH = {"thrust_scale": 0.8, "Dp": 1.5, "Dm": 1.3, "Jprop": 1.3}
 PRESET = "new_setting+action_penalty"
 
 
-def run_excitation(out: Path, seconds: float, seed: int):
+def _run_excitation(out: Path, seconds: float, seed: int):
     """The excitation experiment on the twin with the plant ``TRUTH`` (its summary dict)."""
     plant = env_lib.make_params("baseline").plant
     clock = FakeClock()
@@ -61,7 +61,7 @@ def run_excitation(out: Path, seconds: float, seed: int):
     return run_excite(backend, clock, safety, out, ExciteConfig(seconds=seconds, seed=seed), plant, info)
 
 
-def plot_params(path, report, truth_plant, nominal_plant):
+def _plot_params(path, report, truth_plant, nominal_plant):
     """Identified against true values of the fitted fields (over nominal), 2-sigma bars."""
     plt = pyplot()
     ident = report["identification"]
@@ -83,7 +83,7 @@ def plot_params(path, report, truth_plant, nominal_plant):
     atomic_save_figure(fig, path, dpi=110)
 
 
-def train_and_evaluate(plant_file, truth_plant, seeds: int, steps: int):
+def _train_and_evaluate(plant_file, truth_plant, seeds: int, steps: int):
     """Deviation [deg] and voltage [V] on the true plant of policies trained on the nominal and
     on the identified model: ``{"nominal": {...}, "identified": {...}}``, plus traces."""
     models = {"nominal": env_lib.make_params(PRESET), "identified": env_lib.make_params(PRESET, plant_file=plant_file)}
@@ -124,7 +124,7 @@ def train_and_evaluate(plant_file, truth_plant, seeds: int, steps: int):
     return out, {"steps_per_run": config.steps_per_run, "seeds": seeds, "wall_s": wall}
 
 
-def plot_closed_loop(path, results):
+def _plot_closed_loop(path, results):
     """Each policy's deviation on the true plant and the best seed's evaluation trace."""
     plt = pyplot()
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 3.8), width_ratios=(1, 2.4))
@@ -173,7 +173,7 @@ def main(argv=None) -> int:
     t0 = time.time()
     excite_dir = out / "excite_log"
     shutil.rmtree(excite_dir, ignore_errors=True)  # a fresh, deterministic experiment
-    excitation = run_excitation(excite_dir, args.seconds, args.sim_seed)
+    excitation = _run_excitation(excite_dir, args.seconds, args.sim_seed)
     t_excite = time.time() - t0
 
     nominal_plant = env_lib.make_params("baseline").plant
@@ -184,10 +184,10 @@ def main(argv=None) -> int:
     plant_file = out / "identified_plant.toml"
     write_plant_toml(plant_file, report, f"python -m aero_jax.identify {excite_dir} --out {plant_file} --plot")
     plot_fit(out / "fit.png", report)
-    plot_params(out / "params.png", report, truth_plant, nominal_plant)
+    _plot_params(out / "params.png", report, truth_plant, nominal_plant)
 
-    closed, train_info = train_and_evaluate(plant_file, truth_plant, args.seeds, args.steps)
-    plot_closed_loop(out / "closed_loop.png", closed)
+    closed, train_info = _train_and_evaluate(plant_file, truth_plant, args.seeds, args.steps)
+    _plot_closed_loop(out / "closed_loop.png", closed)
     ident = report["identification"]
     summary = {
         "truth_factors": TRUTH,

@@ -153,7 +153,7 @@ def remove_stale_temps(directory, temp_dirs: tuple[str, ...] = ()) -> list[Path]
     return sorted(removed)
 
 
-def parse_json_bytes(path, data: bytes, what: str, error=FileFormatError):
+def _parse_json_bytes(path, data: bytes, what: str, error=FileFormatError):
     """``data`` (the contents of ``path``) parsed as JSON; ``error`` naming the file otherwise."""
     if not data.strip():
         raise error(f"{path}: empty ({what}); it was truncated or never written")
@@ -180,7 +180,7 @@ def read_json_bytes(path, what: str, error=FileFormatError):
         raise error(f"{path}: missing ({what})") from None
     except OSError as err:
         raise error(f"{path}: cannot be read ({err.strerror})") from None
-    return parse_json_bytes(path, data, what, error), data
+    return _parse_json_bytes(path, data, what, error), data
 
 
 def read_json(path, what: str, kind: type = dict, error=FileFormatError):

@@ -187,7 +187,7 @@ def cache_path(env=None) -> Path:
     return Path(base) / "aero_jax" / CACHE_FILE
 
 
-def cache_key(n_runs: int, runs_at_once: int, program: dict, bf16: bool) -> dict:
+def _cache_key(n_runs: int, runs_at_once: int, program: dict, bf16: bool) -> dict:
     """What a cached choice holds for: the CPU, its cores, the runs, the JAX version, the program."""
     import jax
     import jaxlib
@@ -343,7 +343,7 @@ def choose(args, runs: int | None, log=None) -> tuple[Layout, str]:
     groups = -(-runs // at_once)
     if planned is None or not worth_calibrating(runs, planned[2], groups, len(layouts)):
         return default, DEFAULT_RULE
-    key = cache_key(runs, at_once, _program(args), bf16)
+    key = _cache_key(runs, at_once, _program(args), bf16)
     hit = cached(key)
     if hit is not None:
         return parse(hit["layout"]).fixed, f"the layout calibrated on {hit.get('when', '?')} ({cache_path()})"

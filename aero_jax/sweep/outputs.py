@@ -58,15 +58,15 @@ def write_outputs(result, out: Path, extra_rows: list[dict] | None = None) -> No
     )
     if not writer:
         return
-    write_metrics(result, out)
+    _write_metrics(result, out)
     stats = report.arm_stats(result)
     write_tables(out, stats, extra_rows or [])
     write_interval_figure(out, stats)
     write_figures(result, out)
-    write_manifest(result, out, extra_rows or [])
+    _write_manifest(result, out, extra_rows or [])
 
 
-def write_metrics(result, out: Path) -> None:
+def _write_metrics(result, out: Path) -> None:
     """``metrics.npz``: ``[arms, seeds, ...]`` arrays, the evaluation columns only for curves."""
     m = result.metrics
     eval_cols = np.asarray(m.eval_step)[0] >= 0
@@ -134,7 +134,7 @@ def write_figures(result, out: Path) -> None:
     )
 
 
-def manifest_record(result, out: Path, extra_rows: list[dict]) -> dict:
+def _manifest_record(result, out: Path, extra_rows: list[dict]) -> dict:
     """What ``manifest.json`` holds: the sweep as run (arms, seeds, PPO, overrides, the
     configuration hash and its parts), its layout and timings, and the provenance."""
     spec, config = result.spec, result.config
@@ -168,8 +168,8 @@ def manifest_record(result, out: Path, extra_rows: list[dict]) -> dict:
     }
 
 
-def write_manifest(result, out: Path, extra_rows: list[dict]) -> None:
-    files.atomic_write_json(Path(out) / MANIFEST, manifest_record(result, out, extra_rows))
+def _write_manifest(result, out: Path, extra_rows: list[dict]) -> None:
+    files.atomic_write_json(Path(out) / MANIFEST, _manifest_record(result, out, extra_rows))
 
 
 def over_directories(dirs, rewrite, check: bool, errors: tuple, words: tuple[str, str, str]) -> int:

@@ -419,7 +419,7 @@ def table_texts(stats: list[ArmStats], extra_rows: list[dict] = ()) -> dict[str,
     return {
         "table.csv": to_csv(rows, extra_rows),
         "table.md": to_markdown(rows, extra_rows),
-        "table.tex": to_latex(rows, extra_rows),
+        "table.tex": _to_latex(rows, extra_rows),
     }
 
 
@@ -441,7 +441,7 @@ LATEX_PREAMBLE = r"""% Table 2 of an aero_jax study. A document of its own: pdfl
 \begin{document}
 % ---- tabular ----"""
 LATEX_END = "% ---- end of tabular ----\n\\end{document}\n"
-"""The document around :func:`to_latex`'s tabular: the packages and the paper's macros it uses."""
+"""The document around :func:`_to_latex`'s tabular: the packages and the paper's macros it uses."""
 
 
 _TEX_SPECIAL = {
@@ -464,7 +464,7 @@ def _tex_text(s: str) -> str:
     return "".join(_TEX_SPECIAL.get(c, c) for c in str(s))
 
 
-def to_latex(rows: list[dict], extra_rows: list[dict] = ()) -> str:
+def _to_latex(rows: list[dict], extra_rows: list[dict] = ()) -> str:
     """Table 2's layout as a LaTeX document of its own (:data:`LATEX_PREAMBLE`: the packages and the
     paper's \\improve, \\decline, \\neutral macros declared), then the uncertainty table."""
     out = [

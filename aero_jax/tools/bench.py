@@ -253,7 +253,7 @@ PEER_STEPS = 4096
 """Env steps each SB3 / SBX round learns (two rollouts of 2,048 and their updates)."""
 
 
-def peer_worker(library: str, steps: int = PEER_STEPS, serve: bool = False) -> dict:
+def _peer_worker(library: str, steps: int = PEER_STEPS, serve: bool = False) -> dict:
     """SB3 (torch, 1 thread) or SBX (JAX) PPO at its defaults (SB3's: 2,048-step rollouts, 10
     epochs x 32 minibatches of 64, 64-64 tanh) on ``aero_jax.gym`` (the New setting), one run in
     this process: env-steps/s of ``model.learn(steps)`` after one warm-up rollout and update
@@ -545,14 +545,14 @@ def plan_jobs(args: argparse.Namespace) -> tuple[list[Job], dict]:
     return jobs, levers
 
 
-def measure_levers_parts(args, single: bool):
-    """:func:`measure_parts` where ``--levers`` asks for it."""
+def _measure_levers_parts(args, single: bool):
+    """:func:`_measure_parts` where ``--levers`` asks for it."""
     if args.levers != "all":
         return None, None
-    return measure_parts(args.precision, args.devices or parallel.default_host_devices(STUDY_RUNS), single)
+    return _measure_parts(args.precision, args.devices or parallel.default_host_devices(STUDY_RUNS), single)
 
 
-def measure_parts(precisions: list[str], study_devices: int, single_threaded_eigen: bool) -> tuple[dict, dict]:
+def _measure_parts(precisions: list[str], study_devices: int, single_threaded_eigen: bool) -> tuple[dict, dict]:
     """``(components, kernels)``: an iteration split into its parts at 150 runs for f32 and each
     of ``precisions`` (:func:`bench_parts.component_times`), and :func:`bench_parts.kernel_times`
     on one device with its per-device share of the runs."""
@@ -628,7 +628,7 @@ def measure(args: argparse.Namespace) -> dict:
     levers = {key: _row(results[name]) for key, name in lever_jobs.items()}
     peers = {name: _row(results[name]) for name in ("sb3", "sbx", "sbx x2") if name in results}
     grouping = measure_grouping(args.grouping, single, _log) if args.grouping else None
-    parts, kernels = measure_levers_parts(args, single)
+    parts, kernels = _measure_levers_parts(args, single)
     sb3 = peers["sb3"]["steps_per_s"] if "sb3" in peers else None
     return {
         "rows": rows,
@@ -644,14 +644,14 @@ def measure(args: argparse.Namespace) -> dict:
     }
 
 
-def worker_command(args: argparse.Namespace) -> int:
+def _worker_command(args: argparse.Namespace) -> int:
     """The hidden worker modes (``--worker``, ``--rejax-worker``, ``--parts-worker``,
     ``--kernels-worker``): one measurement in this process, printed as one JSON line."""
     precision = args.precision[0]
     if args.rejax_worker:
         result = rejax_worker(args.rejax_worker, args.serve, args.iterations)
     elif args.peer_worker:
-        result = peer_worker(args.peer_worker, serve=args.serve)
+        result = _peer_worker(args.peer_worker, serve=args.serve)
     elif args.worker:
         devices = args.devices or parallel.default_host_devices(args.worker)
         result = worker(
@@ -799,7 +799,7 @@ def main(argv=None) -> int:
     if args.rerender:
         return bench_render.rerender(args.rerender, args.out)
     if args.rejax_worker or args.worker or args.parts_worker or args.kernels_worker or args.peer_worker:
-        return worker_command(args)
+        return _worker_command(args)
     from aero_jax.config import ConfigError
 
     try:

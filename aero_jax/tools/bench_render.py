@@ -66,7 +66,7 @@ def project_study(rows: list[dict], precision: str, runs_at_once: int) -> dict |
     }
 
 
-def study_projections(rows: list[dict]) -> list[dict]:
+def _study_projections(rows: list[dict]) -> list[dict]:
     """:func:`project_study` for every precision of ``rows``, at the sweep's default grouping and
     all 150 at once (where the rows have them)."""
     precisions = list(dict.fromkeys(r.get("precision", "f32") for r in rows))
@@ -102,7 +102,7 @@ def write_report(
     rejax = {int(n): r for n, r in (rejax or {}).items()}  # JSON keys are strings
     grouping = {int(g): v for g, v in grouping.items()} if grouping else None
     command = sys.argv[1:] if command is None else command
-    projections = study_projections(rows)
+    projections = _study_projections(rows)
     lines = (
         _scaling_lines(rows, command)
         + _load_lines(load)
@@ -132,7 +132,7 @@ def write_report(
                 "projections": projections,
                 "studies": studies,
                 "grouping": grouping,
-                "levers": {lever_label(k): v for k, v in levers.items()},
+                "levers": {_lever_label(k): v for k, v in levers.items()},
                 "components": parts,
                 "kernels": kernels,
                 "peers": peers,
@@ -147,7 +147,7 @@ def write_report(
     return text
 
 
-def lever_label(key: str) -> str:
+def _lever_label(key: str) -> str:
     """The report's (and ``bench.json``'s) name of a lever: its description; other names as they are."""
     return LEVERS[key].description if key in LEVERS else key
 
@@ -430,7 +430,7 @@ def _lever_lines(levers: dict) -> list[str]:
     for key, r in levers.items():
         paired = _ratio(r, first, invert=True)
         cell = _ratio_cell(paired) if paired and r is not first else f"{base / r['s_per_iteration']:.2f}x"
-        lines.append(f"| {lever_label(key)} | {_s(r)} | {cell} |")
+        lines.append(f"| {_lever_label(key)} | {_s(r)} | {cell} |")
     return lines
 
 
@@ -447,7 +447,7 @@ def _layout_lines(levers: dict) -> list[str]:
         "",
         "## The layout chosen by measurement",
         "",
-        f"Least median of the f32 layouts here: **{lever_label(best)}** ({_s(f32[best])} s per iteration).",
+        f"Least median of the f32 layouts here: **{_lever_label(best)}** ({_s(f32[best])} s per iteration).",
     ]
     paired = _ratio(default, f32[best])
     if best == "three_per_core":
@@ -582,7 +582,7 @@ def _ordered(d: dict | None, order: list[str]) -> dict | None:
     return dict(sorted(d.items(), key=lambda kv: rank.get(str(kv[0]), len(rank))))
 
 
-def saved_levers(levers: dict | None) -> dict:
+def _saved_levers(levers: dict | None) -> dict:
     """A ``bench.json``'s levers (keyed by description) keyed by :data:`LEVERS`' ids again, in
     their order; a description no lever has any more stays as it is, after them."""
     by_description = {lv.description: key for key, lv in LEVERS.items()}
@@ -607,7 +607,7 @@ def rerender(path: Path, out: Path) -> int:
     print(
         write_report(
             rows,
-            saved_levers(saved.get("levers")),
+            _saved_levers(saved.get("levers")),
             saved.get("sb3_steps_per_s"),
             out,
             _ordered(saved.get("components"), list(PRECISIONS)),

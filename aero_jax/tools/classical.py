@@ -142,12 +142,12 @@ def dare_residual(a, b, q, r, p) -> float:
     return float(np.max(np.abs(res)) / np.max(np.abs(p)))
 
 
-def lqr_gain(a, b, q, r, p) -> np.ndarray:
+def _lqr_gain(a, b, q, r, p) -> np.ndarray:
     """Discrete LQR gain ``K [m, n] = (R + B'PB)^-1 B'PA`` (control ``u = -K x``)."""
     return np.linalg.solve(r + b.T @ p @ b, b.T @ p @ a)
 
 
-def bryson(max_values) -> np.ndarray:
+def _bryson(max_values) -> np.ndarray:
     """Bryson's rule: ``diag(1 / x_max^2)``, 0 for an entry of ``inf`` (not weighted)."""
     x = np.asarray(max_values, np.float64)
     return np.diag(np.where(np.isinf(x), 0.0, 1.0 / np.where(np.isinf(x), 1.0, x) ** 2))
@@ -158,7 +158,7 @@ def bryson(max_values) -> np.ndarray:
 # --------------------------------------------------------------------------------------
 
 
-def linearize(p: plant.Aero2Params, theta0: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+def _linearize(p: plant.Aero2Params, theta0: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """``(A [3, 3], B [3, 1])`` of :func:`plant.derivatives` at rest at ``theta0`` [rad] under
     the voltage that holds it there, by ``jax.jacfwd`` (float32 derivatives, returned as float64)."""
     v0 = plant.steady_state_voltage(p, theta0)
@@ -207,17 +207,17 @@ def design_lqi(
     """Steps 1-6 of the module docstring for the plant and sample time of ``params``."""
     p = params.plant
     dt = float(p.dt)
-    a, b = linearize(p)
+    a, b = _linearize(p)
     ad, bd = c2d_zoh(a, b, dt)
     c = np.array([[1.0, 0.0, 0.0]])
     a_aug = np.block([[ad, np.zeros((3, 1))], [dt * c, np.ones((1, 1))]])
     b_aug = np.vstack([bd, np.zeros((1, 1))])
     e_max = math.radians(e_max_deg)
     bryson_max = (e_max, math.inf, math.inf, e_max * integral_window_s, v_max)
-    q = bryson(bryson_max[:4])
-    r = bryson(bryson_max[4:])
+    q = _bryson(bryson_max[:4])
+    r = _bryson(bryson_max[4:])
     pr, iterations = solve_dare(a_aug, b_aug, q, r)
-    k = lqr_gain(a_aug, b_aug, q, r, pr)
+    k = _lqr_gain(a_aug, b_aug, q, r, pr)
     n = np.linalg.solve(np.block([[ad - np.eye(3), bd], [c, np.zeros((1, 1))]]), np.array([0, 0, 0, 1.0]))
     return LQIDesign(
         dt=dt,

@@ -92,7 +92,7 @@ def _sweep():
     return spec.load(SWEEP)
 
 
-def arm_spec(arm: str) -> spec.ArmSpec:
+def _arm_spec(arm: str) -> spec.ArmSpec:
     """The arm ``arm`` of :data:`SWEEP`; ``ValueError`` naming the valid arms if it has none."""
     sweep = _sweep()
     if arm not in sweep.arm_names:
@@ -101,7 +101,7 @@ def arm_spec(arm: str) -> spec.ArmSpec:
 
 
 def arm_params(arm: str) -> EnvParams:
-    return arm_spec(arm).env_params(where=f"crosscheck arm {arm!r}")
+    return _arm_spec(arm).env_params(where=f"crosscheck arm {arm!r}")
 
 
 @dataclasses.dataclass
@@ -250,7 +250,7 @@ def _curves(records: list[dict]) -> Curves:
     )
 
 
-def run_sb3_all(
+def _run_sb3_all(
     params: dict[str, EnvParams],
     steps: int,
     seeds: int,
@@ -348,7 +348,7 @@ TABLE_COLUMNS = [
 Z_COLUMNS = ["arm", "z_steps", "z_deviation", "z_voltage"]
 
 
-def write_csv(path: Path, columns, rows) -> None:
+def _write_csv(path: Path, columns, rows) -> None:
     """``rows`` (dicts) as CSV, floats to 6 significant digits; written atomically."""
     buf = io.StringIO(newline="")
     w = csv.DictWriter(buf, fieldnames=columns)
@@ -453,7 +453,7 @@ def _require_sb3(torch_threads: int) -> None:
     torch.set_num_threads(torch_threads)
 
 
-def run_aero_jax_arm(arm: str, params: EnvParams, config: ppo.PPOConfig, seeds: int, runs_dir: Path) -> Curves:
+def _run_aero_jax_arm(arm: str, params: EnvParams, config: ppo.PPOConfig, seeds: int, runs_dir: Path) -> Curves:
     """The aero_jax side of ``arm``: its stored runs if they match the budget, trained (and
     stored) otherwise; a stored record with fewer than ``seeds`` seeds is refused."""
     path = runs_dir / f"{arm}__aero_jax.json"
@@ -491,9 +491,9 @@ def train(
     results: dict[str, dict[str, Curves]] = {a: {} for a in params}
     if "aero_jax" in args.trainers:
         for arm in params:
-            results[arm]["aero_jax"] = run_aero_jax_arm(arm, params[arm], config, args.seeds, runs_dir)
+            results[arm]["aero_jax"] = _run_aero_jax_arm(arm, params[arm], config, args.seeds, runs_dir)
     if "sb3" in args.trainers:
-        sb3 = run_sb3_all(
+        sb3 = _run_sb3_all(
             params, config.steps_per_run, args.seeds, config.eval_freq, runs_dir, args.jobs, args.torch_threads, _log
         )
         for arm in params:
@@ -501,7 +501,7 @@ def train(
     return results
 
 
-def z_row(arm: str, a: dict, b: dict) -> dict:
+def _z_row(arm: str, a: dict, b: dict) -> dict:
     """The z scores of :func:`summarize`'s statistics ``a`` (SB3) against ``b`` (aero_jax)."""
     z = lambda name: report.z_score(a[f"{name}_mean"], a[f"{name}_std"], b[f"{name}_mean"], b[f"{name}_std"])  # noqa: E731
     return {"arm": arm, "z_steps": z("steps_to_4"), "z_deviation": z("deviation"), "z_voltage": z("voltage")}
@@ -529,11 +529,11 @@ def tabulate(results: dict[str, dict[str, Curves]]) -> tuple[list[dict], list[di
                 for j, step in enumerate(c.step)
             ]
         if len(summary) == 2:
-            zrows.append(z_row(arm, summary["sb3"], summary["aero_jax"]))
+            zrows.append(_z_row(arm, summary["sb3"], summary["aero_jax"]))
     return table, zrows, curve_rows
 
 
-def build_manifest(
+def _build_manifest(
     args: argparse.Namespace, argv, config: ppo.PPOConfig, results: dict[str, dict[str, Curves]]
 ) -> dict:
     """``manifest.json``: arguments, arms, PPO config, timings, versions and machine (the floor's,
@@ -541,7 +541,7 @@ def build_manifest(
     arms = list(results)
     return {
         "command": "python -m aero_jax.crosscheck " + " ".join(sys.argv[1:] if argv is None else argv),
-        "arms": {a: {"preset": arm_spec(a).preset, "overrides": arm_spec(a).overrides} for a in arms},
+        "arms": {a: {"preset": _arm_spec(a).preset, "overrides": _arm_spec(a).overrides} for a in arms},
         "trainers": args.trainers,
         "steps_per_run": config.steps_per_run,
         "seeds": args.seeds,
@@ -572,9 +572,9 @@ def write_outputs(
 ) -> None:
     """``table.csv``, ``z.csv``, ``curves.csv``, ``curves.png`` and ``manifest.json`` in ``out``
     (each written atomically), and the table and z scores on stdout."""
-    write_csv(out / "table.csv", TABLE_COLUMNS, table)
-    write_csv(out / "z.csv", Z_COLUMNS, zrows)
-    write_csv(out / "curves.csv", ["arm", "trainer", "seed", "step", "deviation", "voltage", "crashed"], curve_rows)
+    _write_csv(out / "table.csv", TABLE_COLUMNS, table)
+    _write_csv(out / "z.csv", Z_COLUMNS, zrows)
+    _write_csv(out / "curves.csv", ["arm", "trainer", "seed", "step", "deviation", "voltage", "crashed"], curve_rows)
     plot_curves(results, out / "curves.png")
     atomic_write_text(out / "manifest.json", json.dumps(manifest, indent=2, default=float) + "\n")
     _log(f"wrote {out}/table.csv, z.csv, curves.csv, curves.png, manifest.json")
@@ -595,7 +595,7 @@ def main(argv=None) -> dict:
     out = Path(args.out)
     results = train(args, params, config, out / "runs")
     table, zrows, curve_rows = tabulate(results)
-    manifest = build_manifest(args, argv, config, results)
+    manifest = _build_manifest(args, argv, config, results)
     write_outputs(out, results, table, zrows, curve_rows, manifest)
     return {"table": table, "z": zrows, "manifest": manifest}
 

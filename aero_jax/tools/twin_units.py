@@ -50,7 +50,7 @@ DEFAULT_UNITS = (f"identified_twin={IDENTIFIED_TWIN}", f"identified_twin+1V_band
 """``@dz1`` is a plant file with ``dead_zone = 1.0`` that the command writes itself."""
 
 
-def parse_unit(text: str, dz1: Path) -> tuple[str, list[str]]:
+def _parse_unit(text: str, dz1: Path) -> tuple[str, list[str]]:
     name, sep, flags = text.partition("=")
     if not sep or not name.strip():
         raise ValueError(f"--unit {text!r}: expected NAME=FLAGS (flags of python -m aero_jax.hardware eval)")
@@ -78,7 +78,7 @@ def eval_argv(study: Path, arm: str, seed: int, flags: list[str], out: Path) -> 
     ]
 
 
-def run_eval(study: Path, arm: str, seed: int, flags: list[str], out: Path) -> dict:
+def _run_eval(study: Path, arm: str, seed: int, flags: list[str], out: Path) -> dict:
     """One twin evaluation in this process; its ``eval_metrics.json`` (raises ``RuntimeError``,
     with the command, its exit status and its last line of error output, if it failed).
 
@@ -125,19 +125,19 @@ def _lean_options(cli):
     return cli.EvalOptions(plot=False, evaluate_model=_JITTED_MODEL["f"])
 
 
-def run_evals(jobs: list[tuple], workers: int, progress=None) -> list[dict]:
-    """``run_eval(*job)`` for every job, in ``workers`` processes (1: in this one); the metrics in
+def _run_evals(jobs: list[tuple], workers: int, progress=None) -> list[dict]:
+    """``_run_eval(*job)`` for every job, in ``workers`` processes (1: in this one); the metrics in
     the jobs' order. The first failure cancels the evals not yet started and is raised."""
     if workers <= 1:
         results = []
         for job in jobs:
-            results.append(run_eval(*job))
+            results.append(_run_eval(*job))
             if progress:
                 progress(job, results[-1])
         return results
     # spawn, not fork: a forked child of a process that has started JAX's threads can hang.
     with concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-        futures = {pool.submit(run_eval, *job): i for i, job in enumerate(jobs)}
+        futures = {pool.submit(_run_eval, *job): i for i, job in enumerate(jobs)}
         results: list = [None] * len(jobs)
         try:
             for fut in concurrent.futures.as_completed(futures):
@@ -247,7 +247,7 @@ def main(argv=None) -> int:
         out = args.out or args.study / "twin_units"
         dz1 = Path(tempfile.mkdtemp()) / "dead_zone_1V.toml"
         dz1.write_text("[plant]\ndead_zone = 1.0\n")
-        units = [parse_unit(u, dz1) for u in (args.unit or DEFAULT_UNITS)]
+        units = [_parse_unit(u, dz1) for u in (args.unit or DEFAULT_UNITS)]
         labels = [(arm, name, s) for arm in arms for name, _ in units for s in seeds]
         flags_of = dict(units)
         jobs = [
@@ -266,7 +266,7 @@ def main(argv=None) -> int:
                 flush=True,
             )
 
-        metrics = run_evals(jobs, min(args.jobs, len(jobs)), progress)
+        metrics = _run_evals(jobs, min(args.jobs, len(jobs)), progress)
         rows = {a: {name: [] for name, _ in units} for a in arms}
         for (arm, name, s), m in zip(labels, metrics):
             rows[arm][name].append(

@@ -60,7 +60,7 @@ def frames(policy, stride: int = 1) -> tuple[list[np.ndarray], dict]:
     }
 
 
-def gif_bytes(images: list[np.ndarray], frame_s: float) -> bytes:
+def _gif_bytes(images: list[np.ndarray], frame_s: float) -> bytes:
     """``images`` as an endlessly looping GIF, each shown ``frame_s`` seconds."""
     from PIL import Image
 
@@ -128,7 +128,7 @@ def main(argv=None) -> int:
     from aero_jax.store.files import atomic_write_bytes
 
     images, episode = frames(policy, args.stride)
-    atomic_write_bytes(args.out, gif_bytes(images, 0.1 * args.stride))
+    atomic_write_bytes(args.out, _gif_bytes(images, 0.1 * args.stride))
     print(
         f"wrote {args.out}: {policy.arm} seed {policy.seed} of {args.dir} (final policy) on the 80 s profile, "
         f"{len(images)} frames at {10 / args.stride:g} fps; {episode['mean_deviation_deg']:.2f}° mean deviation, "

@@ -77,7 +77,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
-def list_examples() -> str:
+def _list_examples() -> str:
     from aero_jax.tune import spec as tune_spec
 
     lines = []
@@ -135,7 +135,7 @@ def _check_budget(spec) -> None:
 def main(argv=None) -> int:
     args = parse_args(argv)
     if args.list:
-        print(list_examples())
+        print(_list_examples())
         return 0
     if not args.spec:
         print("error: give a search file or the name of an example (see --list)", file=sys.stderr)

@@ -145,7 +145,7 @@ def best_line(spec: TuneSpec, table: list[dict]) -> str:
     )
 
 
-def front_members(spec: TuneSpec, table: list[dict]) -> list[dict]:
+def _front_members(spec: TuneSpec, table: list[dict]) -> list[dict]:
     """What ``best.toml`` reruns: the :attr:`TuneSpec.best` best trials; with several
     objectives the front's members, at most ``best`` of them spread evenly along the front
     (by its first objective, both ends kept)."""
@@ -161,14 +161,14 @@ def _default_static(spec: TuneSpec, name: str):
     return list(value) if isinstance(value, tuple) else value
 
 
-def best_sweeps(spec: TuneSpec, out: Path, table: list[dict]) -> dict[str, tuple[sweep_spec.SweepSpec, str]]:
-    """``{file name: (sweep, comment)}``: :func:`front_members` as sweeps at ``best_seeds`` seeds
+def _best_sweeps(spec: TuneSpec, out: Path, table: list[dict]) -> dict[str, tuple[sweep_spec.SweepSpec, str]]:
+    """``{file name: (sweep, comment)}``: :func:`_front_members` as sweeps at ``best_seeds`` seeds
     from ``best_seed_offset`` (seeds the search did not train), each trial an arm against the
     formulation at the search's fixed PPO settings (untuned). Trials that differ in a static
     field cannot share a program: ``best.toml`` holds those of the best trial's static values,
     ``best_2.toml``... the others. With ``compare_with``, that preset untuned is the reference
     of every other arm (the searched preset untuned among them)."""
-    top = front_members(spec, table)
+    top = _front_members(spec, table)
     static = [p.name for p in spec.static_params]
     groups: dict[str, list[dict]] = {}
     for r in top:
@@ -233,11 +233,11 @@ def best_sweeps(spec: TuneSpec, out: Path, table: list[dict]) -> dict[str, tuple
 
 
 def best_tomls(spec: TuneSpec, out: Path, table: list[dict]) -> dict[str, str]:
-    """``{file name: text}`` of :func:`best_sweeps` (``SweepSpec.to_toml``)."""
-    return {name: sweep.to_toml(comment) for name, (sweep, comment) in best_sweeps(spec, out, table).items()}
+    """``{file name: text}`` of :func:`_best_sweeps` (``SweepSpec.to_toml``)."""
+    return {name: sweep.to_toml(comment) for name, (sweep, comment) in _best_sweeps(spec, out, table).items()}
 
 
-def pareto_csv(spec: TuneSpec, table: list[dict]) -> str:
+def _pareto_csv(spec: TuneSpec, table: list[dict]) -> str:
     """The front's members, by the first objective: number, the told objectives, the metrics,
     the params."""
     return trials_csv([{k: v for k, v in r.items() if "_seed_" not in k} for r in ranked(table, spec)])
@@ -249,7 +249,7 @@ def write_tables(spec: TuneSpec, out: Path, study) -> list[dict]:
     table = rows(spec, out, study)
     files.atomic_write_text(out / TRIALS_CSV, trials_csv(table))
     if spec.multi:
-        files.atomic_write_text(out / PARETO_CSV, pareto_csv(spec, table))
+        files.atomic_write_text(out / PARETO_CSV, _pareto_csv(spec, table))
     texts = best_tomls(spec, out, table)
     for old in out.glob("best*.toml"):
         if old.name not in texts:
@@ -263,7 +263,7 @@ def _num(v) -> float:
     return float(v) if isinstance(v, (int, float)) and v is not None else math.nan
 
 
-def reference_points(spec: TuneSpec) -> list[dict]:
+def _reference_points(spec: TuneSpec) -> list[dict]:
     """The arms of ``pareto_reference`` (a finished study's ``table.csv``): name, deviation,
     voltage and steps to 4 deg (their means over seeds)."""
     if not spec.pareto_reference:
@@ -287,14 +287,14 @@ def reference_points(spec: TuneSpec) -> list[dict]:
         return out
 
 
-def write_pareto_figure(spec: TuneSpec, out: Path, table: list[dict]) -> None:
+def _write_pareto_figure(spec: TuneSpec, out: Path, table: list[dict]) -> None:
     """``pareto.png``: each completed trial's mean final deviation against its mean voltage
     (grey), the front's members coloured by steps to 4 deg (the told value), and the
     ``pareto_reference`` study's arms (stars, labelled) on the same axes and colours."""
     plt = files.pyplot()
     done = [r for r in table if r["state"] == "COMPLETE"]
     front = ranked(table, spec)
-    refs = reference_points(spec)
+    refs = _reference_points(spec)
     steps = [r["steps_to_4"] if isinstance(r["steps_to_4"], float) else spec.total_timesteps + 1 for r in front]
     steps += [p["steps"] for p in refs if math.isfinite(p["steps"])]
     vmin, vmax = (min(steps), max(steps)) if steps else (0, 1)
@@ -383,15 +383,15 @@ def write_figures(spec: TuneSpec, study, out: Path, table: list[dict], plots: bo
     (``plots``); a note for each that could not be drawn."""
     notes = []
     if spec.multi:
-        write_pareto_figure(spec, out, table)
+        _write_pareto_figure(spec, out, table)
     found = importances(spec, study)
     files.atomic_write_text(Path(out) / IMPORTANCES, json.dumps(found, indent=1, sort_keys=True) + "\n")
     if plots:
-        notes += write_plots(study, out, spec)
+        notes += _write_plots(study, out, spec)
     return notes
 
 
-def write_plots(study, out: Path, spec: TuneSpec) -> list[str]:
+def _write_plots(study, out: Path, spec: TuneSpec) -> list[str]:
     """Optuna's optimization history, parameter importances and parallel coordinates (its
     matplotlib versions), per objective when there are several (``NAME_OBJECTIVE.png``); a note
     for each that Optuna could not draw (too few trials)."""

@@ -25,7 +25,7 @@ from aero_jax.task import evaluation
 ROBUST_FILE = "robust.npz"
 
 
-def plant_points(plants) -> tuple[tuple[str, ...], np.ndarray]:
+def _plant_points(plants) -> tuple[tuple[str, ...], np.ndarray]:
     """``(fields, points [P, K])``: the union of the plants' fields (sorted) and each plant's
     values, NaN where a plant keeps the arm's nominal value of a field."""
     fields = tuple(sorted({k for p in plants for k in p}))
@@ -58,7 +58,7 @@ def evaluate(out: Path, plants) -> np.ndarray:
     names = list(index["arms"])
     where = out / policy_files.POLICIES_INDEX
     env_params = env_lib.stack([evaluation.eval_params(policy_files.arm_train_params(index, a, where)) for a in names])
-    fields, points = plant_points(plants)
+    fields, points = _plant_points(plants)
     dev = np.asarray(jax.device_get(_map_fn(fields)(env_params, params, points)), np.float64)
     files.atomic_savez(
         out / ROBUST_FILE, arms=np.asarray(names), fields=np.asarray(fields), points=points, deviation=dev
@@ -72,7 +72,7 @@ def read(out: Path, plants) -> tuple[list[str], np.ndarray] | None:
     path = Path(out) / ROBUST_FILE
     if not path.is_file():
         return None
-    fields, points = plant_points(plants)
+    fields, points = _plant_points(plants)
     with np.load(path) as z:
         same = (
             tuple(str(f) for f in z["fields"]) == fields

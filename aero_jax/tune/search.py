@@ -86,7 +86,7 @@ def sampler_for(spec: TuneSpec, batch: int):
 # --------------------------------------------------------------------------------------
 
 
-def shown_storage(url: str | None) -> str | None:
+def _shown_storage(url: str | None) -> str | None:
     """``url`` as ``search.json`` records it and messages show it: its password hidden."""
     if url is None or url.startswith(JOURNAL):
         return url
@@ -94,11 +94,11 @@ def shown_storage(url: str | None) -> str | None:
         from sqlalchemy.engine import make_url
 
         return make_url(url).render_as_string(hide_password=True)
-    except Exception:  # not a URL: refused by open_storage
+    except Exception:  # not a URL: refused by _open_storage
         return url
 
 
-def open_storage(url: str | None, out: Path):
+def _open_storage(url: str | None, out: Path):
     """The study's storage: ``out/optuna.db`` (SQLite) when ``url`` is None, Optuna's journal
     storage for ``journal:PATH``, else an RDB URL (``postgresql://user@host/db``, ``sqlite:///x.db``,
     ``mysql://...``). A storage that cannot be opened is a ConfigError naming ``--storage``."""
@@ -123,7 +123,7 @@ def open_storage(url: str | None, out: Path):
     except Exception as err:  # sqlalchemy's ArgumentError, OperationalError, a missing driver (ImportError)
         cause = (str(err).strip().splitlines() or [type(err).__name__])[0][:200]
         raise ConfigError(
-            f"--storage {shown_storage(url)}: cannot open it ({cause}); give an RDB URL "
+            f"--storage {_shown_storage(url)}: cannot open it ({cause}); give an RDB URL "
             f"(postgresql://USER@HOST:PORT/DB, sqlite:///FILE.db) or journal:FILE"
         ) from None
 
@@ -131,7 +131,7 @@ def open_storage(url: str | None, out: Path):
 def load_study(out: Path, sampler=None, store=None, study_name: str | None = None):
     optuna = _optuna()
     return optuna.load_study(
-        study_name=study_name or STUDY_NAME, storage=store or open_storage(None, out), sampler=sampler
+        study_name=study_name or STUDY_NAME, storage=store or _open_storage(None, out), sampler=sampler
     )
 
 
@@ -160,7 +160,7 @@ def _record(spec: TuneSpec, fingerprint: dict, storage: str | None, study_name: 
         "spec": spec.record,
         "fingerprint": fingerprint,
         "optuna": _optuna().__version__,
-        "storage": shown_storage(storage),
+        "storage": _shown_storage(storage),
         "study_name": study_name,
     }
 
@@ -180,10 +180,10 @@ def prepare_out(s: _Search, resume: bool, worker: bool = False, fingerprint: dic
             raise ConfigError(f"--out {out}: nothing to resume (no search there); drop --resume")
         external = s.storage_url is not None
         s.study_name = f"{STUDY_NAME}/{spec.name}/{uuid.uuid4().hex[:12]}" if external else STUDY_NAME
-        s.store = open_storage(s.storage_url, out) if external else None  # refused before anything is written
+        s.store = _open_storage(s.storage_url, out) if external else None  # refused before anything is written
         directions = ["minimize"] * len(spec.objectives)
         files.atomic_write_json(record_path, _record(spec, fingerprint, s.storage_url, s.study_name))
-        s.store = s.store or open_storage(None, out)
+        s.store = s.store or _open_storage(None, out)
         optuna.create_study(storage=s.store, study_name=s.study_name, directions=directions)
         return "fresh"
     if not record_path.is_file():
@@ -211,15 +211,15 @@ def prepare_out(s: _Search, resume: bool, worker: bool = False, fingerprint: dic
         s.say(f"note: {say_note}")
     recorded_storage = old.get("storage")
     if s.storage_url is None and recorded_storage is not None:
-        if recorded_storage != shown_storage(recorded_storage) or "***" in recorded_storage:
+        if recorded_storage != _shown_storage(recorded_storage) or "***" in recorded_storage:
             raise ConfigError(
                 f"--out {out}: the search's study is in {recorded_storage}: give --storage again (with its password)"
             )
         s.storage_url = recorded_storage
-    if shown_storage(s.storage_url) != recorded_storage:
+    if _shown_storage(s.storage_url) != recorded_storage:
         raise ConfigError(
             f"--out {out}: the search's study is in {recorded_storage or 'its ' + DB_FILE}, not in "
-            f"{shown_storage(s.storage_url) or DB_FILE}: give --storage as it began"
+            f"{_shown_storage(s.storage_url) or DB_FILE}: give --storage as it began"
         )
     if s.storage_url is None and not (out / DB_FILE).is_file():
         raise ConfigError(
@@ -227,7 +227,7 @@ def prepare_out(s: _Search, resume: bool, worker: bool = False, fingerprint: dic
             f"study that is gone; start the search again in a new --out"
         )
     s.study_name = old.get("study_name", STUDY_NAME)
-    s.store = open_storage(s.storage_url, out)
+    s.store = _open_storage(s.storage_url, out)
     try:
         study = s.study()
     except KeyError:
@@ -241,7 +241,7 @@ def prepare_out(s: _Search, resume: bool, worker: bool = False, fingerprint: dic
             f"{spec.path}: [search] asks for {spec.n_trials} trials, but {out} holds "
             f"{len(records) * spec.trials_per_batch} already ({len(records)} batches): give at least that many"
         )
-    check_agreement(study, records, out)
+    _check_agreement(study, records, out)
     if old.get("optuna") != optuna.__version__:
         s.say(
             f"note: the search began with Optuna {old.get('optuna')}, this is {optuna.__version__}: its next "
@@ -252,7 +252,7 @@ def prepare_out(s: _Search, resume: bool, worker: bool = False, fingerprint: dic
     return "resume"
 
 
-def check_agreement(study, records: list[dict], out: Path) -> None:
+def _check_agreement(study, records: list[dict], out: Path) -> None:
     """The study and the batch directories tell one story: every trial a ``trials.json``
     records is in the study with those parameters, and every trial of the study is recorded in a
     batch directory, but those failed and those of an ask that an interruption cut short (running,
@@ -260,7 +260,7 @@ def check_agreement(study, records: list[dict], out: Path) -> None:
     trials would be told twice, their history used by the sampler and the plots)."""
     by_number = {t.number: t for t in study.get_trials(deepcopy=False)}
     for record in records:
-        check_batch(study, record, batch_dir(out, record["batch"]), by_number)
+        _check_batch(study, record, batch_dir(out, record["batch"]), by_number)
     recorded = {e["number"] for r in records for e in r["trials"]}
     next_batch = max((r["batch"] for r in records), default=-1) + 1
     running = _optuna().trial.TrialState.RUNNING
@@ -281,7 +281,7 @@ def check_agreement(study, records: list[dict], out: Path) -> None:
         )
 
 
-def check_batch(study, record: dict, bdir: Path, by_number: dict | None = None) -> None:
+def _check_batch(study, record: dict, bdir: Path, by_number: dict | None = None) -> None:
     """The study holds the trials ``trials.json`` records, with those parameters."""
     by_number = by_number or {t.number: t for t in study.get_trials(deepcopy=False)}
     for e in record["trials"]:
@@ -358,7 +358,7 @@ def _program_comment(spec: TuneSpec, record: dict, program: dict) -> str:
     )
 
 
-def write_program_file(spec: TuneSpec, bdir: Path, record: dict, program: dict) -> None:
+def _write_program_file(spec: TuneSpec, bdir: Path, record: dict, program: dict) -> None:
     sweep = program_sweep(spec, record, program, bdir)
     files.atomic_write_text(bdir / program["sweep"], sweep.to_toml(_program_comment(spec, record, program)))
 
@@ -366,7 +366,7 @@ def write_program_file(spec: TuneSpec, bdir: Path, record: dict, program: dict) 
 def write_batch(spec: TuneSpec, bdir: Path, record: dict) -> None:
     """The programs' sweep files, then ``trials.json`` (which marks the batch as asked)."""
     for program in record["programs"]:
-        write_program_file(spec, bdir, record, program)
+        _write_program_file(spec, bdir, record, program)
     files.atomic_write_json(bdir / TRIALS_FILE, record)
 
 
@@ -386,7 +386,7 @@ def fail_orphans(study, known: set[int], say) -> None:
             say(f"trial {t.number} was asked but never recorded in a batch (an interruption): told failed")
 
 
-def train_program(spec: TuneSpec, bdir: Path, record: dict, program: dict, stop: int | None, max_parallel: int | None):
+def _train_program(spec: TuneSpec, bdir: Path, record: dict, program: dict, stop: int | None, max_parallel: int | None):
     """Train (or continue, or skip when finished) one program, then its robust evaluation;
     ``(finished, chunks left of stop)``."""
     out = bdir / program["name"]
@@ -451,7 +451,7 @@ def claim(s: _Search):
     spec, out = s.spec, s.out
     records = {r["batch"]: r for r in batch_records(out)}
     study0 = s.study()
-    check_agreement(study0, list(records.values()), out)
+    _check_agreement(study0, list(records.values()), out)
     for b in range(spec.n_batches):
         bdir = batch_dir(out, b)
         record = records.get(b)
@@ -473,7 +473,7 @@ def claim(s: _Search):
                     s.say(f"batch {b + 1}: taking over from {describe(lock.took_over_from)} (stopped)")
                 for program in record["programs"]:  # a sweep file lost by hand is written again
                     if not (bdir / program["sweep"]).is_file():
-                        write_program_file(spec, bdir, record, program)
+                        _write_program_file(spec, bdir, record, program)
         except BaseException:
             lock.release()
             raise
@@ -481,7 +481,7 @@ def claim(s: _Search):
     return None
 
 
-def held_batches(s: _Search) -> list[int]:
+def _held_batches(s: _Search) -> list[int]:
     """Batches recorded, not told: trained by other workers now (or by none, if killed)."""
     study = s.study()
     return [r["batch"] for r in batch_records(s.out) if _running(study, [e["number"] for e in r["trials"]])]
@@ -557,7 +557,7 @@ def run_search(
                 f"= {len(numbers) * spec.seeds} runs in {len(record['programs'])} program(s) -> {bdir}"
             )
             for program in record["programs"]:
-                finished, stop = train_program(spec, bdir, record, program, stop, max_parallel)
+                finished, stop = _train_program(spec, bdir, record, program, stop, max_parallel)
                 if not finished:
                     say(f"stopped after the requested chunks; --resume continues batch {b + 1} from {bdir}")
                     return False
@@ -578,7 +578,7 @@ def run_search(
     if not main:
         return True
     with _directory_lock(out, CLAIM_WAIT_S) if worker else contextlib.nullcontext():
-        others = held_batches(s)
+        others = _held_batches(s)
         if others:
             say(
                 f"this worker is done; batch(es) {', '.join(str(b + 1) for b in others)} are held by other "

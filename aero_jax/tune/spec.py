@@ -162,17 +162,17 @@ EXAMPLES = "examples"
 """The example specifications shipped in ``aero_jax/tune/examples/`` (found by name)."""
 
 
-def examples_dir():
+def _examples_dir():
     return resources.files("aero_jax.tune") / EXAMPLES
 
 
 def available_examples() -> list[str]:
-    return sorted(p.name[:-5] for p in examples_dir().iterdir() if p.name.endswith(".toml"))
+    return sorted(p.name[:-5] for p in _examples_dir().iterdir() if p.name.endswith(".toml"))
 
 
 def resolve(name_or_path: str):
     """A path to a spec file, or the name of an example (``baseline``)."""
-    return resolve_named_toml(name_or_path, examples_dir(), "search")
+    return resolve_named_toml(name_or_path, _examples_dir(), "search")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -604,7 +604,7 @@ def load(name_or_path: str) -> TuneSpec:
     from aero_jax.task import env as env_lib
 
     path = resolve(name_or_path)
-    packaged = Path(str(path)).resolve().parent == Path(str(examples_dir())).resolve()
+    packaged = Path(str(path)).resolve().parent == Path(str(_examples_dir())).resolve()
     where = f"aero_jax/tune/{EXAMPLES}/{path.name}" if packaged else str(path)  # no machine's paths
     raw = read_toml(path)
     for key in raw:
