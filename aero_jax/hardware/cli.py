@@ -34,7 +34,7 @@ import math
 import signal
 import sys
 from pathlib import Path
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import jax
 
@@ -60,7 +60,7 @@ from aero_jax.hardware.plots import plot_trace
 from aero_jax.hardware.policy_np import NumpyPolicy
 from aero_jax.hardware.train import TrainSetup, load_run_policy, read_run_file, train, validate_setup
 from aero_jax.learner import policy_files, ppo
-from aero_jax.store import provenance
+from aero_jax.store import file_names, provenance
 from aero_jax.store.files import atomic_write_json
 from aero_jax.task import env as env_lib
 
@@ -150,8 +150,11 @@ EVAL_ROOT = "results/hardware_eval"
 
 def default_eval_out(name: str, backend: str, root=EVAL_ROOT) -> Path:
     """``root/NAME_BACKEND``, or with ``_2``, ``_3``, ... if that is taken (one evaluation a
-    folder: the logs of a folder are appended to)."""
-    base = Path(root) / "".join(c if c.isalnum() or c in "+-._" else "_" for c in f"{name}_{backend}")
+    folder: the logs of a folder are appended to). ``NAME_BACKEND`` becomes a directory name by
+    the project's one rule, :func:`aero_jax.store.file_names.file_name` (``a/b`` is ``a%2Fb``):
+    two arms get two directories, where the earlier own rule wrote ``a/b``, ``a|b`` and ``a_b`` all
+    as ``a_b``."""
+    base = Path(root) / file_names.file_name(f"{name}_{backend}")
     out, k = base, 1
     while out.exists():
         k += 1
@@ -159,7 +162,7 @@ def default_eval_out(name: str, backend: str, root=EVAL_ROOT) -> Path:
     return out
 
 
-def resolve_policy(path, arm, seed) -> ResolvedPolicy:
+def _resolve_policy(path, arm, seed) -> ResolvedPolicy:
     """``(params numpy dict, spec, hidden, description, name)`` of a sweep run or a hardware run.
 
     Every problem with ``path`` (a damaged index, ``run.json`` or checkpoint, an unknown arm or
@@ -213,9 +216,27 @@ def _env_params(spec, where, plant_file=None):
         raise UsageError(one_line(err)) from None
 
 
-def cmd_eval(args) -> int:
+@dataclasses.dataclass(frozen=True)
+class EvalOptions:
+    """What an in-process caller of ``eval`` (:func:`main`'s ``eval_options``) may do otherwise
+    than the command line, which always runs with the defaults. Neither touches the device's
+    numbers: the twin's or the device's run, its scoring and ``eval_trace.npz`` are the same."""
+
+    plot: bool = True
+    """Write ``eval_trace.png`` (~12 s a plot on a loaded 2-core machine; the trace is in
+    ``eval_trace.npz`` either way)."""
+    evaluate_model: Callable | None = None
+    """``(params, env_params) -> Metrics``: the JAX model's reference score of the policy (the
+    ``model`` entry of ``eval_metrics.json``). Default :func:`aero_jax.learner.ppo.evaluate_policy`
+    op by op, which compiles its scan at every call (~35 s); a caller that evaluates many policies
+    passes ``jax.jit(ppo.evaluate_policy)``, compiled once per process and shape."""
+
+
+def cmd_eval(args, options: EvalOptions | None = None) -> int:
+    options = options or EvalOptions()
+    evaluate_model = options.evaluate_model or ppo.evaluate_policy
     validate_args(args)
-    params, spec, _, source, name = resolve_policy(args.policy, args.arm, args.seed)
+    params, spec, _, source, name = _resolve_policy(args.policy, args.arm, args.seed)
     env_params = _env_params(spec, str(args.policy), args.plant)
     backend, clock, info = build_device(args, env_params.plant)
     safety = safety_from_args(args)
@@ -232,7 +253,7 @@ def cmd_eval(args) -> int:
                 ev = run_device_eval(device, env_params, NumpyPolicy(params), require_settled=True)
         finally:
             close_quietly(transitions, events)
-        model = jax.device_get(ppo.evaluate_policy(jax.tree.map(jax.numpy.asarray, params), env_params))
+        model = jax.device_get(evaluate_model(jax.tree.map(jax.numpy.asarray, params), env_params))
         ev.save(out / "eval_trace.npz")
         metrics = {
             "policy": source,
@@ -243,13 +264,14 @@ def cmd_eval(args) -> int:
             **provenance.record(),
         }
         atomic_write_json(out / "eval_metrics.json", metrics)
-        plot_trace(
-            out / "eval_trace.png",
-            ev.theta,
-            ev.target,
-            ev.voltage,
-            title=f"{source} on {info['name']}: {ev.deviation_deg:.2f} deg, {ev.voltage_mean:.2f} V",
-        )
+        if options.plot:
+            plot_trace(
+                out / "eval_trace.png",
+                ev.theta,
+                ev.target,
+                ev.voltage,
+                title=f"{source} on {info['name']}: {ev.deviation_deg:.2f} deg, {ev.voltage_mean:.2f} V",
+            )
         print(
             json.dumps(
                 {k: metrics[k] for k in ("deviation_deg", "voltage", "crashed")}
@@ -293,7 +315,7 @@ def cmd_train(args) -> int:
     if args.policy is not None:
         if args.preset is not None or overrides:
             raise UsageError("--policy brings its own formulation; drop --preset/--set")
-        init_params, spec, hidden, init_from, _ = resolve_policy(args.policy, args.arm, args.seed)
+        init_params, spec, hidden, init_from, _ = _resolve_policy(args.policy, args.arm, args.seed)
     else:
         if args.arm is not None or args.seed is not None:
             raise UsageError(
@@ -378,7 +400,9 @@ def cmd_check(args) -> int:
     return 0
 
 
-def main(argv=None) -> int:
+def main(argv=None, *, eval_options: EvalOptions | None = None) -> int:
+    """The command on ``argv`` (default ``sys.argv[1:]``); its exit status. ``eval_options``: an
+    in-process caller's :class:`EvalOptions` for ``eval`` (ignored by the other subcommands)."""
     args = build_parser().parse_args(argv)
     logging.basicConfig(
         level=getattr(logging, str(args.log_level).upper(), logging.INFO),
@@ -397,7 +421,7 @@ def main(argv=None) -> int:
     INTERRUPTS.install()  # Ctrl-C recorded as well as raised (python -m installed it before the imports)
     try:
         INTERRUPTS.check()  # one that arrived during the imports and was lost
-        code = COMMANDS[args.command](args)
+        code = cmd_eval(args, eval_options) if args.command == "eval" else COMMANDS[args.command](args)
         if INTERRUPTS.pending:  # its KeyboardInterrupt was lost after the device had stopped
             print("interrupted (Ctrl-C): the command had stopped the device; see events.jsonl", file=sys.stderr)
             code = 130
