@@ -140,16 +140,28 @@ class ModelCheck:
     def _stop_is_possible(self, thrust_lo: float, thrust_hi: float) -> bool:
         """Whether any allowed plant, arriving at the run's first reading at the speed the reading
         before it says, can stay within one count over the run's periods under a mean thrust in
-        the band (``STOP_TOL`` of slack)."""
+        the band (``STOP_TOL`` of slack).
+
+        The speed ``(p1 - before) / dt`` is the beam's mean over the period that ended at ``p1``:
+        its speed at that period's *middle*. The half period from there to ``p1`` brakes (or
+        drives) the beam too, under that period's thrust and the next one's (the hull: the rotor
+        moves between them, and the drive reaches it ``latency`` late); without it a beam braked
+        hard by -24 V and -13 V while it climbed at 11 deg/s read as stopped dead on the nominal
+        twin during training (the reference twin run stopped at its 530th step)."""
         p1 = self._run[0][0]
-        v = (p1 - self._before) / self.dt  # the speed at which the reading arrived [rad/s]
+        v = (p1 - self._before) / self.dt  # the mean speed over the period before p1 [rad/s]
         t = (len(self._run) - 1) * self.dt
         g_lo, g_hi = self._gravity_band(p1)
         damp = self._damp * v
         d_lo, d_hi = _hull(damp / self.factor, damp * self.factor)
         a_lo = thrust_lo - g_hi - d_hi - self._allowed
         a_hi = thrust_hi - g_lo - d_lo + self._allowed
-        lo, hi = v * t + 0.5 * a_lo * t * t, v * t + 0.5 * a_hi * t * t
+        first, second = self._run[0], self._run[1]
+        h_lo = min(first[1], second[1]) - g_hi - d_hi - self._allowed  # the half period before p1
+        h_hi = max(first[2], second[2]) - g_lo - d_lo + self._allowed
+        w = 0.5 * self.dt * t  # its acceleration acts on the speed over the whole run
+        lo = v * t + w * h_lo + 0.5 * a_lo * t * t
+        hi = v * t + w * h_hi + 0.5 * a_hi * t * t
         return lo - STOP_TOL <= 0.0 <= hi + STOP_TOL
 
     def update(self, pitch: float, voltage: float) -> None:

@@ -1,0 +1,66 @@
+"""Issue 38's residue, the device side's fourth round: the model check on a beam braked hard while
+it climbs (a false alarm that stopped the committed twin run), a freeze in the profile's last hold,
+and the further probes (a reading off by an offset, a sign flip, a scaled or delayed encoder, a
+clock that jumps, a write that clamps).
+
+Each fault is injected into the twin; each test fails on the code before its fix.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from aero_jax.hardware import backend as bk
+from aero_jax.hardware.model_check import ModelCheck
+from aero_jax.task import env as env_lib
+
+ARM = "new_setting+action_penalty"
+
+# The nominal twin's training run (``train --backend sim --no-realtime --steps 250000``, seed 0):
+# (pitch reading [rad], voltage applied over the period that ended at it [V]) from the 10th period
+# of the settle before its 12th episode to the read that raised (its voltage as the message gave it).
+# The beam climbs at 11 deg/s into -24 V and -13.4 V and stops within one count: braked, not frozen.
+_BRAKED_CLIMB = [
+    (-0.7657632, 0.0), (-0.69595, 0.0), (-0.6261369, 0.0), (-0.5475971, 0.0), (-0.4646939, 0.0),
+    (-0.3796091, 0.0), (-0.2945243, 0.0), (-0.2094395, 0.0), (-0.122173, 0.0), (-0.03708825, 0.0),
+    (0.04581489, 0.0), (0.1243547, 8.873748), (0.2028945, -15.22604), (0.270526, -24.0),
+    (0.3207043, 5.212746), (0.3490659, 2.488545), (0.3687008, -22.51116), (0.3752458, 12.49684),
+    (0.3708825, 3.100158), (0.3621558, -13.38983), (0.3468842, 17.37909), (0.3316126, -0.9558383),
+    (0.3163409, -10.39796), (0.296706, 19.42179), (0.2792527, 2.466393), (0.270526, 18.4152),
+    (0.2683444, 4.904751), (0.2814343, -10.12653), (0.290161, -1.51004), (0.2923426, 1.15984),
+    (0.2945243, 24.0), (0.3010693, -12.31605), (0.3119776, -10.09917), (0.3097959, 1.574788),
+    (0.3054326, 24.0), (0.3076143, 20.67562), (0.3250676, -2.127978), (0.3556108, 7.864373),
+    (0.3839724, -24.0), (0.4036074, -13.41167), (0.4057891, 24.0), (0.4057891, 15.5),
+]  # fmt: skip
+
+
+def _plant():
+    return env_lib.make_params(ARM).plant
+
+
+def test_a_beam_braked_hard_while_it_climbs_is_not_a_frozen_sensor():
+    """The committed twin run could not be regenerated: at its 530th training step the stop-dead
+    test raised "stopped dead at 23.25 deg right after moving at 11 deg/s, under 15.5 V" on the
+    nominal twin. The 11 deg/s is the mean over the period before the stop, the speed at its
+    middle; the half period after it, under -13.4 V with the rotors still at -24 V's speed, braked
+    the beam (about 1.7 rad/s^2). Replayed, no fault."""
+    check = ModelCheck(_plant())
+    for pitch, volts in _BRAKED_CLIMB:
+        check.update(pitch, volts)
+
+
+def test_the_stop_dead_test_still_sees_a_reading_frozen_in_a_fast_climb():
+    """The same climb at 11 deg/s, but under a drive that pushes it on (+12 V throughout): no plant
+    stops within one count in two periods; raised at the third identical reading."""
+    check = ModelCheck(_plant())
+    for _ in range(5):
+        check.update(0.0, 0.0)
+    pitch = 0.0
+    for _ in range(6):
+        pitch += math.radians(1.1)
+        check.update(pitch, 12.0)
+    with pytest.raises(bk.ModelDisagreement, match="stopped dead"):
+        for _ in range(3):
+            check.update(pitch, 12.0)
