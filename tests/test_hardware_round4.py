@@ -64,3 +64,67 @@ def test_the_stop_dead_test_still_sees_a_reading_frozen_in_a_fast_climb():
     with pytest.raises(bk.ModelDisagreement, match="stopped dead"):
         for _ in range(3):
             check.update(pitch, 12.0)
+
+
+# --------------------------------------------------------------------------------------
+# A reading that jumps within one period: an offset, a sign flip, a noise burst
+# --------------------------------------------------------------------------------------
+
+
+def _hold_then(twin, faults, volts: float = 3.0, periods: int = 80, **safety):
+    """The twin (no noise) held at ``volts`` from read 20 on (0 V before); returns the read that
+    raised and the twin. The beam swings up to about 21 deg and rests there."""
+    from aero_jax.hardware.host_env import Device
+    from aero_jax.hardware.safety import SafetyConfig
+
+    sim = twin.sim(sensor_noise_std=0.0, faults=faults)
+    device = Device(sim, sim.clock, SafetyConfig(**safety), None, twin.events())
+    with pytest.raises(bk.ImplausibleReading) as err:
+        with device:
+            for k in range(periods):
+                device.period(0.0 if k < 20 else volts)
+    return sim.n_reads - 1, sim, str(err.value)
+
+
+@pytest.mark.parametrize("fault", ["jump", "flip"])
+def test_a_reading_that_jumps_within_one_period_is_implausible(twin, fault):
+    """A 10 deg offset that appears within one period (1.75 rad/s, under the rate check's 6 rad/s)
+    passed every check: the reference policy held the beam 10 deg off its targets for the rest of
+    the profile, exit 0, its deviation 5.07 deg instead of 3.60. A sign flip at a hold of 7 deg
+    (1 V) the same (a 14 deg jump, 2.4 rad/s). No plant changes its speed by 100 deg/s within a
+    period under 1-3 V (the model's bound is about 20 deg/s): raised at the read that jumped."""
+    from aero_jax.hardware.sim import Faults
+
+    at = 60
+    faults = Faults(jump_at=at) if fault == "jump" else Faults(flip_at=at)
+    read, sim, message = _hold_then(twin, faults, volts=3.0 if fault == "jump" else 1.0)
+    assert read == at, read
+    assert "jumped" in message and sim.drive == 0.0 and not sim.is_open
+
+
+def test_the_jump_test_leaves_a_beam_struck_by_full_drive_alone(twin):
+    """No false alarm: +-24 V reversing every 1.2 s, the beam slammed from end stop to end stop
+    (readings up to 60.1 deg, 3.2 rad/s between two readings), and 10 s at 0 V between bouts, with
+    the twin's noise and latency, for 60 s; then the twin's thrust x0.6 and Jprop x1.3 (a rotor
+    30 % slower than the model's)."""
+    from aero_jax.hardware.host_env import Device
+    from aero_jax.hardware.safety import SafetyConfig
+
+    for mismatch in ({}, {"thrust_scale": 0.6, "Jprop": 1.3}):
+        sim = twin.sim(mismatch=mismatch)
+        device = Device(sim, sim.clock, SafetyConfig(pitch_limit=math.radians(89.0)), None, twin.events())
+        with device:
+            for k in range(600):
+                device.period(0.0 if k < 20 or (k // 100) % 2 else (24.0 if (k // 12) % 2 else -24.0))
+
+
+def test_rehearse_a_jump_on_the_command_line(tmp_path, capsys):
+    """``eval --fault jump@300``: one line naming the jump, exit 1 (stopped safely by a fault)."""
+    from aero_jax.hardware.cli import main
+
+    out = tmp_path / "ev"
+    args = ["eval", "--backend", "sim", "--no-realtime", "--log-level", "ERROR", "--out", str(out)]
+    code = main(args + ["--policy", "results/reference/ablations", "--arm", ARM, "--seed", "0", "--fault", "jump@300"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 1 and len(err) == 1 and "ImplausibleReading" in err[0] and "jumped" in err[0], err
+    assert not (out / "eval_metrics.json").exists()

@@ -368,7 +368,7 @@ class Device:
         # real card's stamps are wall time even under a test's fake clock).
         self.plausible.update(float(reading.pitch), self._t_read)
         self.stuck.update(reading.counts if reading.counts is not None else reading.pitch, self.voltage)
-        self.model_check.update(float(reading.pitch), self.voltage if self.enabled else 0.0)
+        self.model_check.update(float(reading.pitch), self.voltage if self.enabled else 0.0, self._t_read)
         return reading
 
     def _log_overrun(self, tick: int, late_s: float) -> None:

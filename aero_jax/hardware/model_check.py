@@ -34,7 +34,7 @@ from __future__ import annotations
 import collections
 import math
 
-from aero_jax.hardware.backend import ModelDisagreement
+from aero_jax.hardware.backend import ImplausibleReading, ModelDisagreement
 
 COUNT_RAD = 2.0 * math.pi / 2880
 """One count of the pitch encoder [rad]: readings within it are 'the same pitch'."""
@@ -52,6 +52,13 @@ STOP_TOL = math.radians(1.5)
 and the rotors' and the plant's lag."""
 END_STOP_MARGIN = math.radians(2.0)
 """Within this of the model's end stop a reading at rest is accepted under any drive."""
+JUMP_TOL = math.radians(1.5)
+"""The jump test: the slack [rad] on a second difference of three readings, for their
+quantisation and sensor noise (each reading within about 2.5 counts of the beam: 10 counts over
+the four terms, 1.25 deg, rounded up)."""
+JUMP_END_STOP = math.radians(8.0)
+"""... off within this of the model's end stop: a beam striking the stop reverses in an instant
+(after a safety stop at 55 deg it swings on into the stop at 60 deg at 0 V)."""
 
 
 def _hull(*values) -> tuple[float, float]:
@@ -89,6 +96,7 @@ class ModelCheck:
         self._rotor_db = 0.0  # ... with the allowed dead band added
         self._run = collections.deque(maxlen=max(self.steps, STOP_STEPS, MAX_STEPS) + 1)
         self._before: float | None = None  # the reading before the current run [rad]
+        self._path = collections.deque(maxlen=3)  # (reading [rad], stamp [s], thrust lo, hi) for the jump test
 
     def _effective(self, v: float, band: float) -> float:
         return math.copysign(max(abs(v) - band, 0.0), v) if v else 0.0
@@ -164,14 +172,70 @@ class ModelCheck:
         hi = v * t + w * h_hi + 0.5 * a_hi * t * t
         return lo - STOP_TOL <= 0.0 <= hi + STOP_TOL
 
-    def update(self, pitch: float, voltage: float) -> None:
-        """The reading at the end of a period that applied ``voltage`` [V]."""
+    def _jump_check(self) -> None:
+        """The jump test on the last three readings ``x0, x1, x2`` (stamps ``s0, s1, s2``): the
+        change of the mean speed ``(x2 - x1) / h2 - (x1 - x0) / h1`` is the beam's acceleration
+        integrated over the ``(h1 + h2) / 2`` between the two periods' middles, and that
+        acceleration is bounded by the plant: thrust of the two periods' drives (the hull of their
+        bands: the rotor is between them, the drive reaches it late), gravity over the readings'
+        range, damping over the speeds seen, friction, each allowed plant's. A reading that
+        jumps by more (an encoder miscount, a glitch, an offset or a sign flip that appears in one
+        period: a 10 deg offset passed every check, 1.75 rad/s being under the rate check's 6) is an
+        :class:`ImplausibleReading`; one that stops within one count in one period, faster than any
+        such plant brakes, a frozen sensor (:class:`ModelDisagreement`, the stop-dead test's
+        one-period twin). Off near the end stop (``JUMP_END_STOP``)."""
+        (x0, s0, *_), (x1, s1, lo1, hi1), (x2, s2, lo2, hi2) = self._path
+        h1, h2 = s1 - s0, s2 - s1
+        if not (h1 > 1e-6 and h2 > 1e-6):
+            return  # a clock that did not advance (a fake one): no speeds to compare
+        if max(abs(x0), abs(x1), abs(x2)) >= self.end_stop - JUMP_END_STOP:
+            return
+        f = self.factor
+        s_lo, s_hi = math.sin(min(x0, x1, x2)), math.sin(max(x0, x1, x2))  # sin is monotone on the travel
+        g_lo = min(self._grav * s_lo / f, self._grav * s_lo * f)
+        g_hi = max(self._grav * s_hi / f, self._grav * s_hi * f)
+        v1, v2 = (x1 - x0) / h1, (x2 - x1) / h2
+        # the speed within the two periods: between the two means, give or take the slack's worth
+        v_lo, v_hi = min(v1, v2) - JUMP_TOL / min(h1, h2), max(v1, v2) + JUMP_TOL / min(h1, h2)
+        d_lo, d_hi = self._damp * v_lo * (f if v_lo < 0 else 1 / f), self._damp * v_hi * (f if v_hi > 0 else 1 / f)
+        a_lo = min(lo1, lo2) - g_hi - d_hi - self._allowed
+        a_hi = max(hi1, hi2) - g_lo - d_lo + self._allowed
+        mid = 0.5 * (h1 + h2)
+        tol = JUMP_TOL * (1.0 / h1 + 1.0 / h2)
+        change = v2 - v1
+        if a_lo * mid - tol <= change <= a_hi * mid + tol:
+            return
+        bound = (
+            f"where no plant near the model (thrust and gravity each within x{f:g}) changes it by more than "
+            f"{math.degrees(a_lo * mid):.0f}..{math.degrees(a_hi * mid):.0f} deg/s (+-{math.degrees(tol):.0f}) under "
+            f"the drive"
+        )
+        if abs(x2 - x1) <= COUNT_RAD * 1.01:  # it stopped within one period: frozen, not a jump
+            raise ModelDisagreement(
+                f"pitch reading stopped dead at {math.degrees(x2):.2f} deg within one period (after "
+                f"{math.degrees(x0):.2f}, {math.degrees(x1):.2f}): its speed changed by {math.degrees(change):.0f} "
+                f"deg/s within {mid * 1e3:.0f} ms, {bound}; the sensor is frozen (the drive is blind)"
+            )
+        raise ImplausibleReading(
+            f"pitch reading jumped to {math.degrees(x2):.2f} deg (from {math.degrees(x1):.2f}, after "
+            f"{math.degrees(x0):.2f}): its speed changed by {math.degrees(change):.0f} deg/s within "
+            f"{mid * 1e3:.0f} ms, {bound}: an encoder miscount, a glitch or an offset"
+        )
+
+    def update(self, pitch: float, voltage: float, stamp: float | None = None) -> None:
+        """The reading at the end of a period that applied ``voltage`` [V]; ``stamp``: the host's
+        time of the reading [s] (the jump test's intervals; default: one period after the last)."""
         if self.steps <= 0:
             return
         v = float(voltage) if math.isfinite(voltage) else 0.0
         self._rotor, mean_full = self._advance(self._rotor, self._effective(v, self.dead_zone))
         self._rotor_db, mean_db = self._advance(self._rotor_db, self._effective(v, self.dead_zone + self.volts))
         row = (float(pitch), *self._thrust_band(mean_full, mean_db), v)
+        if stamp is None:
+            stamp = self._path[-1][1] + self.dt if self._path else 0.0
+        self._path.append((row[0], float(stamp), row[1], row[2]))
+        if len(self._path) == 3:
+            self._jump_check()
         if any(abs(pitch - r[0]) > COUNT_RAD * 1.01 for r in self._run):
             self._before = self._run[-1][0]  # a new run of readings at rest begins here
             self._run.clear()

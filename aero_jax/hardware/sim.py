@@ -21,8 +21,9 @@ What makes it a *hardware* twin rather than the training model:
   the amplifier is disabled and the next read raises ``WatchdogExpired``;
 * fault injection (:class:`Faults`): a dropped read, stale reads, a stuck encoder, stalls that
   overrun the period, a device that stops answering (every call hangs), a permanent encoder
-  slip, an amplifier that trips (read back as on the HIL card's fault input), and a full disk
-  under the logs (``Faults.log_fail_at``, applied by :class:`~aero_jax.hardware.logs.DiskFull`).
+  slip (60 deg) or jump (10 deg), a sign flip of the reading, an amplifier that trips (read
+  back as on the HIL card's fault input), and a full disk under the logs (``Faults.log_fail_at``,
+  applied by :class:`~aero_jax.hardware.logs.DiskFull`).
   :func:`parse_fault` maps the command line's ``--fault NAME[@READ]`` onto them.
 """
 
@@ -188,6 +189,12 @@ class Faults:
     """From this read on, the encoder reads ``slip_rad`` more than the beam's angle (a
     permanent slip of the encoder disc or a miscount burst)."""
     slip_rad: float = math.radians(60.0)
+    jump_at: int | None = None
+    """From this read on, the encoder reads ``jump_rad`` more (an offset that appears within one
+    period at a rate the rate check allows: a miscount burst, a connector glitch)."""
+    jump_rad: float = math.radians(10.0)
+    flip_at: int | None = None
+    """From this read on, the reading's sign is flipped (``-pitch``)."""
     amp_fault_at: int | None = None
     """At this read the amplifier trips (drive to 0 V, amplifier off) and reports its fault."""
     log_fail_at: int | None = None
@@ -207,6 +214,8 @@ FAULT_NAMES = {
     "watchdog": "one 0.8 s stall with the amplifier on (WatchdogExpired)",
     "hang": "every call from then on blocks (BackendTimeout; the shutdown's calls time out too)",
     "slip": "the encoder slips +60 deg for good (ImplausibleReading)",
+    "jump": "the encoder reads +10 deg more for good, within one period (ImplausibleReading)",
+    "flip": "the reading's sign flips for good (ImplausibleReading once the beam is 3 deg off 0)",
     "amp": "the amplifier trips and reports a fault (AmplifierFault)",
     "logfail": "both logs fail with ENOSPC after READ transition rows (the run stops safely)",
 }
@@ -266,6 +275,8 @@ def parse_fault(text: str, faults: Faults | None = None) -> Faults:
         "watchdog": dict(overrun_from=k, overrun_count=1, overrun_s=0.8),
         "hang": dict(hang_from=k),
         "slip": dict(slip_at=k),
+        "jump": dict(jump_at=k),
+        "flip": dict(flip_at=k),
         "amp": dict(amp_fault_at=k),
         "logfail": dict(log_fail_at=k),
     }[name]
@@ -389,7 +400,10 @@ class SimBackend:
             return self._last_reading
         if self.watchdog_running:
             self._last_reload = now
-        counts, pitch = self._measure(f.slip_rad if f.slip_at is not None and k >= f.slip_at else 0.0)
+        offset = (f.slip_rad if f.slip_at is not None and k >= f.slip_at else 0.0) + (
+            f.jump_rad if f.jump_at is not None and k >= f.jump_at else 0.0
+        )
+        counts, pitch = self._measure(offset, flip=f.flip_at is not None and k >= f.flip_at)
         if f.stuck_from is not None and k >= f.stuck_from:
             if self._stuck_counts is None:
                 self._stuck_counts = (counts, pitch)
@@ -494,8 +508,9 @@ class SimBackend:
             break
         self._integrate(t_end)
 
-    def _measure(self, slip: float = 0.0):
+    def _measure(self, slip: float = 0.0, flip: bool = False):
         theta = self.state[0] - self._zero + slip
+        theta = -theta if flip else theta
         if self.config.sensor_noise_std > 0.0:
             theta += float(self._rng.normal(0.0, self.config.sensor_noise_std))
         if not self.config.quantize:
