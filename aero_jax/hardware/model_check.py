@@ -23,10 +23,17 @@ What it catches, besides a frozen sensor under drive: a wrong zero that the star
 could not see (a beam held still while the encoder was zeroed, released afterwards): at 0 V
 the beam comes to rest far from the reading 0, where no plant without a drive can rest, and a
 beam driven against the real end stop reads a pitch the model's stop is far from. What it
-cannot catch: a reading frozen where the drive happens to hold a beam at rest (then the beam
-does not move either, until the drive changes), and a frozen reading under at most ``volts``
-near 0 deg (inside the allowed dead band): the fast stuck-sensor check covers a drive that
-shifts by 3 V.
+cannot catch: a reading frozen under a drive at which *some* plant within the bounds could rest at
+the frozen pitch. A freeze with the beam at rest in a hold is one (the readings are those of a beam
+at rest; the beam stays until the drive changes at the next target step, which the checks see); a
+freeze before the beam settled is another, and that beam does move, to the rest pitch of the
+constant voltage, unseen while the voltage is within the bounds' rest interval (docs/hardware.md
+tabulates it: with the model exact and only the 0.1 rad/s^2 of friction, about +-5 deg). A drive
+that changes by 3 V is the fast stuck-sensor check's.
+
+The jump test (:meth:`ModelCheck._jump_check`) asks the same of three consecutive readings: the
+change of the beam's mean speed between two periods is bounded by what any allowed plant's
+acceleration can do under the drive.
 """
 
 from __future__ import annotations
@@ -214,7 +221,8 @@ class ModelCheck:
             raise ModelDisagreement(
                 f"pitch reading stopped dead at {math.degrees(x2):.2f} deg within one period (after "
                 f"{math.degrees(x0):.2f}, {math.degrees(x1):.2f}): its speed changed by {math.degrees(change):.0f} "
-                f"deg/s within {mid * 1e3:.0f} ms, {bound}; the sensor is frozen (the drive is blind)"
+                f"deg/s within {mid * 1e3:.0f} ms, {bound}; the sensor is frozen (the drive is blind), or the drive "
+                f"does not reach the motors"
             )
         raise ImplausibleReading(
             f"pitch reading jumped to {math.degrees(x2):.2f} deg (from {math.degrees(x1):.2f}, after "
@@ -249,7 +257,7 @@ class ModelCheck:
                     f"pitch reading stopped dead at {math.degrees(pitch):.2f} deg (within one count for {STOP_STEPS} "
                     f"periods) right after moving at {math.degrees(speed):.0f} deg/s, under {row[3]:.1f} V: "
                     f"no plant near the model (thrust and gravity each within x{self.factor:g}) stops that fast; "
-                    f"the sensor is frozen (the drive is blind)"
+                    f"the sensor is frozen (the drive is blind), or the drive does not reach the motors"
                 )
         if n < self.steps + 1 or self._at_end_stop(pitch):
             return
@@ -266,6 +274,6 @@ class ModelCheck:
             f"pitch reading {math.degrees(pitch):.2f} deg held within one count for {periods} periods under "
             f"{min(volts):.1f}..{max(volts):.1f} V, where no plant near the model (thrust and gravity each within "
             f"x{self.factor:g}, a {self.volts:g} V dead band, friction) rests: its readings would have curved away by "
-            f"at least {math.degrees(off):.1f} deg more; the sensor is frozen (the drive was blind) or the zero is "
-            f"wrong"
+            f"at least {math.degrees(off):.1f} deg more; the sensor is frozen (the drive was blind), the zero is "
+            f"wrong, or the drive does not reach the motors"
         )
