@@ -9,6 +9,7 @@ Each fault is injected into the twin; each test fails on the code before its fix
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import pytest
 
@@ -128,3 +129,62 @@ def test_rehearse_a_jump_on_the_command_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 1 and len(err) == 1 and "ImplausibleReading" in err[0] and "jumped" in err[0], err
     assert not (out / "eval_metrics.json").exists()
+
+
+# --------------------------------------------------------------------------------------
+# A freeze at a target step, and one during a hold under identified bounds
+# --------------------------------------------------------------------------------------
+
+
+def _stuck_profile(twin, at: int, **safety):
+    """The reference policy's profile on the nominal twin, the encoder frozen from read ``at``;
+    ``(rows, error)`` with rows ``(read, true pitch, reading, drive)``."""
+    from aero_jax.hardware.device_eval import run_device_eval
+    from aero_jax.hardware.host_env import Device
+    from aero_jax.hardware.policy_np import NumpyPolicy
+    from aero_jax.hardware.safety import SafetyConfig
+    from aero_jax.hardware.sim import Faults
+    from aero_jax.learner import policy_files
+
+    reference = Path(__file__).resolve().parent.parent / "results" / "reference" / "ablations"
+    lp = policy_files.load_policy(reference, ARM, 0)
+    spec = policy_files.read_policies_index(reference)["specs"][ARM]
+    ep = env_lib.make_params(spec["preset"], **spec.get("overrides", {}))
+    sim = twin.sim(seed=0, faults=Faults(stuck_from=at))
+    rows, inner = [], sim.read
+
+    def read():
+        r = inner()
+        rows.append((sim.n_reads - 1, sim.state[0] - sim._zero, r.pitch, sim.drive))
+        return r
+
+    sim.read = read
+    with pytest.raises(bk.HardwareFault) as err:
+        with Device(sim, sim.clock, SafetyConfig(**safety), None, twin.events(), plant=ep.plant) as device:
+            run_device_eval(device, ep, NumpyPolicy(lp.params), require_settled=True)
+    return rows, err.value
+
+
+def test_a_reading_frozen_at_a_target_step_is_stopped_at_the_next_read(twin):
+    """``stuck@620``: frozen as the beam swung off to the 40 deg step's target, stopped dead two
+    periods later, the beam 14.1 deg from the reading by then. The jump test sees the speed drop
+    to nothing within one period, faster than any plant brakes: stopped at the next read, the beam
+    under 7 deg away."""
+    rows, err = _stuck_profile(twin, 620)
+    assert isinstance(err, bk.ModelDisagreement) and "frozen" in str(err), err
+    assert rows[-1][0] - 620 <= 1, rows[-1][0]
+    blind = max(abs(t - s) for k, t, s, _ in rows if k >= 620)
+    assert math.degrees(blind) < 7.0, math.degrees(blind)
+
+
+def test_identified_bounds_stop_a_freeze_in_the_first_hold_within_a_period_of_the_motion(twin):
+    """The claim of docs/hardware.md for ``--model-check-factor 1.1 --model-check-volts 0.25`` with
+    the plant known (the nominal twin against the nominal model): ``stuck@100``, frozen in the
+    first hold near 0 deg, is seen once the 5 deg step moves the beam: within 3 periods of its
+    first degree of blind motion, the blind error under 3 deg (the defaults, which allow a 1 V dead
+    band: 1.9 s and 24 deg)."""
+    rows, err = _stuck_profile(twin, 100, model_check_factor=1.1, model_check_volts=0.25)
+    assert isinstance(err, bk.ModelDisagreement), err
+    moved = next(k for k, t, s, _ in rows if k >= 100 and abs(t - s) > math.radians(1.0))
+    assert rows[-1][0] - moved <= 3, (moved, rows[-1][0])
+    assert math.degrees(max(abs(t - s) for k, t, s, _ in rows if k >= 100)) < 3.0
