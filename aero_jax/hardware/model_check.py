@@ -23,10 +23,17 @@ What it catches, besides a frozen sensor under drive: a wrong zero that the star
 could not see (a beam held still while the encoder was zeroed, released afterwards): at 0 V
 the beam comes to rest far from the reading 0, where no plant without a drive can rest, and a
 beam driven against the real end stop reads a pitch the model's stop is far from. What it
-cannot catch: a reading frozen where the drive happens to hold a beam at rest (then the beam
-does not move either, until the drive changes), and a frozen reading under at most ``volts``
-near 0 deg (inside the allowed dead band): the fast stuck-sensor check covers a drive that
-shifts by 3 V.
+cannot catch: a reading frozen under a drive at which *some* plant within the bounds could rest at
+the frozen pitch. A freeze with the beam at rest in a hold is one (the readings are those of a beam
+at rest; the beam stays until the drive changes at the next target step, which the checks see); a
+freeze before the beam settled is another, and that beam does move, to the rest pitch of the
+constant voltage, unseen while the voltage is within the bounds' rest interval (docs/hardware.md
+tabulates it: with the model exact and only the 0.1 rad/s^2 of friction, about +-5 deg). A drive
+that changes by 3 V is the fast stuck-sensor check's.
+
+The jump test (:meth:`ModelCheck._jump_check`) asks the same of three consecutive readings: the
+change of the beam's mean speed between two periods is bounded by what any allowed plant's
+acceleration can do under the drive.
 """
 
 from __future__ import annotations
@@ -34,7 +41,7 @@ from __future__ import annotations
 import collections
 import math
 
-from aero_jax.hardware.backend import ModelDisagreement
+from aero_jax.hardware.backend import ImplausibleReading, ModelDisagreement
 
 COUNT_RAD = 2.0 * math.pi / 2880
 """One count of the pitch encoder [rad]: readings within it are 'the same pitch'."""
@@ -52,6 +59,13 @@ STOP_TOL = math.radians(1.5)
 and the rotors' and the plant's lag."""
 END_STOP_MARGIN = math.radians(2.0)
 """Within this of the model's end stop a reading at rest is accepted under any drive."""
+JUMP_TOL = math.radians(1.5)
+"""The jump test: the slack [rad] on a second difference of three readings, for their
+quantisation and sensor noise (each reading within about 2.5 counts of the beam: 10 counts over
+the four terms, 1.25 deg, rounded up)."""
+JUMP_END_STOP = math.radians(8.0)
+"""... off within this of the model's end stop: a beam striking the stop reverses in an instant
+(after a safety stop at 55 deg it swings on into the stop at 60 deg at 0 V)."""
 
 
 def _hull(*values) -> tuple[float, float]:
@@ -89,6 +103,7 @@ class ModelCheck:
         self._rotor_db = 0.0  # ... with the allowed dead band added
         self._run = collections.deque(maxlen=max(self.steps, STOP_STEPS, MAX_STEPS) + 1)
         self._before: float | None = None  # the reading before the current run [rad]
+        self._path = collections.deque(maxlen=3)  # (reading [rad], stamp [s], thrust lo, hi) for the jump test
 
     def _effective(self, v: float, band: float) -> float:
         return math.copysign(max(abs(v) - band, 0.0), v) if v else 0.0
@@ -140,26 +155,95 @@ class ModelCheck:
     def _stop_is_possible(self, thrust_lo: float, thrust_hi: float) -> bool:
         """Whether any allowed plant, arriving at the run's first reading at the speed the reading
         before it says, can stay within one count over the run's periods under a mean thrust in
-        the band (``STOP_TOL`` of slack)."""
+        the band (``STOP_TOL`` of slack).
+
+        The speed ``(p1 - before) / dt`` is the beam's mean over the period that ended at ``p1``:
+        its speed at that period's *middle*. The half period from there to ``p1`` brakes (or
+        drives) the beam too, under that period's thrust and the next one's (the hull: the rotor
+        moves between them, and the drive reaches it ``latency`` late); without it a beam braked
+        hard by -24 V and -13 V while it climbed at 11 deg/s read as stopped dead on the nominal
+        twin during training (the reference twin run stopped at its 530th step)."""
         p1 = self._run[0][0]
-        v = (p1 - self._before) / self.dt  # the speed at which the reading arrived [rad/s]
+        v = (p1 - self._before) / self.dt  # the mean speed over the period before p1 [rad/s]
         t = (len(self._run) - 1) * self.dt
         g_lo, g_hi = self._gravity_band(p1)
         damp = self._damp * v
         d_lo, d_hi = _hull(damp / self.factor, damp * self.factor)
         a_lo = thrust_lo - g_hi - d_hi - self._allowed
         a_hi = thrust_hi - g_lo - d_lo + self._allowed
-        lo, hi = v * t + 0.5 * a_lo * t * t, v * t + 0.5 * a_hi * t * t
+        first, second = self._run[0], self._run[1]
+        h_lo = min(first[1], second[1]) - g_hi - d_hi - self._allowed  # the half period before p1
+        h_hi = max(first[2], second[2]) - g_lo - d_lo + self._allowed
+        w = 0.5 * self.dt * t  # its acceleration acts on the speed over the whole run
+        lo = v * t + w * h_lo + 0.5 * a_lo * t * t
+        hi = v * t + w * h_hi + 0.5 * a_hi * t * t
         return lo - STOP_TOL <= 0.0 <= hi + STOP_TOL
 
-    def update(self, pitch: float, voltage: float) -> None:
-        """The reading at the end of a period that applied ``voltage`` [V]."""
+    def _jump_check(self) -> None:
+        """The jump test on the last three readings ``x0, x1, x2`` (stamps ``s0, s1, s2``): the
+        change of the mean speed ``(x2 - x1) / h2 - (x1 - x0) / h1`` is the beam's acceleration
+        integrated over the ``(h1 + h2) / 2`` between the two periods' middles, and that
+        acceleration is bounded by the plant: thrust of the two periods' drives (the hull of their
+        bands: the rotor is between them, the drive reaches it late), gravity over the readings'
+        range, damping over the speeds seen, friction, each allowed plant's. A reading that
+        jumps by more (an encoder miscount, a glitch, an offset or a sign flip that appears in one
+        period: a 10 deg offset passed every check, 1.75 rad/s being under the rate check's 6) is an
+        :class:`ImplausibleReading`; one that stops within one count in one period, faster than any
+        such plant brakes, a frozen sensor (:class:`ModelDisagreement`, the stop-dead test's
+        one-period twin). Off near the end stop (``JUMP_END_STOP``)."""
+        (x0, s0, *_), (x1, s1, lo1, hi1), (x2, s2, lo2, hi2) = self._path
+        h1, h2 = s1 - s0, s2 - s1
+        if not (h1 > 1e-6 and h2 > 1e-6):
+            return  # a clock that did not advance (a fake one): no speeds to compare
+        if max(abs(x0), abs(x1), abs(x2)) >= self.end_stop - JUMP_END_STOP:
+            return
+        f = self.factor
+        s_lo, s_hi = math.sin(min(x0, x1, x2)), math.sin(max(x0, x1, x2))  # sin is monotone on the travel
+        g_lo = min(self._grav * s_lo / f, self._grav * s_lo * f)
+        g_hi = max(self._grav * s_hi / f, self._grav * s_hi * f)
+        v1, v2 = (x1 - x0) / h1, (x2 - x1) / h2
+        # the speed within the two periods: between the two means, give or take the slack's worth
+        v_lo, v_hi = min(v1, v2) - JUMP_TOL / min(h1, h2), max(v1, v2) + JUMP_TOL / min(h1, h2)
+        d_lo, d_hi = self._damp * v_lo * (f if v_lo < 0 else 1 / f), self._damp * v_hi * (f if v_hi > 0 else 1 / f)
+        a_lo = min(lo1, lo2) - g_hi - d_hi - self._allowed
+        a_hi = max(hi1, hi2) - g_lo - d_lo + self._allowed
+        mid = 0.5 * (h1 + h2)
+        tol = JUMP_TOL * (1.0 / h1 + 1.0 / h2)
+        change = v2 - v1
+        if a_lo * mid - tol <= change <= a_hi * mid + tol:
+            return
+        bound = (
+            f"where no plant near the model (thrust and gravity each within x{f:g}) changes it by more than "
+            f"{math.degrees(a_lo * mid):.0f}..{math.degrees(a_hi * mid):.0f} deg/s (+-{math.degrees(tol):.0f}) under "
+            f"the drive"
+        )
+        if abs(x2 - x1) <= COUNT_RAD * 1.01:  # it stopped within one period: frozen, not a jump
+            raise ModelDisagreement(
+                f"pitch reading stopped dead at {math.degrees(x2):.2f} deg within one period (after "
+                f"{math.degrees(x0):.2f}, {math.degrees(x1):.2f}): its speed changed by {math.degrees(change):.0f} "
+                f"deg/s within {mid * 1e3:.0f} ms, {bound}; the sensor is frozen (the drive is blind), or the drive "
+                f"does not reach the motors"
+            )
+        raise ImplausibleReading(
+            f"pitch reading jumped to {math.degrees(x2):.2f} deg (from {math.degrees(x1):.2f}, after "
+            f"{math.degrees(x0):.2f}): its speed changed by {math.degrees(change):.0f} deg/s within "
+            f"{mid * 1e3:.0f} ms, {bound}: an encoder miscount, a glitch or an offset"
+        )
+
+    def update(self, pitch: float, voltage: float, stamp: float | None = None) -> None:
+        """The reading at the end of a period that applied ``voltage`` [V]; ``stamp``: the host's
+        time of the reading [s] (the jump test's intervals; default: one period after the last)."""
         if self.steps <= 0:
             return
         v = float(voltage) if math.isfinite(voltage) else 0.0
         self._rotor, mean_full = self._advance(self._rotor, self._effective(v, self.dead_zone))
         self._rotor_db, mean_db = self._advance(self._rotor_db, self._effective(v, self.dead_zone + self.volts))
         row = (float(pitch), *self._thrust_band(mean_full, mean_db), v)
+        if stamp is None:
+            stamp = self._path[-1][1] + self.dt if self._path else 0.0
+        self._path.append((row[0], float(stamp), row[1], row[2]))
+        if len(self._path) == 3:
+            self._jump_check()
         if any(abs(pitch - r[0]) > COUNT_RAD * 1.01 for r in self._run):
             self._before = self._run[-1][0]  # a new run of readings at rest begins here
             self._run.clear()
@@ -173,7 +257,7 @@ class ModelCheck:
                     f"pitch reading stopped dead at {math.degrees(pitch):.2f} deg (within one count for {STOP_STEPS} "
                     f"periods) right after moving at {math.degrees(speed):.0f} deg/s, under {row[3]:.1f} V: "
                     f"no plant near the model (thrust and gravity each within x{self.factor:g}) stops that fast; "
-                    f"the sensor is frozen (the drive is blind)"
+                    f"the sensor is frozen (the drive is blind), or the drive does not reach the motors"
                 )
         if n < self.steps + 1 or self._at_end_stop(pitch):
             return
@@ -190,6 +274,6 @@ class ModelCheck:
             f"pitch reading {math.degrees(pitch):.2f} deg held within one count for {periods} periods under "
             f"{min(volts):.1f}..{max(volts):.1f} V, where no plant near the model (thrust and gravity each within "
             f"x{self.factor:g}, a {self.volts:g} V dead band, friction) rests: its readings would have curved away by "
-            f"at least {math.degrees(off):.1f} deg more; the sensor is frozen (the drive was blind) or the zero is "
-            f"wrong"
+            f"at least {math.degrees(off):.1f} deg more; the sensor is frozen (the drive was blind), the zero is "
+            f"wrong, or the drive does not reach the motors"
         )
