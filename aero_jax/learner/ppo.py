@@ -165,6 +165,7 @@ class Rollout:
     rewards: jax.Array  # [T] reward, + gamma V(final obs) on a timeout
     dones: jax.Array  # [T] episode ended (terminated or truncated) at this step
     voltage: jax.Array  # [T] applied voltage [V] (for logging)
+    env_rewards: jax.Array  # [T] the reward the environment returned (Monitor's; no bootstrap), for logging
 
 
 @struct.dataclass
@@ -178,6 +179,42 @@ class Batch:
     returns: jax.Array  # [N]
 
 
+EPISODE_WINDOW = 100
+"""Completed episodes SB3's ``rollout/ep_rew_mean`` and ``ep_len_mean`` average over (its
+``ep_info_buffer``: ``deque(maxlen=stats_window_size)``, 100 by default)."""
+
+
+@struct.dataclass
+class EpisodeWindow:
+    """SB3's ``ep_info_buffer`` as a ring: the return and length of the last :data:`EPISODE_WINDOW`
+    completed training episodes of one run, and the episode in progress.
+
+    An episode is completed when it terminates or is truncated (Monitor records both); its return
+    is the sum of the rewards the environment returned (Monitor's, without the timeout bootstrap).
+    Logging only: nothing of it enters the PPO computation.
+    """
+
+    returns: jax.Array  # [EPISODE_WINDOW] float32 episode returns, ring slot count % EPISODE_WINDOW next
+    lengths: jax.Array  # [EPISODE_WINDOW] int32 episode lengths [steps]
+    count: jax.Array  # int32 completed episodes recorded so far (the ring holds min(count, 100))
+    current_return: jax.Array  # float32 return so far of the episode in progress
+    current_length: jax.Array  # int32 its steps so far
+    tracked: jax.Array  # bool: current_* cover the episode in progress from its start
+
+
+def empty_episode_window(tracked: bool = True) -> EpisodeWindow:
+    """No episode completed yet. ``tracked=False``: the episode in progress began before the
+    window existed (a resumed checkpoint of an aero_jax without it), so it is left out when it ends."""
+    return EpisodeWindow(
+        returns=jnp.zeros((EPISODE_WINDOW,), jnp.float32),
+        lengths=jnp.zeros((EPISODE_WINDOW,), jnp.int32),
+        count=jnp.zeros((), jnp.int32),
+        current_return=jnp.zeros((), jnp.float32),
+        current_length=jnp.zeros((), jnp.int32),
+        tracked=jnp.array(tracked),
+    )
+
+
 @struct.dataclass
 class TrainState:
     """Everything a run carries from one PPO iteration to the next."""
@@ -188,6 +225,9 @@ class TrainState:
     obs: jax.Array  # [3] the observation the next rollout starts from
     key: jax.Array
     diverged_at: jax.Array  # int32 env step at which loss or params turned non-finite, -1 if never
+    episodes: EpisodeWindow
+    """The completed episodes SB3's ``rollout/ep_*_mean`` average (logging only; a checkpoint of an
+    aero_jax without it resumes with it empty: :func:`empty_episode_window`)."""
 
 
 @struct.dataclass
@@ -207,6 +247,17 @@ class IterationMetrics:
     rollout_voltage: jax.Array  # mean |V| of the rollout [V]
     episodes: jax.Array  # episodes that ended in the rollout
     finite: jax.Array  # bool: losses and parameters finite after the update
+    # SB3's logger values (``stable_baselines3/common/on_policy_algorithm.py``, ``ppo/ppo.py``):
+    ep_rew_mean: jax.Array  # rollout/ep_rew_mean: mean return of the last 100 completed episodes, NaN if none
+    ep_len_mean: jax.Array  # rollout/ep_len_mean: their mean length [steps], NaN if none
+    loss: jax.Array  # train/loss: the total loss of the last minibatch of the last epoch
+    explained_variance: jax.Array  # train/explained_variance of the rollout's values for its GAE returns
+    std: jax.Array  # train/std: mean exp(log_std) after the update [action units]
+
+
+LOGGED_FIELDS = ("ep_rew_mean", "ep_len_mean", "loss", "explained_variance", "std")
+"""The :class:`IterationMetrics` fields that aero_jax 0.1 studies before SB3's ``rollout/ep_*``
+and ``train/{loss, explained_variance, std}`` tags did not record (their checkpoints lack them)."""
 
 
 # --------------------------------------------------------------------------------------
@@ -234,6 +285,7 @@ def init_train_state(config: PPOConfig, env_params: EnvParams, key: jax.Array) -
         obs=obs,
         key=k_run,
         diverged_at=jnp.array(-1, jnp.int32),
+        episodes=empty_episode_window(),
     )
 
 
@@ -284,6 +336,7 @@ def finish_rollout(
     timeout bootstrap. Used by :func:`collect_rollout` and by the hardware loop's host rollouts.
     """
     values = networks.value(params, obs, config.precision)
+    env_rewards = rewards
     # SB3 on_policy_algorithm.py: "Handle timeout by bootstrapping with value function"
     # (issue #633): only truncations, never terminations, get gamma * V(terminal_observation).
     final_values = networks.value(params, final_obs, config.precision)
@@ -296,6 +349,7 @@ def finish_rollout(
         rewards=rewards,
         dones=terminated | truncated,
         voltage=voltage,
+        env_rewards=env_rewards,
     )
     return rollout, networks.value(params, last_obs, config.precision)
 
@@ -357,10 +411,11 @@ def ppo_loss(params, batch: Batch, config: PPOConfig):
 
 
 def minibatch_update(config: PPOConfig, params, opt_state, batch: Batch):
-    """One gradient step: grad of :func:`ppo_loss`, global-norm clip, Adam."""
-    (_, aux), grads = jax.value_and_grad(ppo_loss, has_aux=True)(params, batch, config)
+    """One gradient step: grad of :func:`ppo_loss`, global-norm clip, Adam. ``aux`` holds the
+    loss components and the total ``"loss"`` (before the step)."""
+    (loss, aux), grads = jax.value_and_grad(ppo_loss, has_aux=True)(params, batch, config)
     updates, opt_state = make_optimizer(config).update(grads, opt_state, params)
-    return optax.apply_updates(params, updates), opt_state, aux
+    return optax.apply_updates(params, updates), opt_state, {**aux, "loss": loss}
 
 
 def update_epoch(config: PPOConfig, params, opt_state, data: Batch, key):
@@ -379,12 +434,29 @@ def update_epoch(config: PPOConfig, params, opt_state, data: Batch, key):
     return params, opt_state, aux
 
 
+def explained_variance(y_pred, y_true):
+    """SB3 ``common/utils.py`` ``explained_variance``: ``1 - Var[y_true - y_pred] / Var[y_true]``
+    (population variances), NaN when ``Var[y_true] == 0``. ``[N]`` arrays; a scalar."""
+    var_y = jnp.var(y_true)
+    return jnp.where(var_y == 0, jnp.nan, 1.0 - jnp.var(y_true - y_pred) / jnp.where(var_y == 0, 1.0, var_y))
+
+
 def ppo_update(config: PPOConfig, params, opt_state, rollout: Rollout, last_value, key):
     """SB3 ``PPO.train`` after a rollout: GAE, then ``n_epochs`` epochs of minibatch steps.
 
     ``rollout`` may come from :func:`collect_rollout` or from the host (the hardware loop).
     Returns ``(params, opt_state, aux)`` with ``aux`` the losses averaged over all steps.
     """
+    params, opt_state, aux, _ = ppo_update_logged(config, params, opt_state, rollout, last_value, key)
+    return params, opt_state, aux
+
+
+def ppo_update_logged(config: PPOConfig, params, opt_state, rollout: Rollout, last_value, key):
+    """:func:`ppo_update` with the rest of what SB3's ``PPO.train`` logs: ``(params, opt_state,
+    aux, logged)``, ``logged`` = ``{"loss"``: the total loss of the last minibatch of the last
+    epoch (SB3's ``loss.item()``), ``"explained_variance"``: of the rollout's values for its GAE
+    returns (:func:`explained_variance`), ``"std"``: ``mean(exp(log_std))`` after the update``}``.
+    The update is :func:`ppo_update`'s, the same numbers."""
     advantages, returns = compute_gae(
         rollout.rewards, rollout.values, rollout.dones, last_value, config.gamma, config.gae_lambda
     )
@@ -402,7 +474,13 @@ def ppo_update(config: PPOConfig, params, opt_state, rollout: Rollout, last_valu
         return (params, opt_state), aux
 
     (params, opt_state), aux = jax.lax.scan(one_epoch, (params, opt_state), jax.random.split(key, config.n_epochs))
-    return params, opt_state, jax.tree.map(jnp.mean, aux)
+    losses = aux.pop("loss")  # [n_epochs, n_minibatches]
+    logged = {
+        "loss": losses[-1, -1],
+        "explained_variance": explained_variance(rollout.values, returns),
+        "std": jnp.mean(jnp.exp(params["log_std"])),
+    }
+    return params, opt_state, jax.tree.map(jnp.mean, aux), logged
 
 
 def deterministic_policy(params):
@@ -443,6 +521,53 @@ def rollout_stats(rollout: Rollout) -> dict:
     }
 
 
+def record_episodes(window: EpisodeWindow, env_rewards, dones) -> EpisodeWindow:
+    """``window`` after a rollout's ``env_rewards [T]`` and ``dones [T]`` (bool): SB3's Monitor
+    and ``_update_info_buffer``, vectorised. The returns within each episode are a segmented
+    associative scan (the carried return of the episode in progress as its first element),
+    the lengths steps since the episode's start; the episodes completed in the rollout go into the
+    ring in order (only the last :data:`EPISODE_WINDOW` of them, so every slot is written once)."""
+    W, T = EPISODE_WINDOW, dones.shape[0]
+    t = jnp.arange(T, dtype=jnp.int32)
+    starts = jnp.concatenate([jnp.zeros((1,), bool), dones[:-1]])  # an episode starts after each end
+
+    def segmented_sum(a, b):
+        (va, sa), (vb, sb) = a, b
+        return jnp.where(sb, vb, va + vb), sa | sb
+
+    values = jnp.concatenate([window.current_return[None], env_rewards.astype(jnp.float32)])
+    running, _ = jax.lax.associative_scan(segmented_sum, (values, jnp.concatenate([jnp.ones((1,), bool), starts])))
+    running = running[1:]  # [T] return of the episode in progress, through step t
+    last_start = jax.lax.cummax(jnp.where(starts, t, -1))
+    length = jnp.where(last_start >= 0, t - last_start + 1, window.current_length + t + 1)
+
+    nth = jnp.cumsum(dones.astype(jnp.int32)) - 1  # which of the rollout's completed episodes ends at t
+    recorded = dones & (window.tracked | (nth > 0))
+    ordinal = window.count + jnp.cumsum(recorded.astype(jnp.int32)) - 1
+    count = window.count + jnp.sum(recorded.astype(jnp.int32))
+    slot = jnp.where(recorded & (ordinal >= count - W), ordinal % W, W)  # W: dropped
+    ended = dones[-1]
+    return EpisodeWindow(
+        returns=window.returns.at[slot].set(running, mode="drop"),
+        lengths=window.lengths.at[slot].set(length, mode="drop"),
+        count=count,
+        current_return=jnp.where(ended, 0.0, running[-1]).astype(jnp.float32),
+        current_length=jnp.where(ended, 0, length[-1]).astype(jnp.int32),
+        tracked=window.tracked | jnp.any(dones),
+    )
+
+
+def episode_means(window: EpisodeWindow):
+    """SB3's ``rollout/ep_rew_mean`` and ``rollout/ep_len_mean``: ``safe_mean`` of the window's
+    returns and lengths, ``(NaN, NaN)`` while no episode has completed."""
+    n = jnp.minimum(window.count, EPISODE_WINDOW)
+    held = jnp.arange(EPISODE_WINDOW) < n
+    denominator = jnp.maximum(n, 1).astype(jnp.float32)
+    rew = jnp.sum(jnp.where(held, window.returns, 0.0)) / denominator
+    length = jnp.sum(jnp.where(held, window.lengths, 0)).astype(jnp.float32) / denominator
+    return jnp.where(n > 0, rew, jnp.nan), jnp.where(n > 0, length, jnp.nan)
+
+
 def all_finite(params, aux):
     """Whether every parameter and every loss of an update is finite (a bool scalar)."""
     leaves = jax.tree.leaves(params) + list(aux.values())
@@ -462,7 +587,11 @@ def ppo_iteration(config: PPOConfig, env_params: EnvParams, state: TrainState, i
     rollout, env_state, last_obs, last_value = collect_rollout(
         config, state.params, env_params, state.env_state, state.obs, k_rollout
     )
-    params, opt_state, aux = ppo_update(config, state.params, state.opt_state, rollout, last_value, k_epochs)
+    params, opt_state, aux, logged = ppo_update_logged(
+        config, state.params, state.opt_state, rollout, last_value, k_epochs
+    )
+    episodes = record_episodes(state.episodes, rollout.env_rewards, rollout.dones)
+    ep_rew_mean, ep_len_mean = episode_means(episodes)
 
     finite = all_finite(params, aux)
     diverged_at = jnp.where((state.diverged_at < 0) & ~finite, steps_after, state.diverged_at)
@@ -474,6 +603,7 @@ def ppo_iteration(config: PPOConfig, env_params: EnvParams, state: TrainState, i
         obs=last_obs,
         key=key,
         diverged_at=diverged_at.astype(jnp.int32),
+        episodes=episodes,
     )
     metrics = IterationMetrics(
         eval_step=jnp.where(has_eval, eval_step, -1).astype(jnp.int32),
@@ -487,6 +617,9 @@ def ppo_iteration(config: PPOConfig, env_params: EnvParams, state: TrainState, i
         clip_fraction=aux["clip_fraction"],
         **rollout_stats(rollout),
         finite=finite,
+        ep_rew_mean=ep_rew_mean,
+        ep_len_mean=ep_len_mean,
+        **logged,
     )
     return new_state, metrics
 

@@ -16,6 +16,12 @@ error says so (and carries its name in :attr:`CheckpointError.fallback`).
 :class:`CheckpointWarning` and marks the returned metadata with ``"fallback_from"`` (the
 one-line reason the newer step was refused). The metadata returned is always the restored
 step's own (from its manifest), so its fields match the tree.
+
+Layouts: a tree that gained fields since older checkpoints were written restores those with
+``restore(lambda meta: ..., ...)``, a function of the step's metadata that gives the structure to
+restore into: for an older layout :func:`without_paths` of today's structure, whose restored
+tree :func:`fill_paths` completes with today's defaults (the sweep records its layout as the
+``tree_layout`` of its metadata: :mod:`aero_jax.sweep.runner`).
 """
 
 from __future__ import annotations
@@ -170,6 +176,40 @@ def verify_checksums(directory, expected_sha256: str | None = None) -> dict | No
             raise CheckpointError(f"{path}: sha256 differs from {mpath.name}; the file is corrupted")
     meta = manifest.get("meta")
     return meta if isinstance(meta, dict) else None
+
+
+def _split(path: str) -> list[str]:
+    return path.split(".")
+
+
+def without_paths(tree, paths) -> dict:
+    """``tree`` as orbax stores it (nested dicts of its field and key names:
+    ``orbax.checkpoint.tree.serialize_tree``, host arrays) without the dotted ``paths``
+    (``"state.episodes"``): the structure a checkpoint written before those fields existed restores into."""
+    import orbax.checkpoint as ocp  # imported lazily: it is slow to import
+
+    serial = ocp.tree.serialize_tree(to_host(tree), keep_empty_nodes=True)
+    for path in paths:
+        *parents, name = _split(path)
+        node = serial
+        for part in parents:
+            node = node[part]
+        del node[name]
+    return serial
+
+
+def fill_paths(restored: dict, defaults):
+    """``defaults``' tree (its types and structure) with the leaves of ``restored`` (a tree restored
+    into :func:`without_paths`) wherever it has them, ``defaults``' own leaves where it lacks them."""
+    import orbax.checkpoint as ocp  # imported lazily: it is slow to import
+
+    def merge(base, new):
+        if isinstance(base, dict) and isinstance(new, dict):
+            return {k: merge(v, new[k]) if k in new else v for k, v in base.items()}
+        return new
+
+    merged = merge(ocp.tree.serialize_tree(to_host(defaults), keep_empty_nodes=True), restored)
+    return ocp.tree.deserialize_tree(merged, defaults, keep_empty_nodes=True)
 
 
 def orbax_restore(directory: Path, like=None):
@@ -484,7 +524,8 @@ class Checkpointer:
     # ---- restore -----------------------------------------------------------------------
 
     def _restore_step(self, step_dir: Path, like, expected_sha: str | None, pointer: dict | None):
-        """Verify then restore one step; ``(tree, meta)``. Raises CheckpointError."""
+        """Verify then restore one step; ``(tree, meta)``. Raises CheckpointError. ``like`` may be
+        a function of the step's metadata (its layout) that gives the structure."""
         meta = verify_checksums(step_dir, expected_sha)
         if meta is None:
             raise CheckpointError(f"{step_dir / CHECKSUMS}: has no 'meta' record of the step")
@@ -492,14 +533,15 @@ class Checkpointer:
             raise CheckpointError(
                 f"{self._pointer}: differs from the step's own record ({self._edited_fields(pointer)})"
             )
-        return orbax_restore(step_dir, like), dict(meta)
+        return orbax_restore(step_dir, like(dict(meta)) if callable(like) else like), dict(meta)
 
     def _older_candidates(self, below: int | None) -> list[Path]:
         """Committed step directories (with a manifest), newest first, numbered below ``below``."""
         return [p for n, p in reversed(self._steps()) if (below is None or n < below) and (p / CHECKSUMS).is_file()]
 
     def restore(self, like, fallback: bool = False):
-        """Restore the latest checkpoint into the structure of ``like``; ``(tree, meta)``.
+        """Restore the latest checkpoint into the structure of ``like`` (or of ``like(meta)``, a
+        function of the step's own metadata: the layout it was written in); ``(tree, meta)``.
 
         Everything is verified before orbax reads a byte. A damaged latest checkpoint raises
         :class:`CheckpointError`; with ``fallback=True`` the newest intact older step is

@@ -14,13 +14,13 @@ step); :meth:`ScalarLog.append` adds the rows of what was trained since.
 (:mod:`aero_jax.hardware.train`) use: SB3's logger tags for the fields of
 :class:`aero_jax.learner.ppo.IterationMetrics` (:func:`sb3_values` applies SB3's conventions).
 The study adds SB3's ``time/total_timesteps``, ``train/learning_rate``, ``eval/mean_reward`` and
-``eval/mean_ep_length`` with SB3's meaning (:func:`sb3_derived`) and SB3's ``time/fps``
-(:func:`sb3_fps`), so that an SB3 run and a study's run overlay in one TensorBoard. The
+``eval/mean_ep_length`` with SB3's meaning (:func:`sb3_derived`), SB3's ``time/fps``
+(:func:`sb3_fps`) and the values its compiled loop records for SB3's ``rollout/ep_rew_mean``,
+``rollout/ep_len_mean``, ``train/loss``, ``train/explained_variance`` and ``train/std``
+(:data:`SB3_LOGGED`), so that an SB3 run and a study's run overlay in one TensorBoard. The
 Aero-specific tags (``eval/mean_deviation_deg``, ``rollout/reward_per_step``, ...) stay beside them.
-SB3 tags the study does not write (they need values its compiled loop does not record):
-``rollout/ep_rew_mean``, ``rollout/ep_len_mean``, ``train/loss``, ``train/explained_variance``,
-``train/std``. One difference of timing: SB3 dumps an update's ``train/*`` with the next
-rollout's step (its learn loop logs before it trains); here they carry their own iteration's step.
+One difference of timing: SB3 dumps an update's ``train/*`` with the next rollout's step (its
+learn loop logs before it trains); here they carry their own iteration's step.
 """
 
 from __future__ import annotations
@@ -62,6 +62,23 @@ EVAL_LENGTH = "eval/mean_ep_length"
 SB3_DERIVED = (TOTAL_TIMESTEPS, LEARNING_RATE, EVAL_REWARD, EVAL_LENGTH)
 """SB3's tags that the study derives from its record (:func:`sb3_derived`), beside :data:`SCALARS`
 and :data:`FPS`."""
+SB3_LOGGED = {
+    "rollout/ep_rew_mean": "ep_rew_mean",
+    "rollout/ep_len_mean": "ep_len_mean",
+    "train/loss": "loss",
+    "train/explained_variance": "explained_variance",
+    "train/std": "std",
+}
+"""SB3's tags of values the study's compiled loop records with SB3's meaning -> their
+:class:`aero_jax.learner.ppo.IterationMetrics` field: ``rollout/ep_rew_mean`` and
+``rollout/ep_len_mean`` the mean return and length of the run's last 100 completed training
+episodes (SB3's ``ep_info_buffer`` as Monitor fills it: the environment's reward, an episode
+completed by termination or truncation; none while no episode has completed, as SB3 logs none),
+``train/loss`` the total loss of the update's last minibatch, ``train/explained_variance`` the
+rollout's values against its GAE returns (NaN, no event, when the returns do not vary),
+``train/std`` ``mean(exp(log_std))`` after the update. A study resumed from a checkpoint of an
+aero_jax before them has none for the iterations trained before, and its episode window starts
+empty then (:data:`aero_jax.sweep.runner.CHECKPOINT_LAYOUT`)."""
 
 
 def sb3_fps(steps: int, seconds: float) -> float:
@@ -109,6 +126,16 @@ def sb3_values(fields: Mapping[str, float], evaluated: bool) -> dict[str, float]
         if tag.startswith("eval/") and not evaluated:
             v = math.nan
         values[tag] = v
+    return values
+
+
+def sb3_logged(fields: Mapping[str, float]) -> dict[str, float]:
+    """``{tag: value}`` of :data:`SB3_LOGGED` from one iteration's ``{field: value}`` (NaN for a
+    missing or None field: metrics of an older record)."""
+    values = {}
+    for tag, name in SB3_LOGGED.items():
+        v = fields.get(name)
+        values[tag] = math.nan if v is None else float(v)
     return values
 
 

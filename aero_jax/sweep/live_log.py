@@ -3,7 +3,7 @@
 After every chunk the runner hands the host metrics of the iterations it just trained to
 :meth:`LiveLog.append`; every run (arm, seed) and iteration becomes one row of
 ``DIR/progress.csv`` and one TensorBoard step under ``DIR/tb/ARM/seed_K/`` with the scalars SB3's
-logger reports (:data:`SCALARS`; the step is the run's env steps at the end of the iteration), so
+logger reports (:data:`TAGS`; the step is the run's env steps at the end of the iteration), so
 ``tensorboard --logdir DIR/tb`` shows every arm and seed while the study runs.
 
 The logs are derived from the checkpointed metrics, never the other way round: a resume calls
@@ -27,6 +27,7 @@ from aero_jax.store.scalar_log import (
     FPS,
     PROGRESS,  # noqa: F401 (re-exported: the live log's names)
     SB3_DERIVED,
+    SB3_LOGGED,
     SCALARS,  # noqa: F401
     TB_DIR,  # noqa: F401 (re-exported)
     Row,
@@ -38,8 +39,10 @@ KEYS = ["arm", "seed", "iteration", "env_steps"]
 COLUMNS = [*KEYS, *SCALARS, FPS]
 """The columns the study's and the device's logs share, first in both (``python -m aero_jax.hardware
 train`` writes its own after them)."""
-TAGS = [*SCALARS, FPS, *SB3_DERIVED]
-"""The study's tags: the shared ones, then SB3's derived ones."""
+TAGS = [*SCALARS, FPS, *SB3_DERIVED, *SB3_LOGGED]
+"""The study's tags: the shared ones, then SB3's derived ones, then SB3's logged ones (the
+columns of a study's ``progress.csv`` in this order; a log written before the later ones reads
+with them NaN)."""
 STUDY_COLUMNS = [*KEYS, *TAGS]
 
 
@@ -86,6 +89,9 @@ class LiveLog:
         a rebuild writes the rows in the order the chunks did); the group had trained
         ``elapsed_before`` seconds before these iterations, which took ``chunk_s``."""
         fields = {name: np.asarray(getattr(metrics, name)) for name in SCALARS.values()}
+        nan = np.full(np.shape(metrics.eval_step), np.nan, np.float32)
+        # Metrics of a record without SB3's logged values (hand-made ones, an older aero_jax's): NaN.
+        logged = {name: np.asarray(getattr(metrics, name, nan)) for name in SB3_LOGGED.values()}
         eval_step = np.asarray(metrics.eval_step)
         evaluated = eval_step >= 0
         crashed = np.asarray(getattr(metrics, "eval_crashed", np.zeros(eval_step.shape, bool)), bool)
@@ -96,6 +102,7 @@ class LiveLog:
                 arm, seed = self.arms[r // self.seeds], r % self.seeds
                 values = scalar_log.sb3_values({k: x[r, it] for k, x in fields.items()}, bool(evaluated[r, it]))
                 values[FPS] = fps
+                values.update(scalar_log.sb3_logged({k: x[r, it] for k, x in logged.items()}))
                 values.update(
                     scalar_log.sb3_derived(
                         step,

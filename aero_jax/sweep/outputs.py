@@ -17,7 +17,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from aero_jax.learner import policy_files
+from aero_jax.learner import policy_files, ppo
 from aero_jax.store import files, provenance
 from aero_jax.sweep import parallel, report
 from aero_jax.task import figures
@@ -96,6 +96,7 @@ def write_metrics(result, out: Path) -> None:
                 "rollout_reward",
                 "rollout_voltage",
                 "episodes",
+                *ppo.LOGGED_FIELDS,  # SB3's rollout/ep_*_mean, train/{loss, explained_variance, std}
             )
         },
     )

@@ -36,6 +36,7 @@ import numpy as np
 
 from aero_jax.config import ConfigError, count, hms
 from aero_jax.learner import ppo
+from aero_jax.store import checkpointer
 from aero_jax.store.checkpointer import Checkpointer
 from aero_jax.sweep import out_dir, parallel
 from aero_jax.sweep.live_log import LiveLog
@@ -327,6 +328,37 @@ def _checkpoint_like(config, env0, keys0, ppo0, n_rows: int, init_fn):
     }
 
 
+CHECKPOINT_LAYOUT = 2
+"""The layout of the sweep's checkpoint tree, recorded as its metadata's ``tree_layout``. 1 (no
+``tree_layout``): before SB3's episode window (``state.episodes``) and logged values
+(``metrics.`` :data:`aero_jax.learner.ppo.LOGGED_FIELDS`); 2: with them."""
+_ABSENT_BEFORE = {1: ("state.episodes", *(f"metrics.{name}" for name in ppo.LOGGED_FIELDS))}
+"""The paths of today's tree that a checkpoint of each older layout lacks."""
+
+
+def _layout(meta: dict) -> int:
+    return int(meta.get("tree_layout", 1))
+
+
+def _like_of_layout(like: dict, meta: dict):
+    """What a step of ``meta``'s layout restores into (today's ``like`` without what it lacks)."""
+    layout = _layout(meta)
+    return like if layout >= CHECKPOINT_LAYOUT else checkpointer.without_paths(like, _ABSENT_BEFORE[layout])
+
+
+def _complete(tree, like: dict, meta: dict) -> dict:
+    """A restored tree of an older layout in today's: the episode window of every run empty, its
+    episode in progress left out (it began before the window existed), the logged values of the
+    iterations trained before unset (NaN); everything else as restored."""
+    if _layout(meta) >= CHECKPOINT_LAYOUT:
+        return tree
+    state = like["state"]
+    n = np.asarray(state.diverged_at).shape[0]
+    empty = jax.tree.map(lambda x: np.repeat(np.asarray(x)[None], n, axis=0), ppo.empty_episode_window(tracked=False))
+    defaults = {**like, "state": state.replace(episodes=empty), "metrics": jax.tree.map(_unset, like["metrics"])}
+    return checkpointer.fill_paths(tree, defaults)
+
+
 def _latest_eval(metrics, n_runs: int, n_arms: int, done: int):
     """``[n_arms, n_seeds]`` deviation of each run's latest evaluation so far (NaN if none)."""
     dev = np.asarray(metrics.eval_deviation)[:n_runs, :done]
@@ -554,7 +586,8 @@ def _restore_or_init(
             f"({_describe_difference(meta.get('hash_parts'), sweep.hash_parts_with(p.layout))}); "
             f"rerun with the same settings, or pass --force to start again"
         )
-    tree, meta = ckpt.restore(like, fallback=fallback)
+    tree, meta = ckpt.restore(lambda m: _like_of_layout(like, m), fallback=fallback)
+    tree = _complete(tree, like, meta)
     chunk_s = [float(x) for x in meta.get("chunk_wall_s", [])]
     if parallel.is_main_process():
         if meta["group"] >= p.n_groups:
@@ -728,6 +761,7 @@ def _train_group(
                 "sweep": sweep.name,
                 "hash_parts": sweep.hash_parts_with(p.layout),
                 "chunk_wall_s": done.chunk_s,
+                "tree_layout": CHECKPOINT_LAYOUT,
             },
         )
         finished = event(c, lo, hi, done.chunk_s[-1], True, host_state)
