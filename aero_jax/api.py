@@ -47,7 +47,8 @@ class Trained:
     """What :func:`train` returns: every seed's final and best policy and its metrics.
 
     Arrays have the seed axis first (``[seeds, ...]``, numpy); ``metrics`` are the per-iteration
-    :class:`aero_jax.learner.ppo.IterationMetrics` ``[seeds, iterations]``.
+    :class:`aero_jax.learner.ppo.IterationMetrics` ``[seeds, iterations]`` (with what SB3's logger
+    reports: ``ep_rew_mean``, ``ep_len_mean``, ``loss``, ``explained_variance``, ``std``).
     """
 
     preset: str

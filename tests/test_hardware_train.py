@@ -206,6 +206,21 @@ def test_training_writes_the_sweeps_live_logs(trained_run):
     assert sum(v for _, v in ev["rollout/safety_stops"]) == summary["safety_stops"]
 
 
+def test_the_device_logs_sb3s_update_values(trained_run):
+    """``train/loss``, ``train/explained_variance`` and ``train/std`` as the study logs them, from
+    the same learner: each update's record read back from the events, ``train/std`` of the last
+    update against ``mean(exp(log_std))`` of the checkpointed parameters."""
+    out, history = trained_run, _history(trained_run)
+    ev = _events(out / "tb")
+    for tag, name in (("train/loss", "loss"), ("train/explained_variance", "explained_variance"), ("train/std", "std")):
+        assert [s for s, _ in ev[tag]] == [64, 128, 192, 256]
+        np.testing.assert_allclose([v for _, v in ev[tag]], [h[name] for h in history], rtol=1e-6)
+    ck = checkpointer.Checkpointer(out / "checkpoints")
+    log_std = np.asarray(checkpointer.orbax_restore(ck.directory / ck.latest()["path"])["params"]["log_std"])
+    assert ev["train/std"][-1][1] == pytest.approx(float(np.mean(np.exp(log_std))), rel=1e-6)
+    assert "rollout/ep_rew_mean" not in ev  # the study's only
+
+
 @pytest.mark.parametrize("kill_in", [2, 4], ids=["second update", "last update"])
 def test_a_run_killed_between_checkpoint_and_live_log_resumes_to_whole_logs(
     trained_run, tmp_path, monkeypatch, kill_in

@@ -79,11 +79,22 @@ from aero_jax.task import evaluation, figures, paper
 log = logging.getLogger("aero_jax.hardware")
 
 LIVE_KEYS = ["arm", "seed", "iteration", "env_steps"]
-LIVE_TAGS = [*scalar_log.SCALARS, scalar_log.FPS, "eval/model_mean_deviation_deg", "rollout/safety_stops"]
+UPDATE_TAGS = ("train/loss", "train/explained_variance", "train/std")
+"""SB3's tags of :data:`aero_jax.store.scalar_log.SB3_LOGGED` that the device's update records, as
+the study does (:func:`aero_jax.learner.ppo.ppo_update_logged`; none for an update recorded before
+them). SB3's ``rollout/ep_*_mean`` are the study's only: the device's episodes are not windowed."""
+LIVE_TAGS = [
+    *scalar_log.SCALARS,
+    scalar_log.FPS,
+    "eval/model_mean_deviation_deg",
+    "rollout/safety_stops",
+    *UPDATE_TAGS,
+]
 """The live logs' columns: the sweep's (``aero_jax.sweep.live_log.COLUMNS``; ``arm`` is the run's
 label, ``seed`` its ``--train-seed``), then the device's own: the same policy's deviation on the
-JAX model at each evaluation, the safety stops of the rollout. ``time/fps``: env steps per
-second of the iteration's wall time (evaluation and update included)."""
+JAX model at each evaluation, the safety stops of the rollout, then SB3's logged values of the
+update (:data:`UPDATE_TAGS`). ``time/fps``: env steps per second of the iteration's wall time
+(evaluation and update included)."""
 
 
 def live_row(h: dict, label: str, seed: int, n_steps: int) -> scalar_log.Row:
@@ -95,6 +106,8 @@ def live_row(h: dict, label: str, seed: int, n_steps: int) -> scalar_log.Row:
     model = h.get("model_deviation") if h.get("eval_step", -1) >= 0 else None
     values["eval/model_mean_deviation_deg"] = math.nan if model is None else float(model)
     values["rollout/safety_stops"] = float(h.get("safety_stops", 0))
+    logged = scalar_log.sb3_logged(h)
+    values.update({tag: logged[tag] for tag in UPDATE_TAGS})
     return scalar_log.Row(
         keys=(label, seed, int(h["iteration"]), int(h["steps"])), run=(), step=int(h["steps"]), values=values
     )
@@ -120,7 +133,7 @@ def host_update(
     last_obs,
     key,
 ):
-    """``ppo.ppo_update`` on a rollout collected on the host.
+    """``ppo.ppo_update_logged`` (the update and SB3's logged values) on a rollout collected on the host.
 
     ``obs, final_obs: [T, 3]``, ``actions: [T, 1]`` (unclipped), ``rewards, voltage: [T]``,
     ``terminated, truncated: [T]`` bool, ``last_obs: [3]``. The post-processing is
@@ -141,8 +154,8 @@ def host_update(
         voltage,
         last_obs,
     )
-    new_params, new_opt, aux = ppo.ppo_update(config, params, opt_state, rollout, last_value, key)
-    stats = {**ppo.rollout_stats(rollout), "finite": ppo.all_finite(new_params, aux)}
+    new_params, new_opt, aux, logged = ppo.ppo_update_logged(config, params, opt_state, rollout, last_value, key)
+    stats = {**ppo.rollout_stats(rollout), **logged, "finite": ppo.all_finite(new_params, aux)}
     return new_params, new_opt, aux, stats
 
 
@@ -681,6 +694,7 @@ def _iteration(
             rollout_reward=float(stats["rollout_reward"]),
             rollout_voltage=float(stats["rollout_voltage"]),
             episodes=int(stats["episodes"]),
+            **{name: float(stats[name]) for name in ("loss", "explained_variance", "std")},
             safety_stops=device.safety_stops - stops_before,
             overruns_total=device.ticker.overruns_total,
             update_s=round(time.perf_counter() - t_update, 3),
