@@ -77,6 +77,41 @@ def test_roundtrip_is_bit_identical_and_keeps_the_previous_step(ck):
     assert manifest["meta"]["chunk"] == 3 and manifest["files"]
 
 
+def test_a_checkpoint_of_an_older_layout_restores_into_todays_with_defaults(tmp_path):
+    """A tree that gained a field (a dataclass with a new leaf, a new dict key): a step written
+    without them, as the older code wrote it, restores through ``restore(like(meta))`` into
+    :func:`without_paths`, and :func:`fill_paths` gives today's types with the defaults where it
+    had nothing; a step of today's layout restores as it is."""
+    from flax import struct
+
+    @struct.dataclass
+    class Now:
+        a: np.ndarray
+        added: np.ndarray
+
+    today = {
+        "s": Now(a=np.zeros(3, np.float32), added=np.zeros(2, np.int32)),
+        "m": {"x": np.zeros(4), "y": np.zeros(1)},
+    }
+    c = Checkpointer(tmp_path / "checkpoint")
+    c.save(1, {"s": {"a": np.arange(3, dtype=np.float32)}, "m": {"x": np.arange(4.0)}}, {"layout_of_test": 1})
+    absent = ("s.added", "m.y")
+    like = lambda meta: checkpoint.without_paths(today, absent) if meta.get("layout_of_test") == 1 else today
+    tree, meta = c.restore(like)
+    defaults = {
+        "s": Now(a=np.zeros(3, np.float32), added=np.full(2, -1, np.int32)),
+        "m": {"x": np.zeros(4), "y": np.full(1, np.nan)},
+    }
+    got = checkpoint.fill_paths(tree, defaults)
+    assert isinstance(got["s"], Now) and got["s"].a.tolist() == [0.0, 1.0, 2.0] and got["s"].added.tolist() == [-1, -1]
+    assert got["m"]["x"].tolist() == [0.0, 1.0, 2.0, 3.0] and np.isnan(got["m"]["y"]).all()
+    with pytest.raises(CheckpointError, match="orbax could not restore"):  # without the layout: refused
+        c.restore(today)
+    c.save(2, defaults, {"layout_of_test": 2})
+    tree, _ = c.restore(like)
+    assert isinstance(tree["s"], Now) and tree["s"].added.tolist() == [-1, -1]
+
+
 @pytest.mark.parametrize("n_bytes", [0, 16], ids=["one-bit", "16-bytes"])
 def test_flipped_data_is_refused_before_orbax_reads(ck, monkeypatch, n_bytes):
     victim = _largest_file(ck.directory / "step_000002")

@@ -256,8 +256,8 @@ class IterationMetrics:
 
 
 LOGGED_FIELDS = ("ep_rew_mean", "ep_len_mean", "loss", "explained_variance", "std")
-"""The :class:`IterationMetrics` fields that aero_jax 0.1 studies before SB3's ``rollout/ep_*``
-and ``train/{loss, explained_variance, std}`` tags did not record (their checkpoints lack them)."""
+"""The :class:`IterationMetrics` fields of SB3's ``rollout/ep_*_mean`` and ``train/{loss,
+explained_variance, std}``: a study checkpointed by an aero_jax before them lacks them."""
 
 
 # --------------------------------------------------------------------------------------

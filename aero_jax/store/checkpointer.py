@@ -178,10 +178,6 @@ def verify_checksums(directory, expected_sha256: str | None = None) -> dict | No
     return meta if isinstance(meta, dict) else None
 
 
-def _split(path: str) -> list[str]:
-    return path.split(".")
-
-
 def without_paths(tree, paths) -> dict:
     """``tree`` as orbax stores it (nested dicts of its field and key names:
     ``orbax.checkpoint.tree.serialize_tree``, host arrays) without the dotted ``paths``
@@ -190,7 +186,7 @@ def without_paths(tree, paths) -> dict:
 
     serial = ocp.tree.serialize_tree(to_host(tree), keep_empty_nodes=True)
     for path in paths:
-        *parents, name = _split(path)
+        *parents, name = path.split(".")
         node = serial
         for part in parents:
             node = node[part]
