@@ -181,7 +181,7 @@ def curve(study, sizes, draws: int = DRAWS, seed: int = 0) -> list[Stability]:
     return [stability(study, n, draws, seed) for n in sizes]
 
 
-def curve_csv(results: list[Stability]) -> str:
+def _curve_csv(results: list[Stability]) -> str:
     """One row per size: the count's median and 90 % range, the cells reproduced in >= 90 % of
     the draws, then one column per cell (``arm:metric``) with its share giving the study's arrow."""
     buf = io.StringIO()
@@ -206,7 +206,7 @@ def curve_csv(results: list[Stability]) -> str:
     return buf.getvalue()
 
 
-def plot_curve(results: list[Stability], path) -> None:
+def _plot_curve(results: list[Stability], path) -> None:
     """Left: per cell, the share of n-seed studies that reproduce the whole study's arrow against
     n (one line per cell, coloured by metric); right: the agreement count with the paper (median
     and 90 % range of the draws) against n."""
@@ -306,8 +306,8 @@ def main(argv=None) -> int:
         files.atomic_write_text(out / "seed_stability.csv", to_csv(result))
         plot(result, out / "seed_stability.png")
         if results is not None:
-            files.atomic_write_text(out / "seed_curve.csv", curve_csv(results))
-            plot_curve(results, out / "seed_curve.png")
+            files.atomic_write_text(out / "seed_curve.csv", _curve_csv(results))
+            _plot_curve(results, out / "seed_curve.png")
     except OSError as err:
         print(f"error: --out {out}: {err.strerror or err}", file=sys.stderr)
         return 2

@@ -67,7 +67,7 @@ INCOMPLETE_STOPS: list[list[str]] = []
 backend): the commands' exit status says so, never "stopped safely" (:mod:`aero_jax.hardware.cli`)."""
 
 
-def host_formulation(f: fm.Formulation) -> fm.Formulation:
+def _host_formulation(f: fm.Formulation) -> fm.Formulation:
     """The formulation pytree with numpy leaves, for the ``xp=numpy`` calls.
 
     Leaves take JAX's dtypes (float32, int32, bool) so that the host computes what the JAX
@@ -419,7 +419,7 @@ class HostEnv:
     def __init__(self, device: Device, env_params: EnvParams, noise=None, seed: int = 0):
         self.device = device
         self.env_params = env_params
-        self.f = host_formulation(env_params.formulation)
+        self.f = _host_formulation(env_params.formulation)
         # The reward of a safety stop in "terminate" mode: the formulation's termination rule,
         # with its scaling capped at safety.stop_cap (SafetyConfig.stop_mode).
         self.f_stop = self.f.replace(termination_remaining_cap=np.asarray(device.safety.stop_cap, np.float32))

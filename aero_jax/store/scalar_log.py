@@ -214,7 +214,7 @@ class ScalarLog:
 
             logdir = self.out / TB_DIR
             for part in run:
-                logdir = logdir / safe_dir_name(part)
+                logdir = logdir / _safe_dir_name(part)
             self._writers[run] = SummaryWriter(logdir=str(logdir), flush_secs=3600)
         return self._writers[run]
 
@@ -230,7 +230,7 @@ def cell(v: float) -> str:
     return "" if math.isnan(v) else repr(float(np.float32(v)))
 
 
-def safe_dir_name(name: str) -> str:
+def _safe_dir_name(name: str) -> str:
     """A run's name as a directory name: :func:`aero_jax.store.file_names.file_name`, the one rule
     (injective: arms ``x/y`` and ``x_y`` get ``x%2Fy`` and ``x_y``; ``..`` is ``%2E.``)."""
     return file_names.file_name(name)

@@ -168,7 +168,7 @@ def make_init_fn(config: ppo.PPOConfig, mesh):
     return jax.jit(jax.vmap(one_run), out_shardings=parallel.run_sharding(mesh))
 
 
-def final_evaluation(env_params, params):
+def _final_evaluation(env_params, params):
     """One run's final policy: the profile (metrics, trace, segment metrics) and the mean
     deviation on each random profile. Pure; vmapped over runs."""
     policy = ppo.deterministic_policy(params)
@@ -634,7 +634,7 @@ class ChunkDone:
     params: dict
 
 
-def progress_callback(progress: Progress, n_runs: int):
+def _progress_callback(progress: Progress, n_runs: int):
     """The progress lines as a callback: one after every chunk (and the early one)."""
 
     def on_chunk(event: ChunkDone) -> None:
@@ -783,7 +783,7 @@ def _final_results(
     every process evaluates every run on its own device, so to_host has nothing to gather."""
     take = lambda tree: jax.tree.map(lambda x: np.asarray(x)[: p.n_runs], tree)
     metrics, final_params = take(done.metrics), take(done.final_params)
-    ev, trace, seg, gen = parallel.to_host(jax.jit(jax.vmap(final_evaluation))(take(inputs.env), final_params))
+    ev, trace, seg, gen = parallel.to_host(jax.jit(jax.vmap(_final_evaluation))(take(inputs.env), final_params))
     return SweepResult(
         spec=sweep,
         config=sweep.config,
@@ -849,7 +849,7 @@ def run_sweep(
     log = _open_log(sweep, p, done, out) if parallel.is_main_process() and log_dir else None
     seam = [
         *([live_log_callback(log)] if log is not None else []),
-        progress_callback(progress, p.n_runs),
+        _progress_callback(progress, p.n_runs),
         *callbacks,
         *([stop_after(stop_after_chunks)] if stop_after_chunks is not None else []),
     ]

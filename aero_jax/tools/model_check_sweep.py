@@ -72,7 +72,7 @@ def _identified(plant):
         return plant.replace(**tomllib.load(fh)["plant"])
 
 
-def run_one(arm: str, seed: int, twin: str, safety: SafetyConfig, faults=None, model=None):
+def _run_one(arm: str, seed: int, twin: str, safety: SafetyConfig, faults=None, model=None):
     """One profile on ``twin``; ``(rows, error)``: per read ``(read, true pitch, reading, drive)``
     [rad, V] and the fault that stopped it (None: the profile ran to its end). ``model``: the
     plant the checks use (default the arm's nominal one)."""
@@ -106,7 +106,7 @@ def stuck(args) -> dict:
     model = _identified(ep.plant) if args.twin == "identified" else None
     runs = []
     for k in range(20, 801, 20):
-        rows, err = run_one(ARM, 0, args.twin, safety, Faults(stuck_from=k), model)
+        rows, err = _run_one(ARM, 0, args.twin, safety, Faults(stuck_from=k), model)
         frozen = [r for r in rows if r[0] >= k]
         moved = next((r[0] for r in frozen if abs(r[1] - r[2]) > math.radians(1.0)), None)
         last = rows[-1][0]
@@ -141,7 +141,7 @@ def alarms(args) -> dict:
             for seed in args.seeds:
                 _, ep = _policy(arm, seed)
                 model = _identified(ep.plant) if tight and twin == "identified" else None
-                _, err = run_one(arm, seed, twin, safety, model=model)
+                _, err = _run_one(arm, seed, twin, safety, model=model)
                 n += 1
                 if err is not None:
                     stopped.append({"twin": twin, "arm": arm, "seed": seed, "error": f"{type(err).__name__}: {err}"})
