@@ -1,9 +1,12 @@
 """Sharding the run axis over devices, and ``--max-parallel`` groups, change no numbers.
 
-Each configuration runs in a fresh process, because XLA's host device count is fixed when
-JAX starts (``XLA_FLAGS=--xla_force_host_platform_device_count=N``).
+Each host device count runs in a fresh process, because XLA's host device count is fixed when
+JAX starts (``XLA_FLAGS=--xla_force_host_platform_device_count=N``): one process of 4 devices
+trains on all 4 (alone and 2 at a time) and on a mesh of one of them (the reference: every run
+on a single device), one process of 3 devices on its 3.
 """
 
+import json
 import os
 import subprocess
 import sys
@@ -16,26 +19,61 @@ import pytest
 # new_setting+action_penalty: 6 runs, which 3 and 4 devices share out differently.
 SHAPE = dict(seeds=3, hidden=None, arms="penalty")
 
+# ``python -m aero_jax.sweep``'s main once per (name, extra arguments) in one process. A name
+# ending in ``@1`` trains on a mesh of the first device alone (parallel.run_mesh, which the runner
+# and the CLI's layout read at each call): the 1-device reference, without the ~15 s start-up of
+# a process of its own.
+_DRIVER = """
+import sys
 
-def run(tmp_path: Path, name: str, devices: int, *extra: str) -> dict:
-    out = tmp_path / name
+import jax
+import numpy as np
+from jax.sharding import Mesh
+
+from aero_jax.sweep import cli, parallel
+
+toml, base, *jobs = sys.argv[1:]
+for job in jobs:
+    name, *extra = job.split()
+    if name.endswith("@1"):
+        parallel.run_mesh = lambda: Mesh(np.asarray(jax.devices()[:1]), ("runs",))
+    code = cli.main([toml, "--out", f"{base}/{name}", *extra])
+    if code != 0:
+        sys.exit(f"{job}: exit {code}")
+"""
+
+
+def run(tmp_path: Path, devices: int, *jobs: str) -> dict:
+    """Train each job (``"NAME [ARGS]"``) in one process of ``devices`` host devices: NAME ->
+    (metrics, the manifest's layout)."""
     env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}"}
-    cmd = [sys.executable, "-m", "aero_jax.sweep", str(tmp_path / "p.toml"), "--out", str(out), *extra]
+    cmd = [sys.executable, "-c", _DRIVER, str(tmp_path / "p.toml"), str(tmp_path), *jobs]
     done = subprocess.run(cmd, env=env, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr[-3000:]
-    assert f"{devices} x cpu" in done.stderr  # the runs really were spread over that many devices
-    return dict(np.load(out / "metrics.npz"))
+    assert f"{devices} x cpu" in done.stderr  # the process really had that many devices
+    got = {}
+    for job in jobs:
+        name = job.split()[0]
+        layout = json.loads((tmp_path / name / "manifest.json").read_text())["layout"]
+        got[name] = dict(np.load(tmp_path / name / "metrics.npz")), layout
+    return got
 
 
 @pytest.fixture(scope="module")
 def results(tmp_path_factory, sweep_toml):
     tmp = tmp_path_factory.mktemp("parallel")
     sweep_toml.write(tmp, name="p.toml", **SHAPE)
+    four = run(tmp, 4, "four", "groups --max-parallel 2", "one@1")
+    three = run(tmp, 3, "three")
+    # Each run really was spread as its name says: (devices, runs at once).
+    want = {"one@1": (1, 6), "four": (4, 8), "groups": (4, 4), "three": (3, 6)}
+    got = {name: (lay["devices"], lay["runs_at_once"]) for name, (_, lay) in {**four, **three}.items()}
+    assert got == want
     return {
-        "1 device": run(tmp, "one", 1),
-        "4 devices": run(tmp, "four", 4),  # 6 runs padded to 8 over 4 devices
-        "4 devices, 2 at a time": run(tmp, "groups", 4, "--max-parallel", "2"),  # groups of 4
-        "3 devices": run(tmp, "three", 3),  # 2 runs each, as on 4 devices, but no padding runs
+        "1 device": four["one@1"][0],
+        "4 devices": four["four"][0],  # 6 runs padded to 8 over 4 devices
+        "4 devices, 2 at a time": four["groups"][0],  # 2 groups of 4, 1 run per device (2 padding runs)
+        "3 devices": three["three"][0],  # 2 runs each, as on 4 devices, but no padding runs
     }
 
 
