@@ -162,7 +162,7 @@ def postgres():
         shutil.rmtree(work, ignore_errors=True)
 
 
-def test_two_workers_on_a_postgresql_server(reference, tmp_path, postgres):
+def test_two_workers_on_a_postgresql_server(reference, tmp_path, postgres, monkeypatch, capsys):
     spec, ref = reference
     out = tmp_path / "out"
     a = _tune(spec, out, "--worker", "--storage", postgres, cwd=tmp_path)
@@ -173,6 +173,15 @@ def test_two_workers_on_a_postgresql_server(reference, tmp_path, postgres):
     both = err_a + err_b
     assert both.count("batch 1/2:") == 1 and both.count("batch 2/2:") == 1, both  # each batch trained once
     _same_results(out, ref)
-    # The study is in the server: a resume (one process) finds it through search.json's record.
-    code, err = _finish(_tune(spec, out, "--resume", "--storage", postgres, cwd=tmp_path))
-    assert code == 0 and "batch 1/2" not in err, err
+    # The study is in the server: a resume (one process: this one, the command's main, as a resume
+    # is about the storage, not about processes) finds it through search.json's record.
+    from aero_jax.tune import cli
+
+    monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))  # main sets the host devices in it: put back
+    monkeypatch.chdir(tmp_path)
+    capsys.readouterr()
+    code = cli.main([str(spec), "--out", str(out), "--no-plots", "--resume", "--storage", postgres])
+    err = capsys.readouterr().err
+    assert code == 0 and "batch 1/2" not in err and "batch 2/2" not in err, err
+    assert "done: 4 trials" in err, err  # its lines were captured: it spoke, and named no batch trained
+    _same_results(out, ref)
