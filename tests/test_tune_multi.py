@@ -83,6 +83,8 @@ def _front(points: np.ndarray) -> set[int]:
 
 
 def test_a_tiny_multi_objective_search_tells_and_draws_its_front(tmp_path, monkeypatch):
+    import jax
+
     from aero_jax.learner import policy_files, ppo
     from aero_jax.task import env as env_lib
     from aero_jax.task import evaluation
@@ -104,18 +106,18 @@ def test_a_tiny_multi_objective_search_tells_and_draws_its_front(tmp_path, monke
         arms, dev, volt, at = list(z["arms"]), z["deviation"].astype(np.float64), z["voltage"], z["eval_steps"]
     params, index = policy_files.load_all_policies(run)
     plants = [{"thrust_scale": 0.7}, {"dead_zone": 1.0}, {"thrust_scale": 1.3, "dead_zone": 2.0}]
+    # evaluation.evaluate of the deterministic policy, compiled once for every (trial, plant)
+    # (called eagerly, its 800-step scan compiled again at each of the 6 calls)
+    deviation = jax.jit(lambda p, ep: evaluation.evaluate(ppo.deterministic_policy(p), ep)[0].deviation_deg)
     told = {}
     for e in record["trials"]:
         i = arms.index(e["arm"])
         reached = np.flatnonzero(dev[i, 0] <= 4.0)
         steps = float(at[reached[0]]) if reached.size else steps_per_run + 1.0
         nominal = evaluation.eval_params(env_lib.make_params("new_setting+action_penalty"))
-        policy = ppo.deterministic_policy(jax_tree_index(params, i, 0))
+        policy_params = jax_tree_index(params, i, 0)
         robust = np.median(
-            [
-                float(evaluation.evaluate(policy, nominal.replace(plant=nominal.plant.replace(**p)))[0].deviation_deg)
-                for p in plants
-            ]
+            [float(deviation(policy_params, nominal.replace(plant=nominal.plant.replace(**p)))) for p in plants]
         )
         row = rows[e["number"]]
         values = [
