@@ -46,17 +46,19 @@ def test_the_best_policy_is_the_one_its_evaluation_scored(example):
     from aero_jax.task import evaluation
 
     trained = example["trained"]
+    # evaluation.evaluate of a deterministic policy, compiled once for the 4 (seed, policy) pairs
+    deviation = jax.jit(lambda p, ep: evaluation.evaluate(ppo.deterministic_policy(p), ep)[0].deviation_deg)
     for s in range(trained.seeds):
         devs = trained.eval_deviation_deg[s]
         k = int(np.nanargmin(devs))
         assert trained.best_deviation_deg[s] == devs[k] and trained.best_step[s] == trained.eval_steps[k]
         best = trained.policy(seed=s, best=True)
-        m, _ = jax.jit(evaluation.evaluate, static_argnums=0)(ppo.deterministic_policy(best.params), best.env_params)
-        assert float(m.deviation_deg) == pytest.approx(devs[k], abs=1e-3)
+        assert float(deviation(best.params, best.env_params)) == pytest.approx(devs[k], abs=1e-3)
         # And the final policy is the final one (the study's final evaluation).
         final = trained.policy(seed=s)
-        m, _ = evaluation.evaluate(ppo.deterministic_policy(final.params), final.env_params)
-        assert float(m.deviation_deg) == pytest.approx(trained.final_deviation_deg[s], abs=1e-3)
+        assert float(deviation(final.params, final.env_params)) == pytest.approx(
+            trained.final_deviation_deg[s], abs=1e-3
+        )
 
 
 def test_evaluate_is_the_studys_evaluation_on_the_profile(example):
