@@ -253,6 +253,7 @@ def _fake_update(on_call=None):
         time.sleep(0.02)  # the rest of the "compile": a signal arrives inside it
         calls["finished"] += 1
         stats = {"rollout_reward": 0.0, "rollout_voltage": 0.0, "episodes": 0, "finite": True}
+        stats.update(loss=0.5, explained_variance=0.0, std=1.0)  # host_update's SB3 values
         return params, opt_state, {"value_loss": 0.5}, stats
 
     return update, calls
