@@ -48,6 +48,7 @@ import numpy as np
 from aero_jax import stats as st
 from aero_jax.config import ConfigError
 from aero_jax.sweep.report import (
+    ARM_COLUMNS,
     MIN_SUCCESSES_FOR_Z,
     STRICT_MIN_SUCCESSES,
     ArmStats,
@@ -76,17 +77,7 @@ CELLS = len(ROWS) * len(METRICS)
 ARMS = list(dict.fromkeys([a for row in ROWS for a in row[::-1]]))
 """The arms a table must hold: the nine rows and their two references."""
 
-COLUMNS = [
-    "arm",
-    "seeds",
-    "steps_to_4_mean",
-    "steps_to_4_std",
-    "success_rate",
-    "deviation_mean",
-    "deviation_std",
-    "voltage_mean",
-    "voltage_std",
-]
+COLUMNS = ["arm", "seeds", *ARM_COLUMNS]
 """The ``table.csv`` columns the pattern is computed from."""
 Z_COLUMNS = {"steps": "z_steps", "deviation": "z_deviation", "voltage": "z_voltage"}
 """The table's own z columns (optional): only for the consistency note."""

@@ -29,10 +29,7 @@ from aero_jax.learner import ppo
 from aero_jax.store.files import atomic_save_figure, pyplot
 from aero_jax.task.evaluation import THRESHOLD_DEG
 
-TABLE_COLUMNS = [
-    "arm",
-    "reference",
-    "seeds",
+ARM_COLUMNS = [
     "steps_to_4_mean",
     "steps_to_4_std",
     "success_rate",
@@ -40,6 +37,13 @@ TABLE_COLUMNS = [
     "deviation_std",
     "voltage_mean",
     "voltage_std",
+]
+"""One arm's Table 2 statistics over its seeds, as ``table.csv`` (and the cross-check) name them."""
+TABLE_COLUMNS = [
+    "arm",
+    "reference",
+    "seeds",
+    *ARM_COLUMNS,
     "z_steps",
     "z_deviation",
     "z_voltage",

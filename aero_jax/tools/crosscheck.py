@@ -333,18 +333,7 @@ def summarize(c: Curves) -> dict:
     }
 
 
-TABLE_COLUMNS = [
-    "arm",
-    "trainer",
-    "seeds",
-    "steps_to_4_mean",
-    "steps_to_4_std",
-    "success_rate",
-    "deviation_mean",
-    "deviation_std",
-    "voltage_mean",
-    "voltage_std",
-]
+TABLE_COLUMNS = ["arm", "trainer", "seeds", *report.ARM_COLUMNS]
 Z_COLUMNS = ["arm", "z_steps", "z_deviation", "z_voltage"]
 
 
