@@ -670,11 +670,13 @@ def _worker_command(args: argparse.Namespace) -> int:
         parallel.configure_host_devices(
             args.devices or parallel.default_host_devices(STUDY_RUNS), single_threaded_eigen=args.eigen == "single"
         )
-        result = (
-            bench_parts.component_times(args.parts_worker, precision)
-            if args.parts_worker
-            else bench_parts.kernel_times(args.kernels_worker)
-        )
+        if args.parts_worker:
+            result = bench_parts.component_times(args.parts_worker, precision)
+        else:
+            result = {
+                **bench_parts.kernel_times(args.kernels_worker),
+                "update_ops": bench_parts.update_op_profile(args.kernels_worker),
+            }
     if not args.serve:  # a served worker printed its rows already
         print(json.dumps(result))
     return 0

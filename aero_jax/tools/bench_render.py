@@ -548,6 +548,33 @@ def _kernel_lines(kernels: dict | None) -> list[str]:
         f"**{dot_floor_minutes(best, CORES):.1f} min** of the full study at the best f32 rate above on "
         f"all {CORES} cores.",
     ]
+    return lines + _update_op_lines(k.get("update_ops"), best)
+
+
+def _update_op_lines(ops: dict | None, best_gflops: float) -> list[str]:
+    """:func:`bench_parts.update_op_profile`: the update's op time by kind, and the rate its
+    matmuls reach inside the program against ``best_gflops`` alone."""
+    if not ops:
+        return []
+    total = sum(ops["ms"].values())
+    lines = [
+        "",
+        f"## Where the update's time goes ({ops['runs']} runs on one single-threaded device, XLA's profiler)",
+        "",
+        "| op kind | ms per update (10 x 32 minibatches) | share of the ops' time |",
+        "|---|---|---|",
+    ]
+    lines += [f"| {kind} | {ms:.1f} | {ms / total:.0%} |" for kind, ms in ops["ms"].items()]
+    rest = ops["wall_ms"] - total
+    if rest > 0:
+        lines.append(f"| in no op (the runtime's dispatch and loops: the wall minus the ops' sum) | {rest:.1f} | - |")
+    lines += [
+        "",
+        f"Inside the update the matmuls run at **{ops['matmul_gflops']:.1f} GFLOPS** "
+        f"(`bench_parts.update_matmul_flop` per run and minibatch), against {best_gflops:.1f} for the "
+        "batched 64 x 64 dot alone above; an op's time is summed over the threads that ran it, "
+        "and the wall time was taken with the profiler on.",
+    ]
     return lines
 
 
