@@ -22,6 +22,10 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     _CACHE = tempfile.mkdtemp(prefix="aero_jax_test_xla_cache_")
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE
     atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
+# JAX stores only executables that took over a second to compile (its default); the tests'
+# programs are small, and many of them (an evaluation, one PPO update, the host's policy step)
+# compile in less and are compiled again by each test and each subprocess that builds them anew.
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 
 # A shell that starts pytest in the background without job control (``cmd &`` in a script)
 # starts it with SIGINT ignored, and Python then keeps SIG_IGN instead of installing its
@@ -29,6 +33,54 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
 # commands under a terminal's Ctrl-C, so the session starts from Python's own handler.
 if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
     signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
+# ---- the process environment and subprocesses -------------------------------------------------
+
+import subprocess  # noqa: E402 - this section's own imports
+from concurrent.futures import ThreadPoolExecutor  # noqa: E402
+
+import pytest  # noqa: E402
+
+_XLA_FLAGS = os.environ.get("XLA_FLAGS")
+
+
+@pytest.fixture(autouse=True)
+def _xla_flags_as_the_session_began():
+    """XLA_FLAGS as the session began, before each test (after its session and module fixtures)
+    and after it. An in-process run of a command (``aero_jax.sweep``'s, ``aero_jax.tune``'s or
+    the benchmark's main; ``parallel.configure_host_devices``) writes its host device count into
+    ``os.environ["XLA_FLAGS"]``; this process's JAX has started and ignores it, but every later
+    subprocess inherited it (a benchmark worker asked for 2 devices got test_distributed's 4)."""
+
+    def restore():
+        if _XLA_FLAGS is None:
+            os.environ.pop("XLA_FLAGS", None)
+        else:
+            os.environ["XLA_FLAGS"] = _XLA_FLAGS
+
+    restore()
+    yield
+    restore()
+
+
+def run_side_by_side(*launches: dict) -> list[subprocess.CompletedProcess]:
+    """``subprocess.run(**launch)`` of each launch (``args``, ``env``, ...; output captured as
+    text unless the launch says otherwise), as many at once as there are cores (at least 2):
+    independent processes that spend most of their time single-threaded (imports, tracing, XLA's
+    compile) take the time of the longest, not of all. The results in the order given."""
+
+    def one(launch: dict) -> subprocess.CompletedProcess:
+        return subprocess.run(**{"capture_output": True, "text": True, **launch})
+
+    with ThreadPoolExecutor(max(2, min(len(launches), os.cpu_count() or 1))) as pool:
+        return list(pool.map(one, launches))
+
+
+@pytest.fixture(scope="session")
+def side_by_side():
+    """:func:`run_side_by_side`: independent subprocesses, as many at once as there are cores."""
+    return run_side_by_side
 
 
 # ---- sweep fixtures --------------------------------------------------------------------------

@@ -157,40 +157,54 @@ def test_bad_layout_option_exits_2_before_anything_is_written(tmp_path, sweep_to
 # ---- two layouts of a tiny sweep, each twice, and a resume -------------------------------------
 
 
-def _train(tmp_path: Path, name: str, *extra: str, stop: int | None = None):
+def _train(tmp_path: Path, name: str, *extra: str, stop: int | None = None) -> dict:
+    """The launch (:func:`conftest.run_side_by_side`'s) of the sweep ``t.toml`` into ``name``."""
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "AERO_JAX_STOP_AFTER_CHUNKS")}
     if stop:
         env["AERO_JAX_STOP_AFTER_CHUNKS"] = str(stop)
     cmd = [sys.executable, "-m", "aero_jax.sweep", str(tmp_path / "t.toml"), "--out", str(tmp_path / name), *extra]
-    return subprocess.run(cmd, env=env, capture_output=True, text=True)
+    return {"args": cmd, "env": env}
 
 
 @pytest.mark.slow
-def test_each_layout_is_deterministic_and_a_resume_keeps_the_recorded_one(tmp_path, sweep_toml):
+def test_each_layout_is_deterministic_and_a_resume_keeps_the_recorded_one(tmp_path, sweep_toml, side_by_side):
+    # Five launches, independent ones side by side (each mostly single-threaded: imports, tracing,
+    # XLA's compile), each layout's first alone of its program so that the persistent compilation
+    # cache serves the later ones: fixed:2 twice; fixed:4,partitioner once straight through and
+    # once stopped after one chunk and resumed in a third process (its rerun).
     sweep_toml.write(tmp_path, name="t.toml")  # 2 arms x 2 seeds x 2 iterations, 1 per chunk
     layouts = {"fixed:2": "2 x cpu", "fixed:4,partitioner": "4 x cpu"}
     metrics = {}
-    for spec, devices in layouts.items():
-        for rep in ("a", "b"):
-            done = _train(tmp_path, f"{spec}-{rep}", "--layout", spec)
-            assert done.returncode == 0, done.stderr[-3000:]
-            assert devices in done.stderr and f"layout {spec}: --layout {spec}" in done.stderr
-            metrics[spec, rep] = dict(np.load(tmp_path / f"{spec}-{rep}" / "metrics.npz"))
-        manifest = json.loads((tmp_path / f"{spec}-a" / "manifest.json").read_text())
-        assert manifest["layout"]["devices"] == int(devices[0])
+
+    def check(done, spec, name):
+        assert done.returncode == 0, done.stderr[-3000:]
+        assert layouts[spec] in done.stderr and f"layout {spec}: --layout {spec}" in done.stderr
+        metrics[name] = dict(np.load(tmp_path / name / "metrics.npz"))
+        manifest = json.loads((tmp_path / name / "manifest.json").read_text())
+        assert manifest["layout"]["devices"] == int(layouts[spec][0])
         assert manifest["layout"].get("program", "per-device") == layout.parse(spec).fixed.program
-        for key, value in metrics[spec, "a"].items():
-            np.testing.assert_array_equal(value, metrics[spec, "b"][key], err_msg=f"{spec}: {key}")
-    # the 4-device partitioner run stopped after one chunk, resumed asking for another layout:
-    # it trains on the recorded one and ends bit-identical to the uninterrupted run
-    assert _train(tmp_path, "resumed", "--layout", "fixed:4,partitioner", stop=1).returncode == 3
+
+    first = side_by_side(*(_train(tmp_path, f"{spec}-a", "--layout", spec) for spec in layouts))
+    for done, spec in zip(first, layouts):
+        check(done, spec, f"{spec}-a")
+    # the rerun of fixed:2 beside the 4-device partitioner run stopped after one chunk
+    again, stopped = side_by_side(
+        _train(tmp_path, "fixed:2-b", "--layout", "fixed:2"),
+        _train(tmp_path, "resumed", "--layout", "fixed:4,partitioner", stop=1),
+    )
+    check(again, "fixed:2", "fixed:2-b")
+    for key, value in metrics["fixed:2-a"].items():
+        np.testing.assert_array_equal(value, metrics["fixed:2-b"][key], err_msg=f"fixed:2: {key}")
+    assert stopped.returncode == 3, stopped.stderr[-3000:]
     assert layout.recorded_layout(tmp_path / "resumed") == (Layout(4, "partitioner"), 4)
-    done = _train(tmp_path, "resumed", "--resume", "--layout", "fixed:2")
+    # resumed asking for another layout: it trains on the recorded one and ends bit-identical to
+    # the uninterrupted run (so fixed:4,partitioner too gave the same bits in other processes)
+    (done,) = side_by_side(_train(tmp_path, "resumed", "--resume", "--layout", "fixed:2"))
     assert done.returncode == 0, done.stderr[-3000:]
     assert "layout fixed:4,partitioner: the layout its checkpoint records" in done.stderr and "4 x cpu" in done.stderr
     resumed = dict(np.load(tmp_path / "resumed" / "metrics.npz"))
-    for key, value in metrics["fixed:4,partitioner", "a"].items():
-        np.testing.assert_array_equal(value, resumed[key], err_msg=key)
+    for key, value in metrics["fixed:4,partitioner-a"].items():
+        np.testing.assert_array_equal(value, resumed[key], err_msg=f"fixed:4,partitioner, stopped and resumed: {key}")
 
 
 @pytest.mark.slow
