@@ -3,12 +3,11 @@
 Each host device count runs in a fresh process, because XLA's host device count is fixed when
 JAX starts (``XLA_FLAGS=--xla_force_host_platform_device_count=N``): one process of 4 devices
 trains on all 4 (alone and 2 at a time) and on a mesh of one of them (the reference: every run
-on a single device), one process of 3 devices on its 3.
+on a single device), one process of 3 devices on its 3, beside it.
 """
 
 import json
 import os
-import subprocess
 import sys
 from pathlib import Path
 
@@ -43,12 +42,15 @@ for job in jobs:
 """
 
 
-def run(tmp_path: Path, devices: int, *jobs: str) -> dict:
-    """Train each job (``"NAME [ARGS]"``) in one process of ``devices`` host devices: NAME ->
-    (metrics, the manifest's layout)."""
+def _launch(tmp_path: Path, devices: int, *jobs: str) -> dict:
+    """The process (:func:`conftest.run_side_by_side`'s launch) of ``devices`` host devices that
+    trains each job (``"NAME [ARGS]"``) in turn."""
     env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}"}
-    cmd = [sys.executable, "-c", _DRIVER, str(tmp_path / "p.toml"), str(tmp_path), *jobs]
-    done = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    return {"args": [sys.executable, "-c", _DRIVER, str(tmp_path / "p.toml"), str(tmp_path), *jobs], "env": env}
+
+
+def _results(tmp_path: Path, done, devices: int, *jobs: str) -> dict:
+    """NAME -> (metrics, the manifest's layout) of each job of the finished launch ``done``."""
     assert done.returncode == 0, done.stderr[-3000:]
     assert f"{devices} x cpu" in done.stderr  # the process really had that many devices
     got = {}
@@ -60,20 +62,24 @@ def run(tmp_path: Path, devices: int, *jobs: str) -> dict:
 
 
 @pytest.fixture(scope="module")
-def results(tmp_path_factory, sweep_toml):
+def results(tmp_path_factory, sweep_toml, side_by_side):
     tmp = tmp_path_factory.mktemp("parallel")
     sweep_toml.write(tmp, name="p.toml", **SHAPE)
-    four = run(tmp, 4, "four", "groups --max-parallel 2", "one@1")
-    three = run(tmp, 3, "three")
+    # Two processes, side by side (each spends most of its time in XLA's single-threaded
+    # compile): 4 devices, all 4, then 2 at a time, then the 1-device reference; 3 devices.
+    processes = [(4, ("four", "groups --max-parallel 2", "one@1")), (3, ("three",))]
+    done = side_by_side(*(_launch(tmp, devices, *jobs) for devices, jobs in processes))
+    got = {}
+    for finished, (devices, jobs) in zip(done, processes):
+        got.update(_results(tmp, finished, devices, *jobs))
     # Each run really was spread as its name says: (devices, runs at once).
     want = {"one@1": (1, 6), "four": (4, 8), "groups": (4, 4), "three": (3, 6)}
-    got = {name: (lay["devices"], lay["runs_at_once"]) for name, (_, lay) in {**four, **three}.items()}
-    assert got == want
+    assert {name: (lay["devices"], lay["runs_at_once"]) for name, (_, lay) in got.items()} == want
     return {
-        "1 device": four["one@1"][0],
-        "4 devices": four["four"][0],  # 6 runs padded to 8 over 4 devices
-        "4 devices, 2 at a time": four["groups"][0],  # 2 groups of 4, 1 run per device (2 padding runs)
-        "3 devices": three["three"][0],  # 2 runs each, as on 4 devices, but no padding runs
+        "1 device": got["one@1"][0],
+        "4 devices": got["four"][0],  # 6 runs padded to 8 over 4 devices
+        "4 devices, 2 at a time": got["groups"][0],  # 2 groups of 4, 1 run per device (2 padding runs)
+        "3 devices": got["three"][0],  # 2 runs each, as on 4 devices, but no padding runs
     }
 
 
