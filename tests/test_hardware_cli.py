@@ -545,17 +545,54 @@ def _assert_interrupted_cleanly(proc, out):
     return events
 
 
+def _catches_sigint(pid: int) -> bool | None:
+    """Whether process ``pid`` has a handler for SIGINT (Linux's /proc/PID/status, ``SigCgt``);
+    None where that cannot be read."""
+    import signal
+
+    try:
+        with open(f"/proc/{pid}/status") as fh:
+            mask = next(line.split()[1] for line in fh if line.startswith("SigCgt:"))
+    except (OSError, StopIteration):
+        return None
+    return bool(int(mask, 16) >> (signal.SIGINT - 1) & 1)
+
+
+def _wait_until_it_catches_sigint(proc, timeout_s: float = 120.0) -> None:
+    """Wait until ``proc``, started with SIGINT ignored, installs its own handler (Python installs
+    none for a signal it inherits ignored, so the first is the entry point's), or ends. Where
+    /proc cannot tell, return at once."""
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    while proc.poll() is None and time.monotonic() < deadline:
+        caught = _catches_sigint(proc.pid)
+        if caught is None or caught:
+            return
+        time.sleep(0.005)
+    assert proc.poll() is not None, f"no SIGINT handler within {timeout_s} s"
+
+
 @pytest.mark.parametrize("delay_s", [0.3, 1.5, 3.0])
 def test_ctrl_c_at_any_point_of_the_start_up_exits_130_and_never_drives_on(delay_s, tmp_path):
-    """The issue's probe: ``train`` on the twin, SIGINT after ``delay_s``. It landed in JAX's
-    ``_xla_gc_callback`` ("Exception ignored ... KeyboardInterrupt") at 4 of 6 delays, and the
-    device then opened and trained to the end, exit 0. Now: exit 130 at every delay; a device
-    that began to open was stopped (the event log ends with the stop), else nothing was driven."""
+    """The issue's probe: ``train`` on the twin, SIGINT ``delay_s`` after the entry point put its
+    handler in. It landed in JAX's ``_xla_gc_callback`` ("Exception ignored ...
+    KeyboardInterrupt") at 4 of 6 delays, and the device then opened and trained to the end, exit
+    0. Now: exit 130 at every delay; a device that began to open was stopped (the event log ends
+    with the stop), else nothing was driven."""
     import signal
     import time
 
     out = tmp_path / "run"
-    proc = _launch(TRAIN_ARGV, out)
+    # The delay counts from the entry point's own SIGINT handler (its first statement): before
+    # it, a Ctrl-C meets Python's start-up (a traceback, or the default action: exit -2), which
+    # no command can help. A fixed delay from the launch landed there on a loaded machine.
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)  # inherited: the child starts ignoring it
+    try:
+        proc = _launch(TRAIN_ARGV, out)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    _wait_until_it_catches_sigint(proc)
     time.sleep(delay_s)
     if proc.poll() is not None:
         pytest.skip(f"the run ended within {delay_s} s, before the interrupt")
