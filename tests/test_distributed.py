@@ -39,8 +39,13 @@ def _env(devices: int) -> dict:
 
 def _launch(args: list[str], processes: int, tmp: Path, tag: str, extra_env: dict | None = None) -> list[int]:
     """Run ``python -m aero_jax.sweep ARGS`` as ``processes`` processes; their exit codes."""
+    return _wait(_start(args, processes, tmp, tag, extra_env), tmp, tag)
+
+
+def _start(args: list[str], processes: int, tmp: Path, tag: str, extra_env: dict | None = None) -> list:
+    """Start ``python -m aero_jax.sweep ARGS`` as ``processes`` processes (output in ``TAG.I.log``)."""
     port = _free_port()
-    procs, logs = [], []
+    procs = []
     for i in range(processes):
         env = {**_env(4 // processes), **(extra_env or {})}
         flags = (
@@ -48,13 +53,20 @@ def _launch(args: list[str], processes: int, tmp: Path, tag: str, extra_env: dic
             if processes == 1
             else ["--coordinator", f"127.0.0.1:{port}", "--num-processes", str(processes), "--process-id", str(i)]
         )
-        log = open(tmp / f"{tag}.{i}.log", "w")
-        logs.append(log)
-        procs.append(
-            subprocess.Popen(
-                [sys.executable, "-m", "aero_jax.sweep", *args, *flags], env=env, stdout=log, stderr=subprocess.STDOUT
+        with open(tmp / f"{tag}.{i}.log", "w") as log:
+            procs.append(
+                subprocess.Popen(
+                    [sys.executable, "-m", "aero_jax.sweep", *args, *flags],
+                    env=env,
+                    stdout=log,
+                    stderr=subprocess.STDOUT,
+                )
             )
-        )
+    return procs
+
+
+def _wait(procs: list, tmp: Path, tag: str) -> list[int]:
+    """The exit codes of :func:`_start`'s processes; all killed and the test failed at the timeout."""
     codes = []
     try:
         for p in procs:
@@ -64,10 +76,7 @@ def _launch(args: list[str], processes: int, tmp: Path, tag: str, extra_env: dic
             p.kill()
         for p in procs:
             p.wait()
-        pytest.fail(f"{tag}: timed out after {TIMEOUT_S} s; logs:\n" + _logs(tmp, tag, processes))
-    finally:
-        for log in logs:
-            log.close()
+        pytest.fail(f"{tag}: timed out after {TIMEOUT_S} s; logs:\n" + _logs(tmp, tag, len(procs)))
     return codes
 
 
@@ -79,7 +88,30 @@ def _logs(tmp: Path, tag: str, processes: int) -> str:
 def test_two_processes_stop_resume_and_match_one_process(tmp_path, sweep_toml):
     sweep = sweep_toml.write(tmp_path, name="tiny.toml", **SHAPE)
     out = tmp_path / "two"
+    # One process with the same 4 devices, uninterrupted, beside the two (each of the three
+    # spends most of its time single-threaded: imports, tracing, XLA's compile).
+    one = tmp_path / "one"
+    alone = _start([str(sweep), "--out", str(one)], 1, tmp_path, "one")
+    try:
+        _stop_and_resume(tmp_path, sweep, out)
+        assert _wait(alone, tmp_path, "one") == [0], _logs(tmp_path, "one", 1)
+    finally:
+        for p in alone:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
 
+    a, b = np.load(one / "metrics.npz"), np.load(out / "metrics.npz")
+    assert sorted(a.files) == sorted(b.files)
+    assert b["final_deviation"].shape == (2, 2)  # not 8 rows: the final evaluation is not gathered again
+    for key in a.files:  # bytes: NaN (a rise time never reached) compares equal to itself
+        assert (a[key].dtype, a[key].shape) == (b[key].dtype, b[key].shape), key
+        assert a[key].tobytes() == b[key].tobytes(), key
+
+
+def _stop_and_resume(tmp_path: Path, sweep: Path, out: Path) -> None:
+    """Two processes train ``sweep`` into ``out``, stopped after the first of its two chunks, then
+    resume it to the end."""
     # Two processes, stopped after the first of two chunks: process 0 committed the checkpoint.
     codes = _launch([str(sweep), "--out", str(out)], 2, tmp_path, "stop", {cli.STOP_ENV: "1"})
     assert codes == [cli.EXIT_STOPPED] * 2, _logs(tmp_path, "stop", 2)
@@ -99,17 +131,6 @@ def test_two_processes_stop_resume_and_match_one_process(tmp_path, sweep_toml):
     assert (out / "checkpoint" / "latest.json").is_file() and (out / "manifest.json").is_file(), (
         logs
     )  # the final state kept
-
-    # One process with the same 4 devices, uninterrupted.
-    one = tmp_path / "one"
-    assert _launch([str(sweep), "--out", str(one)], 1, tmp_path, "one") == [0], _logs(tmp_path, "one", 1)
-
-    a, b = np.load(one / "metrics.npz"), np.load(out / "metrics.npz")
-    assert sorted(a.files) == sorted(b.files)
-    assert b["final_deviation"].shape == (2, 2)  # not 8 rows: the final evaluation is not gathered again
-    for key in a.files:  # bytes: NaN (a rise time never reached) compares equal to itself
-        assert (a[key].dtype, a[key].shape) == (b[key].dtype, b[key].shape), key
-        assert a[key].tobytes() == b[key].tobytes(), key
 
 
 def _kill_process_1(tmp: Path, sweep: Path, out: Path, when, heartbeat_s: int) -> tuple[int, float, str]:

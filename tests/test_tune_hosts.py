@@ -35,39 +35,32 @@ def test_one_batch_over_two_processes_matches_one_process(tmp_path):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    one = subprocess.run(
-        [sys.executable, "-m", "aero_jax.tune", str(spec), "--out", str(tmp_path / "one"), "--no-plots"],
-        env=_env(2),
-        capture_output=True,
-        text=True,
-        timeout=TIMEOUT_S,
-    )
-    assert one.returncode == 0, one.stderr
-    procs = [
-        subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "aero_jax.tune",
-                str(spec),
-                "--out",
-                str(tmp_path / "two"),
-                "--no-plots",
-                "--coordinator",
-                f"127.0.0.1:{port}",
-                "--num-processes",
-                "2",
-                "--process-id",
-                str(i),
-            ],
-            env=_env(1),
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
+    # The one-process search runs beside the two-process one: independent, and each process
+    # spends most of its time single-threaded (imports, tracing, XLA's compile). Their output
+    # goes to files, so that no full pipe holds one back while the test waits on another.
+    one_cmd = [sys.executable, "-m", "aero_jax.tune", str(spec), "--out", str(tmp_path / "one"), "--no-plots"]
+    two_flags = ["--coordinator", f"127.0.0.1:{port}", "--num-processes", "2"]
+    launches = [(one_cmd, _env(2))] + [
+        (
+            [*one_cmd[:5], str(tmp_path / "two"), "--no-plots", *two_flags, "--process-id", str(i)],
+            _env(1),
         )
         for i in range(2)
     ]
-    results = [p.communicate(timeout=TIMEOUT_S) for p in procs]
-    assert [p.returncode for p in procs] == [0, 0], "\n".join(r[1][-3000:] for r in results)
-    assert "batch 1/1" in results[0][1] and "[tune" not in results[1][1]  # process 0 speaks and writes
+    logs = [tmp_path / name for name in ("one.log", "two.0.log", "two.1.log")]
+    procs = []
+    try:
+        for (cmd, env), log in zip(launches, logs):
+            with open(log, "w") as fh:
+                procs.append(subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=fh, text=True))
+        codes = [p.wait(timeout=TIMEOUT_S) for p in procs]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    one_err, *results = (log.read_text() for log in logs)
+    assert codes[0] == 0, one_err
+    assert codes[1:] == [0, 0], "\n".join(r[-3000:] for r in results)
+    assert "batch 1/1" in results[0] and "[tune" not in results[1]  # process 0 speaks and writes
     assert (tmp_path / "two" / "trials.csv").read_bytes() == (tmp_path / "one" / "trials.csv").read_bytes()
