@@ -260,22 +260,7 @@ def test_an_unwritable_out_says_nothing_was_checkpointed(tmp_path, sweep_toml, c
     assert code in (1, 2) and "intact" not in err and len(err.strip().splitlines()) == 1
 
 
-@pytest.mark.parametrize(
-    "layout",
-    [
-        "default",
-        pytest.param(
-            "auto",
-            marks=pytest.mark.xfail(
-                strict=True,
-                reason="--layout auto (the default) calibrates first: a 'calibrating the layout' line, then "
-                "a calibration worker's traceback (runner.check_host_memory in the worker) as the error. The "
-                "test passed in the whole suite only because an earlier test's XLA_FLAGS device count leaked "
-                "into it (which skips the layout choice); alone it failed.",
-            ),
-        ),
-    ],
-)
+@pytest.mark.parametrize("layout", ["default", "auto"])
 def test_a_budget_beyond_the_machines_memory_is_refused_before_anything_is_allocated(
     tmp_path, sweep_toml, capsys, layout
 ):

@@ -276,9 +276,10 @@ def recorded_layout(out: Path) -> tuple[Layout, int] | None:
 # --------------------------------------------------------------------------------------
 
 
-def _planned(args) -> tuple[str, int, int] | None:
-    """``(name, n_steps, iterations)`` of the sweep ``args`` name, from its TOML and the options
-    alone (no JAX), or None where the file does not parse (the sweep's own checks report it)."""
+def _planned(args) -> tuple[str, int, int, Path, int] | None:
+    """``(name, n_steps, iterations, path, total_timesteps)`` of the sweep ``args`` name, from
+    its TOML and the options alone (no JAX), or None where the file does not parse (the sweep's
+    own checks report it)."""
     from aero_jax.config import ConfigError, read_toml
     from aero_jax.sweep import spec as sweep_config
 
@@ -290,7 +291,7 @@ def _planned(args) -> tuple[str, int, int] | None:
         total = int(args.steps or (raw.get("sweep") or {}).get("total_timesteps", 1_000_000))
     except (ConfigError, OSError, ValueError, TypeError, AttributeError):
         return None
-    return path.name.removesuffix(".toml"), n_steps, -(-total // max(n_steps, 1))
+    return path.name.removesuffix(".toml"), n_steps, -(-total // max(n_steps, 1)), path, total
 
 
 def _program(args) -> dict:
@@ -347,6 +348,13 @@ def choose(args, runs: int | None, log=None) -> tuple[Layout, str]:
     hit = cached(key)
     if hit is not None:
         return parse(hit["layout"]).fixed, f"the layout calibrated on {hit.get('when', '?')} ({cache_path()})"
+    from aero_jax.sweep import runner  # importing it starts no JAX backend
+
+    # A sweep the machine cannot hold is refused before its candidates compile in workers (each
+    # would refuse it with a traceback): the same line the sweep gives without calibrating.
+    refusal = runner.memory_refusal(planned[3], planned[4], groups * at_once, planned[2])
+    if refusal is not None:
+        raise LayoutError(refusal)
     if log:
         log(
             f"calibrating the layout: {len(layouts)} candidates x {ROUNDS} rounds of one iteration "

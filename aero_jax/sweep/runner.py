@@ -479,20 +479,31 @@ _METRIC_BYTES_PER_ITERATION = 4 * len(dataclasses.fields(ppo.IterationMetrics))
 _HOST_COPIES = 3  # the buffers, the checkpoint's host copy, orbax's serialisation
 
 
-def check_host_memory(sweep: ResolvedSweep, n_rows: int, n_iterations: int) -> None:
-    """Refuse, before anything is allocated, a sweep whose per-iteration metrics alone would not
-    fit in half this machine's memory (``total_timesteps = 10**15`` asked for terabytes)."""
+def memory_refusal(where, total_timesteps: int, n_rows: int, n_iterations: int) -> str | None:
+    """The one-line refusal of a sweep (the file ``where``) whose per-iteration metrics alone
+    would not fit in half this machine's memory (``total_timesteps = 10**15`` asked for
+    terabytes), or None. Arithmetic only: ``--layout auto`` asks it before calibrating, before
+    this process's JAX backend starts."""
     need = _HOST_COPIES * n_rows * n_iterations * _METRIC_BYTES_PER_ITERATION
     try:
         have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
     except (ValueError, OSError, AttributeError):
-        return
-    if need > have / 2:
-        raise ConfigError(
-            f"{sweep.spec.path}: {n_rows} runs x {n_iterations:,} iterations "
-            f"(total_timesteps {sweep.spec.total_timesteps:,}) need about {need / 2**30:,.1f} GiB for "
-            f"their metrics alone; this machine has {have / 2**30:.1f} GiB: fewer steps or runs"
-        )
+        return None
+    if need <= have / 2:
+        return None
+    return (
+        f"{where}: {n_rows} runs x {n_iterations:,} iterations "
+        f"(total_timesteps {total_timesteps:,}) need about {need / 2**30:,.1f} GiB for "
+        f"their metrics alone; this machine has {have / 2**30:.1f} GiB: fewer steps or runs"
+    )
+
+
+def check_host_memory(sweep: ResolvedSweep, n_rows: int, n_iterations: int) -> None:
+    """:func:`memory_refusal` of a resolved sweep, raised as a ``ConfigError``, before anything
+    is allocated."""
+    refusal = memory_refusal(sweep.spec.path, sweep.spec.total_timesteps, n_rows, n_iterations)
+    if refusal is not None:
+        raise ConfigError(refusal)
 
 
 def plan(sweep: ResolvedSweep, mesh, max_parallel: int | None = None, program: str = "per-device") -> Plan:
