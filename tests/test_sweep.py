@@ -263,14 +263,15 @@ def test_smoke_sweep_outputs(smoke_run):
 
 
 @pytest.mark.slow
-def test_resume_gives_the_same_numbers(smoke_run, tmp_path):
-    from aero_jax.sweep import runner
-
+def test_resume_gives_the_same_numbers(smoke_run, tmp_path, monkeypatch):
     path, full_out = smoke_run
-    spec = sweep_config.build(str(path))
     out = tmp_path / "resumed"
-    runner.prepare_out_dir(out, resume=False, force=False)
-    assert runner.run_sweep(spec, out, stop_after_chunks=2) is None  # "interrupted" after 2 of 3
+    # "Interrupted" after 2 of 3 chunks through the command, as a user's run is: the command sets
+    # the XLA flags the checkpoint records, and the resume checks them (an in-process
+    # runner.run_sweep records the session's flags, which the command's resume refuses).
+    monkeypatch.setenv(sweep.STOP_ENV, "2")
+    assert sweep.main([str(path), "--out", str(out)]) == sweep.EXIT_STOPPED
+    monkeypatch.delenv(sweep.STOP_ENV)
     assert (out / "checkpoint" / "latest.json").is_file()
     assert sweep.main([str(path), "--out", str(out), "--resume"]) == 0
     a, b = np.load(full_out / "metrics.npz"), np.load(out / "metrics.npz")
