@@ -234,10 +234,8 @@ def update_op_profile(n_runs: int, config=None) -> dict:
         data = jax.profiler.ProfileData.from_file(str(path))
         events = [(e.name, e.duration_ns) for plane in data.planes for line in plane.lines for e in line.events]
     ms = profile_by_kind(events, opcodes)
-    flop = (
-        n_runs
-        * config.n_epochs
-        * config.n_minibatches
-        * update_matmul_flop(hidden=config.hidden, batch=config.batch_size)
-    )
-    return {"runs": n_runs, "wall_ms": 1e3 * wall, "ms": ms, "matmul_gflops": flop / (ms[OP_KINDS[0]] / 1e3) / 1e9}
+    per_minibatch = update_matmul_flop(rollout.obs.shape[-1], config.hidden, config.batch_size)
+    flop = n_runs * config.n_epochs * config.n_minibatches * per_minibatch
+    matmul_s = ms[OP_KINDS[0]] / 1e3
+    gflops = flop / matmul_s / 1e9 if matmul_s > 0 else float("nan")  # nan: no matmul was traced
+    return {"runs": n_runs, "wall_ms": 1e3 * wall, "ms": ms, "matmul_gflops": gflops}
