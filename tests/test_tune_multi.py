@@ -150,6 +150,8 @@ def test_a_tiny_multi_objective_search_tells_and_draws_its_front(tmp_path, monke
     assert {int(r["number"]) for r in _csv(out / "pareto.csv")} == front
     assert {t.number for t in search.load_study(out, study_name=search.STUDY_NAME).best_trials} == front
     assert (out / "pareto.png").stat().st_size > 5000 and (out / "importances.json").is_file()
+    placed = _csv(out / "pareto_reference.csv")  # the reference study's arms against the front
+    assert [r["arm"] for r in placed] and all(r["on_front"] in ("0", "1") for r in placed)
     best = sweep_spec.build(str(out / "best.toml"))
     assert best.arm_names == ["new_setting+action_penalty"] + [
         f"new_setting+action_penalty.trial_{n:04d}" for n in sorted(front, key=lambda n: (told[n][0], n))
@@ -160,3 +162,46 @@ def jax_tree_index(tree, i: int, s: int):
     import jax
 
     return jax.tree.map(lambda x: x[i, s], tree)
+
+
+def test_the_reference_formulations_are_placed_against_the_front_by_dominance():
+    """``pareto_reference.csv``'s verdicts for hand-made trials against the committed Table 2's
+    means (read here from its table.csv): a trial dominates an arm when it is no worse in each of
+    deviation, voltage and steps and better in one; equal is not better; a failed trial counts
+    for nothing; an arm with a failed seed counts it at the steps per run + 1, as a trial does."""
+    from aero_jax.tune import outputs
+
+    spec = tune_spec.load("formulation_nominal")
+    means = {r["arm"]: r for r in _csv(REFERENCE / "table.csv")}
+    steps_per_run = json.loads((REFERENCE / "manifest.json").read_text())["steps_per_run"]
+    assert steps_per_run == 1_001_472 and means["baseline+long_episodes"]["successes"] == "9"
+    long_told = (9 * float(means["baseline+long_episodes"]["steps_to_4_mean"]) + 1_001_473) / 10  # 531,147.4
+    penalty = means["new_setting+action_penalty"]
+    values = {
+        0: (2.97, 3.25, 480_000.0),  # worse deviation than the Baseline's 2.96; beats long episodes
+        1: (2.5, 2.95, 20_000.0),  # all but the penalized arm (2.92 V)
+        2: (float(penalty["deviation_mean"]), float(penalty["voltage_mean"]), 25_000.0),  # the penalized arm
+        3: (0.1, 0.1, 1.0),  # failed: ignored
+    }
+    table = [
+        {
+            "number": n,
+            "state": "FAIL" if n == 3 else "COMPLETE",
+            **{f"objective_{k}": v for k, v in zip(("final_deviation", "voltage", "steps_to_4"), told)},
+        }
+        for n, told in values.items()
+    ]
+    rows = {r["arm"]: r for r in outputs.reference_dominance(spec, table)}
+    assert sorted(rows) == sorted(spec.pareto_reference_arms)
+    assert rows["baseline+long_episodes"]["steps_to_4"] == pytest.approx(long_told)
+    assert rows["baseline"]["steps_to_4"] == 531_000
+    expected = {  # trial 2 is the penalized arm: it dominates what that arm dominates, not the arm
+        "baseline": "1 2",
+        "baseline+norm": "1",  # 24,000 steps against trial 2's 25,000
+        "baseline+random_targets": "1",  # 2.63 deg against 2.82
+        "baseline+long_episodes": "0 1 2",
+        "new_setting": "1 2",
+        "new_setting+action_penalty": "",
+    }
+    assert {a: r["dominated_by"] for a, r in rows.items()} == expected
+    assert {a: r["on_front"] for a, r in rows.items()} == {a: int(not d) for a, d in expected.items()}

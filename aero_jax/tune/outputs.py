@@ -1,8 +1,9 @@
 """A search's files, each written atomically: ``trials.csv`` (every trial), ``best.toml`` (the
 best configurations, or a Pareto front's members, as a sweep to rerun at more seeds), with
 several objectives ``pareto.csv`` and ``pareto.png`` (the front: deviation against voltage,
-coloured by steps to 4 deg, beside a committed study's formulations), ``importances.json`` (Optuna's
-parameter importances per objective) and Optuna's own matplotlib plots.
+coloured by steps to 4 deg, beside a committed study's formulations), ``pareto_reference.csv``
+(which trials dominate each of those formulations), ``importances.json`` (Optuna's parameter
+importances per objective) and Optuna's own matplotlib plots.
 
 ``trials.csv`` writes ``never`` where a run (a seed's column) or every run of a trial (the mean
 column) never reached 4 deg: the objective Optuna was told (``objective`` / ``objective_NAME``)
@@ -29,6 +30,7 @@ TRIALS_CSV = "trials.csv"
 BEST_TOML = "best.toml"
 PARETO_CSV = "pareto.csv"
 PARETO_PNG = "pareto.png"
+PARETO_REFERENCE_CSV = "pareto_reference.csv"
 IMPORTANCES = "importances.json"
 PLOTS = ("optimization_history.png", "param_importances.png", "parallel_coordinate.png")
 METRICS = ("final_deviation", "voltage", "steps_to_4", "auc")
@@ -268,6 +270,7 @@ def _reference_points(spec: TuneSpec) -> list[dict]:
     voltage and steps to 4 deg (their means over seeds)."""
     if not spec.pareto_reference:
         return []
+    steps_per_run = _steps_per_run(Path(spec.pareto_reference))
     with open(Path(spec.pareto_reference) / "table.csv", newline="") as fh:
         out = []
         for r in csv.DictReader(fh):
@@ -280,11 +283,65 @@ def _reference_points(spec: TuneSpec) -> list[dict]:
                         "deviation": float(r["deviation_mean"]),
                         "voltage": float(r["voltage_mean"]),
                         "steps": float(r["steps_to_4_mean"]) if r.get("steps_to_4_mean") else math.nan,
+                        "steps_told": _reference_told_steps(r, steps_per_run),
                     }
                 )
             except (KeyError, ValueError):
                 continue
         return out
+
+
+REFERENCE_OBJECTIVES = {"final_deviation": "deviation", "voltage": "voltage", "steps_to_4": "steps_told"}
+"""The objectives a reference study's ``table.csv`` gives for its arms (robust_deviation it does not)."""
+
+
+def _reference_told_steps(row: dict, steps_per_run: float) -> float:
+    """A reference arm's steps to 4 deg as a trial's objective counts them: the mean over its
+    seeds with a run that never got there at the study's steps per run + 1 (from ``table.csv``'s
+    mean over the runs that did, its success count and seeds); NaN where a column is missing."""
+    try:
+        seeds, k = int(row["seeds"]), int(float(row["successes"]))
+        reached = float(row["steps_to_4_mean"]) if k else 0.0
+    except (KeyError, ValueError, TypeError):
+        return math.nan
+    return (k * reached + (seeds - k) * (steps_per_run + 1)) / seeds
+
+
+def _steps_per_run(study: Path) -> float:
+    try:
+        return float(json.loads((study / "manifest.json").read_text())["steps_per_run"])
+    except (OSError, ValueError, KeyError):
+        return math.nan
+
+
+def reference_dominance(spec: TuneSpec, table: list[dict]) -> list[dict]:
+    """Whether each ``pareto_reference`` arm lies on the search's front: one row per arm with its
+    objectives (the reference study's means over its own seeds, steps counted as
+    :func:`_reference_told_steps`) and the completed trials that dominate it (no worse in every
+    objective the reference gives, better in one; told values, means over the search's seeds).
+    A screening, not a test: the two sides are means over different seeds (3 against 10 in the
+    formulation searches); ``best.toml``'s rerun at fresh seeds tests the front's members."""
+    refs = _reference_points(spec)
+    keys = [k for k in spec.objectives if k in REFERENCE_OBJECTIVES]
+    if not refs or not keys:
+        return []
+    trials = []
+    for r in table:
+        if r["state"] != "COMPLETE":
+            continue
+        told = [r.get(f"objective_{k}") if spec.multi else r.get("objective") for k in keys]
+        if all(isinstance(v, (int, float)) and math.isfinite(v) for v in told):
+            trials.append((r["number"], np.asarray(told, dtype=np.float64)))
+    out = []
+    for p in refs:
+        ref = np.asarray([p[REFERENCE_OBJECTIVES[k]] for k in keys], dtype=np.float64)
+        dominating = [n for n, v in trials if bool(np.all(v <= ref) and np.any(v < ref))]
+        row = {"arm": p["arm"], **{k: float(x) for k, x in zip(keys, ref)}}
+        known = bool(np.isfinite(ref).all())  # a reference column missing: no verdict
+        row["on_front"] = int(not dominating) if known else None
+        row["dominated_by"] = " ".join(str(n) for n in sorted(dominating)) if known else None
+        out.append(row)
+    return out
 
 
 def _write_pareto_figure(spec: TuneSpec, out: Path, table: list[dict]) -> None:
@@ -379,11 +436,14 @@ def importances(spec: TuneSpec, study) -> dict:
 
 
 def write_figures(spec: TuneSpec, study, out: Path, table: list[dict], plots: bool = True) -> list[str]:
-    """The Pareto figure and ``importances.json`` (several objectives), Optuna's plots
+    """The Pareto figure, ``pareto_reference.csv`` and ``importances.json`` (several objectives), Optuna's plots
     (``plots``); a note for each that could not be drawn."""
     notes = []
     if spec.multi:
         _write_pareto_figure(spec, out, table)
+        dominance = reference_dominance(spec, table)
+        if dominance:
+            files.atomic_write_text(Path(out) / PARETO_REFERENCE_CSV, trials_csv(dominance))
     found = importances(spec, study)
     files.atomic_write_text(Path(out) / IMPORTANCES, json.dumps(found, indent=1, sort_keys=True) + "\n")
     if plots:
