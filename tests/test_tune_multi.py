@@ -151,7 +151,9 @@ def test_a_tiny_multi_objective_search_tells_and_draws_its_front(tmp_path, monke
     assert {t.number for t in search.load_study(out, study_name=search.STUDY_NAME).best_trials} == front
     assert (out / "pareto.png").stat().st_size > 5000 and (out / "importances.json").is_file()
     placed = _csv(out / "pareto_reference.csv")  # the reference study's arms against the front
-    assert [r["arm"] for r in placed] and all(r["on_front"] in ("0", "1") for r in placed)
+    unknown = {r["arm"] for r in _csv(REFERENCE / "table.csv") if not r["successes"]}  # LQI, the twin's row
+    assert unknown and {r["arm"] for r in placed if r["on_front"] == ""} == unknown
+    assert all(r["on_front"] in ("0", "1") for r in placed if r["arm"] not in unknown)
     best = sweep_spec.build(str(out / "best.toml"))
     assert best.arm_names == ["new_setting+action_penalty"] + [
         f"new_setting+action_penalty.trial_{n:04d}" for n in sorted(front, key=lambda n: (told[n][0], n))
