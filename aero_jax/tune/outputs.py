@@ -329,7 +329,7 @@ def reference_dominance(spec: TuneSpec, table: list[dict]) -> list[dict]:
     for r in table:
         if r["state"] != "COMPLETE":
             continue
-        told = [r.get(f"objective_{k}") if spec.multi else r.get("objective") for k in keys]
+        told = [r.get(f"objective_{k}") for k in keys]  # a search of several objectives (write_figures)
         if all(isinstance(v, (int, float)) and math.isfinite(v) for v in told):
             trials.append((r["number"], np.asarray(told, dtype=np.float64)))
     out = []
