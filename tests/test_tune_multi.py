@@ -160,6 +160,28 @@ def test_a_tiny_multi_objective_search_tells_and_draws_its_front(tmp_path, monke
     ]
 
 
+TWO_BATCHES = 'objectives = ["final_deviation", "voltage"]\nrobust_plants = DROP\ntrials = 4\n'
+"""Two batches of the tiny search, two objectives, no robust plants (quicker)."""
+
+
+def test_a_running_search_draws_its_front_after_each_batch(tmp_path, monkeypatch):
+    """The front's figure, the reference placement and the importances are written after each
+    told batch, so a search of hours shows its front while it trains; Optuna's plots at the end."""
+    monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))
+    text = multi_text(TWO_BATCHES)
+    out = tmp_path / "out"
+    # Batch 1 is 4 chunks (4 iterations of 1): the fifth chunk is batch 2's first.
+    monkeypatch.setenv("AERO_JAX_STOP_AFTER_CHUNKS", "5")
+    assert cli.main([write(tmp_path, text).as_posix(), "--out", str(out)]) == cli.EXIT_STOPPED
+    assert (out / "batch_001" / "trials.json").is_file() and not (out / "batch_001" / "p0" / "manifest.json").exists()
+    assert (out / "pareto.png").stat().st_size > 5000
+    front = {int(r["number"]) for r in _csv(out / "pareto.csv")}
+    assert front and front <= {0, 1}  # batch 1's trials only
+    assert {r["arm"] for r in _csv(out / "pareto_reference.csv")} >= {"baseline", "new_setting"}
+    assert (out / "importances.json").is_file()
+    assert not list(out.glob("optimization_history*.png"))
+
+
 def jax_tree_index(tree, i: int, s: int):
     import jax
 
@@ -197,6 +219,7 @@ def test_the_reference_formulations_are_placed_against_the_front_by_dominance():
     assert sorted(rows) == sorted(spec.pareto_reference_arms)
     assert rows["baseline+long_episodes"]["steps_to_4"] == pytest.approx(long_told)
     assert rows["baseline"]["steps_to_4"] == 531_000
+    assert {r["seeds"] for r in rows.values()} == {10}  # n of the reference study, beside its means
     expected = {  # trial 2 is the penalized arm: it dominates what that arm dominates, not the arm
         "baseline": "1 2",
         "baseline+norm": "1",  # 24,000 steps against trial 2's 25,000
@@ -207,3 +230,90 @@ def test_the_reference_formulations_are_placed_against_the_front_by_dominance():
     }
     assert {a: r["dominated_by"] for a, r in rows.items()} == expected
     assert {a: r["on_front"] for a, r in rows.items()} == {a: int(not d) for a, d in expected.items()}
+
+
+def test_importances_rank_the_knob_each_objective_depends_on():
+    """Objective 0 depends on x only, objective 1 on y only (z is filler): PED-ANOVA
+    must rank x first for the one, y for the other, and give the front's importance too."""
+    from types import SimpleNamespace
+
+    from aero_jax.tune import outputs
+
+    study = optuna.create_study(directions=["minimize", "minimize"], sampler=optuna.samplers.RandomSampler(seed=0))
+    for _ in range(60):
+        t = study.ask({k: optuna.distributions.FloatDistribution(0, 1) for k in ("x", "y", "z")})
+        study.tell(t, [(t.params["x"] - 0.3) ** 2, abs(t.params["y"] - 0.8)])
+    spec = SimpleNamespace(objectives=["final_deviation", "voltage"], multi=True)
+    found = outputs.importances(spec, study)
+    assert max(found["final_deviation"], key=found["final_deviation"].get) == "x"
+    assert max(found["voltage"], key=found["voltage"].get) == "y"
+    assert set(found["pareto_front"]) == {"x", "y", "z"}
+
+
+def test_the_rerun_keeps_the_fronts_knee_among_its_spread_members():
+    """A front of 7 (deviation, voltage) by hand. Scaled to [0, 1] over the front (deviation
+    (x - 1) / 6, voltage (v - 1.8) / 8.2), the distances to the ideal point are 1, 0.539, 0.337,
+    0.501, 0.667, 0.834, 1.0: trial 12 (the third) is the knee. Spread alone, 3 members would be
+    the first, the fourth and the last: the inner one gives way to the knee."""
+    from types import SimpleNamespace
+
+    from aero_jax.tune import outputs
+
+    points = [(1, 10), (2, 6), (3, 2.2), (4, 2.1), (5, 2.0), (6, 1.9), (7, 1.8)]
+    table = [
+        {"number": 10 + i, "state": "COMPLETE", "pareto": 1, "objective_final_deviation": d, "objective_voltage": v}
+        for i, (d, v) in enumerate(points)
+    ]
+    behind = {"number": 99, "state": "COMPLETE", "pareto": 0, "objective_final_deviation": 9, "objective_voltage": 9}
+    table.append(behind)  # not on the front: never rerun
+    spec = SimpleNamespace(objectives=["final_deviation", "voltage"], multi=True, best=3)
+    assert outputs.knee(spec, outputs.ranked(table, spec)) == 2
+    assert [r["number"] for r in outputs._front_members(spec, table)] == [10, 12, 16]
+    spec.best = 4  # spread: the first, third, fifth and last; the knee is among them already
+    assert [r["number"] for r in outputs._front_members(spec, table)] == [10, 12, 14, 16]
+    spec.best = 7
+    assert [r["number"] for r in outputs._front_members(spec, table)] == list(range(10, 17))
+
+
+@pytest.mark.slow
+def test_a_search_committed_mid_batch_continues_from_a_clone(tmp_path, monkeypatch):
+    """A session that ends mid-search commits the search's directory; git's own reading of the
+    repository's .gitignore leaves the batches' checkpoints, policies and locks out. A clone of
+    that commit continues (the batch that was training is trained again from its start, with the
+    same trials) and tells what an uninterrupted search tells."""
+    import shutil
+    import subprocess
+
+    if shutil.which("git") is None:
+        pytest.skip("git is not installed")
+    monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))
+    path = write(tmp_path, multi_text(TWO_BATCHES))
+    whole = tmp_path / "whole"
+    assert cli.main([str(path), "--out", str(whole), "--no-plots"]) == 0
+
+    repo, where = tmp_path / "repo", "results/reference/tuning/x"
+    repo.mkdir()
+    shutil.copy(Path(__file__).resolve().parent.parent / ".gitignore", repo / ".gitignore")
+    monkeypatch.setenv("AERO_JAX_STOP_AFTER_CHUNKS", "5")  # batch 1 told, batch 2 one chunk in
+    assert cli.main([str(path), "--out", str(repo / where), "--no-plots"]) == cli.EXIT_STOPPED
+    monkeypatch.delenv("AERO_JAX_STOP_AFTER_CHUNKS")
+    assert (repo / where / "batch_001" / "p0" / "checkpoint").is_dir()
+
+    def git(*args, cwd=repo):
+        env = {**os.environ, "GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@t", "GIT_COMMITTER_NAME": "t"}
+        env["GIT_COMMITTER_EMAIL"] = "t@t"
+        subprocess.run(["git", *args], cwd=cwd, env=env, check=True, capture_output=True)
+
+    git("init", "-q")
+    git("add", "-A")
+    git("commit", "-q", "-m", "the search so far")
+    clone = tmp_path / "clone"
+    git("clone", "-q", str(repo), str(clone), cwd=tmp_path)
+    kept = {p.relative_to(clone / where).as_posix() for p in (clone / where).rglob("*") if p.is_file()}
+    assert "optuna.db" in kept and "batch_001/trials.json" in kept and "batch_000/p0/metrics.npz" in kept
+    assert not [p for p in kept if "checkpoint" in p or "policies" in p or p.endswith(".lock")]
+
+    assert cli.main([str(path), "--out", str(clone / where), "--worker", "--no-plots"]) == 0
+    got, want = _csv(clone / where / "trials.csv"), _csv(whole / "trials.csv")
+    told = [c for c in want[0] if c.startswith(("number", "objective_", "param_"))]
+    assert [[r[c] for c in told] for r in got] == [[r[c] for c in told] for r in want]

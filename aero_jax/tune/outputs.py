@@ -16,6 +16,7 @@ import csv
 import io
 import json
 import math
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -150,12 +151,27 @@ def best_line(spec: TuneSpec, table: list[dict]) -> str:
 def _front_members(spec: TuneSpec, table: list[dict]) -> list[dict]:
     """What ``best.toml`` reruns: the :attr:`TuneSpec.best` best trials; with several
     objectives the front's members, at most ``best`` of them spread evenly along the front
-    (by its first objective, both ends kept)."""
+    (by its first objective, both ends kept) with its knee (:func:`knee`) among them."""
     top = ranked(table, spec)
     if not spec.multi or len(top) <= spec.best:
         return top[: spec.best]
-    idx = np.unique(np.round(np.linspace(0, len(top) - 1, spec.best)).astype(int))
-    return [top[i] for i in idx]
+    idx = list(np.unique(np.round(np.linspace(0, len(top) - 1, spec.best)).astype(int)))
+    k = knee(spec, top)
+    if k not in idx and len(idx) > 2:  # the inner member nearest the knee gives way to it
+        inner = min(range(1, len(idx) - 1), key=lambda j: (abs(idx[j] - k), j))
+        idx[inner] = k
+    return [top[i] for i in sorted(idx)]
+
+
+def knee(spec: TuneSpec, front: list[dict]) -> int:
+    """The index in ``front`` of its knee: the member nearest the ideal point (each objective's
+    best over the front) once every told objective is scaled to [0, 1] over the front, so that
+    degrees, volts and steps weigh alike; ties to the first. An objective equal on the whole front
+    counts for nothing."""
+    v = np.asarray([[r[f"objective_{k}"] for k in spec.objectives] for r in front], dtype=np.float64)
+    lo, hi = v.min(axis=0), v.max(axis=0)
+    scaled = (v - lo) / np.where(hi > lo, hi - lo, 1.0)
+    return int(np.argmin(np.linalg.norm(scaled, axis=1)))
 
 
 def _default_static(spec: TuneSpec, name: str):
@@ -171,6 +187,8 @@ def _best_sweeps(spec: TuneSpec, out: Path, table: list[dict]) -> dict[str, tupl
     ``best_2.toml``... the others. With ``compare_with``, that preset untuned is the reference
     of every other arm (the searched preset untuned among them)."""
     top = _front_members(spec, table)
+    front = ranked(table, spec) if spec.multi else []
+    knee_number = front[knee(spec, front)]["number"] if front else None
     static = [p.name for p in spec.static_params]
     groups: dict[str, list[dict]] = {}
     for r in top:
@@ -213,8 +231,9 @@ def _best_sweeps(spec: TuneSpec, out: Path, table: list[dict]) -> dict[str, tupl
             reference = spec.compare_with or spec.preset
         for r in members:
             shown = fmt_values(spec, r)
+            mark = ", the front's knee" if r["number"] == knee_number else ""
             label = (
-                f"trial {r['number']} ({', '.join(spec.objectives)} {shown} at {spec.seeds} "
+                f"trial {r['number']}{mark} ({', '.join(spec.objectives)} {shown} at {spec.seeds} "
                 f"seed{'s' if spec.seeds > 1 else ''})"
             )
             arms[arm_name(spec, r["number"])] = batches.trial_arm(spec, r["_params"], label, reference)
@@ -284,6 +303,7 @@ def _reference_points(spec: TuneSpec) -> list[dict]:
                         "voltage": float(r["voltage_mean"]),
                         "steps": float(r["steps_to_4_mean"]) if r.get("steps_to_4_mean") else math.nan,
                         "steps_told": _reference_told_steps(r, steps_per_run),
+                        "seeds": int(float(r["seeds"])) if r.get("seeds") else None,
                     }
                 )
             except (KeyError, ValueError):
@@ -293,6 +313,11 @@ def _reference_points(spec: TuneSpec) -> list[dict]:
 
 REFERENCE_OBJECTIVES = {"final_deviation": "deviation", "voltage": "voltage", "steps_to_4": "steps_told"}
 """The objectives a reference study's ``table.csv`` gives for its arms (robust_deviation it does not)."""
+
+
+def _seeds_text(refs: list[dict]) -> str:
+    seeds = sorted({p["seeds"] for p in refs if p.get("seeds")})
+    return "n = " + " or ".join(str(n) for n in seeds) + " seeds each" if seeds else "seeds unknown"
 
 
 def _reference_told_steps(row: dict, steps_per_run: float) -> float:
@@ -336,7 +361,7 @@ def reference_dominance(spec: TuneSpec, table: list[dict]) -> list[dict]:
     for p in refs:
         ref = np.asarray([p[REFERENCE_OBJECTIVES[k]] for k in keys], dtype=np.float64)
         dominating = [n for n, v in trials if bool(np.all(v <= ref) and np.any(v < ref))]
-        row = {"arm": p["arm"], **{k: float(x) for k, x in zip(keys, ref)}}
+        row = {"arm": p["arm"], "seeds": p["seeds"], **{k: float(x) for k, x in zip(keys, ref)}}
         known = bool(np.isfinite(ref).all())  # a reference column missing: no verdict
         row["on_front"] = int(not dominating) if known else None
         row["dominated_by"] = " ".join(str(n) for n in sorted(dominating)) if known else None
@@ -346,7 +371,7 @@ def reference_dominance(spec: TuneSpec, table: list[dict]) -> list[dict]:
 
 def _write_pareto_figure(spec: TuneSpec, out: Path, table: list[dict]) -> None:
     """``pareto.png``: each completed trial's mean final deviation against its mean voltage
-    (grey), the front's members coloured by steps to 4 deg (the told value), and the
+    (grey), the front's members coloured by steps to 4 deg (the told value), its knee ringed, and the
     ``pareto_reference`` study's arms (stars, labelled) on the same axes and colours."""
     plt = files.pyplot()
     done = [r for r in table if r["state"] == "COMPLETE"]
@@ -354,7 +379,9 @@ def _write_pareto_figure(spec: TuneSpec, out: Path, table: list[dict]) -> None:
     refs = _reference_points(spec)
     steps = [r["steps_to_4"] if isinstance(r["steps_to_4"], float) else spec.total_timesteps + 1 for r in front]
     steps += [p["steps"] for p in refs if math.isfinite(p["steps"])]
-    vmin, vmax = (min(steps), max(steps)) if steps else (0, 1)
+    vmin, vmax = (max(min(steps), 1.0), max(max(steps), 2.0)) if steps else (1.0, 2.0)
+    # Log colours: steps run 10^4 to 10^6, and the fast trials (2-10 x 10^4) are those to tell apart.
+    norm = plt.matplotlib.colors.LogNorm(vmin=vmin, vmax=max(vmax, vmin * 1.01))
     fig, ax = plt.subplots(figsize=(8, 5.5))
     ax.scatter(
         [_num(r["final_deviation"]) for r in done],
@@ -369,8 +396,7 @@ def _write_pareto_figure(spec: TuneSpec, out: Path, table: list[dict]) -> None:
             [_num(r["voltage"]) for r in front],
             c=steps[: len(front)],
             cmap="viridis",
-            vmin=vmin,
-            vmax=vmax or 1,
+            norm=norm,
             s=46,
             edgecolor="k",
             label=f"Pareto front ({len(front)})",
@@ -384,7 +410,19 @@ def _write_pareto_figure(spec: TuneSpec, out: Path, table: list[dict]) -> None:
                 xytext=(3, 3),
                 textcoords="offset points",
             )
-        fig.colorbar(sc, ax=ax, label="steps to 4 deg (mean over the seeds that reached it; never: steps + 1)")
+        k = front[knee(spec, front)]
+        ax.scatter(
+            [_num(k["final_deviation"])],
+            [_num(k["voltage"])],
+            s=220,
+            facecolors="none",
+            edgecolors="C1",
+            linewidths=2,
+            label=f"the front's knee (trial {k['number']})",
+            zorder=5,
+        )
+        label = "steps to 4 deg\n(mean over the seeds that got there; none did: steps per run + 1)"
+        fig.colorbar(sc, ax=ax, label=label)
     if refs:
         ax.scatter(
             [p["deviation"] for p in refs],
@@ -393,10 +431,9 @@ def _write_pareto_figure(spec: TuneSpec, out: Path, table: list[dict]) -> None:
             s=160,
             c=[p["steps"] for p in refs],
             cmap="viridis",
-            vmin=vmin,
-            vmax=vmax or 1,
+            norm=norm,
             edgecolor="C3",
-            label=f"{Path(spec.pareto_reference).name} at SB3 defaults",
+            label=f"{Path(spec.pareto_reference).name} at SB3 defaults ({_seeds_text(refs)})",
             zorder=4,
         )
         for p in refs:
@@ -410,26 +447,52 @@ def _write_pareto_figure(spec: TuneSpec, out: Path, table: list[dict]) -> None:
             )
     ax.set_xlabel("final deviation [deg] (last evaluation, mean over seeds)")
     ax.set_ylabel("mean |voltage| [V] (last evaluation, mean over seeds)")
-    ax.set_title(f"search {spec.name}: objectives {', '.join(spec.objectives)}", fontsize=10)
+    ax.set_title(
+        f"search {spec.name}: {len(done)} trials x {spec.seeds} seed{'s' if spec.seeds > 1 else ''} "
+        f"(n = {spec.seeds} per point)\nobjectives {', '.join(spec.objectives)}",
+        fontsize=10,
+    )
+    # Log axes: a front spans 1-16 V and 2-10 deg, its knee sits in the corner a linear axis crowds.
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    for axis in (ax.xaxis, ax.yaxis):
+        axis.set_major_formatter(plt.matplotlib.ticker.ScalarFormatter())
+        axis.set_minor_formatter(plt.matplotlib.ticker.FuncFormatter(_minor_tick))
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="best")
     fig.tight_layout()
     files.atomic_save_figure(fig, Path(out) / PARETO_PNG)
 
 
+def _importance_evaluator():
+    """PED-ANOVA where Optuna has it (deterministic: the same trials give the same importances),
+    for ``importances.json`` and the plot alike; else Optuna's default."""
+    evaluator = getattr(batches._optuna().importance, "PedAnovaImportanceEvaluator", None)
+    return evaluator() if evaluator else None
+
+
+def _minor_tick(x: float, _pos) -> str:
+    """Minor ticks of a log axis labelled at 2, 3, 5 (and their decades), the rest blank."""
+    mantissa = x / 10 ** math.floor(math.log10(x)) if x > 0 else 0
+    return f"{x:g}" if round(mantissa, 6) in (2.0, 3.0, 5.0) else ""
+
+
 def importances(spec: TuneSpec, study) -> dict:
-    """Optuna's parameter importances for each objective (``{objective: {param: importance}}``;
-    an objective Optuna cannot rank (too few trials) is left out)."""
+    """Optuna's parameter importances for each objective (``{objective: {param: importance}}``),
+    with several objectives also ``"pareto_front"``: the importance for getting near the front
+    without preferring an objective (PED-ANOVA's top trials by non-domination rank). An entry
+    Optuna cannot rank (too few trials, one distinct value) is left out."""
     optuna = batches._optuna()
-    found = {}
-    for i, name in enumerate(spec.objectives):
+    found, evaluator = {}, _importance_evaluator()
+    targets = {name: (lambda t, i=i: t.values[i]) if spec.multi else None for i, name in enumerate(spec.objectives)}
+    if spec.multi and evaluator is not None:
+        targets["pareto_front"] = None
+    for name, target in targets.items():
         try:
-            found[name] = {
-                k: float(v)
-                for k, v in optuna.importance.get_param_importances(
-                    study, target=(lambda t, i=i: t.values[i]) if spec.multi else None
-                ).items()
-            }
+            with warnings.catch_warnings():  # "computes the importances ... to achieve low target values": minimised
+                warnings.filterwarnings("ignore", message=".*achieve low `target` values", category=UserWarning)
+                ranked = optuna.importance.get_param_importances(study, evaluator=evaluator, target=target)
+            found[name] = {k: float(v) for k, v in ranked.items()}
         except Exception:  # too few completed trials, one distinct value...
             continue
     return found
@@ -455,11 +518,10 @@ def _write_plots(study, out: Path, spec: TuneSpec) -> list[str]:
     """Optuna's optimization history, parameter importances and parallel coordinates (its
     matplotlib versions), per objective when there are several (``NAME_OBJECTIVE.png``); a note
     for each that Optuna could not draw (too few trials)."""
-    optuna = batches._optuna()
+    batches._optuna()  # a clear error where Optuna is not installed
     plt = files.pyplot()  # the Agg backend, before Optuna imports pyplot
     from optuna.visualization import matplotlib as vis
 
-    evaluator = getattr(optuna.importance, "PedAnovaImportanceEvaluator", None)
     notes = []
     for i, objective in enumerate(spec.objectives):
         target = (lambda t, i=i: t.values[i]) if spec.multi else None
@@ -469,7 +531,7 @@ def _write_plots(study, out: Path, spec: TuneSpec) -> list[str]:
                 vis.plot_optimization_history(s, target=target, target_name=objective)
             ),
             f"param_importances{suffix}.png": lambda s, target=target, objective=objective: vis.plot_param_importances(
-                s, evaluator=evaluator() if evaluator else None, target=target, target_name=objective
+                s, evaluator=_importance_evaluator(), target=target, target_name=objective
             ),
             f"parallel_coordinate{suffix}.png": lambda s, target=target, objective=objective: (
                 vis.plot_parallel_coordinate(s, target=target, target_name=objective)

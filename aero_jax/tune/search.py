@@ -12,6 +12,8 @@ A search's directory::
     pareto.csv, pareto.png   with several objectives: the Pareto front, deviation against voltage
     importances.json, *.png  Optuna's parameter importances per objective, its own plots
 
+All but Optuna's plots are written again after each batch, so a running search shows its front.
+
 Batch ``b`` asks with a sampler seeded from ``(sampler_seed, b)`` (:func:`sampler_for`): the
 trials Optuna proposes depend only on the study's history, so a search that stopped and resumed
 asks what an uninterrupted one asks. A batch with a ``trials.json`` is never asked again: a
@@ -566,6 +568,8 @@ def run_search(
                     study = s.study()
                     tell_batch(spec, study, bdir, record)
                     rows = tune_outputs.write_tables(spec, out, study)
+                    # The front so far, as a picture, while the search goes on (Optuna's plots: at the end).
+                    tune_outputs.write_figures(spec, study, out, rows, plots=False)
                 done = [r for r in rows if r["batch"] == b]
                 say(
                     f"batch {b + 1} done: "

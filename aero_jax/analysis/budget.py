@@ -1,0 +1,232 @@
+"""What to pick for a voltage budget: per budget, the formulation with the lowest deviation whose
+mean voltage stays within it, from a search front's rerun at fresh seeds.
+
+    python -m aero_jax.analysis.budget results/reference/tuning/formulation_nominal/best/table.csv \\
+        --front results/reference/tuning/formulation_nominal/pareto.csv --budgets 3,4,6,10 \\
+        --out results/reference/tuning/formulation_nominal/budget.md
+
+The table is a sweep's ``table.csv`` (the rerun of ``best.toml``: the front's members and the
+reference formulations at 10 fresh seeds). For each budget ``B`` [V] the pick is the arm whose mean
+voltage is at most ``B`` with the lowest mean deviation (ties: the lower voltage, then the name);
+its row gives the deviation and voltage with their 95 % intervals, the success count with its
+Wilson interval, the steps to 4 deg, and the table's own tests against the arm's reference (Welch
+or permutation p on the deviation and the voltage, Fisher's exact p on the success count). A pick
+whose voltage interval reaches above ``B`` is marked: its mean keeps the budget, a run may not.
+Every number is a run's last evaluation on the fixed profile, averaged over the arm's seeds (n
+seeds, said in the table).
+
+With ``--front`` (the search's ``pareto.csv``, means over the search's 3 seeds) each budget also
+names the front member the screening would pick and whether the rerun holds it: a screening, not
+a test.
+
+Exit status 0 with the table written, 2 for bad input (a file, column or budget, named).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import re
+import sys
+from pathlib import Path
+
+from aero_jax import stats
+from aero_jax.analysis.compare import read_table
+from aero_jax.config import ConfigError
+from aero_jax.store.files import atomic_write_text
+
+DEFAULT_BUDGETS = (3.0, 4.0, 6.0, 10.0, 24.0)
+"""Mean |voltage| budgets [V]: from a little above the Baseline's 3 V to the supply's 24 V."""
+
+
+def parse_budgets(text: str) -> tuple[float, ...]:
+    """``"3,4,6"`` -> ``(3.0, 4.0, 6.0)``, sorted; a ConfigError naming ``--budgets`` otherwise."""
+    try:
+        values = sorted({float(s) for s in text.split(",") if s.strip()})
+    except ValueError:
+        values = []
+    if not values or not all(math.isfinite(v) and v > 0 for v in values):
+        raise ConfigError(f"--budgets {text!r}: expected positive voltages [V] separated by commas, e.g. 3,4,6,10")
+    return tuple(values)
+
+
+def _f(row: dict, col: str) -> float:
+    v = row.get(col)
+    return math.nan if v in (None, "") else float(v)
+
+
+def pick(table: dict[str, dict], budget: float) -> dict | None:
+    """The arm of ``table`` (``read_table``'s rows) with the lowest mean deviation among those
+    whose mean voltage is at most ``budget``; None when none is."""
+    within = [r for r in table.values() if math.isfinite(_f(r, "voltage_mean")) and _f(r, "voltage_mean") <= budget]
+    if not within:
+        return None
+    return min(within, key=lambda r: (_f(r, "deviation_mean"), _f(r, "voltage_mean"), r["arm"]))
+
+
+def read_front(path) -> list[dict]:
+    """The completed rows of a search's ``pareto.csv`` (trial number, final deviation, voltage,
+    steps to 4 deg); a ConfigError naming the file and column otherwise."""
+    path = Path(path)
+    try:
+        with open(path, newline="", encoding="utf-8") as fh:
+            rows = list(csv.DictReader(fh))
+    except (OSError, UnicodeDecodeError, csv.Error) as err:
+        raise ConfigError(f"--front {path}: cannot read ({getattr(err, 'strerror', None) or err})") from None
+    need = ("number", "final_deviation", "voltage")
+    if not rows or not set(need) <= set(rows[0]):
+        raise ConfigError(f"--front {path}: not a search's pareto.csv (needs the columns {', '.join(need)})")
+    out = []
+    for i, r in enumerate(rows, start=2):
+        if r.get("state", "COMPLETE") != "COMPLETE":
+            continue
+        try:
+            out.append(
+                {
+                    "number": int(r["number"]),
+                    "deviation": float(r["final_deviation"]),
+                    "voltage": float(r["voltage"]),
+                    "steps": _f(r, "steps_to_4"),
+                }
+            )
+        except ValueError:
+            raise ConfigError(f"--front {path}: line {i}: number, final_deviation, voltage: not numbers") from None
+    return out
+
+
+CHECKED = (
+    *(f"{m}_ci_{end}" for m in ("deviation", "voltage") for end in ("low", "high")),
+    *("p_deviation", "p_voltage", "p_success"),
+)
+"""The columns beyond :func:`read_table`'s checks that the budget table reads: numbers or empty."""
+
+
+def _check_numbers(table: dict[str, dict], path) -> None:
+    for arm, r in table.items():
+        for col in CHECKED:
+            try:
+                _f(r, col)
+            except ValueError:
+                raise ConfigError(f"{path}: arm {arm!r}, {col} = {r[col]!r}: not a number") from None
+
+
+def _trial_of(arm: str) -> int | None:
+    m = re.search(r"trial_(\d+)$", arm)
+    return int(m.group(1)) if m else None
+
+
+def _ci(row: dict, col: str, digits: int) -> str:
+    lo, hi = _f(row, f"{col}_ci_low"), _f(row, f"{col}_ci_high")
+    mean = _f(row, f"{col}_mean")
+    if not math.isfinite(mean):
+        return "n/a"
+    shown = f"{mean:.{digits}f}"
+    return shown + (f" [{lo:.{digits}f}, {hi:.{digits}f}]" if math.isfinite(lo) and math.isfinite(hi) else "")
+
+
+def _success(row: dict) -> str:
+    n = int(float(row["seeds"]))
+    k = round(float(row["success_rate"]) * n)
+    lo, hi = stats.wilson(k, n)
+    return f"{k} of {n} [{100 * lo:.0f}, {100 * hi:.0f} %]"
+
+
+def _steps(row: dict) -> str:
+    m = _f(row, "steps_to_4_mean")
+    return "never" if not math.isfinite(m) else f"{m:,.0f}"
+
+
+def _tests(row: dict) -> str:
+    ref = row.get("reference") or ""
+    if not ref:
+        return "(the reference)"
+    parts = []
+    for what, col in (("deviation", "p_deviation"), ("voltage", "p_voltage"), ("reaches 4°", "p_success")):
+        p = _f(row, col)
+        test = row.get(f"{col}_test") or ("Fisher" if col == "p_success" else "")
+        parts.append(f"{what} {stats.format_p(p)}{f' ({test})' if test and math.isfinite(p) else ''}")
+    return f"vs {ref}: " + ", ".join(parts)
+
+
+def to_markdown(table: dict[str, dict], budgets, front: list[dict] | None, source: str) -> str:
+    """The budget table (one row per budget), then the screening's picks when ``front`` is given."""
+    seeds = sorted({int(float(r["seeds"])) for r in table.values()})
+    n = " or ".join(str(s) for s in seeds)
+    lines = [
+        f"# What to pick for a voltage budget ({source})",
+        "",
+        f"Per budget: the arm with the lowest mean deviation whose mean voltage is within it. n = {n} seeds per",
+        "arm; every number is a run's last evaluation on the fixed 80 s profile, as the mean over the arm's",
+        "seeds with its 95 % interval (bootstrap); success: runs that reached 4° (Wilson 95 %); steps to 4°:",
+        "the mean over the runs that reached it. The tests are the table's own, against the arm's reference,",
+        "two-sided; * marks a pick whose voltage interval reaches above the budget.",
+        "",
+        "| budget V | pick | deviation ° [95 %] | voltage V [95 %] | reaches 4° | steps to 4° | tests |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for b in budgets:
+        r = pick(table, b)
+        if r is None:
+            lines.append(f"| {b:g} | none within it | | | | | |")
+            continue
+        mark = " *" if _f(r, "voltage_ci_high") > b else ""
+        lines.append(
+            f"| {b:g} | {r['arm']}{mark} | {_ci(r, 'deviation', 2)} | {_ci(r, 'voltage', 2)} | {_success(r)} | "
+            f"{_steps(r)} | {_tests(r)} |"
+        )
+    if front is not None:
+        rerun = {_trial_of(a) for a in table} - {None}
+        lines += [
+            "",
+            "The screening's pick per budget: the front member (`pareto.csv`, means over the search's seeds) with",
+            "the lowest deviation whose voltage is within the budget; a screening, not a test.",
+            "",
+            "| budget V | trial | deviation ° | voltage V | steps to 4° | in the rerun |",
+            "|---|---|---|---|---|---|",
+        ]
+        for b in budgets:
+            within = [t for t in front if t["voltage"] <= b]
+            if not within:
+                lines.append(f"| {b:g} | none within it | | | | |")
+                continue
+            t = min(within, key=lambda t: (t["deviation"], t["voltage"], t["number"]))
+            steps = "never" if not math.isfinite(t["steps"]) else f"{t['steps']:,.0f}"
+            lines.append(
+                f"| {b:g} | {t['number']} | {t['deviation']:.2f} | {t['voltage']:.2f} | {steps} | "
+                f"{'yes' if t['number'] in rerun else 'no'} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m aero_jax.analysis.budget", description=__doc__.split("\n")[0])
+    p.add_argument("table", type=Path, help="the rerun's table.csv (python -m aero_jax.sweep best.toml)")
+    p.add_argument("--front", type=Path, help="the search's pareto.csv: also the screening's pick per budget")
+    p.add_argument(
+        "--budgets",
+        default=",".join(f"{b:g}" for b in DEFAULT_BUDGETS),
+        help="mean |voltage| budgets [V], comma-separated (default %(default)s)",
+    )
+    p.add_argument("--out", type=Path, help="also write the markdown here (atomically)")
+    args = p.parse_args(argv)
+    try:
+        budgets = parse_budgets(args.budgets)
+        table = read_table(args.table)
+        _check_numbers(table, args.table)
+        front = read_front(args.front) if args.front else None
+        text = to_markdown(table, budgets, front, str(args.table.parent))
+        if args.out:
+            try:
+                atomic_write_text(args.out, text)
+            except OSError as err:
+                raise ConfigError(f"--out {args.out}: {err.strerror or err}") from None
+    except ConfigError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(text, end="")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

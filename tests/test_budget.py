@@ -1,0 +1,108 @@
+"""aero_jax.analysis.budget: the pick per voltage budget, checked against tables made by hand."""
+
+import csv
+
+import pytest
+
+from aero_jax.analysis import budget
+
+COLUMNS = [
+    "arm", "reference", "seeds", "steps_to_4_mean", "steps_to_4_std", "success_rate", "deviation_mean",
+    "deviation_std", "voltage_mean", "voltage_std", "deviation_ci_low", "deviation_ci_high", "voltage_ci_low",
+    "voltage_ci_high", "p_deviation", "p_deviation_test", "p_voltage", "p_voltage_test", "p_success",
+]  # fmt: skip
+
+
+def _table(path, rows):
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, COLUMNS)
+        w.writeheader()
+        for r in rows:
+            w.writerow({c: r.get(c, "") for c in COLUMNS})
+    return path
+
+
+def _arm(arm, dev, volt, rate=1.0, ref="new_setting", volt_hi=None, **kw):
+    return {
+        "arm": arm, "reference": ref, "seeds": 10, "success_rate": rate, "deviation_mean": dev,
+        "deviation_std": 0.1, "voltage_mean": volt, "voltage_std": 0.2, "deviation_ci_low": dev - 0.1,
+        "deviation_ci_high": dev + 0.1, "voltage_ci_low": volt - 0.2,
+        "voltage_ci_high": volt + 0.2 if volt_hi is None else volt_hi, "steps_to_4_mean": 50000, **kw,
+    }  # fmt: skip
+
+
+ROWS = [
+    _arm("new_setting", 3.8, 13.7, ref=""),
+    _arm("new_setting+action_penalty", 3.0, 5.0),
+    _arm("new_setting+action_penalty.trial_0007", 2.5, 4.5, p_deviation=0.0004, p_deviation_test="Welch"),
+    _arm("new_setting+action_penalty.trial_0042", 2.9, 3.1, volt_hi=3.5),
+    _arm("new_setting+action_penalty.trial_0050", 2.0, 8.0, rate=0.7),
+]
+
+
+def test_pick_is_the_lowest_deviation_within_each_budget(tmp_path):
+    table = budget.read_table(_table(tmp_path / "table.csv", ROWS))
+    # Worked by hand: within 3 V nothing (the lowest mean voltage is 3.1); within 4 V only trial 42;
+    # within 5 V trial 7 (2.5 < 2.9 < 3.0); within 10 V trial 50 (2.0); at 24 V still trial 50.
+    assert budget.pick(table, 3.0) is None
+    assert budget.pick(table, 4.0)["arm"].endswith("trial_0042")
+    assert budget.pick(table, 5.0)["arm"].endswith("trial_0007")
+    assert budget.pick(table, 10.0)["arm"].endswith("trial_0050")
+    assert budget.pick(table, 4.5)["arm"].endswith("trial_0007")  # a budget equal to the mean keeps it
+
+
+def test_ties_go_to_the_lower_voltage(tmp_path):
+    rows = [_arm("a", 2.0, 4.0), _arm("b", 2.0, 3.0), _arm("c", 2.0, 3.0)]
+    table = budget.read_table(_table(tmp_path / "t.csv", rows))
+    assert budget.pick(table, 10.0)["arm"] == "b"
+
+
+def test_markdown_names_n_the_tests_and_the_screening(tmp_path, capsys):
+    table = _table(tmp_path / "table.csv", ROWS)
+    front = tmp_path / "pareto.csv"
+    front.write_text(
+        "number,state,final_deviation,voltage,steps_to_4\n7,COMPLETE,2.4,4.4,40000\n99,COMPLETE,2.2,3.9,\n"
+    )
+    out = tmp_path / "budget.md"
+    assert budget.main([str(table), "--front", str(front), "--budgets", "4,3,5", "--out", str(out)]) == 0
+    text = out.read_text()
+    assert text == capsys.readouterr().out
+    assert "n = 10 seeds per" in text
+    lines = [ln for ln in text.splitlines() if ln.startswith("| ")]
+    # The budgets sorted; 3 V none; 4 V trial 42, its interval (to 3.5) within 4 V: no mark.
+    assert lines[1].startswith("| 3 | none within it")
+    assert lines[2].startswith("| 4 | new_setting+action_penalty.trial_0042 |")
+    assert lines[3].startswith("| 5 | new_setting+action_penalty.trial_0007 |")
+    assert "deviation p < 0.001 (Welch)" in lines[3]
+    assert "10 of 10 [72, 100 %]" in lines[3]  # Wilson 95 % for 10 of 10, worked by hand: 0.7225
+    # The screening: within 4 V trial 99 (2.2, not rerun); within 5 V still 99; 3 V none.
+    assert "| 4 | 99 | 2.20 | 3.90 | never | no |" in text
+    assert "| 3 | none within it | | | | |" in text
+
+
+def test_a_pick_whose_interval_crosses_the_budget_is_marked(tmp_path):
+    table = _table(tmp_path / "table.csv", ROWS)
+    out = tmp_path / "b.md"
+    assert budget.main([str(table), "--budgets", "3.2", "--out", str(out)]) == 0
+    assert "| 3.2 | new_setting+action_penalty.trial_0042 * |" in out.read_text()
+
+
+@pytest.mark.parametrize("bad", ["", "x", "3,-1", "0", "nan"])
+def test_bad_budgets_exit_2_naming_the_option(tmp_path, capsys, bad):
+    table = _table(tmp_path / "table.csv", ROWS)
+    out = tmp_path / "b.md"
+    assert budget.main([str(table), "--budgets", bad, "--out", str(out)]) == 2
+    assert "--budgets" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_bad_tables_exit_2_naming_the_file_and_column(tmp_path, capsys):
+    rows = [dict(ROWS[0]), dict(ROWS[1], voltage_ci_high="high")]
+    table = _table(tmp_path / "table.csv", rows)
+    assert budget.main([str(table)]) == 2
+    err = capsys.readouterr().err
+    assert "table.csv" in err and "voltage_ci_high" in err
+    front = tmp_path / "pareto.csv"
+    front.write_text("number,voltage\n1,2\n")
+    assert budget.main([str(_table(tmp_path / "ok.csv", ROWS)), "--front", str(front)]) == 2
+    assert "final_deviation" in capsys.readouterr().err
