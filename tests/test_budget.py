@@ -1,6 +1,7 @@
 """aero_jax.analysis.budget: the pick per voltage budget, checked against tables made by hand."""
 
 import csv
+from pathlib import Path
 
 import pytest
 
@@ -106,3 +107,29 @@ def test_bad_tables_exit_2_naming_the_file_and_column(tmp_path, capsys):
     front.write_text("number,voltage\n1,2\n")
     assert budget.main([str(_table(tmp_path / "ok.csv", ROWS)), "--front", str(front)]) == 2
     assert "final_deviation" in capsys.readouterr().err
+
+
+TUNED = Path(__file__).resolve().parent.parent / "results" / "reference" / "tuning" / "baseline" / "best"
+
+
+def test_against_reads_the_runs_the_tables_tests_are_of():
+    """``--against`` tests from ``metrics.npz``'s last evaluations; against the arm the committed
+    table used as the reference, it must give the table's own p values (computed by the report
+    when the study was written)."""
+    table = budget.read_table(TUNED / "table.csv")
+    runs = budget.last_evaluations(TUNED / "metrics.npz", list(table))
+    row = table["baseline"]
+    assert runs["baseline"]["deviation"].mean() == pytest.approx(float(row["deviation_mean"]), abs=1e-5)
+    text = budget.against_tests(table, runs, "baseline", "new_setting")
+    for what, col in (("deviation", "p_deviation"), ("voltage", "p_voltage")):
+        assert f"{what} {budget.stats.format_p(float(row[col]))} (Welch)" in text
+    assert f"reaches 4° {budget.stats.format_p(float(row['p_success']))} (Fisher)" in text
+    assert budget.against_tests(table, runs, "baseline", "baseline") == "(itself)"
+
+
+def test_against_an_arm_that_is_not_there_exits_2(tmp_path, capsys):
+    table = _table(tmp_path / "table.csv", ROWS)
+    assert budget.main([str(table), "--against", "nope"]) == 2
+    assert "--against 'nope': not an arm" in capsys.readouterr().err
+    assert budget.main([str(table), "--against", "new_setting"]) == 2  # no metrics.npz beside it
+    assert "metrics.npz" in capsys.readouterr().err

@@ -15,6 +15,11 @@ whose voltage interval reaches above ``B`` is marked: its mean keeps the budget,
 Every number is a run's last evaluation on the fixed profile, averaged over the arm's seeds (n
 seeds, said in the table).
 
+With ``--against ARM`` (for instance ``new_setting+action_penalty``) each pick is also tested
+against that arm of the same table, from the runs' last evaluations in the rerun's
+``metrics.npz``: Welch's t (a permutation test below 5 runs a side, as the table's own tests) on
+the deviation and the voltage, Fisher's exact test on the success counts.
+
 With ``--front`` (the search's ``pareto.csv``, means over the search's 3 seeds) each budget also
 names the front member the screening would pick and whether the rerun holds it: a screening, not
 a test.
@@ -30,6 +35,8 @@ import math
 import re
 import sys
 from pathlib import Path
+
+import numpy as np
 
 from aero_jax import stats
 from aero_jax.analysis.compare import read_table
@@ -149,8 +156,45 @@ def _tests(row: dict) -> str:
     return f"vs {ref}: " + ", ".join(parts)
 
 
-def to_markdown(table: dict[str, dict], budgets, front: list[dict] | None, source: str) -> str:
-    """The budget table (one row per budget), then the screening's picks when ``front`` is given."""
+def last_evaluations(metrics_path, arms) -> dict[str, dict[str, np.ndarray]]:
+    """``{arm: {"deviation": (seeds,), "voltage": (seeds,)}}``: each run's last evaluation, from a
+    sweep's ``metrics.npz`` (the numbers its table's means and tests are of); a ConfigError naming
+    the file when it is missing or lacks one of ``arms``."""
+    path = Path(metrics_path)
+    try:
+        with np.load(path) as z:
+            names = [str(a) for a in z["arms"]]
+            dev, volt = np.asarray(z["deviation"][..., -1], np.float64), np.asarray(z["voltage"][..., -1], np.float64)
+    except (OSError, KeyError, ValueError) as err:
+        why = f"cannot read the runs' evaluations ({err}); --against needs the rerun's metrics.npz"
+        raise ConfigError(f"{path}: {why}") from None
+    missing = [a for a in arms if a not in names]
+    if missing:
+        raise ConfigError(f"{path}: no arm {missing[0]!r}; its arms: {', '.join(names)}")
+    return {a: {"deviation": dev[names.index(a)], "voltage": volt[names.index(a)]} for a in arms}
+
+
+def against_tests(table: dict[str, dict], runs: dict, arm: str, other: str) -> str:
+    """``arm`` tested against ``other``: the difference of the mean deviation and voltage
+    (:func:`aero_jax.stats.difference_p` of the last evaluations), Fisher's p of the successes."""
+    if arm == other:
+        return "(itself)"
+    parts = []
+    for what in ("deviation", "voltage"):
+        p, test = stats.difference_p(runs[arm][what], runs[other][what])
+        parts.append(f"{what} {stats.format_p(p)}{f' ({test})' if test else ''}")
+    k = [round(float(table[a]["success_rate"]) * int(float(table[a]["seeds"]))) for a in (arm, other)]
+    n = [int(float(table[a]["seeds"])) for a in (arm, other)]
+    parts.append(f"reaches 4° {stats.format_p(stats.fisher_p(k[0], n[0], k[1], n[1]))} (Fisher)")
+    return ", ".join(parts)
+
+
+def to_markdown(
+    table: dict[str, dict], budgets, front: list[dict] | None, source: str, against: str | None = None, runs=None
+) -> str:
+    """The budget table (one row per budget), each pick also tested against the arm ``against``
+    (its runs in ``runs``, :func:`last_evaluations`), then the screening's picks when ``front`` is
+    given."""
     seeds = sorted({int(float(r["seeds"])) for r in table.values()})
     n = " or ".join(str(s) for s in seeds)
     lines = [
@@ -162,18 +206,19 @@ def to_markdown(table: dict[str, dict], budgets, front: list[dict] | None, sourc
         "the mean over the runs that reached it. The tests are the table's own, against the arm's reference,",
         "two-sided; * marks a pick whose voltage interval reaches above the budget.",
         "",
-        "| budget V | pick | deviation ° [95 %] | voltage V [95 %] | reaches 4° | steps to 4° | tests |",
-        "|---|---|---|---|---|---|---|",
+        "| budget V | pick | deviation ° [95 %] | voltage V [95 %] | reaches 4° | steps to 4° | tests |"
+        + (f" vs {against} |" if against else ""),
+        "|---|---|---|---|---|---|---|" + ("---|" if against else ""),
     ]
     for b in budgets:
         r = pick(table, b)
         if r is None:
-            lines.append(f"| {b:g} | none within it | | | | | |")
+            lines.append(f"| {b:g} | none within it | | | | | |" + (" |" if against else ""))
             continue
         mark = " *" if _f(r, "voltage_ci_high") > b else ""
         lines.append(
             f"| {b:g} | {r['arm']}{mark} | {_ci(r, 'deviation', 2)} | {_ci(r, 'voltage', 2)} | {_success(r)} | "
-            f"{_steps(r)} | {_tests(r)} |"
+            f"{_steps(r)} | {_tests(r)} |" + (f" {against_tests(table, runs, r['arm'], against)} |" if against else "")
         )
     if front is not None:
         rerun = {_trial_of(a) for a in table} - {None}
@@ -208,14 +253,21 @@ def main(argv=None) -> int:
         default=",".join(f"{b:g}" for b in DEFAULT_BUDGETS),
         help="mean |voltage| budgets [V], comma-separated (default %(default)s)",
     )
+    p.add_argument("--against", metavar="ARM", help="also test each pick against this arm of the table")
     p.add_argument("--out", type=Path, help="also write the markdown here (atomically)")
     args = p.parse_args(argv)
     try:
         budgets = parse_budgets(args.budgets)
         table = read_table(args.table)
         _check_numbers(table, args.table)
+        runs = None
+        if args.against is not None:
+            if args.against not in table:
+                arms = ", ".join(table)
+                raise ConfigError(f"--against {args.against!r}: not an arm of {args.table}; its arms: {arms}")
+            runs = last_evaluations(args.table.parent / "metrics.npz", list(table))
         front = read_front(args.front) if args.front else None
-        text = to_markdown(table, budgets, front, str(args.table.parent))
+        text = to_markdown(table, budgets, front, str(args.table.parent), args.against, runs)
         if args.out:
             try:
                 atomic_write_text(args.out, text)
