@@ -164,9 +164,10 @@ TWO_BATCHES = 'objectives = ["final_deviation", "voltage"]\nrobust_plants = DROP
 """Two batches of the tiny search, two objectives, no robust plants (quicker)."""
 
 
-def test_a_running_search_draws_its_front_after_each_batch(tmp_path, monkeypatch):
+def test_a_running_search_draws_its_front_after_each_batch(tmp_path, monkeypatch, capsys):
     """The front's figure, the reference placement and the importances are written after each
-    told batch, so a search of hours shows its front while it trains; Optuna's plots at the end."""
+    told batch, so a search of hours shows its front while it trains; Optuna's plots at the end.
+    The progress line after a batch gives the search's ETA."""
     monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))
     text = multi_text(TWO_BATCHES)
     out = tmp_path / "out"
@@ -180,6 +181,8 @@ def test_a_running_search_draws_its_front_after_each_batch(tmp_path, monkeypatch
     assert {r["arm"] for r in _csv(out / "pareto_reference.csv")} >= {"baseline", "new_setting"}
     assert (out / "importances.json").is_file()
     assert not list(out.glob("optimization_history*.png"))
+    err = capsys.readouterr().err
+    assert "1 of 2 batches told; 1 left, about 0:0" in err and "per batch (ETA " in err
 
 
 def jax_tree_index(tree, i: int, s: int):

@@ -41,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from aero_jax.config import ConfigError
+from aero_jax.config import ConfigError, hms
 from aero_jax.store import files
 from aero_jax.sweep import lifecycle, parallel
 from aero_jax.sweep import spec as sweep_spec
@@ -504,6 +504,20 @@ def _broadcast(value: int) -> int:
     return parallel.gather_codes(value if parallel.is_main_process() else 0)[0]
 
 
+def search_eta(spec: TuneSpec, rows: list[dict], batch_s: list[float]) -> str:
+    """``"N of M batches told; K left, about T at this process's mean batch time"``: the
+    search's progress line after a batch (with several workers, the batches left are shared)."""
+    told = len({r["batch"] for r in rows if r["state"] != "RUNNING"})
+    left = spec.n_batches - told
+    if left <= 0 or not batch_s:
+        return f"{told} of {spec.n_batches} batches told"
+    mean = sum(batch_s) / len(batch_s)
+    return (
+        f"{told} of {spec.n_batches} batches told; {left} left, about {hms(left * mean)} at this "
+        f"process's {hms(mean)} per batch (ETA {time.strftime('%H:%M', time.localtime(time.time() + left * mean))})"
+    )
+
+
 def run_search(
     spec: TuneSpec,
     out,
@@ -533,6 +547,7 @@ def run_search(
     fingerprint = fingerprint if fingerprint is not None else spec.fingerprint()
     first = True
     stop = stop_after_chunks
+    batch_s: list[float] = []  # wall time of each batch this process trained to the end, for the ETA
     while True:
         claimed = None
         try:
@@ -552,6 +567,7 @@ def run_search(
             break
         bdir = batch_dir(out, b)
         record = claimed[1] if main else read_batch(bdir)
+        t0 = time.monotonic()
         try:
             numbers = [e["number"] for e in record["trials"]]
             say(
@@ -571,11 +587,13 @@ def run_search(
                     # The front so far, as a picture, while the search goes on (Optuna's plots: at the end).
                     tune_outputs.write_figures(spec, study, out, rows, plots=False)
                 done = [r for r in rows if r["batch"] == b]
+                batch_s.append(time.monotonic() - t0)
                 say(
                     f"batch {b + 1} done: "
                     + ", ".join(f"trial {r['number']} {tune_outputs.fmt_values(spec, r)}" for r in done)
                     + f"; {tune_outputs.best_line(spec, rows)}"
                 )
+                say(search_eta(spec, rows, batch_s))
         finally:
             if main:
                 claimed[2].release()
