@@ -11,6 +11,7 @@ COLUMNS = [
     "arm", "reference", "seeds", "steps_to_4_mean", "steps_to_4_std", "success_rate", "deviation_mean",
     "deviation_std", "voltage_mean", "voltage_std", "deviation_ci_low", "deviation_ci_high", "voltage_ci_low",
     "voltage_ci_high", "p_deviation", "p_deviation_test", "p_voltage", "p_voltage_test", "p_success",
+    "generalization_mean", "generalization_std",
 ]  # fmt: skip
 
 
@@ -52,6 +53,31 @@ def test_pick_is_the_lowest_deviation_within_each_budget(tmp_path):
     assert budget.pick(table, 4.5)["arm"].endswith("trial_0007")  # a budget equal to the mean keeps it
 
 
+def test_a_pick_by_the_random_profiles(tmp_path, capsys):
+    """--metric generalization: within 5 V trial 7 fits the fixed profile best (2.5) but holds the
+    random targets worst (4.0); trial 42 (2.9, 3.0) is the pick then. An arm without the column is
+    no candidate (the penalized New setting here)."""
+    rows = [dict(r) for r in ROWS]
+    for r, g in zip(rows, (3.5, None, 4.0, 3.0, 2.0)):
+        r.update(generalization_mean=g if g is not None else "", generalization_std=0.1 if g is not None else "")
+    table = budget.read_table(_table(tmp_path / "table.csv", rows))
+    assert budget.pick(table, 5.0)["arm"].endswith("trial_0007")
+    assert budget.pick(table, 5.0, "generalization")["arm"].endswith("trial_0042")
+    assert budget.pick(table, 10.0, "generalization")["arm"].endswith("trial_0050")
+    out = tmp_path / "b.md"
+    assert (
+        budget.main([str(tmp_path / "table.csv"), "--budgets", "5", "--metric", "generalization", "--out", str(out)])
+        == 0
+    )
+    text = out.read_text()
+    assert "lowest mean deviation on the random profiles" in text
+    assert "| 5 | new_setting+action_penalty.trial_0042 | 2.90 [2.80, 3.00] | 3.10 [2.90, 3.50] | 3.00 ± 0.10 |" in text
+    assert budget.main([str(tmp_path / "table.csv"), "--metric", "auc"]) == 2
+    assert "--metric 'auc': expected one of deviation, generalization" in capsys.readouterr().err
+    assert budget.main([str(_table(tmp_path / "plain.csv", ROWS)), "--metric", "generalization"]) == 2
+    assert "no generalization_mean column" in capsys.readouterr().err
+
+
 def test_ties_go_to_the_lower_voltage(tmp_path):
     rows = [_arm("a", 2.0, 4.0), _arm("b", 2.0, 3.0), _arm("c", 2.0, 3.0)]
     table = budget.read_table(_table(tmp_path / "t.csv", rows))
@@ -68,7 +94,7 @@ def test_markdown_names_n_the_tests_and_the_screening(tmp_path, capsys):
     assert budget.main([str(table), "--front", str(front), "--budgets", "4,3,5", "--out", str(out)]) == 0
     text = out.read_text()
     assert text == capsys.readouterr().out
-    assert "n = 10 seeds per" in text
+    assert "n = 10 seeds\nper arm" in text
     lines = [ln for ln in text.splitlines() if ln.startswith("| ")]
     # The budgets sorted; 3 V none; 4 V trial 42, its interval (to 3.5) within 4 V: no mark.
     assert lines[1].startswith("| 3 | none within it")
@@ -120,6 +146,7 @@ def test_against_reads_the_runs_the_tables_tests_are_of():
     runs = budget.last_evaluations(TUNED / "metrics.npz", list(table))
     row = table["baseline"]
     assert runs["baseline"]["deviation"].mean() == pytest.approx(float(row["deviation_mean"]), abs=1e-5)
+    assert runs["baseline"]["generalization"].mean() == pytest.approx(float(row["generalization_mean"]), abs=1e-5)
     text = budget.against_tests(table, runs, "baseline", "new_setting")
     for what, col in (("deviation", "p_deviation"), ("voltage", "p_voltage")):
         assert f"{what} {budget.stats.format_p(float(row[col]))} (Welch)" in text

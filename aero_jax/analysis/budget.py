@@ -8,6 +8,9 @@ mean voltage stays within it, from a search front's rerun at fresh seeds.
 The table is a sweep's ``table.csv`` (the rerun of ``best.toml``: the front's members and the
 reference formulations at 10 fresh seeds). For each budget ``B`` [V] the pick is the arm whose mean
 voltage is at most ``B`` with the lowest mean deviation (ties: the lower voltage, then the name);
+with ``--metric generalization`` the lowest mean deviation on the 20 random profiles instead (the
+final policy's; a formulation that trains on the fixed profile itself, without random targets, can
+fit that profile better than it holds other targets);
 its row gives the deviation and voltage with their 95 % intervals, the success count with its
 Wilson interval, the steps to 4 deg, and the table's own tests against the arm's reference (Welch
 or permutation p on the deviation and the voltage, Fisher's exact p on the success count). A pick
@@ -63,13 +66,24 @@ def _f(row: dict, col: str) -> float:
     return math.nan if v in (None, "") else float(v)
 
 
-def pick(table: dict[str, dict], budget: float) -> dict | None:
-    """The arm of ``table`` (``read_table``'s rows) with the lowest mean deviation among those
-    whose mean voltage is at most ``budget``; None when none is."""
-    within = [r for r in table.values() if math.isfinite(_f(r, "voltage_mean")) and _f(r, "voltage_mean") <= budget]
+METRICS = ("deviation", "generalization")
+"""What a pick minimises: the fixed profile's deviation (the last evaluation) or the random profiles'."""
+
+
+def pick(table: dict[str, dict], budget: float, metric: str = "deviation") -> dict | None:
+    """The arm of ``table`` (``read_table``'s rows) with the lowest mean ``metric`` among those
+    whose mean voltage is at most ``budget`` (an arm without that metric is not a candidate); None
+    when none is."""
+    within = [
+        r
+        for r in table.values()
+        if math.isfinite(_f(r, "voltage_mean"))
+        and _f(r, "voltage_mean") <= budget
+        and math.isfinite(_f(r, f"{metric}_mean"))
+    ]
     if not within:
         return None
-    return min(within, key=lambda r: (_f(r, "deviation_mean"), _f(r, "voltage_mean"), r["arm"]))
+    return min(within, key=lambda r: (_f(r, f"{metric}_mean"), _f(r, "voltage_mean"), r["arm"]))
 
 
 def read_front(path) -> list[dict]:
@@ -157,21 +171,27 @@ def _tests(row: dict) -> str:
 
 
 def last_evaluations(metrics_path, arms) -> dict[str, dict[str, np.ndarray]]:
-    """``{arm: {"deviation": (seeds,), "voltage": (seeds,)}}``: each run's last evaluation, from a
-    sweep's ``metrics.npz`` (the numbers its table's means and tests are of); a ConfigError naming
-    the file when it is missing or lacks one of ``arms``."""
+    """``{arm: {"deviation": (seeds,), "voltage": (seeds,), "generalization": (seeds,)}}``: each
+    run's last evaluation and its final policy's mean over the random profiles (where the study
+    has them), from a sweep's ``metrics.npz`` (the numbers its table's means and tests are of); a
+    ConfigError naming the file when it is missing or lacks one of ``arms``."""
     path = Path(metrics_path)
     try:
         with np.load(path) as z:
             names = [str(a) for a in z["arms"]]
             dev, volt = np.asarray(z["deviation"][..., -1], np.float64), np.asarray(z["voltage"][..., -1], np.float64)
+            gen = np.asarray(z["generalization"], np.float64).mean(axis=-1) if "generalization" in z.files else None
     except (OSError, KeyError, ValueError) as err:
         why = f"cannot read the runs' evaluations ({err}); --against needs the rerun's metrics.npz"
         raise ConfigError(f"{path}: {why}") from None
     missing = [a for a in arms if a not in names]
     if missing:
         raise ConfigError(f"{path}: no arm {missing[0]!r}; its arms: {', '.join(names)}")
-    return {a: {"deviation": dev[names.index(a)], "voltage": volt[names.index(a)]} for a in arms}
+    out = {a: {"deviation": dev[names.index(a)], "voltage": volt[names.index(a)]} for a in arms}
+    if gen is not None:
+        for a in arms:
+            out[a]["generalization"] = gen[names.index(a)]
+    return out
 
 
 def against_tests(table: dict[str, dict], runs: dict, arm: str, other: str) -> str:
@@ -180,45 +200,63 @@ def against_tests(table: dict[str, dict], runs: dict, arm: str, other: str) -> s
     if arm == other:
         return "(itself)"
     parts = []
-    for what in ("deviation", "voltage"):
+    for what in ("deviation", "voltage", "generalization"):
+        if what not in runs[arm]:
+            continue
         p, test = stats.difference_p(runs[arm][what], runs[other][what])
-        parts.append(f"{what} {stats.format_p(p)}{f' ({test})' if test else ''}")
+        shown = "random profiles" if what == "generalization" else what
+        parts.append(f"{shown} {stats.format_p(p)}{f' ({test})' if test else ''}")
     k = [round(float(table[a]["success_rate"]) * int(float(table[a]["seeds"]))) for a in (arm, other)]
     n = [int(float(table[a]["seeds"])) for a in (arm, other)]
     parts.append(f"reaches 4° {stats.format_p(stats.fisher_p(k[0], n[0], k[1], n[1]))} (Fisher)")
     return ", ".join(parts)
 
 
+def _mean_std(row: dict, col: str) -> str:
+    m, sd = _f(row, f"{col}_mean"), _f(row, f"{col}_std")
+    return "n/a" if not math.isfinite(m) else f"{m:.2f} ± {sd:.2f}" if math.isfinite(sd) else f"{m:.2f}"
+
+
 def to_markdown(
-    table: dict[str, dict], budgets, front: list[dict] | None, source: str, against: str | None = None, runs=None
+    table: dict[str, dict],
+    budgets,
+    front: list[dict] | None,
+    source: str,
+    against: str | None = None,
+    runs=None,
+    metric: str = "deviation",
 ) -> str:
     """The budget table (one row per budget), each pick also tested against the arm ``against``
     (its runs in ``runs``, :func:`last_evaluations`), then the screening's picks when ``front`` is
     given."""
     seeds = sorted({int(float(r["seeds"])) for r in table.values()})
     n = " or ".join(str(s) for s in seeds)
+    what = "deviation on the fixed profile" if metric == "deviation" else "deviation on the random profiles"
     lines = [
         f"# What to pick for a voltage budget ({source})",
         "",
-        f"Per budget: the arm with the lowest mean deviation whose mean voltage is within it. n = {n} seeds per",
-        "arm; every number is a run's last evaluation on the fixed 80 s profile, as the mean over the arm's",
-        "seeds with its 95 % interval (bootstrap); success: runs that reached 4° (Wilson 95 %); steps to 4°:",
-        "the mean over the runs that reached it. The tests are the table's own, against the arm's reference,",
-        "two-sided; * marks a pick whose voltage interval reaches above the budget.",
+        f"Per budget: the arm with the lowest mean {what} whose mean voltage is within it. n = {n} seeds",
+        "per arm; deviation and voltage are each run's last evaluation on the fixed 80 s profile, as the mean",
+        "over the arm's seeds with its 95 % interval (bootstrap); random profiles: the final policy's mean",
+        "deviation over 20 random target profiles, mean ± std over the seeds; success: runs that reached 4°",
+        "(Wilson 95 %); steps to 4°: the mean over the runs that reached it. The tests are the table's own,",
+        "against the arm's reference, two-sided; * marks a pick whose voltage interval reaches above the budget.",
         "",
-        "| budget V | pick | deviation ° [95 %] | voltage V [95 %] | reaches 4° | steps to 4° | tests |"
+        "| budget V | pick | deviation ° [95 %] | voltage V [95 %] | random profiles ° | reaches 4° | steps to 4° "
+        + "| tests |"
         + (f" vs {against} |" if against else ""),
-        "|---|---|---|---|---|---|---|" + ("---|" if against else ""),
+        "|---|---|---|---|---|---|---|---|" + ("---|" if against else ""),
     ]
     for b in budgets:
-        r = pick(table, b)
+        r = pick(table, b, metric)
         if r is None:
-            lines.append(f"| {b:g} | none within it | | | | | |" + (" |" if against else ""))
+            lines.append(f"| {b:g} | none within it | | | | | | |" + (" |" if against else ""))
             continue
         mark = " *" if _f(r, "voltage_ci_high") > b else ""
         lines.append(
-            f"| {b:g} | {r['arm']}{mark} | {_ci(r, 'deviation', 2)} | {_ci(r, 'voltage', 2)} | {_success(r)} | "
-            f"{_steps(r)} | {_tests(r)} |" + (f" {against_tests(table, runs, r['arm'], against)} |" if against else "")
+            f"| {b:g} | {r['arm']}{mark} | {_ci(r, 'deviation', 2)} | {_ci(r, 'voltage', 2)} | "
+            f"{_mean_std(r, 'generalization')} | {_success(r)} | {_steps(r)} | {_tests(r)} |"
+            + (f" {against_tests(table, runs, r['arm'], against)} |" if against else "")
         )
     if front is not None:
         rerun = {_trial_of(a) for a in table} - {None}
@@ -254,10 +292,17 @@ def main(argv=None) -> int:
         help="mean |voltage| budgets [V], comma-separated (default %(default)s)",
     )
     p.add_argument("--against", metavar="ARM", help="also test each pick against this arm of the table")
+    p.add_argument(
+        "--metric",
+        default="deviation",
+        help="what a pick minimises: deviation (the fixed profile, default) or generalization (the random profiles)",
+    )
     p.add_argument("--out", type=Path, help="also write the markdown here (atomically)")
     args = p.parse_args(argv)
     try:
         budgets = parse_budgets(args.budgets)
+        if args.metric not in METRICS:
+            raise ConfigError(f"--metric {args.metric!r}: expected one of {', '.join(METRICS)}")
         table = read_table(args.table)
         _check_numbers(table, args.table)
         runs = None
@@ -267,7 +312,11 @@ def main(argv=None) -> int:
                 raise ConfigError(f"--against {args.against!r}: not an arm of {args.table}; its arms: {arms}")
             runs = last_evaluations(args.table.parent / "metrics.npz", list(table))
         front = read_front(args.front) if args.front else None
-        text = to_markdown(table, budgets, front, str(args.table.parent), args.against, runs)
+        if args.metric == "generalization" and not any(
+            math.isfinite(_f(r, "generalization_mean")) for r in table.values()
+        ):
+            raise ConfigError(f"{args.table}: no generalization_mean column to pick by (--metric generalization)")
+        text = to_markdown(table, budgets, front, str(args.table.parent), args.against, runs, args.metric)
         if args.out:
             try:
                 atomic_write_text(args.out, text)
