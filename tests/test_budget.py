@@ -88,7 +88,8 @@ def test_markdown_names_n_the_tests_and_the_screening(tmp_path, capsys):
     table = _table(tmp_path / "table.csv", ROWS)
     front = tmp_path / "pareto.csv"
     front.write_text(
-        "number,state,final_deviation,voltage,steps_to_4\n7,COMPLETE,2.4,4.4,40000\n99,COMPLETE,2.2,3.9,\n"
+        "number,state,final_deviation,voltage,steps_to_4\n7,COMPLETE,2.4,4.4,40000\n99,COMPLETE,2.2,3.9,never\n"
+        "5,COMPLETE,1.0,30.0,\n"
     )
     out = tmp_path / "budget.md"
     assert budget.main([str(table), "--front", str(front), "--budgets", "4,3,5", "--out", str(out)]) == 0
@@ -130,6 +131,9 @@ def test_bad_tables_exit_2_naming_the_file_and_column(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "table.csv" in err and "voltage_ci_high" in err
     front = tmp_path / "pareto.csv"
+    front.write_text("number,final_deviation,voltage,steps_to_4\n1,2,3,soon\n")
+    assert budget.main([str(_table(tmp_path / "ok.csv", ROWS)), "--front", str(front)]) == 2
+    assert "line 2: steps_to_4 = 'soon'" in capsys.readouterr().err
     front.write_text("number,voltage\n1,2\n")
     assert budget.main([str(_table(tmp_path / "ok.csv", ROWS)), "--front", str(front)]) == 2
     assert "final_deviation" in capsys.readouterr().err

@@ -184,6 +184,22 @@ def test_a_running_search_draws_its_front_after_each_batch(tmp_path, monkeypatch
     err = capsys.readouterr().err
     assert "1 of 2 batches told; 1 left, about 0:0" in err and "per batch (ETA " in err
 
+    # --rerun: chosen trials as a sweep file, nothing trained; a trial still training is refused.
+    monkeypatch.delenv("AERO_JAX_STOP_AFTER_CHUNKS")
+    spec_path = (tmp_path / "s.toml").as_posix()
+    assert cli.main([spec_path, "--out", str(out), "--rerun", "1,0"]) == 0
+    rerun = sweep_spec.build(str(out / "rerun.toml"))
+    assert rerun.arm_names == ["new_setting+action_penalty"] + [
+        f"new_setting+action_penalty.trial_{n:04d}" for n in (1, 0)
+    ]
+    assert rerun.seeds == 1 and rerun.spec.seed_offset == 1  # best_seeds from best_seed_offset: seeds not searched
+    assert "chosen trials (2) of 4 trials" in (out / "rerun.toml").read_text()
+    capsys.readouterr()
+    for bad, said in (("2", "--rerun 2: running, not complete"), ("9", "--rerun 9: not a trial"), ("x", "--rerun 'x'")):
+        assert cli.main([spec_path, "--out", str(out), "--rerun", bad]) == 2
+        assert said in capsys.readouterr().err
+    assert not (out / "batch_001" / "p0" / "manifest.json").exists()  # nothing trained
+
 
 def jax_tree_index(tree, i: int, s: int):
     import jax

@@ -102,13 +102,18 @@ def read_front(path) -> list[dict]:
     for i, r in enumerate(rows, start=2):
         if r.get("state", "COMPLETE") != "COMPLETE":
             continue
+        steps = r.get("steps_to_4")
+        try:
+            steps_value = math.nan if steps in (None, "", "never") else float(steps)  # never: no seed got there
+        except ValueError:
+            raise ConfigError(f"--front {path}: line {i}: steps_to_4 = {steps!r}: a number or never") from None
         try:
             out.append(
                 {
                     "number": int(r["number"]),
                     "deviation": float(r["final_deviation"]),
                     "voltage": float(r["voltage"]),
-                    "steps": _f(r, "steps_to_4"),
+                    "steps": steps_value,
                 }
             )
         except ValueError:

@@ -3,6 +3,7 @@
     python -m aero_jax.tune baseline_dead_zone_1V           # an example of aero_jax/tune/examples/
     python -m aero_jax.tune my_search.toml --out /tmp/search
     python -m aero_jax.tune my_search.toml --out /tmp/search --resume   # after Ctrl-C or a crash
+    python -m aero_jax.tune my_search.toml --out /tmp/search --rerun 15,33   # those trials as rerun.toml
     python -m aero_jax.tune --list
     python -m aero_jax.tune S.toml --out /shared/s --worker --storage journal:/shared/s.journal   # on each host
     python -m aero_jax.tune S.toml --out /shared/s --worker --storage postgresql://me@db:5432/optuna
@@ -54,6 +55,11 @@ def parse_args(argv=None) -> argparse.Namespace:
         help="train at most this many runs of a batch at once (as python -m aero_jax.sweep)",
     )
     p.add_argument("--no-plots", action="store_true", help="skip Optuna's plots")
+    p.add_argument(
+        "--rerun",
+        metavar="N[,M...]",
+        help="write --out/rerun.toml for these completed trials (as best.toml for the front) and exit; trains nothing",
+    )
     p.add_argument(
         "--storage",
         metavar="URL",
@@ -132,6 +138,30 @@ def _check_budget(spec) -> None:
     runner.check_host_memory(probe, spec.runs_per_batch, probe.config.n_iterations)
 
 
+def _write_rerun(spec, out: Path, numbers_text: str, storage: str | None, fingerprint: dict) -> int:
+    """``--rerun N,M``: the trials as ``rerun.toml`` beside the search's ``best.toml``."""
+    from aero_jax.config import ConfigError
+    from aero_jax.store import files
+    from aero_jax.tune import outputs, search
+
+    try:
+        numbers = [int(x) for x in numbers_text.split(",") if x.strip()]
+    except ValueError:
+        numbers = []
+    if not numbers or min(numbers) < 0:
+        raise ConfigError(f"--rerun {numbers_text!r}: expected trial numbers separated by commas, e.g. 15,33")
+    if not (out / search.RECORD_FILE).is_file():
+        raise ConfigError(f"--out {out}: no search there to rerun trials of")
+    s = search._Search(spec, out, storage, lambda text: print(f"[tune {spec.name}] {text}", file=sys.stderr))
+    search.prepare_out(s, resume=True, fingerprint=fingerprint)  # refuses another search's directory
+    table = outputs.rows(spec, out, s.study())
+    texts = outputs.rerun_tomls(spec, out, table, numbers)
+    for name, text in texts.items():
+        files.atomic_write_text(out / name, text)
+        print(f"wrote {out / name}: python -m aero_jax.sweep {out / name} --out {out / name[:-5]}")
+    return 0
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
     if args.list:
@@ -180,6 +210,8 @@ def main(argv=None) -> int:
         from aero_jax.tune import search
 
         out = args.out or DEFAULT_RESULTS / spec.name
+        if args.rerun is not None:
+            return _write_rerun(spec, out, args.rerun, args.storage, fingerprint)
         if out.exists() and not out.is_dir():
             raise ConfigError(f"--out {out}: exists and is not a directory")
         main_process = parallel.is_main_process()

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from aero_jax.config import ConfigError
 from aero_jax.learner.ppo import PPOConfig
 from aero_jax.store import files
 from aero_jax.sweep import spec as sweep_spec
@@ -179,25 +180,28 @@ def _default_static(spec: TuneSpec, name: str):
     return list(value) if isinstance(value, tuple) else value
 
 
-def _best_sweeps(spec: TuneSpec, out: Path, table: list[dict]) -> dict[str, tuple[sweep_spec.SweepSpec, str]]:
+def _best_sweeps(
+    spec: TuneSpec, out: Path, table: list[dict], chosen: list[dict] | None = None, stem: str = "best"
+) -> dict[str, tuple[sweep_spec.SweepSpec, str]]:
     """``{file name: (sweep, comment)}``: :func:`_front_members` as sweeps at ``best_seeds`` seeds
     from ``best_seed_offset`` (seeds the search did not train), each trial an arm against the
     formulation at the search's fixed PPO settings (untuned). Trials that differ in a static
     field cannot share a program: ``best.toml`` holds those of the best trial's static values,
     ``best_2.toml``... the others. With ``compare_with``, that preset untuned is the reference
-    of every other arm (the searched preset untuned among them)."""
-    top = _front_members(spec, table)
+    of every other arm (the searched preset untuned among them). ``chosen`` (with ``stem``
+    ``"rerun"``: ``rerun.toml``...) replaces the front's members by trials a user picked."""
+    top = _front_members(spec, table) if chosen is None else chosen
     front = ranked(table, spec) if spec.multi else []
     knee_number = front[knee(spec, front)]["number"] if front else None
     static = [p.name for p in spec.static_params]
     groups: dict[str, list[dict]] = {}
     for r in top:
         groups.setdefault(repr([r["_params"][k] for k in static]), []).append(r)
-    what = "Pareto front's members" if spec.multi else "best"
+    what = "chosen trials" if chosen is not None else "Pareto front's members" if spec.multi else "best"
     objectives = "; ".join(f"{k}: {OBJECTIVES[k]}" for k in spec.objectives)
     sweeps = {}
     for i, members in enumerate(groups.values()):
-        name = BEST_TOML if i == 0 else f"best_{i + 1}.toml"
+        name = f"{stem}.toml" if i == 0 else f"{stem}_{i + 1}.toml"
         values = {k: members[0]["_params"][k] for k in static}
         untuned = all(values[k] == _default_static(spec, k) for k in static)
         trained = (
@@ -256,6 +260,23 @@ def _best_sweeps(spec: TuneSpec, out: Path, table: list[dict]) -> dict[str, tupl
 def best_tomls(spec: TuneSpec, out: Path, table: list[dict]) -> dict[str, str]:
     """``{file name: text}`` of :func:`_best_sweeps` (``SweepSpec.to_toml``)."""
     return {name: sweep.to_toml(comment) for name, (sweep, comment) in _best_sweeps(spec, out, table).items()}
+
+
+def rerun_tomls(spec: TuneSpec, out: Path, table: list[dict], numbers: list[int]) -> dict[str, str]:
+    """``{file name: text}``: ``rerun.toml`` (``rerun_2.toml``... for other static PPO values),
+    the trials ``numbers`` (completed ones, in the order given) as ``best.toml`` reruns the
+    front: at ``best_seeds`` fresh seeds beside ``compare_with`` and the searched preset
+    untuned. A ConfigError names a trial that is not a completed one of the search."""
+    by_number = {r["number"]: r for r in table}
+    for n in numbers:
+        r = by_number.get(n)
+        if r is None or r["state"] != "COMPLETE":
+            state = "not a trial of the search" if r is None else f"{r['state'].lower()}, not complete"
+            done = sum(1 for r in table if r["state"] == "COMPLETE")
+            raise ConfigError(f"--rerun {n}: {state} (the search in {out} has {done} completed trials)")
+    chosen = [by_number[n] for n in dict.fromkeys(numbers)]
+    sweeps = _best_sweeps(spec, out, table, chosen=chosen, stem="rerun")
+    return {name: sweep.to_toml(comment) for name, (sweep, comment) in sweeps.items()}
 
 
 def _pareto_csv(spec: TuneSpec, table: list[dict]) -> str:
