@@ -3,6 +3,7 @@
 import csv
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from aero_jax.analysis import budget
@@ -151,8 +152,10 @@ def test_against_reads_the_runs_the_tables_tests_are_of():
     row = table["baseline"]
     assert runs["baseline"]["deviation"].mean() == pytest.approx(float(row["deviation_mean"]), abs=1e-5)
     assert runs["baseline"]["generalization"].mean() == pytest.approx(float(row["generalization_mean"]), abs=1e-5)
+    assert np.nanmean(runs["baseline"]["steps"]) == pytest.approx(float(row["steps_to_4_mean"]), rel=1e-5)
+    assert np.isnan(runs["baseline"]["steps"]).sum() == 10 - int(row["successes"])
     text = budget.against_tests(table, runs, "baseline", "new_setting")
-    for what, col in (("deviation", "p_deviation"), ("voltage", "p_voltage")):
+    for what, col in (("steps to 4°", "p_steps"), ("deviation", "p_deviation"), ("voltage", "p_voltage")):
         assert f"{what} {budget.stats.format_p(float(row[col]))} (Welch)" in text
     assert f"reaches 4° {budget.stats.format_p(float(row['p_success']))} (Fisher)" in text
     assert budget.against_tests(table, runs, "baseline", "baseline") == "(itself)"

@@ -21,7 +21,8 @@ seeds, said in the table).
 With ``--against ARM`` (for instance ``new_setting+action_penalty``) each pick is also tested
 against that arm of the same table, from the runs' last evaluations in the rerun's
 ``metrics.npz``: Welch's t (a permutation test below 5 runs a side, as the table's own tests) on
-the deviation and the voltage, Fisher's exact test on the success counts.
+the steps to 4° (over the runs that got there), the deviation and the voltage, Fisher's exact test
+on the success counts.
 
 With ``--front`` (the search's ``pareto.csv``, means over the search's 3 seeds) each budget also
 names the front member the screening would pick and whether the rerun holds it: a screening, not
@@ -45,6 +46,7 @@ from aero_jax import stats
 from aero_jax.analysis.compare import read_table
 from aero_jax.config import ConfigError
 from aero_jax.store.files import atomic_write_text
+from aero_jax.task.evaluation import THRESHOLD_DEG
 
 DEFAULT_BUDGETS = (3.0, 4.0, 6.0, 10.0, 24.0)
 """Mean |voltage| budgets [V]: from a little above the Baseline's 3 V to the supply's 24 V."""
@@ -176,15 +178,17 @@ def _tests(row: dict) -> str:
 
 
 def last_evaluations(metrics_path, arms) -> dict[str, dict[str, np.ndarray]]:
-    """``{arm: {"deviation": (seeds,), "voltage": (seeds,), "generalization": (seeds,)}}``: each
-    run's last evaluation and its final policy's mean over the random profiles (where the study
-    has them), from a sweep's ``metrics.npz`` (the numbers its table's means and tests are of); a
-    ConfigError naming the file when it is missing or lacks one of ``arms``."""
+    """``{arm: {"deviation", "voltage", "steps", "generalization": (seeds,)}}``: each run's last
+    evaluation, the step of its first evaluation at or under 4 deg (NaN: never) and its final
+    policy's mean over the random profiles (where the study has them), from a sweep's
+    ``metrics.npz`` (the numbers its table's means and tests are of); a ConfigError naming the
+    file when it is missing or lacks one of ``arms``."""
     path = Path(metrics_path)
     try:
         with np.load(path) as z:
             names = [str(a) for a in z["arms"]]
-            dev, volt = np.asarray(z["deviation"][..., -1], np.float64), np.asarray(z["voltage"][..., -1], np.float64)
+            curves, at = np.asarray(z["deviation"], np.float64), np.asarray(z["eval_steps"], np.float64)
+            dev, volt = curves[..., -1], np.asarray(z["voltage"][..., -1], np.float64)
             gen = np.asarray(z["generalization"], np.float64).mean(axis=-1) if "generalization" in z.files else None
     except (OSError, KeyError, ValueError) as err:
         why = f"cannot read the runs' evaluations ({err}); --against needs the rerun's metrics.npz"
@@ -192,7 +196,12 @@ def last_evaluations(metrics_path, arms) -> dict[str, dict[str, np.ndarray]]:
     missing = [a for a in arms if a not in names]
     if missing:
         raise ConfigError(f"{path}: no arm {missing[0]!r}; its arms: {', '.join(names)}")
-    out = {a: {"deviation": dev[names.index(a)], "voltage": volt[names.index(a)]} for a in arms}
+    hit = curves <= THRESHOLD_DEG  # the first evaluation at or under 4 deg; NaN for a run that never got there
+    first = np.where(hit.any(axis=-1), at[np.argmax(hit, axis=-1)], np.nan)
+    out = {
+        a: {"deviation": dev[names.index(a)], "voltage": volt[names.index(a)], "steps": first[names.index(a)]}
+        for a in arms
+    }
     if gen is not None:
         for a in arms:
             out[a]["generalization"] = gen[names.index(a)]
@@ -205,11 +214,11 @@ def against_tests(table: dict[str, dict], runs: dict, arm: str, other: str) -> s
     if arm == other:
         return "(itself)"
     parts = []
-    for what in ("deviation", "voltage", "generalization"):
+    for what in ("steps", "deviation", "voltage", "generalization"):
         if what not in runs[arm]:
             continue
-        p, test = stats.difference_p(runs[arm][what], runs[other][what])
-        shown = "random profiles" if what == "generalization" else what
+        p, test = stats.difference_p(runs[arm][what], runs[other][what])  # steps: the runs that got there
+        shown = {"generalization": "random profiles", "steps": "steps to 4°"}.get(what, what)
         parts.append(f"{shown} {stats.format_p(p)}{f' ({test})' if test else ''}")
     k = [round(float(table[a]["success_rate"]) * int(float(table[a]["seeds"]))) for a in (arm, other)]
     n = [int(float(table[a]["seeds"])) for a in (arm, other)]
