@@ -26,6 +26,7 @@ COMMANDS = {
     "agreement": ("aero_jax.analysis.agreement", "a study's Table 2 pattern against the paper's, cell by cell"),
     "seed-stability": ("aero_jax.analysis.seed_stability", "how often k-seed subsets of a study give each arrow"),
     "budget": ("aero_jax.analysis.budget", "what a search front's rerun gives per voltage budget"),
+    "startup": ("aero_jax.analysis.startup", "a search's random start-up trials as a designed experiment"),
     "rerender": ("aero_jax.analysis.rerender", "a finished study's tables again, from its files"),
     "upgrade": ("aero_jax.analysis.upgrade", "outputs of an older aero_jax in today's format"),
     "paper": ("aero_jax.analysis.paper", "the paper's Table 2 beside ours"),
