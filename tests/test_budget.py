@@ -167,3 +167,25 @@ def test_against_an_arm_that_is_not_there_exits_2(tmp_path, capsys):
     assert "--against 'nope': not an arm" in capsys.readouterr().err
     assert budget.main([str(table), "--against", "new_setting"]) == 2  # no metrics.npz beside it
     assert "metrics.npz" in capsys.readouterr().err
+
+
+def test_two_reruns_read_together_the_first_tables_references_kept(tmp_path):
+    first = _table(tmp_path / "best.csv", ROWS)
+    later = [
+        _arm("new_setting", 9.9, 9.9, ref=""),  # the same arm in the second program: the first's row stands
+        _arm("new_setting+action_penalty", 9.0, 2.0),
+        _arm("new_setting+action_penalty.trial_0015", 2.4, 4.9),
+    ]
+    second = tmp_path / "rerun" / "table.csv"
+    second.parent.mkdir()
+    _table(second, later)
+    merged = budget.merge([budget.read_table(first), budget.read_table(second)])
+    assert merged["new_setting"]["deviation_mean"] == "3.8" and merged["new_setting"]["_source"] == 0
+    assert merged["new_setting+action_penalty.trial_0015"]["_source"] == 1
+    # Within 5 V: trial 15 (2.4) now beats trial 7 (2.5); within 2 V the second table's copy of the
+    # penalized arm (2.0 V) is not a candidate: its first-table row (5.0 V) stands.
+    assert budget.pick(merged, 5.0)["arm"].endswith("trial_0015")
+    assert budget.pick(merged, 2.5) is None
+    out = tmp_path / "b.md"
+    assert budget.main([str(first), str(second), "--budgets", "5", "--out", str(out)]) == 0
+    assert "| 5 | new_setting+action_penalty.trial_0015 * |" in out.read_text()  # its interval reaches 5.1 V

@@ -6,7 +6,9 @@ mean voltage stays within it, from a search front's rerun at fresh seeds.
         --out results/reference/tuning/formulation_nominal/budget.md
 
 The table is a sweep's ``table.csv`` (the rerun of ``best.toml``: the front's members and the
-reference formulations at 10 fresh seeds). For each budget ``B`` [V] the pick is the arm whose mean
+reference formulations at 10 fresh seeds); several tables (``best/`` and a ``rerun.toml``'s) are
+read together, an arm in both taken from the first, each pick tested against the reference arm of
+its own table (the same program). For each budget ``B`` [V] the pick is the arm whose mean
 voltage is at most ``B`` with the lowest mean deviation (ties: the lower voltage, then the name);
 with ``--metric generalization`` the lowest mean deviation on the 20 random profiles instead (the
 final policy's; a formulation that trains on the fixed profile itself, without random targets, can
@@ -232,7 +234,7 @@ def _mean_std(row: dict, col: str) -> str:
 
 
 def to_markdown(
-    table: dict[str, dict],
+    tables: list[dict[str, dict]],
     budgets,
     front: list[dict] | None,
     source: str,
@@ -240,9 +242,11 @@ def to_markdown(
     runs=None,
     metric: str = "deviation",
 ) -> str:
-    """The budget table (one row per budget), each pick also tested against the arm ``against``
-    (its runs in ``runs``, :func:`last_evaluations`), then the screening's picks when ``front`` is
+    """The budget table (one row per budget) over the arms of ``tables`` (an arm in several: the
+    first table's row), each pick also tested against the arm ``against`` of its own table (its
+    runs in ``runs[i]``, :func:`last_evaluations`), then the screening's picks when ``front`` is
     given."""
+    table = merge(tables)
     seeds = sorted({int(float(r["seeds"])) for r in table.values()})
     n = " or ".join(str(s) for s in seeds)
     what = "deviation on the fixed profile" if metric == "deviation" else "deviation on the random profiles"
@@ -270,7 +274,7 @@ def to_markdown(
         lines.append(
             f"| {b:g} | {r['arm']}{mark} | {_ci(r, 'deviation', 2)} | {_ci(r, 'voltage', 2)} | "
             f"{_mean_std(r, 'generalization')} | {_success(r)} | {_steps(r)} | {_tests(r)} |"
-            + (f" {against_tests(table, runs, r['arm'], against)} |" if against else "")
+            + (f" {against_tests(tables[r['_source']], runs[r['_source']], r['arm'], against)} |" if against else "")
         )
     if front is not None:
         rerun = {_trial_of(a) for a in table} - {None}
@@ -296,9 +300,25 @@ def to_markdown(
     return "\n".join(lines) + "\n"
 
 
+def merge(tables: list[dict[str, dict]]) -> dict[str, dict]:
+    """``{arm: row}`` over several tables, each row with ``_source`` (its table's index); an arm
+    in several tables (the untuned references of two reruns) keeps the first table's row."""
+    merged: dict[str, dict] = {}
+    for i, t in enumerate(tables):
+        for arm, row in t.items():
+            merged.setdefault(arm, {**row, "_source": i})
+    return merged
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m aero_jax.analysis.budget", description=__doc__.split("\n")[0])
-    p.add_argument("table", type=Path, help="the rerun's table.csv (python -m aero_jax.sweep best.toml)")
+    p.add_argument(
+        "tables",
+        type=Path,
+        nargs="+",
+        metavar="table",
+        help="the rerun's table.csv (python -m aero_jax.sweep best.toml); several: their arms together",
+    )
     p.add_argument("--front", type=Path, help="the search's pareto.csv: also the screening's pick per budget")
     p.add_argument(
         "--budgets",
@@ -317,20 +337,25 @@ def main(argv=None) -> int:
         budgets = parse_budgets(args.budgets)
         if args.metric not in METRICS:
             raise ConfigError(f"--metric {args.metric!r}: expected one of {', '.join(METRICS)}")
-        table = read_table(args.table)
-        _check_numbers(table, args.table)
+        tables = []
+        for path in args.tables:
+            tables.append(read_table(path))
+            _check_numbers(tables[-1], path)
         runs = None
         if args.against is not None:
-            if args.against not in table:
-                arms = ", ".join(table)
-                raise ConfigError(f"--against {args.against!r}: not an arm of {args.table}; its arms: {arms}")
-            runs = last_evaluations(args.table.parent / "metrics.npz", list(table))
+            runs = []
+            for path, table in zip(args.tables, tables):
+                if args.against not in table:
+                    arms = ", ".join(table)
+                    raise ConfigError(f"--against {args.against!r}: not an arm of {path}; its arms: {arms}")
+                runs.append(last_evaluations(path.parent / "metrics.npz", list(table)))
         front = read_front(args.front) if args.front else None
         if args.metric == "generalization" and not any(
-            math.isfinite(_f(r, "generalization_mean")) for r in table.values()
+            math.isfinite(_f(r, "generalization_mean")) for t in tables for r in t.values()
         ):
-            raise ConfigError(f"{args.table}: no generalization_mean column to pick by (--metric generalization)")
-        text = to_markdown(table, budgets, front, str(args.table.parent), args.against, runs, args.metric)
+            raise ConfigError(f"{args.tables[0]}: no generalization_mean column to pick by (--metric generalization)")
+        source = ", ".join(str(path.parent) for path in args.tables)
+        text = to_markdown(tables, budgets, front, source, args.against, runs, args.metric)
         if args.out:
             try:
                 atomic_write_text(args.out, text)
