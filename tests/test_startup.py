@@ -56,6 +56,8 @@ def test_the_markdown_says_n_and_reads_only_the_start_up(tmp_path, capsys):
     text = dest.read_text()
     assert "n = 8 trials" in text
     assert "| flag | true | 4 | 4 of 4 [51, 100 %] | 0.029 F |" in text  # Wilson 4 of 4: 4 / (4 + 1.96^2)
+    # After the start-up: trial 8 (flag false, complete); trial 9 still runs and is not counted.
+    assert "After the start-up the sampler chose: flag true in 0 of 1 trials; same true in 1 of 1 trials" in text
 
 
 def test_bad_input_exits_2_naming_what(tmp_path, capsys):

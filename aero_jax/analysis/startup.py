@@ -113,7 +113,19 @@ def compare_knobs(rows: list[dict]) -> tuple[list[dict], list[dict]]:
     return bools, numbers
 
 
-def to_markdown(out: Path, n: int, bools: list[dict], numbers: list[dict]) -> str:
+def later_choices(rows: list[dict], n: int) -> dict[str, tuple[int, int]]:
+    """``{knob: (trials with it true, trials)}`` among the completed trials after the first ``n``:
+    where the sampler went once it had results (a knob it settled has one value there)."""
+    later = [r for r in rows if int(r["number"]) >= n and r["state"] == "COMPLETE"]
+    out = {}
+    for col in (c for c in (rows[0] if rows else {}) if c.startswith("param_")):
+        values = [r[col] for r in later]
+        if later and set(values) <= {"True", "False"}:
+            out[col[len("param_") :]] = (sum(v == "True" for v in values), len(values))
+    return out
+
+
+def to_markdown(out: Path, n: int, bools: list[dict], numbers: list[dict], later: dict | None = None) -> str:
     lines = [
         f"# The random start-up trials of {out} as a designed experiment",
         "",
@@ -137,6 +149,13 @@ def to_markdown(out: Path, n: int, bools: list[dict], numbers: list[dict]) -> st
                 f"{_p(r['p_deviation'], r['deviation_test']) if first else ''} | {r[f'{label}_voltage']:.2f} | "
                 f"{_p(r['p_voltage'], r['voltage_test']) if first else ''} |"
             )
+    if later:
+        lines += [
+            "",
+            "After the start-up the sampler chose: "
+            + "; ".join(f"{k} true in {t} of {m} trials" for k, (t, m) in later.items())
+            + " (where it went with the results so far, which Optuna's importances cannot show as a difference).",
+        ]
     if numbers:
         lines += [
             "",
@@ -178,7 +197,7 @@ def main(argv=None) -> int:
                 f"{args.search}: {done} of the first {n} trials are complete; wait for them or give --trials"
             )
         bools, numbers = compare_knobs(first)
-        text = to_markdown(args.search, n, bools, numbers)
+        text = to_markdown(args.search, n, bools, numbers, later_choices(rows, n))
         if args.out:
             try:
                 atomic_write_text(args.out, text)
