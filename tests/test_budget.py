@@ -161,6 +161,15 @@ def test_against_reads_the_runs_the_tables_tests_are_of():
     assert budget.against_tests(table, runs, "baseline", "baseline") == "(itself)"
 
 
+def test_the_markdown_tests_every_arm_against_the_named_one(tmp_path):
+    out = tmp_path / "b.md"
+    assert budget.main([str(TUNED / "table.csv"), "--against", "new_setting", "--budgets", "5", "--out", str(out)]) == 0
+    text = out.read_text()
+    every = text.split("Every arm against new_setting")[1]
+    assert every.count("\n| ") == 1 + 5  # the header and the rerun's 5 arms
+    assert "| new_setting | 3.84 | 13.68 | (itself) |" in every
+
+
 def test_against_an_arm_that_is_not_there_exits_2(tmp_path, capsys):
     table = _table(tmp_path / "table.csv", ROWS)
     assert budget.main([str(table), "--against", "nope"]) == 2

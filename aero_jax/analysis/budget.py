@@ -276,6 +276,17 @@ def to_markdown(
             f"{_mean_std(r, 'generalization')} | {_success(r)} | {_steps(r)} | {_tests(r)} |"
             + (f" {against_tests(tables[r['_source']], runs[r['_source']], r['arm'], against)} |" if against else "")
         )
+    if against:
+        lines += [
+            "",
+            f"Every arm against {against} (of its own program), whether or not a budget picks it:",
+            "",
+            f"| arm | deviation ° | voltage V | tests vs {against} |",
+            "|---|---|---|---|",
+        ]
+        for arm, r in table.items():
+            tests = against_tests(tables[r["_source"]], runs[r["_source"]], arm, against)
+            lines.append(f"| {arm} | {_f(r, 'deviation_mean'):.2f} | {_f(r, 'voltage_mean'):.2f} | {tests} |")
     if front is not None:
         rerun = {_trial_of(a) for a in table} - {None}
         lines += [
