@@ -6,22 +6,24 @@ mean voltage stays within it, from a search front's rerun at fresh seeds.
         --out results/reference/tuning/formulation_nominal/budget.md
 
 The table is a sweep's ``table.csv`` (the rerun of ``best.toml``: the front's members and the
-reference formulations at 10 fresh seeds); several tables (``best/`` and a ``rerun.toml``'s) are
-read together, an arm in both taken from the first, each pick tested against the reference arm of
-its own table (the same program). For each budget ``B`` [V] the pick is the arm whose mean
-voltage is at most ``B`` with the lowest mean deviation (ties: the lower voltage, then the name);
-with ``--metric generalization`` the lowest mean deviation on the 20 random profiles instead (the
-final policy's; a formulation that trains on the fixed profile itself, without random targets, can
-fit that profile better than it holds other targets);
-its row gives the deviation and voltage with their 95 % intervals, the success count with its
-Wilson interval, the steps to 4 deg, and the table's own tests against the arm's reference (Welch
-or permutation p on the deviation and the voltage, Fisher's exact p on the success count). A pick
-whose voltage interval reaches above ``B`` is marked: its mean keeps the budget, a run may not.
-Every number is a run's last evaluation on the fixed profile, averaged over the arm's seeds (n
-seeds, said in the table).
+reference formulations at 10 fresh seeds). Several tables (``best/`` and a ``rerun.toml``'s) are
+read together: an arm in both is taken from the first, and each pick is tested against the
+reference arm of its own table (the same program).
 
-With ``--against ARM`` (for instance ``new_setting+action_penalty``) each pick is also tested
-against that arm of the same table, from the runs' last evaluations in the rerun's
+For each budget ``B`` [V] the pick is the arm whose mean voltage is at most ``B`` with the lowest
+mean deviation (ties: the lower voltage, then the name). With ``--metric generalization`` it is
+the lowest mean deviation on the 20 random profiles instead (the final policy's): a formulation
+that trains on the fixed profile itself, without random targets, can fit that profile better than
+it holds other targets. The pick's row gives the deviation and voltage with their 95 % intervals,
+the random profiles' deviation, the success count with its Wilson interval, the steps to 4 deg,
+and the table's own tests against the arm's reference (Welch or permutation p on the deviation
+and the voltage, Fisher's exact p on the success count). A pick whose voltage interval reaches
+above ``B`` is marked: its mean keeps the budget, a run may not. Deviation and voltage are each
+run's last evaluation on the fixed profile, averaged over the arm's seeds (n seeds, said in the
+table).
+
+With ``--against ARM`` (for instance ``new_setting+action_penalty``) each pick, and then every
+arm, is also tested against that arm of its table, from the runs' last evaluations in the rerun's
 ``metrics.npz``: Welch's t (a permutation test below 5 runs a side, as the table's own tests) on
 the steps to 4° (over the runs that got there), the deviation and the voltage, Fisher's exact test
 on the success counts.
@@ -127,7 +129,7 @@ def read_front(path) -> list[dict]:
 
 CHECKED = (
     *(f"{m}_ci_{end}" for m in ("deviation", "voltage") for end in ("low", "high")),
-    *("p_deviation", "p_voltage", "p_success"),
+    *("p_deviation", "p_voltage", "p_success", "generalization_mean", "generalization_std"),
 )
 """The columns beyond :func:`read_table`'s checks that the budget table reads: numbers or empty."""
 
