@@ -198,3 +198,12 @@ def test_two_reruns_read_together_the_first_tables_references_kept(tmp_path):
     out = tmp_path / "b.md"
     assert budget.main([str(first), str(second), "--budgets", "5", "--out", str(out)]) == 0
     assert "| 5 | new_setting+action_penalty.trial_0015 * |" in out.read_text()  # its interval reaches 5.1 V
+
+
+def test_an_out_that_cannot_be_written_exits_2_naming_it(tmp_path, capsys):
+    table = _table(tmp_path / "table.csv", ROWS)
+    (tmp_path / "a_file").write_text("")
+    where = tmp_path / "a_file" / "b.md"  # its folder is a file: the atomic write fails
+    assert budget.main([str(table), "--out", str(where)]) == 2
+    err = capsys.readouterr()
+    assert f"--out {where}" in err.err and not err.out and not where.exists()

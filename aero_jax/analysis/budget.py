@@ -47,9 +47,9 @@ from pathlib import Path
 import numpy as np
 
 from aero_jax import stats
+from aero_jax.analysis import report_cli
 from aero_jax.analysis.compare import read_table
 from aero_jax.config import ConfigError
-from aero_jax.store.files import atomic_write_text
 from aero_jax.task.evaluation import THRESHOLD_DEG
 
 DEFAULT_BUDGETS = (3.0, 4.0, 6.0, 10.0, 24.0)
@@ -346,7 +346,8 @@ def main(argv=None) -> int:
     )
     p.add_argument("--out", type=Path, help="also write the markdown here (atomically)")
     args = p.parse_args(argv)
-    try:
+
+    def build() -> str:
         budgets = parse_budgets(args.budgets)
         if args.metric not in METRICS:
             raise ConfigError(f"--metric {args.metric!r}: expected one of {', '.join(METRICS)}")
@@ -368,17 +369,9 @@ def main(argv=None) -> int:
         ):
             raise ConfigError(f"{args.tables[0]}: no generalization_mean column to pick by (--metric generalization)")
         source = ", ".join(str(path.parent) for path in args.tables)
-        text = to_markdown(tables, budgets, front, source, args.against, runs, args.metric)
-        if args.out:
-            try:
-                atomic_write_text(args.out, text)
-            except OSError as err:
-                raise ConfigError(f"--out {args.out}: {err.strerror or err}") from None
-    except ConfigError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    print(text, end="")
-    return 0
+        return to_markdown(tables, budgets, front, source, args.against, runs, args.metric)
+
+    return report_cli.run(build, args.out)
 
 
 if __name__ == "__main__":

@@ -33,8 +33,8 @@ from pathlib import Path
 import numpy as np
 
 from aero_jax import stats
+from aero_jax.analysis import report_cli
 from aero_jax.config import ConfigError
-from aero_jax.store.files import atomic_write_text
 
 
 def read_trials(out: Path) -> list[dict]:
@@ -185,7 +185,8 @@ def main(argv=None) -> int:
     p.add_argument("--trials", type=int, help="how many first trials were random (default: startup_trials)")
     p.add_argument("--out", type=Path, help="also write the markdown here (atomically)")
     args = p.parse_args(argv)
-    try:
+
+    def build() -> str:
         rows = read_trials(args.search)
         n = args.trials if args.trials is not None else startup_count(args.search)
         if n < 4:
@@ -197,17 +198,9 @@ def main(argv=None) -> int:
                 f"{args.search}: {done} of the first {n} trials are complete; wait for them or give --trials"
             )
         bools, numbers = compare_knobs(first)
-        text = to_markdown(args.search, n, bools, numbers, later_choices(rows, n))
-        if args.out:
-            try:
-                atomic_write_text(args.out, text)
-            except OSError as err:
-                raise ConfigError(f"--out {args.out}: {err.strerror or err}") from None
-    except ConfigError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    print(text, end="")
-    return 0
+        return to_markdown(args.search, n, bools, numbers, later_choices(rows, n))
+
+    return report_cli.run(build, args.out)
 
 
 if __name__ == "__main__":
