@@ -23,7 +23,7 @@ from aero_jax.tune import cli, search  # noqa: E402
 from aero_jax.tune import spec as tune_spec  # noqa: E402
 
 REFERENCE = Path(__file__).resolve().parent.parent / "results" / "reference" / "ablations"
-OBJECTIVES = '["final_deviation", "voltage", "steps_to_4", "robust_deviation"]'
+OBJECTIVES = '["final_deviation", "voltage", "steps_to_4", "robust_deviation", "generalization"]'
 PLANTS = "[{ thrust_scale = 0.7 }, { dead_zone = 1.0 }, { thrust_scale = 1.3, dead_zone = 2.0 }]"
 
 
@@ -115,12 +115,14 @@ def test_a_tiny_multi_objective_search_tells_and_draws_its_front(tmp_path, monke
         "objective_voltage",
         "objective_steps_to_4",
         "objective_robust_deviation",
+        "objective_generalization",
     ]
     run = out / "batch_000" / "p0"
     record = search.read_batch(out / "batch_000")
     steps_per_run = json.loads((run / "manifest.json").read_text())["steps_per_run"]
     with np.load(run / "metrics.npz") as z:  # independently of aero_jax.tune.objective
         arms, dev, volt, at = list(z["arms"]), z["deviation"].astype(np.float64), z["voltage"], z["eval_steps"]
+        gen = z["generalization"].astype(np.float64)  # [arms, seeds, 20 random profiles]
     params, index = policy_files.load_all_policies(run)
     plants = [{"thrust_scale": 0.7}, {"dead_zone": 1.0}, {"thrust_scale": 1.3, "dead_zone": 2.0}]
     # evaluation.evaluate of the deterministic policy, compiled once for every (trial, plant)
@@ -138,10 +140,12 @@ def test_a_tiny_multi_objective_search_tells_and_draws_its_front(tmp_path, monke
         )
         row = rows[e["number"]]
         values = [
-            float(row[f"objective_{k}"]) for k in ("final_deviation", "voltage", "steps_to_4", "robust_deviation")
+            float(row[f"objective_{k}"])
+            for k in ("final_deviation", "voltage", "steps_to_4", "robust_deviation", "generalization")
         ]
         assert values[:3] == [dev[i, 0, -1], float(volt[i, 0, -1]), steps]
         assert values[3] == pytest.approx(robust, rel=1e-4)
+        assert values[4] == gen[i, 0].mean() and float(row["generalization"]) == values[4]
         assert row["steps_to_4_seed_0"] == ("never" if not reached.size else str(steps))
         told[e["number"]] = values
     numbers = sorted(told)

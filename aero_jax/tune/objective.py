@@ -6,7 +6,9 @@ report: ``final_deviation`` is Table 2's deviation (the last evaluation, :func:`
 ``steps_to_4`` its steps to 4 deg (:func:`ppo.steps_to_threshold`) with a failure counted as the
 steps per run + 1, ``auc`` the mean over the evaluation curve, ``voltage`` Table 2's voltage (the
 mean |V| of the last evaluation), ``robust_deviation`` the median over the declared plants of
-the final policy's deviation (:mod:`.robust`, when the program's ``robust.npz`` is there).
+the final policy's deviation (:mod:`.robust`, when the program's ``robust.npz`` is there),
+``generalization`` the final policy's mean deviation over the random profiles (the report's
+random-profiles column).
 """
 
 from __future__ import annotations
@@ -34,12 +36,18 @@ def run_values(out, robust_plants=()) -> tuple[list[str], dict[str, np.ndarray]]
         dev = np.asarray(z["deviation"], np.float64)  # [arms, seeds, evaluations]
         steps = np.asarray(z["eval_steps"])
         volt = np.asarray(z["voltage"], np.float64) if "voltage" in z.files else np.full(dev.shape, np.nan)
+        gen = (
+            np.asarray(z["generalization"], np.float64).mean(axis=-1)  # [arms, seeds, profiles]
+            if "generalization" in z.files
+            else np.full(dev.shape[:2], np.nan)
+        )
     reach = ppo.steps_to_threshold(np.broadcast_to(steps, dev.shape), dev, THRESHOLD_DEG)
     values = {
         "final_deviation": dev[..., -1],
         "voltage": volt[..., -1],
         "steps_to_4": np.where(reach >= 0, reach, steps_per_run + 1).astype(np.float64),
         "auc": dev.mean(axis=-1),
+        "generalization": gen,
         "success": (reach >= 0).astype(np.float64),
     }
     if robust_plants:

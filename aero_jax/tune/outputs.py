@@ -64,7 +64,7 @@ def rows(spec: TuneSpec, out: Path, study) -> list[dict]:
     objectives whether the trial is on the Pareto front."""
     trials = {t.number: t for t in study.get_trials(deepcopy=False)}
     front = {t.number for t in study.best_trials} if spec.multi else set()
-    metrics = METRICS + (("robust_deviation",) if spec.robust_plants else ())
+    metrics = METRICS + tuple(k for k in ("robust_deviation", "generalization") if k in spec.objectives)
     table = []
     for record in batches.batch_records(out):
         bdir = batches.batch_dir(out, record["batch"])
@@ -325,6 +325,7 @@ def _reference_points(spec: TuneSpec) -> list[dict]:
                         "steps": float(r["steps_to_4_mean"]) if r.get("steps_to_4_mean") else math.nan,
                         "steps_told": _reference_told_steps(r, steps_per_run),
                         "seeds": int(float(r["seeds"])) if r.get("seeds") else None,
+                        "generalization": float(r["generalization_mean"]) if r.get("generalization_mean") else math.nan,
                     }
                 )
             except (KeyError, ValueError):
@@ -332,7 +333,12 @@ def _reference_points(spec: TuneSpec) -> list[dict]:
         return out
 
 
-REFERENCE_OBJECTIVES = {"final_deviation": "deviation", "voltage": "voltage", "steps_to_4": "steps_told"}
+REFERENCE_OBJECTIVES = {
+    "final_deviation": "deviation",
+    "voltage": "voltage",
+    "steps_to_4": "steps_told",
+    "generalization": "generalization",
+}
 """The objectives a reference study's ``table.csv`` gives for its arms (robust_deviation it does not)."""
 
 

@@ -9,7 +9,7 @@ combination is one :class:`aero_jax.config.ConfigError` naming the file and the 
     preset = "baseline"            # the formulation: a preset of configs/presets.toml ...
     overrides = { dead_zone = 1.0 }  # ... with overrides, as a sweep arm's
     plant = "identified_plant.toml"  # optional: a plant file ([plant] table), relative to this file
-    objective = "final_deviation"  # or "steps_to_4", "auc", "voltage", "robust_deviation" (OBJECTIVES),
+    objective = "final_deviation"  # or "steps_to_4", "auc", "voltage", "robust_deviation", "generalization",
                                    # minimised; or several: objectives = ["final_deviation", "voltage"]
     robust_plants = [{ thrust_scale = 0.7 }, { dead_zone = 2.0 }]  # robust_deviation's plants
     pareto_reference = "results/reference/ablations"  # a finished study drawn on pareto.png (found as --policy is)
@@ -85,6 +85,8 @@ OBJECTIVES = {
     "auc": "mean deviation [deg] over every evaluation of the run (the area under the evaluation curve)",
     "robust_deviation": "median over [search] robust_plants of the final policy's deviation [deg] on the "
     "80 s profile (each plant the arm's nominal one with those fields replaced)",
+    "generalization": "the final policy's mean deviation [deg] over the 20 seeded random target profiles "
+    "(the study's random-profiles column): targets a formulation without random targets never trained on",
 }
 """The objectives, by name; each is per run, averaged over a trial's seeds, and minimised."""
 SAMPLERS = ("tpe", "random", "nsga2")
