@@ -50,6 +50,7 @@ from aero_jax import stats
 from aero_jax.analysis import report_cli
 from aero_jax.analysis.compare import read_table
 from aero_jax.config import ConfigError
+from aero_jax.learner import ppo
 from aero_jax.task.evaluation import THRESHOLD_DEG
 
 DEFAULT_BUDGETS = (3.0, 4.0, 6.0, 10.0, 24.0)
@@ -200,21 +201,21 @@ def last_evaluations(metrics_path, arms) -> dict[str, dict[str, np.ndarray]]:
     missing = [a for a in arms if a not in names]
     if missing:
         raise ConfigError(f"{path}: no arm {missing[0]!r}; its arms: {', '.join(names)}")
-    hit = curves <= THRESHOLD_DEG  # the first evaluation at or under 4 deg; NaN for a run that never got there
-    first = np.where(hit.any(axis=-1), at[np.argmax(hit, axis=-1)], np.nan)
-    out = {
-        a: {"deviation": dev[names.index(a)], "voltage": volt[names.index(a)], "steps": first[names.index(a)]}
-        for a in arms
-    }
-    if gen is not None:
-        for a in arms:
-            out[a]["generalization"] = gen[names.index(a)]
+    reach = ppo.steps_to_threshold(np.broadcast_to(at, curves.shape), curves, THRESHOLD_DEG)  # -1: never
+    first = np.where(reach >= 0, reach, np.nan)
+    out = {}
+    for a in arms:
+        i = names.index(a)
+        out[a] = {"deviation": dev[i], "voltage": volt[i], "steps": first[i]}
+        if gen is not None:
+            out[a]["generalization"] = gen[i]
     return out
 
 
 def against_tests(table: dict[str, dict], runs: dict, arm: str, other: str) -> str:
-    """``arm`` tested against ``other``: the difference of the mean deviation and voltage
-    (:func:`aero_jax.stats.difference_p` of the last evaluations), Fisher's p of the successes."""
+    """``arm`` tested against ``other``: the difference of the mean steps to 4 deg (the runs that
+    got there), deviation, voltage and random profiles' deviation (:func:`aero_jax.stats.difference_p`
+    of :func:`last_evaluations`), Fisher's p of the successes."""
     if arm == other:
         return "(itself)"
     parts = []
